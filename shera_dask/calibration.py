@@ -1,0 +1,972 @@
+"""Shear calibration from the measurement Dataset (paper section 9).
+
+The measurement Dataset (``docs/interfaces.md``, "Store layout") holds, for
+every galaxy, shear set and rotation, the PSF-corrected distortions
+``e1_corr, e2_corr`` and the diagnostics the selection needs.  This module turns
+it into what the paper reports:
+
+* selection cuts (:class:`Cuts`, :func:`selection_mask`), section 9.1 / 9.3;
+* weights ``w = w_COSMOS / (sigma_e^2 + e_rms^2)`` (``E:weightfunc``), the rms
+  ellipticity per component without noise (``E:erms-nonoise``) and with the
+  measurement noise subtracted (``E:erms-noisy``), the responsivity
+  ``S_sh = 1 - e_rms^2``;
+* the ensemble estimator over original + rotated pairs (``E:shearest``) and
+  per-component fits ``gamma_hat - gamma = m gamma + c`` (``E:calibbias``) with
+  bootstrap errors over galaxies (:func:`fit_shear_bias`);
+* per-galaxy shears from the four original/rotated measurements, solving the
+  exact shear transformation of distortions (Bernstein & Jarvis 2002,
+  eq. 2-13) for intrinsic shape and shear (:func:`per_galaxy_shears`);
+* binned trends of the shear error in R2, |e| and Sersic n
+  (:func:`shear_bias_trends`) and e_rms against magnitude
+  (:func:`erms_vs_magnitude`).
+
+Conventions: distortions ``e = (Mxx - Myy, 2 Mxy) / (Mxx + Myy)`` are handled as
+complex numbers ``e1 + i e2``; reduced shears likewise ``g1 + i g2`` (GalSim sign
+convention); a counter-clockwise rotation by theta of the intrinsic galaxy
+multiplies its distortion by ``exp(2 i theta)`` (90 degrees: ``e -> -e``).
+
+The numerical core works on numpy arrays; the xarray layer only selects the
+(small) measurement variables from a possibly Dask-backed store and loads
+them, so opening a store with images never reads the pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+import numpy as np
+
+from .errors import DataError, InputError
+
+#: PSF-corrected shape variables (and their diagnostics) used by the estimator
+_SHAPE_VARS = ("e1_corr", "e2_corr", "R2", "sigma_e", "flag")
+#: the JSON keys of :func:`shear_bias_dict`, in print order
+RESULT_KEYS = ("m1", "m2", "c1", "c2", "m1_err", "m2_err", "c1_err", "c2_err", "n_galaxies")
+
+
+# ---------------------------------------------------------------------------
+# exact shear transformation of distortions (Bernstein & Jarvis 2002, eq. 2-13)
+# ---------------------------------------------------------------------------
+
+def distortion_of_shear(g):
+    """Distortion ``delta = 2 g / (1 + |g|^2)`` of a reduced shear ``g`` (complex, any shape)."""
+    g = np.asarray(g, dtype=complex)
+    return 2.0 * g / (1.0 + np.abs(g) ** 2)
+
+
+def sheared_distortion(e, g):
+    """Distortion of a galaxy of distortion ``e`` after the reduced shear ``g``.
+
+    Bernstein & Jarvis (2002) eq. 2-13 in the frame where the shear's
+    distortion ``delta`` is real and positive::
+
+        e1' = (e1 + delta) / (1 + delta e1)
+        e2' = e2 sqrt(1 - delta^2) / (1 + delta e1)
+
+    rotated back to the original frame.  Exact for elliptical isophotes
+    (second moments), i.e. for the moment matrix ``M' = A M A^T``.
+
+    Parameters
+    ----------
+    e, g : complex array_like, broadcastable
+        Intrinsic distortion ``e1 + i e2`` and reduced shear ``g1 + i g2``
+        (``|g| < 1``).
+
+    Returns
+    -------
+    complex ndarray, broadcast shape
+    """
+    e = np.asarray(e, dtype=complex)
+    delta = distortion_of_shear(g)
+    d = np.abs(delta)
+    # unit phase exp(2 i phi) of the shear; 1 where there is no shear
+    u = np.where(d > 0, delta / np.where(d > 0, d, 1.0), 1.0 + 0j)
+    er = e * np.conj(u)
+    den = 1.0 + d * er.real
+    out = ((er.real + d) + 1j * er.imag * np.sqrt(1.0 - d * d)) / den
+    return out * u
+
+
+def rotated_distortion(e, theta_deg):
+    """Distortion after a counter-clockwise rotation by ``theta_deg`` degrees: ``e exp(2 i theta)``."""
+    return np.asarray(e, dtype=complex) * np.exp(2j * np.deg2rad(theta_deg))
+
+
+# ---------------------------------------------------------------------------
+# selection
+# ---------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Cuts:
+    """Selection cuts of section 9 (``None`` switches a cut off).
+
+    Each per-image cut must hold in *every* rotation of a pair (original and
+    rotated); with ``all_shears`` a galaxy must pass in every shear set, so that
+    the selection cannot depend on the applied shear (otherwise the selection
+    is done per (galaxy, shear set)).
+
+    Attributes
+    ----------
+    r2_min : float or None
+        Resolution cut ``R2 > r2_min`` (paper: 1/3).
+    sigma_gamma_max : float or None
+        ``sigma_gamma = sigma_e / 2 < sigma_gamma_max`` (paper: 0.21, noisy runs).
+    e_tot_max : float or None
+        ``|e_corr| < e_tot_max`` (paper: 2).
+    mag_min, mag_max : float or None
+        Catalogue magnitude window ``mag_min <= mag < mag_max``.
+    edge_ratio_max : float or None
+        Largest edge pixel / largest pixel of the noiseless image must not exceed
+        this (paper section 8.2.1: 0.01).
+    measurement_flags : bool
+        Reject images whose measurement ``flag`` is non-zero.
+    galaxy_flags : bool
+        Reject galaxies whose ``galaxy_flag`` is non-zero.
+    all_shears : bool
+        Require a galaxy to pass in all shear sets (default).
+    """
+
+    r2_min: float | None = 1.0 / 3.0
+    sigma_gamma_max: float | None = 0.21
+    e_tot_max: float | None = 2.0
+    mag_min: float | None = None
+    mag_max: float | None = None
+    edge_ratio_max: float | None = 0.01
+    measurement_flags: bool = True
+    galaxy_flags: bool = True
+    all_shears: bool = True
+
+    @classmethod
+    def noiseless(cls, **changes) -> "Cuts":
+        """Cuts for noiseless runs: no sigma_gamma cut (the paper cuts on magnitude instead)."""
+        return dataclasses.replace(cls(sigma_gamma_max=None), **changes)
+
+    @classmethod
+    def noisy(cls, **changes) -> "Cuts":
+        """Cuts for noisy runs (section 9.3): R2, sigma_gamma < 0.21, e_tot < 2, flags."""
+        return dataclasses.replace(cls(), **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Cuts":
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise InputError(f"unknown selection cut(s) {sorted(unknown)}; known: "
+                             f"{[f.name for f in dataclasses.fields(cls)]}")
+        return cls(**d)
+
+
+def _names(noisy: bool) -> dict[str, str]:
+    suffix = "_noisy" if noisy else ""
+    return {v: v + suffix for v in _SHAPE_VARS}
+
+
+def _check_dataset(ds, noisy: bool) -> None:
+    need = list(_names(noisy).values()) + ["weight"]
+    missing = [v for v in need if v not in ds.variables]
+    if missing:
+        kind = "noisy" if noisy else "noiseless"
+        raise DataError(f"measurement Dataset lacks {missing} needed for the {kind} calibration; "
+                        f"it has {sorted(map(str, ds.data_vars))}")
+    for dim in ("galaxy", "shear", "rotation"):
+        if dim not in ds.dims:
+            raise DataError(f"measurement Dataset has no {dim!r} dimension (dims: {dict(ds.sizes)})")
+    if "g1" not in ds.variables or "g2" not in ds.variables:
+        raise DataError("measurement Dataset lacks the shear coordinates g1, g2 (shear)")
+    if ds.sizes["rotation"] != 2:
+        raise DataError(f"the pair estimator needs exactly two rotations (original and rotated); "
+                        f"the Dataset has rotation = {list(np.asarray(ds['rotation']))}")
+
+
+def _loaded(ds, names):
+    """The named variables (those present) as an in-memory Dataset; images are never touched."""
+    present = [n for n in names if n in ds.variables]
+    return ds[present].load()
+
+
+def _as_gsrn(da, noisy: bool) -> np.ndarray:
+    """A per-image variable as numpy (galaxy, shear, rotation, realization); N = 1 without noise."""
+    if noisy:
+        return np.asarray(da.transpose("galaxy", "shear", "rotation", "realization").values)
+    return np.asarray(da.transpose("galaxy", "shear", "rotation").values)[..., None]
+
+
+def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False):
+    """Which (galaxy, shear set[, realization]) pairs pass the selection.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Measurement Dataset (store layout).
+    cuts : Cuts, optional
+        Default :meth:`Cuts.noiseless` or :meth:`Cuts.noisy`.
+    noisy : bool
+        Select on the ``*_noisy`` measurements (then the mask has a
+        ``realization`` dimension).
+
+    Returns
+    -------
+    xarray.DataArray of bool, dims (galaxy, shear) or (galaxy, shear, realization)
+    """
+    import xarray as xr
+
+    cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
+    _check_dataset(ds, noisy)
+    names = _names(noisy)
+    small = _loaded(ds, [*names.values(), "mag", "galaxy_flag", "edge_ratio", "completed"])
+    e1 = small[names["e1_corr"]]
+    e2 = small[names["e2_corr"]]
+    ok = np.isfinite(e1) & np.isfinite(e2)
+    if cuts.r2_min is not None:
+        ok &= small[names["R2"]] > cuts.r2_min
+    if cuts.sigma_gamma_max is not None:
+        ok &= small[names["sigma_e"]] / 2.0 < cuts.sigma_gamma_max
+    if cuts.e_tot_max is not None:
+        ok &= np.hypot(e1, e2) < cuts.e_tot_max
+    if cuts.measurement_flags:
+        ok &= small[names["flag"]] == 0
+    if cuts.edge_ratio_max is not None and "edge_ratio" in small:
+        ok &= ~(small["edge_ratio"] > cuts.edge_ratio_max)
+    ok = ok.all("rotation")
+    if cuts.all_shears:
+        ok = ok.all("shear").broadcast_like(ok)
+    per_galaxy = xr.ones_like(small["galaxy"], dtype=bool)
+    if "completed" in small:  # galaxies of unfinished batches have no measurements
+        per_galaxy &= small["completed"].astype(bool)
+    if cuts.galaxy_flags and "galaxy_flag" in small:
+        per_galaxy &= small["galaxy_flag"] == 0
+    if "mag" in small:
+        if cuts.mag_min is not None:
+            per_galaxy &= small["mag"] >= cuts.mag_min
+        if cuts.mag_max is not None:
+            per_galaxy &= small["mag"] < cuts.mag_max
+    elif cuts.mag_min is not None or cuts.mag_max is not None:
+        raise DataError("a magnitude cut was asked for but the Dataset has no 'mag' variable")
+    ok = ok & per_galaxy
+    dims = ("galaxy", "shear", "realization") if noisy else ("galaxy", "shear")
+    return ok.transpose(*dims).rename("selected")
+
+
+# ---------------------------------------------------------------------------
+# weights, e_rms, responsivity, ensemble estimator (pure numpy)
+# ---------------------------------------------------------------------------
+
+def pair_weights(w_cosmos, sigma_e, e_rms):
+    """Weights ``w = w_COSMOS / (sigma_e^2 + e_rms^2)`` (``E:weightfunc``) of original+rotated pairs.
+
+    Parameters
+    ----------
+    w_cosmos : ndarray (G,)
+        Catalogue weights (inverse stamp selection function).
+    sigma_e : ndarray (G, S, R, N)
+        Per-image shape error per component; the pair's weight uses the mean
+        of ``sigma_e^2`` over its R rotations.
+    e_rms : float
+        rms distortion per component.
+
+    Returns
+    -------
+    ndarray (G, S, N)
+    """
+    s2 = np.nanmean(np.asarray(sigma_e, float) ** 2, axis=2)
+    return np.asarray(w_cosmos, float)[:, None, None] / (s2 + e_rms ** 2)
+
+
+def rms_distortion(e1, e2, weights, mask, sigma_e=None):
+    """rms distortion per component, ``E:erms-nonoise`` or, with ``sigma_e``, ``E:erms-noisy``.
+
+    ``e_rms^2 = 1/2 sum w (e1^2 + e2^2 [- 2 sigma_e^2]) / sum w`` over the
+    selected images.
+
+    Parameters
+    ----------
+    e1, e2 : ndarray (G, S, R, N)
+        Distortions.
+    weights : ndarray (G, S, N)
+        Pair weights (shared by the R images of a pair).
+    mask : ndarray of bool (G, S, N)
+    sigma_e : ndarray (G, S, R, N), optional
+        Per-component measurement error to subtract (noisy estimate).
+
+    Returns
+    -------
+    float
+        e_rms (NaN if its square is negative, which only noise can produce).
+    """
+    num, den = _erms_terms(e1, e2, weights, mask, sigma_e)
+    e2ms = 0.5 * num.sum() / den.sum()
+    return float(np.sqrt(e2ms)) if e2ms >= 0 else float("nan")
+
+
+def _erms_terms(e1, e2, weights, mask, sigma_e=None):
+    """Per-galaxy numerator and denominator sums of the e_rms^2 estimator, each (G,)."""
+    sq = e1 ** 2 + e2 ** 2
+    if sigma_e is not None:
+        sq = sq - 2.0 * sigma_e ** 2
+    w = np.where(mask, weights, 0.0)
+    num = np.einsum("gsn,gsrn->g", w, np.where(mask[:, :, None, :], sq, 0.0))
+    den = w.sum(axis=(1, 2)) * e1.shape[2]
+    return num, den
+
+
+def responsivity(e_rms):
+    """Shear responsivity ``S_sh = 1 - e_rms^2`` of the distortion (section 9)."""
+    return 1.0 - np.asarray(e_rms) ** 2
+
+
+def _pair_terms(e1, e2, weights, mask):
+    """Per-galaxy sums of the pair estimator: numerator (G, S, 2) and denominator (G, S)."""
+    w = np.where(mask, weights, 0.0)
+    esum = np.stack([np.nansum(np.where(mask[:, :, None, :], e, 0.0), axis=2) for e in (e1, e2)], -1)
+    num = np.einsum("gsn,gsnc->gsc", w, esum)
+    return num, w.sum(axis=2)
+
+
+def ensemble_shear(e1, e2, weights, mask, s_sh):
+    """Ensemble shear estimate per shear set, ``E:shearest``.
+
+    ``gamma_hat_a = sum_i w_i sum_r e_a,i,r / (2 R S_sh sum_i w_i)``; with the
+    paper's two rotations the denominator is ``4 S_sh sum w``.
+
+    Parameters
+    ----------
+    e1, e2 : ndarray (G, S, R, N)
+    weights : ndarray (G, S, N)
+    mask : ndarray of bool (G, S, N)
+    s_sh : float
+        Responsivity.
+
+    Returns
+    -------
+    ndarray (S, 2)
+    """
+    num, den = _pair_terms(e1, e2, weights, mask)
+    return num.sum(0) / (2.0 * e1.shape[2] * s_sh * den.sum(0)[:, None])
+
+
+def linear_fit(gamma, gamma_hat, *, quadratic=False):
+    """Least-squares fit of ``gamma_hat - gamma = m gamma + c [+ q gamma^2]``, vectorised.
+
+    Parameters
+    ----------
+    gamma : ndarray (S,)
+        True shear component over the shear sets.
+    gamma_hat : ndarray (..., S)
+        Estimates (leading axes: bootstrap samples, ...).
+    quadratic : bool
+        Add the ``q gamma^2`` term.
+
+    Returns
+    -------
+    ndarray (..., 2 or 3)
+        ``(m, c)`` or ``(m, c, q)``.
+    """
+    gamma = np.asarray(gamma, float)
+    cols = [gamma, np.ones_like(gamma)] + ([gamma ** 2] if quadratic else [])
+    design = np.stack(cols, axis=1)
+    if np.linalg.matrix_rank(design) < design.shape[1]:
+        raise InputError(f"the shear sets do not constrain the fit (gamma = {gamma.tolist()}); "
+                         f"need at least {design.shape[1]} distinct values per component")
+    return (np.asarray(gamma_hat, float) - gamma) @ np.linalg.pinv(design).T
+
+
+# ---------------------------------------------------------------------------
+# the fit with bootstrap errors
+# ---------------------------------------------------------------------------
+
+def _calibration_arrays(ds, noisy: bool, cuts: Cuts):
+    """Numpy inputs of the estimator: e1, e2, sigma_e (G,S,R,N), w_cosmos (G,), mask (G,S,N), g (S,2)."""
+    names = _names(noisy)
+    mask = selection_mask(ds, cuts, noisy=noisy)
+    small = _loaded(ds, [names["e1_corr"], names["e2_corr"], names["sigma_e"], "weight"])
+    e1 = _as_gsrn(small[names["e1_corr"]], noisy).astype(float)
+    e2 = _as_gsrn(small[names["e2_corr"]], noisy).astype(float)
+    sig = _as_gsrn(small[names["sigma_e"]], noisy).astype(float)
+    sig = np.where(np.isfinite(sig), sig, 0.0)
+    m = np.asarray(mask.values)
+    if not noisy:
+        m = m[..., None]
+    w_cosmos = np.asarray(small["weight"].values, float)
+    g = np.stack([np.asarray(ds["g1"].values, float), np.asarray(ds["g2"].values, float)], -1)
+    return e1, e2, sig, w_cosmos, m, g
+
+
+def _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy, n_iter=20, tol=1e-12):
+    """Fixed point of ``w(e_rms)`` and ``e_rms(w)``; returns (weights (G,S,N), e_rms)."""
+    e_rms = 0.3
+    for _ in range(n_iter):
+        w = pair_weights(w_cosmos, sig, e_rms)
+        new = rms_distortion(e1, e2, w, mask, sig if noisy else None)
+        if not np.isfinite(new):
+            raise DataError("the noise-subtracted e_rms^2 is negative: the shape errors sigma_e "
+                            "exceed the scatter of the measured shapes")
+        if abs(new - e_rms) < tol:
+            e_rms = new
+            break
+        e_rms = new
+    return pair_weights(w_cosmos, sig, e_rms), e_rms
+
+
+def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_bootstrap: int = 500,
+                   seed: int = 0, quadratic: bool = False, weighted: bool = True):
+    """Multiplicative and additive shear bias of the run (``E:calibbias``).
+
+    Selects galaxies (``cuts``), computes weights and e_rms self-consistently
+    (``E:weightfunc``, ``E:erms-nonoise`` / ``E:erms-noisy``), estimates the
+    ensemble shear of every shear set from the original + rotated pairs
+    (``E:shearest``; noisy runs use every realisation as an independent pair)
+    and fits ``gamma_hat - gamma = m gamma + c`` per component.  Errors are the
+    standard deviations over ``n_bootstrap`` resamplings of the galaxies (with
+    replacement; the responsivity is recomputed in each, the weights are kept).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Measurement Dataset (store layout), possibly Dask-backed.
+    noisy : bool
+        Use the ``*_noisy`` measurements.
+    cuts : Cuts, optional
+        Default :meth:`Cuts.noisy` / :meth:`Cuts.noiseless`.
+    n_bootstrap : int
+        Bootstrap resamplings (>= 2).
+    seed : int
+        Seed of the bootstrap resampling.
+    quadratic : bool
+        Also fit a ``q gamma^2`` term (then ``q1, q2`` are in the result).
+    weighted : bool
+        Use the weights of ``E:weightfunc`` (``False``: all weights 1).
+
+    Returns
+    -------
+    xarray.Dataset
+        Scalars ``m1, m2, c1, c2, m1_err, m2_err, c1_err, c2_err`` (and ``q1, q2,
+        q1_err, q2_err``), ``n_galaxies``, ``e_rms``, ``responsivity``; per shear set
+        ``gamma_hat (shear, component)``, ``gamma_hat_err``, ``gamma (shear, component)``;
+        attrs ``cuts`` (JSON), ``noisy``, ``n_bootstrap``, ``seed``.
+        :func:`shear_bias_dict` turns it into the JSON dict of ``shera-dask fit --json``.
+    """
+    import xarray as xr
+
+    if n_bootstrap < 2:
+        raise InputError(f"n_bootstrap must be at least 2, got {n_bootstrap}")
+    if noisy and ds.sizes.get("realization", 0) == 0:
+        raise DataError("noisy calibration asked for but the Dataset has no 'realization' dimension")
+    cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
+    e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, noisy, cuts)
+    if not weighted:
+        w_cosmos = np.ones_like(w_cosmos)
+        sig = np.zeros_like(sig)
+    used = mask.any(axis=(1, 2))
+    n_gal = int(used.sum())
+    if n_gal < 2:
+        raise DataError(f"only {n_gal} galaxies pass the selection {cuts}; cannot fit shear bias")
+    weights, e_rms = _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy and weighted)
+    s_sh = float(responsivity(e_rms))
+    gamma_hat = ensemble_shear(e1, e2, weights, mask, s_sh)               # (S, 2)
+    coef = np.stack([linear_fit(g[:, a], gamma_hat[:, a], quadratic=quadratic) for a in (0, 1)])
+
+    # bootstrap over galaxies, on per-galaxy partial sums
+    num_e, den_e = _erms_terms(e1, e2, weights, mask, sig if (noisy and weighted) else None)
+    num_g, den_g = _pair_terms(e1, e2, weights, mask)
+    idx = np.flatnonzero(used)
+    num_e, den_e, num_g, den_g = num_e[idx], den_e[idx], num_g[idx], den_g[idx]
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 5]))
+    boot_coef, boot_gh = [], []
+    block = max(1, int(2_000_000 // max(1, n_gal)))
+    for start in range(0, n_bootstrap, block):
+        nb = min(block, n_bootstrap - start)
+        counts = rng.multinomial(n_gal, np.full(n_gal, 1.0 / n_gal), size=nb).astype(float)
+        s_b = responsivity(np.sqrt(np.clip(0.5 * (counts @ num_e) / (counts @ den_e), 0, None)))
+        gh = np.einsum("bg,gsc->bsc", counts, num_g) / (
+            2.0 * e1.shape[2] * s_b[:, None, None] * (counts @ den_g)[:, :, None])
+        boot_gh.append(gh)
+        boot_coef.append(np.stack([linear_fit(g[:, a], gh[..., a], quadratic=quadratic)
+                                   for a in (0, 1)], 1))
+    boot_coef = np.concatenate(boot_coef)                                   # (B, 2, P)
+    boot_gh = np.concatenate(boot_gh)                                       # (B, S, 2)
+    err = boot_coef.std(axis=0, ddof=1)
+
+    out = xr.Dataset(
+        {
+            "gamma_hat": (("shear", "component"), gamma_hat),
+            "gamma_hat_err": (("shear", "component"), boot_gh.std(axis=0, ddof=1)),
+            "gamma": (("shear", "component"), g),
+            "n_galaxies": ((), n_gal),
+            "e_rms": ((), e_rms),
+            "responsivity": ((), s_sh),
+        },
+        coords={"shear": np.asarray(ds["shear"].values), "component": [1, 2]},
+        attrs={"cuts": json.dumps(cuts.to_dict()), "noisy": int(noisy),
+               "n_bootstrap": int(n_bootstrap), "seed": int(seed), "weighted": int(weighted),
+               "estimator": "E:shearest pairs; fit gamma_hat - gamma = m gamma + c (E:calibbias)"},
+    )
+    for p, name in enumerate(("m", "c", "q")[: coef.shape[1]]):
+        for a in (0, 1):
+            out[f"{name}{a + 1}"] = ((), float(coef[a, p]))
+            out[f"{name}{a + 1}_err"] = ((), float(err[a, p]))
+    return out
+
+
+def shear_bias_dict(result) -> dict[str, Any]:
+    """The JSON-ready dict of a :func:`fit_shear_bias` result (keys :data:`RESULT_KEYS`, then extras)."""
+    d: dict[str, Any] = {}
+    for k in RESULT_KEYS:
+        v = result[k].item()
+        d[k] = int(v) if k == "n_galaxies" else float(v)
+    for k in ("q1", "q2", "q1_err", "q2_err", "e_rms", "responsivity"):
+        if k in result:
+            d[k] = float(result[k].item())
+    d["noisy"] = bool(result.attrs.get("noisy", 0))
+    d["cuts"] = json.loads(result.attrs["cuts"])
+    return d
+
+
+# ---------------------------------------------------------------------------
+# per-galaxy shears: exact solution of the four orig/rot equations
+# ---------------------------------------------------------------------------
+
+def _residual(x, obs, phases):
+    """Residuals (..., 2R) of unknowns x = (e_int1, e_int2, g1, g2) (..., 4) against obs (..., R) complex."""
+    e_int = x[..., 0] + 1j * x[..., 1]
+    g = x[..., 2] + 1j * x[..., 3]
+    pred = sheared_distortion(e_int[..., None] * phases, g[..., None])
+    diff = pred - obs
+    return np.concatenate([diff.real, diff.imag], axis=-1)
+
+
+def solve_pair_shears(obs, rotations_deg, *, tol=1e-10, max_iter=30):
+    """Intrinsic distortion and reduced shear from an original/rotated pair of distortions.
+
+    Solves ``obs_r = T(e_int exp(2 i theta_r); g)`` for r = 1, 2 (4 real
+    equations, 4 unknowns), with ``T`` the exact shear transformation
+    (:func:`sheared_distortion`).  All systems are iterated together with
+    Newton's method (central-difference Jacobians, batched 4x4 solves) from the
+    linear estimate; systems still unconverged are handed one by one to
+    :func:`scipy.optimize.root` (``hybr``).
+
+    Parameters
+    ----------
+    obs : complex ndarray (..., 2)
+        Measured distortions of the two rotations.
+    rotations_deg : sequence of 2 floats
+        Rotation angles (degrees) of the two images (paper: 0 and 90).
+    tol : float
+        Convergence: max |residual| (in distortion) below ``tol``.  Newton's
+        method converges to ~1e-15 on exact inputs of the 0/90 pair; for
+        non-orthogonal pairs and |e| > 0.8 the Newton iteration can stall, and
+        ``scipy.optimize.root`` takes over from the linear estimate.
+
+    Returns
+    -------
+    g : complex ndarray (...)
+        Reduced shear (NaN where not converged or the input is not finite).
+    e_int : complex ndarray (...)
+        Intrinsic distortion of the unrotated galaxy (image r had
+        ``e_int exp(2 i theta_r)`` before the shear).
+    converged : bool ndarray (...)
+    """
+    from scipy.optimize import root
+
+    obs = np.asarray(obs, dtype=complex)
+    rot = np.asarray(rotations_deg, float)
+    if obs.shape[-1] != 2 or rot.shape != (2,):
+        raise InputError(f"need exactly two rotations, got obs shape {obs.shape} and rotations {rot}")
+    phases = np.exp(2j * np.deg2rad(rot))
+    if abs(phases[1] - phases[0]) < 1e-6:
+        raise InputError(f"rotations {rot.tolist()} give the same intrinsic shape twice; the pair "
+                         "does not separate shape from shear")
+    shape = obs.shape[:-1]
+    flat = obs.reshape(-1, 2)
+    finite = np.isfinite(flat).all(axis=1)
+    # linear start: obs_r ~ e_int p_r + 2 g  ->  two complex linear equations
+    a = np.array([[phases[0], 2.0], [phases[1], 2.0]])
+    sol0 = np.linalg.solve(a, np.where(finite[:, None], flat, 0).T).T
+    x = np.stack([sol0[:, 0].real, sol0[:, 0].imag, sol0[:, 1].real, sol0[:, 1].imag], -1)
+    h = 1e-6
+    eye = np.eye(4) * h
+    active = finite.copy()
+    for _ in range(max_iter):
+        if not active.any():
+            break
+        act_idx = np.flatnonzero(active)
+        xa, oa = x[act_idx], flat[act_idx]
+        f = _residual(xa, oa, phases)
+        norm = np.abs(f).max(axis=1)
+        done = norm < tol
+        jac = np.stack([(_residual(xa + eye[k], oa, phases) - _residual(xa - eye[k], oa, phases)) / (2 * h)
+                        for k in range(4)], axis=-1)
+        with np.errstate(all="ignore"):
+            ok_jac = np.isfinite(jac).all(axis=(1, 2)) & (np.abs(np.linalg.det(np.where(
+                np.isfinite(jac), jac, 0))) > 1e-300)
+            step = np.zeros_like(xa)
+            step[ok_jac] = np.linalg.solve(jac[ok_jac], f[ok_jac][..., None])[..., 0]
+        step[done | ~np.isfinite(step).all(axis=1)] = 0.0
+        # damped Newton: halve the step until the residual decreases (keeps |e|, |g| < 1)
+        lam = np.ones(len(xa))
+        trial = xa - step
+        for _ in range(12):
+            with np.errstate(all="ignore"):
+                tn = np.abs(_residual(trial, oa, phases)).max(axis=1)
+            worse = ~(tn < norm) & ~done & (lam > 1e-3)
+            if not worse.any():
+                break
+            lam[worse] *= 0.5
+            trial[worse] = xa[worse] - lam[worse, None] * step[worse]
+        x[act_idx] = trial
+        stuck = ~done & ~(lam > 1e-3)
+        active[act_idx[done | stuck]] = False
+    res = np.full(len(flat), np.inf)
+    res[finite] = np.abs(_residual(x[finite], flat[finite], phases)).max(axis=1)
+    converged = res < tol
+    for i in np.flatnonzero(finite & ~converged):
+        start = np.array([sol0[i, 0].real, sol0[i, 0].imag, sol0[i, 1].real, sol0[i, 1].imag])
+        for x0 in (start, x[i]):
+            if not np.isfinite(x0).all():
+                continue
+            sol = root(lambda v: _residual(v, flat[i], phases), x0, method="hybr", tol=1e-14)
+            # hybr may report "no further improvement" at a residual of 1e-16: judge by the residual
+            if np.isfinite(sol.x).all() and np.abs(_residual(sol.x, flat[i], phases)).max() < tol:
+                x[i], converged[i] = sol.x, True
+                break
+    g = np.where(converged, x[:, 2] + 1j * x[:, 3], np.nan + 0j)
+    e_int = np.where(converged, x[:, 0] + 1j * x[:, 1], np.nan + 0j)
+    return g.reshape(shape), e_int.reshape(shape), converged.reshape(shape)
+
+
+def per_galaxy_shears(ds, *, noisy: bool = False, realization: int = 0, tol=1e-10):
+    """Per-galaxy shear estimates from the PSF-corrected orig/rot distortions (section 9.2).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Measurement Dataset.
+    noisy, realization :
+        Use ``*_noisy`` measurements of this realisation.
+
+    Returns
+    -------
+    xarray.Dataset, dims (galaxy, shear)
+        ``g1_hat, g2_hat`` (reduced shear), ``e1_int, e2_int`` (intrinsic
+        distortion of the original image), ``converged`` (bool).
+    """
+    import xarray as xr
+
+    _check_dataset(ds, noisy)
+    names = _names(noisy)
+    small = _loaded(ds, [names["e1_corr"], names["e2_corr"]])
+    e = small[names["e1_corr"]] + 1j * small[names["e2_corr"]]
+    if noisy:
+        e = e.isel(realization=realization)
+    e = e.transpose("galaxy", "shear", "rotation")
+    g, e_int, conv = solve_pair_shears(np.asarray(e.values), np.asarray(ds["rotation"].values, float),
+                                       tol=tol)
+    dims = ("galaxy", "shear")
+    return xr.Dataset(
+        {"g1_hat": (dims, g.real), "g2_hat": (dims, g.imag),
+         "e1_int": (dims, e_int.real), "e2_int": (dims, e_int.imag), "converged": (dims, conv)},
+        coords={"galaxy": ds["galaxy"].values, "shear": ds["shear"].values,
+                "g1": ("shear", np.asarray(ds["g1"].values)), "g2": ("shear", np.asarray(ds["g2"].values))},
+    )
+
+
+def per_galaxy_bias(shears, mask=None):
+    """Per-galaxy, per-component fit of ``g_hat - g = m g + c`` over the shear sets.
+
+    Parameters
+    ----------
+    shears : xarray.Dataset
+        Output of :func:`per_galaxy_shears`.
+    mask : xarray.DataArray of bool (galaxy, shear), optional
+        Extra selection (e.g. :func:`selection_mask`).
+
+    Returns
+    -------
+    xarray.Dataset, dims (galaxy,)
+        ``m1, m2, c1, c2``, ``m`` (mean of the components) and ``n_shears`` used.
+    """
+    import xarray as xr
+
+    ok = np.asarray(shears["converged"].values)
+    if mask is not None:
+        ok = ok & np.asarray(mask.transpose("galaxy", "shear").values)
+    out = {}
+    for a in (1, 2):
+        g = np.asarray(shears[f"g{a}"].values, float)[None, :]
+        y = np.asarray(shears[f"g{a}_hat"].values, float) - g
+        wt = ok.astype(float)
+        y = np.where(ok, y, 0.0)
+        s0, s1, s2 = wt.sum(1), (wt * g).sum(1), (wt * g * g).sum(1)
+        t0, t1 = (wt * y).sum(1), (wt * g * y).sum(1)
+        det = s0 * s2 - s1 * s1
+        with np.errstate(all="ignore"):
+            m = np.where(det > 0, (s0 * t1 - s1 * t0) / det, np.nan)
+            c = np.where(det > 0, (s2 * t0 - s1 * t1) / det, np.nan)
+        out[f"m{a}"], out[f"c{a}"] = m, c
+    res = xr.Dataset({k: ("galaxy", v) for k, v in out.items()},
+                     coords={"galaxy": shears["galaxy"].values})
+    res["m"] = 0.5 * (res["m1"] + res["m2"])
+    res["n_shears"] = ("galaxy", ok.sum(1))
+    return res
+
+
+# ---------------------------------------------------------------------------
+# binned trends
+# ---------------------------------------------------------------------------
+
+def binned_statistics(x, y, edges, weights=None):
+    """Mean, standard error, median and count of ``y`` in bins of ``x``.
+
+    Parameters
+    ----------
+    x, y : ndarray (n,)
+    edges : ndarray (B+1,)
+    weights : ndarray (n,), optional
+
+    Returns
+    -------
+    dict of ndarray (B,): ``centre, count, mean, mean_err, median, median_err``
+        (``median_err`` = 1.2533 x standard error, the Gaussian value).
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    w = np.ones_like(y) if weights is None else np.asarray(weights, float)
+    good = np.isfinite(x) & np.isfinite(y) & np.isfinite(w) & (w > 0)
+    x, y, w = x[good], y[good], w[good]
+    edges = np.asarray(edges, float)
+    nb = len(edges) - 1
+    which = np.digitize(x, edges) - 1
+    out = {k: np.full(nb, np.nan) for k in ("mean", "mean_err", "median", "median_err")}
+    out["count"] = np.zeros(nb, int)
+    out["centre"] = 0.5 * (edges[1:] + edges[:-1])
+    for b in range(nb):
+        sel = which == b
+        n = int(sel.sum())
+        out["count"][b] = n
+        if n == 0:
+            continue
+        yb, wb = y[sel], w[sel]
+        mean = np.sum(wb * yb) / np.sum(wb)
+        out["mean"][b] = mean
+        out["median"][b] = np.median(yb)
+        if n > 1:
+            n_eff = np.sum(wb) ** 2 / np.sum(wb ** 2)
+            var = np.sum(wb * (yb - mean) ** 2) / np.sum(wb) * n / (n - 1)
+            out["mean_err"][b] = np.sqrt(var / n_eff)
+            out["median_err"][b] = 1.2533 * out["mean_err"][b]
+    return out
+
+
+def _trend_dataset(name, stats, edges):
+    import xarray as xr
+
+    dim = f"{name}_bin"
+    ds = xr.Dataset({k: (dim, v) for k, v in stats.items() if k != "centre"},
+                    coords={dim: stats["centre"]})
+    ds[f"{name}_edges"] = (f"{name}_edge", edges)
+    return ds
+
+
+def shear_bias_trends(ds, *, cuts: Cuts | None = None, noisy: bool = False, bins: dict | None = None):
+    """Binned per-galaxy multiplicative bias against R2, |e| and Sersic n (Fig. 6 of the paper).
+
+    Each galaxy's ``m`` is its fit over the shear sets of the exact per-galaxy
+    shears (:func:`per_galaxy_shears`, :func:`per_galaxy_bias`), averaged over the
+    two components; bins of the galaxy's mean R2 (over shears and rotations),
+    of its intrinsic |e| (mean over shears of the solved intrinsic distortion)
+    and of ``sersic_n`` when the Dataset has it.
+
+    Returns
+    -------
+    dict name -> xarray.Dataset with ``count, mean, mean_err, median, median_err``
+        over ``<name>_bin``; names ``R2``, ``e``, and ``sersic_n`` if present. Also
+        ``"galaxies"``: the per-galaxy table (m, R2, e, sersic_n, weight, selected).
+    """
+    import xarray as xr
+
+    cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
+    mask = selection_mask(ds, cuts, noisy=noisy)
+    if noisy:
+        mask = mask.isel(realization=0)
+    shears = per_galaxy_shears(ds, noisy=noisy)
+    bias = per_galaxy_bias(shears, mask)
+    r2name = "R2_noisy" if noisy else "R2"
+    small = _loaded(ds, [r2name, "weight", "sersic_n"])
+    r2 = small[r2name]
+    if noisy:
+        r2 = r2.isel(realization=0)
+    table = xr.Dataset({
+        "m": bias["m"],
+        "R2": r2.where(mask).mean(("shear", "rotation")),
+        "e": np.abs(shears["e1_int"] + 1j * shears["e2_int"]).where(mask).mean("shear"),
+        "weight": small["weight"],
+        "selected": mask.any("shear"),
+    })
+    if "sersic_n" in small:
+        table["sersic_n"] = small["sersic_n"]
+    bins = dict(bins or {})
+    bins.setdefault("R2", np.linspace(1 / 3, 1.0, 9))
+    bins.setdefault("e", np.linspace(0.0, 1.0, 9))
+    bins.setdefault("sersic_n", np.array([0.1, 0.75, 1.25, 1.75, 2.5, 3.5, 4.5, 6.5]))
+    sel = np.asarray(table["selected"].values)
+    out = {"galaxies": table}
+    for name in ("R2", "e", "sersic_n"):
+        if name not in table:
+            continue
+        stats = binned_statistics(table[name].values[sel], table["m"].values[sel], bins[name],
+                                  table["weight"].values[sel])
+        out[name] = _trend_dataset(name, stats, bins[name])
+    return out
+
+
+def erms_vs_magnitude(ds, *, cuts: Cuts | None = None, edges=None):
+    """rms distortion per component in bins of catalogue magnitude (Fig. 8 of the paper).
+
+    Returns
+    -------
+    xarray.Dataset over ``mag_bin``
+        ``e_rms_noiseless`` (``E:erms-nonoise`` on the noiseless shapes of the
+        galaxies selected on the noisy images), and when noisy measurements exist
+        ``e_rms_noisy_raw`` (no noise subtraction) and ``e_rms_noisy``
+        (``E:erms-noisy``), plus ``count``.
+    """
+    import xarray as xr
+
+    has_noisy = "e1_corr_noisy" in ds.variables
+    cuts = cuts or (Cuts.noisy() if has_noisy else Cuts.noiseless())
+    if "mag" not in ds.variables:
+        raise DataError("e_rms versus magnitude needs the per-galaxy 'mag' variable")
+    mag = np.asarray(ds["mag"].values, float)
+    if edges is None:
+        finite = mag[np.isfinite(mag)]
+        edges = np.linspace(np.floor(finite.min() * 2) / 2, np.ceil(finite.max() * 2) / 2 + 1e-9, 7)
+    edges = np.asarray(edges, float)
+    nb = len(edges) - 1
+    which = np.digitize(mag, edges) - 1
+    res = {k: np.full(nb, np.nan) for k in ("e_rms_noiseless", "e_rms_noisy_raw", "e_rms_noisy")}
+    count = np.zeros(nb, int)
+    e1, e2, sig, w_cosmos, mask, _ = _calibration_arrays(ds, False, Cuts.noiseless(
+        **{k: v for k, v in cuts.to_dict().items() if k != "sigma_gamma_max"}))
+    if has_noisy:
+        n1, n2, nsig, _, nmask, _ = _calibration_arrays(ds, True, cuts)
+        # the same galaxies for all three curves: those passing on the noisy images
+        mask = mask & nmask.any(axis=2, keepdims=True)
+        _, e_rms_all = _weights_and_erms(n1, n2, nsig, w_cosmos, nmask, True)
+        nw = pair_weights(w_cosmos, nsig, e_rms_all)
+    _, e_rms0 = _weights_and_erms(e1, e2, sig, w_cosmos, mask, False)
+    w0 = pair_weights(w_cosmos, np.zeros_like(sig), e_rms0)
+    for b in range(nb):
+        gal = which == b
+        m0 = mask & gal[:, None, None]
+        count[b] = int(m0.any(axis=(1, 2)).sum())
+        if m0.any():
+            res["e_rms_noiseless"][b] = rms_distortion(e1, e2, w0, m0)
+        if has_noisy:
+            mn = nmask & gal[:, None, None]
+            if mn.any():
+                res["e_rms_noisy_raw"][b] = rms_distortion(n1, n2, nw, mn)
+                res["e_rms_noisy"][b] = rms_distortion(n1, n2, nw, mn, nsig)
+    out = xr.Dataset({k: ("mag_bin", v) for k, v in res.items() if has_noisy or k == "e_rms_noiseless"},
+                     coords={"mag_bin": 0.5 * (edges[1:] + edges[:-1])})
+    out["count"] = ("mag_bin", count)
+    out["mag_edges"] = ("mag_edge", edges)
+    return out
+
+
+# ---------------------------------------------------------------------------
+# synthetic measurement Datasets (tests, demonstrations)
+# ---------------------------------------------------------------------------
+
+def ring_shears(n=14, g_max=0.05):
+    """``n`` reduced shears (S, 2) spread over both components and signs, ``|g| <= g_max``.
+
+    Alternating radii ``g_max`` and ``g_max / 2`` on ``n`` equally spaced
+    position angles, so that each component takes many distinct values.
+    """
+    phi = 2 * np.pi * (np.arange(n) + 0.25) / n
+    r = np.where(np.arange(n) % 2 == 0, g_max, g_max / 2)
+    return np.stack([r * np.cos(phi), r * np.sin(phi)], -1)
+
+
+def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0, 0.0),
+                           m_of_r2=None, e_rms=0.3, sigma_e=None, n_realizations=0,
+                           rotations=(0.0, 90.0), seed=0):
+    """A measurement Dataset (store layout) of exactly sheared elliptical galaxies.
+
+    Intrinsic distortions are drawn per galaxy (Gaussian components of rms
+    ``e_rms`` rejected above |e| = 0.95, uniform angles); image r has intrinsic
+    shape ``e_int exp(2 i theta_r)`` and is sheared exactly
+    (:func:`sheared_distortion`) by ``g_true = g (1 + m) + c`` per component, so
+    that a perfect estimator finds the given ``m`` and ``c``.  ``m_of_r2`` (a
+    function of R2) gives each galaxy its own multiplicative bias instead.  With
+    ``n_realizations`` > 0 noisy versions add Gaussian noise of per-component rms
+    ``sigma_e`` (drawn uniformly in [0.05, 0.3] per galaxy unless given).
+
+    The ``*_corr`` variables hold these exact shapes; ``e1, e2`` are set equal
+    to them; ``R2`` is uniform in [0.2, 0.95] per galaxy; flags are zero; the
+    magnitudes are uniform in [18, 22]; ``sersic_n`` uniform in [0.5, 6].
+
+    Returns
+    -------
+    xarray.Dataset
+    """
+    import xarray as xr
+
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
+    shears = ring_shears() if shears is None else np.asarray(shears, float)
+    G, S, R = int(n_galaxies), len(shears), len(rotations)
+    e_int = np.empty(G, complex)
+    filled = 0
+    while filled < G:
+        cand = rng.normal(0, e_rms, (2 * G, 2)) @ np.array([1, 1j])
+        cand = cand[np.abs(cand) < 0.95][: G - filled]
+        e_int[filled:filled + len(cand)] = cand
+        filled += len(cand)
+    r2 = rng.uniform(0.2, 0.95, G)
+    if m_of_r2 is not None:
+        mm = np.asarray(m_of_r2(r2), float)
+        mg = np.stack([mm, mm], -1)[:, None, :]                         # (G, 1, 2)
+    else:
+        mg = np.asarray(m, float)[None, None, :]
+    g_true = shears[None] * (1 + mg) + np.asarray(c, float)[None, None, :]  # (G, S, 2)
+    gc = g_true[..., 0] + 1j * g_true[..., 1]
+    phases = np.exp(2j * np.deg2rad(np.asarray(rotations, float)))
+    e = sheared_distortion(e_int[:, None, None] * phases[None, None, :], gc[:, :, None])  # (G,S,R)
+    dims3 = ("galaxy", "shear", "rotation")
+    ds = xr.Dataset(
+        coords={"galaxy": np.arange(100000, 100000 + G, dtype=np.int64),
+                "shear": np.arange(S), "g1": ("shear", shears[:, 0]), "g2": ("shear", shears[:, 1]),
+                "rotation": np.asarray(rotations, float)},
+    )
+    sig0 = np.full((G, S, R), 0.0)
+    for k, v in (("e1", e.real), ("e2", e.imag), ("e1_corr", e.real), ("e2_corr", e.imag),
+                 ("R2", np.broadcast_to(r2[:, None, None], (G, S, R)).copy()),
+                 ("sigma_e", sig0), ("flag", np.zeros((G, S, R), np.uint32)),
+                 ("edge_ratio", np.full((G, S, R), 1e-3))):
+        ds[k] = (dims3, v)
+    ds["mag"] = ("galaxy", rng.uniform(18, 22, G))
+    ds["weight"] = ("galaxy", np.ones(G))
+    ds["r_half"] = ("galaxy", rng.uniform(2, 20, G))
+    ds["galaxy_flag"] = ("galaxy", np.zeros(G, np.int32))
+    ds["sersic_n"] = ("galaxy", rng.uniform(0.5, 6, G))
+    ds.attrs["truth"] = json.dumps({"m": list(np.ravel(m)), "c": list(np.ravel(c)), "e_rms": e_rms,
+                                    "seed": seed})
+    if n_realizations:
+        N = int(n_realizations)
+        sg = (rng.uniform(0.05, 0.3, G) if sigma_e is None
+              else np.broadcast_to(np.asarray(sigma_e, float), (G,)))
+        sg4 = np.broadcast_to(sg[:, None, None, None], (G, S, R, N))
+        noise = rng.normal(0, 1, (2, G, S, R, N)) * sg4
+        dims4 = ("galaxy", "shear", "rotation", "realization")
+        ds = ds.assign_coords(realization=np.arange(N))
+        for k, v in (("e1", e.real[..., None] + noise[0]), ("e2", e.imag[..., None] + noise[1])):
+            ds[k + "_noisy"] = (dims4, v)
+            ds[k + "_corr_noisy"] = (dims4, v)
+        ds["R2_noisy"] = (dims4, np.broadcast_to(r2[:, None, None, None], (G, S, R, N)).copy())
+        ds["sigma_e_noisy"] = (dims4, sg4.copy())
+        ds["flag_noisy"] = (dims4, np.zeros((G, S, R, N), np.uint32))
+    ds["e_int1"] = ("galaxy", e_int.real)
+    ds["e_int2"] = ("galaxy", e_int.imag)
+    return ds

@@ -1,0 +1,820 @@
+"""Galaxy catalogues: GalSim RealGalaxyCatalog FITS files, SHERA per-galaxy files, bundled samples.
+
+A :class:`Catalog` holds only the per-galaxy metadata table and *where* each
+galaxy's pixels live (file, HDU).  Pixels are read on demand by
+:meth:`Catalog.galaxy` (or :meth:`Catalog.read_batch`), so a Dask worker can be
+handed a small, cheaply pickled catalogue (a :meth:`Catalog.subset` of the
+batch) and read only its own galaxies.  No open file handles are kept.
+
+Bundled samples (package data in ``shera_dask/data``, see its README):
+
+==============  ==========================================================================
+name            what
+==============  ==========================================================================
+``bundled``     every bundled real galaxy with pixels: the four pieces below, in this order
+``cosmos26``    100 COSMOS galaxies, F814W 20.2-26 (``real_galaxy_catalog_26_extension_example``)
+``test100533``  the bright COSMOS galaxy 100533 (``test_catalog.fits`` entry 0 only; entry 1
+                is an analytic Gaussian test case and is not a real galaxy)
+``aegis``       5 AEGIS galaxies in the same layout
+``shera147246`` COSMOS galaxy 147246 exactly as the original IDL SHERA read it
+                (543x543 ``_masknoise`` stamp and its 101x101 COSMOS PSF)
+``cosmos23.5``  100 bright COSMOS galaxies whose *images are not bundled*: its PSFs
+                (:meth:`Catalog.psf`) and metadata are usable, :meth:`Catalog.galaxy`
+                raises :class:`~shera_dask.errors.DataError`
+==============  ==========================================================================
+
+Galaxy identifiers.  The combined ``bundled`` sample keeps every galaxy's
+native catalogue IDENT (COSMOS and AEGIS numbering): they are unique across
+the four pieces, and combining catalogues checks this and raises
+:class:`~shera_dask.errors.DataError` naming the duplicates if a future piece
+collides.  ``table["source"]`` says which piece (survey) a galaxy came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import math
+import os
+import pathlib
+import re
+import warnings
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from .errors import DataError, InputError
+from .stamps import normalised_psf, validate_image
+
+__all__ = [
+    "BUNDLED_SAMPLES",
+    "Catalog",
+    "Galaxy",
+    "PSFNormalisationWarning",
+    "bundled_path",
+    "cosmos_noise_correlation",
+    "open_catalog",
+    "parametric_fits",
+    "parse_path_hdu",
+    "read_shera_galaxy",
+    "read_stamp",
+]
+
+#: relative tolerance on a PSF stamp's sum beyond which renormalising it warns
+PSF_SUM_TOLERANCE = 0.05
+
+#: COSMOS ACS/WFC drizzled pixel scale (arcsec/pixel)
+COSMOS_PIXEL_SCALE = 0.03
+
+#: SDSS pixel scale (arcsec/pixel) and soft bias (counts/pixel) of SHERA's ``.sdsspsf.fits`` files
+SDSS_PIXEL_SCALE = 0.396
+SDSS_SOFT_BIAS = 1000.0
+
+# The pieces of the bundled sample: catalogue file (inside shera_dask/data), the rows
+# to keep (None = all) and a fall-back parametric-fits file for r_half.
+_RGC_PIECES: dict[str, tuple[str, list[int] | None, str | None]] = {
+    "cosmos26": ("cosmos/real_galaxy_catalog_26_extension_example.fits", None, None),
+    # same galaxy as row 2 of the bright 23.5 sample, whose fits give its flux_radius
+    "test100533": ("cosmos/test_catalog.fits", [0], "cosmos/real_galaxy_catalog_23.5_example_fits.fits"),
+    "aegis": ("cosmos/AEGIS_F814w_catalog.fits", None, None),
+    "cosmos23.5": ("cosmos/real_galaxy_catalog_23.5_example.fits", None, None),
+}
+_SHERA_PIECES = {"shera147246": "shera/147246.0_150.416558_1.998697"}
+
+#: names accepted by :func:`open_catalog` besides a path
+BUNDLED_SAMPLES = ("bundled", "cosmos26", "test100533", "aegis", "shera147246", "cosmos23.5")
+#: other spellings accepted by :func:`open_catalog` (names used in docs/interfaces.md)
+_ALIASES = {"test": "test100533", "cosmos23.5-psf": "cosmos23.5"}
+#: the pieces that make up ``"bundled"`` (real galaxies whose pixels are bundled)
+_BUNDLED_ORDER = ("cosmos26", "test100533", "aegis", "shera147246")
+
+# float metadata columns of every Catalog.table (NaN when a catalogue lacks them; weight 1.0)
+_FLOAT_COLUMNS = ("ra", "dec", "mag", "weight", "pixel_scale", "noise_mean", "noise_variance",
+                  "stamp_flux", "r_half")
+
+
+class PSFNormalisationWarning(UserWarning):
+    """A PSF stamp's sum was more than :data:`PSF_SUM_TOLERANCE` away from 1 (it was renormalised)."""
+
+
+@dataclasses.dataclass
+class Galaxy:
+    """One galaxy's pixels and metadata.
+
+    Attributes
+    ----------
+    ident : int
+        Catalogue IDENT.
+    image : ndarray, float64, shape (ny, nx)
+        The high-resolution stamp, counts per pixel (COSMOS: counts/s), sky subtracted.
+    psf : ndarray, float64, shape (my, mx)
+        Its PSF on the same pixel grid, normalised to sum 1.
+    psf_sum : float
+        The PSF stamp's sum before normalisation.
+    pixel_scale : float
+        arcsec/pixel of ``image`` and ``psf``.
+    mag : float
+        Catalogue magnitude (F814W AB); NaN when unknown.
+    weight : float
+        Catalogue weight (the paper's w_COSMOS); 1.0 when the catalogue has none.
+    noise_variance : float
+        Variance per pixel of the stamp's noise (counts^2); NaN when unknown.
+    r_half : float
+        Half-light radius in pixels of ``image`` (SExtractor FLUX_RADIUS); NaN when unknown.
+    meta : dict
+        Everything else: ``source``, ``image_file``/``image_hdu``, ``psf_file``/``psf_hdu``,
+        ``ra``/``dec`` (deg), ``band``, ``noise_mean``, ``stamp_flux`` and, for SHERA galaxies,
+        ``sdss_psf`` (path), ``sdss_psf_scale`` (0.396), ``sdss_psf_bias`` (1000),
+        ``shera_outputs`` (paths of IDL SHERA outputs found beside the stamp).
+    """
+
+    ident: int
+    image: np.ndarray
+    psf: np.ndarray
+    psf_sum: float
+    pixel_scale: float
+    mag: float = math.nan
+    weight: float = 1.0
+    noise_variance: float = math.nan
+    r_half: float = math.nan
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------
+# paths and single stamps
+
+
+def bundled_path(name: str | os.PathLike = "") -> pathlib.Path:
+    """Path of a file (or folder) inside the bundled package data ``shera_dask/data``.
+
+    Parameters
+    ----------
+    name : str
+        Relative path, e.g. ``"cosmos/test_images.fits"``; ``""`` gives the data folder.
+
+    Raises
+    ------
+    DataError
+        If no such file is installed.
+    """
+    root = importlib.resources.files("shera_dask.data")
+    path = pathlib.Path(os.fspath(root.joinpath(os.fspath(name)))) if name else pathlib.Path(os.fspath(root))
+    if not path.exists():
+        raise DataError(f"bundled data file not found: {name} (looked in {pathlib.Path(os.fspath(root))})")
+    return path
+
+
+def parse_path_hdu(spec: str | os.PathLike, default_hdu: int = 0) -> tuple[pathlib.Path, int]:
+    """Split ``"file.fits:2"`` into ``(Path("file.fits"), 2)``; without ``:N`` the HDU is ``default_hdu``.
+
+    ``"file.fits[2]"`` is accepted too.  Only a trailing non-negative integer counts as an HDU, so
+    paths containing colons elsewhere are left alone.
+    """
+    text = os.fspath(spec)
+    match = re.fullmatch(r"(.+?)(?::(\d+)|\[(\d+)\])", text)
+    if match and not os.path.exists(text):
+        return pathlib.Path(match.group(1)), int(match.group(2) or match.group(3))
+    return pathlib.Path(text), int(default_hdu)
+
+
+def _open_fits(path: str | os.PathLike, what: str = "FITS file", *, raw_images: bool = False):
+    """Open a FITS file lazily (headers parsed on access, pixels memory-mapped).
+
+    ``raw_images=True`` leaves integer images unscaled (BZERO/BSCALE not applied): astropy
+    cannot memory-map scaled data, and :func:`_stamp_from_hdul` applies the scaling itself.
+    """
+    from astropy.io import fits
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise DataError(f"{what} not found: {path}")
+    try:
+        return fits.open(path, memmap=True, lazy_load_hdus=True, do_not_scale_image_data=raw_images)
+    except OSError as exc:
+        raise DataError(f"cannot read {what} {path}: {exc}") from exc
+
+
+def _hdu(hdul, index: int, path: str | os.PathLike):
+    """HDU ``index`` of an open HDUList; only the headers up to it are parsed."""
+    try:
+        if index < 0:
+            raise IndexError
+        return hdul[index]
+    except IndexError:
+        raise DataError(f"{os.fspath(path)} has no HDU {index}: it has {len(hdul)} HDUs "
+                        f"(0..{len(hdul) - 1})") from None
+
+
+def _stamp_from_hdul(hdul, index: int, path, bias: float = 0.0) -> np.ndarray:
+    """Pixels of one image HDU as a new float64 array, integer data cast before subtracting ``bias``."""
+    hdu = _hdu(hdul, index, path)
+    data = hdu.data
+    if data is None or getattr(data, "ndim", 0) != 2 or hasattr(hdu, "columns"):
+        shape = None if data is None else getattr(data, "shape", None)
+        raise DataError(f"{os.fspath(path)} HDU {index} is not a 2-D image (data shape {shape})")
+    # The cast comes first: an unsigned 16-bit pixel (stored as int16 + BZERO 32768) below the
+    # soft bias must become negative, not wrap around to ~65000.
+    image = np.array(data, dtype=np.float64, copy=True)
+    header = hdu.header
+    if data.dtype.kind in "iu":
+        blank = header.get("BLANK")
+        if blank is not None:
+            image[np.asarray(data) == blank] = np.nan
+        bscale, bzero = float(header.get("BSCALE", 1.0)), float(header.get("BZERO", 0.0))
+        if bscale != 1.0:
+            image *= bscale
+        if bzero != 0.0:
+            image += bzero
+    if bias:
+        image -= float(bias)
+    return image
+
+
+def read_stamp(path: str | os.PathLike, hdu: int = 0, *, bias: float = 0.0) -> np.ndarray:
+    """Read one image HDU of a FITS file as float64, subtracting a soft bias.
+
+    Parameters
+    ----------
+    path : path-like
+        The FITS file; ``"file.fits:N"`` also selects HDU ``N`` (overriding ``hdu``).
+    hdu : int
+        0-based HDU index.
+    bias : float
+        Soft bias (counts/pixel) subtracted *after* casting to float64, so unsigned integer
+        stamps (e.g. SDSS PSFs, uint16 with BZERO=32768 and a bias of 1000) keep their
+        negative noise excursions.
+
+    Returns
+    -------
+    ndarray, float64, shape (ny, nx)
+
+    Raises
+    ------
+    DataError
+        Missing file, missing HDU (the message gives the number of HDUs), or a non-image HDU.
+    """
+    path, hdu = parse_path_hdu(path, hdu)
+    with _open_fits(path, raw_images=True) as hdul:
+        return _stamp_from_hdul(hdul, hdu, path, bias)
+
+
+def _normalised_psf(psf: np.ndarray, name: str) -> tuple[np.ndarray, float]:
+    """:func:`shera_dask.stamps.normalised_psf`, warning when the sum is far from 1."""
+    psf, total = normalised_psf(psf, f"{name} PSF")
+    if abs(total - 1.0) > PSF_SUM_TOLERANCE:
+        warnings.warn(f"{name}: PSF sums to {total:.4f}, more than {PSF_SUM_TOLERANCE:.0%} from 1; "
+                      "renormalised to 1", PSFNormalisationWarning, stacklevel=3)
+    return psf, total
+
+
+# --------------------------------------------------------------------------------------
+# the catalogue
+
+
+def _nice_float(values: np.ndarray) -> np.ndarray:
+    """Undo float32 storage of short decimals: 0.029999999329 (float32 0.03) -> 0.03.
+
+    Only applied when every value is exactly a float32 (as in catalogues that stored the
+    pixel scale in single precision); other values are returned unchanged.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    as32 = values.astype(np.float32)
+    if np.array_equal(as32.astype(np.float64), values, equal_nan=True):
+        return np.array([float(str(v)) for v in as32], dtype=np.float64)
+    return values
+
+
+class Catalog:
+    """Lazily read galaxy catalogue: metadata table plus the file/HDU of each galaxy's pixels.
+
+    Build one with :func:`open_catalog`.  Cheap to pickle: it stores the table (numpy
+    arrays), a tuple of file paths and integer indices into it, never open files.
+
+    Attributes
+    ----------
+    table : dict[str, ndarray]
+        Per-galaxy metadata, each array of length ``len(catalog)``: ``ident`` (int64),
+        ``ra``, ``dec`` (deg), ``mag`` (F814W AB), ``band`` (str), ``weight``,
+        ``pixel_scale`` (arcsec/pixel), ``noise_mean``, ``noise_variance`` (counts^2 per pixel),
+        ``stamp_flux`` (counts), ``r_half`` (pixels of the stamp: catalogue FLUX_RADIUS, NaN
+        where unknown), ``source`` (str: bundled piece or catalogue file stem).  Unknown
+        values are NaN (weight: 1.0).
+    """
+
+    def __init__(self, table: dict[str, np.ndarray], files: Sequence[str], location: dict[str, np.ndarray],
+                 extra: dict[int, dict[str, Any]] | None = None):
+        self.table = table
+        self._files = tuple(files)
+        # gal_file/psf_file index self._files; gal_hdu/psf_hdu are HDU numbers
+        self._location = location
+        self._extra = dict(extra or {})  # IDENT -> extra Galaxy.meta entries
+        n = len(table["ident"])
+        for key, column in (*table.items(), *location.items()):
+            if len(column) != n:
+                raise DataError(f"catalogue column {key!r} has {len(column)} rows, expected {n}")
+
+    # -- basic container protocol
+    def __len__(self) -> int:
+        return len(self.table["ident"])
+
+    @property
+    def ids(self) -> np.ndarray:
+        """Catalogue IDENTs, int64, shape (n,)."""
+        return self.table["ident"]
+
+    def __iter__(self) -> Iterator[Galaxy]:
+        chunk = 64  # open each file once per chunk of galaxies
+        for start in range(0, len(self), chunk):
+            yield from self.read_batch(range(start, min(start + chunk, len(self))))
+
+    def __repr__(self) -> str:
+        sources = ", ".join(dict.fromkeys(self.table["source"].tolist()))
+        return f"<Catalog: {len(self)} galaxies from {sources or 'nothing'}>"
+
+    def _index(self, i) -> int:
+        n = len(self)
+        try:
+            j = int(i)
+        except (TypeError, ValueError):
+            raise InputError(f"galaxy index must be an integer, got {i!r}") from None
+        if not -n <= j < n:
+            raise InputError(f"galaxy index {j} out of range for a catalogue of {n} galaxies")
+        return j % n
+
+    def index_of(self, ident: int) -> int:
+        """Row of the galaxy with catalogue IDENT ``ident``."""
+        rows = np.flatnonzero(self.ids == int(ident))
+        if rows.size == 0:
+            raise InputError(f"no galaxy with IDENT {ident} in this catalogue")
+        return int(rows[0])
+
+    def subset(self, indices) -> "Catalog":
+        """A new catalogue of the rows ``indices`` (int array, boolean mask or slice), in that order."""
+        n = len(self)
+        if isinstance(indices, slice):
+            rows = np.arange(n)[indices]
+        else:
+            arr = np.asarray(indices)
+            if arr.dtype == bool:
+                if arr.shape != (n,):
+                    raise InputError(f"boolean mask of shape {arr.shape} for a catalogue of {n} galaxies")
+                rows = np.flatnonzero(arr)
+            else:
+                if arr.size and arr.dtype.kind not in "iu":
+                    raise InputError(f"indices must be integers or a boolean mask, got dtype {arr.dtype}")
+                rows = np.atleast_1d(arr).astype(np.int64)
+                if rows.ndim != 1:
+                    raise InputError(f"indices must be 1-D, got shape {rows.shape}")
+                if rows.size and (rows.min() < -n or rows.max() >= n):
+                    raise InputError(f"indices out of range for a catalogue of {n} galaxies: "
+                                     f"min {rows.min()}, max {rows.max()}")
+                rows = rows % n if n else rows
+        table = {k: v[rows] for k, v in self.table.items()}
+        loc = {k: v[rows] for k, v in self._location.items()}
+        # keep only the files still referenced
+        used = np.unique(np.concatenate([loc["gal_file"], loc["psf_file"]])) if rows.size else np.zeros(0, int)
+        remap = np.full(len(self._files), -1, dtype=np.int32)
+        remap[used] = np.arange(used.size, dtype=np.int32)
+        loc["gal_file"] = remap[loc["gal_file"]]
+        loc["psf_file"] = remap[loc["psf_file"]]
+        files = [self._files[k] for k in used]
+        ids = set(table["ident"].tolist())
+        extra = {k: v for k, v in self._extra.items() if k in ids}
+        return Catalog(table, files, loc, extra)
+
+    # -- locations
+    def image_location(self, i) -> tuple[pathlib.Path, int]:
+        """(file, HDU) of galaxy ``i``'s image."""
+        j = self._index(i)
+        return pathlib.Path(self._files[self._location["gal_file"][j]]), int(self._location["gal_hdu"][j])
+
+    def psf_location(self, i) -> tuple[pathlib.Path, int]:
+        """(file, HDU) of galaxy ``i``'s PSF."""
+        j = self._index(i)
+        return pathlib.Path(self._files[self._location["psf_file"][j]]), int(self._location["psf_hdu"][j])
+
+    def _name(self, j: int) -> str:
+        return f"galaxy {int(self.table['ident'][j])} ({self.table['source'][j]})"
+
+    # -- reading pixels
+    def galaxy(self, i) -> Galaxy:
+        """Read galaxy ``i`` (row index, not IDENT): image and normalised PSF, as float64.
+
+        Raises
+        ------
+        DataError
+            Image/PSF file or HDU missing.
+        InputError
+            Non-finite pixels or a PSF summing to <= 0 (the message names the galaxy).
+        """
+        return self.read_batch([i])[0]
+
+    def read_batch(self, indices) -> list[Galaxy]:
+        """Read several galaxies, opening each FITS file once; returns them in the order given.
+
+        astropy parses a file's headers sequentially up to the highest HDU asked for, so a
+        single :meth:`galaxy` call for HDU k of a big multi-extension file costs ~k header
+        parses (about 0.25 ms each here: 53 ms for HDU 99 of the bundled COSMOS files, against
+        0.6 ms per galaxy when all 100 are read in one batch).  Workers should read their
+        batch with one call.
+        """
+        rows = [self._index(i) for i in indices]
+        stamps: dict[tuple[str, int, int], np.ndarray] = {}
+        handles = {}
+        try:
+            for j in rows:
+                for kind in ("gal", "psf"):
+                    f = int(self._location[f"{kind}_file"][j])
+                    h = int(self._location[f"{kind}_hdu"][j])
+                    if (kind, f, h) in stamps:
+                        continue
+                    if f not in handles:
+                        what = f"{'image' if kind == 'gal' else 'PSF'} file of {self._name(j)}"
+                        handles[f] = _open_fits(self._files[f], what, raw_images=True)
+                    stamps[(kind, f, h)] = _stamp_from_hdul(handles[f], h, self._files[f])
+        finally:
+            for handle in handles.values():
+                handle.close()
+        out = []
+        for j in rows:
+            image = stamps[("gal", int(self._location["gal_file"][j]), int(self._location["gal_hdu"][j]))]
+            psf_raw = stamps[("psf", int(self._location["psf_file"][j]), int(self._location["psf_hdu"][j]))]
+            out.append(self._make_galaxy(j, image.copy(), psf_raw))
+        return out
+
+    def psf(self, i) -> tuple[np.ndarray, float]:
+        """Only galaxy ``i``'s PSF: (float64 stamp normalised to sum 1, original sum)."""
+        j = self._index(i)
+        path, hdu = self.psf_location(j)
+        return _normalised_psf(read_stamp(path, hdu), self._name(j))
+
+    def stamp_shapes(self) -> np.ndarray:
+        """(ny, nx) of every galaxy image, int64 shape (n, 2), from the FITS headers (no pixels read)."""
+        shapes = np.zeros((len(self), 2), dtype=np.int64)
+        for f in np.unique(self._location["gal_file"]):
+            rows = np.flatnonzero(self._location["gal_file"] == f)
+            with _open_fits(self._files[f], "image file") as hdul:
+                for j in rows:
+                    header = _hdu(hdul, int(self._location["gal_hdu"][j]), self._files[f]).header
+                    shapes[j] = header.get("NAXIS2", 0), header.get("NAXIS1", 0)
+        return shapes
+
+    def _make_galaxy(self, j: int, image: np.ndarray, psf_raw: np.ndarray) -> Galaxy:
+        name = self._name(j)
+        image = validate_image(image, f"{name} image")
+        psf, psf_sum = _normalised_psf(psf_raw, name)
+        t = self.table
+        gal_path, gal_hdu = self.image_location(j)
+        psf_path, psf_hdu = self.psf_location(j)
+        ident = int(t["ident"][j])
+        meta = {
+            "source": str(t["source"][j]),
+            "image_file": str(gal_path), "image_hdu": gal_hdu,
+            "psf_file": str(psf_path), "psf_hdu": psf_hdu,
+            "ra": float(t["ra"][j]), "dec": float(t["dec"][j]), "band": str(t["band"][j]),
+            "noise_mean": float(t["noise_mean"][j]), "stamp_flux": float(t["stamp_flux"][j]),
+        }
+        meta.update(self._extra.get(ident, {}))
+        return Galaxy(ident=ident, image=image, psf=psf, psf_sum=psf_sum,
+                      pixel_scale=float(t["pixel_scale"][j]), mag=float(t["mag"][j]),
+                      weight=float(t["weight"][j]), noise_variance=float(t["noise_variance"][j]),
+                      r_half=float(t["r_half"][j]), meta=meta)
+
+
+def _concat(catalogs: Sequence[Catalog]) -> Catalog:
+    """Join catalogues; IDENTs must stay unique (DataError naming the duplicates otherwise)."""
+    ids = np.concatenate([c.ids for c in catalogs])
+    unique, counts = np.unique(ids, return_counts=True)
+    if (counts > 1).any():
+        dup = unique[counts > 1]
+        raise DataError(f"duplicate galaxy IDENTs when combining catalogues: {dup[:10].tolist()}"
+                        f"{' ...' if dup.size > 10 else ''}")
+    files: list[str] = []
+    loc: dict[str, list[np.ndarray]] = {k: [] for k in ("gal_file", "gal_hdu", "psf_file", "psf_hdu")}
+    extra: dict[int, dict] = {}
+    for c in catalogs:
+        offset = len(files)
+        files.extend(c._files)
+        for k in loc:
+            v = c._location[k]
+            loc[k].append(v + offset if k.endswith("_file") else v)
+        extra.update(c._extra)
+    keys = list(catalogs[0].table)
+    table = {}
+    for k in keys:
+        table[k] = np.concatenate([c.table[k] for c in catalogs])
+    return Catalog(table, files, {k: np.concatenate(v).astype(np.int32 if k.endswith("_file") else np.int64)
+                                  for k, v in loc.items()}, extra)
+
+
+# --------------------------------------------------------------------------------------
+# readers
+
+
+def _read_table(path: str | os.PathLike, what: str = "catalogue") -> dict[str, np.ndarray]:
+    """A FITS binary table (HDU 1) as a dict of plain numpy arrays (original column names)."""
+    with _open_fits(path, what) as hdul:
+        hdu = _hdu(hdul, 1, path)
+        if not hasattr(hdu, "columns"):
+            raise DataError(f"{os.fspath(path)} HDU 1 is not a binary table")
+        data = hdu.data
+        out = {}
+        for name in hdu.columns.names:
+            col = np.array(data[name])
+            if col.dtype.kind in "SU":
+                # plain str array only as wide as its longest entry (keeps pickles small)
+                col = np.array([str(v).strip() for v in col.tolist()] or [""])[: len(col)]
+            elif col.dtype.kind in "iuf":
+                col = col.astype(col.dtype.newbyteorder("="))
+            out[name] = col
+    return out
+
+
+def _flux_radius_by_ident(fits_path: str | os.PathLike) -> dict[int, float]:
+    cols = _read_table(fits_path, "parametric-fits catalogue")
+    if "IDENT" not in cols or "flux_radius" not in cols:
+        return {}
+    return {int(i): float(r) for i, r in zip(cols["IDENT"], cols["flux_radius"])}
+
+
+def _fits_companion(path: pathlib.Path) -> pathlib.Path:
+    """GalSim's naming rule: ``cat.fits`` -> ``cat_fits.fits``."""
+    name = path.name
+    k = name.find(".fits")
+    return path.with_name(name[:k] + "_fits" + name[k:]) if k >= 0 else path.with_name(name + "_fits")
+
+
+_REQUIRED = ("IDENT", "GAL_FILENAME", "PSF_FILENAME", "GAL_HDU", "PSF_HDU")
+
+
+def _read_real_galaxy_catalog(path: str | os.PathLike, *, source: str | None = None,
+                              rows: Sequence[int] | None = None,
+                              r_half_file: str | os.PathLike | None = None) -> Catalog:
+    """A GalSim RealGalaxyCatalog FITS file; image/PSF file names are relative to its folder."""
+    path = pathlib.Path(path).resolve()
+    cols = _read_table(path)
+    missing = [c for c in _REQUIRED if c not in cols]
+    if missing:
+        raise DataError(f"{path} is not a RealGalaxyCatalog: missing columns {', '.join(missing)}")
+    n = len(cols["IDENT"])
+    sel = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64)
+    if sel.size and (sel.min() < 0 or sel.max() >= n):
+        raise DataError(f"{path} has {n} rows; rows {list(sel)} requested")
+
+    def col(name, fill=math.nan, dtype=np.float64):
+        return cols[name][sel].astype(dtype) if name in cols else np.full(sel.size, fill, dtype=dtype)
+
+    r_half_map = {}
+    companion = _fits_companion(path)
+    for candidate in (companion, r_half_file):
+        if candidate is not None and pathlib.Path(candidate).is_file():
+            for k, v in _flux_radius_by_ident(candidate).items():
+                r_half_map.setdefault(k, v)
+    ident = cols["IDENT"][sel].astype(np.int64)
+    table = {
+        "ident": ident,
+        "ra": col("RA"), "dec": col("DEC"), "mag": col("MAG"),
+        "band": cols["BAND"][sel] if "BAND" in cols else np.full(sel.size, "", dtype="<U8"),
+        "weight": col("WEIGHT", 1.0),
+        "pixel_scale": _nice_float(col("PIXEL_SCALE", COSMOS_PIXEL_SCALE)),
+        "noise_mean": col("NOISE_MEAN"), "noise_variance": col("NOISE_VARIANCE"),
+        "stamp_flux": col("stamp_flux"),
+        "r_half": np.array([r_half_map.get(int(i), math.nan) for i in ident], dtype=np.float64),
+        "source": np.array([source or path.name.split(".fits")[0]] * sel.size, dtype=str),
+    }
+    files: list[str] = []
+    index: dict[str, int] = {}
+
+    def file_index(name: str) -> int:
+        full = os.fspath(path.parent / name)
+        if full not in index:
+            index[full] = len(files)
+            files.append(full)
+        return index[full]
+
+    location = {
+        "gal_file": np.array([file_index(f) for f in cols["GAL_FILENAME"][sel]], dtype=np.int32),
+        "gal_hdu": cols["GAL_HDU"][sel].astype(np.int64),
+        "psf_file": np.array([file_index(f) for f in cols["PSF_FILENAME"][sel]], dtype=np.int32),
+        "psf_hdu": cols["PSF_HDU"][sel].astype(np.int64),
+    }
+    return Catalog(table, files, location)
+
+
+_SHERA_STEM = re.compile(r"(?P<ident>\d+)(?:\.\d*)?_(?P<ra>[-+\d.]+)_(?P<dec>[-+\d.]+)$")
+
+
+def _shera_stem(stem_or_dir: str | os.PathLike) -> pathlib.Path:
+    """Resolve a SHERA galaxy stem (``<dir>/<ident>.0_<ra>_<dec>``) from a stem, a file of it or its folder."""
+    p = pathlib.Path(stem_or_dir)
+    if p.is_dir():
+        stamps = sorted(p.glob("*_masknoise.fits"))
+        if len(stamps) != 1:
+            raise DataError(f"{p}: expected exactly one *_masknoise.fits SHERA galaxy stamp, found {len(stamps)}")
+        p = stamps[0]
+    name = p.name
+    for suffix in ("_masknoise.fits", ".sdsspsf.fits", ".psf.fits"):
+        if name.endswith(suffix):
+            return p.with_name(name[: -len(suffix)])
+    return p
+
+
+def _shera_catalog(stems: Sequence[str | os.PathLike], *, source: str | None = None,
+                   pixel_scale: float = COSMOS_PIXEL_SCALE) -> Catalog:
+    stems = [_shera_stem(s).resolve() for s in stems]
+    n = len(stems)
+    table = {k: np.full(n, math.nan) for k in _FLOAT_COLUMNS}
+    table["weight"][:] = 1.0
+    table["pixel_scale"][:] = pixel_scale
+    idents, sources, files, extra = [], [], [], {}
+    for k, stem in enumerate(stems):
+        match = _SHERA_STEM.match(stem.name)
+        if not match:
+            raise DataError(f"{stem}: SHERA file stem must look like <IDENT>.0_<RA>_<DEC>")
+        ident = int(match["ident"])
+        idents.append(ident)
+        table["ra"][k], table["dec"][k] = float(match["ra"]), float(match["dec"])
+        sources.append(source or "shera")
+        files += [f"{stem}_masknoise.fits", f"{stem}.psf.fits"]
+        sdss = pathlib.Path(f"{stem}.sdsspsf.fits")
+        outputs = sorted(str(p) for p in stem.parent.glob(stem.name + ".g1_*.fits"))
+        extra[ident] = {
+            "sdss_psf": str(sdss) if sdss.is_file() else None,
+            "sdss_psf_scale": SDSS_PIXEL_SCALE,
+            "sdss_psf_bias": SDSS_SOFT_BIAS,
+            "shera_outputs": outputs,
+            # the IDL outputs carry a soft bias of 1000 counts/pixel on a total flux of 1000
+            "shera_output_bias": 1000.0,
+        }
+    table["ident"] = np.array(idents, dtype=np.int64)
+    table["band"] = np.full(n, "F814W")
+    table["source"] = np.array(sources, dtype=str)
+    location = {
+        "gal_file": np.arange(0, 2 * n, 2, dtype=np.int32), "gal_hdu": np.zeros(n, np.int64),
+        "psf_file": np.arange(1, 2 * n, 2, dtype=np.int32), "psf_hdu": np.zeros(n, np.int64),
+    }
+    table = {k: table[k] for k in ("ident", "ra", "dec", "mag", "band", "weight", "pixel_scale",
+                                   "noise_mean", "noise_variance", "stamp_flux", "r_half", "source")}
+    return Catalog(table, files, location, extra)
+
+
+def read_shera_galaxy(stem_or_dir: str | os.PathLike, *, pixel_scale: float = COSMOS_PIXEL_SCALE) -> Galaxy:
+    """Read one galaxy in the original IDL SHERA per-galaxy layout.
+
+    Parameters
+    ----------
+    stem_or_dir : path-like
+        The common stem ``<dir>/<IDENT>.0_<RA>_<DEC>`` of ``<stem>_masknoise.fits`` (the cleaned
+        COSMOS stamp), ``<stem>.psf.fits`` (its COSMOS PSF) and ``<stem>.sdsspsf.fits`` (the SDSS
+        PSF, soft bias 1000, 0.396"/pixel); or one of those files; or a folder holding one galaxy.
+    pixel_scale : float
+        arcsec/pixel of the COSMOS stamp and PSF.
+
+    Returns
+    -------
+    Galaxy
+        ``mag``, ``noise_variance`` and ``r_half`` are NaN (SHERA's files do not record them);
+        ``meta`` holds the SDSS PSF's path, scale and bias and any IDL outputs found beside it.
+    """
+    return _shera_catalog([stem_or_dir], pixel_scale=pixel_scale).galaxy(0)
+
+
+def _bundled_piece(name: str) -> Catalog:
+    if name in _RGC_PIECES:
+        rel, rows, fallback = _RGC_PIECES[name]
+        return _read_real_galaxy_catalog(bundled_path(rel), source=name, rows=rows,
+                                         r_half_file=bundled_path(fallback) if fallback else None)
+    if name in _SHERA_PIECES:
+        stem = bundled_path(_SHERA_PIECES[name] + "_masknoise.fits")
+        return _shera_catalog([stem], source=name)
+    raise AssertionError(name)  # pragma: no cover
+
+
+def open_catalog(source: str | os.PathLike = "bundled", *, indices=None) -> Catalog:
+    """Open a galaxy catalogue (metadata only; pixels are read by :meth:`Catalog.galaxy`).
+
+    Parameters
+    ----------
+    source : str or path-like
+        A bundled sample name (see :data:`BUNDLED_SAMPLES` and the module docstring), the path
+        of a GalSim RealGalaxyCatalog FITS file (GAL_FILENAME / PSF_FILENAME resolved relative
+        to its folder; ``r_half`` from a ``<name>_fits.fits`` companion's ``flux_radius`` when
+        present), or a SHERA per-galaxy file, stem or folder (every ``*_masknoise.fits`` in it).
+    indices : int array, boolean mask or slice, optional
+        Keep only these rows (see :meth:`Catalog.subset`).
+
+    Raises
+    ------
+    DataError
+        Unknown name / missing file (named in the message), or a malformed catalogue.
+    """
+    key = os.fspath(source)
+    key = _ALIASES.get(key, key)
+    if key == "bundled":
+        catalog = _concat([_bundled_piece(name) for name in _BUNDLED_ORDER])
+    elif key in BUNDLED_SAMPLES:
+        catalog = _bundled_piece(key)
+    else:
+        path = pathlib.Path(key)
+        if path.is_dir():
+            stamps = sorted(path.glob("*_masknoise.fits"))
+            if not stamps:
+                raise DataError(f"{path}: folder holds no SHERA *_masknoise.fits stamps")
+            catalog = _shera_catalog(stamps, source=path.name)
+        elif path.name.endswith("_masknoise.fits") or (not path.exists() and
+                                                       pathlib.Path(f"{key}_masknoise.fits").is_file()):
+            catalog = _shera_catalog([path], source="shera")
+        elif path.is_file():
+            catalog = _read_real_galaxy_catalog(path)
+        else:
+            raise DataError(f"catalogue not found: {key!r} is neither a bundled sample "
+                            f"({', '.join(BUNDLED_SAMPLES)}) nor an existing file")
+    return catalog if indices is None else catalog.subset(indices)
+
+
+# --------------------------------------------------------------------------------------
+# auxiliary bundled data
+
+
+def cosmos_noise_correlation() -> tuple[np.ndarray, float]:
+    """The measured 2-D correlation function of COSMOS F814W noise (unrotated frame).
+
+    Returns
+    -------
+    cf : ndarray, float64, shape (81, 81)
+        ``cf[dy + 40, dx + 40]`` = <n(x) n(x + d)> in (counts/s)^2, for lags ``d`` in COSMOS
+        pixels; the zero lag (the variance) is the centre pixel, index 40.  (The file's own
+        header says scale 1.0: GalSim's convention of lags in pixels.)
+    pixel_scale : float
+        0.03 arcsec, the COSMOS pixel the lags are counted in.
+    """
+    return read_stamp(bundled_path("cosmos/acs_I_unrot_sci_20_cf.fits")), COSMOS_PIXEL_SCALE
+
+
+_FITS_SOURCES = {"cosmos23.5": "cosmos/real_galaxy_catalog_23.5_example_fits.fits",
+                 "cosmos26": "cosmos/real_galaxy_catalog_26_extension_example_fits.fits"}
+
+
+def parametric_fits(source: str | os.PathLike = "cosmos23.5") -> dict[str, np.ndarray]:
+    """Parametric (Sérsic and bulge+disk) fits of COSMOS galaxies, as a dict of numpy arrays.
+
+    Parameters
+    ----------
+    source : str or path-like
+        ``"cosmos23.5"`` (the bright 100: full fits), ``"cosmos26"`` (only ``flux_radius``,
+        HSC magnitudes and photo-z) or the path of a ``*_fits.fits`` file.
+
+    Returns
+    -------
+    dict
+        Every column of the file, keyed by its name in lower case (``ident`` int64), rows in
+        file order (the same order as the matching RealGalaxyCatalog).  For the COSMOS fit
+        files (Lackner & Gunn 2012 fits, as used by GalSim's ``COSMOSCatalog``):
+
+        ``mag_auto``      SExtractor F814W magnitude.
+        ``flux_radius``   SExtractor half-light radius, pixels (0.03").
+        ``zphot``         photometric redshift.
+        ``sersicfit``     (n, 8) single-Sérsic fit: [0] surface brightness at the half-light
+                          radius, [1] half-light radius along the major axis (pixels, 0.03"),
+                          [2] Sérsic index n, [3] axis ratio q = b/a, [4] boxiness (always 0:
+                          elliptical isophotes), [5] x0, [6] y0 (centre, pixels), [7] position
+                          angle phi (radians, 0 = major axis along the image x axis).
+        ``bulgefit``      (n, 16) two-component fit: [0:8] the disk (n fixed to 1), [8:16] the
+                          bulge (n fixed to 4), each with the same 8 parameters as ``sersicfit``.
+        ``fit_status``    (n, 5) fit-status codes; [0] bulge+disk, [4] Sérsic; 1..4 = success.
+        ``fit_mad_s``, ``fit_mad_b``  median absolute deviation of the Sérsic / bulge+disk residuals.
+        ``fit_dvc_btt``   bulge-to-total flux ratio of the bulge+disk fit.
+        ``use_bulgefit``  1 where the bulge+disk model is preferred over the single Sérsic.
+        ``viable_sersic`` 1 where the single-Sérsic fit is usable.
+        ``hlr``           (n, 3) half-light radii in arcsec, circularised (sqrt(q) x major-axis
+                          radius): [0] Sérsic, [1] bulge, [2] disk ([1], [2] are 0 where
+                          ``use_bulgefit`` is 0).
+        ``flux``          (n, 4) total fluxes (sum-of-pixels units of the stamps, counts/s):
+                          [0] Sérsic, [1] bulge, [2] disk, [3] bulge + disk (0 where unused).
+
+        Convenience columns derived from those (NaN where the fit is absent): ``sersic_n``,
+        ``sersic_q``, ``sersic_beta`` (rad), ``sersic_hlr`` (arcsec), ``sersic_flux``;
+        ``bulge_q``, ``bulge_beta``, ``bulge_hlr``, ``bulge_flux``, ``disk_q``, ``disk_beta``,
+        ``disk_hlr``, ``disk_flux``.  A GalSim-equivalent profile is
+        ``Sersic(n, half_light_radius=hlr, flux=flux).shear(q=q, beta=beta)``.
+    """
+    key = os.fspath(source)
+    path = bundled_path(_FITS_SOURCES[key]) if key in _FITS_SOURCES else pathlib.Path(key)
+    cols = {name.lower(): value for name, value in _read_table(path, "parametric-fits catalogue").items()}
+    if "ident" in cols:
+        cols["ident"] = cols["ident"].astype(np.int64)
+    if "sersicfit" in cols and "hlr" in cols and "flux" in cols:
+        s, b, hlr, flux = cols["sersicfit"], cols["bulgefit"], cols["hlr"], cols["flux"]
+        use_b = cols["use_bulgefit"].astype(bool)
+        ok_s = cols["viable_sersic"].astype(bool)
+        cols.update(
+            sersic_n=np.where(ok_s, s[:, 2], np.nan), sersic_q=np.where(ok_s, s[:, 3], np.nan),
+            sersic_beta=np.where(ok_s, s[:, 7], np.nan), sersic_hlr=np.where(ok_s, hlr[:, 0], np.nan),
+            sersic_flux=np.where(ok_s, flux[:, 0], np.nan),
+            disk_q=np.where(use_b, b[:, 3], np.nan), disk_beta=np.where(use_b, b[:, 7], np.nan),
+            disk_hlr=np.where(use_b, hlr[:, 2], np.nan), disk_flux=np.where(use_b, flux[:, 2], np.nan),
+            bulge_q=np.where(use_b, b[:, 11], np.nan), bulge_beta=np.where(use_b, b[:, 15], np.nan),
+            bulge_hlr=np.where(use_b, hlr[:, 1], np.nan), bulge_flux=np.where(use_b, flux[:, 1], np.nan),
+        )
+    return cols

@@ -1,0 +1,62 @@
+"""The ``shera-dask`` command line.
+
+Each sub-command lives in its own module of :mod:`shera_dask.commands`
+exposing ``add_parser(subparsers)`` (which registers the sub-command and sets
+``func``) so that the dispatcher stays small.  Deliberate errors
+(:class:`shera_dask.errors.SheraError`) are printed as one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import SheraError
+
+#: sub-command modules, in the order ``--help`` lists them
+COMMANDS = ("run", "simulate", "fit", "validate", "plot", "info", "cluster_script")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="shera-dask",
+        description="SHERA shear-calibration simulations of real HST COSMOS galaxies.",
+    )
+    parser.add_argument("--version", action="version", version=f"shera-dask {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"shera_dask.commands.{name}")
+        except ModuleNotFoundError as exc:  # a command whose module is not written yet
+            if exc.name != f"shera_dask.commands.{name}":
+                raise
+            continue
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        if args.command is None and "run" in parser._subparsers._group_actions[0].choices:
+            # `shera-dask` with no arguments runs the main job on the bundled sample
+            args = parser.parse_args(["run", *(argv or [])])
+        else:
+            parser.print_help()
+            return 1
+    try:
+        return int(args.func(args) or 0)
+    except SheraError as exc:
+        print(f"shera-dask {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"shera-dask {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

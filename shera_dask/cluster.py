@@ -1,0 +1,585 @@
+"""Where the workflow's tasks run: a local cluster, an existing scheduler, or a batch system.
+
+The run configuration's ``cluster:`` section becomes a :class:`ClusterConfig`;
+:func:`open_client` turns it into a connected :class:`distributed.Client` and
+tears everything down on exit.  Three kinds are supported:
+
+``local``
+    a :class:`distributed.LocalCluster` of ``workers`` processes with
+    ``threads_per_worker`` threads each (default 2 × 1: the numerical kernels
+    are single threaded, so processes are what scales).
+``tcp://HOST:PORT`` (any scheduler address)
+    connect to a scheduler somebody else started (``dask scheduler`` plus
+    ``dask worker``, or a cluster on another machine).
+``slurm``, ``pbs``, ``sge``, ``lsf``, ``htcondor``, ``oar``, ``moab``
+    a dask-jobqueue cluster: every batch job runs one or more Dask workers.
+    Job options come from the standard Dask configuration
+    (``jobqueue.<kind>`` in ``~/.config/dask/jobqueue.yaml`` or
+    ``DASK_JOBQUEUE__<KIND>__<OPTION>`` environment variables), overridden
+    by :attr:`ClusterConfig.options`.  The number of jobs is fixed
+    (``jobs``) or adaptive (``min_jobs`` .. ``max_jobs``).
+
+Only the current dask-jobqueue parameter names are accepted
+(``job_extra_directives``, ``job_script_prologue``, ``worker_extra_args``,
+``job_directives_skip``, ``account``); the deprecated ones are refused with a
+message naming their replacement.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import importlib.util
+import inspect
+import logging
+import os
+import re
+import sys
+from dataclasses import asdict, dataclass, field
+from typing import Any, Iterator
+
+import dask.config
+
+from .errors import ConfigError
+
+#: batch systems reachable through dask-jobqueue: kind -> cluster class name
+JOBQUEUE_KINDS = {
+    "slurm": "SLURMCluster",
+    "pbs": "PBSCluster",
+    "sge": "SGECluster",
+    "lsf": "LSFCluster",
+    "htcondor": "HTCondorCluster",
+    "oar": "OARCluster",
+    "moab": "MoabCluster",
+}
+
+#: deprecated dask-jobqueue names -> current ones
+DEPRECATED_OPTIONS = {
+    "job_extra": "job_extra_directives",
+    "env_extra": "job_script_prologue",
+    "extra": "worker_extra_args",
+    "header_skip": "job_directives_skip",
+    "project": "account",
+}
+
+#: batch systems whose job class calls the accounting project ``project``;
+#: ``account`` is translated for them
+_ACCOUNT_IS_PROJECT = {"sge", "lsf", "oar"}
+
+#: options that must be lists of strings (a single string is accepted and wrapped)
+_LIST_OPTIONS = {"job_script_prologue", "worker_extra_args", "job_directives_skip"}
+
+#: cluster-level keywords JobQueueCluster accepts besides the job class's ones
+_CLUSTER_OPTIONS = {
+    "scheduler_options",
+    "shared_temp_directory",
+    "protocol",
+    "security",
+    "interface",
+    "name",
+    "silence_logs",
+}
+
+#: ``scheduler_options`` are set by shera-dask through ``dashboard``; this
+#: keyword is owned by the cluster and would be refused by dask-jobqueue
+_REFUSED_OPTIONS = {
+    "dashboard_address": "set cluster.dashboard (true/false) or "
+    "cluster.options.scheduler_options.dashboard_address",
+    "host": "use cluster.options.scheduler_options.host",
+    "n_workers": "use cluster.jobs, or cluster.min_jobs/max_jobs",
+}
+
+_ADDRESS = re.compile(r"^([a-z][a-z0-9+]*://\S+|[\w.\-]+:\d+)$")
+
+_FIELDS = (
+    "kind",
+    "workers",
+    "threads_per_worker",
+    "memory_limit",
+    "jobs",
+    "min_jobs",
+    "max_jobs",
+    "options",
+    "dashboard",
+    "connect_timeout",
+    "worker_timeout",
+)
+
+
+@dataclass
+class ClusterConfig:
+    """The run configuration's ``cluster:`` section.
+
+    Attributes
+    ----------
+    kind : str
+        ``"local"``, a scheduler address (``"tcp://HOST:PORT"``) or a batch
+        system (one of :data:`JOBQUEUE_KINDS`).
+    workers : int
+        Number of local worker processes (``kind="local"`` only).
+    threads_per_worker : int
+        Threads per local worker.
+    memory_limit : str or None
+        Memory limit per local worker (``"2GB"``); ``None`` lets Dask share the
+        machine's memory between the workers.
+    jobs : int or None
+        Batch systems: a fixed number of jobs.  When neither ``jobs`` nor
+        ``min_jobs``/``max_jobs`` is given, one job is submitted.
+    min_jobs, max_jobs : int or None
+        Batch systems: adaptive scaling between these numbers of jobs.
+    options : dict
+        dask-jobqueue keyword arguments (``cores``, ``memory``, ``processes``,
+        ``walltime``, ``queue``, ``account``, ``interface``,
+        ``job_script_prologue``, ``job_extra_directives``,
+        ``local_directory``, ...), overriding the Dask configuration.  Keys may
+        be written with ``-`` or ``_``.  Ignored for ``local`` and addresses.
+    dashboard : bool
+        Start the Dask dashboard (on a free port).  It needs ``bokeh``.
+    connect_timeout : float
+        Seconds to wait for an existing scheduler to answer.
+    worker_timeout : float
+        Seconds to wait for the first worker (of an existing scheduler or of a
+        batch job) before giving up with an error.
+    """
+
+    kind: str = "local"
+    workers: int = 2
+    threads_per_worker: int = 1
+    memory_limit: str | None = None
+    jobs: int | None = None
+    min_jobs: int | None = None
+    max_jobs: int | None = None
+    options: dict = field(default_factory=dict)
+    dashboard: bool = True
+    connect_timeout: float = 10.0
+    worker_timeout: float = 300.0
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def from_dict(cls, d: dict | str | None) -> "ClusterConfig":
+        """Validate a ``cluster:`` mapping (or a bare kind string) into a config.
+
+        Raises
+        ------
+        ConfigError
+            On an unknown key, a value of the wrong type or range, an unknown
+            kind, a deprecated or unknown dask-jobqueue option.
+        """
+        if d is None:
+            d = {}
+        if isinstance(d, ClusterConfig):
+            d = asdict(d)
+        if isinstance(d, str):
+            d = {"kind": d}
+        if not isinstance(d, dict):
+            raise ConfigError(f"cluster: expected a mapping or a kind string, got {type(d).__name__}")
+        unknown = sorted(map(str, set(d) - set(_FIELDS)))
+        if unknown:
+            hint = ""
+            if any(k.replace("-", "_") in _known_option_names() for k in unknown):
+                hint = " (dask-jobqueue options such as cores/memory/walltime go under cluster.options)"
+            raise ConfigError(
+                f"cluster: unknown key(s) {', '.join(map(repr, unknown))}{hint}; "
+                f"allowed: {', '.join(_FIELDS)}"
+            )
+        cfg = cls(**{k: v for k, v in d.items()})
+        cfg.validate()
+        return cfg
+
+    def to_dict(self) -> dict:
+        """The configuration as a plain (YAML/JSON-serialisable) dictionary."""
+        return asdict(self)
+
+    # --------------------------------------------------------------- validate
+    @property
+    def is_local(self) -> bool:
+        return self.kind == "local"
+
+    @property
+    def is_address(self) -> bool:
+        return not self.is_local and self.kind not in JOBQUEUE_KINDS
+
+    @property
+    def is_jobqueue(self) -> bool:
+        return self.kind in JOBQUEUE_KINDS
+
+    def validate(self) -> None:
+        """Check every field in place (normalising ``kind`` and option keys)."""
+        if not isinstance(self.kind, str) or not self.kind.strip():
+            raise ConfigError(f"cluster.kind must be a non-empty string, got {self.kind!r}")
+        kind = self.kind.strip()
+        if kind.lower() in ("local",) or kind.lower() in JOBQUEUE_KINDS:
+            kind = kind.lower()
+        elif not _ADDRESS.match(kind):
+            raise ConfigError(
+                f"cluster.kind {self.kind!r} is neither 'local', a scheduler address "
+                f"(tcp://HOST:PORT) nor a batch system ({', '.join(JOBQUEUE_KINDS)})"
+            )
+        self.kind = kind
+        _check_int("cluster.workers", self.workers, 1)
+        _check_int("cluster.threads_per_worker", self.threads_per_worker, 1)
+        for name in ("jobs", "min_jobs", "max_jobs"):
+            value = getattr(self, name)
+            if value is not None:
+                _check_int(f"cluster.{name}", value, 0 if name == "min_jobs" else 1)
+        if self.jobs is not None and (self.min_jobs is not None or self.max_jobs is not None):
+            raise ConfigError("cluster: give either jobs (fixed) or min_jobs/max_jobs (adaptive), not both")
+        if (self.min_jobs is None) != (self.max_jobs is None):
+            raise ConfigError("cluster: adaptive scaling needs both min_jobs and max_jobs")
+        if self.min_jobs is not None and self.min_jobs > self.max_jobs:
+            raise ConfigError(f"cluster.min_jobs ({self.min_jobs}) exceeds cluster.max_jobs ({self.max_jobs})")
+        if self.memory_limit is not None and not isinstance(self.memory_limit, (str, int)):
+            raise ConfigError(f"cluster.memory_limit must be a string such as '2GB', got {self.memory_limit!r}")
+        if not isinstance(self.dashboard, bool):
+            raise ConfigError(f"cluster.dashboard must be true or false, got {self.dashboard!r}")
+        for name in ("connect_timeout", "worker_timeout"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+                raise ConfigError(f"cluster.{name} must be a positive number of seconds, got {value!r}")
+        if self.options is None:
+            self.options = {}
+        if not isinstance(self.options, dict):
+            raise ConfigError(f"cluster.options must be a mapping, got {type(self.options).__name__}")
+        self.options = _normalised_options(self.options)
+        if self.is_jobqueue and _jobqueue_module(required=False) is not None:
+            _check_options(self.kind, self.options)
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def _normalise_key(key: Any) -> str:
+    if not isinstance(key, str):
+        raise ConfigError(f"cluster.options keys must be strings, got {key!r}")
+    return key.strip().replace("-", "_")
+
+
+def _normalised_options(options: dict) -> dict:
+    out = {}
+    for key, value in options.items():
+        k = _normalise_key(key)
+        if k in DEPRECATED_OPTIONS:
+            raise ConfigError(
+                f"cluster.options.{key} is a deprecated dask-jobqueue name: use {DEPRECATED_OPTIONS[k]!r} instead"
+            )
+        if k in _REFUSED_OPTIONS:
+            raise ConfigError(f"cluster.options.{key} is not accepted: {_REFUSED_OPTIONS[k]}")
+        if k in _LIST_OPTIONS or k == "job_extra_directives":
+            if isinstance(value, str):
+                value = [value]
+            if k == "job_extra_directives" and isinstance(value, dict):  # HTCondor submit attributes
+                value = dict(value)
+            elif not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+                raise ConfigError(f"cluster.options.{key} must be a list of strings, got {value!r}")
+            else:
+                value = list(value)
+        out[k] = value
+    return out
+
+
+def _jobqueue_module(required: bool = True):
+    try:
+        return importlib.import_module("dask_jobqueue")
+    except ImportError:
+        if required:
+            raise ConfigError(
+                "batch-system clusters need dask-jobqueue: pip install 'shera-dask[hpc]'"
+            ) from None
+        return None
+
+
+def _cluster_class(kind: str):
+    return getattr(_jobqueue_module(), JOBQUEUE_KINDS[kind])
+
+
+def _accepted_options(kind: str) -> set[str]:
+    """Keyword names the dask-jobqueue cluster of ``kind`` accepts."""
+    cls = _cluster_class(kind)
+    names = set(_CLUSTER_OPTIONS)
+    for klass in inspect.getmro(cls.job_cls):
+        if "__init__" in vars(klass):
+            names |= {
+                p.name
+                for p in inspect.signature(klass.__init__).parameters.values()
+                if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)
+            }
+    names -= {"self", "scheduler", "config_name"} | set(DEPRECATED_OPTIONS)
+    if kind in _ACCOUNT_IS_PROJECT:
+        names.add("account")
+    return names
+
+
+def _known_option_names() -> set[str]:
+    if _jobqueue_module(required=False) is None:
+        return {"cores", "memory", "processes", "walltime", "queue", "account"}
+    return set().union(*(_accepted_options(k) for k in JOBQUEUE_KINDS))
+
+
+def _check_options(kind: str, options: dict) -> None:
+    accepted = _accepted_options(kind)
+    unknown = sorted(set(options) - accepted)
+    if "account" in unknown and kind == "htcondor":
+        raise ConfigError(
+            "cluster.options.account: HTCondor has no account option; set the accounting group "
+            "through job_extra_directives, e.g. {'accounting_group': 'GROUP'}"
+        )
+    if unknown:
+        raise ConfigError(
+            f"cluster.options: {', '.join(map(repr, unknown))} not accepted by dask-jobqueue's "
+            f"{JOBQUEUE_KINDS[kind]}; accepted: {', '.join(sorted(accepted))}"
+        )
+
+
+def _check_dask_config(kind: str) -> None:
+    """Refuse deprecated names set in the Dask configuration for ``kind``."""
+    section = dask.config.get(f"jobqueue.{kind}", default={}) or {}
+    for key, value in section.items():
+        k = key.replace("-", "_")
+        if k in DEPRECATED_OPTIONS and value not in (None, [], "") and not (
+            k == "project" and kind in _ACCOUNT_IS_PROJECT
+        ):
+            raise ConfigError(
+                f"Dask configuration jobqueue.{kind}.{key} is a deprecated dask-jobqueue name "
+                f"(check ~/.config/dask/jobqueue.yaml and DASK_JOBQUEUE__ variables): "
+                f"use {DEPRECATED_OPTIONS[k].replace('_', '-')!r} instead"
+            )
+
+
+def jobqueue_kwargs(config: ClusterConfig) -> dict:
+    """Keyword arguments for the dask-jobqueue cluster class of ``config.kind``.
+
+    Values missing from ``config.options`` are left to dask-jobqueue, which
+    reads them from the Dask configuration (``jobqueue.<kind>``).  ``cores``
+    and ``memory`` must be known from one or the other.
+    """
+    if not config.is_jobqueue:
+        raise ConfigError(f"cluster.kind {config.kind!r} is not a batch system")
+    _check_options(config.kind, config.options)
+    _check_dask_config(config.kind)
+    kwargs = dict(config.options)
+    needed_options = ("cores", "memory", "disk") if config.kind == "htcondor" else ("cores", "memory")
+    for needed in needed_options:
+        if kwargs.get(needed) is None and dask.config.get(f"jobqueue.{config.kind}.{needed}", None) is None:
+            raise ConfigError(
+                f"cluster.options.{needed} is required for kind {config.kind!r} (or set "
+                f"jobqueue.{config.kind}.{needed} in ~/.config/dask/jobqueue.yaml)"
+            )
+    if config.kind in _ACCOUNT_IS_PROJECT and "account" in kwargs:
+        kwargs["project"] = kwargs.pop("account")
+    scheduler_options = dict(
+        kwargs.pop("scheduler_options", None)
+        or dask.config.get(f"jobqueue.{config.kind}.scheduler-options", default={})
+        or {}
+    )
+    scheduler_options.setdefault("dashboard_address", ":0")
+    scheduler_options.setdefault("dashboard", config.dashboard)
+    kwargs["scheduler_options"] = scheduler_options
+    return kwargs
+
+
+def _jobqueue_cluster(config: ClusterConfig, kwargs: dict | None = None):
+    cls = _cluster_class(config.kind)
+    if kwargs is None:
+        kwargs = jobqueue_kwargs(config)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        # e.g. an `interface` this machine does not have: "Cluster failed to start: 'ib0' is not ..."
+        raise ConfigError(f"cannot set up a {JOBQUEUE_KINDS[config.kind]}: {exc}") from None
+
+
+def job_script(config: ClusterConfig) -> str:
+    """The batch job script ``config`` would submit, without submitting anything.
+
+    A scheduler is started in this process (on 127.0.0.1, unless
+    ``scheduler_options`` say otherwise) only to fill in its address, and
+    closed before returning; the address in the script is therefore a
+    placeholder for the one a real run will have.
+    """
+    if isinstance(config, dict):
+        config = ClusterConfig.from_dict(config)
+    kwargs = jobqueue_kwargs(config)
+    scheduler_options = kwargs["scheduler_options"]
+    if "host" not in scheduler_options and "interface" not in scheduler_options:
+        # bind the throwaway scheduler to loopback: the workers' `interface`
+        # (ib0, ...) need not exist on the machine that renders the script
+        scheduler_options["host"] = "127.0.0.1"
+    # dask-jobqueue creates log_directory when the cluster is built: a script
+    # that is only printed should leave no directory behind
+    log_directory = kwargs.get("log_directory") or dask.config.get(
+        f"jobqueue.{config.kind}.log-directory", None
+    )
+    created = None
+    if log_directory:
+        created = os.path.expanduser(os.path.expandvars(str(log_directory)))
+        if os.path.exists(created):
+            created = None
+    cluster = _jobqueue_cluster(config, kwargs)
+    try:
+        return cluster.job_script()
+    finally:
+        cluster.close()
+        if created is not None:
+            with contextlib.suppress(OSError):
+                os.rmdir(created)
+
+
+# ------------------------------------------------------------------ clients
+
+def _local_cluster(config: ClusterConfig):
+    from distributed import LocalCluster
+
+    kwargs: dict[str, Any] = dict(
+        n_workers=config.workers,
+        threads_per_worker=config.threads_per_worker,
+        processes=True,
+        # the scheduler's HTTP server (metrics, health) always starts: on a free
+        # port, so that concurrent runs never compete for 8787
+        dashboard_address=":0",
+        scheduler_kwargs={"dashboard": config.dashboard},
+        silence_logs=logging.ERROR,
+    )
+    if config.memory_limit is not None:
+        kwargs["memory_limit"] = config.memory_limit
+    return LocalCluster(**kwargs)
+
+
+def _bokeh_available() -> bool:
+    return importlib.util.find_spec("bokeh") is not None
+
+
+def _wait_for_worker(client, config: ClusterConfig, where: str) -> None:
+    try:
+        client.wait_for_workers(1, timeout=config.worker_timeout)
+    except (TimeoutError, OSError) as exc:
+        raise ConfigError(
+            f"no Dask worker joined {where} within {config.worker_timeout:g} s ({exc or 'timed out'})"
+        ) from None
+
+
+def _scale_and_submit(cluster, jobs: int, kind: str) -> None:
+    """``cluster.scale(jobs=jobs)`` and wait for the submissions; a refusal is a ConfigError.
+
+    dask-jobqueue submits in the background and only logs a failed ``sbatch``
+    / ``qsub``.  Scaling from inside the cluster's event loop and awaiting its
+    state update there (before the update ``scale`` queues can start) reports
+    the batch system's refusal at once instead of after ``worker_timeout``.
+    """
+    correct_state = getattr(cluster, "_correct_state", None)
+    if correct_state is None:  # a distributed without this internal: fall back to the timeout
+        cluster.scale(jobs=jobs)
+        return
+
+    async def scale_and_wait():
+        cluster.scale(jobs=jobs)
+        await correct_state()
+
+    try:
+        cluster.sync(scale_and_wait)
+    except RuntimeError as exc:
+        detail = " ".join(line.strip() for line in str(exc).splitlines() if "error" in line.lower())
+        raise ConfigError(f"{kind} refused the job submission: {detail or exc}") from None
+
+
+@contextlib.contextmanager
+def open_client(config: ClusterConfig, *, quiet: bool = False) -> Iterator[Any]:
+    """A connected :class:`distributed.Client` for ``config``; closes everything on exit.
+
+    Parameters
+    ----------
+    config : ClusterConfig or dict
+        The ``cluster:`` section.
+    quiet : bool
+        Do not print the one-line description of the cluster to stderr.
+
+    Raises
+    ------
+    ConfigError
+        When a scheduler cannot be reached, no worker arrives within
+        ``config.worker_timeout`` seconds, or the batch-system options are
+        incomplete.
+    """
+    from distributed import Client
+
+    if not isinstance(config, ClusterConfig):
+        config = ClusterConfig.from_dict(config)
+    cluster = None
+    client = None
+    try:
+        if config.is_local:
+            cluster = _local_cluster(config)
+            client = Client(cluster)
+        elif config.is_address:
+            try:
+                client = Client(config.kind, timeout=config.connect_timeout)
+            except (OSError, TimeoutError) as exc:
+                raise ConfigError(f"cannot reach scheduler at {config.kind}: {exc}") from None
+            _wait_for_worker(client, config, f"the scheduler at {config.kind}")
+        else:
+            cluster = _jobqueue_cluster(config)
+            if config.min_jobs is not None:
+                cluster.adapt(minimum_jobs=config.min_jobs, maximum_jobs=config.max_jobs)
+            else:
+                _scale_and_submit(cluster, config.jobs or 1, config.kind)
+            client = Client(cluster)
+            _wait_for_worker(
+                client, config, f"the {config.kind} cluster (are the jobs queued? see the job logs)"
+            )
+        if not config.is_address:
+            # the scheduler runs in this process: its dashboard exists only if
+            # it was asked for and bokeh is importable here
+            client.shera_dashboard = bool(config.dashboard and _bokeh_available())
+        if not quiet:
+            print(f"shera-dask: {describe(client)}", file=sys.stderr)
+        yield client
+    finally:
+        if client is not None:
+            with contextlib.suppress(Exception):
+                client.close()
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close()
+
+
+def dashboard_link(client) -> str | None:
+    """URL of the Dask dashboard of ``client``'s scheduler, or ``None`` when it has none.
+
+    A client from :func:`open_client` knows whether its dashboard was started
+    (``dashboard: false``, or ``bokeh`` not installed, give ``None``); for
+    another client the scheduler's HTTP service is reported.
+    """
+    if getattr(client, "shera_dashboard", True) is False:
+        return None
+    try:
+        info = client.scheduler_info()
+        port = info.get("services", {}).get("dashboard")
+    except Exception:
+        return None
+    if not port:
+        return None
+    address = info.get("address") or client.scheduler.address
+    host = address.split("://", 1)[-1].rsplit(":", 1)[0]
+    if host in ("", "0.0.0.0", "[::]"):
+        host = "localhost"
+    return f"http://{host}:{port}/status"
+
+
+def describe(client) -> str:
+    """One line: the kind of cluster, its workers and threads, and the dashboard."""
+    cluster = getattr(client, "cluster", None)
+    if cluster is None:
+        kind = f"scheduler at {client.scheduler.address}"
+    else:
+        kind = type(cluster).__name__
+    try:
+        workers = client.scheduler_info(n_workers=-1).get("workers", {})
+    except TypeError:  # older distributed without n_workers
+        workers = client.scheduler_info().get("workers", {})
+    threads = sum(w.get("nthreads", 0) for w in workers.values())
+    link = dashboard_link(client)
+    return (
+        f"{kind}: {len(workers)} worker{'s' if len(workers) != 1 else ''}, {threads} thread"
+        f"{'s' if threads != 1 else ''}, dashboard {link or 'off'}"
+    )

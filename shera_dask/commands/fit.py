@@ -1,0 +1,92 @@
+"""``shera-dask fit STORE``: shear calibration bias (m, c) of a finished run.
+
+Prints the m/c table (or, with ``--json``, one JSON object) and stores the
+result as the Dataset group ``calibration/noiseless`` or ``calibration/noisy``
+of the run's Zarr store.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from ..errors import DataError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("fit", help="fit the shear calibration bias m, c of a run's measurements",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("store", help="Zarr store written by `shera-dask run`")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--noisy", dest="noisy", action="store_true", help="use the noisy measurements")
+    mode.add_argument("--noiseless", dest="noisy", action="store_false",
+                      help="use the noiseless measurements (default)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--bootstrap", type=int, default=500, metavar="N", help="bootstrap resamplings (500)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (0)")
+    p.add_argument("--mag-max", type=float, default=None, help="keep galaxies with mag < MAG_MAX")
+    p.add_argument("--mag-min", type=float, default=None, help="keep galaxies with mag >= MAG_MIN")
+    p.add_argument("--r2-min", type=float, default=None, help="resolution cut (default 1/3)")
+    p.add_argument("--quadratic", action="store_true", help="also fit a quadratic term q gamma^2")
+    p.add_argument("--unweighted", action="store_true", help="all galaxy weights equal to 1")
+    p.add_argument("--no-save", action="store_true", help="do not write the result into the store")
+    p.set_defaults(func=run, noisy=False)
+
+
+def open_measurements(path):
+    """The measurement Dataset of a store (``store.open_results`` when available)."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise DataError(f"no such store: {path}")
+    from ..store import open_results
+
+    return open_results(path)
+
+
+def save_result(result, path, group: str) -> None:
+    """Write ``result`` as Dataset group ``group`` of the store and reconsolidate its metadata."""
+    import warnings
+
+    import zarr
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result.to_zarr(str(path), group=group, mode="w", consolidated=False)
+        # the root's consolidated metadata must list the new group, or opening it fails
+        if (pathlib.Path(path) / "zarr.json").is_file():
+            zarr.consolidate_metadata(str(path))
+
+
+def format_table(d: dict) -> str:
+    lines = [f"shear calibration ({'noisy' if d['noisy'] else 'noiseless'}), "
+             f"{d['n_galaxies']} galaxies, e_rms = {d['e_rms']:.4f}, S_sh = {d['responsivity']:.4f}",
+             f"{'':4s}{'value':>14s}{'error':>14s}"]
+    for k in ("m1", "m2", "c1", "c2", "q1", "q2"):
+        if k in d:
+            lines.append(f"{k:4s}{d[k]:>14.3e}{d[k + '_err']:>14.3e}")
+    cuts = ", ".join(f"{k}={v}" for k, v in d["cuts"].items())
+    lines.append(f"cuts: {cuts}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from .. import calibration as cal
+
+    ds = open_measurements(args.store)
+    base = cal.Cuts.noisy() if args.noisy else cal.Cuts.noiseless()
+    changes = {k: v for k, v in (("mag_max", args.mag_max), ("mag_min", args.mag_min),
+                                 ("r2_min", args.r2_min)) if v is not None}
+    cuts = cal.Cuts.from_dict({**base.to_dict(), **changes})
+    result = cal.fit_shear_bias(ds, noisy=args.noisy, cuts=cuts, n_bootstrap=args.bootstrap,
+                                seed=args.seed, quadratic=args.quadratic, weighted=not args.unweighted)
+    d = cal.shear_bias_dict(result)
+    group = f"calibration/{'noisy' if args.noisy else 'noiseless'}"
+    if not args.no_save:
+        save_result(result, args.store, group)
+    if args.json:
+        print(json.dumps(d))
+    else:
+        print(format_table(d))
+        if not args.no_save:
+            print(f"stored as group {group!r} of {args.store}")
+    return 0

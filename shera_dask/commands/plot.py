@@ -1,0 +1,34 @@
+"""``shera-dask plot STORE [--out DIR]``: the run's figures as PNG files.
+
+Draws the shear-fit figure (paper Fig. 7, noiseless and noisy), the bias
+trends in R2, |e| and Sersic n (Fig. 6), e_rms against magnitude (Fig. 8) and
+the stamp triptych of one galaxy (Fig. 4).
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("plot", help="draw the run's figures (needs matplotlib)",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("store", help="Zarr store written by `shera-dask run`")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="folder for the PNG files (default: STORE's folder / <store name>_plots)")
+    p.add_argument("--galaxy", type=int, default=None, help="IDENT of the galaxy of the stamp figure")
+    p.add_argument("--bootstrap", type=int, default=200, metavar="N", help="bootstrap resamplings (200)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..plots import plot_run
+    from .fit import open_measurements
+
+    ds = open_measurements(args.store)
+    store = pathlib.Path(args.store)
+    out = pathlib.Path(args.out) if args.out else store.parent / f"{store.name.split('.')[0]}_plots"
+    paths = plot_run(ds, out, n_bootstrap=args.bootstrap, galaxy=args.galaxy)
+    for p in paths:
+        print(p)
+    return 0

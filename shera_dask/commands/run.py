@@ -1,0 +1,68 @@
+"""``shera-dask run``: the main job (also what ``shera-dask`` with no arguments does)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..config import DEFAULT_OUT
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "run",
+        help="simulate and measure a catalogue for a target survey (Dask workflow -> Zarr store)",
+        description=(
+            "Reconvolve every galaxy of a catalogue for every shear x rotation, add noise, measure "
+            "all images and write them to a Zarr store that xarray.open_zarr opens. Without a "
+            "configuration file: the bundled real COSMOS sample for a deep ground-based survey "
+            "(Kolmogorov 0.8\" seeing, 0.2\" pixels), 14 shears x 2 rotations x (noiseless + 1 noisy), "
+            "on a local cluster of 2 workers."
+        ),
+    )
+    parser.add_argument("config", nargs="?", default=None, metavar="CONFIG.yaml",
+                        help="run configuration (see workflows/); default: the built-in deep-survey run")
+    parser.add_argument("--out", default=None, metavar="STORE.zarr",
+                        help=f"output Zarr store (default: the configuration's out, or {DEFAULT_OUT})")
+    parser.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes")
+    parser.add_argument("--batch-size", type=int, default=None, metavar="K", help="galaxies per task and chunk")
+    parser.add_argument("--seed", type=int, default=None, metavar="S", help="run seed of the noise")
+    parser.add_argument("--galaxies", type=int, default=None, metavar="N", help="only the first N galaxies")
+    parser.add_argument("--cluster", default=None, metavar="local|ADDRESS|slurm|...",
+                        help="where to run: a local cluster, a scheduler address (tcp://HOST:PORT) "
+                             "or a batch system (dask-jobqueue)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true",
+                      help="complete an interrupted run's store (without CONFIG.yaml: the configuration "
+                           "recorded in the store)")
+    mode.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=main)
+    return parser
+
+
+def main(args: argparse.Namespace) -> int:
+    from ..config import load_config
+    from ..workflow import run
+
+    base = None
+    if args.resume and args.config is None:
+        # `run --out STORE --resume` alone: finish the run recorded in the store
+        import json
+
+        from ..store import is_store, store_attrs
+
+        out = args.out or DEFAULT_OUT
+        if is_store(out):
+            base = json.loads(store_attrs(out)["config"])
+    config = load_config(
+        args.config,
+        base=base,
+        out=args.out if base is None else out,
+        seed=args.seed,
+        batch_size=args.batch_size,
+        galaxies=args.galaxies,
+        **{"cluster.kind": args.cluster, "cluster.workers": args.workers},
+    )
+    summary = run(config, resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
+    print(summary)
+    return 0

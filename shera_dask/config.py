@@ -1,0 +1,468 @@
+"""The run configuration: typed sections, YAML loading and validation.
+
+A run is described by a :class:`RunConfig`; a YAML file (see ``workflows/``)
+maps one to one onto it::
+
+    catalog: bundled            # bundled sample name, or a RealGalaxyCatalog FITS path
+    galaxies: null              # only the first N galaxies (null: all)
+    target:
+      psf: {kind: kolmogorov, fwhm: 0.8, scale: 0.2}
+      zeropoint: 30.0           # magnitude of one output count
+      mag_offset: -0.03         # catalogue (F814W) -> target band magnitude
+      stamp_size: 41            # output stamps, target pixels, one size per run
+    shears: [[0.05, 0.0], ...]  # (g1, g2) pairs; default: the 14 of default_shears()
+    rotations: [0, 90]          # degrees, counter-clockwise
+    noise: {kind: white, variance: 0.40, realizations: 1}
+    seed: 20121
+    batch_size: 16              # galaxies per task (and per Zarr chunk)
+    out: shera-run.zarr
+    cluster: {kind: local, workers: 2}
+
+Every section has defaults that run as they are: the bundled real COSMOS
+sample seen by a deep ground-based survey (:data:`DEEP_TARGET`).  Validation
+raises :class:`~shera_dask.errors.ConfigError` with a message naming the bad
+key and value.
+
+Sections owned by other modules are validated by them: ``target.psf`` by
+:func:`shera_dask.psf.target_psf_from_config`, ``noise`` by
+:class:`shera_dask.noise.NoiseConfig`, ``cluster`` by
+:class:`shera_dask.cluster.ClusterConfig`.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError, SheraError
+
+
+def default_shears() -> tuple[tuple[float, float], ...]:
+    """The 14 default (g1, g2) shear pairs, all with ``|g| <= 0.05``.
+
+    Eight pairs of ``|g| = 0.05`` at position angles ``2 phi = 0, 45, ..., 315``
+    degrees and six of ``|g| = 0.025`` at ``2 phi = 30, 90, ..., 330`` degrees:
+    both components take both signs and several amplitudes, and each set sums
+    to zero, so a fitted additive bias ``c`` is not confounded with ``m``.
+    The paper (section 9) used 14 pairs without listing them.
+
+    Returns
+    -------
+    tuple of 14 (g1, g2) tuples, rounded to 1e-6.
+    """
+    pairs = []
+    for amplitude, start, n in ((0.05, 0.0, 8), (0.025, 30.0, 6)):
+        for k in range(n):
+            angle = math.radians(start + k * 360.0 / n)
+            pairs.append((round(amplitude * math.cos(angle), 6), round(amplitude * math.sin(angle), 6)))
+    return tuple((g1 + 0.0, g2 + 0.0) for g1, g2 in pairs)  # + 0.0: no negative zeros
+
+
+#: the default target: a deep ground-based survey (LSST/HSC-like i-band coadd).
+#: Kolmogorov seeing of FWHM 0.8" sampled at 0.2" pixels.  (At 0.7" the target PSF
+#: keeps |G_T| ~ 1.2% -- above the kernel's 1% band-limit tolerance -- at the
+#: wavenumbers where the COSMOS pseudo-deconvolution filter Y drops below 0.999,
+#: and 85 of the 107 bundled galaxies would be flagged for the 14 default shears;
+#: at 0.8" the largest excess is 0.64% and none is.)  Counts are in arbitrary coadd
+#: units with a zeropoint of 30 (a galaxy of i = 30 gives one count); white sky
+#: noise of variance 0.40 counts^2 per pixel puts the 5-sigma point-source depth at
+#: i = 26.8: F_5 = 10**(-0.4 (26.8 - 30)) = 19.1 counts and, for optimal
+#: (PSF-weighted) photometry, sigma_F^2 = sigma_pix^2 * 4 pi sigma_psf^2 with
+#: sigma_psf = 0.8 / 2.355 / 0.2 = 1.70 pixels, so sigma_pix^2 = (19.1/5)^2 / 36.3.
+#: stamp_size 41: the section 4.1 rule L = 11 sqrt((1.5 r_half)^2 + (FWHM/2.35)^2)
+#: applied to the bundled sample gives a median of 27 and a 90th percentile of 39
+#: target pixels; 41 covers 92% of the galaxies (the others get STAMP_TOO_SMALL).
+DEEP_TARGET = {
+    "psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2},
+    "zeropoint": 30.0,
+    "mag_offset": -0.03,
+    "stamp_size": 41,
+}
+DEEP_NOISE = {"kind": "white", "variance": 0.40, "realizations": 1}
+
+DEFAULT_SEED = 20121
+#: prefix of a path inside the package data (``bundled:shera/<file>.fits``)
+BUNDLED_PREFIX = "bundled:"
+DEFAULT_OUT = "shera-run.zarr"
+
+
+# ------------------------------------------------------------------ helpers
+
+def _fail(key: str, message: str, value: Any = ...) -> None:
+    got = "" if value is ... else f", got {value!r}"
+    raise ConfigError(f"config key '{key}': {message}{got}")
+
+
+def _check_keys(section: str, mapping: Any, allowed: list[str]) -> dict:
+    if mapping is None:
+        return {}
+    if not isinstance(mapping, dict):
+        _fail(section or "<top level>", "expected a mapping", type(mapping).__name__)
+    for key in mapping:
+        if key not in allowed:
+            name = f"{section}.{key}" if section else str(key)
+            close = difflib.get_close_matches(str(key), allowed, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise ConfigError(f"config key '{name}': unknown key{hint}; allowed: {', '.join(allowed)}")
+    return dict(mapping)
+
+
+def _number(key: str, value: Any, *, positive: bool = False, finite: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(key, "must be a number", value)
+    value = float(value)
+    if finite and not math.isfinite(value):
+        _fail(key, "must be finite", value)
+    if positive and value <= 0:
+        _fail(key, "must be positive", value)
+    return value
+
+
+def _integer(key: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        _fail(key, f"must be an integer >= {minimum}", value)
+    return int(value)
+
+
+# ------------------------------------------------------------------ sections
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """The survey the galaxies are simulated for.
+
+    Attributes
+    ----------
+    psf : dict
+        Target PSF specification for :func:`shera_dask.psf.target_psf_from_config`
+        (``kind`` stamp / gaussian / moffat / kolmogorov, ``scale`` in arcsec/pixel, ...).
+    zeropoint : float
+        Magnitude of one output count: a galaxy of target-band magnitude ``m``
+        gets ``10**(-0.4 (m - zeropoint))`` counts in total.
+    mag_offset : float
+        Added to the catalogue magnitude to get the target-band magnitude
+        (F814W -> SDSS i: -0.03 mag, paper section 6.1).
+    stamp_size : int
+        Output stamp side in target pixels, one size for the whole run (the
+        Zarr arrays need it); galaxies whose ideal size (DESIGN section 4) is
+        larger are flagged.
+    """
+
+    psf: dict = field(default_factory=lambda: copy.deepcopy(DEEP_TARGET["psf"]))
+    zeropoint: float = DEEP_TARGET["zeropoint"]
+    mag_offset: float = DEEP_TARGET["mag_offset"]
+    stamp_size: int = DEEP_TARGET["stamp_size"]
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "TargetConfig":
+        d = _check_keys("target", d, [f.name for f in fields(cls)])
+        kwargs: dict[str, Any] = {}
+        if "psf" in d:
+            psf = d["psf"]
+            if not isinstance(psf, dict):
+                _fail("target.psf", "expected a mapping such as {kind: kolmogorov, fwhm: 0.8, scale: 0.2}", psf)
+            kwargs["psf"] = copy.deepcopy(psf)
+        if "zeropoint" in d:
+            kwargs["zeropoint"] = _number("target.zeropoint", d["zeropoint"])
+        if "mag_offset" in d:
+            kwargs["mag_offset"] = _number("target.mag_offset", d["mag_offset"])
+        if "stamp_size" in d:
+            kwargs["stamp_size"] = _integer("target.stamp_size", d["stamp_size"], 8)
+        return cls(**kwargs)
+
+    @property
+    def scale(self) -> float:
+        """Target pixel scale, arcsec/pixel."""
+        return float(self.psf["scale"])
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs; see the module docstring for the YAML form.
+
+    Attributes
+    ----------
+    catalog : str
+        Bundled sample name (:func:`shera_dask.catalog.open_catalog`) or the
+        path of a RealGalaxyCatalog FITS file.
+    galaxies : int or None
+        Use only the first ``galaxies`` entries of the catalogue.
+    repeat : int
+        Benchmarking aid: the catalogue is used ``repeat`` times in a row
+        (galaxy ids, and therefore noise seeds, repeat with it).
+    target : TargetConfig
+    shears : tuple of (g1, g2)
+        Reduced shears, ``|g| < 1``.
+    rotations : tuple of float
+        Intrinsic rotations in degrees (the orig/rot pair of paper section 9 is 0, 90).
+    noise : dict
+        Noise model for :class:`shera_dask.noise.NoiseConfig` (``kind`` none,
+        white, sky, poisson; ``realizations``; ...).
+    seed : int
+        Run seed; each noise field comes from ``SeedSequence((seed, ident, variant, realization))``.
+    batch_size : int
+        Galaxies per task, and the Zarr chunk length along ``galaxy``.
+    out : str
+        Output Zarr store.
+    pseudo_deconvolve : bool
+        ``False`` runs the STEP2-style shear-and-convolve comparison (paper section 8.3).
+    measurement : dict
+        ``method``: ``native`` or ``galsim`` (:func:`shera_dask.moments.measure_arrays`).
+    cluster : dict
+        The ``cluster:`` section (:class:`shera_dask.cluster.ClusterConfig`).
+    """
+
+    catalog: str = "bundled"
+    galaxies: int | None = None
+    repeat: int = 1
+    target: TargetConfig = field(default_factory=TargetConfig)
+    shears: tuple = field(default_factory=default_shears)
+    rotations: tuple = (0.0, 90.0)
+    noise: dict = field(default_factory=lambda: dict(DEEP_NOISE))
+    seed: int = DEFAULT_SEED
+    batch_size: int = 16
+    out: str = DEFAULT_OUT
+    pseudo_deconvolve: bool = True
+    measurement: dict = field(default_factory=lambda: {"method": "native"})
+    cluster: dict = field(default_factory=lambda: {"kind": "local", "workers": 2})
+
+    # ---------------------------------------------------------------- build
+    @classmethod
+    def from_dict(cls, d: Any, *, check: bool = True) -> "RunConfig":
+        """Validate a mapping (as read from YAML) into a configuration.
+
+        Parameters
+        ----------
+        d : dict or None
+            Missing keys take their defaults.
+        check : bool
+            Also run the checks owned by other modules (target PSF, noise,
+            cluster); see :meth:`validate`.
+
+        Raises
+        ------
+        ConfigError
+            Naming the offending key and value.
+        """
+        d = _check_keys("", d, [f.name for f in fields(cls)])
+        kwargs: dict[str, Any] = {}
+        if "catalog" in d:
+            if not isinstance(d["catalog"], (str, Path)) or not str(d["catalog"]).strip():
+                _fail("catalog", "must be a bundled sample name or a FITS path", d["catalog"])
+            kwargs["catalog"] = str(d["catalog"])
+        if d.get("galaxies") is not None:
+            kwargs["galaxies"] = _integer("galaxies", d["galaxies"], 1)
+        if "repeat" in d:
+            kwargs["repeat"] = _integer("repeat", d["repeat"], 1)
+        if "target" in d:
+            kwargs["target"] = TargetConfig.from_dict(d["target"])
+        if d.get("shears") is not None:
+            kwargs["shears"] = _shears(d["shears"])
+        if "rotations" in d:
+            rot = d["rotations"]
+            if not isinstance(rot, (list, tuple)) or not rot:
+                _fail("rotations", "must be a non-empty list of angles in degrees", rot)
+            kwargs["rotations"] = tuple(_number(f"rotations[{i}]", r) for i, r in enumerate(rot))
+            if len(set(kwargs["rotations"])) != len(rot):
+                _fail("rotations", "angles must be distinct", rot)
+        if "noise" in d:
+            noise = d["noise"]
+            if noise is None or noise == "none":
+                noise = {"kind": "none"}
+            if not isinstance(noise, dict):
+                _fail("noise", "expected a mapping such as {kind: white, variance: 1.0}", noise)
+            kwargs["noise"] = copy.deepcopy(noise)
+        if "seed" in d:
+            kwargs["seed"] = _integer("seed", d["seed"], 0)
+        if "batch_size" in d:
+            kwargs["batch_size"] = _integer("batch_size", d["batch_size"], 1)
+        if "out" in d:
+            if not isinstance(d["out"], (str, Path)) or not str(d["out"]).strip():
+                _fail("out", "must be a path", d["out"])
+            kwargs["out"] = str(d["out"])
+        if "pseudo_deconvolve" in d:
+            if not isinstance(d["pseudo_deconvolve"], bool):
+                _fail("pseudo_deconvolve", "must be true or false", d["pseudo_deconvolve"])
+            kwargs["pseudo_deconvolve"] = d["pseudo_deconvolve"]
+        if "measurement" in d:
+            m = _check_keys("measurement", d["measurement"], ["method"])
+            method = m.get("method", "native")
+            if method not in ("native", "galsim"):
+                _fail("measurement.method", "must be 'native' or 'galsim'", method)
+            kwargs["measurement"] = {"method": method}
+        if "cluster" in d:
+            cluster = d["cluster"]
+            if isinstance(cluster, str):
+                cluster = {"kind": cluster}
+            if not isinstance(cluster, dict):
+                _fail("cluster", "expected a mapping such as {kind: local, workers: 2}", cluster)
+            kwargs["cluster"] = copy.deepcopy(cluster)
+        config = cls(**kwargs)
+        if check:
+            config.validate()
+        return config
+
+    def validate(self) -> None:
+        """Run the checks owned by other modules; raise ConfigError on failure."""
+        self.target_psf()
+        self.noise_config()
+        self.cluster_config()
+        if not math.isfinite(self.target.zeropoint):
+            _fail("target.zeropoint", "must be finite", self.target.zeropoint)
+
+    def replace(self, **changes) -> "RunConfig":
+        """A copy with some fields changed (validated like :meth:`from_dict`)."""
+        d = self.to_dict()
+        for key, value in changes.items():
+            if key.startswith("cluster."):
+                d["cluster"] = {**d["cluster"], key.split(".", 1)[1]: value}
+            else:
+                d[key] = value
+        return RunConfig.from_dict(d)
+
+    # ------------------------------------------------------------- objects
+    def target_psf(self):
+        """The :class:`shera_dask.psf.TargetPSF` of ``target.psf``."""
+        from .psf import target_psf_from_config
+
+        spec = dict(self.target.psf)
+        path = spec.get("path")
+        if isinstance(path, str) and path.startswith(BUNDLED_PREFIX):
+            from .catalog import bundled_path
+
+            spec["path"] = str(bundled_path(path[len(BUNDLED_PREFIX):]))
+        try:
+            return target_psf_from_config(spec)
+        except SheraError as exc:
+            raise ConfigError(f"config key 'target.psf': {exc}") from None
+
+    def noise_config(self):
+        """The :class:`shera_dask.noise.NoiseConfig` of ``noise``."""
+        from .noise import NoiseConfig
+
+        try:
+            return NoiseConfig.from_dict(self.noise)
+        except ConfigError as exc:
+            raise ConfigError(f"config key 'noise': {exc}") from None
+
+    def cluster_config(self):
+        """The :class:`shera_dask.cluster.ClusterConfig` of ``cluster``."""
+        from .cluster import ClusterConfig
+
+        return ClusterConfig.from_dict(self.cluster)
+
+    # --------------------------------------------------------- serialise
+    def to_dict(self) -> dict:
+        """Plain, JSON/YAML-serialisable form (``from_dict(to_dict())`` round-trips)."""
+        d = asdict(self)
+        d["shears"] = [list(s) for s in self.shears]
+        d["rotations"] = list(self.rotations)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def science_dict(self) -> dict:
+        """The keys that determine the store's contents (a resumed run must match them).
+
+        ``out`` and ``cluster`` only say where and how the run happens.
+        """
+        d = self.to_dict()
+        for key in ("out", "cluster"):
+            d.pop(key)
+        return d
+
+
+def _shears(value: Any) -> tuple:
+    if not isinstance(value, (list, tuple)) or not value:
+        _fail("shears", "must be a non-empty list of [g1, g2] pairs", value)
+    out = []
+    for i, pair in enumerate(value):
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            _fail(f"shears[{i}]", "must be a pair [g1, g2]", pair)
+        g1 = _number(f"shears[{i}][0]", pair[0])
+        g2 = _number(f"shears[{i}][1]", pair[1])
+        if g1 * g1 + g2 * g2 >= 1.0:
+            _fail(f"shears[{i}]", "reduced shear needs |g| < 1", pair)
+        out.append((g1, g2))
+    if len(set(out)) != len(out):
+        _fail("shears", "pairs must be distinct", value)
+    return tuple(out)
+
+
+def load_config(path: str | Path | None = None, *, base: dict | None = None, **overrides) -> RunConfig:
+    """Read a YAML run configuration (or the defaults) and apply overrides.
+
+    Parameters
+    ----------
+    path : str or Path or None
+        YAML file; ``None`` gives the defaults (or ``base``).
+    base : dict, optional
+        Configuration mapping used when ``path`` is ``None`` (e.g. the one
+        recorded in an existing store, to resume it).
+    **overrides
+        Top-level keys to replace (``out``, ``seed``, ``batch_size``,
+        ``galaxies``, ...); ``None`` values are ignored.  ``cluster.X`` keys
+        replace one field of the cluster section (write them as
+        ``**{"cluster.workers": 2}``).
+
+    Raises
+    ------
+    ConfigError
+        For a missing or unparsable file and for every invalid value.
+    """
+    import yaml
+
+    data: dict = copy.deepcopy(base) if base else {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"configuration file {str(path)!r} not found")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            where = getattr(exc, "problem_mark", None)
+            at = f" at line {where.line + 1}" if where is not None else ""
+            raise ConfigError(f"configuration file {str(path)!r} is not valid YAML{at}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"configuration file {str(path)!r}: expected a mapping at the top level")
+        _resolve_relative_paths(data, path.parent)
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        if key.startswith("cluster."):
+            cluster = data.get("cluster") or {}
+            if isinstance(cluster, str):
+                cluster = {"kind": cluster}
+            data["cluster"] = {**cluster, key.split(".", 1)[1]: value}
+        else:
+            data[key] = value
+    return RunConfig.from_dict(data)
+
+
+def _resolve_relative_paths(data: dict, base: Path) -> None:
+    """Make a YAML file's relative catalogue / PSF-stamp paths relative to the file, when they exist there."""
+    from .catalog import BUNDLED_SAMPLES
+
+    def resolved(value):
+        if not isinstance(value, str) or value.startswith(BUNDLED_PREFIX) or Path(value).is_absolute():
+            return value
+        candidate = base / value
+        return str(candidate.resolve()) if candidate.exists() else value
+
+    catalog = data.get("catalog")
+    if isinstance(catalog, str) and catalog not in BUNDLED_SAMPLES:
+        data["catalog"] = resolved(catalog)
+    target = data.get("target")
+    if isinstance(target, dict) and isinstance(target.get("psf"), dict) and "path" in target["psf"]:
+        path = target["psf"]["path"]
+        head, sep, hdu = path.rpartition(":") if isinstance(path, str) else ("", "", "")
+        if sep and hdu.isdigit() and not (base / path).exists():
+            new = resolved(head)
+            target["psf"] = {**target["psf"], "path": f"{new}:{hdu}" if new != head else path}
+        else:
+            target["psf"] = {**target["psf"], "path": resolved(path)}

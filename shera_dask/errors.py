@@ -1,0 +1,25 @@
+"""Exceptions raised by shera-dask.
+
+Every error the package raises on purpose derives from :class:`SheraError`, so
+the command line can print a one-line message instead of a traceback.
+"""
+
+
+class SheraError(Exception):
+    """Base class of all deliberate shera-dask errors."""
+
+
+class InputError(SheraError, ValueError):
+    """An input image, PSF or parameter is unusable (NaN pixels, bad sizes, ...)."""
+
+
+class BandLimitError(SheraError, ValueError):
+    """The target PSF has power where the HST PSF has erased the information (paper section 5.2)."""
+
+
+class ConfigError(SheraError, ValueError):
+    """A run configuration is invalid."""
+
+
+class DataError(SheraError, OSError):
+    """A catalogue, FITS file or HDU is missing or malformed."""

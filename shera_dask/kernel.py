@@ -1,0 +1,355 @@
+"""The SHERA Fourier reconvolution kernel, evaluated exactly on the target grid.
+
+Given a high-resolution galaxy stamp ``I_C`` and its PSF ``G_C`` (same pixel
+scale ``p_C``), a target PSF ``G_T`` (pixel scale ``p_T``, including the
+target pixel response) and lensing Jacobians ``A`` (observed -> intrinsic
+coordinates, ``x_i = A x_o``), the simulated target image has the Fourier
+transform (paper eqs. E:f, E:pdkern, E:linshearft)
+
+    H(k) = G_T(k) / |det A| * I_C(q) T(q) / Y(q),      q = A^(-T) k,
+    T(q) = Y(q) / G_C(q),    Y(q) = 1 / (1 + |c / G_C(q)|^n)   (c = 0.5, n = 20),
+
+i.e. the pseudo-deconvolved image sheared, divided by its (sheared)
+effective PSF ``Y`` and multiplied by the target PSF.  SHERA evaluated the
+sheared spectrum by cubic interpolation on the big high-resolution grid and
+then resampled the real-space image with ``congrid``; both steps are
+interpolation errors of ~1e-3 (paper section 8.1).
+
+Here nothing is interpolated.  ``H`` is band-limited by ``G_T``, so only the
+``N_T x N_T`` frequencies of the output stamp are needed.  At each of them
+``I_C(q)`` and ``G_C(q)`` are the discrete-time Fourier transforms of the
+*finite* input stamps, evaluated at the sheared, off-grid frequency ``q``
+with a type-2 non-uniform FFT (finufft) to ~1e-13 relative accuracy.  The
+DTFT of a finite stamp is the transform of that stamp zero-padded to
+infinity, so no explicit padding is needed at all: the input FFT is only as
+large as the stamp (times finufft's oversampling).  The output stamp then
+comes from one inverse real FFT of size ``N_T``.
+
+Everything is vectorised over the variants (shear x rotation): all their
+frequencies go through one NUFFT call per input stamp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .psf import TargetPSF, output_frequencies
+
+#: SHERA's pseudo-deconvolution threshold c and exponent n of Y = 1 / (1 + |c/G_C|^n)
+PD_THRESHOLD = 0.5
+PD_EXPONENT = 20
+#: Y below this counts as "the HST information is not fully there" for the band-limit check
+BAND_LIMIT_Y = 1.0 - 1e-3
+#: default tolerance on |G_T| where Y < BAND_LIMIT_Y (flag above it).  Real SDSS PSF models have a
+#: noise floor of a few 1e-3 in |G_T| at the corners of the Nyquist square (2.4e-3 for galaxy
+#: 147246, where Y = 0.99905), which a tolerance of 1e-3 would flag.
+BAND_LIMIT_TOL = 1e-2
+#: where the filter Y is below this, the division by Y is not undone (see `reconvolve`)
+Y_FLOOR = 1e-8
+#: requested relative accuracy of the non-uniform FFTs (measured ~2e-10 relative on the 543^2 stamp of galaxy 147246;
+#: far below what any shape measurement resolves, and the kernel width it needs sets the speed)
+NUFFT_EPS = 1e-9
+#: stamps with more pixels than this use finufft's low oversampling (1.25; smaller FFT, wider kernel)
+NUFFT_LOW_UPSAMPLING_PIXELS = 200 * 200
+#: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side
+WRAP_MARGIN_FWHM = 4.0
+#: target-PSF transform values below this (relative to G_T(0) = 1) are treated as exactly zero
+GT_NEGLIGIBLE = 1e-17
+
+
+def dtft(array: np.ndarray, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
+    """Discrete-time Fourier transform of a 2-D stamp at arbitrary frequencies.
+
+    Parameters
+    ----------
+    array : ndarray (ny, nx), real or complex
+        The stamp; its origin is the centre pixel ``(ny // 2, nx // 2)``.
+    qx, qy : array_like, broadcastable to a common shape ``S``
+        Frequencies in radians per pixel (any value; the DTFT is 2 pi periodic).
+    eps : float
+        Requested relative accuracy of the non-uniform FFT.
+
+    Returns
+    -------
+    ndarray S, complex
+        ``sum_{y,x} array[y, x] exp(-i (qx (x - nx//2) + qy (y - ny//2)))``.
+    """
+    import finufft
+
+    qx, qy = np.broadcast_arrays(np.asarray(qx, float), np.asarray(qy, float))
+    shape = qx.shape
+    if qx.size == 0:
+        return np.zeros(shape, complex)
+    # fold into [-pi, pi): exact, since the DTFT is periodic
+    fx = np.remainder(qx.ravel() + np.pi, 2.0 * np.pi) - np.pi
+    fy = np.remainder(qy.ravel() + np.pi, 2.0 * np.pi) - np.pi
+    coeffs = np.ascontiguousarray(array, dtype=np.complex128)
+    upsampfac = 1.25 if array.size > NUFFT_LOW_UPSAMPLING_PIXELS else 2.0
+    out = finufft.nufft2d2(fy, fx, coeffs, eps=eps, isign=-1, nthreads=1, upsampfac=upsampfac)
+    # the zero frequency is the total flux: make it exact, so fluxes are conserved to round-off
+    out[(fx == 0.0) & (fy == 0.0)] = coeffs.sum()
+    return out.reshape(shape)
+
+
+def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
+    """Observed -> intrinsic coordinate maps for every shear x rotation pair.
+
+    The intrinsic galaxy is first rotated counter-clockwise by each angle,
+    then sheared (area-preserving form of DESIGN.md section 3) and magnified
+    by ``mu = 1 / ((1 - kappa)^2 - |g|^2 (1 - kappa)^2)``:
+    ``x_i = A x_o`` with ``A = (1 - kappa) R(-theta) S(g)``.
+
+    Parameters
+    ----------
+    shears : array_like (S, 2)
+        Reduced shears (g1, g2), |g| < 1.
+    rotations : array_like (R,)
+        Rotation angles in degrees, counter-clockwise.  Multiples of 90 are
+        made exact (no rounding error in cos/sin).
+    kappa : float
+        Convergence; 0 for a pure, area-preserving shear.
+
+    Returns
+    -------
+    ndarray (S, R, 2, 2)
+        ``A[s, r]`` acting on column vectors (x, y).
+    """
+    from .errors import InputError
+
+    g = np.atleast_2d(np.asarray(shears, float))
+    if g.ndim != 2 or g.shape[-1] != 2:
+        raise InputError(f"shears must be a sequence of (g1, g2) pairs, got shape {np.shape(shears)}")
+    gsq = np.sum(g**2, axis=-1)
+    if np.any(gsq >= 1.0) or not np.all(np.isfinite(g)):
+        raise InputError("every shear must be finite with |g| < 1")
+    theta = np.deg2rad(np.atleast_1d(np.asarray(rotations, float)))
+    if theta.ndim != 1 or not np.all(np.isfinite(theta)):
+        raise InputError("rotations must be a 1-D sequence of finite angles in degrees")
+    cos, sin = np.cos(theta), np.sin(theta)
+    quarter = np.isclose(np.remainder(np.rad2deg(theta), 90.0), 0.0, atol=1e-12)
+    cos = np.where(quarter, np.round(cos), cos)
+    sin = np.where(quarter, np.round(sin), sin)
+    norm = 1.0 / np.sqrt(1.0 - gsq)
+    shear = np.empty(g.shape[:1] + (2, 2))
+    shear[:, 0, 0] = (1.0 - g[:, 0]) * norm
+    shear[:, 0, 1] = -g[:, 1] * norm
+    shear[:, 1, 0] = -g[:, 1] * norm
+    shear[:, 1, 1] = (1.0 + g[:, 0]) * norm
+    # R(-theta): rotating the galaxy counter-clockwise maps an observed point back clockwise
+    rot = np.empty(theta.shape + (2, 2))
+    rot[:, 0, 0] = cos
+    rot[:, 0, 1] = sin
+    rot[:, 1, 0] = -sin
+    rot[:, 1, 1] = cos
+    return (1.0 - kappa) * np.einsum("rij,sjk->srik", rot, shear)
+
+
+def pseudo_deconvolution_filter(psf_ft, threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT):
+    """The filter Y(k) = 1 / (1 + |threshold / G_C(k)|^exponent) (paper eq. E:f)."""
+    with np.errstate(divide="ignore", over="ignore"):
+        ratio = np.abs(threshold / psf_ft)
+        return 1.0 / (1.0 + ratio**exponent)
+
+
+@dataclass
+class Reconvolution:
+    """Result of :func:`reconvolve` for one galaxy.
+
+    Attributes
+    ----------
+    images : ndarray (..., size, size)
+        Noiseless target images in input flux units (counts per target pixel
+        if the input is in counts); leading dims are those of the Jacobians.
+    band_limit_excess : ndarray (...)
+        Largest |G_T(k)| over the output frequencies where the sheared
+        pseudo-deconvolution filter Y(A^(-T) k) < 1 - 1e-3 (0 if none; NaN
+        without pseudo-deconvolution).
+    band_limited : ndarray (...) of bool
+        ``band_limit_excess <= tolerance``: the variant satisfies the
+        condition k_c < S_- k_d of paper section 5.2.
+    worst_wavenumber : ndarray (..., 2)
+        (kx, ky) in rad/arcsec where the excess is largest (NaN if none).
+    input_flux : float
+        Sum of the input stamp's pixels.
+    total_flux : ndarray (...)
+        Flux of each simulated image on the whole internal grid (= input_flux / |det A|
+        to round-off); the stamp holds this minus what falls outside it.
+    grid_size : int
+        Side of the internal periodic grid (see :func:`internal_grid_size`).
+    """
+
+    images: np.ndarray
+    band_limit_excess: np.ndarray
+    band_limited: np.ndarray
+    worst_wavenumber: np.ndarray
+    input_flux: float
+    total_flux: np.ndarray
+    grid_size: int
+
+
+def _sheared_frequencies(jac: np.ndarray, size: int, target: TargetPSF, pixel_scale: float):
+    """Input-grid frequencies q = A^(-T) k (radians per input pixel) of the output grid and its aliases.
+
+    Returns
+    -------
+    qx, qy : ndarray (..., A, size, size//2+1)
+        For every variant (leading dims of ``jac``) and alias of the target PSF.
+    gt : ndarray (A, size, size//2+1)
+        The target PSF's transform at the same output frequencies.
+    k : ndarray (A, size, size//2+1, 2)
+        The output frequencies (kx, ky) in rad/arcsec, aliases included.
+    """
+    kx, ky = output_frequencies(size, target.scale)
+    gt, offsets = target.aliased_fourier_grid(size)
+    kxa = kx[np.newaxis] + offsets[:, 0, None, None]  # (A, 1, nh)
+    kya = ky[np.newaxis] + offsets[:, 1, None, None]  # (A, size, 1)
+    inv_t = np.linalg.inv(jac).swapaxes(-1, -2)  # A^(-T)
+    a = inv_t[..., 0, 0, None, None, None]
+    b = inv_t[..., 0, 1, None, None, None]
+    c = inv_t[..., 1, 0, None, None, None]
+    d = inv_t[..., 1, 1, None, None, None]
+    qx = (a * kxa + b * kya) * pixel_scale
+    qy = (c * kxa + d * kya) * pixel_scale
+    k = np.stack(np.broadcast_arrays(kxa, kya), axis=-1)
+    return qx, qy, gt, k
+
+
+def internal_grid_size(input_shape, jac: np.ndarray, *, pixel_scale: float, target: TargetPSF,
+                       size: int) -> int:
+    """Side of the periodic grid the kernel works on before cutting out the ``size`` x ``size`` stamp.
+
+    The output of a discrete Fourier method is periodic.  If its period were
+    smaller than the sheared input stamp plus the target PSF's reach, light
+    (and the stamp's own truncation edge) from one side would wrap onto the
+    other -- an error of ~1e-5 in the ellipticity for realistic HST stamps.
+    The grid therefore covers the sheared input's bounding box plus
+    :data:`WRAP_MARGIN_FWHM` target FWHMs on each side, and is at least ``size``.
+    The result is odd, so that the centre pixel is the grid's symmetry centre.
+    """
+    ny, nx = input_shape
+    corners = np.array([[sx * (nx // 2 + 0.5), sy * (ny // 2 + 0.5)] for sx in (-1, 1) for sy in (-1, 1)]) * pixel_scale
+    inv = np.linalg.inv(np.asarray(jac, float).reshape(-1, 2, 2))  # observed = A^-1 intrinsic
+    half = np.abs(np.einsum("vij,cj->vci", inv, corners)).max()
+    half += WRAP_MARGIN_FWHM * target.fwhm
+    n = max(int(size), int(np.ceil(2.0 * half / target.scale)) + 1)
+    return n + 1 - n % 2
+
+
+def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pixel_scale: float,
+                      size: int, pseudo_deconvolve: bool = True, threshold: float = PD_THRESHOLD,
+                      exponent: float = PD_EXPONENT):
+    """The linear map from an input stamp's DTFT to the output's real FFT.
+
+    For any input stamp ``I`` on the high-resolution grid,
+    ``numpy.fft.rfft2(numpy.fft.ifftshift(output, axes=(-2, -1)))`` equals
+    ``(T * dtft(I, qx, qy)).sum(axis=-3)`` (before flux renormalisation).  Used to
+    propagate the input's noise through the kernel.
+
+    Parameters
+    ----------
+    psf : ndarray (my, mx)
+        High-resolution PSF, normalised to unit sum.
+    target : TargetPSF
+        Target PSF (its ``scale`` is the output pixel scale).
+    jac : ndarray (..., 2, 2)
+        Observed -> intrinsic Jacobians (see :func:`jacobians`).
+    pixel_scale : float
+        Input pixel scale in arcsec/pixel.
+    size : int
+        Output stamp side in target pixels.
+    pseudo_deconvolve : bool
+        False: shear and convolve the input as if it were the intrinsic galaxy
+        (the HST PSF is sheared along; STEP2-like, paper section 8.3).
+
+    Returns
+    -------
+    T : ndarray (..., A, size, size//2+1), complex
+        One slice per alias of the target PSF (A = 1 for a stamp; see
+        :meth:`shera_dask.psf.TargetPSF.aliased_fourier_grid`); the output's
+        real FFT is the sum over the alias axis of ``T * dtft(I, qx, qy)``.
+    qx, qy : ndarray (..., A, size, size//2+1)
+        Input frequencies in radians per input pixel.
+    Y : ndarray (..., A, size, size//2+1) or None
+        The sheared pseudo-deconvolution filter (None without pseudo-deconvolution).
+    """
+    jac = np.asarray(jac, float)
+    qx, qy, gt, _ = _sheared_frequencies(jac, size, target, pixel_scale)
+    det = np.abs(np.linalg.det(jac))[..., None, None, None]
+    if not pseudo_deconvolve:
+        return np.broadcast_to(gt, qx.shape) / det, qx, qy, None
+    gc = dtft(psf, qx, qy)
+    y = pseudo_deconvolution_filter(gc, threshold, exponent)
+    # T(q) Y(q)^-1 with T = Y / G_C, undoing Y only where it is not vanishingly small:
+    # there G_T must already be negligible, which the band-limit check verifies.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_gc = np.where(np.abs(gc) > 0, 1.0 / gc, 0.0)
+    factor = np.where(y > Y_FLOOR, inv_gc, y * inv_gc)
+    return gt * factor / det, qx, qy, y
+
+
+def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
+               pixel_scale: float, size: int, pseudo_deconvolve: bool = True,
+               threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT,
+               band_limit_tol: float = BAND_LIMIT_TOL) -> Reconvolution:
+    """Simulate the target-resolution images of one galaxy for all variants at once.
+
+    Parameters
+    ----------
+    image : ndarray (ny, nx)
+        High-resolution galaxy stamp (any size, need not be square), centred
+        on pixel (ny//2, nx//2); finite values (see :mod:`shera_dask.stamps`).
+    psf : ndarray (my, mx)
+        Its PSF on the same pixel scale, centred on (my//2, mx//2), unit sum.
+    target : TargetPSF
+        Target PSF, including the target pixel response; ``target.scale`` is
+        the output pixel scale.
+    jac : ndarray (..., 2, 2)
+        Observed -> intrinsic Jacobians, e.g. ``jacobians(shears, rotations)``.
+    pixel_scale : float
+        Input pixel scale in arcsec/pixel.
+    size : int
+        Output stamp side in target pixels; the galaxy centre lands on pixel size//2.
+    pseudo_deconvolve : bool
+        Pseudo-deconvolve the HST PSF (SHERA); False shears the PSF along (STEP2-like).
+    threshold, exponent : float
+        Parameters of the pseudo-deconvolution filter Y (paper eq. E:f).
+    band_limit_tol : float
+        Tolerance on |G_T| where Y < 1 - 1e-3.
+
+    Returns
+    -------
+    Reconvolution
+        Images (..., size, size): the central part of the simulated sky,
+        computed on a periodic grid large enough that nothing wraps around
+        (:func:`internal_grid_size`); their total flux on that grid is
+        ``sum(image) / |det A|`` exactly, whatever the stamp truncation.
+        Plus band-limit diagnostics.
+    """
+    jac = np.asarray(jac, float)
+    lead = jac.shape[:-2]
+    grid = internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size)
+    tf, qx, qy, y = transfer_function(psf, target, jac, pixel_scale=pixel_scale, size=grid,
+                                      pseudo_deconvolve=pseudo_deconvolve, threshold=threshold,
+                                      exponent=exponent)
+    gt = np.broadcast_to(target.aliased_fourier_grid(grid)[0], tf.shape)
+    needed = np.abs(gt) > GT_NEGLIGIBLE
+    spectrum = np.zeros(tf.shape, complex)
+    spectrum[needed] = tf[needed] * dtft(image, qx[needed], qy[needed])
+    full = np.fft.fftshift(np.fft.irfft2(spectrum.sum(axis=-3), s=(grid, grid)), axes=(-2, -1))
+    start = grid // 2 - size // 2
+    images = full[..., start:start + size, start:start + size]
+
+    if y is None:
+        excess = np.full(lead, np.nan)
+        worst = np.full(lead + (2,), np.nan)
+    else:
+        short = np.where(y < BAND_LIMIT_Y, np.abs(gt), 0.0).reshape(lead + (-1,))
+        idx = np.argmax(short, axis=-1)
+        excess = np.take_along_axis(short, idx[..., None], axis=-1)[..., 0]
+        _, _, _, k = _sheared_frequencies(np.eye(2), grid, target, pixel_scale)
+        worst = np.where((excess > 0)[..., None], k.reshape(-1, 2)[idx], np.nan)
+    return Reconvolution(images=images, band_limit_excess=excess,
+                         band_limited=~(excess > band_limit_tol), worst_wavenumber=worst,
+                         input_flux=float(np.sum(image)), total_flux=full.sum(axis=(-2, -1)), grid_size=grid)

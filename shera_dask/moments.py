@@ -1,0 +1,979 @@
+"""Batched adaptive moments and re-Gaussianization PSF correction.
+
+A vectorised re-implementation of the HSM shape measurements used by the paper
+(section 4.3 and 9.3; Hirata & Seljak 2003, Bernstein & Jarvis 2002) that
+reproduces ``galsim.hsm.FindAdaptiveMom`` and
+``galsim.hsm.EstimateShear(shear_est="REGAUSS")`` with their default settings.
+Every image of a stack is iterated inside one numpy loop; images that have
+converged (or failed) drop out of the active set, so a stack costs about as
+much as its slowest member.
+
+Conventions
+-----------
+- Images are ``[..., y, x]`` arrays in counts per pixel.  Pixel ``[j, i]`` has
+  its centre at ``x = i, y = j``: ``x0, y0`` are 0-based array coordinates.
+  GalSim's ``moments_centroid`` for an image made with ``galsim.Image(array)``
+  (bounds starting at 1) is ``(x0 + 1, y0 + 1)``.
+- ``Mxx, Myy, Mxy`` are the adaptive second moments in pixels^2: the
+  covariance of the best-fitting elliptical Gaussian, which is also the
+  weight function at convergence.
+- ``sigma = det(M)^(1/4)`` in pixels (GalSim's ``moments_sigma`` from
+  ``FindAdaptiveMom``).
+- ``e1, e2`` are *distortions* ``(Mxx - Myy, 2 Mxy) / (Mxx + Myy)``, i.e.
+  GalSim's ``observed_shape.e1/.e2`` (``observed_shape`` is a ``Shear`` whose
+  ``.g1/.g2`` would be the reduced shear; we compare distortions).
+- ``e1_corr, e2_corr`` are the re-Gaussianization PSF-corrected distortions
+  (GalSim's ``corrected_e1/e2``), ``R2`` the resolution factor
+  ``1 - T_PSF / T_I'`` with ``T = Mxx + Myy`` of the PSF and of the
+  re-Gaussianized image (``resolution_factor``).
+- ``flux`` is the adaptive-moment flux ``2 A`` with ``A = sum(I w)`` and the
+  weight ``w`` normalised to 1 at its centre (``FindAdaptiveMom``'s
+  ``moments_amp``); it equals the total flux for a Gaussian.
+- ``sigma_e = sqrt(4 pi sky_variance) sigma' / (R2 F')`` (GalSim's
+  ``corrected_shape_err``) where ``sigma'`` is the size of the
+  re-Gaussianized image and ``F'`` the Gaussian-quartic ("FIT") flux; it is
+  the per-component error of the corrected distortion for white noise of
+  ``sky_variance`` counts^2 per pixel (the shear error is ``sigma_e / 2``).
+- ``snr = flux / (sigma sqrt(4 pi sky_variance))``: the S/N of the matched
+  elliptical-Gaussian amplitude, ``A / sqrt(var * sum w^2)``; ``inf`` when
+  ``sky_variance == 0``.
+
+Failures never raise: each image gets a bit field ``flag`` (see :data:`FLAGS`)
+and NaN in the quantities it could not measure.  Adaptive-moment failures set
+everything to NaN; a failure of the PSF correction keeps the adaptive moments
+(``flux, x0, y0, Mxx, Myy, Mxy, sigma, e1, e2, snr``) and sets
+``e1_corr, e2_corr, R2, sigma_e`` to NaN.  ``flag == 0`` means every number is
+valid.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.fft
+
+from shera_dask.errors import InputError
+
+__all__ = ["FLAGS", "FLAG_DOC", "VARIABLES", "measure", "measure_arrays", "adaptive_moments"]
+
+#: Bit values of the per-image ``flag``.
+FLAGS = {
+    "NAN_INPUT": 1,
+    "NO_FLUX": 2,
+    "NOT_CONVERGED": 4,
+    "NON_POSITIVE_DEFINITE": 8,
+    "MOMENTS_FAILED": 16,
+    "BAD_PSF": 32,
+    "PSF_MOMENTS_FAILED": 64,
+    "REGAUSS_FAILED": 128,
+    "SMALLER_THAN_PSF": 256,
+    "GALSIM_ERROR": 512,
+}
+
+#: What each flag bit means.
+FLAG_DOC = {
+    "NAN_INPUT": "image has NaN or infinite pixels; nothing measured",
+    "NO_FLUX": "image is all zeros; nothing measured",
+    "NOT_CONVERGED": "adaptive moments did not converge within 400 iterations",
+    "NON_POSITIVE_DEFINITE": "adaptive moments or weight became non-positive-definite",
+    "MOMENTS_FAILED": ("adaptive moments diverged: a moment above 8000 px^2, centroid moved more than "
+                       "15 px from the stamp centre, weight window off the image, or NaN"),
+    "BAD_PSF": "this image's PSF has NaN pixels or a non-positive sum; no PSF correction",
+    "PSF_MOMENTS_FAILED": "adaptive moments of the PSF failed; no PSF correction",
+    "REGAUSS_FAILED": "adaptive moments of the re-Gaussianized image failed; no PSF correction",
+    "SMALLER_THAN_PSF": "resolution R2 <= 0 (galaxy smaller than the PSF); no PSF correction",
+    "GALSIM_ERROR": "method='galsim' only: galsim.hsm raised an error not classified above",
+}
+
+#: Output variables and their units.
+VARIABLES = {
+    "flux": ("counts", "adaptive-moment flux 2*sum(I w) (GalSim moments_amp of FindAdaptiveMom)"),
+    "x0": ("pixel", "adaptive centroid x, 0-based array column (GalSim moments_centroid.x - 1)"),
+    "y0": ("pixel", "adaptive centroid y, 0-based array row (GalSim moments_centroid.y - 1)"),
+    "Mxx": ("pixel^2", "adaptive second moment xx"),
+    "Myy": ("pixel^2", "adaptive second moment yy"),
+    "Mxy": ("pixel^2", "adaptive second moment xy"),
+    "sigma": ("pixel", "det(M)^(1/4)"),
+    "e1": ("1", "observed distortion (Mxx-Myy)/(Mxx+Myy)"),
+    "e2": ("1", "observed distortion 2 Mxy/(Mxx+Myy)"),
+    "e1_corr": ("1", "re-Gaussianization PSF-corrected distortion e1 (GalSim corrected_e1)"),
+    "e2_corr": ("1", "re-Gaussianization PSF-corrected distortion e2 (GalSim corrected_e2)"),
+    "R2": ("1", "resolution factor 1 - T_PSF/T_gal (GalSim resolution_factor)"),
+    "sigma_e": ("1", "per-component error of e_corr for white sky noise (GalSim corrected_shape_err)"),
+    "snr": ("1", "S/N of the adaptive amplitude, flux/(sigma sqrt(4 pi sky_variance)); inf if no noise"),
+    "flag": ("bit field", "0 = all valid; bits in attrs flag_<name>"),
+}
+
+# GalSim's HSMParams defaults, which these routines reproduce.
+GUESS_SIGMA = 5.0          # initial weight sigma of the galaxy, pixels
+GUESS_SIGMA_PSF = 3.0      # initial weight sigma of the PSF, pixels
+CONVERGENCE_THRESHOLD = 1e-6
+MAX_ITERATIONS = 400
+BOUND_CORRECT_WT = 0.25    # largest step per iteration, in units of the weight's minor axis
+MAX_AMOMENT = 8000.0       # pixels^2
+MAX_ASHIFT = 15.0          # pixels, from the initial centroid guess
+NSIG_RG = 3.0              # truncation of the deconvolved Gaussian, sigma
+NSIG_RG2 = 3.6             # truncation of the PSF residual, galaxy sigma
+# Pixels with weight below convergence_threshold/10 are left out of the sums.
+MAX_MOMENT_NSIG2 = -2.0 * math.log(CONVERGENCE_THRESHOLD / 10.0)
+
+_FLOAT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2",
+               "e1_corr", "e2_corr", "R2", "sigma_e", "snr")
+KEYS = _FLOAT_KEYS + ("flag",)
+
+# Status codes of the adaptive-moment iteration (internal).
+_OK, _ACTIVE = 0, -1
+_S_NOT_CONVERGED = FLAGS["NOT_CONVERGED"]
+_S_NON_PD = FLAGS["NON_POSITIVE_DEFINITE"]
+_S_FAILED = FLAGS["MOMENTS_FAILED"]
+
+
+# --------------------------------------------------------------------------------------
+# adaptive moments
+# --------------------------------------------------------------------------------------
+
+# Anderson-accelerated steps are tried for at most this many iterations; after
+# that an image continues with plain HSM steps.
+_MAX_ACCELERATED = 30
+# Repeat the galaxy's adaptive moments inside REGAUSS from a round weight, as HSM
+# does.  Same fixed point as the first pass, so off by default (it costs ~40%).
+_REPEAT_GALAXY_PASS = False
+# Number of previous iterates the Anderson mixing uses.
+_ANDERSON_DEPTH = 2
+# Accelerate the iteration on the re-Gaussianized image too (off: e_corr at low
+# resolution is so sensitive to the last evaluation point that HSM's path is followed).
+_ACCELERATE_REGAUSS = False
+# Iterations whose previous update exceeded this use single-precision pixel sums.
+_SINGLE_ABOVE = 1e-3
+
+
+def _weighted_sums(img, p, xoff, yoff, want_rho4=False, dtype=np.float64):
+    """Elliptical-Gaussian weighted sums of a window of a stack, with HSM's pixel selection.
+
+    Parameters
+    ----------
+    img : ndarray (n, wy, wx)
+        The window; pixel ``[j, i]`` is at ``(x, y) = (xoff + i, yoff + j)``.
+    p : ndarray (5, n)
+        Weight centre ``x0, y0`` (pixels) and covariance ``Mxx, Mxy, Myy``
+        (pixels^2), positive-definite.
+    want_rho4 : bool
+        Also return ``sum(I w rho^4)``.
+    dtype : numpy dtype
+        Precision of the per-pixel arithmetic (float32 is used for the early
+        iterations, where only the direction of the step matters).
+
+    Returns
+    -------
+    S : ndarray (n, 3, 3)
+        ``S[:, a, b] = sum(I w dx^a dy^b)`` (a + b <= 2 filled) with
+        ``w = exp(-rho^2 / 2)`` and ``rho^2 = d^T M^-1 d``, summed over the
+        pixels with ``rho^2 < MAX_MOMENT_NSIG2`` (HSM's selection).
+    rho4 : ndarray (n,) or None
+        ``sum(I w rho^4)``.
+    """
+    n, wy, wx = img.shape
+    x0, y0, mxx, mxy, myy = p
+    det = mxx * myy - mxy * mxy
+    ixx, ixy, iyy = myy / det, -mxy / det, mxx / det
+    dx = np.arange(wx, dtype=float)[None, :] + (xoff - x0)[:, None]      # (n, wx)
+    dy = np.arange(wy, dtype=float)[None, :] + (yoff - y0)[:, None]      # (n, wy)
+
+    # h = -rho^2 / 2; HSM sums over the pixels with rho^2 < MAX_MOMENT_NSIG2.
+    if dtype != np.float64:
+        dx, dy = dx.astype(dtype), dy.astype(dtype)
+        ixx, ixy, iyy = ixx.astype(dtype), ixy.astype(dtype), iyy.astype(dtype)
+    h = np.multiply((-ixy)[:, None, None] * dy[:, :, None], dx[:, None, :])
+    h += ((-0.5 * ixx)[:, None] * dx * dx)[:, None, :]
+    h += ((-0.5 * iyy)[:, None] * dy * dy)[:, :, None]
+    keep = h > -0.5 * MAX_MOMENT_NSIG2
+    w = np.exp(h)
+    w *= img
+    w *= keep
+    rho4 = None
+    if want_rho4:
+        h *= h
+        rho4 = 4.0 * np.einsum("nji,nji->n", w, h)
+    xb = np.stack([np.ones_like(dx), dx, dx * dx], axis=1)               # (n, 3, wx)
+    yb = np.stack([np.ones_like(dy), dy, dy * dy], axis=2)               # (n, wy, 3)
+    S = np.matmul(np.matmul(xb, w.transpose(0, 2, 1)), yb)               # (n, 3, 3)
+    return S.astype(np.float64, copy=False), rho4
+
+
+def _window(pc, ny, nx):
+    """Union of the weights' supports (rho^2 < MAX_MOMENT_NSIG2), clipped: (ylo, yhi, xlo, xhi)."""
+    hx = np.sqrt(MAX_MOMENT_NSIG2 * pc[2])
+    hy = np.sqrt(MAX_MOMENT_NSIG2 * pc[4])
+    xlo = max(0, int(math.ceil(np.min(pc[0] - hx))))
+    xhi = min(nx - 1, int(math.floor(np.max(pc[0] + hx))))
+    ylo = max(0, int(math.ceil(np.min(pc[1] - hy))))
+    yhi = min(ny - 1, int(math.floor(np.max(pc[1] + hy))))
+    return ylo, yhi, xlo, xhi
+
+
+def _hsm_step(S, p):
+    """HSM's bounded update of the weight and its size, from the weighted sums.
+
+    Returns ``(step (5, n), conv (n,), semi_b2 (n,))``: the new parameters are
+    ``p + step``; ``conv`` is HSM's convergence measure (largest bounded
+    update, in units of the weight's minor axis, inflated by
+    shiftscale0 / shiftscale is applied by the caller).
+    """
+    amp = S[:, 0, 0]
+    mxx, mxy, myy = p[2], p[3], p[4]
+    semi_b2 = 0.5 * (mxx + myy - np.hypot(mxx - myy, 2.0 * mxy))
+    shift = np.sqrt(semi_b2)
+    d = np.empty_like(p)
+    d[0] = 2.0 * S[:, 1, 0] / (amp * shift)
+    d[1] = 2.0 * S[:, 0, 1] / (amp * shift)
+    d[2] = 4.0 * (S[:, 2, 0] / amp - 0.5 * mxx) / semi_b2
+    d[3] = 4.0 * (S[:, 1, 1] / amp - 0.5 * mxy) / semi_b2
+    d[4] = 4.0 * (S[:, 0, 2] / amp - 0.5 * myy) / semi_b2
+    # Bounded, with NaN passed through (caught by the caller).
+    np.minimum(d, BOUND_CORRECT_WT, out=d)
+    np.maximum(d, -BOUND_CORRECT_WT, out=d)
+    conv = np.abs(d).max(axis=0)
+    d[:2] *= shift
+    d[2:] *= semi_b2
+    return d, conv, semi_b2
+
+
+def _gaussian_solution(S, p):
+    """Weight parameters that would be exact if the object were an elliptical Gaussian.
+
+    For a Gaussian object (centre xo, covariance O) under a Gaussian weight
+    (x0, M): with b = B/A and S2 = C/A - b b^T, S2 = (M^-1 + O^-1)^-1 and
+    b = S2 O^-1 (xo - x0).  Solving for (xo, O) gives a Newton-like map with
+    HSM's fixed point (b = 0, C/A = M/2).  Returns ``(q (5, n), ok (n,))``,
+    ``ok`` where S2 and O are positive-definite and O is within a factor 4 of
+    M in trace and xo within one minor-axis sigma of x0.
+    """
+    amp = S[:, 0, 0]
+    b1, b2 = S[:, 1, 0] / amp, S[:, 0, 1] / amp
+    s11 = S[:, 2, 0] / amp - b1 * b1
+    s12 = S[:, 1, 1] / amp - b1 * b2
+    s22 = S[:, 0, 2] / amp - b2 * b2
+    ds = s11 * s22 - s12 * s12
+    mxx, mxy, myy = p[2], p[3], p[4]
+    dm = mxx * myy - mxy * mxy
+    p11 = s22 / ds - myy / dm
+    p12 = -s12 / ds + mxy / dm
+    p22 = s11 / ds - mxx / dm
+    dp = p11 * p22 - p12 * p12
+    q = np.empty_like(p)
+    q[2], q[3], q[4] = p22 / dp, -p12 / dp, p11 / dp
+    u1 = (s22 * b1 - s12 * b2) / ds
+    u2 = (s11 * b2 - s12 * b1) / ds
+    d1 = q[2] * u1 + q[3] * u2
+    d2 = q[3] * u1 + q[4] * u2
+    q[0] = p[0] + d1
+    q[1] = p[1] + d2
+    t_new, t_old = q[2] + q[4], mxx + myy
+    semi_b2 = 0.5 * (t_old - np.hypot(mxx - myy, 2.0 * mxy))
+    ok = ((ds > 0) & (s11 > 0) & (dp > 0) & (p11 > 0)
+          & (t_new < 4.0 * t_old) & (t_new > 0.25 * t_old) & (d1 * d1 + d2 * d2 < semi_b2))
+    return q, ok
+
+
+def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THRESHOLD,
+                     want_rho4=False, active=None, accelerate=True):
+    """Adaptive (elliptical-Gaussian-weighted) moments of a stack, iterated to convergence.
+
+    HSM's iteration (Bernstein & Jarvis 2002; Hirata & Seljak 2003): the
+    weighted centroid offset and covariance of the image under the current
+    weight give updates of the weight's centre and covariance, each bounded
+    by ``BOUND_CORRECT_WT`` in units of the weight's minor axis, until the
+    largest update is below ``threshold``.  HSM's failure tests are applied
+    (moments above ``MAX_AMOMENT``, centroid more than ``MAX_ASHIFT`` from the
+    start, more than ``MAX_ITERATIONS`` iterations, non-positive-definite
+    moments, NaN).  All images iterate together; converged or failed images
+    leave the active set.
+
+    Parameters
+    ----------
+    images : ndarray (n, ny, nx)
+        Images in counts per pixel, finite.
+    x0, y0 : array_like (n,)
+        Initial centroid guesses (0-based pixel coordinates).
+    mxx, mxy, myy : array_like (n,)
+        Initial weight covariances, pixels^2.
+    threshold : float
+        Convergence criterion on HSM's (dimensionless) update.
+    want_rho4 : bool
+        Also return ``rho4 = sum(I w rho^4) / sum(I w)`` of the last evaluation.
+    active : bool array_like (n,), optional
+        Images to measure (default all); the others get status ``MOMENTS_FAILED``.
+    accelerate : bool
+        Where well behaved, replace HSM's bounded step by the Gaussian solution
+        (:func:`_gaussian_solution`) mixed with the previous iterate
+        (Anderson(1)).  The fixed point and the stopping rule (HSM's update below
+        ``threshold``) are unchanged, so results differ from HSM's only within
+        HSM's own residual at stopping, in about half the iterations.
+        ``False`` follows HSM step by step.
+
+    Returns
+    -------
+    dict of ndarray (n,)
+        ``A`` (``sum(I w)`` of the last evaluation), ``x0, y0, Mxx, Mxy, Myy``
+        (final), ``rho4`` (if requested), ``niter`` and ``status`` (0 on success,
+        else one of the ``FLAGS`` bits ``NOT_CONVERGED``, ``NON_POSITIVE_DEFINITE``,
+        ``MOMENTS_FAILED``).
+    """
+    images = np.asarray(images, dtype=float)
+    n, ny, nx = images.shape
+    p = np.array([np.broadcast_to(np.asarray(v, dtype=float).reshape(-1), (n,))
+                  for v in (x0, y0, mxx, mxy, myy)])                     # (5, n)
+    start = p[:2].copy()
+    A = np.full(n, np.nan)
+    p_eval = np.full((5, n), np.nan)      # parameters of each image's last evaluation
+    niter = np.zeros(n, dtype=np.int64)
+    shift0 = np.zeros(n)
+    status = np.full(n, _ACTIVE, dtype=np.int64)
+    if active is not None:
+        status[~np.broadcast_to(np.asarray(active, bool).reshape(-1), (n,))] = _S_FAILED
+    n_hist = np.zeros(n, dtype=np.int64)
+    last = np.full(n, np.inf)             # each image's last convergence measure
+    images32 = None
+    q_hist = np.zeros((_ANDERSON_DEPTH, 5, n))
+    f_hist = np.zeros((_ANDERSON_DEPTH, 5, n))
+
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        while True:
+            idx = np.flatnonzero(status == _ACTIVE)
+            if idx.size == 0:
+                break
+            pc = p[:, idx]
+            bad = ~((pc[2] * pc[4] - pc[3] ** 2 > 0) & (pc[2] > 0) & (pc[4] > 0))
+            if bad.any():
+                status[idx[bad]] = _S_NON_PD
+                idx, pc = idx[~bad], pc[:, ~bad]
+                if idx.size == 0:
+                    break
+            ylo, yhi, xlo, xhi = _window(pc, ny, nx)
+            if ylo > yhi or xlo > xhi:
+                status[idx] = _S_FAILED
+                break
+            rough = bool(np.all(last[idx] > _SINGLE_ABOVE))
+            src = images
+            if rough:
+                if images32 is None:
+                    images32 = images.astype(np.float32)
+                src = images32
+            if idx.size == n:
+                win = src[:, ylo:yhi + 1, xlo:xhi + 1]
+            else:
+                win = src[idx, ylo:yhi + 1, xlo:xhi + 1]
+            S, _ = _weighted_sums(win, pc, xlo, ylo, dtype=np.float32 if rough else np.float64)
+            A[idx] = S[:, 0, 0]
+            p_eval[:, idx] = pc
+
+            step, conv, semi_b2 = _hsm_step(S, pc)
+            shift = np.sqrt(semi_b2)
+            first = niter[idx] == 0
+            shift0[idx[first]] = shift[first]
+            s0 = shift0[idx]
+            conv = np.where(shift < s0, conv * s0 / shift, conv)
+            last[idx] = conv
+            if rough:
+                conv = np.maximum(conv, 2.0 * threshold)   # never stop on a single-precision step
+            new = pc + step
+            if accelerate:
+                use = niter[idx] < _MAX_ACCELERATED
+                q, ok = _gaussian_solution(S, pc)
+                use &= ok
+                # Anderson mixing over the last _ANDERSON_DEPTH Gaussian solutions,
+                # residuals weighted by the weight's size.
+                f = q - pc
+                scale = np.empty_like(pc)
+                scale[:2] = 1.0 / shift
+                scale[2:] = 1.0 / semi_b2
+                fs = f * scale
+                dfs = fs[None] - f_hist[:, :, idx]                       # (m, 5, k)
+                dq = q[None] - q_hist[:, :, idx]
+                valid = n_hist[idx][None, :] > np.arange(_ANDERSON_DEPTH)[:, None]   # (m, k)
+                dfs = np.where(valid[:, None, :], dfs, 0.0)
+                gram = np.einsum("aik,bik->kab", dfs, dfs)
+                rhs = np.einsum("aik,ik->ka", dfs, fs)
+                ridge = 1e-10 * np.trace(gram, axis1=1, axis2=2) + 1e-300
+                gram += ridge[:, None, None] * np.eye(_ANDERSON_DEPTH)
+                gamma = np.linalg.solve(gram, rhs[:, :, None])[:, :, 0].T      # (m, k)
+                gamma = np.where(valid, gamma, 0.0)
+                mixed = q - (gamma[:, None, :] * dq).sum(0)
+                mix = (use & (np.abs(gamma).sum(0) < 5.0) & (mixed[2] > 0) & (mixed[4] > 0)
+                       & (mixed[2] * mixed[4] > mixed[3] ** 2))
+                f_hist[1:, :, idx] = f_hist[:-1, :, idx]
+                q_hist[1:, :, idx] = q_hist[:-1, :, idx]
+                f_hist[0][:, idx] = fs
+                q_hist[0][:, idx] = q
+                n_hist[idx] = np.where(use, np.minimum(n_hist[idx] + 1, _ANDERSON_DEPTH), 0)
+                new = np.where(use, np.where(mix, mixed, q), new)
+            p[:, idx] = new
+            niter[idx] += 1
+
+            st = np.full(idx.size, _ACTIVE, dtype=np.int64)
+            st[conv <= threshold] = _OK
+            st[np.isnan(conv) | np.isnan(new).any(axis=0)] = _S_FAILED
+            st[niter[idx] > MAX_ITERATIONS] = _S_NOT_CONVERGED
+            st[(np.abs(new[2:]) > MAX_AMOMENT).any(axis=0)
+               | (np.abs(new[:2] - start[:, idx]) > MAX_ASHIFT).any(axis=0)] = _S_FAILED
+            st[~(semi_b2 > 0)] = _S_NON_PD
+            status[idx] = st
+
+        out = {"A": A, "x0": p[0], "y0": p[1], "Mxx": p[2], "Mxy": p[3], "Myy": p[4],
+               "niter": niter, "status": status}
+        if want_rho4:
+            # rho4 of the last evaluation, recomputed once for the converged images.
+            done = np.flatnonzero(status == _OK)
+            rho4 = np.full(n, np.nan)
+            if done.size:
+                pc = p_eval[:, done]
+                ylo, yhi, xlo, xhi = _window(pc, ny, nx)
+                win = images[done, ylo:yhi + 1, xlo:xhi + 1]
+                rho4[done] = _weighted_sums(win, pc, xlo, ylo, want_rho4=True)[1]
+            out["rho4"] = rho4 / A
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# re-Gaussianization
+# --------------------------------------------------------------------------------------
+
+def _shear_compose(e1a, e2a, e1b, e2b):
+    """Distortion of a round object distorted by ``ea`` then ``eb`` (Bernstein & Jarvis 2002, eq. 2-13)."""
+    dot = e1a * e1b + e2a * e2b
+    # (1 - sqrt(1 - |eb|^2)) / |eb|^2, written without the 0/0 at eb = 0.
+    factor = 1.0 / (1.0 + np.sqrt(1.0 - e1b * e1b - e2b * e2b))
+    cross = e2a * e1b - e1a * e2b
+    e1 = (e1a + e1b + e2b * factor * cross) / (1.0 + dot)
+    e2 = (e2a + e2b - e1b * factor * cross) / (1.0 + dot)
+    return e1, e2
+
+
+def _corrected_distortion(t_ratio, e1p, e2p, e1o, e2o, a4o):
+    """Bernstein & Jarvis (2002, appendix) PSF correction for a PSF with zero radial kurtosis.
+
+    Shears to the frame where the PSF is round, divides by the kurtosis-corrected
+    resolution, shears back.  ``t_ratio = T_PSF / T_obs``; ``a4o`` the radial
+    fourth-moment excess ``rho4/2 - 1`` of the observed image.
+    """
+    cosh_p = 1.0 / np.sqrt(1.0 - e1p * e1p - e2p * e2p)
+    cosh_o = 1.0 / np.sqrt(1.0 - e1o * e1o - e2o * e2o)
+    sig2ratio = t_ratio * cosh_o / cosh_p
+    e1r, e2r = _shear_compose(e1o, e2o, -e1p, -e2p)
+    cosh_r = 1.0 / np.sqrt(1.0 - e1r * e1r - e2r * e2r)
+    resolution = 1.0 - sig2ratio * (1.0 + a4o) / (1.0 - a4o) / cosh_r
+    return _shear_compose(e1r / resolution, e2r / resolution, e1p, e2p)
+
+
+def _nonzero_bounds(images):
+    """Inclusive (ymin, ymax, xmin, xmax) of each image's non-zero pixels; (n, 4) int."""
+    nz = images != 0
+    rows = nz.any(axis=2)
+    cols = nz.any(axis=1)
+    ny, nx = images.shape[1:]
+    ymin = np.argmax(rows, axis=1)
+    ymax = ny - 1 - np.argmax(rows[:, ::-1], axis=1)
+    xmin = np.argmax(cols, axis=1)
+    xmax = nx - 1 - np.argmax(cols[:, ::-1], axis=1)
+    return np.stack([ymin, ymax, xmin, xmax], axis=1)
+
+
+def _box_mask(lo, hi, start, size):
+    """(n, size) bool: coordinate ``start + k`` lies in the inclusive range [lo, hi] of each row."""
+    c = start + np.arange(size)
+    return (c[None, :] >= lo[:, None]) & (c[None, :] <= hi[:, None])
+
+
+def _gaussian_on_grid(dx, dy, mxx, mxy, myy):
+    """exp(-rho^2/2) of covariance M on the grid dx (n, wx) x dy (n, wy); returns (n, wy, wx)."""
+    det = mxx * myy - mxy * mxy
+    ixx = (myy / det)[:, None]
+    iyy = (mxx / det)[:, None]
+    ixy = (mxy / det)[:, None, None]
+    arg = (-0.5 * ixx * dx * dx)[:, None, :] + (-0.5 * iyy * dy * dy)[:, :, None]
+    arg += ixy * dy[:, :, None] * dx[:, None, :]
+    return np.exp(arg)
+
+
+def _regaussianized(images, bounds, psfs, psf_index, gal, psf):
+    """Re-Gaussianized images ``I' = I + G_f * (G_P - P)`` (Hirata & Seljak 2003, section 2.3).
+
+    ``G_P`` is the PSF's best-fitting Gaussian, ``G_f`` the Gaussian of
+    covariance ``M_gal - M_PSF`` (eigenvalues floored at 0.25 px^2) normalised
+    to the galaxy's flux; both are truncated to the boxes HSM uses
+    (``NSIG_RG`` sigma of G_f, ``NSIG_RG2`` galaxy sigma for the PSF residual).
+    The convolution is linear (zero-padded FFT); I' lives on each image's
+    non-zero bounding box.
+
+    Parameters
+    ----------
+    images : ndarray (n, ny, nx)
+    bounds : int ndarray (n, 4)
+        Non-zero bounding boxes (ymin, ymax, xmin, xmax).
+    psfs : ndarray (m, py, px)
+        PSF images; image k uses ``psfs[psf_index[k]]``.
+    gal : dict of ndarray (n,)
+        Galaxy adaptive moments ``x0, y0, Mxx, Mxy, Myy`` and ``flux`` (the
+        Gaussian-quartic flux that normalises G_f).
+    psf : dict of ndarray (m,)
+        PSF adaptive moments ``x0, y0, Mxx, Mxy, Myy`` and ``flux`` (pixel sum).
+    """
+    n, ny, nx = images.shape
+    py, px = psfs.shape[1:]
+    pgal = {k: psf[k][psf_index] for k in ("x0", "y0", "Mxx", "Mxy", "Myy")}
+    # Deconvolved Gaussian covariance, eigenvalues floored (HSM regauss_too_small = 1).
+    fxx = gal["Mxx"] - pgal["Mxx"]
+    fxy = gal["Mxy"] - pgal["Mxy"]
+    fyy = gal["Myy"] - pgal["Myy"]
+    two_phi = np.arctan2(2.0 * fxy, fxx - fyy)
+    c2, s2 = np.cos(two_phi), np.sin(two_phi)
+    a2 = 0.5 * (fxx + fyy + (fxx - fyy) * c2) + fxy * s2
+    b2 = fxx + fyy - a2
+    a2 = np.where(a2 <= 0.25, 0.25, a2)
+    b2 = np.where(b2 <= 0.25, 0.25, b2)
+    fxx = 0.5 * (a2 + b2 + (a2 - b2) * c2)
+    fyy = 0.5 * (a2 + b2 - (a2 - b2) * c2)
+    fxy = 0.5 * (a2 - b2) * s2
+
+    # G_f lives on offsets d = (galaxy pixel) - (PSF pixel).
+    ctr_x = gal["x0"] - pgal["x0"]
+    ctr_y = gal["y0"] - pgal["y0"]
+    sig_x = np.sqrt(np.maximum(fxx, 1.0))
+    sig_y = np.sqrt(np.maximum(fyy, 1.0))
+    fx_lo = (bounds[:, 2] - (px - 1)).astype(float)
+    fx_hi = bounds[:, 3].astype(float)
+    fy_lo = (bounds[:, 0] - (py - 1)).astype(float)
+    fy_hi = bounds[:, 1].astype(float)
+    fx_lo = np.where(fx_lo < ctr_x - NSIG_RG * sig_x, np.floor(ctr_x - NSIG_RG * sig_x), fx_lo)
+    fx_hi = np.where(fx_hi > ctr_x + NSIG_RG * sig_x, np.ceil(ctr_x + NSIG_RG * sig_x), fx_hi)
+    fy_lo = np.where(fy_lo < ctr_y - NSIG_RG * sig_y, np.floor(ctr_y - NSIG_RG * sig_y), fy_lo)
+    fy_hi = np.where(fy_hi > ctr_y + NSIG_RG * sig_y, np.ceil(ctr_y + NSIG_RG * sig_y), fy_hi)
+    fx_lo, fx_hi, fy_lo, fy_hi = (v.astype(np.int64) for v in (fx_lo, fx_hi, fy_lo, fy_hi))
+
+    # PSF residual box, in PSF pixels.
+    r_x = NSIG_RG2 * np.sqrt(gal["Mxx"]) + NSIG_RG * sig_x
+    r_y = NSIG_RG2 * np.sqrt(gal["Myy"]) + NSIG_RG * sig_y
+    px_lo = np.maximum(np.floor(pgal["x0"] - r_x), 0).astype(np.int64)
+    px_hi = np.minimum(np.ceil(pgal["x0"] + r_x), px - 1).astype(np.int64)
+    py_lo = np.maximum(np.floor(pgal["y0"] - r_y), 0).astype(np.int64)
+    py_hi = np.minimum(np.ceil(pgal["y0"] + r_y), py - 1).astype(np.int64)
+
+    # I' = I + G_f (*) (G_P - P), computed as HSM does: a circular convolution on an
+    # N x N grid with both boxes at its origin, N = goodFFTSize(max(4/3 box sizes,
+    # galaxy image size)); where the two boxes together exceed N the tails wrap
+    # around, and reproducing that keeps I' identical to HSM's.
+    s1x, s1y = fx_hi - fx_lo + 1, fy_hi - fy_lo + 1
+    s2x, s2y = px_hi - px_lo + 1, py_hi - py_lo + 1
+    n3 = np.maximum(bounds[:, 1] - bounds[:, 0], bounds[:, 3] - bounds[:, 2]) + 1
+    size = np.maximum(np.maximum(np.maximum(s1x, s1y) * 4 // 3, np.maximum(s2x, s2y) * 4 // 3), n3)
+    fft_n = np.array([_good_fft_size(int(v)) for v in size])
+    pd = psf["Mxx"] * psf["Myy"] - psf["Mxy"] ** 2
+    amp = psf["flux"] / (2.0 * np.pi * np.sqrt(pd))
+    out = images.copy()
+    rows, cols = np.arange(ny), np.arange(nx)
+    for big_n in np.unique(fft_n):
+        g = np.flatnonzero(fft_n == big_n)
+        u = np.arange(big_n)
+        # G_f on d = lo + u, zero beyond its box, normalised to flux_gal / flux_psf.
+        ddx = (fx_lo[g, None] + u) - ctr_x[g, None]
+        ddy = (fy_lo[g, None] + u) - ctr_y[g, None]
+        fg = _gaussian_on_grid(ddx, ddy, fxx[g], fxy[g], fyy[g])
+        fg *= (u[None, :] < s1x[g, None])[:, None, :]
+        fg *= (u[None, :] < s1y[g, None])[:, :, None]
+        fg *= (gal["flux"][g] / (fg.sum(axis=(1, 2)) * psf["flux"][psf_index[g]]))[:, None, None]
+        # G_P - P on q = plo + u within its box; one per distinct (PSF, box).
+        keys = np.stack([psf_index[g], px_lo[g], px_hi[g], py_lo[g], py_hi[g]], axis=1)
+        uniq, which = np.unique(keys, axis=0, return_inverse=True)
+        j, bx0, bx1, by0, by1 = uniq.T
+        qx = bx0[:, None] + u
+        qy = by0[:, None] + u
+        inx = qx <= bx1[:, None]
+        iny = qy <= by1[:, None]
+        resid = amp[j, None, None] * _gaussian_on_grid(qx - psf["x0"][j, None], qy - psf["y0"][j, None],
+                                                       psf["Mxx"][j], psf["Mxy"][j], psf["Myy"][j])
+        resid -= psfs[j[:, None, None], np.minimum(qy, py - 1)[:, :, None], np.minimum(qx, px - 1)[:, None, :]]
+        resid *= inx[:, None, :]
+        resid *= iny[:, :, None]
+        kres = scipy.fft.rfft2(resid, workers=1)[which.reshape(-1)]
+        conv = scipy.fft.irfft2(scipy.fft.rfft2(fg, workers=1) * kres, s=(big_n, big_n), workers=1)
+        # Output pixel p receives conv[p - (d_lo + q_lo)] where that index is on the grid,
+        # inside the galaxy image's non-zero bounding box.
+        jy = rows[None, :] - (fy_lo[g] + py_lo[g])[:, None]
+        jx = cols[None, :] - (fx_lo[g] + px_lo[g])[:, None]
+        vy = (jy >= 0) & (jy < big_n) & (rows >= bounds[g, 0:1]) & (rows <= bounds[g, 1:2])
+        vx = (jx >= 0) & (jx < big_n) & (cols >= bounds[g, 2:3]) & (cols <= bounds[g, 3:4])
+        piece = conv[np.arange(g.size)[:, None, None], np.clip(jy, 0, big_n - 1)[:, :, None],
+                     np.clip(jx, 0, big_n - 1)[:, None, :]]
+        piece *= vy[:, :, None]
+        piece *= vx[:, None, :]
+        out[g] += piece
+    return out
+
+
+def _good_fft_size(n):
+    """GalSim's goodFFTSize: the smallest 2^k or 3 * 2^k (even) that is >= n."""
+    if n <= 2:
+        return 2
+    p2 = 1 << max(1, math.ceil(math.log2(n * (1 - 1e-5))))
+    k = max(1, math.ceil(math.log2(n * (1 - 1e-5) / 3.0)))
+    return min(p2, 3 * (1 << k))
+
+
+# --------------------------------------------------------------------------------------
+# input handling
+# --------------------------------------------------------------------------------------
+
+def _prepare(images, psf, sky_variance):
+    """Validate and flatten the inputs.
+
+    Returns ``(stack (N, ny, nx), lead_shape, psfs (m, py, px), psf_index (N,),
+    sky (N,), shared_psf)``; raises :class:`InputError` on unusable arguments.
+    """
+    images = np.asarray(images)
+    if images.ndim < 2:
+        raise InputError(f"images must have at least 2 dimensions (..., y, x); got shape {images.shape}")
+    if not (np.issubdtype(images.dtype, np.floating) or np.issubdtype(images.dtype, np.integer)):
+        raise InputError(f"images must be real numbers; got dtype {images.dtype}")
+    lead = images.shape[:-2]
+    ny, nx = images.shape[-2:]
+    if ny < 1 or nx < 1:
+        raise InputError(f"images have an empty pixel grid {images.shape[-2:]}")
+    stack = images.reshape((-1, ny, nx)).astype(float, copy=False)
+    n = stack.shape[0]
+
+    psf = np.asarray(psf)
+    if not (np.issubdtype(psf.dtype, np.floating) or np.issubdtype(psf.dtype, np.integer)):
+        raise InputError(f"psf must be real numbers; got dtype {psf.dtype}")
+    if psf.ndim == 2:
+        shared = True
+        psfs = psf.astype(float)[None]
+        psf_index = np.zeros(n, dtype=np.int64)
+    elif psf.ndim >= 3 and psf.shape[:-2] == lead:
+        shared = False
+        psfs = psf.reshape((-1,) + psf.shape[-2:]).astype(float, copy=False)
+        psf_index = np.arange(n, dtype=np.int64)
+    else:
+        raise InputError(
+            f"psf must be one 2-D image or one per image with the images' leading shape {lead}; "
+            f"got psf shape {psf.shape} for images of shape {images.shape}")
+    if min(psfs.shape[1:]) < 1:
+        raise InputError(f"psf has an empty pixel grid {psfs.shape[1:]}")
+    if shared:
+        if not np.all(np.isfinite(psfs)):
+            raise InputError("psf has NaN or infinite pixels")
+        total = psfs.sum()
+        if not total > 0:
+            raise InputError(f"psf must have a positive sum; its pixels sum to {total!r}")
+
+    sky = np.asarray(sky_variance, dtype=float)
+    try:
+        sky = np.broadcast_to(sky, lead).reshape(n)
+    except ValueError:
+        raise InputError(f"sky_variance of shape {sky.shape} does not broadcast to the images' "
+                         f"leading shape {lead}") from None
+    if not np.all(np.isfinite(sky) & (sky >= 0)):
+        raise InputError("sky_variance must be finite and >= 0")
+    return stack, lead, psfs, psf_index, sky, shared
+
+
+def _empty_results(n):
+    out = {k: np.full(n, np.nan) for k in _FLOAT_KEYS}
+    out["flag"] = np.zeros(n, dtype=np.uint32)
+    return out
+
+
+def _finish(out, sky):
+    """Derived quantities shared by both backends: snr (and sigma_e's sky scaling is done by the caller)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        noise = out["sigma"] * np.sqrt(4.0 * np.pi * sky)
+        out["snr"] = np.where(np.isfinite(out["flux"]), out["flux"] / noise, np.nan)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# native backend
+# --------------------------------------------------------------------------------------
+
+def _measure_native(stack, psfs, psf_index, sky):
+    n, ny, nx = stack.shape
+    out = _empty_results(n)
+    flag = out["flag"]
+    if n == 0:
+        return out
+
+    # A sum is finite exactly when all its terms are (barring overflow near 1e308).
+    finite = np.isfinite(stack.sum(axis=(1, 2)))
+    flag[~finite] |= FLAGS["NAN_INPUT"]
+    work = np.where(finite[:, None, None], stack, 0.0) if not finite.all() else stack
+    bounds = _nonzero_bounds(work)
+    empty = ~(work != 0).any(axis=(1, 2))
+    flag[finite & empty] |= FLAGS["NO_FLUX"]
+    ok = finite & ~empty
+
+    # PSFs: check each distinct one.
+    m, py, px = psfs.shape
+    psf_good = np.isfinite(psfs).all(axis=(1, 2))
+    psf_flux = np.where(psf_good, np.where(psf_good[:, None, None], psfs, 0.0).sum(axis=(1, 2)), np.nan)
+    psf_good &= psf_flux > 0
+    bad_psf = ~psf_good[psf_index]
+    flag[bad_psf] |= FLAGS["BAD_PSF"]
+    psf_work = np.where(psf_good[:, None, None], psfs, 0.0)
+    used = np.zeros(m, dtype=bool)
+    used[psf_index[ok & ~bad_psf]] = True
+
+    # Adaptive moments of the galaxies from a round weight of sigma 5 px at the stamp's
+    # true centre, and of the PSFs from sigma 3 px (HSM's defaults); in one iteration
+    # when the grids agree.
+    xc, yc = 0.5 * (nx - 1), 0.5 * (ny - 1)
+    g2, gp2 = GUESS_SIGMA ** 2, GUESS_SIGMA_PSF ** 2
+    gal_start = (np.full(n, xc), np.full(n, yc), np.full(n, g2), np.zeros(n), np.full(n, g2))
+    psf_start = (np.full(m, 0.5 * (px - 1)), np.full(m, 0.5 * (py - 1)), np.full(m, gp2),
+                 np.zeros(m), np.full(m, gp2))
+    want_rho4 = not _REPEAT_GALAXY_PASS
+    if (py, px) == (ny, nx):
+        both = adaptive_moments(np.concatenate([work, psf_work]),
+                                *(np.concatenate([g, q]) for g, q in zip(gal_start, psf_start)),
+                                active=np.concatenate([ok, psf_good & used]), want_rho4=want_rho4)
+        mom = {k: v[:n] for k, v in both.items()}
+        pm = {k: v[n:] for k, v in both.items()}
+    else:
+        mom = adaptive_moments(work, *gal_start, active=ok, want_rho4=want_rho4)
+        pm = adaptive_moments(psf_work, *psf_start, active=psf_good & used)
+    st = np.where(ok, mom["status"], 0)
+    flag |= st.astype(np.uint32)
+    ok &= st == 0
+    with np.errstate(invalid="ignore"):
+        mxx, mxy, myy = mom["Mxx"], mom["Mxy"], mom["Myy"]
+        t = mxx + myy
+        sel = {"flux": 2.0 * mom["A"], "x0": mom["x0"], "y0": mom["y0"], "Mxx": mxx, "Myy": myy,
+               "Mxy": mxy, "sigma": (mxx * myy - mxy * mxy) ** 0.25, "e1": (mxx - myy) / t,
+               "e2": 2.0 * mxy / t}
+    for k, v in sel.items():
+        out[k] = np.where(ok, v, np.nan)
+
+    psf_ok = pm["status"] == 0
+    failed_psf = ~psf_ok[psf_index] & ~bad_psf
+    flag[ok & failed_psf] |= FLAGS["PSF_MOMENTS_FAILED"]
+    corr = ok & psf_ok[psf_index] & ~bad_psf
+    if not corr.any():
+        return _finish(out, sky)
+
+    # HSM's REGAUSS measures the galaxy again from a round weight of the measured
+    # size; that iteration has the same fixed point as the first one, so (unless
+    # ``_REPEAT_GALAXY_PASS``) the first pass's moments, amplitude and rho4 are used.
+    if _REPEAT_GALAXY_PASS:
+        sig2 = np.where(corr, out["sigma"] ** 2, 1.0)
+        gal = adaptive_moments(work, np.where(corr, mom["x0"], xc), np.where(corr, mom["y0"], yc),
+                               sig2, np.zeros(n), sig2, want_rho4=True, active=corr)
+        bad = corr & (gal["status"] != 0)
+        flag[bad] |= FLAGS["REGAUSS_FAILED"]
+        corr &= ~bad
+        if not corr.any():
+            return _finish(out, sky)
+    else:
+        gal = mom
+
+    idx = np.flatnonzero(corr)
+    sub_psf_index = psf_index[idx]
+    galsub = {k: gal[k][idx] for k in ("x0", "y0", "Mxx", "Mxy", "Myy")}
+    galsub["flux"] = gal["rho4"][idx] * gal["A"][idx]
+    psfd = {k: pm[k] for k in ("x0", "y0", "Mxx", "Mxy", "Myy")}
+    psfd["flux"] = psf_flux
+    # Only the distinct PSFs that are used go into the residual computation.
+    uniq, inv = np.unique(sub_psf_index, return_inverse=True)
+    psfd = {k: v[uniq] for k, v in psfd.items()}
+    prime = _regaussianized(work[idx], bounds[idx], psf_work[uniq], inv.reshape(-1), galsub, psfd)
+
+    rg = adaptive_moments(prime, galsub["x0"], galsub["y0"], galsub["Mxx"], galsub["Mxy"],
+                          galsub["Myy"], want_rho4=True, accelerate=_ACCELERATE_REGAUSS)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gxx, gxy, gyy = rg["Mxx"], rg["Mxy"], rg["Myy"]
+        good = (rg["status"] == 0) & (gxx > 0) & (gyy > 0) & (gxx * gyy > gxy * gxy)
+        tg = gxx + gyy
+        pxx, pxy, pyy = (psfd[k][inv] for k in ("Mxx", "Mxy", "Myy"))
+        tp = pxx + pyy
+        e1c, e2c = _corrected_distortion(tp / tg, (pxx - pyy) / tp, 2.0 * pxy / tp,
+                                         (gxx - gyy) / tg, 2.0 * gxy / tg, 0.5 * rg["rho4"] - 1.0)
+        r2 = 1.0 - tp / tg
+        sig_prime = (gxx * gyy - gxy * gxy) ** 0.25
+        sig_e = np.sqrt(4.0 * np.pi * sky[idx]) * sig_prime / (r2 * galsub["flux"])
+    good &= np.isfinite(e1c) & np.isfinite(e2c)
+    small = good & ~(r2 > 0)
+    f = np.zeros(idx.size, dtype=np.uint32)
+    f[~good] = FLAGS["REGAUSS_FAILED"]
+    f[small] = FLAGS["SMALLER_THAN_PSF"]
+    flag[idx] |= f
+    fine = f == 0
+    for k, v in (("e1_corr", e1c), ("e2_corr", e2c), ("R2", r2), ("sigma_e", sig_e)):
+        out[k][idx] = np.where(fine, v, np.nan)
+    return _finish(out, sky)
+
+
+# --------------------------------------------------------------------------------------
+# galsim backend (reference)
+# --------------------------------------------------------------------------------------
+
+def _galsim_flag(message, stage):
+    msg = message.lower()
+    if "all 0" in msg:
+        return FLAGS["NO_FLUX"]
+    if stage == "moments":
+        if "too many iterations" in msg:
+            return FLAGS["NOT_CONVERGED"]
+        if "positive definite" in msg or "positive-definite" in msg:
+            return FLAGS["NON_POSITIVE_DEFINITE"]
+        if ("adaptive moment failed" in msg or "bounds" in msg or "nan" in msg
+                or "min/max" in msg):
+            return FLAGS["MOMENTS_FAILED"]
+        return FLAGS["GALSIM_ERROR"]
+    if "unphysical" in msg:
+        return FLAGS["SMALLER_THAN_PSF"]
+    return FLAGS["REGAUSS_FAILED"]
+
+
+def _measure_galsim(stack, psfs, psf_index, sky):
+    try:
+        import galsim
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise InputError("method='galsim' needs GalSim: pip install 'shera-dask[galsim]'") from err
+    n = stack.shape[0]
+    out = _empty_results(n)
+    flag = out["flag"]
+    psf_images = {}
+    psf_status = {}
+    for i in range(n):
+        img = stack[i]
+        if not np.all(np.isfinite(img)):
+            flag[i] |= FLAGS["NAN_INPUT"]
+            continue
+        gimg = galsim.Image(np.ascontiguousarray(img, dtype=float))
+        res = galsim.hsm.FindAdaptiveMom(gimg, strict=False)
+        if res.error_message:
+            flag[i] |= _galsim_flag(res.error_message, "moments")
+            continue
+        # Recover M from sigma and the distortion: T = 2 sigma^2 / sqrt(1 - e^2).
+        e1, e2 = res.observed_shape.e1, res.observed_shape.e2
+        tr = 2.0 * res.moments_sigma ** 2 / math.sqrt(1.0 - e1 * e1 - e2 * e2)
+        mxx, myy, mxy = 0.5 * tr * (1.0 + e1), 0.5 * tr * (1.0 - e1), 0.5 * tr * e2
+        out["flux"][i] = res.moments_amp
+        out["x0"][i] = res.moments_centroid.x - gimg.xmin
+        out["y0"][i] = res.moments_centroid.y - gimg.ymin
+        out["Mxx"][i], out["Myy"][i], out["Mxy"][i] = mxx, myy, mxy
+        out["sigma"][i] = res.moments_sigma
+        out["e1"][i], out["e2"][i] = e1, e2
+
+        j = int(psf_index[i])
+        if j not in psf_images:
+            p = psfs[j]
+            good = bool(np.all(np.isfinite(p)) and p.sum() > 0)
+            psf_images[j] = galsim.Image(np.ascontiguousarray(p, dtype=float)) if good else None
+            if good:
+                pr = galsim.hsm.FindAdaptiveMom(psf_images[j], guess_sig=GUESS_SIGMA_PSF, strict=False)
+                psf_status[j] = 0 if not pr.error_message else FLAGS["PSF_MOMENTS_FAILED"]
+            else:
+                psf_status[j] = FLAGS["BAD_PSF"]
+        if psf_status[j]:
+            flag[i] |= psf_status[j]
+            continue
+        sh = galsim.hsm.EstimateShear(gimg, psf_images[j], sky_var=float(sky[i]),
+                                      shear_est="REGAUSS", strict=False)
+        if sh.error_message:
+            flag[i] |= _galsim_flag(sh.error_message, "regauss")
+            continue
+        out["e1_corr"][i], out["e2_corr"][i] = sh.corrected_e1, sh.corrected_e2
+        out["R2"][i] = sh.resolution_factor
+        out["sigma_e"][i] = sh.corrected_shape_err
+    return _finish(out, sky)
+
+
+# --------------------------------------------------------------------------------------
+# public interface
+# --------------------------------------------------------------------------------------
+
+def measure_arrays(images, psf, *, sky_variance=0.0, method="native"):
+    """Adaptive moments and re-Gaussianization PSF correction of a stack of images.
+
+    Parameters
+    ----------
+    images : array_like (..., ny, nx)
+        Images in counts per pixel, ``[y, x]``.
+    psf : array_like (py, px) or (..., py, px)
+        One PSF image for the whole stack (any normalisation, positive sum), or
+        one per image with the same leading shape as ``images``.  It must be
+        the PSF as it appears in the images (pixel response included).
+    sky_variance : float or array_like broadcastable to ``images.shape[:-2]``
+        Variance of the white sky noise per pixel, counts^2; sets ``sigma_e``
+        and ``snr`` (0 gives ``sigma_e = 0``, ``snr = inf``).
+    method : {"native", "galsim"}
+        ``"native"``: the vectorised implementation here.  ``"galsim"``: call
+        ``galsim.hsm.FindAdaptiveMom`` and ``galsim.hsm.EstimateShear(REGAUSS)``
+        image by image (reference; needs GalSim).
+
+    Returns
+    -------
+    dict of ndarray, each of shape ``images.shape[:-2]``
+        ``flux, x0, y0, Mxx, Myy, Mxy, sigma, e1, e2, e1_corr, e2_corr, R2,
+        sigma_e, snr`` (float64; see the module docstring for definitions and
+        units) and ``flag`` (uint32 bit field, :data:`FLAGS`).
+
+    Raises
+    ------
+    InputError
+        Images with fewer than 2 dimensions; a PSF whose shape matches neither
+        one image nor one per image; a shared PSF with NaN pixels or a
+        non-positive sum; a negative or mismatched ``sky_variance``; an unknown
+        ``method``.  Bad individual images (NaN, all zero) and bad per-image
+        PSFs are flagged instead.
+    """
+    if method not in ("native", "galsim"):
+        raise InputError(f"method must be 'native' or 'galsim'; got {method!r}")
+    stack, lead, psfs, psf_index, sky, _ = _prepare(images, psf, sky_variance)
+    if method == "native":
+        out = _measure_native(stack, psfs, psf_index, sky)
+    else:
+        out = _measure_galsim(stack, psfs, psf_index, sky)
+    return {k: out[k].reshape(lead) for k in KEYS}
+
+
+def measure(images, psf, *, sky_variance=0.0, method="native"):
+    """Measure a stack of images and return an ``xarray.Dataset``.
+
+    Same arguments and numbers as :func:`measure_arrays`.  The dataset's dims
+    are the leading dims of ``images``: named ``image_0, image_1, ...``, or
+    taken (with their coordinates) from ``images`` when it is an
+    ``xarray.DataArray`` whose last two dims are the pixel axes.  Each variable
+    carries ``units`` and ``description`` attributes; the dataset attributes
+    document the flag bits (``flag_<NAME>`` = bit value and ``flag_meanings``),
+    the method and the conventions.
+    """
+    import xarray as xr
+
+    dims = None
+    coords = {}
+    data = images
+    if isinstance(images, xr.DataArray):
+        dims = tuple(images.dims[:-2])
+        coords = {name: c for name, c in images.coords.items()
+                  if set(c.dims) <= set(dims)}
+        data = images.values
+    if isinstance(psf, xr.DataArray):
+        psf = psf.values
+    res = measure_arrays(data, psf, sky_variance=sky_variance, method=method)
+    lead = res["flag"].shape
+    if dims is None:
+        dims = tuple(f"image_{i}" for i in range(len(lead)))
+    ds = xr.Dataset(coords=coords)
+    for k in KEYS:
+        units, desc = VARIABLES[k]
+        ds[k] = xr.DataArray(res[k], dims=dims, attrs={"units": units, "description": desc})
+    ds.attrs.update({
+        "method": method,
+        "centroid_convention": "0-based numpy pixel coordinates, x = column, y = row; "
+                               "GalSim moments_centroid = (x0 + 1, y0 + 1) for bounds starting at 1",
+        "ellipticity": "distortion (Mxx - Myy, 2 Mxy) / (Mxx + Myy)",
+        "psf_correction": "re-Gaussianization (Hirata & Seljak 2003), GalSim hsm defaults",
+        "flag_meanings": "; ".join(f"{name}={bit}: {FLAG_DOC[name]}" for name, bit in FLAGS.items()),
+        **{f"flag_{name}": bit for name, bit in FLAGS.items()},
+    })
+    return ds

@@ -1,0 +1,1177 @@
+"""Noise: survey noise models, seeded realisations, and the COSMOS correlated noise.
+
+Four things live here (DESIGN.md section 4 "Noise", paper sections 6.4, 8.5, 10):
+
+* the run configuration's ``noise:`` section (:class:`NoiseConfig`) and the
+  matching ``shera-dask simulate`` flags (:func:`add_noise_arguments`,
+  :func:`noise_config_from_args`);
+* seeded noise realisations (:func:`rng_for`, :func:`noise_realizations`):
+  every random stream comes from ``SeedSequence((seed, galaxy_id, variant,
+  realization))``, so the numbers do not depend on batching or worker count;
+* correlated noise on the input (COSMOS) grid: the bundled correlation function
+  (:func:`cosmos_correlation`), correlated Gaussian fields with a given
+  correlation function (:func:`correlated_noise`), an estimate of the
+  correlation function from a stamp's empty pixels
+  (:func:`correlation_from_pixels`) and noise padding (:func:`pad_with_noise`);
+* propagation of that noise through the (linear) reconvolution kernel
+  (:func:`propagated_noise_power`, :func:`output_correlation`,
+  :func:`noise_summary`) and whitening (:func:`whitening_shortfall`,
+  :func:`whitening_noise`).
+
+Normalisation used throughout
+-----------------------------
+For an output image ``o`` of ``M x M`` pixels, ``F = rfft2(ifftshift(o))``
+(shape ``(M, M//2+1)``).  "Power" always means the expectation ``E|F(k)|^2``
+in counts^2, *not* divided by ``M^2``.  White noise of variance ``s2`` per pixel
+has power ``M^2 s2`` at every k.  So ``power / M^2`` is a spectral density in
+variance units and whitening to ``s2`` is possible iff ``max_k power/M^2 <= s2``.
+
+Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
+--------------------------------------------------------------------
+::
+
+    xi = cosmos_correlation(g.noise_variance)            # or correlation_from_pixels(g.image)
+    if cfg.padding == "noise":                            # before the kernel
+        stamp = pad_with_noise(g.image, n_c, xi, None, rng_for(seed, ident, PADDING_VARIANT, 0))
+    T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=..., size=M)
+    power = propagated_noise_power(xi, T, qx, qy, n_noisy, flux_scale=flux / input_flux)
+    summary = noise_summary(power)                        # per (shear, rotation): store it
+    shortfall = whitening_shortfall(power, cfg.pixel_variance)   # > 0: flag (on_shortfall "flag")
+    noisy = noise_realizations(images, cfg, seed=seed, galaxy_id=ident,
+                               propagated_power=power if cfg.whiten else None)
+
+``n_noisy`` is the stamp's own shape with zero padding, the padded shape with
+noise padding.
+
+Correlation functions are 2-D arrays ``xi[dy + c, dx + c]`` (odd size, centre
+``c = shape//2``) in counts^2, ``xi(0) =`` the pixel variance, on the grid of the
+image they describe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, InputError
+
+__all__ = [
+    "NOISE_KINDS",
+    "PADDING_VARIANT",
+    "NoiseConfig",
+    "add_noise_arguments",
+    "noise_config_from_args",
+    "rng_for",
+    "variant_index",
+    "noise_realizations",
+    "COSMOS_CF_PATH",
+    "cosmos_correlation",
+    "correlated_noise",
+    "correlation_from_pixels",
+    "pad_with_noise",
+    "correlation_power",
+    "cross_power",
+    "propagated_noise_power",
+    "rfft_weights",
+    "output_correlation",
+    "noise_summary",
+    "whitening_shortfall",
+    "whitening_noise",
+    "noise_field_through_transfer",
+    "cosmos_noise_shear_test",
+    "cosmos_noise_shear_validation",
+]
+
+NOISE_KINDS = ("none", "white", "sky", "poisson")
+_SHORTFALL = ("raise", "flag")
+_PADDING = ("zero", "noise")
+_CORRELATION = ("cosmos", "estimate")
+#: the ``variant`` key of the noise-padding stream of a galaxy (no shear/rotation variant uses it)
+PADDING_VARIANT = 2 ** 31
+#: the ``variant`` key of the pure-noise input stamps of the section 8.5 test
+NOISE_STAMP_VARIANT = 2 ** 31 + 1
+
+#: the measured COSMOS F814W noise correlation function (81 x 81, 0.03"/pixel,
+#: relative units: scale it so that its centre is the galaxy's NOISE_VARIANCE)
+COSMOS_CF_PATH = Path(__file__).parent / "data" / "cosmos" / "acs_I_unrot_sci_20_cf.fits"
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """The ``noise:`` section of a run configuration.
+
+    Attributes
+    ----------
+    kind : {"none", "white", "sky", "poisson"}
+        ``"white"``: Gaussian noise of ``variance`` per pixel (output counts^2).
+        ``"sky"``: Gaussian noise of variance ``sky/gain + dark_variance``
+        (paper ``E:skyvar``; ``sky`` in output counts per pixel, ``gain`` in
+        electrons per count, ``dark_variance`` in counts^2).
+        ``"poisson"``: Poisson noise of sky + object in electrons
+        (``gain * (image + sky)``), converted back to counts, sky subtracted,
+        plus Gaussian dark/read noise of ``dark_variance``.
+    variance : float
+        Per-pixel variance for ``kind="white"`` (counts^2).
+    sky, gain, dark_variance : float
+        Sky level (counts/pixel), gain (e-/count), dark + read variance (counts^2).
+    realizations : int
+        Independent noise realisations per noiseless image.
+    whiten : bool
+        Top the propagated COSMOS noise up to white noise of the requested
+        background variance instead of adding white noise on top of it.
+    on_shortfall : {"raise", "flag"}
+        What whitening does where the requested variance is below the propagated
+        noise at some wavenumber: raise :class:`~shera_dask.errors.InputError`, or
+        add what it can and let the caller flag the galaxy.
+    padding : {"zero", "noise"}
+        How input stamps are padded to the kernel's input size.
+    correlation : {"cosmos", "estimate"}
+        Source of the input noise correlation function: the bundled COSMOS
+        function scaled to the galaxy's NOISE_VARIANCE, or estimated from the
+        stamp's empty pixels.
+    """
+
+    kind: str = "none"
+    variance: float = 0.0
+    sky: float = 0.0
+    gain: float = 1.0
+    dark_variance: float = 0.0
+    realizations: int = 1
+    whiten: bool = False
+    on_shortfall: str = "raise"
+    padding: str = "zero"
+    correlation: str = "cosmos"
+
+    def __post_init__(self):
+        self.validate()
+
+    # the value checks live in one place so that from_dict and direct
+    # construction give the same messages
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first bad key."""
+        def bad(key, why):
+            raise ConfigError(f"noise.{key}: {why} (got {getattr(self, key)!r})")
+
+        if self.kind not in NOISE_KINDS:
+            bad("kind", f"must be one of {', '.join(NOISE_KINDS)}")
+        for key in ("variance", "sky", "gain", "dark_variance"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                bad(key, "must be a number")
+            if not math.isfinite(v) or v < 0:
+                bad(key, "must be finite and >= 0")
+        if self.gain <= 0:
+            bad("gain", "must be > 0 (electrons per count)")
+        if isinstance(self.realizations, bool) or not isinstance(self.realizations, (int, np.integer)):
+            bad("realizations", "must be an integer")
+        if self.realizations < (0 if self.kind == "none" else 1):
+            bad("realizations", "must be >= 1 when noise is added")
+        if not isinstance(self.whiten, (bool, np.bool_)):
+            bad("whiten", "must be true or false")
+        if self.on_shortfall not in _SHORTFALL:
+            bad("on_shortfall", f"must be one of {', '.join(_SHORTFALL)}")
+        if self.padding not in _PADDING:
+            bad("padding", f"must be one of {', '.join(_PADDING)}")
+        if self.correlation not in _CORRELATION:
+            bad("correlation", f"must be one of {', '.join(_CORRELATION)}")
+        if self.kind == "white" and self.variance <= 0:
+            bad("variance", "must be > 0 for kind 'white'")
+        if self.kind == "sky" and self.sky / self.gain + self.dark_variance <= 0:
+            bad("sky", "sky/gain + dark_variance must be > 0 for kind 'sky'")
+        if self.whiten and self.kind == "none":
+            bad("whiten", "needs a noise kind other than 'none' (the level to whiten to)")
+
+    @property
+    def pixel_variance(self) -> float:
+        """Background (object-free) variance per output pixel, counts^2."""
+        if self.kind == "white":
+            return float(self.variance)
+        if self.kind in ("sky", "poisson"):
+            return float(self.sky / self.gain + self.dark_variance)
+        return 0.0
+
+    @classmethod
+    def from_dict(cls, data: dict | None) -> "NoiseConfig":
+        """Build from the ``noise:`` mapping of a configuration (``None`` -> no noise)."""
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            raise ConfigError(f"noise: must be a mapping, got {type(data).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for key in data:
+            if key not in fields:
+                raise ConfigError(f"noise.{key}: unknown key (known: {', '.join(fields)})")
+        values = dict(data)
+        for key in ("variance", "sky", "gain", "dark_variance"):
+            if key in values and isinstance(values[key], str):
+                try:
+                    values[key] = float(values[key])
+                except ValueError:
+                    raise ConfigError(f"noise.{key}: must be a number (got {values[key]!r})") from None
+        for key in ("variance", "sky", "gain", "dark_variance"):
+            if key in values and isinstance(values[key], (int, np.integer)) and not isinstance(values[key], bool):
+                values[key] = float(values[key])
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        """Plain dict (JSON/YAML-able), the inverse of :meth:`from_dict`."""
+        return dataclasses.asdict(self)
+
+
+def add_noise_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the noise flags of ``shera-dask simulate`` to ``parser``.
+
+    Flags: ``--noise {none,white,sky,poisson}``, ``--noise-variance V``
+    (counts^2, kind white), ``--sky S`` (counts/pixel), ``--gain G``
+    (e-/count), ``--dark-variance D`` (counts^2), ``--realizations N``,
+    ``--whiten`` (top the propagated COSMOS noise up to white noise),
+    ``--on-shortfall {raise,flag}``, ``--padding {zero,noise}``,
+    ``--noise-correlation {cosmos,estimate}`` and ``--seed`` (run seed; added
+    only if the parser has no ``--seed`` yet).
+    """
+    d = NoiseConfig()
+    g = parser.add_argument_group("noise")
+    g.add_argument("--noise", choices=NOISE_KINDS, default=d.kind,
+                   help="noise model added to the simulated images (default: %(default)s)")
+    g.add_argument("--noise-variance", type=float, default=None, metavar="V",
+                   help="per-pixel variance in output counts^2 for --noise white")
+    g.add_argument("--sky", type=float, default=d.sky, metavar="S",
+                   help="sky level, counts/pixel (--noise sky|poisson)")
+    g.add_argument("--gain", type=float, default=d.gain, metavar="G",
+                   help="gain, electrons per count (default: %(default)s)")
+    g.add_argument("--dark-variance", type=float, default=d.dark_variance, metavar="D",
+                   help="dark + read-noise variance, counts^2")
+    g.add_argument("--realizations", type=int, default=d.realizations, metavar="N",
+                   help="independent noise realisations per image (default: %(default)s)")
+    g.add_argument("--whiten", action="store_true",
+                   help="whiten the propagated COSMOS noise to the requested level")
+    g.add_argument("--on-shortfall", choices=_SHORTFALL, default=d.on_shortfall,
+                   help="when whitening is impossible: raise or flag the galaxy")
+    g.add_argument("--padding", choices=_PADDING, default=d.padding,
+                   help="pad input stamps with zeros or with correlated noise")
+    g.add_argument("--noise-correlation", choices=_CORRELATION, default=d.correlation,
+                   help="input noise correlation: bundled COSMOS function or estimated per stamp")
+    if not any("--seed" in a.option_strings for a in parser._actions):
+        g.add_argument("--seed", type=int, default=0, help="run seed for all random streams (default: 0)")
+
+
+def noise_config_from_args(args: argparse.Namespace) -> NoiseConfig:
+    """The :class:`NoiseConfig` of parsed :func:`add_noise_arguments` flags."""
+    variance = args.noise_variance
+    if args.noise == "white" and variance is None:
+        raise ConfigError("--noise white needs --noise-variance")
+    return NoiseConfig(
+        kind=args.noise,
+        variance=float(variance or 0.0),
+        sky=float(args.sky),
+        gain=float(args.gain),
+        dark_variance=float(args.dark_variance),
+        realizations=int(args.realizations),
+        whiten=bool(args.whiten),
+        on_shortfall=args.on_shortfall,
+        padding=args.padding,
+        correlation=args.noise_correlation,
+    )
+
+
+# --------------------------------------------------------------------------- seeding and realisations
+
+
+def rng_for(seed: int, galaxy_id: int, variant: int, realization: int) -> np.random.Generator:
+    """The random generator of one (run seed, galaxy, variant, realisation).
+
+    Parameters
+    ----------
+    seed : int
+        Run seed (>= 0).
+    galaxy_id : int
+        Catalogue IDENT (int64, >= 0).
+    variant : int
+        Flat shear x rotation index ``shear * n_rotations + rotation``
+        (see :func:`variant_index`).  Other streams of the same galaxy that
+        are not tied to a variant use sentinels above any variant index:
+        :data:`PADDING_VARIANT` for the noise padding of the input stamp.
+    realization : int
+        Noise realisation index (>= 0).
+    """
+    key = []
+    for name, v in (("seed", seed), ("galaxy_id", galaxy_id), ("variant", variant), ("realization", realization)):
+        iv = int(v)
+        if iv != v or iv < 0:
+            raise InputError(f"rng_for: {name} must be a non-negative integer, got {v!r}")
+        key.append(iv)
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(tuple(key))))
+
+
+def variant_index(shear: int, rotation: int, n_rotations: int) -> int:
+    """Flat variant index of (shear index, rotation index): ``shear * n_rotations + rotation``."""
+    return int(shear) * int(n_rotations) + int(rotation)
+
+
+def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int,
+                       propagated_power=None) -> np.ndarray:
+    """Noisy copies of one galaxy's noiseless images.
+
+    Parameters
+    ----------
+    images : ndarray (S, R, ny, nx)
+        Noiseless images in output counts (shear x rotation variants).
+    config : NoiseConfig
+    seed, galaxy_id : int
+        Run seed and catalogue IDENT; realisation ``n`` of variant ``(s, r)``
+        uses ``rng_for(seed, galaxy_id, s*R + r, n)``, so the result does not
+        depend on how galaxies are batched or on which worker runs them.
+    propagated_power : ndarray (S, R, ny, nx//2+1), optional
+        Expected output power of the input's own (COSMOS) noise, from
+        :func:`propagated_noise_power` (needed, and only used, when
+        ``config.whiten``): the background noise added is then the whitening
+        field that tops it up to ``config.pixel_variance`` instead of white
+        noise of that variance.  Images must be square for whitening.
+
+    Returns
+    -------
+    ndarray (S, R, N, ny, nx) float64
+        ``N = config.realizations``; with ``kind="none"`` these are copies of
+        the noiseless images.
+
+    Notes
+    -----
+    ``kind="poisson"``: counts ``Poisson(gain * max(image + sky, 0)) / gain - sky``
+    plus Gaussian dark noise; negative expected counts (kernel ringing) are
+    clipped to zero in the Poisson rate.  With whitening, the object part stays
+    Poisson (``Poisson(gain*max(image,0))/gain``) and the background
+    (sky/gain + dark) is the Gaussian whitening field, a large-count
+    approximation of the sky's Poisson noise.
+    """
+    images = np.asarray(images, dtype=np.float64)
+    if images.ndim != 4:
+        raise InputError(f"noise_realizations: images must be (S, R, ny, nx), got shape {images.shape}")
+    S, R, ny, nx = images.shape
+    N = config.realizations
+    out = np.repeat(images[:, :, None], N, axis=2)
+    if config.kind == "none":
+        return out
+    if config.whiten:
+        if propagated_power is None:
+            raise InputError("noise_realizations: whitening needs the propagated noise power")
+        propagated_power = np.asarray(propagated_power, dtype=np.float64)
+        if propagated_power.shape != (S, R, ny, nx // 2 + 1) or ny != nx:
+            raise InputError(
+                f"noise_realizations: propagated_power shape {propagated_power.shape} does not match "
+                f"square images {images.shape} (expected {(S, R, ny, nx // 2 + 1)})")
+        if config.on_shortfall == "raise":
+            whitening_shortfall(propagated_power, config.pixel_variance, check=True)
+    sigma = math.sqrt(config.pixel_variance)
+    dark = math.sqrt(config.dark_variance)
+    for s in range(S):
+        for r in range(R):
+            for n in range(N):
+                rng = rng_for(seed, galaxy_id, s * R + r, n)
+                img = images[s, r]
+                if config.whiten:
+                    background = whitening_noise(propagated_power[s, r], config.pixel_variance, rng,
+                                                 on_shortfall="flag")
+                    if config.kind == "poisson":
+                        lam = config.gain * np.clip(img, 0.0, None)
+                        out[s, r, n] = rng.poisson(lam) / config.gain + background
+                    else:
+                        out[s, r, n] = img + background
+                elif config.kind in ("white", "sky"):
+                    out[s, r, n] = img + sigma * rng.standard_normal((ny, nx))
+                else:  # poisson
+                    lam = config.gain * np.clip(img + config.sky, 0.0, None)
+                    noisy = rng.poisson(lam) / config.gain - config.sky
+                    if dark:
+                        noisy = noisy + dark * rng.standard_normal((ny, nx))
+                    out[s, r, n] = noisy
+    return out
+
+
+# --------------------------------------------------------------------------- correlated input noise
+
+
+def _check_correlation(correlation, name="correlation") -> np.ndarray:
+    xi = np.asarray(correlation, dtype=np.float64)
+    if xi.ndim != 2 or xi.shape[0] % 2 == 0 or xi.shape[1] % 2 == 0:
+        raise InputError(f"{name} must be a 2-D array of odd sizes (centre = zero lag), got shape {xi.shape}")
+    if not np.all(np.isfinite(xi)):
+        raise InputError(f"{name} has non-finite values")
+    c = (xi.shape[0] // 2, xi.shape[1] // 2)
+    if xi[c] <= 0:
+        raise InputError(f"{name}: zero-lag value (the variance) must be > 0, got {xi[c]!r}")
+    return xi
+
+
+def cosmos_correlation(variance: float | None = None) -> np.ndarray:
+    """The COSMOS F814W noise correlation function, 81 x 81 on the 0.03" grid.
+
+    Parameters
+    ----------
+    variance : float, optional
+        Pixel variance (counts^2, e.g. the catalogue's NOISE_VARIANCE) to scale
+        the function to; ``None`` returns it normalised to 1 at zero lag.
+
+    Returns
+    -------
+    ndarray (81, 81)
+        ``xi[dy + 40, dx + 40]``; point-symmetrised (the file is symmetric to
+        rounding), its power spectrum is positive at all wavenumbers.
+    """
+    from astropy.io import fits
+
+    try:
+        xi = np.asarray(fits.getdata(COSMOS_CF_PATH), dtype=np.float64)
+    except OSError as exc:  # pragma: no cover - package data missing
+        from .errors import DataError
+        raise DataError(f"cannot read the COSMOS correlation function {COSMOS_CF_PATH}: {exc}") from exc
+    xi = 0.5 * (xi + xi[::-1, ::-1])
+    xi = xi / xi[xi.shape[0] // 2, xi.shape[1] // 2]
+    if variance is not None:
+        if not (math.isfinite(variance) and variance > 0):
+            raise InputError(f"cosmos_correlation: variance must be finite and > 0, got {variance!r}")
+        xi = xi * float(variance)
+    return xi
+
+
+def _fast_size(n: int) -> int:
+    from scipy.fft import next_fast_len
+    return int(next_fast_len(int(n), real=True))
+
+
+def correlated_noise(shape, correlation, rng: np.random.Generator, variance: float | None = None) -> np.ndarray:
+    """A stationary Gaussian field with the given correlation function.
+
+    Circulant embedding: on a periodic ``L x L`` grid with ``L >= n + c`` (``c``
+    the correlation's half-width) the wrapped correlation function is the exact
+    covariance of ``ifft(sqrt(P) fft(white))``, ``P`` its (real, non-negative)
+    DFT; the crop to ``shape`` then has covariance ``xi`` exactly at all lags.
+    Negative ``P`` (a correlation function that is not positive definite) is
+    clipped to 0, which changes the covariance slightly.
+
+    Parameters
+    ----------
+    shape : (ny, nx)
+    correlation : ndarray (odd, odd)
+        ``xi[dy + cy, dx + cx]`` in counts^2, point-symmetric.
+    rng : numpy.random.Generator
+    variance : float, optional
+        Rescale ``xi`` so that ``xi(0) = variance``.
+
+    Returns
+    -------
+    ndarray shape, float64
+    """
+    xi = _check_correlation(correlation)
+    if variance is not None:
+        xi = xi * (float(variance) / xi[xi.shape[0] // 2, xi.shape[1] // 2])
+    ny, nx = (int(shape[0]), int(shape[1]))
+    cy, cx = xi.shape[0] // 2, xi.shape[1] // 2
+    Ly, Lx = _fast_size(max(ny + cy + 1, 2 * cy + 1)), _fast_size(max(nx + cx + 1, 2 * cx + 1))
+    wrapped = np.zeros((Ly, Lx))
+    wrapped[: xi.shape[0], : xi.shape[1]] = xi
+    wrapped = np.roll(wrapped, (-cy, -cx), axis=(0, 1))
+    P = np.clip(np.fft.rfft2(wrapped).real, 0.0, None)
+    white = rng.standard_normal((Ly, Lx))
+    field = np.fft.irfft2(np.sqrt(P) * np.fft.rfft2(white), s=(Ly, Lx))
+    return field[:ny, :nx]
+
+
+def correlation_from_pixels(image, mask=None, *, max_lag: int = 10, clip: float = 3.0,
+                            grow: int = 3) -> np.ndarray:
+    """Estimate a noise correlation function from a stamp's empty pixels.
+
+    ``xi(d) = sum_x m(x) m(x+d) I(x) I(x+d) / sum_x m(x) m(x+d)`` (the mean is
+    not subtracted: stamps are sky-subtracted), computed with FFTs, for
+    ``|dx|, |dy| <= max_lag``; point-symmetrised.
+
+    Parameters
+    ----------
+    image : ndarray (ny, nx)
+        Counts; sky-subtracted.
+    mask : bool ndarray (ny, nx), optional
+        True for pixels that hold only noise.  Default: pixels not within
+        ``grow`` pixels of any pixel above ``clip`` robust sigma (MAD) of the
+        stamp.
+    max_lag : int
+        Half-width of the returned function.
+
+    Returns
+    -------
+    ndarray (2 max_lag + 1, 2 max_lag + 1)
+        counts^2; lags with no pixel pairs are 0.
+    """
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or not np.all(np.isfinite(img)):
+        raise InputError("correlation_from_pixels: image must be a finite 2-D array")
+    if mask is None:
+        sigma = 1.4826 * np.median(np.abs(img - np.median(img)))
+        source = img > clip * sigma
+        if grow > 0 and source.any():
+            from scipy.ndimage import binary_dilation
+            source = binary_dilation(source, iterations=int(grow))
+        mask = ~source
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != img.shape:
+        raise InputError(f"correlation_from_pixels: mask shape {mask.shape} != image shape {img.shape}")
+    if mask.sum() < 100:
+        raise InputError(f"correlation_from_pixels: only {int(mask.sum())} empty pixels, too few to estimate "
+                         "a correlation function")
+    ny, nx = img.shape
+    Ly, Lx = _fast_size(ny + max_lag + 1), _fast_size(nx + max_lag + 1)
+    m = np.zeros((Ly, Lx)); m[:ny, :nx] = mask
+    v = np.zeros((Ly, Lx)); v[:ny, :nx] = img * mask
+    Fm, Fv = np.fft.rfft2(m), np.fft.rfft2(v)
+    num = np.fft.irfft2(np.abs(Fv) ** 2, s=(Ly, Lx))
+    den = np.fft.irfft2(np.abs(Fm) ** 2, s=(Ly, Lx))
+    lags = np.arange(-max_lag, max_lag + 1)
+    num = num[np.ix_(lags % Ly, lags % Lx)]
+    den = np.rint(den[np.ix_(lags % Ly, lags % Lx)])
+    xi = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    return 0.5 * (xi + xi[::-1, ::-1])
+
+
+def pad_with_noise(image, size: int, correlation, variance: float | None, rng: np.random.Generator) -> np.ndarray:
+    """Pad a stamp to ``size x size`` with a noise field of its own statistics.
+
+    The stamp is placed with its centre pixel (index n//2) at ``size//2``; the
+    pixels outside it are a stationary Gaussian field with the given
+    correlation function (independent of the stamp's own noise, so there is
+    no correlation across the stamp's border).
+
+    Parameters
+    ----------
+    image : ndarray (ny, nx)
+        The stamp (counts), ``ny, nx <= size``.
+    size : int
+        Output size (the kernel's input size N_C).
+    correlation : ndarray (odd, odd) or None
+        Correlation function on the stamp's grid (e.g.
+        :func:`cosmos_correlation`); ``None`` estimates it from the stamp's
+        empty pixels (:func:`correlation_from_pixels`).
+    variance : float or None
+        Rescale the correlation function so its zero lag is this variance (the
+        galaxy's NOISE_VARIANCE); ``None`` uses it as given.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    ndarray (size, size) float64
+    """
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2:
+        raise InputError(f"pad_with_noise: image must be 2-D, got shape {img.shape}")
+    ny, nx = img.shape
+    size = int(size)
+    if ny > size or nx > size:
+        raise InputError(f"pad_with_noise: stamp {ny}x{nx} is larger than the padded size {size}")
+    if correlation is None:
+        correlation = correlation_from_pixels(img)
+    out = correlated_noise((size, size), correlation, rng, variance=variance)
+    y0, x0 = size // 2 - ny // 2, size // 2 - nx // 2
+    out[y0:y0 + ny, x0:x0 + nx] = img
+    return out
+
+
+# --------------------------------------------------------------------------- propagation
+
+
+def correlation_power(correlation, qx, qy, n_input=None, *, chunk: int = 8192) -> np.ndarray:
+    """DTFT of a correlation function at arbitrary frequencies.
+
+    ``P(q) = sum_d xi(d) w(d) cos(qx dx + qy dy)`` with ``w = 1`` or, given
+    ``n_input = (ny, nx)``, the triangle weights ``(1 - |dx|/nx)_+ (1 - |dy|/ny)_+``
+    that make ``n_x n_y P(q)`` the *exact* expectation of ``|DTFT[N](q)|^2`` for
+    stationary noise ``N`` with covariance ``xi`` on an ``ny x nx`` stamp
+    (the number of pixel pairs at lag d is ``(nx - |dx|)(ny - |dy|)``).
+
+    Parameters
+    ----------
+    correlation : ndarray (odd, odd)
+    qx, qy : ndarray (...)
+        Radians per pixel of the correlation function's grid.
+    n_input : int or (int, int), optional
+
+    Returns
+    -------
+    ndarray (...) float64
+    """
+    xi = _check_correlation(correlation)
+    qx, qy = np.broadcast_arrays(np.asarray(qx, dtype=np.float64), np.asarray(qy, dtype=np.float64))
+    cy, cx = xi.shape[0] // 2, xi.shape[1] // 2
+    dy = np.arange(-cy, cy + 1, dtype=np.float64)
+    dx = np.arange(-cx, cx + 1, dtype=np.float64)
+    if n_input is not None:
+        nyi, nxi = (n_input, n_input) if np.ndim(n_input) == 0 else tuple(n_input)
+        xi = xi * np.clip(1 - np.abs(dy) / nyi, 0, None)[:, None] * np.clip(1 - np.abs(dx) / nxi, 0, None)[None, :]
+        keep_y, keep_x = np.abs(dy) < nyi, np.abs(dx) < nxi
+        xi, dy, dx = xi[np.ix_(keep_y, keep_x)], dy[keep_y], dx[keep_x]
+    fx, fy = qx.ravel(), qy.ravel()
+    if fx.size == 0:
+        return np.zeros(qx.shape)
+    try:
+        import finufft
+    except ImportError:  # pragma: no cover - finufft is a dependency of the kernel
+        finufft = None
+    if finufft is not None and fx.size > 64:
+        # type-2 NUFFT: xi's lags are the centred modes (odd sizes), the points fold into [-pi, pi)
+        fold = lambda v: np.remainder(v + np.pi, 2 * np.pi) - np.pi  # noqa: E731
+        out = finufft.nufft2d2(fold(fy), fold(fx), np.ascontiguousarray(xi, dtype=np.complex128),
+                               eps=1e-13, isign=-1, nthreads=1).real
+        return out.reshape(qx.shape)
+    out = np.empty(fx.shape)
+    for start in range(0, fx.size, chunk):
+        sl = slice(start, start + chunk)
+        ey = np.exp(-1j * fy[sl, None] * dy[None, :])
+        ex = np.exp(-1j * fx[sl, None] * dx[None, :])
+        out[sl] = np.einsum("jx,jx->j", ey @ xi, ex).real
+    return out.reshape(qx.shape)
+
+
+def _shifted_window_sum(q, delta, lags, n):
+    """``exp(-i q d) sum_u exp(-i delta u)`` over centred positions u with u, u + d in an n-pixel axis.
+
+    ``u = x' - n//2`` runs over ``[lo, lo + count)`` with ``lo = max(-c, -c - d)``
+    and ``count = n - |d|``; a geometric sum, ``count`` where ``delta = 0`` mod
+    2 pi.  Shapes: ``q, delta`` (P,), ``lags`` (L,) -> (P, L) complex.
+    """
+    c = n // 2
+    lo = np.maximum(-c, -c - lags)[None, :].astype(np.float64)
+    count = np.clip(n - np.abs(lags), 0, None)[None, :].astype(np.float64)
+    q, delta = q[:, None], delta[:, None]
+    phase0 = q * lags[None, :] + delta * lo            # angle of the first term (times -1)
+    phase1 = phase0 + delta * count                    # angle one past the last term
+    denom = 1.0 - np.exp(-1j * delta)
+    small = np.abs(denom) < 1e-9
+    num = (np.cos(phase0) - np.cos(phase1)) - 1j * (np.sin(phase0) - np.sin(phase1))
+    geo = num / np.where(small, 1.0, denom)
+    flat = count * (np.cos(phase0) - 1j * np.sin(phase0))
+    return np.where(small, flat, geo)
+
+
+def cross_power(correlation, qx_a, qy_a, qx_b, qy_b, n_input, *, chunk: int = 4096) -> np.ndarray:
+    """``E[DTFT[N](q_a) conj(DTFT[N](q_b))]`` for stationary noise on a finite stamp, exactly.
+
+    With ``d = x - x'`` and ``u = x' - c``:
+    ``sum_d xi(d) exp(-i q_a.d) prod_axes sum_u exp(-i (q_a - q_b) u)``, the inner
+    sums running over the positions where both pixels are inside the
+    ``ny x nx`` stamp (:func:`_shifted_window_sum`).  For ``q_a = q_b`` this is
+    ``ny nx`` times :func:`correlation_power` with triangle weights.
+
+    Parameters
+    ----------
+    correlation : ndarray (odd, odd)
+    qx_a, qy_a, qx_b, qy_b : ndarray (P,)
+        Radians per input pixel.
+    n_input : int or (int, int)
+
+    Returns
+    -------
+    ndarray (P,) complex, counts^2
+    """
+    xi = _check_correlation(correlation)
+    nyi, nxi = (int(n_input), int(n_input)) if np.ndim(n_input) == 0 else (int(n_input[0]), int(n_input[1]))
+    cy, cx = xi.shape[0] // 2, xi.shape[1] // 2
+    dy, dx = np.arange(-cy, cy + 1, dtype=np.float64), np.arange(-cx, cx + 1, dtype=np.float64)
+    keep_y, keep_x = np.abs(dy) < nyi, np.abs(dx) < nxi
+    xi, dy, dx = xi[np.ix_(keep_y, keep_x)], dy[keep_y], dx[keep_x]
+    qxa, qya, qxb, qyb = (np.asarray(v, dtype=np.float64).ravel() for v in (qx_a, qy_a, qx_b, qy_b))
+    out = np.empty(qxa.shape, complex)
+    for start in range(0, qxa.size, chunk):
+        sl = slice(start, start + chunk)
+        ey = _shifted_window_sum(qya[sl], qya[sl] - qyb[sl], dy, nyi)
+        ex = _shifted_window_sum(qxa[sl], qxa[sl] - qxb[sl], dx, nxi)
+        out[sl] = np.einsum("jx,jx->j", ey @ xi, ex)
+    return out
+
+
+#: terms with |T_a|^2 below this fraction of max |T|^2 are left out of the propagated power
+TRANSFER_NEGLIGIBLE = 1e-12
+#: alias cross terms whose upper bound is below this fraction of the peak power are left out
+CROSS_TERM_NEGLIGIBLE = 1e-9
+
+
+def propagated_noise_power(correlation, T, qx, qy, n_input, *, flux_scale=1.0, aliased: bool = True) -> np.ndarray:
+    """Expected output noise power of the input's correlated noise, per variant.
+
+    The kernel is linear (``shera_dask.kernel.transfer_function``):
+    ``F(k) = rfft2(ifftshift(out))(k) = sum_a T_a(k) DTFT[in](q_a(k))``, the sum
+    running over the aliases ``a`` of the target PSF (one term for a stamp PSF).
+    For stationary input noise ``N`` with covariance ``xi`` filling an
+    ``ny x nx`` input stamp,
+
+        ``E|F(k)|^2 = flux_scale^2 sum_{a,b} T_a T_b^* E[D(q_a) D(q_b)^*]``,
+
+    with ``E|D(q)|^2 = ny nx P_w(q)`` (the triangle-weighted DTFT of ``xi``,
+    :func:`correlation_power`) on the diagonal and the exact finite-stamp
+    cross terms (:func:`cross_power`) off it (for an infinite stamp they
+    vanish unless ``q_a = q_b`` mod 2 pi).  Diagonal terms below
+    ``TRANSFER_NEGLIGIBLE`` and cross terms whose bound is below
+    ``CROSS_TERM_NEGLIGIBLE`` (relative to the peak) are skipped.
+
+    Assumptions: the input noise is stationary over the noisy region, ``xi`` is
+    its covariance on the input grid and has no power beyond its 81 x 81 lags;
+    ``n_input`` is the size of the noisy region (the original stamp if it was
+    zero padded, the padded size if it was padded with noise of the same
+    statistics; its position does not matter).  Only ``E|F(k)|^2`` at each k
+    is computed, not the covariance between different k: for a finite stamp
+    the output noise is not exactly stationary and different k are
+    correlated (strongly so when the noisy input covers only part of the
+    output footprint).
+
+    Parameters
+    ----------
+    correlation : ndarray (odd, odd)
+        Input correlation function (counts^2 of the input image).
+    T : complex ndarray (..., A, M, M//2+1), or (..., M, M//2+1) with ``aliased=False``
+        Transfer function; leading dims = variants, A = aliases.
+    qx, qy : ndarray, same shape as ``T``
+        Input-grid frequencies, radians per input pixel.
+    n_input : int or (int, int)
+        (ny, nx) of the noisy input region.
+    flux_scale : float or ndarray (...)
+        Factor applied to the output after the kernel (flux normalisation),
+        if ``T`` does not include it.
+    aliased : bool
+        ``T`` has the alias axis at -3 (the kernel's current form).
+
+    Returns
+    -------
+    ndarray (..., M, M//2+1) float64, output counts^2.
+    """
+    T = np.asarray(T)
+    qx, qy = np.asarray(qx, dtype=np.float64), np.asarray(qy, dtype=np.float64)
+    if T.shape != qx.shape or T.shape != qy.shape:
+        raise InputError(f"propagated_noise_power: T {T.shape}, qx {qx.shape}, qy {qy.shape} differ in shape")
+    if not aliased:
+        T, qx, qy = T[..., None, :, :], qx[..., None, :, :], qy[..., None, :, :]
+    if T.ndim < 3:
+        raise InputError(f"propagated_noise_power: T must be (..., A, M, M//2+1), got {T.shape}")
+    nyi, nxi = (n_input, n_input) if np.ndim(n_input) == 0 else tuple(n_input)
+    A = T.shape[-3]
+    absT = np.abs(T)
+    # diagonal terms, evaluated only where |T|^2 is not negligible
+    use = absT ** 2 > TRANSFER_NEGLIGIBLE * float(np.max(absT)) ** 2
+    t2P = np.zeros(T.shape)
+    t2P[use] = absT[use] ** 2 * (nyi * nxi) * correlation_power(correlation, qx[use], qy[use], (nyi, nxi))
+    power = t2P.sum(axis=-3)
+    if A > 1:
+        # cross terms between aliases, skipped where a bound on them is negligible:
+        # |E[D_a D_b^*]| <= sum|xi| prod_axes min(n, 1/|sin(delta/2)|)
+        floor = CROSS_TERM_NEGLIGIBLE * float(power.max())
+        abs_xi = float(np.abs(_check_correlation(correlation)).sum())
+
+        def window_bound(delta, n):
+            with np.errstate(divide="ignore"):
+                return np.minimum(n, 1.0 / np.abs(np.sin(0.5 * delta)))
+
+        for a in range(A):
+            for b in range(a + 1, A):
+                ta, tb = absT[..., a, :, :], absT[..., b, :, :]
+                bound = 2.0 * ta * tb * abs_xi
+                bound = bound * window_bound(qy[..., a, :, :] - qy[..., b, :, :], nyi)
+                bound = bound * window_bound(qx[..., a, :, :] - qx[..., b, :, :], nxi)
+                sel = bound > floor
+                if not sel.any():
+                    continue
+                c = cross_power(correlation, qx[..., a, :, :][sel], qy[..., a, :, :][sel],
+                                qx[..., b, :, :][sel], qy[..., b, :, :][sel], (nyi, nxi))
+                power[sel] += 2.0 * np.real(T[..., a, :, :][sel] * np.conj(T[..., b, :, :][sel]) * c)
+    scale = np.asarray(flux_scale, dtype=np.float64)[..., None, None] ** 2
+    return scale * np.clip(power, 0.0, None)
+
+
+def rfft_weights(size: int) -> np.ndarray:
+    """Multiplicity of each rfft2 column in the full 2-D spectrum, shape (size//2+1,).
+
+    Summing ``w * X`` over the rfft half-plane equals summing the Hermitian
+    full spectrum (1 for column 0 and, for even sizes, the Nyquist column; 2
+    otherwise).
+    """
+    w = np.full(size // 2 + 1, 2.0)
+    w[0] = 1.0
+    if size % 2 == 0:
+        w[-1] = 1.0
+    return w
+
+
+def output_correlation(power, size: int | None = None) -> np.ndarray:
+    """Pixel-averaged output correlation function from an output power spectrum.
+
+    ``xi_out(d) = M^-2 sum_x E[o(x) o(x+d)]`` (circular) ``= irfft2(power) / M^2``.
+
+    Parameters
+    ----------
+    power : ndarray (..., M, M//2+1)
+        Expected ``|rfft2|^2`` (:func:`propagated_noise_power`).
+    size : int, optional
+        M (needed when it is odd: the rfft shape does not tell).
+
+    Returns
+    -------
+    ndarray (..., M, M), centred (zero lag at index M//2), counts^2.
+    """
+    power = np.asarray(power, dtype=np.float64)
+    M = power.shape[-2] if size is None else int(size)
+    xi = np.fft.irfft2(power, s=(M, M), axes=(-2, -1)) / M ** 2
+    return np.fft.fftshift(xi, axes=(-2, -1))
+
+
+def noise_summary(power, size: int | None = None) -> dict:
+    """Small per-variant summary of an output noise power spectrum, for the store.
+
+    Returns
+    -------
+    dict of ndarray (...)
+        ``noise_variance``: mean per-pixel variance of the propagated noise
+        (counts^2; Parseval, ``sum_k power / M^4`` over the full spectrum);
+        ``noise_power_max``: ``max_k power / M^2``, the smallest white
+        variance it can be whitened to (counts^2);
+        ``noise_power_min``: ``min_k power / M^2`` (counts^2).
+    """
+    power = np.asarray(power, dtype=np.float64)
+    M = power.shape[-2] if size is None else int(size)
+    w = rfft_weights(M)
+    density = power / M ** 2
+    return {
+        "noise_variance": (density * w).sum(axis=(-2, -1)) / M ** 2,
+        "noise_power_max": density.max(axis=(-2, -1)),
+        "noise_power_min": density.min(axis=(-2, -1)),
+    }
+
+
+# --------------------------------------------------------------------------- whitening
+
+
+def whitening_shortfall(propagated_power, target_variance, *, check: bool = False) -> np.ndarray:
+    """How far the propagated noise exceeds white noise of ``target_variance``.
+
+    Returns
+    -------
+    ndarray (...)
+        ``max_k power/M^2 - target_variance`` per variant (counts^2); > 0 means
+        whitening to ``target_variance`` is impossible.
+
+    Raises
+    ------
+    InputError
+        With ``check=True``, if any variant has a positive shortfall; the
+        message gives the largest one, the variant and the wavenumber.
+    """
+    power = np.asarray(propagated_power, dtype=np.float64)
+    M = power.shape[-2]
+    density = power / M ** 2
+    short = density.max(axis=(-2, -1)) - float(target_variance)
+    if check and np.any(short > 0):
+        worst = np.unravel_index(np.argmax(density - float(target_variance)), density.shape)
+        ky, kx = worst[-2], worst[-1]
+        ky_signed = ky if ky <= M // 2 else ky - M
+        raise InputError(
+            f"cannot whiten to variance {float(target_variance):.6g}: the propagated input noise exceeds it by "
+            f"up to {float(short.max()):.6g} counts^2 (spectral density {float(density[worst]):.6g}) at output "
+            f"wavenumber (kx, ky) = ({kx}, {ky_signed}) x 2pi/{M} rad/pixel"
+            + (f", variant {tuple(int(i) for i in worst[:-2])}" if len(worst) > 2 else "")
+            + "; request a variance of at least "
+            f"{float(density.max()):.6g} or flag the galaxy (noise.on_shortfall: flag)")
+    return short
+
+
+def whitening_noise(propagated_power, target_variance: float, rng: np.random.Generator, *,
+                    on_shortfall: str = "raise") -> np.ndarray:
+    """The noise field that tops propagated noise up to white noise.
+
+    A stationary Gaussian field whose power is ``M^2 target_variance -
+    propagated_power``: added to an image holding the propagated noise, the
+    total noise has the flat power ``M^2 target_variance`` of white noise of
+    that variance (per-pixel variance ``target_variance`` on average).
+
+    Whitening acts on the power spectrum only.  It makes stationary noise
+    white; noise that fills only part of the output stamp (an input stamp
+    zero padded to less than the output footprint) stays non-stationary and
+    keeps a coherent part in its k-k covariance: pad with noise
+    (``noise.padding: noise``) when whitening.
+
+    Parameters
+    ----------
+    propagated_power : ndarray (..., M, M//2+1)
+        Expected output power (:func:`propagated_noise_power`), counts^2.
+    target_variance : float
+        Requested white-noise variance per output pixel, counts^2.
+    rng : numpy.random.Generator
+    on_shortfall : {"raise", "flag"}
+        Where the requested level is below the propagated power: raise
+        :class:`InputError` with the largest shortfall, or add nothing at
+        those wavenumbers (the caller flags the galaxy with
+        :func:`whitening_shortfall`).
+
+    Returns
+    -------
+    ndarray (..., M, M) float64
+        Real-space field, counts (square output grids only).
+    """
+    power = np.asarray(propagated_power, dtype=np.float64)
+    M = power.shape[-2]
+    if power.shape[-1] != M // 2 + 1:
+        raise InputError(f"whitening_noise: power shape {power.shape} is not an rfft2 of a square grid")
+    if on_shortfall not in _SHORTFALL:
+        raise InputError(f"whitening_noise: on_shortfall must be one of {_SHORTFALL}, got {on_shortfall!r}")
+    if on_shortfall == "raise":
+        whitening_shortfall(power, target_variance, check=True)
+    topup = np.clip(float(target_variance) - power / M ** 2, 0.0, None)  # spectral density, counts^2
+    white = rng.standard_normal(power.shape[:-1] + (M,))
+    return np.fft.irfft2(np.sqrt(topup) * np.fft.rfft2(white, axes=(-2, -1)), s=(M, M), axes=(-2, -1))
+
+
+# --------------------------------------------------------------------------- section 8.5 test
+
+
+def noise_field_through_transfer(field, T, qx, qy, *, aliased: bool = True, eps: float = 1e-13) -> np.ndarray:
+    """Run an input-grid noise field through a linear kernel given as (T, qx, qy).
+
+    ``out = fftshift(irfft2(sum_a T_a * DTFT[field](q_a)))`` with the DTFT's origin at
+    the field's centre pixel (finufft type 2, requested accuracy 1e-13, as the
+    kernel's own DTFT).
+
+    Parameters
+    ----------
+    field : ndarray (..., ny, nx)
+        Input stamps (e.g. pure COSMOS noise).
+    T, qx, qy : ndarray (V..., A, M, M//2+1)
+        As returned by ``shera_dask.kernel.transfer_function`` (A aliases);
+        with ``aliased=False`` no alias axis.
+
+    Returns
+    -------
+    ndarray (..., V..., M, M)
+    """
+    import finufft
+
+    field = np.asarray(field, dtype=np.float64)
+    T = np.asarray(T)
+    if not aliased:
+        T, qx, qy = T[..., None, :, :], np.asarray(qx)[..., None, :, :], np.asarray(qy)[..., None, :, :]
+    M = T.shape[-2]
+    lead = field.shape[:-2]
+    flat = field.reshape((-1,) + field.shape[-2:]).astype(np.complex128)
+    # only where T is not (relatively) negligible, as the kernel does
+    absT = np.abs(T)
+    sel = absT > 1e-17 * float(absT.max()) if absT.size else absT.astype(bool)
+    # fold into [-pi, pi) (the DTFT is 2 pi periodic); finufft's first mode axis is the
+    # stamp's y axis, modes centred (index n//2 = mode 0)
+    x = np.remainder(np.asarray(qy, dtype=np.float64)[sel] + np.pi, 2 * np.pi) - np.pi
+    y = np.remainder(np.asarray(qx, dtype=np.float64)[sel] + np.pi, 2 * np.pi) - np.pi
+    spectrum = np.zeros((flat.shape[0],) + T.shape, complex)
+    if x.size:
+        dtft = finufft.nufft2d2(x, y, flat, eps=eps, isign=-1, nthreads=1).reshape(flat.shape[0], -1)
+        spectrum[:, sel] = T[sel] * dtft
+    out = np.fft.irfft2(spectrum.sum(axis=-3), s=(M, M), axes=(-2, -1))
+    out = np.fft.fftshift(out, axes=(-2, -1))
+    return out.reshape(lead + out.shape[1:])
+
+
+def cosmos_noise_shear_test(noiseless, noise_fields, psf_images, *, gamma_input: float,
+                            noise_fields_opposite=None, measure=None, n_boot: int = 200,
+                            seed: int = 0, r2_min: float = 1.0 / 3.0, e_max: float = 2.0,
+                            antithetic: bool = True) -> dict:
+    """The paper's section 8.5 statistic: shear shift from adding sheared COSMOS noise.
+
+    Pure COSMOS noise stamps, run through the kernel with a shear
+    ``(gamma_input, 0)`` at the galaxies' flux normalisation, are added to
+    shear-free simulations; the change of the PSF-corrected shear estimate
+    (``E:shearest`` with unit weights),
+    ``dgamma = mean_g mean_rot(de_corr) / (2 (1 - e_rms^2))``, divided by
+    ``gamma_input``, is the coherent part the sheared noise carries
+    (paper: ~0.01).  With ``noise_fields_opposite`` (the same input noise
+    sheared by ``-gamma_input``) the estimator is the antisymmetric
+    ``(e(+) - e(-)) / 2``, which cancels the part of the noise-induced shape
+    change that does not depend on the shear and so has a much smaller
+    error.  With ``antithetic`` every field ``f`` is also added as ``-f``
+    (same distribution for Gaussian noise); averaging the two cancels the
+    shape change linear in the noise, whose mean is zero but whose scatter
+    would otherwise swamp the second-order, coherent part being measured.
+
+    Parameters
+    ----------
+    noiseless : sequence over galaxies of ndarray (2, M, M)
+        Shear-free simulated images at rotations 0 and 90 degrees (M may
+        differ between galaxies).
+    noise_fields : sequence over galaxies of ndarray (K, 2, M, M)
+        K noise realisations per galaxy, matching ``noiseless`` (whitened or not).
+    psf_images : sequence over galaxies of ndarray (P, P), or one ndarray
+        Target PSF image for the measurement.
+    gamma_input : float
+    noise_fields_opposite : like ``noise_fields``, optional
+    measure : callable, optional
+        ``measure(images, psf) -> dict`` with ``e1_corr, e2_corr, flag``
+        (default :func:`shera_dask.moments.measure_arrays`).
+    n_boot : int
+        Bootstrap resamplings of the galaxies for the errors.
+    r2_min, e_max : float
+        Selection on the noiseless images, both rotations (paper section 9):
+        resolution ``R2 > r2_min`` and ``|e_corr| < e_max``.  Galaxies with any
+        flagged measurement are dropped too.
+
+    Returns
+    -------
+    dict
+        ``dgamma1_over_gamma``, ``dgamma2_over_gamma`` and their ``_err``,
+        ``e_rms`` (noiseless sample), ``n_galaxies``, ``n_used`` (galaxies with
+        no flagged measurement).
+    """
+    if measure is None:
+        from .moments import measure_arrays as measure
+    G = len(noiseless)
+    if len(noise_fields) != G or (noise_fields_opposite is not None and len(noise_fields_opposite) != G):
+        raise InputError("cosmos_noise_shear_test: noiseless and noise fields must list the same galaxies")
+    if isinstance(psf_images, np.ndarray) and psf_images.ndim == 2:
+        psf_images = [psf_images] * G
+    e0_all, de_all = [], []
+    for g in range(G):
+        base = np.asarray(noiseless[g], dtype=np.float64)
+        plus = np.asarray(noise_fields[g], dtype=np.float64)
+        if base.ndim != 3 or base.shape[0] != 2 or plus.ndim != 4 or plus.shape[1:] != base.shape:
+            raise InputError(f"cosmos_noise_shear_test: galaxy {g}: noiseless {base.shape} must be (2, M, M) and "
+                             f"noise fields {plus.shape} (K, 2, M, M)")
+        m0 = measure(base, psf_images[g])
+        e0 = np.stack([m0["e1_corr"], m0["e2_corr"]])              # (2 comp, 2 rot)
+        flags = [m0["flag"] != 0]
+
+        def shift(fields):
+            # mean over realisations of e(base + f) - e(base), or with the antithetic
+            # field -f the average of both, which cancels the first-order term
+            signs = (1.0, -1.0) if antithetic else (1.0,)
+            total = 0.0
+            for sign in signs:
+                m = measure(base[None] + sign * fields, psf_images[g])
+                flags.append(m["flag"] != 0)
+                total = total + np.stack([m["e1_corr"], m["e2_corr"]])   # (2 comp, K, 2 rot)
+            return total / len(signs) - e0[:, None, :]
+
+        de = shift(plus)
+        if noise_fields_opposite is not None:
+            de = 0.5 * (de - shift(np.asarray(noise_fields_opposite[g], dtype=np.float64)))
+        if any(np.any(f) for f in flags):
+            continue
+        if not (np.all(m0["R2"] > r2_min) and np.all(np.hypot(m0["e1_corr"], m0["e2_corr"]) < e_max)):
+            continue
+        e0_all.append(e0)
+        de_all.append(de.mean(axis=(1, 2)))                       # (2 comp,)
+    n_used = len(de_all)
+    result = {"n_galaxies": G, "n_used": n_used, "gamma_input": float(gamma_input)}
+    if n_used < 2:
+        raise InputError(f"cosmos_noise_shear_test: only {n_used} of {G} galaxies measured without flags")
+    e0 = np.stack(e0_all)                                          # (G', 2, 2)
+    e_rms2 = 0.5 * np.mean(np.sum(e0 ** 2, axis=1))
+    per_gal = np.stack(de_all) / (2.0 * (1.0 - e_rms2)) / gamma_input  # (G', 2)
+    boot = np.random.default_rng(np.random.SeedSequence((int(seed), 85))).integers(0, n_used, (n_boot, n_used))
+    est, err = per_gal.mean(axis=0), per_gal[boot].mean(axis=1).std(axis=0)
+    result["e_rms"] = float(np.sqrt(e_rms2))
+    for a in (0, 1):
+        result[f"dgamma{a + 1}_over_gamma"] = float(est[a])
+        result[f"dgamma{a + 1}_over_gamma_err"] = float(err[a])
+    return result
+
+
+def cosmos_noise_shear_validation(catalog=None, target=None, *, gamma_input: float = 0.1,
+                                  realizations: int = 4, seed: int = 0, mag_max: float | None = None,
+                                  whiten_factor: float = 1.001, measure=None, r2_min: float = 1.0 / 3.0,
+                                  e_max: float = 2.0, padding: str = "noise") -> dict:
+    """Run the section 8.5 test on a catalogue: unwhitened and whitened sheared COSMOS noise.
+
+    For each galaxy: the shear-free images at rotations 0/90; ``realizations``
+    pure-noise stamps of the galaxy's stamp shape drawn from the COSMOS
+    correlation function scaled to its NOISE_VARIANCE (the paper's "galaxy
+    masked out" stamp), run through the same kernel with shears
+    ``(+gamma_input, 0)`` and ``(-gamma_input, 0)`` (no flux
+    renormalisation is applied to either, so the galaxy/noise ratio is the
+    COSMOS one); and the same fields whitened to ``whiten_factor`` times the
+    largest propagated spectral density of that galaxy (same whitening seeds
+    for both signs).  The antisymmetric estimator of
+    :func:`cosmos_noise_shear_test` is used.
+
+    Parameters
+    ----------
+    catalog : Catalog or str, optional
+        Default: ``open_catalog("cosmos26")`` (100 real COSMOS galaxies, F814W
+        20.2-26).  Galaxies without a finite NOISE_VARIANCE are skipped.
+    target : TargetPSF, optional
+        Default: Kolmogorov PSF of FWHM 1.4" on 0.396" pixels (SDSS-like).
+    mag_max : float, optional
+        Keep galaxies brighter than this (the paper's sample: F814W < 22.5).
+    padding : {"noise", "zero"}
+        ``"noise"``: the noise stamp covers the whole output footprint (at
+        least ``M * target.scale / pixel_scale`` input pixels, as with noise
+        padding of the input), so the output noise is (nearly) stationary and
+        whitening can make it white.  ``"zero"``: the noise stamp has the
+        galaxy stamp's own shape (the paper's test; the sheared noise then
+        covers only the stamp's footprint and whitening, which acts on the
+        power spectrum, cannot remove its non-stationary part).
+
+    Returns
+    -------
+    dict
+        ``unwhitened`` and ``whitened``: the dicts of
+        :func:`cosmos_noise_shear_test`; ``gamma_input``; ``idents`` used.
+    """
+    from . import kernel, stamps
+    from .catalog import open_catalog
+    from .psf import KolmogorovPSF
+
+    if padding not in _PADDING:
+        raise InputError(f"cosmos_noise_shear_validation: padding must be one of {_PADDING}, got {padding!r}")
+    cat = open_catalog("cosmos26" if catalog is None else catalog) if not hasattr(catalog, "galaxy") else catalog
+    target = KolmogorovPSF(fwhm=1.4, scale=0.396) if target is None else target
+    jac0 = kernel.jacobians([(0.0, 0.0)], [0.0, 90.0])
+    jac = kernel.jacobians([(gamma_input, 0.0), (-gamma_input, 0.0)], [0.0, 90.0])
+    noiseless, psfs, plus, minus, wplus, wminus, idents, skipped = [], [], [], [], [], [], [], []
+    for i in range(len(cat)):
+        g = cat.galaxy(i)
+        if mag_max is not None and not (g.mag < mag_max):
+            continue
+        if not (np.isfinite(g.noise_variance) and g.noise_variance > 0):
+            skipped.append(int(g.ident))   # no COSMOS noise level to scale the correlation to
+            continue
+        img = stamps.validate_image(g.image, f"galaxy {g.ident}")
+        psf, _ = stamps.normalised_psf(g.psf, f"PSF of galaxy {g.ident}")
+        size = stamps.stamp_size(stamps.half_light_radius(img), target.fwhm, g.pixel_scale, target.scale)
+        res = kernel.reconvolve(img, psf, target, jac0, pixel_scale=g.pixel_scale, size=size)
+        T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=g.pixel_scale, size=size)
+        xi = cosmos_correlation(float(g.noise_variance))
+        shape = img.shape
+        if padding == "noise":
+            side = int(math.ceil(size * target.scale / g.pixel_scale)) + 1
+            shape = (max(shape[0], side), max(shape[1], side))
+        power = propagated_noise_power(xi, T, qx, qy, shape)           # (2 sign, 2 rot, M, M//2+1)
+        level = whiten_factor * float(noise_summary(power)["noise_power_max"].max())
+        fields = np.empty((realizations,) + T.shape[:2] + (size, size))
+        white = np.empty_like(fields)
+        for k in range(realizations):
+            stamp = correlated_noise(shape, xi, rng_for(seed, int(g.ident), NOISE_STAMP_VARIANT, k))
+            fields[k] = noise_field_through_transfer(stamp, T, qx, qy)
+            for r in range(2):
+                for sgn in range(2):
+                    # the same whitening draw for both signs of the shear
+                    white[k, sgn, r] = fields[k, sgn, r] + whitening_noise(
+                        power[sgn, r], level, rng_for(seed, int(g.ident), NOISE_STAMP_VARIANT + 1 + r, k))
+        noiseless.append(res.images[0])
+        psfs.append(target.image(size))
+        plus.append(fields[:, 0]); minus.append(fields[:, 1])
+        wplus.append(white[:, 0]); wminus.append(white[:, 1])
+        idents.append(int(g.ident))
+    if not idents:
+        raise InputError("cosmos_noise_shear_validation: no galaxy passes the magnitude cut")
+    kw = dict(gamma_input=gamma_input, measure=measure, seed=seed, r2_min=r2_min, e_max=e_max)
+    return {
+        "gamma_input": float(gamma_input),
+        "idents": idents,
+        "skipped_no_noise_variance": skipped,
+        "unwhitened": cosmos_noise_shear_test(noiseless, plus, psfs, noise_fields_opposite=minus, **kw),
+        "whitened": cosmos_noise_shear_test(noiseless, wplus, psfs, noise_fields_opposite=wminus, **kw),
+    }

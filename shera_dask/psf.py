@@ -1,0 +1,381 @@
+"""Target (ground-based) PSFs, in Fourier space, with the target pixel response.
+
+The kernel needs the target PSF's Fourier transform ``G_T(k)`` on the output
+grid's frequencies and, for shape measurement, the PSF as it appears on the
+target pixel grid.  Both are provided by :class:`TargetPSF` subclasses:
+
+* :class:`StampPSF` -- a PSF image sampled on the target grid (for example an
+  SDSS ``psField`` reconstruction).  It already contains the pixel response,
+  so its Fourier transform is the discrete-time Fourier transform (DTFT) of
+  the stamp, evaluated exactly at any frequency.
+* :class:`GaussianPSF`, :class:`MoffatPSF`, :class:`KolmogorovPSF` -- analytic
+  profiles evaluated in closed form in Fourier space and multiplied by the
+  transform of the square target pixel.
+
+Frequencies ``k`` are angular wavenumbers in radians per arcsec; every
+transform is normalised to 1 at ``k = 0`` and uses the centre convention of
+DESIGN.md section 3 (the origin of an N-pixel axis is index ``N // 2``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from scipy import special
+
+from .errors import ConfigError, InputError
+
+#: FWHM of a Gaussian in units of its sigma
+GAUSSIAN_FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
+#: FWHM of the long-exposure Kolmogorov PSF in units of lambda / r0
+KOLMOGOROV_FWHM_PER_LAMBDA_OVER_R0 = 0.97586342986  # half maximum of the Hankel transform of the OTF below
+#: the phase structure function D(r) = 2 C (r / r0)^(5/3) of Kolmogorov turbulence: C = ((24/5) Gamma(6/5))^(5/6)
+KOLMOGOROV_OTF_CONSTANT = (24.0 / 5.0 * math.gamma(6.0 / 5.0)) ** (5.0 / 6.0)
+#: aliases of an analytic PSF whose transform stays below this everywhere on the grid are dropped
+ALIAS_NEGLIGIBLE = 1e-12
+#: at most this many rings of aliases are folded in (a PSF needing more is grossly undersampled)
+MAX_ALIAS_ORDER = 4
+
+
+def output_frequencies(size: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Angular frequencies of the real-FFT grid of a ``size`` x ``size`` stamp.
+
+    Parameters
+    ----------
+    size : int
+        Stamp side in pixels.
+    scale : float
+        Pixel scale in arcsec/pixel.
+
+    Returns
+    -------
+    kx, ky : ndarray, shapes (1, size // 2 + 1) and (size, 1)
+        Wavenumbers in rad/arcsec, in ``numpy.fft.rfft2`` order (broadcast
+        together they give the ``(size, size // 2 + 1)`` grid).
+    """
+    kx = 2.0 * np.pi * np.fft.rfftfreq(size) / scale
+    ky = 2.0 * np.pi * np.fft.fftfreq(size) / scale
+    return kx[np.newaxis, :], ky[:, np.newaxis]
+
+
+def pixel_response(kx, ky, scale: float) -> np.ndarray:
+    """Fourier transform of a square top-hat pixel of side ``scale`` arcsec."""
+    half = scale / (2.0 * np.pi)
+    return np.sinc(np.asarray(kx) * half) * np.sinc(np.asarray(ky) * half)
+
+
+def stamp_dtft(stamp: np.ndarray, kx, ky, scale: float) -> np.ndarray:
+    """Exact DTFT of a stamp (origin at its centre pixel) at rectilinear frequencies.
+
+    Parameters
+    ----------
+    stamp : ndarray (ny, nx)
+        Pixel values.
+    kx : ndarray (1, mx) or (mx,)
+        Wavenumbers along x in rad/arcsec.
+    ky : ndarray (my, 1) or (my,)
+        Wavenumbers along y in rad/arcsec.
+    scale : float
+        Pixel scale of the stamp in arcsec/pixel.
+
+    Returns
+    -------
+    ndarray (my, mx), complex
+        ``sum_{y,x} stamp[y, x] exp(-i (kx (x - cx) + ky (y - cy)) scale)``.
+    """
+    ny, nx = stamp.shape
+    xs = (np.arange(nx) - nx // 2) * scale
+    ys = (np.arange(ny) - ny // 2) * scale
+    ex = np.exp(-1j * np.outer(np.ravel(kx), xs))  # (mx, nx)
+    ey = np.exp(-1j * np.outer(np.ravel(ky), ys))  # (my, ny)
+    return ey @ stamp @ ex.T
+
+
+class TargetPSF:
+    """Base class of target PSFs: a profile at a target pixel scale.
+
+    Subclasses implement :meth:`fourier`; :meth:`fourier_grid` and
+    :meth:`image` follow from it.
+    """
+
+    scale: float
+
+    @property
+    def fwhm(self) -> float:
+        """Full width at half maximum in arcsec (of the profile including the pixel)."""
+        raise NotImplementedError
+
+    def fourier(self, kx, ky) -> np.ndarray:
+        """Fourier transform at wavenumbers ``(kx, ky)`` in rad/arcsec (broadcast), 1 at k = 0."""
+        raise NotImplementedError
+
+    def fourier_grid(self, size: int) -> np.ndarray:
+        """Transform on the ``(size, size // 2 + 1)`` real-FFT grid of a target stamp."""
+        kx, ky = output_frequencies(size, self.scale)
+        return self.fourier(kx, ky)
+
+    def aliased_fourier_grid(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """Transform on the real-FFT grid and on its aliases ``k + 2 pi m / scale``.
+
+        A continuous profile sampled at the target pixels folds the power it
+        has beyond the Nyquist frequency back into the grid; the kernel
+        evaluates the galaxy at every alias where the PSF is not negligible.
+        A stamp's transform is already periodic, so it has the single alias m = 0.
+
+        Returns
+        -------
+        gt : ndarray (A, size, size // 2 + 1), complex
+        offsets : ndarray (A, 2)
+            The (kx, ky) shift of each alias in rad/arcsec; alias 0 is (0, 0).
+        """
+        return self.fourier_grid(size)[np.newaxis], np.zeros((1, 2))
+
+    def image(self, size: int) -> np.ndarray:
+        """The PSF as sampled on a ``size`` x ``size`` target stamp, centred on pixel size//2, sum 1."""
+        gt, _ = self.aliased_fourier_grid(size)
+        img = np.fft.fftshift(np.fft.irfft2(gt.sum(axis=0), s=(size, size)))
+        return img / img.sum()
+
+    def describe(self) -> dict:
+        """JSON-friendly description (for FITS headers and store attributes)."""
+        raise NotImplementedError
+
+
+@dataclass(eq=False)
+class StampPSF(TargetPSF):
+    """A target PSF given as an image on the target pixel grid (already pixel-convolved).
+
+    Parameters
+    ----------
+    array : ndarray (ny, nx)
+        PSF image; need not be square or normalised.  Its centre is pixel
+        ``(ny // 2, nx // 2)``.
+    scale : float
+        Pixel scale of the stamp, which is the target pixel scale (arcsec/pixel).
+    bias : float
+        Soft bias to subtract first (e.g. 1000 for SDSS ``psField`` stamps).
+    name : str
+        Where the stamp came from (recorded in outputs).
+    """
+
+    array: np.ndarray
+    scale: float
+    bias: float = 0.0
+    name: str = "stamp"
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        from .stamps import normalised_psf
+
+        raw = np.asarray(self.array)
+        if not np.issubdtype(raw.dtype, np.number):
+            raise InputError(f"target PSF {self.name!r}: pixel values are not numbers")
+        # cast before subtracting: an unsigned integer stamp would wrap around below the bias
+        arr = raw.astype(np.float64) - float(self.bias)
+        if not (self.scale > 0):
+            raise InputError(f"target PSF {self.name!r}: pixel scale must be > 0, got {self.scale}")
+        self.array, self.original_sum = normalised_psf(arr, f"target PSF {self.name!r}")
+
+    def fourier(self, kx, ky) -> np.ndarray:
+        kx, ky = np.broadcast_arrays(np.asarray(kx, float), np.asarray(ky, float))
+        from .kernel import dtft
+
+        return dtft(self.array, kx * self.scale, ky * self.scale)
+
+    def fourier_grid(self, size: int) -> np.ndarray:
+        if size not in self._cache:
+            kx, ky = output_frequencies(size, self.scale)
+            self._cache[size] = stamp_dtft(self.array, kx, ky, self.scale)
+        return self._cache[size]
+
+    def image(self, size: int) -> np.ndarray:
+        ny, nx = self.array.shape
+        if ny == nx == size:
+            return self.array.copy()
+        return super().image(size)
+
+    @cached_property
+    def fwhm(self) -> float:
+        from .stamps import fwhm_from_moments
+
+        return fwhm_from_moments(self.array) * self.scale
+
+    def describe(self) -> dict:
+        return {"kind": "stamp", "name": self.name, "scale": self.scale, "bias": self.bias,
+                "shape": list(self.array.shape), "original_sum": float(self.original_sum)}
+
+
+@dataclass(eq=False)
+class _AnalyticPSF(TargetPSF):
+    """Common part of the analytic profiles: a FWHM (arcsec, before the pixel) and a pixel scale."""
+
+    profile_fwhm: float
+    scale: float
+
+    def __post_init__(self):
+        if not (self.profile_fwhm > 0 and np.isfinite(self.profile_fwhm)):
+            raise InputError(f"{type(self).__name__}: fwhm must be a positive number, got {self.profile_fwhm}")
+        if not (self.scale > 0 and np.isfinite(self.scale)):
+            raise InputError(f"{type(self).__name__}: pixel scale must be positive, got {self.scale}")
+        self._cache = {}
+
+    def profile_fourier(self, k) -> np.ndarray:
+        """Transform of the profile alone (no pixel) at |k| in rad/arcsec."""
+        raise NotImplementedError
+
+    def fourier(self, kx, ky) -> np.ndarray:
+        kx = np.asarray(kx, float)
+        ky = np.asarray(ky, float)
+        k = np.hypot(kx, ky)
+        return (self.profile_fourier(k) * pixel_response(kx, ky, self.scale)).astype(complex)
+
+    def fourier_grid(self, size: int) -> np.ndarray:
+        return self.aliased_fourier_grid(size)[0][0]
+
+    def aliased_fourier_grid(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        if size not in self._cache:
+            kx, ky = output_frequencies(size, self.scale)
+            period = 2.0 * np.pi / self.scale
+            grids, offsets = [], []
+            for order in range(MAX_ALIAS_ORDER + 1):
+                ring = [(mx, my) for mx in range(-order, order + 1) for my in range(-order, order + 1)
+                        if max(abs(mx), abs(my)) == order]
+                ring_grids = [self.fourier(kx + mx * period, ky + my * period) for mx, my in ring]
+                if order > 0 and max(np.abs(g).max() for g in ring_grids) < ALIAS_NEGLIGIBLE:
+                    break
+                grids += ring_grids
+                offsets += [(mx * period, my * period) for mx, my in ring]
+            self._cache[size] = (np.array(grids), np.array(offsets, float))
+        return self._cache[size]
+
+    @property
+    def fwhm(self) -> float:
+        return self.profile_fwhm
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "fwhm": self.profile_fwhm, "scale": self.scale}
+
+
+class GaussianPSF(_AnalyticPSF):
+    """Circular Gaussian of the given FWHM (arcsec), observed with square pixels of ``scale`` arcsec."""
+
+    kind = "gaussian"
+
+    def __init__(self, fwhm: float, scale: float):
+        super().__init__(fwhm, scale)
+
+    @property
+    def sigma(self) -> float:
+        return self.profile_fwhm / GAUSSIAN_FWHM_PER_SIGMA
+
+    def profile_fourier(self, k):
+        return np.exp(-0.5 * (k * self.sigma) ** 2)
+
+
+class KolmogorovPSF(_AnalyticPSF):
+    """Long-exposure Kolmogorov seeing PSF of the given FWHM (arcsec), with square pixels.
+
+    Its optical transfer function is ``exp(-C (lambda f / r0)^(5/3))`` for
+    spatial frequency ``f = k / 2 pi``, with C = ((24/5) Gamma(6/5))^(5/6) = 3.44198
+    (often rounded to 3.44) and FWHM = 0.9758634 lambda / r0.
+    """
+
+    kind = "kolmogorov"
+
+    def __init__(self, fwhm: float, scale: float):
+        super().__init__(fwhm, scale)
+
+    def profile_fourier(self, k):
+        lam_over_r0 = self.profile_fwhm / KOLMOGOROV_FWHM_PER_LAMBDA_OVER_R0
+        return np.exp(-KOLMOGOROV_OTF_CONSTANT * (k * lam_over_r0 / (2.0 * np.pi)) ** (5.0 / 3.0))
+
+
+class MoffatPSF(_AnalyticPSF):
+    """Untruncated Moffat profile ``(1 + (r/r_d)^2)^(-beta)`` (beta > 1) with square pixels.
+
+    Its transform is ``2^(2-beta) / Gamma(beta-1) (k r_d)^(beta-1) K_(beta-1)(k r_d)``.
+    Moffat wings decay slowly in Fourier space only for small beta; the
+    kernel's band-limit check reports where that matters.
+    """
+
+    kind = "moffat"
+
+    def __init__(self, fwhm: float, scale: float, beta: float = 3.5):
+        if not beta > 1:
+            raise InputError(f"MoffatPSF: beta must be > 1 for a finite flux, got {beta}")
+        self.beta = float(beta)
+        super().__init__(fwhm, scale)
+
+    @property
+    def scale_radius(self) -> float:
+        return self.profile_fwhm / (2.0 * math.sqrt(2.0 ** (1.0 / self.beta) - 1.0))
+
+    def profile_fourier(self, k):
+        nu = self.beta - 1.0
+        z = np.asarray(k) * self.scale_radius
+        out = np.ones_like(z, dtype=float)
+        pos = z > 0
+        zp = z[pos]
+        # log form avoids overflow of z^nu and underflow of K_nu at large z
+        with np.errstate(under="ignore"):
+            out[pos] = np.exp((2.0 - self.beta) * math.log(2.0) - special.gammaln(nu)
+                              + nu * np.log(zp) + np.log(special.kve(nu, zp)) - zp)
+        return out
+
+    def describe(self) -> dict:
+        return {**super().describe(), "beta": self.beta}
+
+
+_ANALYTIC = {"gaussian": GaussianPSF, "kolmogorov": KolmogorovPSF, "moffat": MoffatPSF}
+
+
+def target_psf_from_config(spec: dict) -> TargetPSF:
+    """Build a target PSF from a configuration mapping.
+
+    Parameters
+    ----------
+    spec : dict
+        ``{"kind": "stamp", "path": "file.fits[:HDU]", "scale": 0.396, "bias": 1000}`` or
+        ``{"kind": "gaussian"|"kolmogorov"|"moffat", "fwhm": arcsec, "scale": arcsec/pixel,
+        "beta": 3.5 (moffat only)}``.  A stamp ``path`` may name a bundled file as
+        ``bundled:shera/<file>.fits``.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown kind, a missing or non-positive value, or an unknown key.
+    """
+    spec = dict(spec)
+    kind = str(spec.pop("kind", "")).lower()
+    try:
+        scale = float(spec.pop("scale"))
+    except KeyError:
+        raise ConfigError("target PSF: 'scale' (target pixel scale in arcsec/pixel) is required") from None
+    except (TypeError, ValueError):
+        raise ConfigError("target PSF: 'scale' must be a number (arcsec/pixel)") from None
+    if kind == "stamp":
+        from .catalog import parse_path_hdu, read_stamp
+
+        if "path" not in spec:
+            raise ConfigError("target PSF of kind 'stamp' needs a 'path' (FITS file[:HDU])")
+        path, hdu = parse_path_hdu(str(spec.pop("path")))
+        bias = float(spec.pop("bias", 0.0))
+        if spec:
+            raise ConfigError(f"target PSF (stamp): unknown keys {sorted(spec)}")
+        return StampPSF(read_stamp(path, hdu), scale, bias=bias, name=f"{path}:{hdu}")
+    if kind in _ANALYTIC:
+        if "fwhm" not in spec:
+            raise ConfigError(f"target PSF of kind {kind!r} needs 'fwhm' (arcsec)")
+        kwargs = {"fwhm": float(spec.pop("fwhm")), "scale": scale}
+        if kind == "moffat" and "beta" in spec:
+            kwargs["beta"] = float(spec.pop("beta"))
+        if spec:
+            raise ConfigError(f"target PSF ({kind}): unknown keys {sorted(spec)}")
+        try:
+            return _ANALYTIC[kind](**kwargs)
+        except InputError as exc:
+            raise ConfigError(str(exc)) from None
+    raise ConfigError(f"target PSF: unknown kind {kind!r}; use one of stamp, {', '.join(_ANALYTIC)}")

@@ -1,0 +1,121 @@
+"""One galaxy, all variants: the user-facing :func:`simulate`.
+
+Validates the inputs, chooses the output stamp size, runs the kernel for
+every shear x rotation pair at once, checks the band limit and normalises
+the flux.  Pure numpy; the Dask workflow calls the same pieces per batch.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from . import kernel, stamps
+from .errors import BandLimitError, InputError
+from .psf import StampPSF, TargetPSF
+
+
+def as_target_psf(target_psf, target_scale: float) -> TargetPSF:
+    """A :class:`TargetPSF` from a PSF object or a stamp array at ``target_scale``."""
+    if isinstance(target_psf, TargetPSF):
+        if not np.isclose(target_psf.scale, target_scale, rtol=1e-9, atol=0):
+            raise InputError(f"target PSF has pixel scale {target_psf.scale} but target_scale={target_scale}")
+        return target_psf
+    return StampPSF(np.asarray(target_psf), target_scale, name="target_psf")
+
+
+def band_limit_message(result: kernel.Reconvolution, target: TargetPSF, tol: float) -> str:
+    """Explain which variants break the band limit, naming the PSFs and the wavenumber."""
+    bad = np.argwhere(~result.band_limited)
+    worst = np.unravel_index(np.nanargmax(result.band_limit_excess), result.band_limit_excess.shape)
+    kx, ky = result.worst_wavenumber[worst]
+    return (f"{len(bad)} of {result.band_limited.size} variants violate the band limit: the target PSF "
+            f"({target.describe()['kind']}, FWHM {target.fwhm:.3g}\", {target.scale}\"/pixel) has "
+            f"|G_T| = {result.band_limit_excess[worst]:.3g} > {tol:g} at k = ({kx:.3g}, {ky:.3g}) rad/arcsec "
+            f"(|k| = {np.hypot(kx, ky):.3g}), where the HST PSF's pseudo-deconvolution filter is below "
+            f"{kernel.BAND_LIMIT_Y}: the target PSF must be broader than the HST PSF (paper section 5.2)")
+
+
+def simulate(image, psf, target_psf, *, pixel_scale, target_scale, shears=((0.0, 0.0),), rotations=(0.0,),
+             flux=None, size=None, pseudo_deconvolve=True, band_limit="raise",
+             band_limit_tol=kernel.BAND_LIMIT_TOL, kappa=0.0):
+    """Simulate noiseless target-resolution images of one galaxy for every shear x rotation.
+
+    Parameters
+    ----------
+    image : array_like (ny, nx)
+        High-resolution galaxy stamp (e.g. HST COSMOS, 0.03"/pixel), counts per
+        pixel, centred on pixel (ny//2, nx//2).  Any size, square or not.
+    psf : array_like (my, mx)
+        Its PSF on the same pixel grid (renormalised to unit sum here).
+    target_psf : array_like (ty, tx) or TargetPSF
+        Target PSF stamp sampled at ``target_scale`` (already including the
+        pixel response), or an analytic :class:`shera_dask.psf.TargetPSF`.
+    pixel_scale : float
+        Input pixel scale, arcsec/pixel.
+    target_scale : float
+        Output pixel scale, arcsec/pixel; must exceed ``pixel_scale``.
+    shears : sequence of (g1, g2)
+        Reduced shears applied after the rotation.
+    rotations : sequence of float
+        Counter-clockwise rotations of the intrinsic galaxy, degrees.
+    flux : float, optional
+        Total counts of the unlensed galaxy in the output; None keeps the
+        input stamp's sum.  Magnified variants (``kappa != 0``) carry the
+        extra flux 1/|det A|; pure shears conserve it exactly.
+    size : int, optional
+        Output stamp side in target pixels; None applies the paper's rule
+        (section 4.1) to the stamp's half-light radius and the target FWHM.
+    pseudo_deconvolve : bool
+        False shears and convolves the image without removing the HST PSF.
+    band_limit : {"raise", "warn", "ignore"}
+        What to do when the target PSF is not band-limited well inside the
+        HST PSF's support (paper section 5.2).
+    band_limit_tol : float
+        Largest |G_T| tolerated where the pseudo-deconvolution filter < 1 - 1e-3.
+    kappa : float
+        Convergence (magnification) applied with every shear.
+
+    Returns
+    -------
+    ndarray (len(shears), len(rotations), size, size), float64
+
+    Raises
+    ------
+    InputError
+        For non-finite pixels, a PSF with non-positive sum, a target scale not
+        larger than the input scale, a bad size or shear.
+    BandLimitError
+        When ``band_limit="raise"`` and a variant violates the band limit.
+    """
+    img = stamps.validate_image(image, "galaxy image")
+    hst_psf, _ = stamps.normalised_psf(psf, "HST PSF")
+    if not (np.isfinite(pixel_scale) and pixel_scale > 0):
+        raise InputError(f"pixel_scale must be a positive number of arcsec/pixel, got {pixel_scale}")
+    if not (np.isfinite(target_scale) and target_scale > pixel_scale):
+        raise InputError(f"target_scale ({target_scale}\"/pixel) must be larger than the input pixel scale "
+                         f"({pixel_scale}\"/pixel): shera-dask simulates lower-resolution images")
+    if band_limit not in ("raise", "warn", "ignore"):
+        raise InputError(f"band_limit must be 'raise', 'warn' or 'ignore', got {band_limit!r}")
+    target = as_target_psf(target_psf, target_scale)
+    if size is None:
+        size = stamps.stamp_size(stamps.half_light_radius(img), target.fwhm, pixel_scale, target_scale)
+    elif int(size) != size or size < 1:
+        raise InputError(f"size must be a positive integer number of target pixels, got {size}")
+    size = int(size)
+
+    jac = kernel.jacobians(shears, rotations, kappa=kappa)
+    result = kernel.reconvolve(img, hst_psf, target, jac, pixel_scale=pixel_scale, size=size,
+                               pseudo_deconvolve=pseudo_deconvolve, band_limit_tol=band_limit_tol)
+    if pseudo_deconvolve and not result.band_limited.all() and band_limit != "ignore":
+        message = band_limit_message(result, target, band_limit_tol)
+        if band_limit == "raise":
+            raise BandLimitError(message)
+        warnings.warn(message, stacklevel=2)
+    images = result.images
+    if flux is not None:
+        if result.input_flux == 0:
+            raise InputError("flux normalisation requested but the input stamp sums to zero")
+        images = images * (float(flux) / result.input_flux)
+    return images

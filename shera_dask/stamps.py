@@ -1,0 +1,169 @@
+"""Checks and bookkeeping for postage stamps: validation, PSF normalisation, sizes, edge flux.
+
+Pure functions on numpy arrays (no I/O).  Paper section 4.1 gives the stamp
+size rule and section 8.2.1 the edge-flux cut.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .errors import InputError
+
+#: maximum edge pixel / maximum pixel of a noiseless simulated image before it is flagged (paper 8.2.1)
+EDGE_FLUX_LIMIT = 0.01
+#: factor and PSF-sigma conversion of the paper's ideal stamp size L = 11 sqrt((1.5 r_half)^2 + (FWHM / (p 2.35))^2)
+STAMP_SIZE_FACTOR = 11.0
+HALF_LIGHT_FACTOR = 1.5
+FWHM_PER_SIGMA = 2.35
+#: smallest output stamp the size rule returns (target pixels)
+MIN_STAMP_SIZE = 9
+
+
+def validate_image(array, name: str = "image") -> np.ndarray:
+    """Return ``array`` as a float64 2-D array, or raise a specific :class:`InputError`.
+
+    Checks that it is 2-D, non-empty, numeric and finite (NaN or inf pixels
+    are reported with their count and the first position).
+    """
+    arr = np.asarray(array)
+    if arr.ndim != 2:
+        raise InputError(f"{name}: expected a 2-D stamp, got an array of shape {arr.shape}")
+    if arr.size == 0 or min(arr.shape) < 1:
+        raise InputError(f"{name}: the stamp is empty (shape {arr.shape})")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise InputError(f"{name}: pixel values are not numbers (dtype {arr.dtype})")
+    arr = arr.astype(np.float64, copy=False)
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise InputError(f"{name}: {int(bad.sum())} non-finite (NaN/inf) pixel(s), first at [y, x] = {list(first)}")
+    return arr
+
+
+def normalised_psf(array, name: str = "PSF") -> tuple[np.ndarray, float]:
+    """Validate a PSF stamp and scale it to unit sum.
+
+    Returns
+    -------
+    psf : ndarray, float64, same shape, sums to 1
+    original_sum : float
+        The sum before normalisation (catalogue PSFs should be ~1).
+
+    Raises
+    ------
+    InputError
+        If the stamp is not a finite 2-D array or its sum is not positive.
+    """
+    arr = validate_image(array, name)
+    total = float(arr.sum())
+    if not total > 0:
+        raise InputError(f"{name}: pixel sum is {total:g}; a PSF must have a positive total flux")
+    return arr / total, total
+
+
+def centroid(image: np.ndarray) -> tuple[float, float]:
+    """Flux-weighted centroid (x, y) in pixels of the positive part of a stamp."""
+    w = np.clip(image, 0.0, None)
+    total = w.sum()
+    if not total > 0:
+        ny, nx = image.shape
+        return float(nx // 2), float(ny // 2)
+    ys, xs = np.indices(image.shape)
+    return float((w * xs).sum() / total), float((w * ys).sum() / total)
+
+
+def half_light_radius(image: np.ndarray) -> float:
+    """Circular half-light radius in pixels, about the flux-weighted centroid.
+
+    The radius enclosing half the stamp's total (positive) flux, interpolated
+    linearly in the cumulative profile of pixel distances.  Used, like
+    SExtractor's FLUX_RADIUS in the paper, only to size the output stamp.
+    """
+    img = np.asarray(image, float)
+    x0, y0 = centroid(img)
+    ys, xs = np.indices(img.shape)
+    r = np.hypot(xs - x0, ys - y0).ravel()
+    w = np.clip(img, 0.0, None).ravel()
+    if not w.sum() > 0:
+        return 0.0
+    order = np.argsort(r, kind="stable")
+    cum = np.cumsum(w[order])
+    half = 0.5 * cum[-1]
+    i = int(np.searchsorted(cum, half))
+    if i == 0:
+        return float(r[order][0])
+    r0, r1 = r[order][i - 1], r[order][i]
+    c0, c1 = cum[i - 1], cum[i]
+    return float(r0 + (r1 - r0) * (half - c0) / (c1 - c0)) if c1 > c0 else float(r1)
+
+
+def fwhm_from_moments(image: np.ndarray, iterations: int = 30) -> float:
+    """FWHM in pixels from circular adaptive (Gaussian-weighted) second moments.
+
+    The weight's width is iterated to match the profile's (for a Gaussian of
+    width sigma the weighted moment is sigma^2 / 2 at convergence), which
+    keeps noisy wings of a PSF model from inflating the estimate.
+    """
+    img = np.asarray(image, float)
+    x0, y0 = centroid(img)
+    ys, xs = np.indices(img.shape)
+    r2 = (xs - x0) ** 2 + (ys - y0) ** 2
+    pos = np.clip(img, 0.0, None)
+    sigma2 = max((pos * r2).sum() / max(pos.sum(), 1e-300) / 2.0, 0.25)
+    for _ in range(iterations):
+        w = img * np.exp(-0.5 * r2 / sigma2)
+        total = w.sum()
+        if not total > 0:
+            break
+        new = (w * r2).sum() / total  # = 2 sigma^2 sigma_w^2 / (sigma^2 + sigma_w^2) for a Gaussian
+        sigma2 = max(new, 1e-6)
+    return float(FWHM_PER_SIGMA * np.sqrt(sigma2))
+
+
+def ideal_stamp_length(r_half: float, target_fwhm: float, pixel_scale: float) -> float:
+    """The paper's ideal stamp side L in input pixels (section 4.1).
+
+    Parameters
+    ----------
+    r_half : float
+        Half-light radius in input pixels.
+    target_fwhm : float
+        Target PSF FWHM in arcsec (the paper used a typical 1.2").
+    pixel_scale : float
+        Input pixel scale in arcsec/pixel.
+    """
+    psf_sigma = target_fwhm / (pixel_scale * FWHM_PER_SIGMA)
+    return STAMP_SIZE_FACTOR * math.hypot(HALF_LIGHT_FACTOR * r_half, psf_sigma)
+
+
+def stamp_size(r_half: float, target_fwhm: float, pixel_scale: float, target_scale: float) -> int:
+    """Output stamp side in target pixels from the paper's rule, rounded up to an odd number.
+
+    Odd sizes put the centre pixel on the symmetry centre of the grid, so a
+    90-degree rotation of the output is an exact index permutation.
+    """
+    length = ideal_stamp_length(r_half, target_fwhm, pixel_scale) * pixel_scale / target_scale
+    n = max(MIN_STAMP_SIZE, int(math.ceil(length)))
+    return n + 1 - n % 2
+
+
+def edge_flux_ratio(images: np.ndarray) -> np.ndarray:
+    """Largest edge pixel over largest pixel of each image (paper section 8.2.1).
+
+    Parameters
+    ----------
+    images : ndarray (..., ny, nx)
+
+    Returns
+    -------
+    ndarray (...)
+        ``max(edge pixels) / max(all pixels)``; flag where > :data:`EDGE_FLUX_LIMIT`.
+    """
+    img = np.asarray(images)
+    edge = np.concatenate([img[..., 0, :], img[..., -1, :], img[..., 1:-1, 0], img[..., 1:-1, -1]], axis=-1)
+    peak = img.reshape(img.shape[:-2] + (-1,)).max(axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(peak > 0, edge.max(axis=-1) / peak, np.inf)

@@ -1,0 +1,306 @@
+"""The run's Zarr store: layout, region writes, completion records, opening as xarray.
+
+One Zarr v3 store per run (DESIGN.md section 5, docs/interfaces.md).  The
+whole layout is created up front by :func:`create_store` (metadata,
+coordinates and the per-galaxy catalogue columns), with every array chunked
+one galaxy batch long along ``galaxy`` and whole along the other axes.  Each
+batch task then writes exactly its own chunks with :func:`write_region`, so no
+two tasks ever touch the same chunk and no locking is needed.  The last thing
+a batch writes is its ``completed`` flags: a rerun (``resume``) skips batches
+whose galaxies are all completed (:func:`completed_mask`).  Metadata are
+consolidated once, by :func:`finalize`.
+
+``xarray.open_zarr(STORE)`` (or :func:`open_results`) then gives one Dataset:
+
+===============================  ==========================================  =========
+variable                         dims                                        dtype
+===============================  ==========================================  =========
+``noiseless``                    galaxy, shear, rotation, y, x               float32
+``noisy``                        galaxy, shear, rotation, realization, y, x  float32
+measurements (``e1``, ``R2``...) galaxy, shear, rotation                     float64
+``<name>_noisy``                 galaxy, shear, rotation, realization        float64
+``band_limit_excess``,           galaxy, shear, rotation                     float64
+``edge_ratio``
+``mag, weight, noise_variance``  galaxy (catalogue columns)                  float64
+``r_half, counts, ideal_size``,  galaxy (written by the batch)
+``galaxy_flag``, ``completed``
+===============================  ==========================================  =========
+
+with coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
+``shear`` with ``g1(shear)``, ``g2(shear)``, ``rotation`` (degrees),
+``realization``, ``y``, ``x``.  The measurement flag is uint32
+(:data:`shera_dask.moments.FLAGS`); ``galaxy_flag`` bits are listed in the
+root attribute ``galaxy_flag_bits``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from .errors import ConfigError, DataError
+
+#: per-image measurement names (docs/interfaces.md, shera_dask.moments.measure_arrays)
+MEASUREMENT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2", "e1_corr", "e2_corr",
+                    "R2", "sigma_e", "snr", "flag")
+#: per-galaxy columns copied from the catalogue when the store is created
+CATALOG_COLUMNS = ("mag", "weight", "noise_variance")
+#: root attribute marking a shera-dask store (and its layout version)
+STORE_MARKER = "shera_dask_store"
+LAYOUT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class StoreLayout:
+    """Shapes, chunking and coordinates of a run's store.
+
+    Attributes
+    ----------
+    ids : ndarray (G,) int64
+        Catalogue IDENT of each galaxy, in run order.
+    shears : ndarray (S, 2)
+        (g1, g2) of each shear index.
+    rotations : ndarray (R,)
+        Rotation angles, degrees.
+    realizations : int
+        Noise realisations per image (0: no ``noisy`` arrays).
+    stamp_size : int
+        Output stamp side, target pixels.
+    batch_size : int
+        Galaxies per batch = chunk length along ``galaxy``.
+    catalog : dict of ndarray (G,)
+        Per-galaxy catalogue columns (:data:`CATALOG_COLUMNS`).
+    catalog_index : ndarray (G,) int64
+        Row of each galaxy in its catalogue.
+    """
+
+    ids: np.ndarray
+    shears: np.ndarray
+    rotations: np.ndarray
+    realizations: int
+    stamp_size: int
+    batch_size: int
+    catalog: Mapping[str, np.ndarray] = field(default_factory=dict)
+    catalog_index: np.ndarray | None = None
+
+    @property
+    def n_galaxies(self) -> int:
+        return int(len(self.ids))
+
+    def batches(self) -> list[tuple[int, int]]:
+        """(start, stop) galaxy ranges of the batches, i.e. of the chunks along ``galaxy``."""
+        n, b = self.n_galaxies, self.batch_size
+        return [(start, min(start + b, n)) for start in range(0, n, b)]
+
+
+def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype]]:
+    """name -> (dims, dtype) of every array a batch writes."""
+    img = ("galaxy", "shear", "rotation")
+    out: dict[str, tuple[tuple[str, ...], np.dtype]] = {
+        "noiseless": (img + ("y", "x"), np.dtype("float32")),
+    }
+    for key in MEASUREMENT_KEYS:
+        out[key] = (img, np.dtype("uint32") if key == "flag" else np.dtype("float64"))
+    if layout.realizations > 0:
+        out["noisy"] = (img + ("realization", "y", "x"), np.dtype("float32"))
+        for key in MEASUREMENT_KEYS:
+            out[f"{key}_noisy"] = (img + ("realization",),
+                                   np.dtype("uint32") if key == "flag" else np.dtype("float64"))
+    out["band_limit_excess"] = (img, np.dtype("float64"))
+    out["edge_ratio"] = (img, np.dtype("float64"))
+    out["r_half"] = (("galaxy",), np.dtype("float64"))
+    out["counts"] = (("galaxy",), np.dtype("float64"))
+    out["ideal_size"] = (("galaxy",), np.dtype("int32"))
+    out["galaxy_flag"] = (("galaxy",), np.dtype("uint32"))
+    out["completed"] = (("galaxy",), np.dtype("bool"))
+    return out
+
+
+def batch_variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype]]:
+    """The arrays a batch task must write: name -> (dims, dtype)."""
+    return _variables(layout)
+
+
+def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
+    """The store's contents as a lazy :class:`xarray.Dataset` (batch arrays are dask zeros).
+
+    Writing it with ``to_zarr(compute=False)`` creates every array's metadata
+    and writes only the coordinates and catalogue columns.
+    """
+    import dask.array as da
+    import xarray as xr
+
+    g, s, r = layout.n_galaxies, len(layout.shears), len(layout.rotations)
+    n, nr = layout.stamp_size, layout.realizations
+    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n}
+    coords = {
+        "galaxy": ("galaxy", np.asarray(layout.ids, np.int64)),
+        "catalog_index": ("galaxy", np.asarray(
+            layout.catalog_index if layout.catalog_index is not None else np.arange(g), np.int64)),
+        "shear": ("shear", np.arange(s, dtype=np.int64)),
+        "g1": ("shear", np.asarray(layout.shears, float)[:, 0]),
+        "g2": ("shear", np.asarray(layout.shears, float)[:, 1]),
+        "rotation": ("rotation", np.asarray(layout.rotations, float)),
+        "y": ("y", np.arange(n, dtype=np.int64)),
+        "x": ("x", np.arange(n, dtype=np.int64)),
+    }
+    if nr > 0:
+        coords["realization"] = ("realization", np.arange(nr, dtype=np.int64))
+    data_vars = {}
+    for name, (dims, dtype) in _variables(layout).items():
+        shape = tuple(sizes[d] for d in dims)
+        chunks = tuple(layout.batch_size if d == "galaxy" else sizes[d] for d in dims)
+        data_vars[name] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks))
+    for name in CATALOG_COLUMNS:
+        values = np.asarray(layout.catalog.get(name, np.full(g, np.nan)), float)
+        data_vars[name] = ("galaxy", values)
+    ds = xr.Dataset(data_vars, coords=coords, attrs=dict(attrs or {}))
+    return ds
+
+
+def _encoding(ds, layout: StoreLayout) -> dict:
+    enc = {}
+    for name, var in ds.variables.items():
+        chunks = tuple(layout.batch_size if d == "galaxy" else ds.sizes[d] for d in var.dims)
+        e: dict = {"chunks": chunks}
+        if var.dtype.kind == "f":
+            e["_FillValue"] = np.nan
+        elif var.dtype.kind in "iub" and name not in ds.coords:
+            e["_FillValue"] = None
+        enc[name] = e
+    return enc
+
+
+def is_store(path: str | Path) -> bool:
+    """Whether ``path`` is a shera-dask Zarr store (root attribute :data:`STORE_MARKER`)."""
+    meta = Path(path) / "zarr.json"
+    if not meta.is_file():
+        return False
+    try:
+        attrs = json.loads(meta.read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return False
+    return STORE_MARKER in attrs
+
+
+def prepare_output(path: str | Path, *, resume: bool = False, overwrite: bool = False) -> str:
+    """Decide what to do with the output path before a run.
+
+    Returns
+    -------
+    str
+        ``"create"`` (absent or empty: a new store is needed) or ``"resume"``.
+
+    Raises
+    ------
+    ConfigError
+        The path exists, is not empty and neither ``resume`` nor ``overwrite``
+        was asked for; ``resume`` of something that is not a shera-dask store;
+        ``overwrite`` of a non-empty folder that is not a shera-dask store
+        (never deleted); ``resume`` together with ``overwrite``.
+    """
+    path = Path(path)
+    if resume and overwrite:
+        raise ConfigError("give either --resume or --overwrite, not both")
+    if not path.exists():
+        return "create"
+    if path.is_dir() and not any(path.iterdir()):
+        return "create"
+    if resume:
+        if not is_store(path):
+            raise ConfigError(f"cannot resume: {str(path)!r} is not a shera-dask Zarr store")
+        return "resume"
+    if overwrite:
+        if not is_store(path):
+            raise ConfigError(f"refusing to overwrite {str(path)!r}: it exists and is not a shera-dask "
+                              "Zarr store; remove it yourself or choose another --out")
+        shutil.rmtree(path)
+        return "create"
+    raise ConfigError(f"output path {str(path)!r} exists and is not empty; pass --resume to complete "
+                      "that run or --overwrite to replace it")
+
+
+def create_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = None) -> None:
+    """Create the store with its full layout (no image data are written).
+
+    Parameters
+    ----------
+    path : str or Path
+        New store (must not exist, or be an empty folder; see :func:`prepare_output`).
+    layout : StoreLayout
+    attrs : mapping
+        Root attributes (JSON-serialisable); :data:`STORE_MARKER` is added.
+    """
+    attrs = {**dict(attrs or {}), STORE_MARKER: LAYOUT_VERSION}
+    ds = layout_dataset(layout, attrs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds.to_zarr(str(path), mode="w", compute=False, consolidated=False, zarr_format=3,
+                   encoding=_encoding(ds, layout))
+
+
+def store_attrs(path: str | Path) -> dict:
+    """Root attributes of a store."""
+    import zarr
+
+    try:
+        return dict(zarr.open_group(str(path), mode="r").attrs)
+    except Exception as exc:  # zarr raises several types for a missing/invalid store
+        raise DataError(f"{str(path)!r} is not a readable Zarr store: {exc}") from None
+
+
+def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write arrays whose first axis is ``galaxy`` at galaxies ``start:start+len``.
+
+    The caller owns that region's chunks (one batch), so writes never overlap.
+    ``completed`` (if given) is written last, after everything else is on disk.
+    """
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r+")
+    names = [k for k in arrays if k != "completed"] + (["completed"] if "completed" in arrays else [])
+    for name in names:
+        value = np.asarray(arrays[name])
+        target = group[name]
+        if value.shape[1:] != target.shape[1:]:
+            raise DataError(f"store array {name!r}: batch shape {value.shape} does not fit {target.shape}")
+        target[start:start + value.shape[0]] = value.astype(target.dtype, copy=False)
+
+
+def completed_mask(path: str | Path) -> np.ndarray:
+    """Per-galaxy completion flags, bool (G,)."""
+    import zarr
+
+    return np.asarray(zarr.open_group(str(path), mode="r")["completed"][:], bool)
+
+
+def finalize(path: str | Path) -> None:
+    """Consolidate the store's metadata (once, at the end of a run)."""
+    import zarr
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        zarr.consolidate_metadata(str(path))
+
+
+def open_results(path: str | Path):
+    """Open a run's store as an :class:`xarray.Dataset` (lazy, dask-backed).
+
+    Raises
+    ------
+    DataError
+        If ``path`` is not a shera-dask store.
+    """
+    import xarray as xr
+
+    if not is_store(path):
+        raise DataError(f"{str(path)!r} is not a shera-dask Zarr store")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", category=RuntimeWarning)
+        return xr.open_zarr(str(path))

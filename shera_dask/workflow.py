@@ -1,0 +1,612 @@
+"""The Dask workflow: galaxies -> bag of batches -> kernel x variants -> Zarr -> xarray.
+
+:func:`run` plans the run on the client and hands the work to Dask as a bag
+whose elements are galaxy *index ranges* (batches): nothing but a few numbers
+and the configuration travels through the scheduler.  Each batch task, on a
+worker (:func:`process_batch`):
+
+1. opens the catalogue by name/path (cached per worker process) and reads its
+   own galaxies' pixels;
+2. runs the reconvolution kernel for all shear x rotation variants of each
+   galaxy in one call and renormalises the images to the galaxy's counts
+   (:func:`flux_from_magnitude`);
+3. draws the noise realisations, each seeded from
+   ``SeedSequence((seed, ident, variant, realization))``
+   (:func:`shera_dask.noise.noise_realizations`);
+4. measures every image, noiseless and noisy (:func:`shera_dask.moments.measure_arrays`);
+5. writes its own chunks of the store (:mod:`shera_dask.store`), its
+   completion flags last, and returns a small per-galaxy table.
+
+Per-galaxy problems never stop the run: they become bits of ``galaxy_flag``
+(:data:`GALAXY_FLAGS`) or per-image measurement flags.  Results do not depend
+on the batch size or on the number of workers: every galaxy is simulated,
+noised and measured on its own, from its own seeds.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import platform
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import RunConfig
+from .errors import BandLimitError, ConfigError, DataError, InputError, SheraError
+
+#: bits of the per-galaxy ``galaxy_flag``
+GALAXY_FLAGS = {
+    "INPUT_ERROR": 1,        # stamp or PSF unreadable or invalid (DataError / InputError): not simulated
+    "NO_FLUX": 2,            # stamp with non-positive total flux (or no magnitude at all): not simulated
+    "BAND_LIMIT": 4,         # some variant violates the band-limit condition (paper section 5.2)
+    "EDGE": 8,               # some noiseless image has edge flux > 0.01 of its peak (section 8.2.1)
+    "STAMP_TOO_SMALL": 16,   # the galaxy's ideal stamp (section 4.1) is larger than the run's stamp_size
+    "NOISE_ERROR": 32,       # noise failed, or whitening fell short of the propagated COSMOS noise
+    "FAILED": 64,            # unexpected error while simulating; message in the batch table
+}
+#: per-image ``flag`` bit set when the galaxy never reached the measurement
+#: (outside the bits of :data:`shera_dask.moments.FLAGS`)
+NOT_SIMULATED = 1 << 31
+#: AB magnitude of 1 count/s in ACS/WFC F814W: the COSMOS stamps' unit (catalogue MAG =
+#: 25.937 - 2.5 log10(stamp_flux) for the bundled COSMOS galaxies); used only when a galaxy has no MAG
+HST_F814W_ZEROPOINT = 25.937
+#: sentinel "variant" of the random stream used for noise padding of the input stamp
+PADDING_STREAM = 2**32 - 1
+
+
+def flux_from_magnitude(mag, zeropoint):
+    """Total counts of a source of magnitude ``mag`` for a survey of zero point ``zeropoint``.
+
+    ``counts = 10**(-0.4 (mag - zeropoint))``: ``zeropoint`` is the magnitude
+    that gives one count.  In SDSS terms (paper appendix A.4) the flux in
+    nanomaggies is ``10**(-0.4 (mag - 22.5))`` and the calibration
+    ``c`` nanomaggies per count gives ``zeropoint = 22.5 - 2.5 log10(c)``.
+
+    Parameters
+    ----------
+    mag : float or ndarray
+        Magnitude in the target band (catalogue magnitude plus ``target.mag_offset``).
+    zeropoint : float
+        Magnitude of one count.
+
+    Returns
+    -------
+    float or ndarray, counts (NaN where ``mag`` is NaN).
+    """
+    return 10.0 ** (-0.4 * (np.asarray(mag, dtype=float) - float(zeropoint)))
+
+
+def run_rows(config: RunConfig, n_catalog: int) -> np.ndarray:
+    """Catalogue row of every galaxy of the run, int64 (G,).
+
+    The catalogue repeated ``config.repeat`` times, cut to the first
+    ``config.galaxies`` entries.
+    """
+    total = n_catalog * config.repeat
+    if config.galaxies is not None:
+        total = min(total, config.galaxies)
+    return np.arange(total, dtype=np.int64) % max(n_catalog, 1)
+
+
+# ------------------------------------------------------------------ worker side
+
+@functools.lru_cache(maxsize=4)
+def _catalog(source: str):
+    from .catalog import open_catalog
+
+    return open_catalog(source)
+
+
+@functools.lru_cache(maxsize=4)
+def _setup(config_json: str):
+    """Per-process cache of what every batch of a run shares."""
+    from .kernel import jacobians
+
+    config = RunConfig.from_dict(json.loads(config_json), check=False)
+    target = config.target_psf()
+    noise = config.noise_config()
+    jac = jacobians(np.asarray(config.shears, float), np.asarray(config.rotations, float))
+    psf_image = target.image(config.target.stamp_size)
+    return config, target, noise, jac, psf_image
+
+
+@functools.lru_cache(maxsize=1)
+def _unit_cosmos_correlation() -> np.ndarray:
+    from .noise import cosmos_correlation
+
+    return cosmos_correlation(None)
+
+
+def _read_galaxies(catalog, rows):
+    """Read a batch's galaxies; a bad stamp costs only its own galaxy.
+
+    Returns a list of (Galaxy or None, error message or None).
+    """
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # PSF renormalisation notes: recorded by the catalogue, not errors
+        try:
+            return [(g, None) for g in catalog.read_batch(rows)]
+        except SheraError:
+            out = []
+            for row in rows:
+                try:
+                    out.append((catalog.galaxy(int(row)), None))
+                except SheraError as exc:
+                    out.append((None, str(exc)))
+            return out
+
+
+def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
+    """Everything about one galaxy except the store write; pure computation.
+
+    Returns
+    -------
+    dict with ``noiseless`` (S, R, N, N) float32, ``noisy`` (S, R, n, N, N)
+    float32 or None, measurements ``m`` (dict of (S, R, 1 + n) arrays), kernel
+    diagnostics, ``counts``, ``r_half``, ``ideal_size`` and ``flag``.
+    """
+    from . import stamps
+    from .kernel import reconvolve, transfer_function
+    from .moments import measure_arrays
+
+    size = config.target.stamp_size
+    flag = 0
+    r_half = galaxy.r_half if np.isfinite(galaxy.r_half) else stamps.half_light_radius(galaxy.image)
+    ideal = stamps.stamp_size(r_half, target.fwhm, galaxy.pixel_scale, target.scale)
+    if ideal > size:
+        flag |= GALAXY_FLAGS["STAMP_TOO_SMALL"]
+    out = {"r_half": r_half, "ideal_size": ideal, "counts": math.nan}
+
+    image = galaxy.image
+    n_input = image.shape
+    correlation = None
+    if noise.padding == "noise" or noise.whiten:
+        if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
+            correlation = _unit_cosmos_correlation() * galaxy.noise_variance
+    if noise.padding == "noise":
+        from .noise import pad_with_noise, rng_for
+
+        n_pad = int(math.ceil(size * target.scale / galaxy.pixel_scale))
+        if max(image.shape) < n_pad:
+            image = pad_with_noise(image, n_pad, correlation, None,
+                                   rng_for(config.seed, galaxy.ident, PADDING_STREAM, 0))
+            n_input = image.shape
+
+    rec = reconvolve(image, galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale, size=size,
+                     pseudo_deconvolve=config.pseudo_deconvolve)
+    out["band_limit_excess"] = np.asarray(rec.band_limit_excess, float)
+    if not np.all(rec.band_limited):
+        flag |= GALAXY_FLAGS["BAND_LIMIT"]
+    mag = galaxy.mag
+    if not np.isfinite(mag) and rec.input_flux > 0:
+        # no catalogue magnitude (SHERA per-galaxy files): the stamp's own F814W flux
+        mag = HST_F814W_ZEROPOINT - 2.5 * math.log10(rec.input_flux)
+    counts = float(flux_from_magnitude(mag + config.target.mag_offset, config.target.zeropoint))
+    if not (np.isfinite(counts) and rec.input_flux > 0):
+        out["flag"] = flag | GALAXY_FLAGS["NO_FLUX"]
+        return out
+    scale = counts / rec.input_flux
+    out["counts"] = counts
+    noiseless = (rec.images * scale).astype(np.float32)
+    out["noiseless"] = noiseless
+    edge = np.asarray(stamps.edge_flux_ratio(noiseless), float)
+    out["edge_ratio"] = edge
+    if np.any(edge > stamps.EDGE_FLUX_LIMIT):
+        flag |= GALAXY_FLAGS["EDGE"]
+
+    stack = noiseless.astype(np.float64)[:, :, None]
+    out["noisy"] = None
+    if noise.kind != "none" and noise.realizations > 0:
+        from .noise import noise_realizations, propagated_noise_power, whitening_shortfall
+
+        try:
+            power = None
+            if noise.whiten:
+                if correlation is None:
+                    from .noise import correlation_from_pixels
+
+                    correlation = correlation_from_pixels(galaxy.image)
+                tf, qx, qy, _ = transfer_function(galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale,
+                                                  size=size, pseudo_deconvolve=config.pseudo_deconvolve)
+                power = propagated_noise_power(correlation, tf, qx, qy, n_input, flux_scale=scale)
+                if noise.on_shortfall == "flag" and np.any(whitening_shortfall(power, noise.pixel_variance) > 0):
+                    flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened as far as possible
+            noisy = noise_realizations(stack[:, :, 0], noise, seed=config.seed, galaxy_id=galaxy.ident,
+                                       propagated_power=power).astype(np.float32)
+        except SheraError:
+            flag |= GALAXY_FLAGS["NOISE_ERROR"]
+            noisy = np.full(noiseless.shape[:2] + (noise.realizations,) + noiseless.shape[2:], np.nan,
+                            np.float32)
+        out["noisy"] = noisy
+        stack = np.concatenate([stack, noisy.astype(np.float64)], axis=2)
+    # one call per galaxy: the numbers cannot depend on which galaxies share a batch
+    out["m"] = measure_arrays(stack, psf_image, sky_variance=noise.pixel_variance,
+                              method=config.measurement["method"])
+    out["flag"] = flag
+    return out
+
+
+def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
+    from .store import MEASUREMENT_KEYS
+
+    S, R, N = len(config.shears), len(config.rotations), config.target.stamp_size
+    arrays = {"noiseless": np.full((n, S, R, N, N), np.nan, np.float32)}
+    for key in MEASUREMENT_KEYS:
+        fill = NOT_SIMULATED if key == "flag" else np.nan
+        dtype = np.uint32 if key == "flag" else np.float64
+        arrays[key] = np.full((n, S, R), fill, dtype)
+        if realizations:
+            arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
+    if realizations:
+        arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
+    for key in ("band_limit_excess", "edge_ratio"):
+        arrays[key] = np.full((n, S, R), np.nan)
+    arrays["r_half"] = np.full(n, np.nan)
+    arrays["counts"] = np.full(n, np.nan)
+    arrays["ideal_size"] = np.zeros(n, np.int32)
+    arrays["galaxy_flag"] = np.zeros(n, np.uint32)
+    arrays["completed"] = np.ones(n, bool)
+    return arrays
+
+
+def process_batch(bounds, config_json: str, store_path: str) -> dict:
+    """Simulate, measure and store the galaxies ``bounds = (start, stop)`` of a run.
+
+    Runs on a worker.  Writes the batch's chunks of every array in the store
+    (``completed`` last) and returns a small table.
+
+    Returns
+    -------
+    dict
+        ``start, stop``; ``ident`` (n,), ``galaxy_flag`` (n,), ``n_image_flags``
+        (n,: noiseless images with a non-zero measurement flag), ``errors``
+        (list of (ident, message)), ``seconds``, ``pid``.
+    """
+    from .store import MEASUREMENT_KEYS, write_region
+
+    t0 = time.perf_counter()
+    start, stop = int(bounds[0]), int(bounds[1])
+    config, target, noise, jac, psf_image = _setup(config_json)
+    catalog = _catalog(config.catalog)
+    rows = run_rows(config, len(catalog))[start:stop]
+    n = stop - start
+    nr = noise.realizations if noise.kind != "none" else 0
+    arrays = _empty_batch(config, n, nr)
+    errors = []
+    for k, (galaxy, message) in enumerate(_read_galaxies(catalog, rows)):
+        if galaxy is None:
+            arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
+            errors.append((int(catalog.ids[rows[k]]), message))
+            continue
+        try:
+            res = _simulate_galaxy(galaxy, config, target, noise, jac, psf_image)
+        except (InputError, BandLimitError, DataError) as exc:
+            arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
+            errors.append((galaxy.ident, str(exc)))
+            continue
+        except Exception as exc:  # noqa: BLE001 - one galaxy must not kill the run
+            arrays["galaxy_flag"][k] = GALAXY_FLAGS["FAILED"]
+            last = traceback.extract_tb(exc.__traceback__)[-1]
+            errors.append((galaxy.ident, f"{type(exc).__name__}: {exc} ({Path(last.filename).name}:{last.lineno})"))
+            continue
+        arrays["galaxy_flag"][k] = res["flag"]
+        for key in ("r_half", "counts", "ideal_size"):
+            arrays[key][k] = res[key]
+        arrays["band_limit_excess"][k] = res["band_limit_excess"]
+        if "noiseless" not in res:
+            continue
+        arrays["noiseless"][k] = res["noiseless"]
+        arrays["edge_ratio"][k] = res["edge_ratio"]
+        for key in MEASUREMENT_KEYS:
+            value = np.asarray(res["m"][key])
+            arrays[key][k] = value[:, :, 0]
+            if nr:
+                arrays[f"{key}_noisy"][k] = value[:, :, 1:]
+        if nr:
+            arrays["noisy"][k] = res["noisy"]
+    write_region(store_path, start, arrays)
+    return {
+        "start": start,
+        "stop": stop,
+        "ident": catalog.ids[rows].astype(np.int64),
+        "galaxy_flag": arrays["galaxy_flag"].copy(),
+        "n_image_flags": (arrays["flag"] != 0).reshape(n, -1).sum(axis=1),
+        "errors": errors,
+        "seconds": time.perf_counter() - t0,
+        "pid": os.getpid(),
+    }
+
+
+# ------------------------------------------------------------------ client side
+
+def package_versions() -> dict:
+    """Versions of Python and the packages that determine the numbers."""
+    from importlib import metadata
+
+    from . import __version__
+
+    versions = {"shera_dask": __version__, "python": platform.python_version()}
+    for name in ("numpy", "scipy", "astropy", "finufft", "dask", "distributed", "zarr", "xarray", "galsim"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return versions
+
+
+@dataclass
+class RunSummary:
+    """What a run did; ``str(summary)`` is the text the command line prints.
+
+    Attributes
+    ----------
+    store : str
+        Path of the Zarr store.
+    n_galaxies, n_batches : int
+        Size of the run.
+    n_computed, n_skipped : int
+        Batches computed now / found complete (``resume``).
+    n_flagged : int
+        Galaxies with a non-zero ``galaxy_flag``.
+    flag_counts : dict
+        Galaxies per :data:`GALAXY_FLAGS` bit.
+    n_images : int
+        Images per galaxy (noiseless + noisy).
+    seconds : float
+        Wall-clock time of the run (planning to consolidation).
+    dashboard : str or None
+        Dask dashboard address.
+    errors : list of (ident, message)
+        Galaxies that failed in this invocation.
+    calibration : object or None
+        Result of :func:`shera_dask.calibration.fit_shear_bias` when available.
+    calibration_error : str or None
+        Why the calibration could not be computed.
+    timings : dict
+        Seconds spent in ``plan`` (store creation), ``compute`` (the batches, including
+        cluster start-up when :func:`run` starts its own), ``finalize`` and ``calibration``.
+    """
+
+    store: str
+    n_galaxies: int
+    n_batches: int
+    n_computed: int
+    n_skipped: int
+    n_flagged: int
+    flag_counts: dict
+    n_images: int
+    seconds: float
+    dashboard: str | None = None
+    errors: list = field(default_factory=list)
+    calibration: object = None
+    calibration_error: str | None = None
+    timings: dict = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        lines = [
+            f"shera-dask run: {self.n_galaxies} galaxies x {self.n_images} images in {self.seconds:.1f} s "
+            f"({self.n_computed} batches computed, {self.n_skipped} already complete)",
+            f"  flagged galaxies: {self.n_flagged}"
+            + (" (" + ", ".join(f"{k.lower()} {v}" for k, v in self.flag_counts.items() if v) + ")"
+               if self.n_flagged else ""),
+            f"  store: {self.store}",
+            f"  open it: python -c \"import xarray as xr; ds = xr.open_zarr('{self.store}'); print(ds)\"",
+        ]
+        for ident, message in self.errors[:5]:
+            lines.append(f"  galaxy {ident}: {message}")
+        if len(self.errors) > 5:
+            lines.append(f"  ... and {len(self.errors) - 5} more galaxy errors")
+        if self.calibration is not None:
+            lines.append("  shear calibration (noiseless, default cuts):")
+            lines.extend("    " + line for line in _calibration_table(self.calibration).splitlines())
+        elif self.calibration_error:
+            lines.append(f"  shear calibration not computed: {self.calibration_error}")
+        return "\n".join(lines)
+
+
+def _calibration_table(result) -> str:
+    try:
+        m = {k: float(result[k]) for k in ("m1", "m2", "c1", "c2", "m1_err", "m2_err", "c1_err", "c2_err")}
+        n = int(result["n_galaxies"])
+    except Exception:  # noqa: BLE001 - an unexpected result type is shown as it is
+        return str(result)
+    return (f"m1 = {m['m1']:+.2e} +- {m['m1_err']:.1e}   c1 = {m['c1']:+.2e} +- {m['c1_err']:.1e}\n"
+            f"m2 = {m['m2']:+.2e} +- {m['m2_err']:.1e}   c2 = {m['c2']:+.2e} +- {m['c2_err']:.1e}\n"
+            f"({n} galaxies)")
+
+
+def _layout(config: RunConfig, catalog, noise):
+    from .store import CATALOG_COLUMNS, StoreLayout
+
+    rows = run_rows(config, len(catalog))
+    return StoreLayout(
+        ids=catalog.ids[rows].astype(np.int64),
+        shears=np.asarray(config.shears, float).reshape(-1, 2),
+        rotations=np.asarray(config.rotations, float),
+        realizations=noise.realizations if noise.kind != "none" else 0,
+        stamp_size=config.target.stamp_size,
+        batch_size=config.batch_size,
+        catalog={k: np.asarray(catalog.table[k], float)[rows] for k in CATALOG_COLUMNS},
+        catalog_index=rows,
+    )
+
+
+def _root_attrs(config: RunConfig, target, noise, psf_image) -> dict:
+    from .moments import measure_arrays
+
+    psf_m = measure_arrays(psf_image[None], psf_image, sky_variance=0.0)
+    return {
+        "config": config.to_json(),
+        "versions": package_versions(),
+        "seed": config.seed,
+        "title": "shera-dask reconvolved COSMOS galaxies and their shape measurements",
+        "target_psf": json.dumps(target.describe(), default=str),
+        "pixel_scale": target.scale,
+        "psf_sigma": float(psf_m["sigma"][0]),
+        "psf_e1": float(psf_m["e1"][0]),
+        "psf_e2": float(psf_m["e2"][0]),
+        "measurement_sky_variance": noise.pixel_variance,
+        "galaxy_flag_bits": json.dumps(GALAXY_FLAGS),
+        "image_flag_not_simulated": NOT_SIMULATED,
+        "noise_seeding": "numpy.random.SeedSequence((seed, galaxy, shear * n_rotation + rotation, realization))",
+    }
+
+
+def _check_resume(path, config: RunConfig) -> None:
+    from .store import store_attrs
+
+    attrs = store_attrs(path)
+    try:
+        stored = RunConfig.from_dict(json.loads(attrs["config"]), check=False).science_dict()
+    except (KeyError, ValueError, SheraError):
+        raise ConfigError(f"cannot resume {str(path)!r}: its configuration record is unreadable") from None
+    current = config.science_dict()
+    differ = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
+    if differ:
+        detail = "; ".join(f"{k}: store {stored.get(k)!r}, now {current.get(k)!r}" for k in differ[:3])
+        raise ConfigError(f"cannot resume {str(path)!r} with a different configuration ({detail})")
+
+
+def _open_client(config: RunConfig, quiet: bool):
+    from .cluster import open_client
+
+    return open_client(config.cluster_config(), quiet=quiet)
+
+
+def _compute(client, todo, config_json, store_path, progress: bool):
+    import dask.bag as db
+
+    bag = db.from_sequence(todo, partition_size=1).map(process_batch, config_json, store_path)
+    future = client.compute(bag)
+    if progress:
+        from distributed import progress as show_progress
+
+        show_progress(future)
+        print(file=sys.stderr)
+    return future.result()
+
+
+def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
+        client=None) -> RunSummary:
+    """Run (or complete) a simulation and write its Zarr store ``config.out``.
+
+    Parameters
+    ----------
+    config : RunConfig
+        The run (``load_config`` reads one from YAML).
+    resume : bool
+        Complete an existing store of the same configuration, skipping its
+        finished batches.
+    overwrite : bool
+        Replace an existing shera-dask store at ``config.out``.
+    progress : bool
+        Print the dashboard address and a progress bar to the terminal.
+    client : distributed.Client, optional
+        Use this client; by default a cluster is started from ``config.cluster``
+        (:func:`shera_dask.cluster.open_client`) and closed at the end.
+
+    Returns
+    -------
+    RunSummary
+
+    Raises
+    ------
+    ConfigError
+        Bad configuration, an existing output without ``resume``/``overwrite``,
+        a resume with a different configuration, an unreachable scheduler.
+    """
+    from .catalog import open_catalog
+    from .store import completed_mask, create_store, finalize, open_results, prepare_output
+
+    t0 = time.perf_counter()
+    if not isinstance(config, RunConfig):
+        config = RunConfig.from_dict(config)
+    config.validate()
+    store_path = str(Path(config.out).expanduser().resolve())
+    action = prepare_output(store_path, resume=resume, overwrite=overwrite)
+    catalog = open_catalog(config.catalog)
+    target = config.target_psf()
+    noise = config.noise_config()
+    layout = _layout(config, catalog, noise)
+    if layout.n_galaxies == 0:
+        raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+    if action == "resume":
+        _check_resume(store_path, config)
+    else:
+        psf_image = target.image(config.target.stamp_size)
+        create_store(store_path, layout, _root_attrs(config, target, noise, psf_image))
+    batches = layout.batches()
+    done = completed_mask(store_path)
+    todo = [b for b in batches if not done[b[0]:b[1]].all()]
+    config_json = config.to_json()
+    t_plan = time.perf_counter()
+
+    tables: list = []
+    dashboard = None
+    if todo:
+        if client is None:
+            with _open_client(config, quiet=not progress) as own:
+                dashboard = _dashboard(own)
+                tables = _compute(own, todo, config_json, store_path, progress)
+        else:
+            dashboard = _dashboard(client)
+            if progress:
+                print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
+            tables = _compute(client, todo, config_json, store_path, progress)
+    t_compute = time.perf_counter()
+    finalize(store_path)
+    t_finalize = time.perf_counter()
+
+    ds = open_results(store_path)
+    flags = np.asarray(ds["galaxy_flag"].values)
+    nr = layout.realizations
+    summary = RunSummary(
+        store=store_path,
+        n_galaxies=layout.n_galaxies,
+        n_batches=len(batches),
+        n_computed=len(todo),
+        n_skipped=len(batches) - len(todo),
+        n_flagged=int(np.count_nonzero(flags)),
+        flag_counts={name: int(np.count_nonzero(flags & bit)) for name, bit in GALAXY_FLAGS.items()},
+        n_images=len(config.shears) * len(config.rotations) * (1 + nr),
+        seconds=0.0,
+        dashboard=dashboard,
+        errors=[e for t in tables for e in t["errors"]],
+    )
+    summary.calibration, summary.calibration_error = _calibrate(ds, config)
+    summary.seconds = time.perf_counter() - t0
+    summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
+                       "calibration": t0 + summary.seconds - t_finalize}
+    return summary
+
+
+def _dashboard(client):
+    try:
+        from .cluster import dashboard_link
+
+        return dashboard_link(client)
+    except Exception:  # noqa: BLE001 - the dashboard is a convenience
+        return None
+
+
+def _calibrate(ds, config: RunConfig):
+    """m/c fit of the noiseless measurements when the calibration module is there."""
+    try:
+        from . import calibration
+    except ImportError:
+        return None, None
+    if not hasattr(calibration, "fit_shear_bias") or len(config.rotations) != 2:
+        return None, None
+    try:
+        return calibration.fit_shear_bias(ds), None
+    except SheraError as exc:
+        return None, str(exc)

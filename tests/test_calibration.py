@@ -1,0 +1,355 @@
+"""Tests of shera_dask.calibration: exact shear algebra, estimator, fits, cuts, e_rms, trends, `fit` CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from shera_dask import calibration as cal
+from shera_dask import store
+from shera_dask.cli import main
+from shera_dask.errors import DataError, InputError
+
+M_TRUE, C_TRUE = -0.02, 3e-4
+
+
+def _moment_distortion(e, g):
+    """Independent truth: shear the moment matrix M' = A M A^T and read its distortion."""
+    e, g = np.asarray(e, complex), np.asarray(g, complex)
+    mxx, myy, mxy = (1 + e.real) / 2, (1 - e.real) / 2, e.imag / 2
+    m = np.stack([np.stack([mxx, mxy], -1), np.stack([mxy, myy], -1)], -2)
+    g1, g2 = np.broadcast_arrays(g.real, g.imag)
+    a = np.stack([np.stack([1 + g1, g2], -1), np.stack([g2, 1 - g1], -1)], -2)  # x_obs = A x_int
+    mo = a @ m @ np.swapaxes(a, -1, -2)
+    tr = mo[..., 0, 0] + mo[..., 1, 1]
+    return (mo[..., 0, 0] - mo[..., 1, 1] + 2j * mo[..., 0, 1]) / tr
+
+
+def _random_shapes(rng, n, emax=0.95):
+    return np.sqrt(rng.uniform(0, emax ** 2, n)) * np.exp(1j * rng.uniform(0, 2 * np.pi, n))
+
+
+@pytest.fixture(scope="module")
+def exact_ds():
+    return cal.synthetic_measurements(3000, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=11)
+
+
+# --- exact shear algebra -----------------------------------------------------------------
+
+def test_sheared_distortion_equals_moment_matrix_shear():
+    rng = np.random.default_rng(1)
+    e = _random_shapes(rng, 2000)
+    g = _random_shapes(rng, 2000, emax=0.4)
+    got = cal.sheared_distortion(e, g)
+    assert np.abs(got - _moment_distortion(e, g)).max() < 1e-13
+    # positive g1 stretches along x: a round galaxy gets e1 = 2g/(1+g^2) > 0
+    assert cal.sheared_distortion(0, 0.05) == pytest.approx(2 * 0.05 / (1 + 0.05 ** 2), abs=1e-15)
+    # zero shear is the identity; the inverse shear undoes a shear
+    assert np.abs(cal.sheared_distortion(e, 0) - e).max() == 0
+    assert np.abs(cal.sheared_distortion(got, -g) - e).max() < 1e-13
+    # a 90-degree rotation flips the distortion
+    assert np.abs(cal.rotated_distortion(e, 90) + e).max() < 1e-15
+
+
+def test_pair_solver_recovers_exact_shears():
+    rng = np.random.default_rng(2)
+    n = 4000
+    e_int = _random_shapes(rng, n, emax=0.9)
+    g = _random_shapes(rng, n, emax=0.3)
+    for rot in ((0.0, 90.0), (0.0, 45.0), (10.0, 70.0)):
+        phases = np.exp(2j * np.deg2rad(rot))
+        obs = _moment_distortion(e_int[:, None] * phases, g[:, None])
+        g_hat, e_hat, ok = cal.solve_pair_shears(obs, rot)
+        assert ok.all()
+        assert np.abs(g_hat - g).max() < 1e-8, rot
+        assert np.abs(e_hat - e_int).max() < 1e-8, rot
+
+
+def test_pair_solver_flags_bad_input():
+    obs = np.array([[0.1 + 0.1j, -0.05 - 0.1j], [np.nan, 0.2], [0.1, 0.3]])
+    g, e, ok = cal.solve_pair_shears(obs, (0, 90))
+    assert ok[0] and not ok[1] and np.isnan(g[1]) and np.isnan(e[1])
+    with pytest.raises(InputError):
+        cal.solve_pair_shears(obs, (0, 180))
+    with pytest.raises(InputError):
+        cal.solve_pair_shears(obs[:, :1], (0,))
+
+
+def test_linear_and_quadratic_fit_are_exact():
+    g = cal.ring_shears()[:, 0]
+    m, c, q = -0.03, 2e-4, 0.7
+    assert cal.linear_fit(g, g + m * g + c) == pytest.approx([m, c], abs=1e-14)
+    assert cal.linear_fit(g, g + m * g + c + q * g ** 2, quadratic=True) == pytest.approx([m, c, q], abs=1e-11)
+    with pytest.raises(InputError):
+        cal.linear_fit(np.full(5, 0.01), np.zeros(5))
+
+
+# --- ensemble estimator and fits ---------------------------------------------------------
+
+def test_fit_recovers_m_and_c_within_bootstrap_errors(exact_ds):
+    res = cal.fit_shear_bias(exact_ds, n_bootstrap=400, seed=0)
+    d = cal.shear_bias_dict(res)
+    for a in ("1", "2"):
+        # errors small enough for the test to mean something ...
+        assert d[f"m{a}_err"] < 4e-3 and d[f"c{a}_err"] < 1e-5
+        # ... and the truth within 3 sigma
+        assert abs(d[f"m{a}"] - M_TRUE) < 3 * d[f"m{a}_err"], d
+        assert abs(d[f"c{a}"] - C_TRUE) < 3 * d[f"c{a}_err"], d
+    assert d["n_galaxies"] == int((exact_ds["R2"].isel(shear=0, rotation=0) > 1 / 3).sum())
+    # same seed, same numbers; different seed, different bootstrap
+    again = cal.fit_shear_bias(exact_ds, n_bootstrap=400, seed=0)
+    assert float(again["m1_err"]) == float(res["m1_err"])
+    assert float(cal.fit_shear_bias(exact_ds, n_bootstrap=400, seed=1)["m1_err"]) != float(res["m1_err"])
+
+
+def test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term():
+    # Every galaxy in 4 orientations (x 2 rotations): <e1^2> = <e2^2> exactly, so only the
+    # estimator's own second-order error is left.  Expanding E:shearest with the exact
+    # response for |e_int| = E: the pair sum gives g (1 + a_num |g|^2) with
+    # a_num = -1 + 4 <E^2 (1/2 - 3 E^2/8)> / s, s = 1 - <E^2>/2, and e_rms^2 measured on the
+    # sheared images is larger by 2 <|g|^2> <1 - 5 E^2/2 + 3 E^4/2>, which lowers S_sh.
+    parts = [cal.synthetic_measurements(500, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=4,
+                                        rotations=(th, th + 90.0)).assign_coords(rotation=[0.0, 90.0])
+             for th in (0.0, 45.0)]
+    ring = xr.concat(parts, "galaxy").assign_coords(galaxy=np.arange(1000))
+    res = cal.fit_shear_bias(ring, n_bootstrap=50)
+    sel = ring["R2"].isel(shear=0, rotation=0).values > 1 / 3
+    e2 = (ring["e_int1"] ** 2 + ring["e_int2"] ** 2).values[sel]
+    s = 1 - e2.mean() / 2
+    g = cal.ring_shears() * (1 + M_TRUE)
+    g_sq = (g ** 2).sum(1)
+    a_num = -1 + 4 * np.mean(e2 * (0.5 - 3 * e2 / 8)) / s
+    shift = 2 * g_sq.mean() * np.mean(1 - 2.5 * e2 + 1.5 * e2 ** 2) / s
+    for a, comp in (("1", 0), ("2", 1)):
+        cubic = a_num * np.sum(g[:, comp] ** 2 * g_sq) / np.sum(g[:, comp] ** 2)
+        predicted = M_TRUE + (1 + M_TRUE) * (cubic + shift)
+        assert abs(predicted - M_TRUE) > 3e-4  # the effect is there ...
+        assert abs(float(res[f"m{a}"]) - predicted) < 0.15 * abs(predicted - M_TRUE)  # ... as predicted
+        assert abs(float(res[f"c{a}"]) - C_TRUE) < 1e-5
+    # with a single orientation the finite-sample <e1^2> != <e2^2> dominates instead
+    single = cal.fit_shear_bias(parts[0], n_bootstrap=50)
+    assert abs(float(single["m1"]) - float(single["m2"])) > 10 * abs(float(res["m1"]) - float(res["m2"]))
+
+
+def test_bootstrap_errors_match_scatter_between_samples():
+    ms, errs = [], []
+    for seed in range(16):
+        ds = cal.synthetic_measurements(400, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=100 + seed)
+        r = cal.fit_shear_bias(ds, n_bootstrap=200, seed=seed)
+        ms += [float(r["m1"]), float(r["m2"])]
+        errs += [float(r["m1_err"]), float(r["m2_err"])]
+    ratio = np.std(ms, ddof=1) / np.mean(errs)
+    # 32 values: the sample std is good to ~13 %; allow 3 sigma either way
+    assert 0.6 < ratio < 1.4, ratio
+    assert abs(np.mean(ms) - M_TRUE) < 3 * np.std(ms) / np.sqrt(len(ms))
+
+
+def test_errors_shrink_as_one_over_sqrt_n():
+    small = cal.fit_shear_bias(cal.synthetic_measurements(750, m=(M_TRUE,) * 2, seed=7), n_bootstrap=300)
+    big = cal.fit_shear_bias(cal.synthetic_measurements(3000, m=(M_TRUE,) * 2, seed=8), n_bootstrap=300)
+    ratio = (float(big["m1_err"]) + float(big["m2_err"])) / (float(small["m1_err"]) + float(small["m2_err"]))
+    assert abs(ratio - 0.5) < 0.1, ratio
+
+
+# --- selection -------------------------------------------------------------------------
+
+def _corrupt(ds, rng, frac=0.05):
+    """Give a random subset of galaxies a reason to be cut, each with garbage shapes."""
+    ds = ds.copy(deep=True)
+    G = ds.sizes["galaxy"]
+    reasons = ["R2_rot", "flag", "edge", "galaxy_flag", "e_tot", "mag", "nan"]
+    picks = rng.choice(G, size=(len(reasons), int(frac * G)), replace=False)
+    for reason, idx in zip(reasons, picks):
+        ds["e1_corr"][idx] = 0.5  # large coherent garbage: would ruin the fit if kept
+        if reason == "R2_rot":
+            ds["R2"][idx, :, 1] = 0.3
+        elif reason == "flag":
+            ds["flag"][idx, 3, 0] = 4
+        elif reason == "edge":
+            ds["edge_ratio"][idx, 5, 1] = 0.02
+        elif reason == "galaxy_flag":
+            ds["galaxy_flag"][idx] = 1
+        elif reason == "e_tot":
+            ds["e1_corr"][idx, 2, 0] = 2.5
+        elif reason == "mag":
+            ds["mag"][idx] = 23.0
+        elif reason == "nan":
+            ds["e2_corr"][idx, 7, 1] = np.nan
+    return ds, np.unique(picks)
+
+
+def test_cuts_remove_each_failure_and_restore_the_fit(exact_ds):
+    rng = np.random.default_rng(5)
+    bad, picked = _corrupt(exact_ds, rng)
+    cuts = cal.Cuts.noiseless(mag_max=22.5)
+    mask = cal.selection_mask(bad, cuts)
+    assert mask.dims == ("galaxy", "shear")
+    expected = np.asarray(exact_ds["R2"].isel(shear=0, rotation=0) > 1 / 3)
+    expected[picked] = False
+    assert (mask.all("shear").values == expected).all()
+    res = cal.fit_shear_bias(bad, cuts=cuts, n_bootstrap=200)
+    assert abs(float(res["m1"]) - M_TRUE) < 3 * float(res["m1_err"])
+    assert abs(float(res["c1"]) - C_TRUE) < 3 * float(res["c1_err"])
+    # the garbage galaxies matter: with only the R2 cut the e_tot outliers and flags leak in
+    loose = cal.Cuts(sigma_gamma_max=None, e_tot_max=None, edge_ratio_max=None, measurement_flags=False,
+                     galaxy_flags=False)
+    leaky = cal.fit_shear_bias(bad.fillna(0.0), cuts=loose, n_bootstrap=50)
+    assert abs(float(leaky["c1"]) - C_TRUE) > 100 * float(res["c1_err"])
+    # per-shear selection keeps a galaxy in the shear sets where it passes
+    per_shear = cal.selection_mask(bad, cal.Cuts.noiseless(mag_max=22.5, all_shears=False))
+    assert int(per_shear.sum()) > int(mask.sum())
+
+
+def test_cuts_validation_and_missing_data(exact_ds):
+    with pytest.raises(InputError, match="unknown selection cut"):
+        cal.Cuts.from_dict({"r2min": 0.3})
+    assert cal.Cuts.from_dict(cal.Cuts.noisy().to_dict()) == cal.Cuts.noisy()
+    with pytest.raises(DataError, match="lacks"):
+        cal.fit_shear_bias(exact_ds.drop_vars("e1_corr"))
+    with pytest.raises(DataError, match="realization"):
+        cal.fit_shear_bias(exact_ds, noisy=True)
+    with pytest.raises(DataError, match="two rotations"):
+        cal.fit_shear_bias(exact_ds.isel(rotation=[0]))
+    with pytest.raises(DataError, match="pass the selection"):
+        cal.fit_shear_bias(exact_ds, cuts=cal.Cuts.noiseless(r2_min=0.99))
+    with pytest.raises(InputError):
+        cal.fit_shear_bias(exact_ds, n_bootstrap=1)
+
+
+def test_images_are_never_read(exact_ds):
+    import dask.array as da
+
+    def boom(block):
+        raise AssertionError("the calibration read image pixels")
+
+    lazy = da.zeros((exact_ds.sizes["galaxy"], 14, 2, 8, 8), chunks=(500, 14, 2, 8, 8)).map_blocks(boom, dtype=float)
+    ds = exact_ds.chunk({"galaxy": 500}).assign(noiseless=(("galaxy", "shear", "rotation", "y", "x"), lazy))
+    res = cal.fit_shear_bias(ds, n_bootstrap=20)
+    assert np.isfinite(float(res["m1"]))
+
+
+# --- noisy shapes --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def noisy_ds():
+    return cal.synthetic_measurements(3000, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), n_realizations=2, seed=21)
+
+
+def test_noise_subtracted_erms_is_unbiased(noisy_ds):
+    e1, e2, sig, w_cosmos, mask, _ = cal._calibration_arrays(noisy_ds, True, cal.Cuts.noisy())
+    t1 = np.broadcast_to(noisy_ds["e1_corr"].values[..., None], e1.shape)
+    t2 = np.broadcast_to(noisy_ds["e2_corr"].values[..., None], e2.shape)
+    w = cal.pair_weights(w_cosmos, sig, 0.3)
+    truth = cal.rms_distortion(t1, t2, w, mask) ** 2
+    sub = cal.rms_distortion(e1, e2, w, mask, sig) ** 2
+    raw = cal.rms_distortion(e1, e2, w, mask) ** 2
+    # per image: (e+n)^2 - 2 s^2 - e^2 = 2 e.n + |n|^2 - 2 s^2, variance 4|e|^2 s^2 + 4 s^4
+    wi = np.where(mask, w, 0)[:, :, None, :] * np.ones(e1.shape)
+    var = 4 * (t1 ** 2 + t2 ** 2) * sig ** 2 + 4 * sig ** 4
+    sd = 0.5 * np.sqrt(np.sum(wi ** 2 * var)) / wi.sum()
+    assert abs(sub - truth) < 3 * sd, (sub, truth, sd)
+    assert raw - truth > 20 * sd  # without the subtraction the noise inflates e_rms
+
+
+def test_noisy_fit_recovers_m_and_c(noisy_ds):
+    res = cal.fit_shear_bias(noisy_ds, noisy=True, n_bootstrap=300)
+    quiet = cal.fit_shear_bias(noisy_ds, noisy=False, n_bootstrap=300)
+    assert res.attrs["noisy"] == 1 and json.loads(res.attrs["cuts"])["sigma_gamma_max"] == 0.21
+    for a in ("1", "2"):
+        err = float(res[f"m{a}_err"])
+        assert float(quiet[f"m{a}_err"]) < err < 0.02
+        assert abs(float(res[f"m{a}"]) - M_TRUE) < 3 * err
+        assert abs(float(res[f"c{a}"]) - C_TRUE) < 3 * float(res[f"c{a}_err"])
+    # the sigma_gamma cut acts on the noisy sigma_e
+    strict = cal.selection_mask(noisy_ds, cal.Cuts.noisy(sigma_gamma_max=0.1), noisy=True)
+    sig = noisy_ds["sigma_e_noisy"].isel(shear=0, rotation=0, realization=0).values
+    r2 = noisy_ds["R2"].isel(shear=0, rotation=0).values
+    assert (strict.isel(shear=0, realization=0).values == ((sig / 2 < 0.1) & (r2 > 1 / 3))).all()
+
+
+# --- per-galaxy shears and trends ------------------------------------------------------
+
+def test_per_galaxy_shears_and_trend_in_r2():
+    def m_of_r2(r2):
+        return -0.06 * (r2 - 0.3) * (1.0 - r2) * 4
+
+    ds = cal.synthetic_measurements(1500, c=(C_TRUE, -C_TRUE), m_of_r2=m_of_r2, seed=3)
+    sh = cal.per_galaxy_shears(ds)
+    assert bool(sh["converged"].all())
+    r2 = ds["R2"].isel(shear=0, rotation=0).values
+    g_true = ds["g1"].values[None, :] * (1 + m_of_r2(r2))[:, None] + C_TRUE
+    assert np.abs(sh["g1_hat"].values - g_true).max() < 1e-8
+    e_int = ds["e_int1"].values + 1j * ds["e_int2"].values
+    assert np.abs(sh["e1_int"].values - e_int.real[:, None]).max() < 1e-8
+    bias = cal.per_galaxy_bias(sh)
+    assert np.abs(bias["m1"].values - m_of_r2(r2)).max() < 1e-7
+    assert np.abs(bias["c2"].values + C_TRUE).max() < 1e-8
+
+    trends = cal.shear_bias_trends(ds)
+    t = trends["R2"]
+    edges = t["R2_edges"].values
+    sel = r2 > 1 / 3
+    for b in range(len(edges) - 1):
+        inb = sel & (r2 >= edges[b]) & (r2 < edges[b + 1])
+        assert int(t["count"][b]) == inb.sum()
+        if inb.any():
+            assert float(t["mean"][b]) == pytest.approx(m_of_r2(r2[inb]).mean(), abs=1e-8)
+            assert float(t["median"][b]) == pytest.approx(np.median(m_of_r2(r2[inb])), abs=1e-8)
+    # |e| trend uses the solved intrinsic shapes, Sersic n the catalogue column
+    assert set(trends) == {"galaxies", "R2", "e", "sersic_n"}
+    assert int(trends["e"]["count"].sum()) == sel.sum()
+    # no trend in |e| was put in: every bin is consistent with the overall mean
+    e_tr = trends["e"]
+    full = e_tr["count"] > 20
+    overall = m_of_r2(r2[sel]).mean()
+    assert (np.abs(e_tr["mean"][full] - overall) < 4 * e_tr["mean_err"][full]).all()
+
+
+def test_erms_vs_magnitude_matches_direct_computation(noisy_ds):
+    em = cal.erms_vs_magnitude(noisy_ds, edges=[18, 19, 20, 21, 22])
+    mag = noisy_ds["mag"].values
+    mask = cal.selection_mask(noisy_ds, cal.Cuts.noisy(), noisy=True).values  # (G, S, N)
+    for b, (lo, hi) in enumerate([(18, 19), (19, 20), (20, 21), (21, 22)]):
+        gal = (mag >= lo) & (mag < hi) & mask.any(axis=(1, 2))
+        e = noisy_ds["e1_corr"].values[gal] ** 2 + noisy_ds["e2_corr"].values[gal] ** 2
+        # noiseless: unit catalogue weights, sigma_e = 0 -> equal weights
+        assert float(em["e_rms_noiseless"][b]) == pytest.approx(np.sqrt(0.5 * e.mean()), rel=1e-12)
+        assert int(em["count"][b]) == gal.sum()
+    diff = em["e_rms_noisy"] - em["e_rms_noiseless"]
+    assert (em["e_rms_noisy_raw"] > em["e_rms_noisy"]).all()
+    assert float(np.abs(diff).max()) < 0.02  # per bin ~750 galaxies x 56 noisy images
+
+
+# --- command line ------------------------------------------------------------------------
+
+def _write_store(ds, path):
+    ds = ds.copy()
+    ds.attrs[store.STORE_MARKER] = store.LAYOUT_VERSION
+    ds.to_zarr(str(path), mode="w", consolidated=False)
+    store.finalize(path)
+    return path
+
+
+def test_fit_command_json_and_stored_group(tmp_path, capsys, noisy_ds):
+    path = _write_store(noisy_ds.isel(galaxy=slice(0, 600)), tmp_path / "run.zarr")
+    assert main(["fit", str(path), "--json", "--bootstrap", "100"]) == 0
+    out = capsys.readouterr().out
+    d = json.loads(out)  # exactly one JSON object
+    assert set(cal.RESULT_KEYS) <= set(d)
+    assert isinstance(d["n_galaxies"], int) and d["noisy"] is False
+    direct = cal.shear_bias_dict(cal.fit_shear_bias(noisy_ds.isel(galaxy=slice(0, 600)), n_bootstrap=100))
+    assert d["m1"] == pytest.approx(direct["m1"], rel=1e-12)
+    saved = xr.open_zarr(str(path), group="calibration/noiseless")
+    assert float(saved["m1"]) == pytest.approx(d["m1"], rel=1e-12)
+    # noisy table, and the measurements are still readable
+    assert main(["fit", str(path), "--noisy", "--bootstrap", "50", "--mag-max", "21.5"]) == 0
+    table = capsys.readouterr().out
+    assert "m1" in table and "c2" in table and "noisy" in table and "mag_max=21.5" in table
+    assert "e1_corr" in store.open_results(path)
+    assert xr.open_zarr(str(path), group="calibration/noisy").attrs["noisy"] == 1
+
+
+def test_fit_command_errors(tmp_path, capsys):
+    assert main(["fit", str(tmp_path / "missing.zarr")]) == 2
+    assert "error" in capsys.readouterr().err

@@ -1,0 +1,438 @@
+"""Tests of shera_dask.catalog: readers of the bundled real galaxies, laziness, errors."""
+
+from __future__ import annotations
+
+import importlib.resources
+import os
+import pathlib
+import pickle
+import shutil
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from shera_dask import catalog as cat_mod
+from shera_dask.catalog import (
+    Catalog,
+    PSFNormalisationWarning,
+    bundled_path,
+    cosmos_noise_correlation,
+    open_catalog,
+    parametric_fits,
+    parse_path_hdu,
+    read_shera_galaxy,
+    read_stamp,
+)
+from shera_dask.errors import DataError, InputError, SheraError
+
+COSMOS = "cosmos/real_galaxy_catalog_26_extension_example.fits"
+SHERA_STEM = "shera/147246.0_150.416558_1.998697"
+
+
+@pytest.fixture(scope="module")
+def bundled() -> Catalog:
+    return open_catalog()
+
+
+@pytest.fixture(scope="module")
+def galaxies(bundled):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PSFNormalisationWarning)
+        return list(bundled)
+
+
+def _table(rel):
+    return fits.getdata(bundled_path(rel), 1)
+
+
+def _write_rgc(folder: pathlib.Path, images, psfs, **columns) -> pathlib.Path:
+    """A minimal RealGalaxyCatalog in ``folder`` with file names relative to it."""
+    fits.HDUList([fits.PrimaryHDU(images[0])] + [fits.ImageHDU(a) for a in images[1:]]).writeto(folder / "gal.fits")
+    fits.HDUList([fits.PrimaryHDU(psfs[0])] + [fits.ImageHDU(a) for a in psfs[1:]]).writeto(folder / "psf.fits")
+    n = len(images)
+    cols = [
+        fits.Column("IDENT", "K", array=columns.get("ident", np.arange(n) + 7)),
+        fits.Column("MAG", "D", array=np.full(n, 23.0)),
+        fits.Column("WEIGHT", "D", array=np.full(n, 0.5)),
+        fits.Column("GAL_FILENAME", "16A", array=["gal.fits"] * n),
+        fits.Column("PSF_FILENAME", "16A", array=["psf.fits"] * n),
+        fits.Column("GAL_HDU", "K", array=np.arange(n)),
+        fits.Column("PSF_HDU", "K", array=columns.get("psf_hdu", np.arange(n))),
+        fits.Column("PIXEL_SCALE", "D", array=np.full(n, 0.03)),
+        fits.Column("NOISE_VARIANCE", "D", array=np.full(n, 2e-6)),
+    ]
+    path = folder / "my_catalog.fits"
+    fits.BinTableHDU.from_columns(cols).writeto(path)
+    return path
+
+
+# ---------------------------------------------------------------- package data
+
+
+def test_bundled_path_uses_installed_package_data():
+    via_resources = pathlib.Path(str(importlib.resources.files("shera_dask.data") / COSMOS))
+    assert bundled_path(COSMOS) == via_resources
+    assert via_resources.is_file()
+    assert bundled_path("").is_dir() and (bundled_path("") / "README.md").is_file()
+    with pytest.raises(DataError, match="no_such_file.fits"):
+        bundled_path("cosmos/no_such_file.fits")
+
+
+def test_package_data_is_installed_with_the_package(tmp_path):
+    """Build the package as pip would (setuptools build_py, driven by pyproject.toml) into a
+    fresh folder and read the bundled sample from there, away from the source tree."""
+    repo = pathlib.Path(cat_mod.__file__).resolve().parents[1]
+    src = tmp_path / "src"
+    shutil.copytree(repo / "shera_dask", src / "shera_dask",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    shutil.copy(repo / "pyproject.toml", src)
+    (src / "README.md").write_text("stub\n")
+    build = tmp_path / "build"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "-q", "build_py", "-d", str(build)],
+                   cwd=src, env=env, check=True, capture_output=True)
+    probe = ("import warnings, shera_dask.catalog as c; warnings.simplefilter('ignore');"
+             "cat = c.open_catalog(); gals = list(cat); c.parametric_fits(); c.cosmos_noise_correlation();"
+             "c.open_catalog('cosmos23.5').psf(0);"
+             "print(c.__file__); print(c.bundled_path('')); print(len(gals))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, env={**env, "PYTHONPATH": str(build)},
+                         check=True, capture_output=True, text=True).stdout.split()
+    assert pathlib.Path(out[0]).is_relative_to(build)
+    assert pathlib.Path(out[1]) == build / "shera_dask" / "data"
+    assert out[2] == "107"
+    assert (build / "shera_dask" / "data" / "README.md").is_file()
+
+
+def test_bundled_sample_composition(bundled):
+    assert len(bundled) == 107
+    sources = bundled.table["source"]
+    counts = {s: int((sources == s).sum()) for s in np.unique(sources)}
+    assert counts == {"cosmos26": 100, "test100533": 1, "aegis": 5, "shera147246": 1}
+    assert bundled.ids.dtype == np.int64
+    assert len(np.unique(bundled.ids)) == len(bundled), "IDENTs must be unique across pieces"
+    assert 100533 in bundled.ids and 147246 in bundled.ids
+    for key in ("ident", "mag", "weight", "pixel_scale", "noise_variance", "r_half", "source"):
+        assert len(bundled.table[key]) == len(bundled)
+    # the pieces opened by name are the same rows
+    for name in ("cosmos26", "test100533", "aegis", "shera147246"):
+        piece = open_catalog(name)
+        np.testing.assert_array_equal(piece.ids, bundled.ids[sources == name])
+
+
+def test_duplicate_idents_are_refused():
+    a = open_catalog("aegis")
+    with pytest.raises(DataError, match="duplicate galaxy IDENTs.*23409"):
+        cat_mod._concat([a, a])
+
+
+# ---------------------------------------------------------------- pixels and metadata vs astropy
+
+
+def test_every_galaxy_matches_astropy(bundled, galaxies):
+    assert len(galaxies) == len(bundled)
+    opened = {}
+
+    def pixels(path, hdu):  # astropy directly, each file opened once
+        if path not in opened:
+            opened[path] = fits.open(path)
+        return opened[path][hdu].data
+
+    for i, gal in enumerate(galaxies):
+        (gfile, ghdu), (pfile, phdu) = bundled.image_location(i), bundled.psf_location(i)
+        raw_image = pixels(gfile, ghdu)
+        raw_psf = pixels(pfile, phdu).astype(np.float64)
+        assert gal.ident == bundled.ids[i]
+        assert gal.image.dtype == np.float64 and gal.psf.dtype == np.float64
+        np.testing.assert_array_equal(gal.image, raw_image.astype(np.float64))
+        assert gal.psf_sum == pytest.approx(raw_psf.sum(), rel=1e-14)
+        np.testing.assert_allclose(gal.psf, raw_psf / raw_psf.sum(), rtol=1e-14, atol=0)
+        assert abs(gal.psf.sum() - 1.0) < 1e-12
+        assert gal.pixel_scale == 0.03
+    for hdul in opened.values():
+        hdul.close()
+
+
+def test_specific_bundled_galaxies(bundled, galaxies):
+    by_id = {g.ident: g for g in galaxies}
+    g = by_id[100533]  # test_catalog entry 0: HDU 0 image, HDU 2 PSF (not the analytic entry 1)
+    np.testing.assert_array_equal(g.image, fits.getdata(bundled_path("cosmos/test_images.fits"), 0))
+    assert g.image.shape == (197, 67) and g.psf.shape == (39, 39)
+    assert g.meta["image_hdu"] == 0 and g.meta["psf_hdu"] == 2
+    g = by_id[147246]
+    assert g.image.shape == (543, 543) and g.psf.shape == (101, 101)
+    assert g.meta["sdss_psf_scale"] == 0.396 and g.meta["sdss_psf_bias"] == 1000
+    assert pathlib.Path(g.meta["sdss_psf"]) == bundled_path(SHERA_STEM + ".sdsspsf.fits")
+    assert [pathlib.Path(p).name for p in g.meta["shera_outputs"]] == [
+        "147246.0_150.416558_1.998697.g1_0.02.g2_0.00.fits"]
+
+
+def test_metadata_matches_catalogue_tables(bundled):
+    t = bundled.table
+    for name, rel, rows in (("cosmos26", COSMOS, slice(None)), ("aegis", "cosmos/AEGIS_F814w_catalog.fits", slice(None)),
+                            ("test100533", "cosmos/test_catalog.fits", slice(0, 1))):
+        raw = _table(rel)[rows]
+        sel = t["source"] == name
+        np.testing.assert_array_equal(t["ident"][sel], raw["IDENT"])
+        np.testing.assert_array_equal(t["mag"][sel], raw["MAG"])
+        np.testing.assert_array_equal(t["weight"][sel], raw["WEIGHT"])
+        np.testing.assert_array_equal(t["noise_variance"][sel], raw["NOISE_VARIANCE"])
+        np.testing.assert_allclose(t["pixel_scale"][sel], raw["PIXEL_SCALE"], rtol=1e-7)
+    # r_half: flux_radius of the *_fits.fits companion, matched by IDENT
+    fr = _table("cosmos/real_galaxy_catalog_26_extension_example_fits.fits")
+    lookup = dict(zip(fr["IDENT"].tolist(), fr["flux_radius"].tolist()))
+    sel = t["source"] == "cosmos26"
+    np.testing.assert_array_equal(t["r_half"][sel], [lookup[i] for i in t["ident"][sel]])
+    fr23 = _table("cosmos/real_galaxy_catalog_23.5_example_fits.fits")
+    assert t["r_half"][t["ident"] == 100533][0] == fr23["flux_radius"][fr23["IDENT"] == 100533][0]
+    assert np.isnan(t["r_half"][t["source"] == "aegis"]).all()
+    assert np.isnan(t["r_half"][t["ident"] == 147246]).all()
+    assert np.isnan(t["mag"][t["ident"] == 147246]).all()
+
+
+def test_stamp_shapes_from_headers(bundled, galaxies):
+    shapes = bundled.stamp_shapes()
+    np.testing.assert_array_equal(shapes, [g.image.shape for g in galaxies])
+
+
+# ---------------------------------------------------------------- soft bias and stamps
+
+
+def test_soft_bias_cast_before_subtracting(tmp_path):
+    values = np.array([[0, 943, 999, 1000], [1001, 1500, 32768, 65535]], dtype=np.uint16)
+    path = tmp_path / "psf_uint16.fits"
+    fits.PrimaryHDU(values).writeto(path)
+    assert fits.getheader(path)["BZERO"] == 32768  # stored like SDSS PSFs
+    out = read_stamp(path, bias=1000)
+    assert out.dtype == np.float64
+    np.testing.assert_array_equal(out, values.astype(np.float64) - 1000.0)
+    assert out[0, 1] == -57.0 and out[0, 0] == -1000.0
+
+    # the real SDSS PSF of galaxy 147246: uint16 with pixels below the bias of 1000
+    sdss = bundled_path(SHERA_STEM + ".sdsspsf.fits")
+    raw = fits.getdata(sdss)
+    assert raw.dtype == np.uint16 and raw.min() < 1000
+    psf = read_stamp(sdss, bias=1000)
+    np.testing.assert_array_equal(psf, raw.astype(np.float64) - 1000.0)
+    assert psf.min() < 0 and psf.max() < 30000
+
+
+def test_read_stamp_and_path_hdu_spec():
+    path = bundled_path("cosmos/test_images.fits")
+    np.testing.assert_array_equal(read_stamp(f"{path}:2"), fits.getdata(path, 2))
+    np.testing.assert_array_equal(read_stamp(path, 1), fits.getdata(path, 1).astype(np.float64))
+    assert parse_path_hdu("dir/file.fits:2") == (pathlib.Path("dir/file.fits"), 2)
+    assert parse_path_hdu("dir/file.fits[3]") == (pathlib.Path("dir/file.fits"), 3)
+    assert parse_path_hdu("file.fits") == (pathlib.Path("file.fits"), 0)
+    assert parse_path_hdu("file.fits", 4) == (pathlib.Path("file.fits"), 4)
+
+
+# ---------------------------------------------------------------- laziness and pickling
+
+
+def test_open_reads_no_pixels_until_galaxy(monkeypatch):
+    calls = []
+    real = cat_mod._stamp_from_hdul
+
+    def counting(hdul, index, path, bias=0.0):
+        calls.append((pathlib.Path(path).name, index))
+        return real(hdul, index, path, bias)
+
+    monkeypatch.setattr(cat_mod, "_stamp_from_hdul", counting)
+    cat = open_catalog()
+    assert calls == []
+    gal = cat.galaxy(3)
+    assert calls == [("real_galaxy_images_extension.fits", 3), ("real_galaxy_PSF_images_extension.fits", 3)]
+    assert gal.ident == cat.ids[3]
+
+
+def test_catalogue_without_image_files_opens(tmp_path):
+    # Only the catalogue (and its fits companion) is copied: opening must not need the pixels.
+    for rel in (COSMOS, COSMOS.replace(".fits", "_fits.fits")):
+        shutil.copy(bundled_path(rel), tmp_path)
+    cat = open_catalog(tmp_path / pathlib.Path(COSMOS).name)
+    assert len(cat) == 100 and np.isfinite(cat.table["r_half"]).all()
+    with pytest.raises(DataError, match=r"image file of galaxy 0 .*real_galaxy_images_extension\.fits"):
+        cat.galaxy(0)
+
+
+def test_pickle_is_small_and_reads_the_same(bundled, galaxies):
+    blob = pickle.dumps(bundled)
+    assert len(blob) < 64_000  # table + file list, no pixels or handles
+    clone = pickle.loads(blob)
+    j = int(np.flatnonzero(bundled.ids == 147246)[0])
+    np.testing.assert_array_equal(clone.galaxy(j).image, galaxies[j].image)
+    part = bundled.subset([j, 0])
+    assert len(pickle.dumps(part)) < len(blob) / 3
+    assert len(part._files) == 4  # unused files dropped
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(part)).galaxy(0).psf, galaxies[j].psf)
+
+
+def test_subset_and_indices(bundled):
+    sub = open_catalog(indices=[5, 2, 104])
+    np.testing.assert_array_equal(sub.ids, bundled.ids[[5, 2, 104]])
+    np.testing.assert_array_equal(sub.table["mag"], bundled.table["mag"][[5, 2, 104]])
+    mask = bundled.table["source"] == "aegis"
+    np.testing.assert_array_equal(bundled.subset(mask).ids, bundled.ids[mask])
+    np.testing.assert_array_equal(bundled.subset(slice(10, 20, 3)).ids, bundled.ids[10:20:3])
+    assert len(bundled.subset([])) == 0
+    assert bundled.index_of(100533) == int(np.flatnonzero(bundled.ids == 100533)[0])
+    with pytest.raises(InputError, match="out of range"):
+        bundled.subset([0, 107])
+    with pytest.raises(InputError, match="out of range for a catalogue of 107"):
+        bundled.galaxy(107)
+    with pytest.raises(InputError, match="IDENT 999999999"):
+        bundled.index_of(999999999)
+
+
+# ---------------------------------------------------------------- PSF normalisation warnings
+
+
+def test_psf_far_from_unit_sum_warns_and_is_recorded():
+    aegis = open_catalog("aegis")
+    with pytest.warns(PSFNormalisationWarning, match=r"galaxy 23409 \(aegis\).*0\.91"):
+        gal = aegis.galaxy(0)
+    assert 0.9 < gal.psf_sum < 0.95 and abs(gal.psf.sum() - 1) < 1e-12
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PSFNormalisationWarning)  # COSMOS PSFs sum to 0.98: no warning
+        open_catalog("cosmos26").galaxy(0)
+
+
+# ---------------------------------------------------------------- errors
+
+
+def test_missing_files_and_hdus():
+    with pytest.raises(DataError, match="nowhere.fits"):
+        open_catalog("/nonexistent/nowhere.fits")
+    with pytest.raises(DataError, match="neither a bundled sample"):
+        open_catalog("cosmos27")
+    path = bundled_path("cosmos/test_images.fits")
+    with pytest.raises(DataError, match=r"test_images\.fits has no HDU 9: it has 4 HDUs"):
+        read_stamp(path, 9)
+    with pytest.raises(DataError, match="not found"):
+        read_stamp("/nonexistent/x.fits")
+    # the bright 23.5 sample: metadata and PSFs bundled, images not
+    bright = open_catalog("cosmos23.5")
+    assert len(bright) == 100
+    psf, total = bright.psf(2)
+    raw = fits.getdata(bundled_path("cosmos/real_galaxy_PSF_images.fits"), 2)
+    np.testing.assert_allclose(psf, raw / raw.sum(), rtol=1e-14)
+    assert total == pytest.approx(raw.sum(), rel=1e-14)
+    with pytest.raises(DataError, match=r"galaxy 100027 \(cosmos23\.5\).*real_galaxy_images\.fits"):
+        bright.galaxy(0)
+    assert issubclass(DataError, SheraError)
+
+
+def test_bad_pixels_and_bad_psfs_name_the_galaxy(tmp_path):
+    good = np.ones((9, 9))
+    nan_image = good.copy()
+    nan_image[4, 4] = np.nan
+    zero_psf = np.zeros((5, 5))
+    path = _write_rgc(tmp_path, [good, nan_image, good, good * 2],
+                      [good / 81, good / 81, zero_psf, np.full((5, 5), np.inf)], ident=np.array([11, 12, 13, 14]))
+    cat = open_catalog(path)
+    assert cat.table["source"].tolist() == ["my_catalog"] * 4
+    gal = cat.galaxy(0)
+    assert gal.ident == 11 and gal.weight == 0.5 and gal.mag == 23.0 and gal.noise_variance == 2e-6
+    assert np.isnan(gal.r_half)
+    with pytest.raises(InputError, match=r"galaxy 12 \(my_catalog\) image: 1 non-finite"):
+        cat.galaxy(1)
+    with pytest.raises(InputError, match=r"galaxy 13 \(my_catalog\) PSF: pixel sum is 0"):
+        cat.galaxy(2)
+    with pytest.raises(InputError, match=r"galaxy 14 \(my_catalog\) PSF: 25 non-finite"):
+        cat.galaxy(3)
+
+
+def test_missing_hdu_in_catalogue_entry(tmp_path):
+    good = np.ones((9, 9))
+    path = _write_rgc(tmp_path, [good], [good], psf_hdu=np.array([5]))
+    with pytest.raises(DataError, match=r"psf\.fits has no HDU 5: it has 1 HDUs"):
+        open_catalog(path).galaxy(0)
+
+
+def test_not_a_real_galaxy_catalog(tmp_path):
+    path = tmp_path / "t.fits"
+    fits.BinTableHDU.from_columns([fits.Column("IDENT", "K", array=[1])]).writeto(path)
+    with pytest.raises(DataError, match="missing columns GAL_FILENAME"):
+        open_catalog(path)
+
+
+# ---------------------------------------------------------------- SHERA files
+
+
+def test_read_shera_galaxy_from_stem_file_or_folder(tmp_path):
+    stem = bundled_path(SHERA_STEM + "_masknoise.fits").with_name("147246.0_150.416558_1.998697")
+    a = read_shera_galaxy(stem)
+    b = read_shera_galaxy(bundled_path(SHERA_STEM + ".psf.fits"))
+    assert a.ident == b.ident == 147246
+    np.testing.assert_array_equal(a.image, fits.getdata(bundled_path(SHERA_STEM + "_masknoise.fits")))
+    raw_psf = fits.getdata(bundled_path(SHERA_STEM + ".psf.fits"))
+    np.testing.assert_allclose(a.psf, raw_psf / raw_psf.sum(), rtol=1e-14)
+    assert a.meta["ra"] == 150.416558 and a.meta["dec"] == 1.998697 and a.pixel_scale == 0.03
+    # a folder holding one SHERA galaxy (here a copy without the SDSS PSF)
+    for suffix in ("_masknoise.fits", ".psf.fits"):
+        shutil.copy(bundled_path(SHERA_STEM + suffix), tmp_path)
+    c = read_shera_galaxy(tmp_path)
+    np.testing.assert_array_equal(c.image, a.image)
+    assert c.meta["sdss_psf"] is None
+    assert len(open_catalog(tmp_path)) == 1
+    with pytest.raises(DataError, match="exactly one"):
+        read_shera_galaxy(tmp_path / "..")
+
+
+# ---------------------------------------------------------------- auxiliary data
+
+
+def test_cosmos_noise_correlation():
+    cf, scale = cosmos_noise_correlation()
+    raw = fits.getdata(bundled_path("cosmos/acs_I_unrot_sci_20_cf.fits"))
+    assert cf.shape == (81, 81) and cf.dtype == np.float64 and scale == 0.03
+    np.testing.assert_array_equal(cf, raw)
+    assert np.unravel_index(np.argmax(cf), cf.shape) == (40, 40)  # zero lag = variance
+    # a correlation function is point-symmetric: xi(d) = xi(-d)
+    np.testing.assert_allclose(cf, cf[::-1, ::-1], rtol=0, atol=1e-3 * cf.max())
+
+
+def test_parametric_fits_columns_and_documented_meanings():
+    p = parametric_fits()
+    raw = _table("cosmos/real_galaxy_catalog_23.5_example_fits.fits")
+    assert p["sersicfit"].shape == (100, 8) and p["bulgefit"].shape == (100, 16)
+    assert p["hlr"].shape == (100, 3) and p["flux"].shape == (100, 4) and p["fit_status"].shape == (100, 5)
+    np.testing.assert_array_equal(p["ident"], raw["IDENT"])
+    np.testing.assert_array_equal(p["ident"], open_catalog("cosmos23.5").ids)  # same order as the catalogue
+    # hlr is the circularised radius in arcsec: sqrt(q) * (major-axis radius in 0.03" pixels) * 0.03
+    s, b, use_b = p["sersicfit"], p["bulgefit"], p["use_bulgefit"] == 1
+    np.testing.assert_allclose(p["hlr"][:, 0], 0.03 * s[:, 1] * np.sqrt(s[:, 3]), rtol=1e-6)
+    np.testing.assert_allclose(p["hlr"][use_b, 2], 0.03 * b[use_b, 1] * np.sqrt(b[use_b, 3]), rtol=1e-6)
+    np.testing.assert_allclose(p["hlr"][use_b, 1], 0.03 * b[use_b, 9] * np.sqrt(b[use_b, 11]), rtol=1e-6)
+    np.testing.assert_allclose(p["flux"][use_b, 3], p["flux"][use_b, 1] + p["flux"][use_b, 2], rtol=1e-6)
+    np.testing.assert_array_equal(b[use_b, 2], 1.0)   # disk: n = 1
+    np.testing.assert_array_equal(b[use_b, 10], 4.0)  # bulge: n = 4
+    np.testing.assert_array_equal(p["sersic_n"], np.where(p["viable_sersic"] == 1, s[:, 2], np.nan))
+    assert np.isnan(p["bulge_hlr"][~use_b]).all() and (p["bulge_hlr"][use_b] > 0).all()
+    small = parametric_fits("cosmos26")
+    assert "flux_radius" in small and "sersicfit" not in small and len(small["ident"]) == 100
+
+
+# ---------------------------------------------------------------- command line
+
+
+def test_info_command(capsys):
+    from shera_dask.cli import main
+
+    assert main(["info", "aegis"]) == 0
+    out = capsys.readouterr().out
+    t = _table("cosmos/AEGIS_F814w_catalog.fits")
+    assert "5 galaxies" in out
+    assert f"{t['MAG'].min():.2f}" in out and f"{t['MAG'].max():.2f}" in out
+    # stamp sizes (longest side) min / median / max, here from the pixels themselves
+    sides = [max(fits.getdata(bundled_path(f"cosmos/{f}"), h).shape) for f, h in zip(t["GAL_FILENAME"], t["GAL_HDU"])]
+    assert f"{min(sides)} / {np.median(sides):g} / {max(sides)}" in out
+    assert main(["info", "cosmos23.5"]) == 0  # images not bundled: sizes unknown, the rest printed
+    out = capsys.readouterr().out
+    assert "100 galaxies" in out and "unknown (image file not found" in out and "real_galaxy_images.fits" in out
+    assert main(["info", "/nonexistent/cat.fits"]) == 2
+    assert "cat.fits" in capsys.readouterr().err

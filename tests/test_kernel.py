@@ -1,0 +1,135 @@
+"""The Fourier kernel against direct sums, analytic truth and its own invariances."""
+
+import numpy as np
+import pytest
+
+from shera_dask import kernel
+from shera_dask.psf import GaussianPSF, StampPSF
+
+from analytic import gaussian_stamp
+
+
+def direct_dtft(array, qx, qy):
+    ny, nx = array.shape
+    ys, xs = np.indices(array.shape)
+    phase = np.exp(-1j * (np.multiply.outer(qx, xs - nx // 2) + np.multiply.outer(qy, ys - ny // 2)))
+    return (phase * array).sum(axis=(-2, -1))
+
+
+@pytest.mark.parametrize("shape", [(17, 17), (16, 23), (65, 51)])
+def test_dtft_matches_direct_sum(shape):
+    rng = np.random.default_rng(1)
+    arr = rng.normal(size=shape)
+    qx = rng.uniform(-4, 4, 50)  # outside [-pi, pi) too: the DTFT is periodic
+    qy = rng.uniform(-4, 4, 50)
+    exact = direct_dtft(arr, qx, qy)
+    got = kernel.dtft(arr, qx, qy)
+    assert np.abs(got - exact).max() <= 1e-8 * np.abs(arr).sum()
+
+
+def test_jacobians_shear_and_rotation_conventions():
+    g = (0.03, -0.04)
+    jac = kernel.jacobians([g], [0.0, 90.0, 30.0])
+    assert jac.shape == (1, 3, 2, 2)
+    # pure shear is symmetric, area preserving, and maps x to (1 - g1) x - g2 y, scaled
+    s = jac[0, 0]
+    norm = 1 / np.sqrt(1 - g[0] ** 2 - g[1] ** 2)
+    np.testing.assert_allclose(s, norm * np.array([[1 - g[0], -g[1]], [-g[1], 1 + g[0]]]), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.linalg.det(jac[0]), 1.0, rtol=1e-14)
+    # 90 degrees is exact: R(-90) has exact zeros and ones
+    rot90 = kernel.jacobians([(0, 0)], [90.0])[0, 0]
+    assert np.array_equal(rot90, np.array([[0.0, 1.0], [-1.0, 0.0]]))
+    # rotating the galaxy counter-clockwise by 90 deg: observed (0, 1) comes from intrinsic (1, 0)
+    assert np.array_equal(rot90 @ np.array([0.0, 1.0]), np.array([1.0, 0.0]))
+    # convergence scales the whole map
+    np.testing.assert_allclose(kernel.jacobians([g], [0.0], kappa=0.1)[0, 0], 0.9 * s, rtol=1e-15)
+
+
+@pytest.mark.parametrize("bad", [[(0.7, 0.8)], [(np.nan, 0.0)], [0.1, 0.2, 0.3]])
+def test_jacobians_reject_bad_shears(bad):
+    from shera_dask.errors import InputError
+
+    with pytest.raises(InputError):
+        kernel.jacobians(bad, [0.0])
+
+
+def test_transfer_function_is_the_kernel():
+    """reconvolve = irfft of (transfer function x input DTFT), summed over aliases."""
+    rng = np.random.default_rng(3)
+    image = gaussian_stamp(41, 0.03, np.diag([0.1, 0.06]) ** 2) + 1e-3 * rng.normal(size=(41, 41))
+    psf = gaussian_stamp(31, 0.03, 0.05**2 * np.eye(2))
+    psf /= psf.sum()
+    target = GaussianPSF(0.9, 0.2)
+    jac = kernel.jacobians([(0.02, 0.01), (-0.05, 0.0)], [0.0, 90.0])
+    res = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=31)
+    assert res.grid_size == 31  # the stamp is the whole internal grid here
+    tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=31)
+    rfft = np.fft.rfft2(np.fft.ifftshift(res.images, axes=(-2, -1)))
+    predicted = (tf * kernel.dtft(image, qx, qy)).sum(axis=-3)
+    assert np.abs(rfft - predicted).max() < 1e-10 * np.abs(predicted).max()
+
+
+def test_ninety_degree_rotation_is_an_index_permutation():
+    from shera_dask.catalog import open_catalog
+
+    gal = open_catalog("cosmos26").galaxy(7)
+    target = GaussianPSF(1.0, 0.2)
+    jac = kernel.jacobians([(0.0, 0.0)], [0.0, 90.0, 180.0, 270.0])
+    img = kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=0.03, size=21).images[0]
+    peak = img[0].max()
+    for r in range(1, 4):
+        # arrays are [y, x] with y up (FITS): turning the sky counter-clockwise by 90 degrees takes
+        # the pixel at (x, y) to (-y, x), which is numpy's rot90 with k = -1 (about the odd centre)
+        assert np.abs(img[r] - np.rot90(img[0], k=-r)).max() <= 1e-9 * peak
+
+
+def test_band_limit_flags_a_target_sharper_than_the_hst_psf():
+    image = gaussian_stamp(61, 0.03, 0.15**2 * np.eye(2))
+    psf = gaussian_stamp(41, 0.03, 0.06**2 * np.eye(2))
+    psf /= psf.sum()
+    jac = kernel.jacobians([(0.0, 0.0), (0.05, 0.0)], [0.0])
+    broad = kernel.reconvolve(image, psf, GaussianPSF(1.0, 0.2), jac, pixel_scale=0.03, size=15)
+    assert broad.band_limited.all() and (broad.band_limit_excess < 1e-6).all()
+    sharp = kernel.reconvolve(image, psf, GaussianPSF(0.1, 0.04), jac, pixel_scale=0.03, size=31)
+    assert not sharp.band_limited.any()
+    assert (sharp.band_limit_excess > 0.3).all()
+    assert np.isfinite(sharp.worst_wavenumber).all()
+    nopd = kernel.reconvolve(image, psf, GaussianPSF(0.1, 0.04), jac, pixel_scale=0.03, size=31,
+                             pseudo_deconvolve=False)
+    assert np.isnan(nopd.band_limit_excess).all()
+
+
+def test_output_flux_is_exact_whatever_the_truncation():
+    rng = np.random.default_rng(5)
+    image = rng.uniform(0, 1, size=(30, 44))  # flux everywhere, up to the edges
+    psf = gaussian_stamp(25, 0.03, 0.05**2 * np.eye(2))
+    psf /= psf.sum()
+    target = StampPSF(gaussian_stamp(21, 0.25, 0.4**2 * np.eye(2)), 0.25)
+    jac = kernel.jacobians([(0.04, -0.02)], [0.0, 37.0], kappa=0.05)
+    res = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=9)
+    np.testing.assert_allclose(res.total_flux, image.sum() / 0.95**2, rtol=1e-12)
+    assert (res.images.sum(axis=(-2, -1)) < res.total_flux).all()  # a 9-pixel stamp misses the wings
+
+
+def test_internal_grid_holds_the_sheared_input_and_the_psf():
+    target = GaussianPSF(1.0, 0.2)
+    jac = kernel.jacobians([(0.05, 0.0)], [0.0, 45.0])
+    n = kernel.internal_grid_size((543, 301), jac, pixel_scale=0.03, target=target, size=11)
+    stretch = np.linalg.norm(np.linalg.inv(jac[0, 0]), 2)
+    assert n % 2 == 1
+    assert n * 0.2 >= 543 * 0.03 * stretch + 2 * kernel.WRAP_MARGIN_FWHM * 1.0
+    assert kernel.internal_grid_size((21, 21), jac, pixel_scale=0.03, target=target, size=61) == 61
+
+
+def test_big_input_does_not_wrap_into_a_small_stamp():
+    """A stamp cut from a big input equals the same region of a big output: no periodic wrap-around."""
+    rng = np.random.default_rng(11)
+    image = gaussian_stamp(301, 0.03, 0.3**2 * np.eye(2)) + 0.002 * rng.uniform(size=(301, 301))
+    psf = gaussian_stamp(41, 0.03, 0.05**2 * np.eye(2))
+    psf /= psf.sum()
+    target = GaussianPSF(0.8, 0.2)
+    jac = kernel.jacobians([(0.03, -0.02)], [0.0])
+    small = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=15).images
+    big = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=101).images
+    cut = slice(50 - 7, 50 + 8)
+    assert np.abs(small - big[..., cut, cut]).max() <= 1e-9 * big.max()

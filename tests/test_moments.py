@@ -1,0 +1,257 @@
+"""Tests of shera_dask.moments: against analytic Gaussians and against galsim.hsm.
+
+The full >= 500-image comparison is ``python benchmarks/moments_vs_galsim.py
+--accuracy 600``; here a smaller fixed-seed sample keeps the file well inside
+its time budget.
+"""
+
+import numpy as np
+import pytest
+
+from shera_dask.errors import InputError
+from shera_dask.moments import FLAGS, FLAG_DOC, KEYS, measure, measure_arrays
+
+galsim = pytest.importorskip("galsim")
+
+
+def _draw(obj, size, method="auto"):
+    return obj.drawImage(nx=size, ny=size, scale=1.0, method=method).array
+
+
+def _sersic_sample(seed, n_per_size, sizes=(24, 32, 48)):
+    """Fixed-seed GalSim Sersic galaxies convolved with per-image elliptical Moffat PSFs.
+
+    Sizes relative to the PSF give R2 ~ 0.2-0.95, distortions up to 0.7, and
+    three quarters of the images get Gaussian noise with S/N 10-300.
+    Returns a list of (images, psfs, sky_variance) per stamp size.
+    """
+    rng = np.random.default_rng(seed)
+    groups = []
+    for size in sizes:
+        imgs, psfs, skys = [], [], []
+        for _ in range(n_per_size):
+            fwhm = rng.uniform(2.0, 4.0)
+            psf = galsim.Moffat(beta=rng.uniform(2.5, 4.5), fwhm=fwhm).shear(
+                e1=rng.uniform(-0.08, 0.08), e2=rng.uniform(-0.08, 0.08))
+            hlr = min(fwhm * np.exp(rng.uniform(np.log(0.25), np.log(2.5))), size / 9.0)
+            gal = galsim.Sersic(n=rng.uniform(0.5, 4.0), half_light_radius=hlr, flux=1e4).shear(
+                e=rng.uniform(0.0, 0.7), beta=rng.uniform(0, np.pi) * galsim.radians)
+            img = _draw(galsim.Convolve(gal, psf).shift(*rng.uniform(-1, 1, 2)), size)
+            sky = 0.0
+            if rng.uniform() > 0.25:
+                snr = np.exp(rng.uniform(np.log(10.0), np.log(300.0)))
+                sig_obs = np.hypot(fwhm / 2.355, hlr / 1.18)
+                sky = (1e4 / (snr * sig_obs * np.sqrt(4 * np.pi))) ** 2
+                img = img + rng.normal(0.0, np.sqrt(sky), img.shape)
+            imgs.append(img)
+            psfs.append(_draw(psf, size))
+            skys.append(sky)
+        groups.append((np.array(imgs), np.array(psfs), np.array(skys)))
+    return groups
+
+
+def _gaussian_pair(sigma_gal=2.5, e=(0.3, -0.2), sigma_psf=1.8, e_psf=(0.05, 0.02), size=48, flux=1e3):
+    gal = galsim.Gaussian(sigma=sigma_gal, flux=flux).shear(e1=e[0], e2=e[1])
+    psf = galsim.Gaussian(sigma=sigma_psf).shear(e1=e_psf[0], e2=e_psf[1])
+    image = _draw(galsim.Convolve(gal, psf), size, method="no_pixel")
+    return image, _draw(psf, size, method="no_pixel")
+
+
+# --------------------------------------------------------------------------- reference
+
+
+def test_matches_galsim_hsm_on_sersic_sample():
+    """e, sigma to 1e-5 and e_corr, R2 to 1e-4 of galsim.hsm; the same images fail."""
+    nat_all, ref_all = [], []
+    for imgs, psfs, sky in _sersic_sample(seed=11, n_per_size=30):
+        nat_all.append(measure_arrays(imgs, psfs, sky_variance=sky))
+        ref_all.append(measure_arrays(imgs, psfs, sky_variance=sky, method="galsim"))
+    nat = {k: np.concatenate([r[k] for r in nat_all]) for k in KEYS}
+    ref = {k: np.concatenate([r[k] for r in ref_all]) for k in KEYS}
+    g_ok, n_ok = ref["flag"] == 0, nat["flag"] == 0
+    assert g_ok.sum() >= 80
+    assert np.mean(g_ok != n_ok) <= 0.01
+    both = g_ok & n_ok
+    for k in ("e1", "e2", "x0", "y0"):
+        assert np.max(np.abs(nat[k][both] - ref[k][both])) < 1e-5, k
+    for k in ("sigma", "flux"):
+        assert np.max(np.abs(nat[k][both] / ref[k][both] - 1)) < 1e-5, k
+    for k in ("e1_corr", "e2_corr", "R2"):
+        d = np.abs(nat[k][both] - ref[k][both])
+        assert np.mean(d < 1e-4) >= 0.99, (k, np.sort(d)[-5:])
+    noisy = both & (ref["sigma_e"] > 0)
+    assert noisy.sum() > 30
+    assert np.percentile(np.abs(nat["sigma_e"][noisy] / ref["sigma_e"][noisy] - 1), 99) < 1e-4
+    # the sample covers what it claims
+    assert ref["R2"][g_ok].min() < 0.3 and ref["R2"][g_ok].max() > 0.85
+    assert np.hypot(ref["e1"], ref["e2"])[g_ok].max() > 0.5
+
+
+def test_shared_psf_matches_galsim_and_per_image_path():
+    imgs, psfs, _ = _sersic_sample(seed=5, n_per_size=12, sizes=(40,))[0]
+    psf = psfs[0]
+    nat = measure_arrays(imgs, psf)
+    ref = measure_arrays(imgs, psf, method="galsim")
+    per = measure_arrays(imgs, np.broadcast_to(psf, imgs.shape))
+    ok = ref["flag"] == 0
+    assert np.array_equal(ok, nat["flag"] == 0)
+    for k in ("e1_corr", "e2_corr", "R2"):
+        assert np.max(np.abs(nat[k][ok] - ref[k][ok])) < 1e-4
+        np.testing.assert_allclose(per[k], nat[k], rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- analytic
+
+
+def test_gaussian_moments_and_correction_are_exact():
+    """For Gaussians the adaptive moments are the covariance and REGAUSS is exact."""
+    sg, (e1, e2), sp = 2.5, (0.3, -0.2), 1.8
+    image, psf_image = _gaussian_pair(sg, (e1, e2), sp)
+    r = measure_arrays(image, psf_image)
+    assert r["flag"] == 0
+    # covariance of the convolved Gaussian = galaxy + PSF covariances
+    def cov(sigma, e1, e2):
+        s = galsim.Shear(e1=e1, e2=e2)
+        m = s.getMatrix()
+        return sigma ** 2 * m @ m.T
+    c = cov(sg, e1, e2) + cov(sp, 0.05, 0.02)
+    # HSM stops when the update is below 1e-6 of the weight's minor-axis variance,
+    # so the moments are defined to a few 1e-6 relative.
+    np.testing.assert_allclose([r["Mxx"], r["Myy"]], [c[0, 0], c[1, 1]], rtol=3e-6)
+    np.testing.assert_allclose(r["Mxy"], c[0, 1], atol=3e-6 * np.trace(c))
+    np.testing.assert_allclose(r["sigma"], np.linalg.det(c) ** 0.25, rtol=3e-6)
+    t = c[0, 0] + c[1, 1]
+    np.testing.assert_allclose([r["e1"], r["e2"]], [(c[0, 0] - c[1, 1]) / t, 2 * c[0, 1] / t], atol=3e-6)
+    np.testing.assert_allclose(r["flux"], 1e3, rtol=3e-6)
+    np.testing.assert_allclose([r["x0"], r["y0"]], [23.5, 23.5], atol=1e-7)   # true centre of 48 px
+    # PSF correction recovers the intrinsic distortion and the resolution
+    np.testing.assert_allclose([r["e1_corr"], r["e2_corr"]], [e1, e2], atol=2e-5)
+    tp = np.trace(cov(sp, 0.05, 0.02))
+    np.testing.assert_allclose(r["R2"], 1 - tp / t, atol=1e-5)
+
+
+def test_noise_quantities():
+    image, psf_image = _gaussian_pair()
+    sky = np.array([0.0, 4.0, 16.0])
+    r = measure_arrays(np.stack([image] * 3), psf_image, sky_variance=sky)
+    assert r["sigma_e"][0] == 0 and np.isinf(r["snr"][0])
+    np.testing.assert_allclose(r["sigma_e"][2] / r["sigma_e"][1], 2.0, rtol=1e-12)
+    np.testing.assert_allclose(r["snr"][1], r["flux"][1] / (r["sigma"][1] * np.sqrt(4 * np.pi * 4.0)))
+    ref = measure_arrays(image, psf_image, sky_variance=4.0, method="galsim")
+    np.testing.assert_allclose(r["sigma_e"][1], ref["sigma_e"], rtol=1e-5)
+
+
+def test_stack_equals_images_one_by_one():
+    imgs, psfs, sky = _sersic_sample(seed=3, n_per_size=6, sizes=(32,))[0]
+    stack = measure_arrays(imgs, psfs, sky_variance=sky)
+    for i in range(len(imgs)):
+        one = measure_arrays(imgs[i], psfs[i], sky_variance=sky[i])
+        assert one["flag"] == stack["flag"][i]
+        for k in ("e1", "e2", "sigma", "e1_corr", "e2_corr", "R2"):
+            np.testing.assert_allclose(one[k], stack[k][i], rtol=0, atol=1e-7, err_msg=k)
+
+
+# --------------------------------------------------------------------------- interface
+
+
+def test_outputs_shapes_dtypes_and_dataset():
+    image, psf_image = _gaussian_pair(size=32)
+    imgs = np.broadcast_to(image, (2, 3, 32, 32))
+    r = measure_arrays(imgs, psf_image)
+    assert set(r) == set(KEYS)
+    for k in KEYS:
+        assert r[k].shape == (2, 3)
+        assert r[k].dtype == (np.uint32 if k == "flag" else np.float64)
+    ds = measure(imgs, psf_image)
+    assert ds.sizes == {"image_0": 2, "image_1": 3}
+    assert set(ds.data_vars) == set(KEYS)
+    assert ds["Mxx"].attrs["units"] == "pixel^2"
+    assert all(ds.attrs[f"flag_{name}"] == bit for name, bit in FLAGS.items())
+    np.testing.assert_array_equal(ds["e1"].values, r["e1"])
+
+    import xarray as xr
+    da = xr.DataArray(imgs, dims=("shear", "rotation", "y", "x"),
+                      coords={"shear": [0, 1], "rotation": [0.0, 90.0, 180.0]})
+    ds2 = measure(da, psf_image)
+    assert ds2["e1"].dims == ("shear", "rotation")
+    np.testing.assert_array_equal(ds2["rotation"].values, [0.0, 90.0, 180.0])
+
+
+def test_flags_are_distinct_documented_bits():
+    bits = list(FLAGS.values())
+    assert len(set(bits)) == len(bits)
+    assert all(b > 0 and b & (b - 1) == 0 for b in bits)
+    assert set(FLAG_DOC) == set(FLAGS)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("method", ["native", "galsim"])
+def test_nan_and_empty_images_are_flagged(method):
+    image, psf_image = _gaussian_pair(size=32)
+    bad = image.copy()
+    bad[3, 4] = np.nan
+    stack = np.stack([image, bad, np.zeros_like(image)])
+    r = measure_arrays(stack, psf_image, method=method)
+    alone = measure_arrays(image, psf_image, method=method)
+    assert r["flag"][0] == 0
+    assert r["flag"][1] == FLAGS["NAN_INPUT"]
+    assert r["flag"][2] & FLAGS["NO_FLUX"]
+    for k in ("e1", "e1_corr", "R2", "flux"):
+        assert np.isnan(r[k][1]) and np.isnan(r[k][2])
+        np.testing.assert_allclose(r[k][0], alone[k], rtol=0, atol=1e-7)
+
+
+def test_psf_with_non_positive_sum():
+    image, psf_image = _gaussian_pair(size=32)
+    with pytest.raises(InputError, match="positive sum"):
+        measure_arrays(image, -psf_image)
+    with pytest.raises(InputError, match="positive sum"):
+        measure_arrays(image, np.zeros_like(psf_image))
+    with pytest.raises(InputError, match="NaN"):
+        measure_arrays(image, np.full_like(psf_image, np.nan))
+    # per-image PSFs: only the image with the bad PSF loses its PSF correction
+    psfs = np.stack([psf_image, -psf_image])
+    r = measure_arrays(np.stack([image, image]), psfs)
+    assert r["flag"][0] == 0 and r["flag"][1] == FLAGS["BAD_PSF"]
+    assert np.isfinite(r["e1"][1]) and np.isnan(r["e1_corr"][1])
+    g = measure_arrays(np.stack([image, image]), psfs, method="galsim")
+    np.testing.assert_array_equal(g["flag"], r["flag"])
+
+
+def test_shape_and_argument_errors():
+    image, psf_image = _gaussian_pair(size=32)
+    stack = np.stack([image] * 3)
+    with pytest.raises(InputError, match="leading shape"):
+        measure_arrays(stack, np.stack([psf_image] * 2))
+    with pytest.raises(InputError, match="at least 2"):
+        measure_arrays(image[0], psf_image)
+    with pytest.raises(InputError, match="sky_variance"):
+        measure_arrays(stack, psf_image, sky_variance=[1.0, 2.0])
+    with pytest.raises(InputError, match="sky_variance"):
+        measure_arrays(stack, psf_image, sky_variance=-1.0)
+    with pytest.raises(InputError, match="method"):
+        measure_arrays(stack, psf_image, method="ksb")
+
+
+@pytest.mark.parametrize("method", ["native", "galsim"])
+def test_galaxy_smaller_than_psf_is_flagged(method):
+    """An image narrower than the PSF it is corrected for has R2 <= 0."""
+    star = _draw(galsim.Gaussian(sigma=1.5), 32, method="no_pixel") * 1e3
+    wide_psf = _draw(galsim.Gaussian(sigma=2.5), 32, method="no_pixel")
+    r = measure_arrays(star, wide_psf, method=method)
+    assert r["flag"] == FLAGS["SMALLER_THAN_PSF"]
+    assert np.isfinite(r["e1"]) and np.isnan(r["e1_corr"]) and np.isnan(r["R2"])
+
+
+def test_diverging_moments_are_flagged_like_galsim():
+    """A galaxy far off the stamp centre: HSM's 15-pixel centroid-shift limit."""
+    gal = galsim.Gaussian(sigma=2.0, flux=1e3).shift(25.0, 0.0)
+    image = _draw(gal, 64, method="no_pixel")
+    psf_image = _draw(galsim.Gaussian(sigma=1.0), 64, method="no_pixel")
+    r = measure_arrays(image, psf_image)
+    g = measure_arrays(image, psf_image, method="galsim")
+    assert g["flag"] != 0
+    assert r["flag"] == g["flag"] == FLAGS["MOMENTS_FAILED"]
+    assert np.isnan(r["e1"])

@@ -1,0 +1,78 @@
+"""Tests of shera_dask.plots: every figure is drawn, written and not blank; `shera-dask plot`."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+import matplotlib.image as mpimg  # noqa: E402
+
+from shera_dask import calibration as cal, plots, store  # noqa: E402
+from shera_dask.cli import main  # noqa: E402
+
+
+def _check_png(path, min_colours=50):
+    """The PNG exists and has real content: many distinct pixel values, not a blank canvas."""
+    assert path.is_file() and path.stat().st_size > 10_000
+    img = mpimg.imread(path)[..., :3]
+    flat = (img.reshape(-1, 3) * 255).astype(int)
+    distinct = len(np.unique(flat[:, 0] * 65536 + flat[:, 1] * 256 + flat[:, 2]))
+    assert distinct >= min_colours
+    assert (img.mean(axis=2) < 0.5).mean() > 0.002  # some dark ink: axes, markers, text
+
+
+def _gaussian(n, sigma, e1=0.0, scale=1.0):
+    y, x = np.mgrid[:n, :n] - n // 2
+    return np.exp(-0.5 * ((x / (1 + e1)) ** 2 + (y / (1 - e1)) ** 2) / sigma ** 2) * scale
+
+
+@pytest.fixture(scope="module")
+def noisy_ds():
+    return cal.synthetic_measurements(800, m=(-0.02, -0.02), c=(3e-4, 3e-4), n_realizations=2, seed=2,
+                                      m_of_r2=lambda r2: -0.08 * (r2 - 0.3) * (1 - r2))
+
+
+def test_stamp_triptych(tmp_path):
+    cosmos = _gaussian(101, 8.0, 0.3)
+    ground, sheared = _gaussian(25, 2.5), _gaussian(25, 2.5, 0.05)
+    fig = plots.plot_stamps(cosmos, ground, sheared, shear=(0.05, 0), path=tmp_path / "stamps.png")
+    assert len(fig.axes) == 4 + 4  # four panels, four colour bars
+    _check_png(tmp_path / "stamps.png")
+    fig = plots.plot_stamps(None, ground, sheared, path=tmp_path / "no_cosmos.png")
+    assert len(fig.axes) == 6
+
+
+def test_shear_fit_figure(tmp_path, noisy_ds):
+    res = cal.fit_shear_bias(noisy_ds, n_bootstrap=100)
+    fig = plots.plot_shear_fit(res, tmp_path / "fit.png")
+    assert len(fig.axes) == 3
+    # the fit line drawn is the fitted m, c
+    line = fig.axes[1].get_lines()[-2]
+    x, y = line.get_data()
+    assert np.allclose(y, float(res["m1"]) * x + float(res["c1"]))
+    _check_png(tmp_path / "fit.png")
+
+
+def test_trend_and_erms_figures(tmp_path, noisy_ds):
+    plots.plot_trends(cal.shear_bias_trends(noisy_ds), tmp_path / "trends.png")
+    _check_png(tmp_path / "trends.png")
+    plots.plot_erms_magnitude(cal.erms_vs_magnitude(noisy_ds), tmp_path / "erms.png")
+    _check_png(tmp_path / "erms.png")
+
+
+def test_plot_command_on_a_store(tmp_path, capsys, noisy_ds):
+    ds = noisy_ds.copy()
+    n = ds.sizes["galaxy"]
+    img = np.broadcast_to(_gaussian(21, 2.0), (n, ds.sizes["shear"], 2, 21, 21)).astype(np.float32).copy()
+    img[:, :, :, 10, 11] += np.linspace(0, 0.2, ds.sizes["shear"])[None, :, None]
+    ds["noiseless"] = (("galaxy", "shear", "rotation", "y", "x"), img)
+    ds.attrs[store.STORE_MARKER] = store.LAYOUT_VERSION
+    path = tmp_path / "run.zarr"
+    ds.chunk({"galaxy": 200}).to_zarr(str(path), mode="w", consolidated=False)
+    store.finalize(path)
+    assert main(["plot", str(path), "--out", str(tmp_path / "figs"), "--bootstrap", "50"]) == 0
+    printed = capsys.readouterr().out.split()
+    names = sorted(p.split("/")[-1] for p in printed)
+    assert names == ["erms_magnitude.png", "shear_bias_trends.png", "shear_fit_noiseless.png",
+                     "shear_fit_noisy.png", "stamps.png"]
+    for p in printed:
+        _check_png(tmp_path / "figs" / p.split("/")[-1])

@@ -1,0 +1,102 @@
+"""Zarr store: layout up front, one writer per chunk, completion records, output-path rules."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from shera_dask.errors import ConfigError, DataError
+from shera_dask.store import (MEASUREMENT_KEYS, StoreLayout, completed_mask, create_store, finalize,
+                              is_store, open_results, prepare_output, write_region)
+
+
+def _layout(n=7, batch=3, nr=2):
+    return StoreLayout(ids=np.arange(n, dtype=np.int64) * 10 + 5,
+                       shears=np.array([[0.02, 0.0], [0.0, -0.02], [0.01, 0.01]]),
+                       rotations=np.array([0.0, 90.0]), realizations=nr, stamp_size=9, batch_size=batch,
+                       catalog={"mag": np.linspace(20, 24, n), "weight": np.ones(n)},
+                       catalog_index=np.arange(n)[::-1].copy())
+
+
+def test_layout_dims_coords_and_chunks(tmp_path):
+    path = tmp_path / "s.zarr"
+    layout = _layout()
+    create_store(path, layout, {"seed": 3, "config": "{}"})
+    ds = xr.open_zarr(path, consolidated=False)
+    assert dict(ds.sizes) == {"galaxy": 7, "shear": 3, "rotation": 2, "realization": 2, "y": 9, "x": 9}
+    assert ds.noiseless.dims == ("galaxy", "shear", "rotation", "y", "x")
+    assert ds.noisy.dims == ("galaxy", "shear", "rotation", "realization", "y", "x")
+    assert ds.noiseless.dtype == np.float32 and ds.noisy.dtype == np.float32
+    for key in MEASUREMENT_KEYS:
+        assert ds[key].dims == ("galaxy", "shear", "rotation")
+        assert ds[f"{key}_noisy"].dims == ("galaxy", "shear", "rotation", "realization")
+    assert ds.flag.dtype == np.uint32 and ds.e1.dtype == np.float64
+    # one chunk per batch along galaxy, whole along every other axis
+    assert ds.noisy.encoding["chunks"] == (3, 3, 2, 2, 9, 9)
+    assert ds.e1.encoding["chunks"] == (3, 3, 2)
+    np.testing.assert_array_equal(ds.galaxy, layout.ids)
+    np.testing.assert_array_equal(ds.g1, [0.02, 0.0, 0.01])
+    np.testing.assert_array_equal(ds.g2, [0.0, -0.02, 0.01])
+    assert {"g1", "g2", "catalog_index"} <= set(ds.coords)
+    np.testing.assert_array_equal(ds.mag, layout.catalog["mag"])     # catalogue columns up front
+    assert np.isnan(ds.noise_variance).all()                          # absent column -> NaN
+    assert np.isnan(ds.e1).all() and not ds.completed.any()          # nothing written yet
+    assert ds.attrs["seed"] == 3 and is_store(path)
+
+
+def test_region_writes_touch_only_their_chunk(tmp_path):
+    path = tmp_path / "s.zarr"
+    layout = _layout()
+    create_store(path, layout)
+    assert layout.batches() == [(0, 3), (3, 6), (6, 7)]
+    rng = np.random.default_rng(1)
+    img = rng.normal(size=(3, 3, 2, 9, 9)).astype(np.float32)
+    e1 = rng.normal(size=(3, 3, 2))
+    write_region(path, 3, {"noiseless": img, "e1": e1, "flag": np.full((3, 3, 2), 5, np.uint32),
+                           "completed": np.ones(3, bool)})
+    chunk_dirs = sorted(p.name for p in (path / "noiseless" / "c").iterdir())
+    assert chunk_dirs == ["1"]  # only batch 1's chunk exists on disk
+    np.testing.assert_array_equal(completed_mask(path), [0, 0, 0, 1, 1, 1, 0])
+    finalize(path)
+    ds = open_results(path)
+    np.testing.assert_array_equal(ds.noiseless[3:6].values, img)
+    np.testing.assert_array_equal(ds.e1[3:6].values, e1)
+    assert np.isnan(ds.e1[:3]).all() and (ds.flag[3:6] == 5).all()
+    with pytest.raises(DataError, match="does not fit"):
+        write_region(path, 0, {"e1": np.zeros((3, 4, 2))})
+
+
+def test_no_noise_no_noisy_arrays(tmp_path):
+    create_store(tmp_path / "s.zarr", _layout(nr=0))
+    ds = xr.open_zarr(tmp_path / "s.zarr", consolidated=False)
+    assert "noisy" not in ds and "e1_noisy" not in ds and "realization" not in ds.dims
+
+
+def test_prepare_output_rules(tmp_path):
+    assert prepare_output(tmp_path / "new.zarr") == "create"
+    (tmp_path / "empty").mkdir()
+    assert prepare_output(tmp_path / "empty") == "create"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "precious.txt").write_text("keep me")
+    with pytest.raises(ConfigError, match="--resume .* --overwrite"):
+        prepare_output(other)
+    with pytest.raises(ConfigError, match="refusing to overwrite"):
+        prepare_output(other, overwrite=True)
+    assert (other / "precious.txt").exists()
+    with pytest.raises(ConfigError, match="not a shera-dask"):
+        prepare_output(other, resume=True)
+    store = tmp_path / "s.zarr"
+    create_store(store, _layout())
+    with pytest.raises(ConfigError, match="exists and is not empty"):
+        prepare_output(store)
+    assert prepare_output(store, resume=True) == "resume"
+    with pytest.raises(ConfigError, match="not both"):
+        prepare_output(store, resume=True, overwrite=True)
+    assert prepare_output(store, overwrite=True) == "create" and not store.exists()
+
+
+def test_open_results_refuses_other_things(tmp_path):
+    with pytest.raises(DataError, match="not a shera-dask"):
+        open_results(tmp_path)

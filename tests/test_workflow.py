@@ -1,0 +1,338 @@
+"""The Dask workflow end to end: store contents, determinism, resume after a kill, worker loss, errors.
+
+Small runs (10 bundled galaxies, 3 shears x 2 rotations x (noiseless + 2 noisy), 33x33 stamps)
+on real LocalClusters; the resume test kills a `shera-dask run` process, the worker-loss test
+kills one worker process of a LocalCluster mid-run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+import yaml
+
+from shera_dask import workflow
+from shera_dask.cli import main as cli_main
+from shera_dask.cluster import ClusterConfig, open_client
+from shera_dask.config import RunConfig
+from shera_dask.store import completed_mask
+
+REPO = Path(__file__).resolve().parents[1]
+N_GALAXIES = 10
+
+BASE = {
+    "catalog": "bundled",
+    "galaxies": N_GALAXIES,
+    "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "zeropoint": 30.0,
+               "mag_offset": -0.03, "stamp_size": 33},
+    "shears": [[0.02, 0.0], [0.0, -0.02], [-0.01, 0.01]],
+    "rotations": [0, 90],
+    "noise": {"kind": "white", "variance": 0.4, "realizations": 2},
+    "seed": 5,
+    "batch_size": 3,
+    "cluster": {"kind": "local", "workers": 2, "dashboard": False},
+}
+
+
+def _config(tmp, name, **changes):
+    d = json.loads(json.dumps(BASE))
+    d.update(changes)
+    d["out"] = str(Path(tmp) / name)
+    return RunConfig.from_dict(d)
+
+
+def _assert_identical_values(path_a, path_b):
+    """Every variable and coordinate bit-identical (chunking and the config attribute may differ)."""
+    a = xr.open_zarr(path_a)
+    b = xr.open_zarr(path_b)
+    assert set(a.variables) == set(b.variables)
+    assert dict(a.sizes) == dict(b.sizes)
+    for name in a.variables:
+        va, vb = np.asarray(a[name].values), np.asarray(b[name].values)
+        assert va.dtype == vb.dtype, name
+        assert np.ascontiguousarray(va).tobytes() == np.ascontiguousarray(vb).tobytes(), name
+
+
+@pytest.fixture(scope="module")
+def client2():
+    with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, client2):
+    """The uninterrupted run everything else is compared with: 2 workers, batches of 3."""
+    tmp = tmp_path_factory.mktemp("ref")
+    cfg = _config(tmp, "ref.zarr")
+    summary = workflow.run(cfg, client=client2, progress=False)
+    return cfg, summary
+
+
+def test_summary_and_store_query_like_a_user(reference):
+    cfg, summary = reference
+    assert summary.n_galaxies == N_GALAXIES and summary.n_batches == 4 and summary.n_computed == 4
+    assert summary.n_images == 3 * 2 * 3
+    text = str(summary)
+    assert cfg.out in text and "xr.open_zarr" in text
+
+    ds = xr.open_zarr(cfg.out)  # consolidated metadata: nothing but xarray needed
+    assert dict(ds.sizes) == {"galaxy": 10, "shear": 3, "rotation": 2, "realization": 2, "y": 33, "x": 33}
+    assert bool(ds.completed.all())
+    from shera_dask.catalog import open_catalog
+
+    cat = open_catalog("bundled")
+    np.testing.assert_array_equal(ds.galaxy, cat.ids[:N_GALAXIES])
+    np.testing.assert_array_equal(ds.mag, cat.table["mag"][:N_GALAXIES])
+    # select a shear by its components and a rotation by its angle
+    s = int(ds.shear[((ds.g1 == 0.0) & (ds.g2 == -0.02)).values].item())
+    sub = ds.sel(shear=s, rotation=90.0)
+    assert sub.e1.dims == ("galaxy",) and sub.e1_noisy.dims == ("galaxy", "realization")
+    assert sub.noiseless.shape == (10, 33, 33) and sub.noisy.sel(realization=1).shape == (10, 33, 33)
+    one = ds.sel(galaxy=int(cat.ids[4]))
+    assert one.e1_corr.shape == (3, 2) and np.isfinite(float(one.r_half))
+    # root attributes: the configuration, versions, seed, PSF moments
+    assert json.loads(ds.attrs["config"]) == cfg.to_dict()
+    assert ds.attrs["seed"] == 5 and "numpy" in ds.attrs["versions"]
+    assert ds.attrs["psf_sigma"] > 0 and abs(ds.attrs["psf_e1"]) < 1e-6
+    # flags are consistent with the per-image diagnostics they summarise
+    flags = ds.galaxy_flag.values
+    edge = (ds.edge_ratio.max(("shear", "rotation")) > 0.01).values
+    np.testing.assert_array_equal((flags & workflow.GALAXY_FLAGS["EDGE"]) > 0, edge)
+    too_small = ds.ideal_size.values > 33
+    np.testing.assert_array_equal((flags & workflow.GALAXY_FLAGS["STAMP_TOO_SMALL"]) > 0, too_small)
+
+
+def test_images_flux_noise_and_measurements(reference):
+    """Values checked against independent recomputation, not against themselves."""
+    from shera_dask.moments import measure_arrays
+    from shera_dask.noise import rng_for
+
+    cfg, _ = reference
+    ds = xr.open_zarr(cfg.out).load()
+    ok = ds.galaxy_flag.values == 0
+    assert ok.sum() >= 5  # 3 of the 10 need stamps larger than 33 px (STAMP_TOO_SMALL)
+    # total counts from the catalogue magnitude (kernel conserves flux: area-preserving shear)
+    expected = 10 ** (-0.4 * (ds.mag.values - 0.03 - 30.0))
+    np.testing.assert_allclose(ds.counts.values[ok], expected[ok], rtol=1e-12)
+    # the stored images are the kernel's, scaled so the whole (untruncated) image holds `counts`
+    from shera_dask.catalog import open_catalog
+    from shera_dask.kernel import jacobians, reconvolve
+
+    g = 4
+    gal = open_catalog("bundled").galaxy(g)
+    rec = reconvolve(gal.image, gal.psf, cfg.target_psf(), jacobians(BASE["shears"], BASE["rotations"]),
+                     pixel_scale=gal.pixel_scale, size=33)
+    np.testing.assert_allclose(rec.total_flux * expected[g] / rec.input_flux, expected[g], rtol=1e-9)
+    np.testing.assert_allclose(ds.noiseless.values[g], rec.images * expected[g] / rec.input_flux,
+                               rtol=1e-6, atol=1e-6 * float(np.abs(ds.noiseless.values[g]).max()))
+    sums = ds.noiseless.astype(float).sum(("y", "x")).values
+    assert np.all(sums[ok] < expected[ok, None, None] * 1.001)      # a stamp holds at most the total
+    np.testing.assert_allclose(sums[ok], expected[ok, None, None] * np.ones((1, 3, 2)), rtol=0.02)
+    # noisy = noiseless + sigma * N(0,1) from SeedSequence((seed, ident, variant, realization))
+    g, s, r, n = 7, 2, 1, 1
+    ident = int(ds.galaxy[g])
+    noise = np.sqrt(0.4) * rng_for(5, ident, s * 2 + r, n).standard_normal((33, 33))
+    expect = (ds.noiseless.values[g, s, r].astype(np.float64) + noise).astype(np.float32)
+    np.testing.assert_array_equal(ds.noisy.values[g, s, r, n], expect)
+    resid = (ds.noisy - ds.noiseless).values[ok]
+    assert abs(resid.var() / 0.4 - 1) < 0.03  # 10^5 pixels: 1-sigma is 0.45%
+    # the stored measurements are those of the stored images (measured as one stack per galaxy,
+    # noiseless and noisy together, like the workflow does)
+    psf = cfg.target_psf().image(33)
+    stack = np.concatenate([ds.noiseless.values[3][:, :, None], ds.noisy.values[3]], axis=2)
+    m = measure_arrays(stack.astype(np.float64), psf, sky_variance=0.4)
+    for key in ("e1", "e2", "e1_corr", "R2", "sigma_e", "flag"):
+        np.testing.assert_array_equal(m[key][:, :, 0], ds[key].values[3])
+        np.testing.assert_array_equal(m[key][:, :, 1:], ds[f"{key}_noisy"].values[3])
+    # shear response: sheared orig/rot pairs move e_corr the right way (g1 = +0.02 vs g1 = -0.01)
+    de1 = (ds.e1_corr.sel(shear=0) - ds.e1_corr.sel(shear=2)).mean("rotation").values[ok]
+    assert np.median(de1) > 0
+
+
+def test_deterministic_for_1_worker_and_another_batch_size(reference, tmp_path):
+    cfg_ref, _ = reference
+    cfg = _config(tmp_path, "one.zarr", batch_size=4)
+    with open_client(ClusterConfig(workers=1, dashboard=False), quiet=True) as client:
+        assert len(client.scheduler_info()["workers"]) == 1
+        summary = workflow.run(cfg, client=client, progress=False)
+    assert summary.n_batches == 3
+    ds = xr.open_zarr(cfg.out)
+    assert ds.noiseless.encoding["chunks"][0] == 4
+    _assert_identical_values(cfg_ref.out, cfg.out)
+
+
+def _completed(path):
+    try:
+        return completed_mask(path)
+    except Exception:  # store still being created
+        return None
+
+
+def test_resume_after_killing_the_process(reference, tmp_path):
+    cfg_ref, _ = reference
+    out = tmp_path / "resume.zarr"
+    d = json.loads(json.dumps(BASE))
+    d.update(batch_size=1, out=str(out), cluster={"kind": "local", "workers": 1, "dashboard": False})
+    conf = tmp_path / "run.yaml"
+    conf.write_text(yaml.safe_dump(d))
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "shera_dask", "run", str(conf), "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 60
+        while proc.poll() is None and time.time() < deadline:
+            done = _completed(out)
+            if done is not None and done.sum() >= 2:
+                os.killpg(proc.pid, signal.SIGKILL)  # the run and its worker processes
+                break
+            time.sleep(0.02)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be interrupted"
+    done = completed_mask(out)
+    k = int(done.sum())
+    assert 2 <= k < N_GALAXIES
+    finished = [i for i in range(N_GALAXIES) if done[i]]
+    chunk = {i: out / "noiseless" / "c" / str(i) / "0" / "0" / "0" / "0" for i in finished}
+    mtimes = {i: p.stat().st_mtime_ns for i, p in chunk.items()}
+
+    # no configuration file: the one recorded in the store is resumed
+    again = subprocess.run([sys.executable, "-m", "shera_dask", "run", "--out", str(out), "--resume", "--quiet"],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert f"({N_GALAXIES - k} batches computed, {k} already complete)" in again.stdout
+    assert {i: p.stat().st_mtime_ns for i, p in chunk.items()} == mtimes  # finished batches untouched
+    _assert_identical_values(cfg_ref.out, out)
+
+
+def test_worker_loss_mid_run(reference, tmp_path):
+    cfg_ref, _ = reference
+    cfg = _config(tmp_path, "loss.zarr", batch_size=1)
+    result, killed = {}, {}
+
+    with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
+        def target():
+            try:
+                result["summary"] = workflow.run(cfg, client=client, progress=False)
+            except BaseException as exc:  # noqa: BLE001 - re-raised below
+                result["error"] = exc
+
+        thread = threading.Thread(target=target)
+        thread.start()
+        deadline = time.time() + 60
+        while thread.is_alive() and time.time() < deadline:
+            done = _completed(cfg.out)
+            if done is not None and done.sum() >= 1:
+                pids = client.run(os.getpid)
+                victim = sorted(pids.values())[0]
+                killed["at"] = int(completed_mask(cfg.out).sum())
+                os.kill(victim, signal.SIGKILL)  # one worker process of our own LocalCluster
+                break
+            time.sleep(0.02)
+        thread.join(timeout=120)
+    assert "error" not in result, result.get("error")
+    assert killed and killed["at"] < N_GALAXIES, "the run finished before a worker could be killed"
+    assert result["summary"].n_galaxies == N_GALAXIES
+    assert completed_mask(cfg.out).all()
+    _assert_identical_values(cfg_ref.out, cfg.out)
+
+
+def _broken_catalog(tmp_path):
+    """A 3-galaxy RealGalaxyCatalog whose second stamp has a NaN pixel."""
+    from astropy.io import fits
+
+    from shera_dask.catalog import bundled_path
+
+    src = bundled_path("cosmos")
+    table = fits.getdata(src / "real_galaxy_catalog_26_extension_example.fits")[:3]
+    with fits.open(src / "real_galaxy_images_extension.fits") as hdul:
+        images = [np.array(hdul[i].data, dtype=np.float32) for i in range(3)]
+    images[1][images[1].shape[0] // 2, 3] = np.nan
+    fits.HDUList([fits.PrimaryHDU(images[0])] + [fits.ImageHDU(im) for im in images[1:]]).writeto(
+        tmp_path / "real_galaxy_images_extension.fits")
+    with fits.open(src / "real_galaxy_PSF_images_extension.fits") as hdul:
+        psfs = [np.array(hdul[i].data) for i in range(3)]
+    fits.HDUList([fits.PrimaryHDU(psfs[0])] + [fits.ImageHDU(p) for p in psfs[1:]]).writeto(
+        tmp_path / "real_galaxy_PSF_images_extension.fits")
+    fits.BinTableHDU(table).writeto(tmp_path / "cat.fits")
+    return tmp_path / "cat.fits"
+
+
+def test_bad_stamp_is_flagged_and_the_run_goes_on(client2, tmp_path):
+    cat = _broken_catalog(tmp_path)
+    cfg = _config(tmp_path, "bad.zarr", catalog=str(cat), galaxies=None)
+    summary = workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    flags = ds.galaxy_flag.values
+    assert flags[1] == workflow.GALAXY_FLAGS["INPUT_ERROR"]
+    assert (flags[[0, 2]] & workflow.GALAXY_FLAGS["INPUT_ERROR"]).sum() == 0
+    assert np.isnan(ds.noiseless[1]).all() and (ds.flag[1] == workflow.NOT_SIMULATED).all()
+    assert np.isfinite(ds.e1[[0, 2]]).all() and bool(ds.completed.all())
+    assert summary.flag_counts["INPUT_ERROR"] == 1
+    assert len(summary.errors) == 1
+    ident, message = summary.errors[0]
+    assert ident == int(ds.galaxy[1]) and "non-finite" in message
+
+
+def test_resume_with_another_configuration_is_refused(reference):
+    cfg, _ = reference
+    from shera_dask.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="seed"):
+        workflow.run(cfg.replace(seed=6), resume=True, progress=False)
+
+
+def _cli(argv, capsys):
+    rc = cli_main(argv)
+    captured = capsys.readouterr()
+    return rc, captured.err.strip()
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("batch_size: 0\n")
+    rc, err = _cli(["run", str(bad), "--out", str(tmp_path / "x.zarr")], capsys)
+    assert rc == 2 and len(err.splitlines()) == 1 and "batch_size" in err
+
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "file").write_text("x")
+    rc, err = _cli(["run", "--out", str(full), "--galaxies", "1"], capsys)
+    assert rc == 2 and len(err.splitlines()) == 1 and "--resume" in err and "--overwrite" in err
+
+    conf = tmp_path / "far.yaml"
+    conf.write_text(yaml.safe_dump({"galaxies": 1, "cluster": {"kind": "tcp://127.0.0.1:9", "connect_timeout": 1}}))
+    rc, err = _cli(["run", str(conf), "--out", str(tmp_path / "far.zarr"), "--quiet"], capsys)
+    assert rc == 2 and len(err.splitlines()) == 1 and "cannot reach scheduler" in err
+
+
+def test_run_parser_defaults():
+    from shera_dask.cli import build_parser
+
+    args = build_parser().parse_args(["run"])
+    assert args.config is None and args.out is None and not args.resume and args.func is not None
+
+
+def test_whitening_below_the_propagated_noise_is_flagged(client2, tmp_path):
+    # the COSMOS noise propagated to the target grid has ~1.8e-3 counts^2 per pixel for these
+    # galaxies; asking for white noise of 1e-6 cannot be met: flagged, run completes
+    cfg = _config(tmp_path, "white.zarr", galaxies=2, batch_size=2,
+                  noise={"kind": "white", "variance": 1e-6, "whiten": True, "realizations": 1})
+    summary = workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    assert ((ds.galaxy_flag.values & workflow.GALAXY_FLAGS["NOISE_ERROR"]) > 0).all()
+    assert np.isfinite(ds.e1.values).all() and bool(ds.completed.all())
+    assert summary.flag_counts["NOISE_ERROR"] == 2

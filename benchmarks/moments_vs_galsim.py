@@ -98,19 +98,19 @@ def sersic_sample(rng, n_images, galsim):
     return groups
 
 
-def kernel_sample(n_galaxies):
-    """The kernel's outputs: bundled COSMOS galaxies, 4 shears x 2 rotations, one target PSF."""
+def kernel_sample(n_galaxies, fwhm=1.2, scale=0.396):
+    """The kernel's outputs: bundled COSMOS galaxies, 4 shears x 2 rotations, a Moffat target PSF."""
     from shera_dask import simulate
     from shera_dask.catalog import open_catalog
     from shera_dask.psf import MoffatPSF
 
     cat = open_catalog("bundled")
-    target = MoffatPSF(fwhm=1.2, beta=3.0, scale=0.396)
+    target = MoffatPSF(fwhm=fwhm, beta=3.0, scale=scale)
     groups = []
     for i in range(min(n_galaxies, len(cat))):
         g = cat.galaxy(i)
         try:
-            ims = simulate(g.image, g.psf, target, pixel_scale=g.pixel_scale, target_scale=0.396,
+            ims = simulate(g.image, g.psf, target, pixel_scale=g.pixel_scale, target_scale=scale,
                            shears=((0, 0), (0.02, 0), (0, 0.02), (-0.03, 0.01)), rotations=(0, 90),
                            flux=1e4, band_limit="ignore")
         except Exception as err:  # a galaxy the kernel refuses is not a measurement test
@@ -168,9 +168,11 @@ def accuracy(n_images, seed, n_kernel):
 
     rng = np.random.default_rng(seed)
     report(*compare(sersic_sample(rng, n_images, galsim), measure_arrays), "GalSim Sersic sample")
-    groups = kernel_sample(n_kernel)
-    if groups:
-        report(*compare(groups, measure_arrays), f"kernel outputs ({len(groups)} bundled galaxies)")
+    for fwhm, scale in ((1.2, 0.396), (0.5, 0.15)):
+        groups = kernel_sample(n_kernel, fwhm, scale)
+        if groups:
+            report(*compare(groups, measure_arrays),
+                   f"kernel outputs ({len(groups)} bundled galaxies, Moffat FWHM {fwhm}\", {scale}\"/px)")
 
 
 def main(argv=None):

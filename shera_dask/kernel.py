@@ -55,8 +55,12 @@ NUFFT_EPS = 1e-9
 NUFFT_LOW_UPSAMPLING_PIXELS = 200 * 200
 #: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side
 WRAP_MARGIN_FWHM = 4.0
-#: target-PSF transform values below this (relative to G_T(0) = 1) are treated as exactly zero
-GT_NEGLIGIBLE = 1e-17
+#: target-PSF transform values below this (relative to G_T(0) = 1) are treated as exactly zero:
+#: the frequencies where the output has no power are not evaluated at all
+GT_NEGLIGIBLE = 1e-13
+#: the same for the aliases of an analytic target PSF (beyond the Nyquist frequency): each such
+#: frequency adds at most this fraction of the galaxy's flux to one output Fourier mode
+ALIAS_POINT_NEGLIGIBLE = 1e-9
 
 
 def dtft(array: np.ndarray, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
@@ -76,21 +80,40 @@ def dtft(array: np.ndarray, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
     ndarray S, complex
         ``sum_{y,x} array[y, x] exp(-i (qx (x - nx//2) + qy (y - ny//2)))``.
     """
+    return dtft_stack([array], qx, qy, eps=eps)[0]
+
+
+def dtft_stack(arrays, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
+    """DTFTs of several stamps (any shapes) at the same frequencies, in one non-uniform FFT.
+
+    The stamps are zero-padded to a common shape with their centre pixels
+    aligned, which leaves each DTFT unchanged.
+
+    Returns
+    -------
+    ndarray (len(arrays),) + S, complex
+    """
     import finufft
 
     qx, qy = np.broadcast_arrays(np.asarray(qx, float), np.asarray(qy, float))
     shape = qx.shape
     if qx.size == 0:
-        return np.zeros(shape, complex)
+        return np.zeros((len(arrays),) + shape, complex)
+    ny = max(a.shape[0] for a in arrays)
+    nx = max(a.shape[1] for a in arrays)
+    coeffs = np.zeros((len(arrays), ny, nx), complex)
+    for i, a in enumerate(arrays):
+        y0, x0 = ny // 2 - a.shape[0] // 2, nx // 2 - a.shape[1] // 2
+        coeffs[i, y0:y0 + a.shape[0], x0:x0 + a.shape[1]] = a
     # fold into [-pi, pi): exact, since the DTFT is periodic
     fx = np.remainder(qx.ravel() + np.pi, 2.0 * np.pi) - np.pi
     fy = np.remainder(qy.ravel() + np.pi, 2.0 * np.pi) - np.pi
-    coeffs = np.ascontiguousarray(array, dtype=np.complex128)
-    upsampfac = 1.25 if array.size > NUFFT_LOW_UPSAMPLING_PIXELS else 2.0
-    out = finufft.nufft2d2(fy, fx, coeffs, eps=eps, isign=-1, nthreads=1, upsampfac=upsampfac)
+    upsampfac = 1.25 if ny * nx > NUFFT_LOW_UPSAMPLING_PIXELS else 2.0
+    out = finufft.nufft2d2(fy, fx, coeffs if len(arrays) > 1 else coeffs[0], eps=eps, isign=-1,
+                           nthreads=1, upsampfac=upsampfac).reshape(len(arrays), -1)
     # the zero frequency is the total flux: make it exact, so fluxes are conserved to round-off
-    out[(fx == 0.0) & (fy == 0.0)] = coeffs.sum()
-    return out.reshape(shape)
+    out[:, (fx == 0.0) & (fy == 0.0)] = coeffs.sum(axis=(-2, -1))[:, None]
+    return out.reshape((len(arrays),) + shape)
 
 
 def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
@@ -216,6 +239,74 @@ def _sheared_frequencies(jac: np.ndarray, size: int, target: TargetPSF, pixel_sc
     return qx, qy, gt, k
 
 
+_QUARTER_TURNS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]], float)
+
+
+def quarter_turn_classes(jac: np.ndarray):
+    """Group Jacobians that differ only by a counter-clockwise quarter turn of the galaxy.
+
+    Variant v with ``A_v = R(-90 t) A_u`` is variant u applied to the galaxy
+    (and its PSF) turned by ``90 t`` degrees, which is an exact permutation of
+    the stamp's pixels.  The comparison is exact: :func:`jacobians` builds
+    quarter turns from exact zeros and ones.
+
+    Parameters
+    ----------
+    jac : ndarray (V, 2, 2)
+
+    Returns
+    -------
+    reps : ndarray (U,) of int
+        Indices of the representative Jacobians.
+    rep_of : ndarray (V,) of int
+        For each variant, the position in ``reps`` of its representative.
+    turns : ndarray (V,) of int
+        Quarter turns (0..3) to apply to the input stamps.
+    """
+    reps, rep_of, turns = [], np.zeros(len(jac), int), np.zeros(len(jac), int)
+    keys = {}
+    for v, a in enumerate(jac):
+        for t in range(4):
+            key = (_QUARTER_TURNS[t] @ a).tobytes()
+            if key in keys:
+                rep_of[v], turns[v] = keys[key], t
+                break
+        else:
+            keys[a.tobytes()] = len(reps)
+            rep_of[v] = len(reps)
+            reps.append(v)
+    return np.array(reps, int), rep_of, turns
+
+
+def quarter_turned(stamp: np.ndarray, turns: int) -> np.ndarray:
+    """The stamp turned counter-clockwise (x right, y up) by ``90 * turns`` degrees about its centre pixel.
+
+    Even sides are first padded with one zero row/column at the far end, so
+    that the centre pixel (index n//2) is the symmetry centre of the array;
+    zero padding leaves the stamp's DTFT unchanged.
+    """
+    turns %= 4
+    if turns == 0:
+        return stamp
+    ny, nx = stamp.shape
+    padded = np.pad(stamp, ((0, 1 - ny % 2), (0, 1 - nx % 2)))
+    # pad to a square with the centre kept (rectangular stamps turn into their transpose shape)
+    n = max(padded.shape)
+    sq = np.pad(padded, (((n - padded.shape[0]) // 2,) * 2, ((n - padded.shape[1]) // 2,) * 2))
+    return np.rot90(sq, k=-turns)
+
+
+def _output_frequencies_with_aliases(target: TargetPSF, size: int):
+    """All output frequencies, aliases included, as flat lists.
+
+    Returns ``k`` (A * size * (size//2+1), 2) in rad/arcsec and the target
+    PSF's transform ``gt`` at them; flat index ``i`` is alias ``i // n`` and
+    rfft-grid position ``i % n`` with ``n = size * (size//2+1)``.
+    """
+    _, _, gt, k = _sheared_frequencies(np.eye(2), size, target, 1.0)
+    return k.reshape(-1, 2), np.asarray(gt).reshape(-1)
+
+
 def internal_grid_size(input_shape, jac: np.ndarray, *, pixel_scale: float, target: TargetPSF,
                        size: int) -> int:
     """Side of the periodic grid the kernel works on before cutting out the ``size`` x ``size`` stamp.
@@ -277,16 +368,24 @@ def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pi
     jac = np.asarray(jac, float)
     qx, qy, gt, _ = _sheared_frequencies(jac, size, target, pixel_scale)
     det = np.abs(np.linalg.det(jac))[..., None, None, None]
+    gt = np.broadcast_to(gt, qx.shape)
     if not pseudo_deconvolve:
-        return np.broadcast_to(gt, qx.shape) / det, qx, qy, None
-    gc = dtft(psf, qx, qy)
+        return gt / det, qx, qy, None
+    factor, y = _deconvolution_factor(dtft(psf, qx, qy), threshold, exponent)
+    return gt * factor / det, qx, qy, y
+
+
+def _deconvolution_factor(gc: np.ndarray, threshold: float, exponent: float):
+    """T(q) / Y(q) = 1 / G_C(q) with T = Y / G_C, undoing Y only where it is not vanishingly small.
+
+    Where Y < :data:`Y_FLOOR` the pseudo-deconvolution kernel T is kept as it
+    is; there G_T must already be negligible, which the band-limit check verifies.
+    Returns the factor and Y.
+    """
     y = pseudo_deconvolution_filter(gc, threshold, exponent)
-    # T(q) Y(q)^-1 with T = Y / G_C, undoing Y only where it is not vanishingly small:
-    # there G_T must already be negligible, which the band-limit check verifies.
     with np.errstate(divide="ignore", invalid="ignore"):
         inv_gc = np.where(np.abs(gc) > 0, 1.0 / gc, 0.0)
-    factor = np.where(y > Y_FLOOR, inv_gc, y * inv_gc)
-    return gt * factor / det, qx, qy, y
+    return np.where(y > Y_FLOOR, inv_gc, y * inv_gc), y
 
 
 def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
@@ -330,14 +429,42 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     jac = np.asarray(jac, float)
     lead = jac.shape[:-2]
     grid = internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size)
-    tf, qx, qy, y = transfer_function(psf, target, jac, pixel_scale=pixel_scale, size=grid,
-                                      pseudo_deconvolve=pseudo_deconvolve, threshold=threshold,
-                                      exponent=exponent)
-    gt = np.broadcast_to(target.aliased_fourier_grid(grid)[0], tf.shape)
-    needed = np.abs(gt) > GT_NEGLIGIBLE
-    spectrum = np.zeros(tf.shape, complex)
-    spectrum[needed] = tf[needed] * dtft(image, qx[needed], qy[needed])
-    full = np.fft.fftshift(np.fft.irfft2(spectrum.sum(axis=-3), s=(grid, grid)), axes=(-2, -1))
+    # the output frequencies (aliases included) where the target PSF has power: nothing else is evaluated
+    k_all, gt_all = _output_frequencies_with_aliases(target, grid)
+    n_freq = grid * (grid // 2 + 1)
+    threshold_per_point = np.where(np.arange(len(gt_all)) < n_freq, GT_NEGLIGIBLE, ALIAS_POINT_NEGLIGIBLE)
+    needed = np.flatnonzero(np.abs(gt_all) > threshold_per_point)
+    k, gt = k_all[needed], gt_all[needed]
+    flat_jac = jac.reshape(-1, 2, 2)
+    det = np.abs(np.linalg.det(flat_jac))[:, None]
+    # variants that differ only by a quarter turn of the galaxy share their frequencies: they are
+    # computed from the input stamps turned by an exact index permutation instead
+    reps, rep_of, turns = quarter_turn_classes(flat_jac)
+    inv_t = np.linalg.inv(flat_jac[reps]).swapaxes(-1, -2)  # A^(-T), (U, 2, 2)
+    qx = (inv_t[:, 0, 0, None] * k[:, 0] + inv_t[:, 0, 1, None] * k[:, 1]) * pixel_scale  # (U, P) rad/pixel
+    qy = (inv_t[:, 1, 0, None] * k[:, 0] + inv_t[:, 1, 1, None] * k[:, 1]) * pixel_scale
+    used_turns = sorted(set(turns.tolist()))
+    images_turned = [quarter_turned(image, t) for t in used_turns]
+    psfs_turned = [quarter_turned(psf, t) for t in used_turns] if pseudo_deconvolve else []
+    if image.size <= 4 * psf.size and psf.size <= 4 * image.size:
+        transforms = dtft_stack(images_turned + psfs_turned, qx, qy)  # (n_stamps, U, P)
+    else:  # very different sizes: padding the small stamp to the big one's FFT would cost more
+        transforms = np.concatenate([dtft_stack(images_turned, qx, qy)]
+                                    + ([dtft_stack(psfs_turned, qx, qy)] if psfs_turned else []))
+    slot = np.searchsorted(used_turns, turns)
+    img_q = transforms[slot, rep_of]  # (V, P)
+    y = None
+    if pseudo_deconvolve:
+        factor, y = _deconvolution_factor(transforms[len(used_turns) + slot, rep_of], threshold, exponent)
+        values = img_q * factor * (gt / det)
+    else:
+        values = img_q * (gt / det)
+    # fold the aliases onto the rfft grid: one bincount over (variant, grid frequency)
+    target_index = (np.arange(len(flat_jac))[:, None] * n_freq + (needed % n_freq)[None, :]).ravel()
+    total = len(flat_jac) * n_freq
+    spectrum = (np.bincount(target_index, values.real.ravel(), total)
+                + 1j * np.bincount(target_index, values.imag.ravel(), total)).reshape(lead + (grid, grid // 2 + 1))
+    full = np.fft.fftshift(np.fft.irfft2(spectrum, s=(grid, grid)), axes=(-2, -1))
     start = grid // 2 - size // 2
     images = full[..., start:start + size, start:start + size]
 
@@ -345,11 +472,11 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         excess = np.full(lead, np.nan)
         worst = np.full(lead + (2,), np.nan)
     else:
-        short = np.where(y < BAND_LIMIT_Y, np.abs(gt), 0.0).reshape(lead + (-1,))
-        idx = np.argmax(short, axis=-1)
-        excess = np.take_along_axis(short, idx[..., None], axis=-1)[..., 0]
-        _, _, _, k = _sheared_frequencies(np.eye(2), grid, target, pixel_scale)
-        worst = np.where((excess > 0)[..., None], k.reshape(-1, 2)[idx], np.nan)
+        short = np.where(y < BAND_LIMIT_Y, np.abs(gt), 0.0)  # (V, P)
+        idx = np.argmax(short, axis=-1) if short.shape[-1] else np.zeros(len(flat_jac), int)
+        excess = (np.take_along_axis(short, idx[:, None], axis=-1)[:, 0] if short.shape[-1]
+                  else np.zeros(len(flat_jac))).reshape(lead)
+        worst = np.where((excess > 0)[..., None], k[idx].reshape(lead + (2,)) if len(k) else np.nan, np.nan)
     return Reconvolution(images=images, band_limit_excess=excess,
                          band_limited=~(excess > band_limit_tol), worst_wavenumber=worst,
                          input_flux=float(np.sum(image)), total_flux=full.sum(axis=(-2, -1)), grid_size=grid)

@@ -38,6 +38,20 @@ Conventions
   elliptical-Gaussian amplitude, ``A / sqrt(var * sum w^2)``; ``inf`` when
   ``sky_variance == 0``.
 
+Implementation
+--------------
+The algorithm is HSM's (GalSim ``src/hsm/PSFCorr.cpp``), re-written for stacks:
+the galaxy's adaptive moments from a round weight of sigma 5 px at the stamp's
+true centre; the PSF's from sigma 3 px; REGAUSS measures the galaxy again from
+a round weight of the measured size, builds ``I' = I + G_f * (G_P - P)`` with
+HSM's boxes and its circular FFT convolution, measures I' starting from the
+galaxy's moments, and applies the Bernstein & Jarvis correction with zero PSF
+kurtosis.  The galaxy and PSF iterations use an accelerated update
+(Gaussian solution + Anderson mixing, single-precision sums while far from
+convergence) with HSM's fixed point and stopping rule; the iteration on I'
+follows HSM's bounded steps, because at low resolution e_corr depends on
+where that iteration stops.
+
 Failures never raise: each image gets a bit field ``flag`` (see :data:`FLAGS`)
 and NaN in the quantities it could not measure.  Adaptive-moment failures set
 everything to NaN; a failure of the PSF correction keeps the adaptive moments
@@ -137,12 +151,12 @@ _S_FAILED = FLAGS["MOMENTS_FAILED"]
 # that an image continues with plain HSM steps.
 _MAX_ACCELERATED = 30
 # Repeat the galaxy's adaptive moments inside REGAUSS from a round weight, as HSM
-# does.  Same fixed point as the first pass, so off by default (it costs ~40%).
-_REPEAT_GALAXY_PASS = False
-# Number of previous iterates the Anderson mixing uses.
-_ANDERSON_DEPTH = 2
-# Accelerate the iteration on the re-Gaussianized image too (off: e_corr at low
-# resolution is so sensitive to the last evaluation point that HSM's path is followed).
+# does.  Usually the same fixed point as the first pass, but not always on noisy
+# images (where it decides whether HSM reports R2 <= 0), so it is kept.
+_REPEAT_GALAXY_PASS = True
+# Accelerate the iteration on the re-Gaussianized image too.  Off: at low resolution
+# e_corr (through rho4 of the last evaluation) is so sensitive to where the
+# iteration stops that HSM's own path is followed there.
 _ACCELERATE_REGAUSS = False
 # Iterations whose previous update exceeded this use single-precision pixel sums.
 _SINGLE_ABOVE = 1e-3
@@ -335,8 +349,8 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
     n_hist = np.zeros(n, dtype=np.int64)
     last = np.full(n, np.inf)             # each image's last convergence measure
     images32 = None
-    q_hist = np.zeros((_ANDERSON_DEPTH, 5, n))
-    f_hist = np.zeros((_ANDERSON_DEPTH, 5, n))
+    q_hist = np.zeros((2, 5, n))          # Anderson history: last two Gaussian solutions
+    f_hist = np.zeros((2, 5, n))          # and their scaled residuals
 
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         while True:
@@ -360,11 +374,16 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
                 if images32 is None:
                     images32 = images.astype(np.float32)
                 src = images32
-            if idx.size == n:
-                win = src[:, ylo:yhi + 1, xlo:xhi + 1]
+            dtype = np.float32 if rough else np.float64
+            if 8 * idx.size >= 7 * n:
+                # Mostly active: evaluating the few idle images too is cheaper than
+                # copying the active ones out (their weights are set to a safe round one).
+                pall = np.empty((5, n))
+                pall[:] = [[0.5 * (nx - 1)], [0.5 * (ny - 1)], [1.0], [0.0], [1.0]]
+                pall[:, idx] = pc
+                S = _weighted_sums(src[:, ylo:yhi + 1, xlo:xhi + 1], pall, xlo, ylo, dtype=dtype)[0][idx]
             else:
-                win = src[idx, ylo:yhi + 1, xlo:xhi + 1]
-            S, _ = _weighted_sums(win, pc, xlo, ylo, dtype=np.float32 if rough else np.float64)
+                S, _ = _weighted_sums(src[idx, ylo:yhi + 1, xlo:xhi + 1], pc, xlo, ylo, dtype=dtype)
             A[idx] = S[:, 0, 0]
             p_eval[:, idx] = pc
 
@@ -382,31 +401,33 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
                 use = niter[idx] < _MAX_ACCELERATED
                 q, ok = _gaussian_solution(S, pc)
                 use &= ok
-                # Anderson mixing over the last _ANDERSON_DEPTH Gaussian solutions,
-                # residuals weighted by the weight's size.
+                # Anderson(2) mixing with the last two Gaussian solutions, residuals
+                # weighted by the weight's size (2x2 least squares in closed form).
                 f = q - pc
-                scale = np.empty_like(pc)
-                scale[:2] = 1.0 / shift
-                scale[2:] = 1.0 / semi_b2
-                fs = f * scale
-                dfs = fs[None] - f_hist[:, :, idx]                       # (m, 5, k)
-                dq = q[None] - q_hist[:, :, idx]
-                valid = n_hist[idx][None, :] > np.arange(_ANDERSON_DEPTH)[:, None]   # (m, k)
-                dfs = np.where(valid[:, None, :], dfs, 0.0)
-                gram = np.einsum("aik,bik->kab", dfs, dfs)
-                rhs = np.einsum("aik,ik->ka", dfs, fs)
-                ridge = 1e-10 * np.trace(gram, axis1=1, axis2=2) + 1e-300
-                gram += ridge[:, None, None] * np.eye(_ANDERSON_DEPTH)
-                gamma = np.linalg.solve(gram, rhs[:, :, None])[:, :, 0].T      # (m, k)
-                gamma = np.where(valid, gamma, 0.0)
-                mixed = q - (gamma[:, None, :] * dq).sum(0)
-                mix = (use & (np.abs(gamma).sum(0) < 5.0) & (mixed[2] > 0) & (mixed[4] > 0)
+                fs = f * np.concatenate([np.broadcast_to(1.0 / shift, (2, shift.size)),
+                                         np.broadcast_to(1.0 / semi_b2, (3, shift.size))])
+                nh = n_hist[idx]
+                d0 = (fs - f_hist[0][:, idx]) * (nh > 0)
+                d1 = (fs - f_hist[1][:, idx]) * (nh > 1)
+                g00 = (d0 * d0).sum(0)
+                g01 = (d0 * d1).sum(0)
+                g11 = (d1 * d1).sum(0)
+                r0 = (d0 * fs).sum(0)
+                r1 = (d1 * fs).sum(0)
+                ridge = 1e-10 * (g00 + g11) + 1e-300
+                g00 += ridge
+                g11 += ridge
+                det2 = g00 * g11 - g01 * g01
+                c0 = (g11 * r0 - g01 * r1) / det2
+                c1 = (g00 * r1 - g01 * r0) / det2
+                mixed = q - c0 * (q - q_hist[0][:, idx]) - c1 * (q - q_hist[1][:, idx])
+                mix = (use & (np.abs(c0) + np.abs(c1) < 5.0) & (mixed[2] > 0) & (mixed[4] > 0)
                        & (mixed[2] * mixed[4] > mixed[3] ** 2))
-                f_hist[1:, :, idx] = f_hist[:-1, :, idx]
-                q_hist[1:, :, idx] = q_hist[:-1, :, idx]
+                f_hist[1][:, idx] = f_hist[0][:, idx]
+                q_hist[1][:, idx] = q_hist[0][:, idx]
                 f_hist[0][:, idx] = fs
                 q_hist[0][:, idx] = q
-                n_hist[idx] = np.where(use, np.minimum(n_hist[idx] + 1, _ANDERSON_DEPTH), 0)
+                n_hist[idx] = np.where(use, np.minimum(nh + 1, 2), 0)
                 new = np.where(use, np.where(mix, mixed, q), new)
             p[:, idx] = new
             niter[idx] += 1
@@ -479,12 +500,6 @@ def _nonzero_bounds(images):
     return np.stack([ymin, ymax, xmin, xmax], axis=1)
 
 
-def _box_mask(lo, hi, start, size):
-    """(n, size) bool: coordinate ``start + k`` lies in the inclusive range [lo, hi] of each row."""
-    c = start + np.arange(size)
-    return (c[None, :] >= lo[:, None]) & (c[None, :] <= hi[:, None])
-
-
 def _gaussian_on_grid(dx, dy, mxx, mxy, myy):
     """exp(-rho^2/2) of covariance M on the grid dx (n, wx) x dy (n, wy); returns (n, wy, wx)."""
     det = mxx * myy - mxy * mxy
@@ -503,7 +518,7 @@ def _regaussianized(images, bounds, psfs, psf_index, gal, psf):
     covariance ``M_gal - M_PSF`` (eigenvalues floored at 0.25 px^2) normalised
     to the galaxy's flux; both are truncated to the boxes HSM uses
     (``NSIG_RG`` sigma of G_f, ``NSIG_RG2`` galaxy sigma for the PSF residual).
-    The convolution is linear (zero-padded FFT); I' lives on each image's
+    The convolution is HSM's circular one (see below); I' lives on each image's
     non-zero bounding box.
 
     Parameters
@@ -571,43 +586,48 @@ def _regaussianized(images, bounds, psfs, psf_index, gal, psf):
     pd = psf["Mxx"] * psf["Myy"] - psf["Mxy"] ** 2
     amp = psf["flux"] / (2.0 * np.pi * np.sqrt(pd))
     out = images.copy()
-    rows, cols = np.arange(ny), np.arange(nx)
     for big_n in np.unique(fft_n):
         g = np.flatnonzero(fft_n == big_n)
-        u = np.arange(big_n)
-        # G_f on d = lo + u, zero beyond its box, normalised to flux_gal / flux_psf.
-        ddx = (fx_lo[g, None] + u) - ctr_x[g, None]
-        ddy = (fy_lo[g, None] + u) - ctr_y[g, None]
-        fg = _gaussian_on_grid(ddx, ddy, fxx[g], fxy[g], fyy[g])
-        fg *= (u[None, :] < s1x[g, None])[:, None, :]
-        fg *= (u[None, :] < s1y[g, None])[:, :, None]
+        # G_f on d = lo + u over its box (zero-padded to N by the transform),
+        # normalised to flux_gal / flux_psf.
+        ux = np.arange(min(big_n, s1x[g].max()))
+        uy = np.arange(min(big_n, s1y[g].max()))
+        fg = _gaussian_on_grid((fx_lo[g, None] + ux) - ctr_x[g, None], (fy_lo[g, None] + uy) - ctr_y[g, None],
+                               fxx[g], fxy[g], fyy[g])
+        fg *= (ux[None, :] < s1x[g, None])[:, None, :]
+        fg *= (uy[None, :] < s1y[g, None])[:, :, None]
         fg *= (gal["flux"][g] / (fg.sum(axis=(1, 2)) * psf["flux"][psf_index[g]]))[:, None, None]
         # G_P - P on q = plo + u within its box; one per distinct (PSF, box).
         keys = np.stack([psf_index[g], px_lo[g], px_hi[g], py_lo[g], py_hi[g]], axis=1)
         uniq, which = np.unique(keys, axis=0, return_inverse=True)
         j, bx0, bx1, by0, by1 = uniq.T
-        qx = bx0[:, None] + u
-        qy = by0[:, None] + u
-        inx = qx <= bx1[:, None]
-        iny = qy <= by1[:, None]
+        vx = np.arange(min(big_n, (bx1 - bx0).max() + 1))
+        vy = np.arange(min(big_n, (by1 - by0).max() + 1))
+        qx = bx0[:, None] + vx
+        qy = by0[:, None] + vy
         resid = amp[j, None, None] * _gaussian_on_grid(qx - psf["x0"][j, None], qy - psf["y0"][j, None],
                                                        psf["Mxx"][j], psf["Mxy"][j], psf["Myy"][j])
         resid -= psfs[j[:, None, None], np.minimum(qy, py - 1)[:, :, None], np.minimum(qx, px - 1)[:, None, :]]
-        resid *= inx[:, None, :]
-        resid *= iny[:, :, None]
-        kres = scipy.fft.rfft2(resid, workers=1)[which.reshape(-1)]
-        conv = scipy.fft.irfft2(scipy.fft.rfft2(fg, workers=1) * kres, s=(big_n, big_n), workers=1)
+        resid *= (qx <= bx1[:, None])[:, None, :]
+        resid *= (qy <= by1[:, None])[:, :, None]
+        # Double precision throughout: at low resolution e_corr amplifies I' errors.
+        kres = scipy.fft.rfft2(resid, s=(big_n, big_n), workers=1)
+        if uniq.shape[0] > 1:
+            kres = kres[which.reshape(-1)]
+        conv = scipy.fft.irfft2(scipy.fft.rfft2(fg, s=(big_n, big_n), workers=1) * kres,
+                                s=(big_n, big_n), workers=1)
         # Output pixel p receives conv[p - (d_lo + q_lo)] where that index is on the grid,
         # inside the galaxy image's non-zero bounding box.
-        jy = rows[None, :] - (fy_lo[g] + py_lo[g])[:, None]
-        jx = cols[None, :] - (fx_lo[g] + px_lo[g])[:, None]
-        vy = (jy >= 0) & (jy < big_n) & (rows >= bounds[g, 0:1]) & (rows <= bounds[g, 1:2])
-        vx = (jx >= 0) & (jx < big_n) & (cols >= bounds[g, 2:3]) & (cols <= bounds[g, 3:4])
-        piece = conv[np.arange(g.size)[:, None, None], np.clip(jy, 0, big_n - 1)[:, :, None],
-                     np.clip(jx, 0, big_n - 1)[:, None, :]]
-        piece *= vy[:, :, None]
-        piece *= vx[:, None, :]
-        out[g] += piece
+        oy = fy_lo[g] + py_lo[g]
+        ox = fx_lo[g] + px_lo[g]
+        ylo = np.maximum(oy, bounds[g, 0])
+        yhi = np.minimum(oy + big_n - 1, bounds[g, 1])
+        xlo = np.maximum(ox, bounds[g, 2])
+        xhi = np.minimum(ox + big_n - 1, bounds[g, 3])
+        for k, i in enumerate(g):
+            if ylo[k] <= yhi[k] and xlo[k] <= xhi[k]:
+                out[i, ylo[k]:yhi[k] + 1, xlo[k]:xhi[k] + 1] += conv[
+                    k, ylo[k] - oy[k]:yhi[k] - oy[k] + 1, xlo[k] - ox[k]:xhi[k] - ox[k] + 1]
     return out
 
 
@@ -760,8 +780,7 @@ def _measure_native(stack, psfs, psf_index, sky):
         return _finish(out, sky)
 
     # HSM's REGAUSS measures the galaxy again from a round weight of the measured
-    # size; that iteration has the same fixed point as the first one, so (unless
-    # ``_REPEAT_GALAXY_PASS``) the first pass's moments, amplitude and rho4 are used.
+    # size; its moments, amplitude and rho4 (Gaussian-quartic flux) feed REGAUSS.
     if _REPEAT_GALAXY_PASS:
         sig2 = np.where(corr, out["sigma"] ** 2, 1.0)
         gal = adaptive_moments(work, np.where(corr, mom["x0"], xc), np.where(corr, mom["y0"], yc),

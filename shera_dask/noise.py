@@ -77,6 +77,7 @@ __all__ = [
     "correlation_power",
     "cross_power",
     "propagated_noise_power",
+    "cropped_noise_power",
     "rfft_weights",
     "output_correlation",
     "noise_summary",
@@ -698,33 +699,59 @@ TRANSFER_NEGLIGIBLE = 1e-12
 CROSS_TERM_NEGLIGIBLE = 1e-9
 
 
-def propagated_noise_power(correlation, T, qx, qy, n_input, *, flux_scale=1.0, aliased: bool = True) -> np.ndarray:
+def _area_factor(qx, qy) -> np.ndarray:
+    """Input pixels per output pixel, ``1 / |det dq/dk|``, from the frequency grid of one alias.
+
+    ``q = B k`` is linear in the output frequency ``k`` (radians per output
+    pixel); ``B = A^(-T) / R_pix``, so the factor is ``R_pix^2 |det A|``.
+    Shapes (..., M, M//2+1) -> (...).
+    """
+    M = qx.shape[-2]
+    if qx.shape[-1] < 2 or M < 2:
+        raise InputError("propagated_noise_power: the output grid must be at least 2 x 2")
+    step = 2.0 * np.pi / M
+    bxx = (qx[..., 0, 1] - qx[..., 0, 0]) / step
+    byx = (qy[..., 0, 1] - qy[..., 0, 0]) / step
+    bxy = (qx[..., 1, 0] - qx[..., 0, 0]) / step
+    byy = (qy[..., 1, 0] - qy[..., 0, 0]) / step
+    return 1.0 / np.abs(bxx * byy - bxy * byx)
+
+
+def propagated_noise_power(correlation, T, qx, qy, n_input=None, *, flux_scale=1.0,
+                           aliased: bool = True) -> np.ndarray:
     """Expected output noise power of the input's correlated noise, per variant.
 
-    The kernel is linear (``shera_dask.kernel.transfer_function``):
-    ``F(k) = rfft2(ifftshift(out))(k) = sum_a T_a(k) DTFT[in](q_a(k))``, the sum
-    running over the aliases ``a`` of the target PSF (one term for a stamp PSF).
-    For stationary input noise ``N`` with covariance ``xi`` filling an
-    ``ny x nx`` input stamp,
+    The kernel is linear (``shera_dask.kernel.transfer_function``): on the
+    grid of ``T`` (M x M), ``F(k) = rfft2(ifftshift(out))(k) = sum_a T_a(k)
+    D(q_a(k))`` with ``D`` the input's DTFT and ``a`` the aliases of the
+    target PSF.
 
-        ``E|F(k)|^2 = flux_scale^2 sum_{a,b} T_a T_b^* E[D(q_a) D(q_b)^*]``,
+    ``n_input=None`` (the usual case): stationary input noise covering the
+    output footprint (noise padding).  The output noise is then stationary
+    with the spectral density (DTFT of its correlation function, output
+    counts^2)
 
-    with ``E|D(q)|^2 = ny nx P_w(q)`` (the triangle-weighted DTFT of ``xi``,
-    :func:`correlation_power`) on the diagonal and the exact finite-stamp
-    cross terms (:func:`cross_power`) off it (for an infinite stamp they
-    vanish unless ``q_a = q_b`` mod 2 pi).  Diagonal terms below
-    ``TRANSFER_NEGLIGIBLE`` and cross terms whose bound is below
-    ``CROSS_TERM_NEGLIGIBLE`` (relative to the peak) are skipped.
+        ``P_out(k) = R_pix^2 |det A| sum_a |T_a(k)|^2 P_in(q_a(k))``,
 
-    Assumptions: the input noise is stationary over the noisy region, ``xi`` is
-    its covariance on the input grid and has no power beyond its 81 x 81 lags;
-    ``n_input`` is the size of the noisy region (the original stamp if it was
-    zero padded, the padded size if it was padded with noise of the same
-    statistics; its position does not matter).  Only ``E|F(k)|^2`` at each k
-    is computed, not the covariance between different k: for a finite stamp
-    the output noise is not exactly stationary and different k are
-    correlated (strongly so when the noisy input covers only part of the
-    output footprint).
+    ``P_in`` the DTFT of ``xi`` (:func:`correlation_power`), ``R_pix^2 |det
+    A|`` the input pixels per output pixel (from the q grid).  Alias cross
+    terms vanish for infinite noise (``q_a != q_b`` mod 2 pi for non-integer
+    pixel ratios).  Returned is ``M^2 P_out(k)``, the power a periodic M x M
+    image of this noise has, which is what whitening must top up
+    (:func:`whitening_noise`) and whose mean over k is the pixel variance.  A
+    finite M x M cut-out of the noise (the kernel's output stamp) has the
+    slightly smoother ``E|F|^2`` of :func:`cropped_noise_power`.
+
+    ``n_input=(ny, nx)``: noise only on an ``ny x nx`` input stamp, and the
+    output *is* the periodic M x M grid of ``T`` (no cut-out).  Returned is
+    the exact ``E|F(k)|^2 = sum_{a,b} T_a T_b^* E[D(q_a) D(q_b)^*]``: the
+    diagonal ``ny nx P_w(q)`` (triangle weights) and the finite-stamp alias
+    cross terms (:func:`cross_power`); terms below ``TRANSFER_NEGLIGIBLE`` /
+    ``CROSS_TERM_NEGLIGIBLE`` of the peak are skipped.
+
+    Assumptions: ``xi`` is the covariance of the input noise on the input
+    grid, stationary, with no power beyond its lags.  Only ``E|F(k)|^2`` at
+    each k is computed, not the covariance between different k.
 
     Parameters
     ----------
@@ -734,8 +761,8 @@ def propagated_noise_power(correlation, T, qx, qy, n_input, *, flux_scale=1.0, a
         Transfer function; leading dims = variants, A = aliases.
     qx, qy : ndarray, same shape as ``T``
         Input-grid frequencies, radians per input pixel.
-    n_input : int or (int, int)
-        (ny, nx) of the noisy input region.
+    n_input : None or int or (int, int)
+        See above.
     flux_scale : float or ndarray (...)
         Factor applied to the output after the kernel (flux normalisation),
         if ``T`` does not include it.
@@ -754,11 +781,18 @@ def propagated_noise_power(correlation, T, qx, qy, n_input, *, flux_scale=1.0, a
         T, qx, qy = T[..., None, :, :], qx[..., None, :, :], qy[..., None, :, :]
     if T.ndim < 3:
         raise InputError(f"propagated_noise_power: T must be (..., A, M, M//2+1), got {T.shape}")
-    nyi, nxi = (n_input, n_input) if np.ndim(n_input) == 0 else tuple(n_input)
+    M = T.shape[-2]
     A = T.shape[-3]
     absT = np.abs(T)
-    # diagonal terms, evaluated only where |T|^2 is not negligible
     use = absT ** 2 > TRANSFER_NEGLIGIBLE * float(np.max(absT)) ** 2
+    scale = np.asarray(flux_scale, dtype=np.float64)[..., None, None] ** 2
+    if n_input is None:
+        t2P = np.zeros(T.shape)
+        t2P[use] = absT[use] ** 2 * correlation_power(correlation, qx[use], qy[use])
+        area = _area_factor(qx[..., 0, :, :], qy[..., 0, :, :])[..., None, None]
+        return scale * np.clip(M ** 2 * area * t2P.sum(axis=-3), 0.0, None)
+
+    nyi, nxi = (n_input, n_input) if np.ndim(n_input) == 0 else tuple(n_input)
     t2P = np.zeros(T.shape)
     t2P[use] = absT[use] ** 2 * (nyi * nxi) * correlation_power(correlation, qx[use], qy[use], (nyi, nxi))
     power = t2P.sum(axis=-3)
@@ -784,8 +818,42 @@ def propagated_noise_power(correlation, T, qx, qy, n_input, *, flux_scale=1.0, a
                 c = cross_power(correlation, qx[..., a, :, :][sel], qy[..., a, :, :][sel],
                                 qx[..., b, :, :][sel], qy[..., b, :, :][sel], (nyi, nxi))
                 power[sel] += 2.0 * np.real(T[..., a, :, :][sel] * np.conj(T[..., b, :, :][sel]) * c)
-    scale = np.asarray(flux_scale, dtype=np.float64)[..., None, None] ** 2
     return scale * np.clip(power, 0.0, None)
+
+
+def cropped_noise_power(output_correlation_function, size: int) -> np.ndarray:
+    """Expected ``|rfft2(ifftshift(cut))|^2`` of a ``size x size`` cut-out of stationary noise.
+
+    ``E|F(k)|^2 = sum_d xi(d) (size - |dx|)(size - |dy|) exp(-i k.d)`` over
+    ``|dx|, |dy| < size``: the cut-out is not periodic, so this is the
+    periodic power ``size^2 P(k)`` smoothed by a Fejer kernel.  The kernel's
+    output stamps are such cut-outs of a larger internal grid.
+
+    Parameters
+    ----------
+    output_correlation_function : ndarray (L, L)
+        Stationary correlation function, zero lag at index L//2 (e.g.
+        :func:`output_correlation` of the power on a grid several times
+        larger than ``size``, so that it does not wrap), ``L >= 2 size - 1``.
+    size : int
+
+    Returns
+    -------
+    ndarray (..., size, size//2+1)
+    """
+    xi = np.asarray(output_correlation_function, dtype=np.float64)
+    L = xi.shape[-1]
+    if xi.shape[-2] != L or L < 2 * size - 1:
+        raise InputError(f"cropped_noise_power: need a square correlation function of side >= {2 * size - 1}, "
+                         f"got {xi.shape[-2:]}")
+    c = L // 2
+    lags = np.arange(-(size - 1), size)
+    w = (size - np.abs(lags)).astype(np.float64)
+    sub = xi[..., c + lags[:, None], c + lags[None, :]] * w[:, None] * w[None, :]
+    # fold the lags onto the size-periodic DFT grid (e^{-ikd} is size-periodic on it)
+    fold = (np.mod(lags, size)[None, :] == np.arange(size)[:, None]).astype(np.float64)  # (size, 2 size - 1)
+    folded = fold @ sub @ fold.T
+    return np.fft.rfft2(folded, axes=(-2, -1)).real
 
 
 def rfft_weights(size: int) -> np.ndarray:
@@ -932,7 +1000,8 @@ def whitening_noise(propagated_power, target_variance: float, rng: np.random.Gen
 # --------------------------------------------------------------------------- section 8.5 test
 
 
-def noise_field_through_transfer(field, T, qx, qy, *, aliased: bool = True, eps: float = 1e-13) -> np.ndarray:
+def noise_field_through_transfer(field, T, qx, qy, *, size: int | None = None, aliased: bool = True,
+                                 eps: float = 1e-13, negligible: float = 1e-12, batch: int = 32) -> np.ndarray:
     """Run an input-grid noise field through a linear kernel given as (T, qx, qy).
 
     ``out = fftshift(irfft2(sum_a T_a * DTFT[field](q_a)))`` with the DTFT's origin at
@@ -943,13 +1012,23 @@ def noise_field_through_transfer(field, T, qx, qy, *, aliased: bool = True, eps:
     ----------
     field : ndarray (..., ny, nx)
         Input stamps (e.g. pure COSMOS noise).
-    T, qx, qy : ndarray (V..., A, M, M//2+1)
+    T, qx, qy : ndarray (V..., A, G, G//2+1)
         As returned by ``shera_dask.kernel.transfer_function`` (A aliases);
         with ``aliased=False`` no alias axis.
+    size : int, optional
+        Cut the central ``size x size`` stamp (from index ``G//2 - size//2``)
+        out of the periodic G-grid result, as ``kernel.reconvolve`` does with
+        ``G = kernel.internal_grid_size(...)``.
+    eps : float
+        Requested accuracy of the NUFFT.
+    negligible : float
+        Frequencies where ``|T| <= negligible * max|T|`` are left out.
+    batch : int
+        Stamps per NUFFT call (bounds the memory).
 
     Returns
     -------
-    ndarray (..., V..., M, M)
+    ndarray (..., V..., M, M), M = size or G
     """
     import finufft
 
@@ -960,19 +1039,30 @@ def noise_field_through_transfer(field, T, qx, qy, *, aliased: bool = True, eps:
     M = T.shape[-2]
     lead = field.shape[:-2]
     flat = field.reshape((-1,) + field.shape[-2:]).astype(np.complex128)
-    # only where T is not (relatively) negligible, as the kernel does
+    # alias axis first, so that each alias's selected points are contiguous in the NUFFT output
+    T = np.moveaxis(T, -3, 0)
+    qx = np.moveaxis(np.asarray(qx, dtype=np.float64), -3, 0)
+    qy = np.moveaxis(np.asarray(qy, dtype=np.float64), -3, 0)
     absT = np.abs(T)
-    sel = absT > 1e-17 * float(absT.max()) if absT.size else absT.astype(bool)
+    sel = absT > negligible * float(absT.max()) if absT.size else absT.astype(bool)
     # fold into [-pi, pi) (the DTFT is 2 pi periodic); finufft's first mode axis is the
     # stamp's y axis, modes centred (index n//2 = mode 0)
-    x = np.remainder(np.asarray(qy, dtype=np.float64)[sel] + np.pi, 2 * np.pi) - np.pi
-    y = np.remainder(np.asarray(qx, dtype=np.float64)[sel] + np.pi, 2 * np.pi) - np.pi
-    spectrum = np.zeros((flat.shape[0],) + T.shape, complex)
-    if x.size:
-        dtft = finufft.nufft2d2(x, y, flat, eps=eps, isign=-1, nthreads=1).reshape(flat.shape[0], -1)
-        spectrum[:, sel] = T[sel] * dtft
-    out = np.fft.irfft2(spectrum.sum(axis=-3), s=(M, M), axes=(-2, -1))
-    out = np.fft.fftshift(out, axes=(-2, -1))
+    x = np.remainder(qy[sel] + np.pi, 2 * np.pi) - np.pi
+    y = np.remainder(qx[sel] + np.pi, 2 * np.pi) - np.pi
+    counts = sel.reshape(sel.shape[0], -1).sum(axis=1)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    side = M if size is None else int(size)
+    first = M // 2 - side // 2
+    out = np.zeros((flat.shape[0],) + T.shape[1:-2] + (side, side))
+    for start in range(0, flat.shape[0] if x.size else 0, batch):
+        stack = flat[start:start + batch]
+        dtft = finufft.nufft2d2(x, y, stack, eps=eps, isign=-1, nthreads=1).reshape(stack.shape[0], -1)
+        spectrum = np.zeros((stack.shape[0],) + T.shape[1:], complex)
+        for a in range(T.shape[0]):
+            if counts[a]:
+                spectrum[:, sel[a]] += T[a][sel[a]] * dtft[:, bounds[a]:bounds[a + 1]]
+        full = np.fft.fftshift(np.fft.irfft2(spectrum, s=(M, M), axes=(-2, -1)), axes=(-2, -1))
+        out[start:start + batch] = full[..., first:first + side, first:first + side]
     return out.reshape(lead + out.shape[1:])
 
 

@@ -76,28 +76,15 @@ def centroid(image: np.ndarray) -> tuple[float, float]:
 
 
 def half_light_radius(image: np.ndarray) -> float:
-    """Circular half-light radius in pixels, about the flux-weighted centroid.
+    """Half-light radius in pixels of the Gaussian with the stamp's circular adaptive moments.
 
-    The radius enclosing half the stamp's total (positive) flux, interpolated
-    linearly in the cumulative profile of pixel distances.  Used, like
-    SExtractor's FLUX_RADIUS in the paper, only to size the output stamp.
+    ``r_half = sqrt(2 ln 2) sigma`` with sigma from :func:`fwhm_from_moments`.
+    A growth curve of a noisy stamp is dominated by the noise of its outer
+    pixels (a 543-pixel COSMOS stamp would get an r_half of ~100 pixels);
+    the Gaussian-weighted moments are not.  Used, like SExtractor's
+    FLUX_RADIUS in the paper, only to size the output stamp.
     """
-    img = np.asarray(image, float)
-    x0, y0 = centroid(img)
-    ys, xs = np.indices(img.shape)
-    r = np.hypot(xs - x0, ys - y0).ravel()
-    w = np.clip(img, 0.0, None).ravel()
-    if not w.sum() > 0:
-        return 0.0
-    order = np.argsort(r, kind="stable")
-    cum = np.cumsum(w[order])
-    half = 0.5 * cum[-1]
-    i = int(np.searchsorted(cum, half))
-    if i == 0:
-        return float(r[order][0])
-    r0, r1 = r[order][i - 1], r[order][i]
-    c0, c1 = cum[i - 1], cum[i]
-    return float(r0 + (r1 - r0) * (half - c0) / (c1 - c0)) if c1 > c0 else float(r1)
+    return float(fwhm_from_moments(image) / FWHM_PER_SIGMA * math.sqrt(2.0 * math.log(2.0)))
 
 
 def fwhm_from_moments(image: np.ndarray, iterations: int = 30) -> float:

@@ -61,12 +61,48 @@ def test_transfer_function_is_the_kernel():
     psf /= psf.sum()
     target = GaussianPSF(0.9, 0.2)
     jac = kernel.jacobians([(0.02, 0.01), (-0.05, 0.0)], [0.0, 90.0])
-    res = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=31)
-    assert res.grid_size == 31  # the stamp is the whole internal grid here
-    tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=31)
+    grid = kernel.internal_grid_size(image.shape, jac, pixel_scale=0.03, target=target, size=15)
+    res = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=grid)
+    assert res.grid_size == grid  # the stamp is the whole internal grid here
+    tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=grid)
     rfft = np.fft.rfft2(np.fft.ifftshift(res.images, axes=(-2, -1)))
     predicted = (tf * kernel.dtft(image, qx, qy)).sum(axis=-3)
-    assert np.abs(rfft - predicted).max() < 1e-10 * np.abs(predicted).max()
+    # (the kernel skips frequencies where |G_T| < GT_NEGLIGIBLE, and aliases below ALIAS_POINT_NEGLIGIBLE)
+    assert np.abs(rfft - predicted).max() < 1e-8 * np.abs(predicted).max()
+
+
+def test_quarter_turn_classes_and_turned_stamps():
+    jac = kernel.jacobians([(0.02, 0.01), (0.0, -0.03)], [0.0, 90.0, 180.0, 33.0]).reshape(-1, 2, 2)
+    reps, rep_of, turns = kernel.quarter_turn_classes(jac)
+    assert len(reps) == 4  # two shears x (0 and 33 degrees); 90 and 180 are turns of the 0-degree ones
+    np.testing.assert_array_equal(turns.reshape(2, 4), [[0, 1, 2, 0], [0, 1, 2, 0]])
+    for v in range(len(jac)):
+        np.testing.assert_array_equal(jac[v], np.linalg.matrix_power(kernel._QUARTER_TURNS[3], turns[v])
+                                      @ jac[reps[rep_of[v]]])
+    rng = np.random.default_rng(2)
+    stamp = rng.normal(size=(6, 9))
+    q = rng.uniform(-1, 1, (2, 30))
+    for t in range(4):
+        turned = kernel.quarter_turned(stamp, t)
+        assert t == 0 or (turned.shape[0] % 2 == 1 and turned.shape[1] % 2 == 1)
+        # turning the stamp by 90 t turns its transform: DTFT_t(q) = DTFT(R(-90 t) q)
+        rq = np.linalg.matrix_power(kernel._QUARTER_TURNS[3], t) @ q
+        np.testing.assert_allclose(kernel.dtft(turned, *q), direct_dtft(stamp, rq[0], rq[1]), atol=1e-9)
+
+
+def test_quarter_turn_path_equals_the_general_jacobian_path():
+    rng = np.random.default_rng(4)
+    image = gaussian_stamp((40, 33), 0.03, np.diag([0.12, 0.07]) ** 2) + 1e-3 * rng.normal(size=(40, 33))
+    psf = gaussian_stamp((30, 26), 0.03, np.diag([0.05, 0.045]) ** 2)
+    psf /= psf.sum()
+    target = GaussianPSF(0.9, 0.2)
+    jac = kernel.jacobians([(0.02, 0.01)], [0.0, 90.0, 270.0])[0]
+    turned = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=21).images
+    # perturbing the quarter-turn Jacobians in the last bits defeats the exact-match grouping
+    perturbed = jac * (1 + np.array([0, 4e-16, 4e-16]))[:, None, None]
+    assert len(kernel.quarter_turn_classes(perturbed)[0]) == 3
+    general = kernel.reconvolve(image, psf, target, perturbed, pixel_scale=0.03, size=21).images
+    assert np.abs(turned - general).max() <= 1e-9 * general.max()
 
 
 def test_ninety_degree_rotation_is_an_index_permutation():

@@ -60,10 +60,9 @@ def _gaussian_pair(sigma_gal=2.5, e=(0.3, -0.2), sigma_psf=1.8, e_psf=(0.05, 0.0
 # --------------------------------------------------------------------------- reference
 
 
-def test_matches_galsim_hsm_on_sersic_sample():
-    """e, sigma to 1e-5 and e_corr, R2 to 1e-4 of galsim.hsm; the same images fail."""
+def _check_against_galsim(groups):
     nat_all, ref_all = [], []
-    for imgs, psfs, sky in _sersic_sample(seed=11, n_per_size=30):
+    for imgs, psfs, sky in groups:
         nat_all.append(measure_arrays(imgs, psfs, sky_variance=sky))
         ref_all.append(measure_arrays(imgs, psfs, sky_variance=sky, method="galsim"))
     nat = {k: np.concatenate([r[k] for r in nat_all]) for k in KEYS}
@@ -85,6 +84,17 @@ def test_matches_galsim_hsm_on_sersic_sample():
     # the sample covers what it claims
     assert ref["R2"][g_ok].min() < 0.3 and ref["R2"][g_ok].max() > 0.85
     assert np.hypot(ref["e1"], ref["e2"])[g_ok].max() > 0.5
+
+
+def test_matches_galsim_hsm_on_sersic_sample():
+    """e, sigma to 1e-5 and e_corr, R2 to 1e-4 of galsim.hsm; the same images fail."""
+    _check_against_galsim(_sersic_sample(seed=11, n_per_size=30))
+
+
+@pytest.mark.slow
+def test_matches_galsim_hsm_on_600_images():
+    """The issue's full comparison: >= 500 images, stamps of 24-64 pixels."""
+    _check_against_galsim(_sersic_sample(seed=2024, n_per_size=150, sizes=(24, 32, 48, 64)))
 
 
 def test_shared_psf_matches_galsim_and_per_image_path():

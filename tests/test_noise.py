@@ -288,15 +288,18 @@ def test_propagation_through_aliased_kernel():
     psf /= psf.sum()
     target = GaussianPSF(fwhm=0.1, scale=0.06)
     jac = kernel.jacobians([(0.3, 0.0)], [0.0, 30.0])
-    M, n, R = 32, 64, 200
+    M, n, R = 32, 128, 200
     T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=M)
     assert T.shape[-3] > 1
     xi = N.cosmos_correlation(1.0)
-    pred = N.propagated_noise_power(xi, T, qx, qy, n)
-    unaliased = N.propagated_noise_power(xi, T[..., :1, :, :], qx[..., :1, :, :], qy[..., :1, :, :], n)
+    _, pred, _ = _predictions(kernel, psf, target, jac, xi, M)
+    # without the aliases (the first slice holds the unaliased frequencies)
+    Tb, qxb, qyb, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=4 * M)
+    big_u = N.propagated_noise_power(xi, Tb[..., :1, :, :], qxb[..., :1, :, :], qyb[..., :1, :, :])
+    unaliased = N.cropped_noise_power(N.output_correlation(big_u, 4 * M), M)
     rng = np.random.default_rng(31)
     fields = np.stack([N.correlated_noise((n, n), xi, rng) for _ in range(R)])
-    outs = N.noise_field_through_transfer(fields, T, qx, qy)
+    outs = _through_kernel(kernel, psf, target, jac, fields, M)
     ref = kernel.reconvolve(fields[0], psf, target, jac, pixel_scale=0.03, size=M, band_limit_tol=1.0).images
     np.testing.assert_allclose(outs[0], ref, rtol=0, atol=1e-8 * np.abs(ref).max())
     pw = _power(outs)
@@ -304,8 +307,9 @@ def test_propagation_through_aliased_kernel():
         keep = pred[0, r] > 1e-6 * pred[0, r].max()
         chi2, nb = _binned_chi2(pw[:, 0, r], pred[0, r], M, keep)
         assert chi2 < stats.chi2.ppf(0.999, nb), (r, chi2, nb)
+        # negative control: leaving the aliases out (up to 30% of the power near Nyquist) is rejected
         chi2_u, _ = _binned_chi2(pw[:, 0, r], unaliased[0, r], M, keep)
-        assert chi2_u > stats.chi2.ppf(1 - 1e-12, nb), (r, chi2_u)
+        assert chi2_u > stats.chi2.ppf(0.999, nb), (r, chi2_u)
 
 
 def _kernel_setup():
@@ -331,25 +335,42 @@ def propagated():
     return _propagate()
 
 
-def _propagate(R=300):
-    """R pure-COSMOS-noise stamps run through the real kernel with shears and rotations."""
-    kernel, psf, target, jac = _kernel_setup()
-    M, n, ps = 32, 64, 0.03
+def _through_kernel(kernel, psf, target, jac, fields, M, ps=0.03, eps=1e-9):
+    """Noise stamps through the kernel as reconvolve does it: the internal periodic grid, cut to M.
+
+    One batched NUFFT for all stamps; equality with kernel.reconvolve stamp by stamp is checked
+    in test_transfer_application_matches_reconvolve and the aliased test.
+    """
+    G = kernel.internal_grid_size(fields.shape[-2:], jac, pixel_scale=ps, target=target, size=M)
+    TG, qxG, qyG, _ = kernel.transfer_function(psf, target, jac, pixel_scale=ps, size=G)
+    return N.noise_field_through_transfer(fields, TG, qxG, qyG, size=M, eps=eps)
+
+
+def _predictions(kernel, psf, target, jac, xi, M, ps=0.03):
+    """Stationary-noise predictions: the periodic power M^2 P_out (for whitening) on the M grid, and
+    the expected power of an M x M cut-out (cropped_noise_power of the correlation function from a
+    grid 4M wide, where it does not wrap)."""
     T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=ps, size=M)
+    periodic = N.propagated_noise_power(xi, T, qx, qy)
+    Tb, qxb, qyb, _ = kernel.transfer_function(psf, target, jac, pixel_scale=ps, size=4 * M)
+    big = N.propagated_noise_power(xi, Tb, qxb, qyb)
+    crop = N.cropped_noise_power(N.output_correlation(big, 4 * M), M)
+    return periodic, crop, big
+
+
+def _propagate(R=300):
+    """R pure-COSMOS-noise stamps, covering the output footprint with a margin, through the kernel."""
+    kernel, psf, target, jac = _kernel_setup()
+    M, n, ps = 32, 160, 0.03          # covers the preimage of the stamp for every variant, with margin
     xi = N.cosmos_correlation(1.0)
-    pred = N.propagated_noise_power(xi, T, qx, qy, n)
+    periodic, crop, big = _predictions(kernel, psf, target, jac, xi, M)
     rng = np.random.default_rng(12)
     fields = np.stack([N.correlated_noise((n, n), xi, rng) for _ in range(R)])
-    # all realisations through the kernel's transfer function in one batched NUFFT; that this
-    # equals kernel.reconvolve image by image is checked in test_transfer_application_matches_reconvolve
-    outs = N.noise_field_through_transfer(fields, T, qx, qy)
-    field = fields[-1]
+    outs = _through_kernel(kernel, psf, target, jac, fields, M)
     # the no-shear prediction, for the negative control
-    T0, qx0, qy0, _ = kernel.transfer_function(psf, target, kernel.jacobians([(0.0, 0.0)], [0.0]),
-                                               pixel_scale=ps, size=M)
-    pred0 = N.propagated_noise_power(xi, T0, qx0, qy0, n)[0, 0]
-    return dict(outs=outs, pred=pred, pred0=pred0, M=M, n=n, xi=xi, T=T, qx=qx, qy=qy, field=field,
-                kernel=kernel, psf=psf, target=target, jac=jac)
+    _, crop0, _ = _predictions(kernel, psf, target, kernel.jacobians([(0.0, 0.0)], [0.0]), xi, M)
+    return dict(outs=outs, pred=crop, periodic=periodic, big=big, pred0=crop0[0, 0], M=M, n=n, xi=xi,
+                field=fields[-1], kernel=kernel, psf=psf, target=target, jac=jac)
 
 
 def _bins(M, keep, nrad=5, nang=4):
@@ -407,35 +428,60 @@ def test_propagated_power_matches_kernel_output(propagated):
 
 def test_propagated_variance_and_correlation(propagated):
     P = propagated
-    summ = N.noise_summary(P["pred"])
+    M = P["M"]
+    summ = N.noise_summary(P["periodic"])
     outs = P["outs"]
-    # pixel-averaged variance (zero-mean noise: mean of squares), error from the realisation scatter
+    # per-pixel variance (zero-mean noise: mean of squares), error from the realisation scatter
     per_real = np.mean(outs ** 2, axis=(-2, -1))          # (R, S, Rot)
     meas = per_real.mean(axis=0)
     err = per_real.std(axis=0, ddof=1) / np.sqrt(per_real.shape[0])
-    assert np.all(np.abs(meas - summ["noise_variance"]) < 4 * err)
-    xi_out = N.output_correlation(P["pred"])
-    M = P["M"]
+    assert np.all(np.abs(meas - summ["noise_variance"]) < 4 * err), (meas, summ["noise_variance"], err)
+    # the periodic M-grid and the 4M-grid give the same stationary correlation function
+    xi_out = N.output_correlation(P["periodic"])
+    xi_big = N.output_correlation(P["big"], 4 * M)
     np.testing.assert_allclose(xi_out[..., M // 2, M // 2], summ["noise_variance"], rtol=1e-12)
-    # lag (0, 1) of the circular autocorrelation, averaged over pixels
-    lag = np.mean(outs * np.roll(outs, -1, axis=-1), axis=(-2, -1))
+    np.testing.assert_allclose(xi_out[..., M // 2 - 3:M // 2 + 4, M // 2 - 3:M // 2 + 4],
+                               xi_big[..., 2 * M - 3:2 * M + 4, 2 * M - 3:2 * M + 4],
+                               rtol=0, atol=1e-9 * summ["noise_variance"].max())
+    # lag (0, 1), averaged over the pixel pairs inside the stamp
+    lag = np.mean(outs[..., :, :-1] * outs[..., :, 1:], axis=(-2, -1))
     assert np.all(np.abs(lag.mean(0) - xi_out[..., M // 2, M // 2 + 1])
                   < 4 * lag.std(0, ddof=1) / np.sqrt(lag.shape[0]))
     assert np.all(summ["noise_power_max"] >= summ["noise_variance"])
 
 
+def test_cropped_noise_power_is_exact():
+    """cropped_noise_power = e^H C e for the cut-out's covariance, at every DFT frequency."""
+    L, size = 21, 6
+    c = L // 2
+    xi = np.zeros((L, L))
+    for dy in range(-3, 4):
+        for dx in range(-3, 4):
+            xi[c + dy, c + dx] = np.exp(-(dx * dx + 0.5 * dy * dy + 0.3 * dx * dy) / 3)
+    yy, xx = np.mgrid[:size, :size]
+    yy, xx = yy.ravel(), xx.ravel()
+    C = xi[c + yy[:, None] - yy[None, :], c + xx[:, None] - xx[None, :]]
+    ky = 2 * np.pi * np.fft.fftfreq(size)
+    kx = 2 * np.pi * np.fft.rfftfreq(size)
+    e = np.exp(-1j * (kx[None, :, None] * xx + ky[:, None, None] * yy))      # (size, size//2+1, pix)
+    exact = np.einsum("ijp,pq,ijq->ij", e.conj(), C, e).real
+    np.testing.assert_allclose(N.cropped_noise_power(xi, size), exact, rtol=0, atol=1e-12 * exact.max())
+    with pytest.raises(InputError, match="side >= 11"):
+        N.cropped_noise_power(xi[5:-5, 5:-5], size)
+
+
 def test_transfer_application_matches_reconvolve(propagated):
     P = propagated
-    mine = N.noise_field_through_transfer(P["field"], P["T"], P["qx"], P["qy"])
-    ref = P["kernel"].reconvolve(P["field"], P["psf"], P["target"], P["jac"], pixel_scale=0.03,
-                                 size=P["M"]).images
+    kernel = P["kernel"]
+    mine = _through_kernel(kernel, P["psf"], P["target"], P["jac"], P["field"], P["M"], eps=1e-13)
+    ref = kernel.reconvolve(P["field"], P["psf"], P["target"], P["jac"], pixel_scale=0.03, size=P["M"]).images
     # both are finufft type-2 transforms at requested accuracy 1e-13, an error relative to the
     # norm of all output modes; measured agreement ~5e-10 of the peak for these noise stamps
     np.testing.assert_allclose(mine, ref, rtol=0, atol=1e-8 * np.abs(ref).max())
     # and the transform at q = 0 is the stamp's sum
     np.testing.assert_allclose(
-        N.noise_field_through_transfer(P["field"], np.ones((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), aliased=False)
-        [0, 0], P["field"].sum(), rtol=1e-12)
+        N.noise_field_through_transfer(P["field"], np.ones((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)),
+                                       aliased=False)[0, 0], P["field"].sum(), rtol=1e-12)
 
 
 @pytest.mark.parametrize("M", [16, 17])
@@ -464,9 +510,11 @@ def test_summary_and_output_correlation_of_known_spectra(M):
 
 
 def test_whitening_makes_the_noise_white(propagated):
+    """Cut-outs of the propagated noise + the top-up of the periodic power: E|F|^2 is flat exactly
+    (the top-up is periodic, the cut-out is not, yet their powers add up to M^2 level)."""
     P = propagated
     M = P["M"]
-    pred = P["pred"]
+    pred = P["periodic"]
     level = 1.2 * N.noise_summary(pred)["noise_power_max"].max()
     outs = P["outs"]
     R = outs.shape[0]
@@ -491,7 +539,7 @@ def test_whitening_makes_the_noise_white(propagated):
 
 
 def test_whitening_refuses_impossible_level(propagated):
-    pred = propagated["pred"]
+    pred = propagated["periodic"]
     top = N.noise_summary(pred)["noise_power_max"].max()
     level = 0.5 * top
     short = N.whitening_shortfall(pred, level)

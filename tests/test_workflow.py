@@ -336,3 +336,10 @@ def test_whitening_below_the_propagated_noise_is_flagged(client2, tmp_path):
     assert ((ds.galaxy_flag.values & workflow.GALAXY_FLAGS["NOISE_ERROR"]) > 0).all()
     assert np.isfinite(ds.e1.values).all() and bool(ds.completed.all())
     assert summary.flag_counts["NOISE_ERROR"] == 2
+
+
+def test_run_rows_repeat_and_limit():
+    rows = workflow.run_rows(RunConfig.from_dict({"repeat": 3, "galaxies": 250}), 107)
+    np.testing.assert_array_equal(rows, np.arange(250) % 107)
+    assert len(workflow.run_rows(RunConfig.from_dict({"galaxies": 500}), 107)) == 107
+    assert len(workflow.run_rows(RunConfig(), 107)) == 107

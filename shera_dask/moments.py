@@ -321,10 +321,12 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
     accelerate : bool
         Where well behaved, replace HSM's bounded step by the Gaussian solution
         (:func:`_gaussian_solution`) mixed with the previous iterate
-        (Anderson(1)).  The fixed point and the stopping rule (HSM's update below
+        (Anderson(2)), with single-precision sums while the update exceeds
+        1e-3.  The fixed point and the stopping rule (HSM's update below
         ``threshold``) are unchanged, so results differ from HSM's only within
-        HSM's own residual at stopping, in about half the iterations.
-        ``False`` follows HSM step by step.
+        HSM's own residual at stopping (~1e-7 relative), in fewer iterations.
+        ``False`` follows HSM's bounded steps (single-precision sums still
+        used while far from convergence).
 
     Returns
     -------
@@ -704,7 +706,7 @@ def _empty_results(n):
 
 
 def _finish(out, sky):
-    """Derived quantities shared by both backends: snr (and sigma_e's sky scaling is done by the caller)."""
+    """Fill ``snr`` (shared by both backends) from flux, sigma and the sky variance."""
     with np.errstate(invalid="ignore", divide="ignore"):
         noise = out["sigma"] * np.sqrt(4.0 * np.pi * sky)
         out["snr"] = np.where(np.isfinite(out["flux"]), out["flux"] / noise, np.nan)

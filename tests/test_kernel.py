@@ -99,7 +99,7 @@ def test_quarter_turn_path_equals_the_general_jacobian_path():
     jac = kernel.jacobians([(0.02, 0.01)], [0.0, 90.0, 270.0])[0]
     turned = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=21).images
     # perturbing the quarter-turn Jacobians in the last bits defeats the exact-match grouping
-    perturbed = jac * (1 + np.array([0, 4e-16, 4e-16]))[:, None, None]
+    perturbed = jac * (1 + np.array([0, 4e-16, 9e-16]))[:, None, None]
     assert len(kernel.quarter_turn_classes(perturbed)[0]) == 3
     general = kernel.reconvolve(image, psf, target, perturbed, pixel_scale=0.03, size=21).images
     assert np.abs(turned - general).max() <= 1e-9 * general.max()

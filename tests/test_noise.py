@@ -409,21 +409,42 @@ def _power(images):
     return np.abs(np.fft.rfft2(np.fft.ifftshift(images, axes=(-2, -1)))) ** 2
 
 
+def _quadrupole(power, M, keep):
+    """(cos 2phi, sin 2phi) moments of the power over the kept modes, normalised by its sum."""
+    ky = np.fft.fftfreq(M)[:, None] * np.ones((1, M // 2 + 1))
+    kx = np.fft.rfftfreq(M)[None, :] * np.ones((M, 1))
+    phi = np.arctan2(ky, kx)
+    w = keep & (np.hypot(kx, ky) > 0)
+    tot = (power * w).sum(axis=(-2, -1))
+    return np.stack([(power * w * np.cos(2 * phi)).sum(axis=(-2, -1)) / tot,
+                     (power * w * np.sin(2 * phi)).sum(axis=(-2, -1)) / tot], axis=-1)
+
+
 def test_propagated_power_matches_kernel_output(propagated):
+    """Binned power (annuli x orientation sectors) and its quadrupole vs the prediction, per variant."""
     P = propagated
+    M = P["M"]
     pw = _power(P["outs"])                               # (R, S, Rot, M, M//2+1)
     S, Rot = P["pred"].shape[:2]
     for s in range(S):
         for r in range(Rot):
             pred = P["pred"][s, r]
             keep = pred > 1e-6 * pred.max()
-            chi2, nb = _binned_chi2(pw[:, s, r], pred, P["M"], keep)
+            chi2, nb = _binned_chi2(pw[:, s, r], pred, M, keep)
             assert chi2 < stats.chi2.ppf(0.999, nb), (s, r, chi2, nb)
-            # negative controls: the shear-free prediction, and a 5% amplitude error, are rejected
-            chi2_0, _ = _binned_chi2(pw[:, s, r], P["pred0"], P["M"], keep)
-            assert chi2_0 > stats.chi2.ppf(1 - 1e-12, nb), (s, r, chi2_0)
-            chi2_5, _ = _binned_chi2(pw[:, s, r], 1.05 * pred, P["M"], keep)
+            # negative controls: a 5% amplitude error, and the periodic power without the cut-out's
+            # Fejer smoothing, are rejected
+            chi2_5, _ = _binned_chi2(pw[:, s, r], 1.05 * pred, M, keep)
             assert chi2_5 > stats.chi2.ppf(0.999, nb), (s, r, chi2_5)
+            chi2_p, _ = _binned_chi2(pw[:, s, r], P["periodic"][s, r], M, keep)
+            assert chi2_p > stats.chi2.ppf(1 - 1e-12, nb), (s, r, chi2_p)
+            # the shear: the power's quadrupole matches the prediction and excludes no shear
+            q = _quadrupole(pw[:, s, r], M, keep)                     # (R, 2)
+            err = q.std(axis=0, ddof=1) / np.sqrt(q.shape[0])
+            z = (q.mean(axis=0) - _quadrupole(pred, M, keep)) / err
+            z0 = (q.mean(axis=0) - _quadrupole(P["pred0"], M, keep)) / err
+            assert np.all(np.abs(z) < 4), (s, r, z)
+            assert np.max(np.abs(z0)) > 8, (s, r, z0)
 
 
 def test_propagated_variance_and_correlation(propagated):

@@ -158,6 +158,9 @@ _REPEAT_GALAXY_PASS = True
 # e_corr (through rho4 of the last evaluation) is so sensitive to where the
 # iteration stops that HSM's own path is followed there.
 _ACCELERATE_REGAUSS = False
+# Precision of the re-Gaussianization convolution: float32 moves e_corr of poorly
+# resolved images (R2 < 0.05) by up to 1e-3, so double.
+_FFT_DTYPE = np.float64
 # Iterations whose previous update exceeded this use single-precision pixel sums.
 _SINGLE_ABOVE = 1e-3
 
@@ -612,11 +615,10 @@ def _regaussianized(images, bounds, psfs, psf_index, gal, psf):
         resid -= psfs[j[:, None, None], np.minimum(qy, py - 1)[:, :, None], np.minimum(qx, px - 1)[:, None, :]]
         resid *= (qx <= bx1[:, None])[:, None, :]
         resid *= (qy <= by1[:, None])[:, :, None]
-        # Double precision throughout: at low resolution e_corr amplifies I' errors.
-        kres = scipy.fft.rfft2(resid, s=(big_n, big_n), workers=1)
+        kres = scipy.fft.rfft2(resid.astype(_FFT_DTYPE), s=(big_n, big_n), workers=1)
         if uniq.shape[0] > 1:
             kres = kres[which.reshape(-1)]
-        conv = scipy.fft.irfft2(scipy.fft.rfft2(fg, s=(big_n, big_n), workers=1) * kres,
+        conv = scipy.fft.irfft2(scipy.fft.rfft2(fg.astype(_FFT_DTYPE), s=(big_n, big_n), workers=1) * kres,
                                 s=(big_n, big_n), workers=1)
         # Output pixel p receives conv[p - (d_lo + q_lo)] where that index is on the grid,
         # inside the galaxy image's non-zero bounding box.

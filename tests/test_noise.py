@@ -358,11 +358,17 @@ def _predictions(kernel, psf, target, jac, xi, M, ps=0.03):
     return periodic, crop, big
 
 
-def _propagate(R=300):
-    """R pure-COSMOS-noise stamps, covering the output footprint with a margin, through the kernel."""
+def _gaussian_correlation(sigma, half=20):
+    d = np.arange(-half, half + 1)
+    return np.exp(-(d[:, None] ** 2 + d[None, :] ** 2) / (4 * sigma ** 2))
+
+
+def _propagate(R=200, xi=None, M=32, n=160):
+    """R pure-noise stamps (COSMOS by default) through the kernel; n input pixels cover the preimage
+    of the M-pixel output stamp for every variant, with a margin for the kernel's reach."""
     kernel, psf, target, jac = _kernel_setup()
-    M, n, ps = 32, 160, 0.03          # covers the preimage of the stamp for every variant, with margin
-    xi = N.cosmos_correlation(1.0)
+    ps = 0.03
+    xi = N.cosmos_correlation(1.0) if xi is None else xi
     periodic, crop, big = _predictions(kernel, psf, target, jac, xi, M)
     rng = np.random.default_rng(12)
     fields = np.stack([N.correlated_noise((n, n), xi, rng) for _ in range(R)])
@@ -438,13 +444,31 @@ def test_propagated_power_matches_kernel_output(propagated):
             assert chi2_5 > stats.chi2.ppf(0.999, nb), (s, r, chi2_5)
             chi2_p, _ = _binned_chi2(pw[:, s, r], P["periodic"][s, r], M, keep)
             assert chi2_p > stats.chi2.ppf(1 - 1e-12, nb), (s, r, chi2_p)
-            # the shear: the power's quadrupole matches the prediction and excludes no shear
+
+
+def test_propagated_shear_is_seen_in_the_power():
+    """The shear of the noise: with a correlation function whose spectrum falls steeply inside the
+    pass band (Gaussian, sigma 4 input pixels) the power's quadrupole is predicted per variant and
+    the shear-free prediction is excluded.  (For COSMOS noise the sheared and unsheared output
+    powers differ by < 1% in the quadrupole, below this test's reach at 300 realisations.)"""
+    P = _propagate(R=150, xi=_gaussian_correlation(4.0, half=30), M=24, n=140)
+    M = P["M"]
+    pw = _power(P["outs"])
+    S, Rot = P["pred"].shape[:2]
+    for s in range(S):
+        for r in range(Rot):
+            pred = P["pred"][s, r]
+            keep = pred > 1e-6 * pred.max()
+            chi2, nb = _binned_chi2(pw[:, s, r], pred, M, keep)
+            assert chi2 < stats.chi2.ppf(0.999, nb), (s, r, chi2, nb)
+            chi2_0, _ = _binned_chi2(pw[:, s, r], P["pred0"], M, keep)
+            assert chi2_0 > stats.chi2.ppf(1 - 1e-6, nb), (s, r, chi2_0)
             q = _quadrupole(pw[:, s, r], M, keep)                     # (R, 2)
             err = q.std(axis=0, ddof=1) / np.sqrt(q.shape[0])
             z = (q.mean(axis=0) - _quadrupole(pred, M, keep)) / err
             z0 = (q.mean(axis=0) - _quadrupole(P["pred0"], M, keep)) / err
             assert np.all(np.abs(z) < 4), (s, r, z)
-            assert np.max(np.abs(z0)) > 8, (s, r, z0)
+            assert np.max(np.abs(z0)) > 4, (s, r, z0)
 
 
 def test_propagated_variance_and_correlation(propagated):

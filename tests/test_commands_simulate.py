@@ -1,0 +1,63 @@
+"""`shera-dask simulate`: the IDL code's single-galaxy mode, on the bundled SHERA galaxy 147246."""
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+import shera_dask
+from shera_dask.catalog import bundled_path, read_stamp
+from shera_dask.cli import main
+
+STEM = "shera/147246.0_150.416558_1.998697"
+
+
+def paths():
+    return (str(bundled_path(STEM + "_masknoise.fits")), str(bundled_path(STEM + ".psf.fits")),
+            str(bundled_path(STEM + ".sdsspsf.fits")))
+
+
+def test_simulate_writes_the_image_and_records_the_inputs(tmp_path, capsys):
+    image, psf, sdss = paths()
+    out = tmp_path / "g.fits"
+    rc = main(["simulate", "--image", image, "--psf", f"{psf}:0", "--pixel-scale", "0.03",
+               "--target-psf", sdss, "--target-psf-bias", "1000", "--target-scale", "0.396",
+               "--g1", "0.02", "--g2", "-0.01", "--rotation", "90", "--flux", "1000", "--size", "41",
+               "--out", str(out)])
+    assert rc == 0 and "wrote" in capsys.readouterr().out
+    with fits.open(out) as hdul:
+        data, hdr = hdul[0].data, hdul[0].header
+    expected = shera_dask.simulate(read_stamp(image), read_stamp(psf), read_stamp(sdss) - 1000.0, pixel_scale=0.03,
+                                   target_scale=0.396, shears=[(0.02, -0.01)], rotations=[90.0], flux=1000.0,
+                                   size=41)[0, 0]
+    assert data.dtype.kind == "f" and data.shape == (41, 41)
+    np.testing.assert_array_equal(data, expected)
+    assert hdr["G1"] == 0.02 and hdr["G2"] == -0.01 and hdr["ROTATION"] == 90.0
+    assert hdr["PIXSCALE"] == 0.03 and hdr["TSCALE"] == 0.396 and hdr["TPSFBIAS"] == 1000.0
+    assert hdr["IMAGE"].endswith("_masknoise.fits:0") and hdr["PSEUDODC"] is True
+    assert 1.0 < hdr["TPSFFWHM"] < 1.6
+
+
+def test_simulate_with_an_analytic_target_and_no_pseudo_deconvolution(tmp_path):
+    image, psf, _ = paths()
+    out = tmp_path / "k.fits"
+    assert main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf",
+                 "kolmogorov:0.8", "--target-scale", "0.2", "--no-pseudo-deconvolve", "--out", str(out)]) == 0
+    with fits.open(out) as hdul:
+        assert hdul[0].header["PSEUDODC"] is False and hdul[0].data.shape[0] % 2 == 1
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"--psf": "PSF:7"}, "HDU"),
+    ({"--image": "/nonexistent.fits"}, "nonexistent"),
+    ({"--target-scale": "0.02"}, "larger than the input pixel scale"),
+    ({"--target-psf": "gaussian:0.05", "--target-scale": "0.04"}, "band limit"),
+    ({"--target-psf": "kolmogorov:abc"}, "FWHM"),
+])
+def test_simulate_errors_are_one_line(tmp_path, capsys, change, message):
+    image, psf, sdss = paths()
+    args = {"--image": image, "--psf": psf, "--pixel-scale": "0.03", "--target-psf": sdss,
+            "--target-psf-bias": "1000", "--target-scale": "0.396", "--size": "15", "--out": str(tmp_path / "x.fits")}
+    args.update({k: v.replace("PSF", psf) for k, v in change.items()})
+    rc = main(["simulate", *[t for kv in args.items() for t in kv]])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -40,14 +40,15 @@ def output_size(gal) -> int:
     return stamps.stamp_size(r_half, FWHM, gal.pixel_scale, SCALE)
 
 
-def time_shera(gal, size, repeat):
+def time_shera(gal, size, repeat, wrap_margin=kernel.WRAP_MARGIN_FWHM):
     target = KolmogorovPSF(FWHM, SCALE)
     jac = kernel.jacobians(SHEARS, ROTATIONS)
-    kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=gal.pixel_scale, size=size)  # warm-up
+    kw = dict(pixel_scale=gal.pixel_scale, size=size, wrap_margin=wrap_margin)
+    kernel.reconvolve(gal.image, gal.psf, target, jac, **kw)  # warm-up
     best = np.inf
     for _ in range(repeat):
         t0 = time.perf_counter()
-        images = kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=gal.pixel_scale, size=size).images
+        images = kernel.reconvolve(gal.image, gal.psf, target, jac, **kw).images
         best = min(best, time.perf_counter() - t0)
     return best, images
 
@@ -88,21 +89,27 @@ def main(argv=None):
         gal = cat.galaxy(i)
         size = output_size(gal)
         t_shera, ours = time_shera(gal, size, args.repeat)
+        t_periodic, _ = time_shera(gal, size, args.repeat, wrap_margin=None)
         t_galsim, theirs = time_galsim(gal, size, max(1, args.repeat // 2))
         diff = np.abs(ours - theirs).max() / np.abs(theirs).max()
-        rows.append((gal.ident, max(gal.image.shape), size, t_shera * 1e3, t_galsim * 1e3, diff))
+        rows.append((gal.ident, max(gal.image.shape), size, t_shera * 1e3, t_periodic * 1e3, t_galsim * 1e3, diff))
     rows = np.array(rows)
-    print(f"{'ident':>8} {'stamp':>6} {'out':>4} {'shera ms':>9} {'galsim ms':>10} {'ratio':>7} {'max|diff|/peak':>15}")
-    for ident, n_in, n_out, ts, tg, d in rows:
-        print(f"{int(ident):8d} {int(n_in):6d} {int(n_out):4d} {ts:9.2f} {tg:10.1f} {tg / ts:7.1f} {d:15.2e}")
+    print("shera: exact (internal grid with a 4-FWHM margin); periodic: wrap_margin=None, the output stamp is")
+    print("the FFT period, as in SHERA and GalSim.  max|diff|/peak: shera exact vs GalSim's images.")
+    print(f"{'ident':>8} {'stamp':>6} {'out':>4} {'shera ms':>9} {'periodic':>9} {'galsim ms':>10} {'ratio':>7} "
+          f"{'ratio p.':>8} {'max|diff|/peak':>15}")
+    for ident, n_in, n_out, ts, tp, tg, d in rows:
+        print(f"{int(ident):8d} {int(n_in):6d} {int(n_out):4d} {ts:9.2f} {tp:9.2f} {tg:10.1f} {tg / ts:7.1f} "
+              f"{tg / tp:8.1f} {d:15.2e}")
     print()
     for label, sel in [("stamps <= 64 px", rows[:, 1] <= 64), ("65-200 px", (rows[:, 1] > 64) & (rows[:, 1] <= 200)),
                        ("> 200 px (147246)", rows[:, 1] > 200), ("all", np.ones(len(rows), bool))]:
         if sel.any():
-            ts, tg = np.median(rows[sel, 3]), np.median(rows[sel, 4])
-            print(f"{label:>20}: {int(sel.sum()):4d} galaxies, median shera {ts:7.2f} ms, galsim {tg:8.1f} ms, "
-                  f"ratio {tg / ts:6.1f}x (min ratio {np.min(rows[sel, 4] / rows[sel, 3]):.1f}x)")
-    print(f"28 images per galaxy; target: >= 50x at every stamp size")
+            ts, tp, tg = (np.median(rows[sel, c]) for c in (3, 4, 5))
+            print(f"{label:>20}: {int(sel.sum()):4d} galaxies, median ms: shera {ts:7.2f}, periodic {tp:7.2f}, "
+                  f"galsim {tg:8.1f}; ratio {tg / ts:6.1f}x exact (min {np.min(rows[sel, 5] / rows[sel, 3]):.1f}x), "
+                  f"{tg / tp:6.1f}x periodic")
+    print("28 images per galaxy; target: >= 50x at every stamp size")
 
 
 if __name__ == "__main__":

@@ -308,7 +308,7 @@ def _output_frequencies_with_aliases(target: TargetPSF, size: int):
 
 
 def internal_grid_size(input_shape, jac: np.ndarray, *, pixel_scale: float, target: TargetPSF,
-                       size: int) -> int:
+                       size: int, wrap_margin: float = WRAP_MARGIN_FWHM) -> int:
     """Side of the periodic grid the kernel works on before cutting out the ``size`` x ``size`` stamp.
 
     The output of a discrete Fourier method is periodic.  If its period were
@@ -316,14 +316,18 @@ def internal_grid_size(input_shape, jac: np.ndarray, *, pixel_scale: float, targ
     (and the stamp's own truncation edge) from one side would wrap onto the
     other -- an error of ~1e-5 in the ellipticity for realistic HST stamps.
     The grid therefore covers the sheared input's bounding box plus
-    :data:`WRAP_MARGIN_FWHM` target FWHMs on each side, and is at least ``size``.
-    The result is odd, so that the centre pixel is the grid's symmetry centre.
+    ``wrap_margin`` target FWHMs on each side (default :data:`WRAP_MARGIN_FWHM`),
+    and is at least ``size``; ``wrap_margin=None`` uses ``size`` itself (a
+    periodic stamp, as SHERA's and GalSim's FFTs produce).  The result is odd,
+    so that the centre pixel is the grid's symmetry centre.
     """
+    if wrap_margin is None:
+        return int(size)
     ny, nx = input_shape
     corners = np.array([[sx * (nx // 2 + 0.5), sy * (ny // 2 + 0.5)] for sx in (-1, 1) for sy in (-1, 1)]) * pixel_scale
     inv = np.linalg.inv(np.asarray(jac, float).reshape(-1, 2, 2))  # observed = A^-1 intrinsic
     half = np.abs(np.einsum("vij,cj->vci", inv, corners)).max()
-    half += WRAP_MARGIN_FWHM * target.fwhm
+    half += wrap_margin * target.fwhm
     n = max(int(size), int(np.ceil(2.0 * half / target.scale)) + 1)
     return n + 1 - n % 2
 
@@ -391,7 +395,8 @@ def _deconvolution_factor(gc: np.ndarray, threshold: float, exponent: float):
 def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
                pixel_scale: float, size: int, pseudo_deconvolve: bool = True,
                threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT,
-               band_limit_tol: float = BAND_LIMIT_TOL) -> Reconvolution:
+               band_limit_tol: float = BAND_LIMIT_TOL, wrap_margin: float | None = WRAP_MARGIN_FWHM
+               ) -> Reconvolution:
     """Simulate the target-resolution images of one galaxy for all variants at once.
 
     Parameters
@@ -416,6 +421,10 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         Parameters of the pseudo-deconvolution filter Y (paper eq. E:f).
     band_limit_tol : float
         Tolerance on |G_T| where Y < 1 - 1e-3.
+    wrap_margin : float or None
+        Target FWHMs of margin around the sheared input on the internal grid
+        (see :func:`internal_grid_size`); None: no internal grid, the stamp is
+        periodic (faster, with the wrap-around errors of SHERA and GalSim).
 
     Returns
     -------
@@ -428,7 +437,8 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     """
     jac = np.asarray(jac, float)
     lead = jac.shape[:-2]
-    grid = internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size)
+    grid = internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size,
+                              wrap_margin=wrap_margin)
     # the output frequencies (aliases included) where the target PSF has power: nothing else is evaluated
     k_all, gt_all = _output_frequencies_with_aliases(target, grid)
     n_freq = grid * (grid // 2 + 1)

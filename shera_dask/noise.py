@@ -34,14 +34,18 @@ Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
     if cfg.padding == "noise":                            # before the kernel
         stamp = pad_with_noise(g.image, n_c, xi, None, rng_for(seed, ident, PADDING_VARIANT, 0))
     T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=..., size=M)
-    power = propagated_noise_power(xi, T, qx, qy, n_noisy, flux_scale=flux / input_flux)
+    power = propagated_noise_power(xi, T, qx, qy, flux_scale=flux / input_flux)   # n_input=None
     summary = noise_summary(power)                        # per (shear, rotation): store it
     shortfall = whitening_shortfall(power, cfg.pixel_variance)   # > 0: flag (on_shortfall "flag")
     noisy = noise_realizations(images, cfg, seed=seed, galaxy_id=ident,
                                propagated_power=power if cfg.whiten else None)
 
-``n_noisy`` is the stamp's own shape with zero padding, the padded shape with
-noise padding.
+``T`` is computed at the output stamp size M (not the kernel's internal grid):
+the stationary power ``M^2 P_out`` on the stamp's own frequencies is what
+whitening tops up.  It describes the noise correctly where the (padded) noisy
+input covers the preimage of the output stamp plus the kernel's reach; with
+zero padding of a smaller stamp the output noise is not stationary and cannot
+be whitened.
 
 Correlation functions are 2-D arrays ``xi[dy + c, dx + c]`` (odd size, centre
 ``c = shape//2``) in counts^2, ``xi(0) =`` the pixel variance, on the grid of the
@@ -1196,10 +1200,9 @@ def cosmos_noise_shear_validation(catalog=None, target=None, *, gamma_input: flo
     mag_max : float, optional
         Keep galaxies brighter than this (the paper's sample: F814W < 22.5).
     padding : {"noise", "zero"}
-        ``"noise"``: the noise stamp covers the whole output footprint (at
-        least ``M * target.scale / pixel_scale`` input pixels, as with noise
-        padding of the input), so the output noise is (nearly) stationary and
-        whitening can make it white.  ``"zero"``: the noise stamp has the
+        ``"noise"``: the noise stamp covers the preimage of the output stamp
+        and the kernel's reach (as with noise padding of the input), so the
+        output noise is stationary and whitening makes it white.  ``"zero"``: the noise stamp has the
         galaxy stamp's own shape (the paper's test; the sheared noise then
         covers only the stamp's footprint and whitening, which acts on the
         power spectrum, cannot remove its non-stationary part).
@@ -1232,19 +1235,24 @@ def cosmos_noise_shear_validation(catalog=None, target=None, *, gamma_input: flo
         psf, _ = stamps.normalised_psf(g.psf, f"PSF of galaxy {g.ident}")
         size = stamps.stamp_size(stamps.half_light_radius(img), target.fwhm, g.pixel_scale, target.scale)
         res = kernel.reconvolve(img, psf, target, jac0, pixel_scale=g.pixel_scale, size=size)
-        T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=g.pixel_scale, size=size)
         xi = cosmos_correlation(float(g.noise_variance))
         shape = img.shape
         if padding == "noise":
-            side = int(math.ceil(size * target.scale / g.pixel_scale)) + 1
+            # the preimage of the output stamp (shear <= 0.2 at rotations 0/90) plus the kernel's reach
+            side = int(math.ceil(1.3 * size * target.scale / g.pixel_scale + 4 * target.fwhm / g.pixel_scale))
             shape = (max(shape[0], side), max(shape[1], side))
-        power = propagated_noise_power(xi, T, qx, qy, shape)           # (2 sign, 2 rot, M, M//2+1)
+        # whitening level from the stationary output power on the stamp's grid
+        T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=g.pixel_scale, size=size)
+        power = propagated_noise_power(xi, T, qx, qy)                   # (2 sign, 2 rot, M, M//2+1)
         level = whiten_factor * float(noise_summary(power)["noise_power_max"].max())
-        fields = np.empty((realizations,) + T.shape[:2] + (size, size))
+        # the noise stamps through the kernel as reconvolve does it (internal grid, cut to the stamp)
+        grid = kernel.internal_grid_size(shape, jac, pixel_scale=g.pixel_scale, target=target, size=size)
+        TG, qxG, qyG, _ = kernel.transfer_function(psf, target, jac, pixel_scale=g.pixel_scale, size=grid)
+        stamps_k = np.stack([correlated_noise(shape, xi, rng_for(seed, int(g.ident), NOISE_STAMP_VARIANT, k))
+                             for k in range(realizations)])
+        fields = noise_field_through_transfer(stamps_k, TG, qxG, qyG, size=size)   # (K, 2, 2, M, M)
         white = np.empty_like(fields)
         for k in range(realizations):
-            stamp = correlated_noise(shape, xi, rng_for(seed, int(g.ident), NOISE_STAMP_VARIANT, k))
-            fields[k] = noise_field_through_transfer(stamp, T, qx, qy)
             for r in range(2):
                 for sgn in range(2):
                     # the same whitening draw for both signs of the shear

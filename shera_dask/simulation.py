@@ -39,7 +39,7 @@ def band_limit_message(result: kernel.Reconvolution, target: TargetPSF, tol: flo
 
 def simulate(image, psf, target_psf, *, pixel_scale, target_scale, shears=((0.0, 0.0),), rotations=(0.0,),
              flux=None, size=None, pseudo_deconvolve=True, band_limit="raise",
-             band_limit_tol=kernel.BAND_LIMIT_TOL, kappa=0.0):
+             band_limit_tol=kernel.BAND_LIMIT_TOL, kappa=0.0, wrap_margin=kernel.WRAP_MARGIN_FWHM):
     """Simulate noiseless target-resolution images of one galaxy for every shear x rotation.
 
     Parameters
@@ -76,6 +76,11 @@ def simulate(image, psf, target_psf, *, pixel_scale, target_scale, shears=((0.0,
         Largest |G_T| tolerated where the pseudo-deconvolution filter < 1 - 1e-3.
     kappa : float
         Convergence (magnification) applied with every shear.
+    wrap_margin : float or None
+        Margin (target FWHMs) of the kernel's internal grid around the sheared
+        input, which keeps light from wrapping around the periodic FFT grid;
+        None makes the output stamp itself the periodic grid (faster; errors of
+        ~1e-4 in e for stamps as large as the output, as in SHERA and GalSim).
 
     Returns
     -------
@@ -107,7 +112,8 @@ def simulate(image, psf, target_psf, *, pixel_scale, target_scale, shears=((0.0,
 
     jac = kernel.jacobians(shears, rotations, kappa=kappa)
     result = kernel.reconvolve(img, hst_psf, target, jac, pixel_scale=pixel_scale, size=size,
-                               pseudo_deconvolve=pseudo_deconvolve, band_limit_tol=band_limit_tol)
+                               pseudo_deconvolve=pseudo_deconvolve, band_limit_tol=band_limit_tol,
+                               wrap_margin=wrap_margin)
     if pseudo_deconvolve and not result.band_limited.all() and band_limit != "ignore":
         message = band_limit_message(result, target, band_limit_tol)
         if band_limit == "raise":

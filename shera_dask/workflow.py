@@ -525,7 +525,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         a resume with a different configuration, an unreachable scheduler.
     """
     from .catalog import open_catalog
-    from .store import completed_mask, create_store, finalize, open_results, prepare_output
+    from .store import completed_mask, create_store, finalize, prepare_output
 
     t0 = time.perf_counter()
     if not isinstance(config, RunConfig):
@@ -565,6 +565,17 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     t_compute = time.perf_counter()
     finalize(store_path)
     t_finalize = time.perf_counter()
+
+    # the summary reads the store here, not through the workers (their memory stays that of one batch)
+    import dask
+
+    with dask.config.set(scheduler="threads"):
+        return _summarise(config, store_path, layout, batches, todo, tables, dashboard,
+                          t0, t_plan, t_compute, t_finalize)
+
+
+def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0, t_plan, t_compute, t_finalize):
+    from .store import open_results
 
     ds = open_results(store_path)
     flags = np.asarray(ds["galaxy_flag"].values)

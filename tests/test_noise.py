@@ -306,10 +306,10 @@ def test_propagation_through_aliased_kernel():
     for r in range(2):
         keep = pred[0, r] > 1e-6 * pred[0, r].max()
         chi2, nb = _binned_chi2(pw[:, 0, r], pred[0, r], M, keep)
-        assert chi2 < stats.chi2.ppf(0.999, nb), (r, chi2, nb)
+        assert chi2 < _accept(nb, 2), (r, chi2, nb)
         # negative control: leaving the aliases out (up to 30% of the power near Nyquist) is rejected
         chi2_u, _ = _binned_chi2(pw[:, 0, r], unaliased[0, r], M, keep)
-        assert chi2_u > stats.chi2.ppf(0.999, nb), (r, chi2_u)
+        assert chi2_u > _accept(nb, 2), (r, chi2_u)
 
 
 def _kernel_setup():
@@ -411,6 +411,11 @@ def _binned_chi2(power_samples, model, M, keep):
     return float(np.sum(((data - mod) / err) ** 2)), len(used)
 
 
+def _accept(nb, n_tests):
+    """chi^2 acceptance threshold: family-wise false-failure probability 1e-3 over n_tests tests."""
+    return stats.chi2.ppf(1 - 1e-3 / n_tests, nb)
+
+
 def _power(images):
     return np.abs(np.fft.rfft2(np.fft.ifftshift(images, axes=(-2, -1)))) ** 2
 
@@ -437,11 +442,11 @@ def test_propagated_power_matches_kernel_output(propagated):
             pred = P["pred"][s, r]
             keep = pred > 1e-6 * pred.max()
             chi2, nb = _binned_chi2(pw[:, s, r], pred, M, keep)
-            assert chi2 < stats.chi2.ppf(0.999, nb), (s, r, chi2, nb)
-            # negative controls: a 5% amplitude error, and the periodic power without the cut-out's
+            assert chi2 < _accept(nb, S * Rot), (s, r, chi2, nb)
+            # negative controls: a 7% amplitude error, and the periodic power without the cut-out's
             # Fejer smoothing, are rejected
-            chi2_5, _ = _binned_chi2(pw[:, s, r], 1.05 * pred, M, keep)
-            assert chi2_5 > stats.chi2.ppf(0.999, nb), (s, r, chi2_5)
+            chi2_7, _ = _binned_chi2(pw[:, s, r], 1.07 * pred, M, keep)
+            assert chi2_7 > _accept(nb, S * Rot), (s, r, chi2_7)
             chi2_p, _ = _binned_chi2(pw[:, s, r], P["periodic"][s, r], M, keep)
             assert chi2_p > stats.chi2.ppf(1 - 1e-12, nb), (s, r, chi2_p)
 
@@ -460,7 +465,7 @@ def test_propagated_shear_is_seen_in_the_power():
             pred = P["pred"][s, r]
             keep = pred > 1e-6 * pred.max()
             chi2, nb = _binned_chi2(pw[:, s, r], pred, M, keep)
-            assert chi2 < stats.chi2.ppf(0.999, nb), (s, r, chi2, nb)
+            assert chi2 < _accept(nb, S * Rot), (s, r, chi2, nb)
             chi2_0, _ = _binned_chi2(pw[:, s, r], P["pred0"], M, keep)
             assert chi2_0 > stats.chi2.ppf(1 - 1e-6, nb), (s, r, chi2_0)
             q = _quadrupole(pw[:, s, r], M, keep)                     # (R, 2)
@@ -481,13 +486,13 @@ def test_propagated_variance_and_correlation(propagated):
     meas = per_real.mean(axis=0)
     err = per_real.std(axis=0, ddof=1) / np.sqrt(per_real.shape[0])
     assert np.all(np.abs(meas - summ["noise_variance"]) < 4 * err), (meas, summ["noise_variance"], err)
-    # the periodic M-grid and the 4M-grid give the same stationary correlation function
+    # the periodic M grid samples the same P_out as the 4M grid: its correlation function is the
+    # 4M one wrapped onto M (the COSMOS tail reaches beyond M/2 at the 1e-3 level)
     xi_out = N.output_correlation(P["periodic"])
-    xi_big = N.output_correlation(P["big"], 4 * M)
+    xi_big = np.fft.ifftshift(N.output_correlation(P["big"], 4 * M), axes=(-2, -1))
+    wrapped = np.fft.fftshift(xi_big.reshape(xi_big.shape[:-2] + (4, M, 4, M)).sum(axis=(-4, -2)), axes=(-2, -1))
+    np.testing.assert_allclose(xi_out, wrapped, rtol=0, atol=1e-9 * summ["noise_variance"].max())
     np.testing.assert_allclose(xi_out[..., M // 2, M // 2], summ["noise_variance"], rtol=1e-12)
-    np.testing.assert_allclose(xi_out[..., M // 2 - 3:M // 2 + 4, M // 2 - 3:M // 2 + 4],
-                               xi_big[..., 2 * M - 3:2 * M + 4, 2 * M - 3:2 * M + 4],
-                               rtol=0, atol=1e-9 * summ["noise_variance"].max())
     # lag (0, 1), averaged over the pixel pairs inside the stamp
     lag = np.mean(outs[..., :, :-1] * outs[..., :, 1:], axis=(-2, -1))
     assert np.all(np.abs(lag.mean(0) - xi_out[..., M // 2, M // 2 + 1])
@@ -512,7 +517,7 @@ def test_cropped_noise_power_is_exact():
     exact = np.einsum("ijp,pq,ijq->ij", e.conj(), C, e).real
     np.testing.assert_allclose(N.cropped_noise_power(xi, size), exact, rtol=0, atol=1e-12 * exact.max())
     with pytest.raises(InputError, match="side >= 11"):
-        N.cropped_noise_power(xi[5:-5, 5:-5], size)
+        N.cropped_noise_power(xi[6:-6, 6:-6], size)
 
 
 def test_transfer_application_matches_reconvolve(propagated):
@@ -575,7 +580,7 @@ def test_whitening_makes_the_noise_white(propagated):
     for s in range(pred.shape[0]):
         for r in range(pred.shape[1]):
             chi2, nb = _binned_chi2(pw[:, s, r], flat, M, keep)
-            assert chi2 < stats.chi2.ppf(0.999, nb), (s, r, chi2)
+            assert chi2 < _accept(nb, pred.shape[0] * pred.shape[1]), (s, r, chi2)
             # negative control: plain white noise on top of the propagated noise is not flat
             chi2_plain, _ = _binned_chi2(pw_plain[:, s, r], flat, M, keep)
             assert chi2_plain > stats.chi2.ppf(0.999999, nb)

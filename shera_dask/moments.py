@@ -66,6 +66,7 @@ import math
 
 import numpy as np
 import scipy.fft
+from numba import njit
 
 from shera_dask.errors import InputError
 
@@ -161,116 +162,165 @@ _ACCELERATE_REGAUSS = False
 # Precision of the re-Gaussianization convolution: float32 moves e_corr of poorly
 # resolved images (R2 < 0.05) by up to 1e-3, so double.
 _FFT_DTYPE = np.float64
-# Iterations whose previous update exceeded this use single-precision pixel sums.
-_SINGLE_ABOVE = 1e-3
+# Above this inverse variance (px^-2) of the weight along x, the row recurrence of
+# the weight could overflow; such (degenerate) weights are evaluated pixel by pixel.
+_RECURRENCE_MAX_IXX = 1e3
+
+# The compiled kernels below work on one image at a time (a Python loop over an
+# iteration costs more than the pixel sums of a small stamp); numba's "numpy" error
+# model gives IEEE results (inf, NaN) instead of ZeroDivisionError, which the
+# failure tests rely on.
+_jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
-def _weighted_sums(img, p, xoff, yoff, want_rho4=False, dtype=np.float64):
-    """Elliptical-Gaussian weighted sums of a window of a stack, with HSM's pixel selection.
+@_jit
+def _weighted_sums(img, x0, y0, mxx, mxy, myy, s):
+    """Elliptical-Gaussian weighted sums of one image, with HSM's pixel selection.
 
-    Parameters
-    ----------
-    img : ndarray (n, wy, wx)
-        The window; pixel ``[j, i]`` is at ``(x, y) = (xoff + i, yoff + j)``.
-    p : ndarray (5, n)
-        Weight centre ``x0, y0`` (pixels) and covariance ``Mxx, Mxy, Myy``
-        (pixels^2), positive-definite.
-    want_rho4 : bool
-        Also return ``sum(I w rho^4)``.
-    dtype : numpy dtype
-        Precision of the per-pixel arithmetic (float32 is used for the early
-        iterations, where only the direction of the step matters).
-
-    Returns
-    -------
-    S : ndarray (n, 3, 3)
-        ``S[:, a, b] = sum(I w dx^a dy^b)`` (a + b <= 2 filled) with
-        ``w = exp(-rho^2 / 2)`` and ``rho^2 = d^T M^-1 d``, summed over the
-        pixels with ``rho^2 < MAX_MOMENT_NSIG2`` (HSM's selection).
-    rho4 : ndarray (n,) or None
-        ``sum(I w rho^4)``.
+    ``s[:] = sum(I w) * (1, dx, dy, dx^2, dx dy, dy^2)`` with ``dx = x - x0``,
+    ``dy = y - y0``, ``w = exp(-rho^2 / 2)``, ``rho^2 = d^T M^-1 d``, over the
+    pixels with ``rho^2 < MAX_MOMENT_NSIG2``.  Row by row, rho^2 is
+    ``ixx (dx - c)^2 + dy^2 / Myy`` with ``c = dy Mxy / Myy``: the pixels kept
+    are an interval, and along it the weight is a Gaussian in ``dx`` evaluated
+    by a two-term multiplicative recurrence (two exponentials per row instead
+    of one per pixel; relative error ~ (row length)^2 * 1e-16).  ``M`` must be
+    positive-definite.
     """
-    n, wy, wx = img.shape
-    x0, y0, mxx, mxy, myy = p
+    ny, nx = img.shape
+    lim = MAX_MOMENT_NSIG2
     det = mxx * myy - mxy * mxy
-    ixx, ixy, iyy = myy / det, -mxy / det, mxx / det
-    dx = np.arange(wx, dtype=float)[None, :] + (xoff - x0)[:, None]      # (n, wx)
-    dy = np.arange(wy, dtype=float)[None, :] + (yoff - y0)[:, None]      # (n, wy)
+    ixx = myy / det
+    inv_myy = 1.0 / myy
+    slope = mxy / myy
+    hy = math.sqrt(lim * myy)
+    ylo = max(0, int(math.ceil(y0 - hy)))
+    yhi = min(ny - 1, int(math.floor(y0 + hy)))
+    q = math.exp(-ixx)
+    direct = ixx > _RECURRENCE_MAX_IXX
+    for k in range(6):
+        s[k] = 0.0
+    for y in range(ylo, yhi + 1):
+        dy = y - y0
+        ry = dy * dy * inv_myy
+        rem = lim - ry
+        if rem <= 0.0:
+            continue
+        half = math.sqrt(rem / ixx)
+        xc = x0 + slope * dy
+        xa = max(0, int(math.ceil(xc - half)))
+        xb = min(nx - 1, int(math.floor(xc + half)))
+        if xa > xb:
+            continue
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        u = xa - xc
+        if direct:
+            for x in range(xa, xb + 1):
+                u = x - xc
+                v = img[y, x] * math.exp(-0.5 * (ixx * u * u + ry))
+                dx = x - x0
+                s0 += v
+                s1 += v * dx
+                s2 += v * dx * dx
+        else:
+            g = math.exp(-0.5 * (ixx * u * u + ry))
+            r = math.exp(-ixx * (u + 0.5))
+            for x in range(xa, xb + 1):
+                v = img[y, x] * g
+                dx = x - x0
+                s0 += v
+                s1 += v * dx
+                s2 += v * dx * dx
+                g *= r
+                r *= q
+        s[0] += s0
+        s[1] += s1
+        s[2] += dy * s0
+        s[3] += s2
+        s[4] += dy * s1
+        s[5] += dy * dy * s0
 
-    # h = -rho^2 / 2; HSM sums over the pixels with rho^2 < MAX_MOMENT_NSIG2.
-    if dtype != np.float64:
-        dx, dy = dx.astype(dtype), dy.astype(dtype)
-        ixx, ixy, iyy = ixx.astype(dtype), ixy.astype(dtype), iyy.astype(dtype)
-    h = np.multiply((-ixy)[:, None, None] * dy[:, :, None], dx[:, None, :])
-    h += ((-0.5 * ixx)[:, None] * dx * dx)[:, None, :]
-    h += ((-0.5 * iyy)[:, None] * dy * dy)[:, :, None]
-    keep = h > -0.5 * MAX_MOMENT_NSIG2
-    w = np.exp(h)
-    w *= img
-    w *= keep
-    rho4 = None
-    if want_rho4:
-        h *= h
-        rho4 = 4.0 * np.einsum("nji,nji->n", w, h)
-    xb = np.stack([np.ones_like(dx), dx, dx * dx], axis=1)               # (n, 3, wx)
-    yb = np.stack([np.ones_like(dy), dy, dy * dy], axis=2)               # (n, wy, 3)
-    S = np.matmul(np.matmul(xb, w.transpose(0, 2, 1)), yb)               # (n, 3, 3)
-    return S.astype(np.float64, copy=False), rho4
+
+@_jit
+def _weighted_rho4(img, x0, y0, mxx, mxy, myy):
+    """``sum(I w rho^4)`` over HSM's pixel selection (see :func:`_weighted_sums`)."""
+    ny, nx = img.shape
+    lim = MAX_MOMENT_NSIG2
+    det = mxx * myy - mxy * mxy
+    ixx = myy / det
+    inv_myy = 1.0 / myy
+    slope = mxy / myy
+    hy = math.sqrt(lim * myy)
+    ylo = max(0, int(math.ceil(y0 - hy)))
+    yhi = min(ny - 1, int(math.floor(y0 + hy)))
+    total = 0.0
+    for y in range(ylo, yhi + 1):
+        dy = y - y0
+        ry = dy * dy * inv_myy
+        rem = lim - ry
+        if rem <= 0.0:
+            continue
+        half = math.sqrt(rem / ixx)
+        xc = x0 + slope * dy
+        xa = max(0, int(math.ceil(xc - half)))
+        xb = min(nx - 1, int(math.floor(xc + half)))
+        for x in range(xa, xb + 1):
+            u = x - xc
+            rho2 = ixx * u * u + ry
+            total += img[y, x] * math.exp(-0.5 * rho2) * rho2 * rho2
+    return total
 
 
-def _window(pc, ny, nx):
-    """Union of the weights' supports (rho^2 < MAX_MOMENT_NSIG2), clipped: (ylo, yhi, xlo, xhi)."""
-    hx = np.sqrt(MAX_MOMENT_NSIG2 * pc[2])
-    hy = np.sqrt(MAX_MOMENT_NSIG2 * pc[4])
-    xlo = max(0, int(math.ceil(np.min(pc[0] - hx))))
-    xhi = min(nx - 1, int(math.floor(np.max(pc[0] + hx))))
-    ylo = max(0, int(math.ceil(np.min(pc[1] - hy))))
-    yhi = min(ny - 1, int(math.floor(np.max(pc[1] + hy))))
-    return ylo, yhi, xlo, xhi
+@_jit
+def _hsm_step(s, p, d):
+    """HSM's bounded update of the weight, from the weighted sums ``s`` (see :func:`_weighted_sums`).
 
-
-def _hsm_step(S, p):
-    """HSM's bounded update of the weight and its size, from the weighted sums.
-
-    Returns ``(step (5, n), conv (n,), semi_b2 (n,))``: the new parameters are
-    ``p + step``; ``conv`` is HSM's convergence measure (largest bounded
-    update, in units of the weight's minor axis, inflated by
-    shiftscale0 / shiftscale is applied by the caller).
+    Writes the step into ``d`` (new parameters ``p + d``) and returns
+    ``(conv, semi_b2)``: HSM's convergence measure (largest bounded update, in
+    units of the weight's minor axis; NaN if any update is NaN) and the
+    weight's minor-axis variance.
     """
-    amp = S[:, 0, 0]
+    amp = s[0]
     mxx, mxy, myy = p[2], p[3], p[4]
-    semi_b2 = 0.5 * (mxx + myy - np.hypot(mxx - myy, 2.0 * mxy))
-    shift = np.sqrt(semi_b2)
-    d = np.empty_like(p)
-    d[0] = 2.0 * S[:, 1, 0] / (amp * shift)
-    d[1] = 2.0 * S[:, 0, 1] / (amp * shift)
-    d[2] = 4.0 * (S[:, 2, 0] / amp - 0.5 * mxx) / semi_b2
-    d[3] = 4.0 * (S[:, 1, 1] / amp - 0.5 * mxy) / semi_b2
-    d[4] = 4.0 * (S[:, 0, 2] / amp - 0.5 * myy) / semi_b2
-    # Bounded, with NaN passed through (caught by the caller).
-    np.minimum(d, BOUND_CORRECT_WT, out=d)
-    np.maximum(d, -BOUND_CORRECT_WT, out=d)
-    conv = np.abs(d).max(axis=0)
-    d[:2] *= shift
-    d[2:] *= semi_b2
-    return d, conv, semi_b2
+    semi_b2 = 0.5 * (mxx + myy - math.hypot(mxx - myy, 2.0 * mxy))
+    shift = math.sqrt(semi_b2)
+    d[0] = 2.0 * s[1] / (amp * shift)
+    d[1] = 2.0 * s[2] / (amp * shift)
+    d[2] = 4.0 * (s[3] / amp - 0.5 * mxx) / semi_b2
+    d[3] = 4.0 * (s[4] / amp - 0.5 * mxy) / semi_b2
+    d[4] = 4.0 * (s[5] / amp - 0.5 * myy) / semi_b2
+    conv = 0.0
+    for k in range(5):
+        v = d[k]
+        if v > BOUND_CORRECT_WT:
+            v = BOUND_CORRECT_WT
+        elif v < -BOUND_CORRECT_WT:
+            v = -BOUND_CORRECT_WT
+        conv = max(conv, abs(v))
+        d[k] = v * (shift if k < 2 else semi_b2)
+    for k in range(5):
+        if math.isnan(d[k]):
+            conv = math.nan
+    return conv, semi_b2
 
 
-def _gaussian_solution(S, p):
+@_jit
+def _gaussian_solution(s, p, q):
     """Weight parameters that would be exact if the object were an elliptical Gaussian.
 
     For a Gaussian object (centre xo, covariance O) under a Gaussian weight
     (x0, M): with b = B/A and S2 = C/A - b b^T, S2 = (M^-1 + O^-1)^-1 and
     b = S2 O^-1 (xo - x0).  Solving for (xo, O) gives a Newton-like map with
-    HSM's fixed point (b = 0, C/A = M/2).  Returns ``(q (5, n), ok (n,))``,
-    ``ok`` where S2 and O are positive-definite and O is within a factor 4 of
+    HSM's fixed point (b = 0, C/A = M/2), written into ``q``.  Returns
+    whether it is usable: S2 and O positive-definite, O within a factor 4 of
     M in trace and xo within one minor-axis sigma of x0.
     """
-    amp = S[:, 0, 0]
-    b1, b2 = S[:, 1, 0] / amp, S[:, 0, 1] / amp
-    s11 = S[:, 2, 0] / amp - b1 * b1
-    s12 = S[:, 1, 1] / amp - b1 * b2
-    s22 = S[:, 0, 2] / amp - b2 * b2
+    amp = s[0]
+    b1, b2 = s[1] / amp, s[2] / amp
+    s11 = s[3] / amp - b1 * b1
+    s12 = s[4] / amp - b1 * b2
+    s22 = s[5] / amp - b2 * b2
     ds = s11 * s22 - s12 * s12
     mxx, mxy, myy = p[2], p[3], p[4]
     dm = mxx * myy - mxy * mxy
@@ -278,7 +328,6 @@ def _gaussian_solution(S, p):
     p12 = -s12 / ds + mxy / dm
     p22 = s11 / ds - mxx / dm
     dp = p11 * p22 - p12 * p12
-    q = np.empty_like(p)
     q[2], q[3], q[4] = p22 / dp, -p12 / dp, p11 / dp
     u1 = (s22 * b1 - s12 * b2) / ds
     u2 = (s11 * b2 - s12 * b1) / ds
@@ -287,10 +336,132 @@ def _gaussian_solution(S, p):
     q[0] = p[0] + d1
     q[1] = p[1] + d2
     t_new, t_old = q[2] + q[4], mxx + myy
-    semi_b2 = 0.5 * (t_old - np.hypot(mxx - myy, 2.0 * mxy))
-    ok = ((ds > 0) & (s11 > 0) & (dp > 0) & (p11 > 0)
-          & (t_new < 4.0 * t_old) & (t_new > 0.25 * t_old) & (d1 * d1 + d2 * d2 < semi_b2))
-    return q, ok
+    semi_b2 = 0.5 * (t_old - math.hypot(mxx - myy, 2.0 * mxy))
+    return ((ds > 0) and (s11 > 0) and (dp > 0) and (p11 > 0) and (t_new < 4.0 * t_old)
+            and (t_new > 0.25 * t_old) and (d1 * d1 + d2 * d2 < semi_b2))
+
+
+@_jit
+def _iterate(img, p, threshold, accelerate, want_rho4, res):
+    """Adaptive moments of one image from the start ``p = (x0, y0, Mxx, Mxy, Myy)``.
+
+    Writes ``res = (A, x0, y0, Mxx, Mxy, Myy, rho4, niter, status)``: ``A`` and
+    ``rho4`` (``sum(I w rho^4) / A``, NaN unless requested and converged) of the
+    last evaluation, the final parameters, the iteration count and the status
+    (``_OK`` or a failure bit).  See :func:`adaptive_moments`.
+    """
+    ny, nx = img.shape
+    lim = MAX_MOMENT_NSIG2
+    s = np.empty(6)
+    d = np.empty(5)
+    q = np.empty(5)
+    new = np.empty(5)
+    pe = np.empty(5)
+    fs = np.empty(5)
+    qh = np.zeros((2, 5))       # Anderson history: the last two Gaussian solutions
+    fh = np.zeros((2, 5))       # and their scaled residuals
+    p = p.copy()
+    sx, sy = p[0], p[1]
+    amp = math.nan
+    shift0 = 0.0
+    n_hist = 0
+    niter = 0
+    status = _ACTIVE
+    while status == _ACTIVE:
+        mxx, mxy, myy = p[2], p[3], p[4]
+        if not (mxx * myy - mxy * mxy > 0 and mxx > 0 and myy > 0):
+            status = _S_NON_PD
+            break
+        # the weight's support must overlap the image
+        hx = math.sqrt(lim * mxx)
+        hy = math.sqrt(lim * myy)
+        if (max(0.0, math.ceil(p[0] - hx)) > min(nx - 1.0, math.floor(p[0] + hx))
+                or max(0.0, math.ceil(p[1] - hy)) > min(ny - 1.0, math.floor(p[1] + hy))):
+            status = _S_FAILED
+            break
+        _weighted_sums(img, p[0], p[1], mxx, mxy, myy, s)
+        amp = s[0]
+        for k in range(5):
+            pe[k] = p[k]
+        conv, semi_b2 = _hsm_step(s, p, d)
+        shift = math.sqrt(semi_b2)
+        if niter == 0:
+            shift0 = shift
+        if shift < shift0:
+            conv = conv * shift0 / shift
+        for k in range(5):
+            new[k] = p[k] + d[k]
+        if accelerate:
+            use = niter < _MAX_ACCELERATED and _gaussian_solution(s, p, q)
+            # Anderson(2) mixing with the last two Gaussian solutions, residuals scaled
+            # by the weight's size (2x2 least squares in closed form).
+            for k in range(5):
+                fs[k] = (q[k] - p[k]) / (shift if k < 2 else semi_b2)
+            g00 = g01 = g11 = r0 = r1 = 0.0
+            for k in range(5):
+                d0 = fs[k] - fh[0, k] if n_hist > 0 else 0.0
+                d1 = fs[k] - fh[1, k] if n_hist > 1 else 0.0
+                g00 += d0 * d0
+                g01 += d0 * d1
+                g11 += d1 * d1
+                r0 += d0 * fs[k]
+                r1 += d1 * fs[k]
+            ridge = 1e-10 * (g00 + g11) + 1e-300
+            g00 += ridge
+            g11 += ridge
+            det2 = g00 * g11 - g01 * g01
+            c0 = (g11 * r0 - g01 * r1) / det2
+            c1 = (g00 * r1 - g01 * r0) / det2
+            mix = use and abs(c0) + abs(c1) < 5.0
+            for k in range(5):
+                d[k] = q[k] - c0 * (q[k] - qh[0, k]) - c1 * (q[k] - qh[1, k])
+                fh[1, k] = fh[0, k]
+                qh[1, k] = qh[0, k]
+                fh[0, k] = fs[k]
+                qh[0, k] = q[k]
+            mix = mix and d[2] > 0 and d[4] > 0 and d[2] * d[4] > d[3] * d[3]
+            n_hist = min(n_hist + 1, 2) if use else 0
+            if use:
+                for k in range(5):
+                    new[k] = d[k] if mix else q[k]
+        for k in range(5):
+            p[k] = new[k]
+        niter += 1
+
+        if conv <= threshold:
+            status = _OK
+        bad = math.isnan(conv)
+        for k in range(5):
+            bad = bad or math.isnan(new[k])
+        if bad:
+            status = _S_FAILED
+        if niter > MAX_ITERATIONS:
+            status = _S_NOT_CONVERGED
+        if (abs(new[2]) > MAX_AMOMENT or abs(new[3]) > MAX_AMOMENT or abs(new[4]) > MAX_AMOMENT
+                or abs(new[0] - sx) > MAX_ASHIFT or abs(new[1] - sy) > MAX_ASHIFT):
+            status = _S_FAILED
+        if not semi_b2 > 0:
+            status = _S_NON_PD
+    res[0] = amp
+    for k in range(5):
+        res[1 + k] = p[k]
+    res[6] = math.nan
+    if want_rho4 and status == _OK:
+        res[6] = _weighted_rho4(img, pe[0], pe[1], pe[2], pe[3], pe[4]) / amp
+    res[7] = niter
+    res[8] = status
+
+
+@_jit
+def _iterate_stack(images, p, active, threshold, accelerate, want_rho4, res):
+    """:func:`_iterate` on each active image of ``images (n, ny, nx)``; ``p (5, n)``, ``res (n, 9)``."""
+    for i in range(images.shape[0]):
+        if active[i]:
+            _iterate(images[i], p[:, i], threshold, accelerate, want_rho4, res[i])
+        else:
+            res[i, :] = math.nan
+            res[i, 7] = 0
+            res[i, 8] = _S_FAILED
 
 
 def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THRESHOLD,
@@ -304,8 +475,8 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
     largest update is below ``threshold``.  HSM's failure tests are applied
     (moments above ``MAX_AMOMENT``, centroid more than ``MAX_ASHIFT`` from the
     start, more than ``MAX_ITERATIONS`` iterations, non-positive-definite
-    moments, NaN).  All images iterate together; converged or failed images
-    leave the active set.
+    moments, weight off the image, NaN).  Each image iterates on its own, in
+    compiled code.
 
     Parameters
     ----------
@@ -324,12 +495,10 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
     accelerate : bool
         Where well behaved, replace HSM's bounded step by the Gaussian solution
         (:func:`_gaussian_solution`) mixed with the previous iterate
-        (Anderson(2)), with single-precision sums while the update exceeds
-        1e-3.  The fixed point and the stopping rule (HSM's update below
-        ``threshold``) are unchanged, so results differ from HSM's only within
-        HSM's own residual at stopping (~1e-7 relative), in fewer iterations.
-        ``False`` follows HSM's bounded steps (single-precision sums still
-        used while far from convergence).
+        (Anderson(2)).  The fixed point and the stopping rule (HSM's update
+        below ``threshold``) are unchanged, so results differ from HSM's only
+        within HSM's own residual at stopping (~1e-7 relative), in fewer
+        iterations.  ``False`` follows HSM's bounded steps.
 
     Returns
     -------
@@ -339,125 +508,18 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
         else one of the ``FLAGS`` bits ``NOT_CONVERGED``, ``NON_POSITIVE_DEFINITE``,
         ``MOMENTS_FAILED``).
     """
-    images = np.asarray(images, dtype=float)
-    n, ny, nx = images.shape
+    images = np.ascontiguousarray(images, dtype=np.float64)
+    n = images.shape[0]
     p = np.array([np.broadcast_to(np.asarray(v, dtype=float).reshape(-1), (n,))
                   for v in (x0, y0, mxx, mxy, myy)])                     # (5, n)
-    start = p[:2].copy()
-    A = np.full(n, np.nan)
-    p_eval = np.full((5, n), np.nan)      # parameters of each image's last evaluation
-    niter = np.zeros(n, dtype=np.int64)
-    shift0 = np.zeros(n)
-    status = np.full(n, _ACTIVE, dtype=np.int64)
-    if active is not None:
-        status[~np.broadcast_to(np.asarray(active, bool).reshape(-1), (n,))] = _S_FAILED
-    n_hist = np.zeros(n, dtype=np.int64)
-    last = np.full(n, np.inf)             # each image's last convergence measure
-    images32 = None
-    q_hist = np.zeros((2, 5, n))          # Anderson history: last two Gaussian solutions
-    f_hist = np.zeros((2, 5, n))          # and their scaled residuals
-
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        while True:
-            idx = np.flatnonzero(status == _ACTIVE)
-            if idx.size == 0:
-                break
-            pc = p[:, idx]
-            bad = ~((pc[2] * pc[4] - pc[3] ** 2 > 0) & (pc[2] > 0) & (pc[4] > 0))
-            if bad.any():
-                status[idx[bad]] = _S_NON_PD
-                idx, pc = idx[~bad], pc[:, ~bad]
-                if idx.size == 0:
-                    break
-            ylo, yhi, xlo, xhi = _window(pc, ny, nx)
-            if ylo > yhi or xlo > xhi:
-                status[idx] = _S_FAILED
-                break
-            rough = bool(np.all(last[idx] > _SINGLE_ABOVE))
-            src = images
-            if rough:
-                if images32 is None:
-                    images32 = images.astype(np.float32)
-                src = images32
-            dtype = np.float32 if rough else np.float64
-            if 8 * idx.size >= 7 * n:
-                # Mostly active: evaluating the few idle images too is cheaper than
-                # copying the active ones out (their weights are set to a safe round one).
-                pall = np.empty((5, n))
-                pall[:] = [[0.5 * (nx - 1)], [0.5 * (ny - 1)], [1.0], [0.0], [1.0]]
-                pall[:, idx] = pc
-                S = _weighted_sums(src[:, ylo:yhi + 1, xlo:xhi + 1], pall, xlo, ylo, dtype=dtype)[0][idx]
-            else:
-                S, _ = _weighted_sums(src[idx, ylo:yhi + 1, xlo:xhi + 1], pc, xlo, ylo, dtype=dtype)
-            A[idx] = S[:, 0, 0]
-            p_eval[:, idx] = pc
-
-            step, conv, semi_b2 = _hsm_step(S, pc)
-            shift = np.sqrt(semi_b2)
-            first = niter[idx] == 0
-            shift0[idx[first]] = shift[first]
-            s0 = shift0[idx]
-            conv = np.where(shift < s0, conv * s0 / shift, conv)
-            last[idx] = conv
-            if rough:
-                conv = np.maximum(conv, 2.0 * threshold)   # never stop on a single-precision step
-            new = pc + step
-            if accelerate:
-                use = niter[idx] < _MAX_ACCELERATED
-                q, ok = _gaussian_solution(S, pc)
-                use &= ok
-                # Anderson(2) mixing with the last two Gaussian solutions, residuals
-                # weighted by the weight's size (2x2 least squares in closed form).
-                f = q - pc
-                fs = f * np.concatenate([np.broadcast_to(1.0 / shift, (2, shift.size)),
-                                         np.broadcast_to(1.0 / semi_b2, (3, shift.size))])
-                nh = n_hist[idx]
-                d0 = (fs - f_hist[0][:, idx]) * (nh > 0)
-                d1 = (fs - f_hist[1][:, idx]) * (nh > 1)
-                g00 = (d0 * d0).sum(0)
-                g01 = (d0 * d1).sum(0)
-                g11 = (d1 * d1).sum(0)
-                r0 = (d0 * fs).sum(0)
-                r1 = (d1 * fs).sum(0)
-                ridge = 1e-10 * (g00 + g11) + 1e-300
-                g00 += ridge
-                g11 += ridge
-                det2 = g00 * g11 - g01 * g01
-                c0 = (g11 * r0 - g01 * r1) / det2
-                c1 = (g00 * r1 - g01 * r0) / det2
-                mixed = q - c0 * (q - q_hist[0][:, idx]) - c1 * (q - q_hist[1][:, idx])
-                mix = (use & (np.abs(c0) + np.abs(c1) < 5.0) & (mixed[2] > 0) & (mixed[4] > 0)
-                       & (mixed[2] * mixed[4] > mixed[3] ** 2))
-                f_hist[1][:, idx] = f_hist[0][:, idx]
-                q_hist[1][:, idx] = q_hist[0][:, idx]
-                f_hist[0][:, idx] = fs
-                q_hist[0][:, idx] = q
-                n_hist[idx] = np.where(use, np.minimum(nh + 1, 2), 0)
-                new = np.where(use, np.where(mix, mixed, q), new)
-            p[:, idx] = new
-            niter[idx] += 1
-
-            st = np.full(idx.size, _ACTIVE, dtype=np.int64)
-            st[conv <= threshold] = _OK
-            st[np.isnan(conv) | np.isnan(new).any(axis=0)] = _S_FAILED
-            st[niter[idx] > MAX_ITERATIONS] = _S_NOT_CONVERGED
-            st[(np.abs(new[2:]) > MAX_AMOMENT).any(axis=0)
-               | (np.abs(new[:2] - start[:, idx]) > MAX_ASHIFT).any(axis=0)] = _S_FAILED
-            st[~(semi_b2 > 0)] = _S_NON_PD
-            status[idx] = st
-
-        out = {"A": A, "x0": p[0], "y0": p[1], "Mxx": p[2], "Mxy": p[3], "Myy": p[4],
-               "niter": niter, "status": status}
-        if want_rho4:
-            # rho4 of the last evaluation, recomputed once for the converged images.
-            done = np.flatnonzero(status == _OK)
-            rho4 = np.full(n, np.nan)
-            if done.size:
-                pc = p_eval[:, done]
-                ylo, yhi, xlo, xhi = _window(pc, ny, nx)
-                win = images[done, ylo:yhi + 1, xlo:xhi + 1]
-                rho4[done] = _weighted_sums(win, pc, xlo, ylo, want_rho4=True)[1]
-            out["rho4"] = rho4 / A
+    act = (np.ones(n, dtype=np.bool_) if active is None
+           else np.ascontiguousarray(np.broadcast_to(np.asarray(active, bool).reshape(-1), (n,))))
+    res = np.empty((n, 9))
+    _iterate_stack(images, p, act, float(threshold), bool(accelerate), bool(want_rho4), res)
+    out = {"A": res[:, 0], "x0": res[:, 1], "y0": res[:, 2], "Mxx": res[:, 3], "Mxy": res[:, 4],
+           "Myy": res[:, 5], "niter": res[:, 7].astype(np.int64), "status": res[:, 8].astype(np.int64)}
+    if want_rho4:
+        out["rho4"] = res[:, 6]
     return out
 
 

@@ -1110,7 +1110,8 @@ def cosmos_noise_shear_test(noiseless, noise_fields, psf_images, *, gamma_input:
     r2_min, e_max : float
         Selection on the noiseless images, both rotations (paper section 9):
         resolution ``R2 > r2_min`` and ``|e_corr| < e_max``.  Galaxies with any
-        flagged measurement are dropped too.
+        flagged measurement, or any noisy image with ``|e_corr| >= e_max``,
+        are dropped too.
 
     Returns
     -------
@@ -1144,7 +1145,8 @@ def cosmos_noise_shear_test(noiseless, noise_fields, psf_images, *, gamma_input:
             total = 0.0
             for sign in signs:
                 m = measure(base[None] + sign * fields, psf_images[g])
-                flags.append(m["flag"] != 0)
+                # the paper's e_tot < 2 cut applies to every measured image
+                flags.append((m["flag"] != 0) | ~(np.hypot(m["e1_corr"], m["e2_corr"]) < e_max))
                 total = total + np.stack([m["e1_corr"], m["e2_corr"]])   # (2 comp, K, 2 rot)
             return total / len(signs) - e0[:, None, :]
 

@@ -48,9 +48,10 @@ BAND_LIMIT_Y = 1.0 - 1e-3
 BAND_LIMIT_TOL = 1e-2
 #: where the filter Y is below this, the division by Y is not undone (see `reconvolve`)
 Y_FLOOR = 1e-8
-#: requested relative accuracy of the non-uniform FFTs (measured ~2e-10 relative on the 543^2 stamp of galaxy 147246;
-#: far below what any shape measurement resolves, and the kernel width it needs sets the speed)
-NUFFT_EPS = 1e-9
+#: requested relative accuracy of the non-uniform FFTs.  The kernel width it needs sets the speed; the
+#: GalSim comparison of tests/test_simulation.py gives the same |de| and shear response (to 3 digits)
+#: for 1e-9, 1e-8 and 1e-7, so 1e-8 is far below what any shape measurement resolves
+NUFFT_EPS = 1e-8
 #: stamps with more pixels than this use finufft's low oversampling (1.25; smaller FFT, wider kernel)
 NUFFT_LOW_UPSAMPLING_PIXELS = 200 * 200
 #: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side
@@ -63,7 +64,7 @@ GT_NEGLIGIBLE = 1e-13
 ALIAS_POINT_NEGLIGIBLE = 1e-9
 
 
-def dtft(array: np.ndarray, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
+def dtft(array: np.ndarray, qx, qy, *, eps: float | None = None) -> np.ndarray:
     """Discrete-time Fourier transform of a 2-D stamp at arbitrary frequencies.
 
     Parameters
@@ -72,8 +73,8 @@ def dtft(array: np.ndarray, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
         The stamp; its origin is the centre pixel ``(ny // 2, nx // 2)``.
     qx, qy : array_like, broadcastable to a common shape ``S``
         Frequencies in radians per pixel (any value; the DTFT is 2 pi periodic).
-    eps : float
-        Requested relative accuracy of the non-uniform FFT.
+    eps : float, optional
+        Requested relative accuracy of the non-uniform FFT (default :data:`NUFFT_EPS`).
 
     Returns
     -------
@@ -83,7 +84,7 @@ def dtft(array: np.ndarray, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
     return dtft_stack([array], qx, qy, eps=eps)[0]
 
 
-def dtft_stack(arrays, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
+def dtft_stack(arrays, qx, qy, *, eps: float | None = None) -> np.ndarray:
     """DTFTs of several stamps (any shapes) at the same frequencies, in one non-uniform FFT.
 
     The stamps are zero-padded to a common shape with their centre pixels
@@ -109,7 +110,7 @@ def dtft_stack(arrays, qx, qy, *, eps: float = NUFFT_EPS) -> np.ndarray:
     fx = np.remainder(qx.ravel() + np.pi, 2.0 * np.pi) - np.pi
     fy = np.remainder(qy.ravel() + np.pi, 2.0 * np.pi) - np.pi
     upsampfac = 1.25 if ny * nx > NUFFT_LOW_UPSAMPLING_PIXELS else 2.0
-    out = finufft.nufft2d2(fy, fx, coeffs if len(arrays) > 1 else coeffs[0], eps=eps, isign=-1,
+    out = finufft.nufft2d2(fy, fx, coeffs if len(arrays) > 1 else coeffs[0], eps=eps or NUFFT_EPS, isign=-1,
                            nthreads=1, upsampfac=upsampfac).reshape(len(arrays), -1)
     # the zero frequency is the total flux: make it exact, so fluxes are conserved to round-off
     out[:, (fx == 0.0) & (fy == 0.0)] = coeffs.sum(axis=(-2, -1))[:, None]
@@ -386,9 +387,11 @@ def _deconvolution_factor(gc: np.ndarray, threshold: float, exponent: float):
     is; there G_T must already be negligible, which the band-limit check verifies.
     Returns the factor and Y.
     """
-    y = pseudo_deconvolution_filter(gc, threshold, exponent)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_gc = np.where(np.abs(gc) > 0, 1.0 / gc, 0.0)
+    power = gc.real**2 + gc.imag**2
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_gc = np.conj(gc) / power  # 1 / G_C
+        y = 1.0 / (1.0 + (threshold**2 / power) ** (0.5 * exponent))
+    inv_gc[power == 0] = 0.0
     return np.where(y > Y_FLOOR, inv_gc, y * inv_gc), y
 
 

@@ -167,7 +167,6 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     out = {"r_half": r_half, "ideal_size": ideal, "counts": math.nan}
 
     image = galaxy.image
-    n_input = image.shape
     correlation = None
     if noise.padding == "noise" or noise.whiten:
         if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
@@ -179,7 +178,6 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
         if max(image.shape) < n_pad:
             image = pad_with_noise(image, n_pad, correlation, None,
                                    rng_for(config.seed, galaxy.ident, PADDING_STREAM, 0))
-            n_input = image.shape
 
     rec = reconvolve(image, galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale, size=size,
                      pseudo_deconvolve=config.pseudo_deconvolve)
@@ -217,7 +215,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
                     correlation = correlation_from_pixels(galaxy.image)
                 tf, qx, qy, _ = transfer_function(galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale,
                                                   size=size, pseudo_deconvolve=config.pseudo_deconvolve)
-                power = propagated_noise_power(correlation, tf, qx, qy, n_input, flux_scale=scale)
+                # stationary input noise covering the output footprint: the output stamp is a cut-out
+                # of the kernel's internal grid, not the periodic grid of the stamp's own size
+                power = propagated_noise_power(correlation, tf, qx, qy, flux_scale=scale)
                 if noise.on_shortfall == "flag" and np.any(whitening_shortfall(power, noise.pixel_variance) > 0):
                     flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened as far as possible
             noisy = noise_realizations(stack[:, :, 0], noise, seed=config.seed, galaxy_id=galaxy.ident,

@@ -5,7 +5,8 @@ shear x rotation variants, as the workflow measures them, plus a noisy copy),
 single thread.  For each stack the native call ``measure_arrays(stack, psf)``
 is timed against ``galsim.hsm.FindAdaptiveMom`` + ``galsim.hsm.EstimateShear
 (shear_est="REGAUSS")`` on every image of the stack.  Prints both per-image
-times and their ratio (target: native >= 3x faster).
+times and their ratio (target: native >= 3x faster), then the same for
+workflow-like batches of 56 images of 25-45 pixels.
 
 ``--accuracy N`` instead compares the numbers on N GalSim-drawn Sersic
 galaxies (sizes giving R2 ~ 0.2-0.95, distortions up to 0.7, S/N 10 to
@@ -211,6 +212,24 @@ def main(argv=None):
                       f"{1e3 * tg / n_images:14.3f} {ratio:6.2f}")
     print(f"median ratio galsim/native: {np.median(ratios):.2f} (min {np.min(ratios):.2f}, "
           f"max {np.max(ratios):.2f}); target >= 3")
+
+    # The workflow's batches: 56 variants of a galaxy on the target grid (25-45 px).
+    print("\nworkflow-like batches, 56 images:")
+    print(f"{'images':>6} {'size':>4} {'noise':>6} {'native ms/img':>14} {'galsim ms/img':>14} {'ratio':>6}")
+    per_image = []
+    for size in (25, 29, 33, 37, 41, 45):
+        stack, psf_image = make_stack(rng, 56, size, galsim)
+        noisy = stack + rng.normal(0.0, stack.max() / 30.0, stack.shape)
+        for label, data in (("none", stack), ("S/N~", noisy)):
+            measure_arrays(data[:2], psf_image)
+            tn, tg = np.inf, np.inf
+            for _ in range(args.repeat):
+                tn = min(tn, time_native(data, psf_image, measure_arrays))
+                tg = min(tg, time_galsim(data, psf_image, galsim))
+            per_image.append(tn / 56)
+            print(f"{56:6d} {size:4d} {label:>6} {1e3 * tn / 56:14.3f} {1e3 * tg / 56:14.3f} {tg / tn:6.2f}")
+    print(f"native per image, 56 images of 25-45 px: median {1e3 * np.median(per_image):.3f} ms "
+          f"(max {1e3 * np.max(per_image):.3f} ms)")
 
 
 if __name__ == "__main__":

@@ -48,10 +48,11 @@ BAND_LIMIT_Y = 1.0 - 1e-3
 BAND_LIMIT_TOL = 1e-2
 #: where the filter Y is below this, the division by Y is not undone (see `reconvolve`)
 Y_FLOOR = 1e-8
-#: requested relative accuracy of the non-uniform FFTs.  The kernel width it needs sets the speed; the
-#: GalSim comparison of tests/test_simulation.py gives the same |de| and shear response (to 3 digits)
-#: for 1e-9, 1e-8 and 1e-7, so 1e-8 is far below what any shape measurement resolves
-NUFFT_EPS = 1e-8
+#: requested relative accuracy of the non-uniform FFTs.  The kernel width it needs sets the speed
+#: (1e-7 is ~1.3x faster); the GalSim comparison of tests/test_simulation.py gives the same |de| and
+#: shear response (to 3 digits) for 1e-9, 1e-8 and 1e-7.  1e-9 keeps the exactness tests (flux,
+#: rotations, linearity) at the 1e-9 level.
+NUFFT_EPS = 1e-9
 #: stamps with more pixels than this use finufft's low oversampling (1.25; smaller FFT, wider kernel)
 NUFFT_LOW_UPSAMPLING_PIXELS = 200 * 200
 #: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side

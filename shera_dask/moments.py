@@ -164,7 +164,7 @@ _ACCELERATE_REGAUSS = False
 _FFT_DTYPE = np.float64
 # Above this inverse variance (px^-2) of the weight along x, the row recurrence of
 # the weight could overflow; such (degenerate) weights are evaluated pixel by pixel.
-_RECURRENCE_MAX_IXX = 1e3
+_RECURRENCE_MAX_IXX = 100.0
 
 # The compiled kernels below work on one image at a time (a Python loop over an
 # iteration costs more than the pixel sums of a small stamp); numba's "numpy" error
@@ -174,7 +174,7 @@ _jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_jit
-def _weighted_sums(img, x0, y0, mxx, mxy, myy, s):
+def _weighted_sums(img, x0, y0, mxx, mxy, myy, s, row_i, row_f):
     """Elliptical-Gaussian weighted sums of one image, with HSM's pixel selection.
 
     ``s[:] = sum(I w) * (1, dx, dy, dx^2, dx dy, dy^2)`` with ``dx = x - x0``,
@@ -184,33 +184,60 @@ def _weighted_sums(img, x0, y0, mxx, mxy, myy, s):
     are an interval, and along it the weight is a Gaussian in ``dx`` evaluated
     by a two-term multiplicative recurrence (two exponentials per row instead
     of one per pixel; relative error ~ (row length)^2 * 1e-16).  ``M`` must be
-    positive-definite.
+    positive-definite.  ``row_i (3, ny)`` int64 and ``row_f (3, ny)`` float64
+    are scratch space: the rows' intervals and exponentials are set up in a
+    first pass, so that the exponentials of different rows overlap in the CPU.
     """
     ny, nx = img.shape
     lim = MAX_MOMENT_NSIG2
     det = mxx * myy - mxy * mxy
     ixx = myy / det
+    inv_ixx = det / myy
     inv_myy = 1.0 / myy
     slope = mxy / myy
     hy = math.sqrt(lim * myy)
     ylo = max(0, int(math.ceil(y0 - hy)))
     yhi = min(ny - 1, int(math.floor(y0 + hy)))
     q = math.exp(-ixx)
+    q2 = q * q
+    q4 = q2 * q2
+    q6 = q4 * q2
+    q16 = (q4 * q4) * (q4 * q4)
     direct = ixx > _RECURRENCE_MAX_IXX
     for k in range(6):
         s[k] = 0.0
+    nrow = 0
     for y in range(ylo, yhi + 1):
         dy = y - y0
         ry = dy * dy * inv_myy
         rem = lim - ry
         if rem <= 0.0:
             continue
-        half = math.sqrt(rem / ixx)
+        half = math.sqrt(rem * inv_ixx)
         xc = x0 + slope * dy
         xa = max(0, int(math.ceil(xc - half)))
         xb = min(nx - 1, int(math.floor(xc + half)))
         if xa > xb:
             continue
+        u = xa - xc
+        row_i[0, nrow] = y
+        row_i[1, nrow] = xa
+        row_i[2, nrow] = xb
+        row_f[0, nrow] = -0.5 * (ixx * u * u + ry)
+        row_f[1, nrow] = -ixx * (u + 0.5)
+        row_f[2, nrow] = xc
+        nrow += 1
+    if not direct:
+        for k in range(nrow):
+            row_f[0, k] = math.exp(row_f[0, k])
+            row_f[1, k] = math.exp(row_f[1, k])
+    for k in range(nrow):
+        y = row_i[0, k]
+        xa = row_i[1, k]
+        xb = row_i[2, k]
+        xc = row_f[2, k]
+        dy = y - y0
+        ry = dy * dy * inv_myy
         s0 = 0.0
         s1 = 0.0
         s2 = 0.0
@@ -224,16 +251,66 @@ def _weighted_sums(img, x0, y0, mxx, mxy, myy, s):
                 s1 += v * dx
                 s2 += v * dx * dx
         else:
-            g = math.exp(-0.5 * (ixx * u * u + ry))
-            r = math.exp(-ixx * (u + 0.5))
-            for x in range(xa, xb + 1):
-                v = img[y, x] * g
-                dx = x - x0
-                s0 += v
-                s1 += v * dx
-                s2 += v * dx * dx
-                g *= r
-                r *= q
+            # Four interleaved chains (pixels xa + j + 4t, j = 0..3): lane j's weight
+            # steps by m_j = r_j r_(j+1) r_(j+2) r_(j+3), where r_k = g_(k+1) / g_k, and
+            # m_j itself by q^16; independent chains let the pixels pipeline.
+            g0 = row_f[0, k]
+            r = row_f[1, k]
+            g1 = g0 * r
+            g2 = g1 * (r * q)
+            g3 = g2 * (r * q2)
+            m0 = (r * r) * (r * r) * q6
+            m1 = m0 * q4
+            m2 = m1 * q4
+            m3 = m2 * q4
+            a0 = a1 = a2 = a3 = 0.0
+            b0 = b1 = b2 = b3 = 0.0
+            c0 = c1 = c2 = c3 = 0.0
+            dx = xa - x0
+            x = xa
+            rl = 1.0              # q^(x - xa)
+            while x + 3 <= xb:
+                v0 = img[y, x] * g0
+                v1 = img[y, x + 1] * g1
+                v2 = img[y, x + 2] * g2
+                v3 = img[y, x + 3] * g3
+                a0 += v0
+                a1 += v1
+                a2 += v2
+                a3 += v3
+                b0 += v0 * dx
+                b1 += v1 * (dx + 1.0)
+                b2 += v2 * (dx + 2.0)
+                b3 += v3 * (dx + 3.0)
+                c0 += v0 * dx * dx
+                c1 += v1 * (dx + 1.0) * (dx + 1.0)
+                c2 += v2 * (dx + 2.0) * (dx + 2.0)
+                c3 += v3 * (dx + 3.0) * (dx + 3.0)
+                g0 *= m0
+                g1 *= m1
+                g2 *= m2
+                g3 *= m3
+                m0 *= q16
+                m1 *= q16
+                m2 *= q16
+                m3 *= q16
+                rl *= q4
+                dx += 4.0
+                x += 4
+            # the last 0-3 pixels continue lane 0
+            rr = r * rl
+            while x <= xb:
+                v0 = img[y, x] * g0
+                a0 += v0
+                b0 += v0 * dx
+                c0 += v0 * dx * dx
+                g0 *= rr
+                rr *= q
+                dx += 1.0
+                x += 1
+            s0 = (a0 + a1) + (a2 + a3)
+            s1 = (b0 + b1) + (b2 + b3)
+            s2 = (c0 + c1) + (c2 + c3)
         s[0] += s0
         s[1] += s1
         s[2] += dy * s0
@@ -244,7 +321,8 @@ def _weighted_sums(img, x0, y0, mxx, mxy, myy, s):
 
 @_jit
 def _weighted_rho4(img, x0, y0, mxx, mxy, myy):
-    """``sum(I w rho^4)`` over HSM's pixel selection (see :func:`_weighted_sums`)."""
+    """``sum(I w rho^4)`` over HSM's pixel selection (see :func:`_weighted_sums`); evaluated once
+    per image, so with a single recurrence chain."""
     ny, nx = img.shape
     lim = MAX_MOMENT_NSIG2
     det = mxx * myy - mxy * mxy
@@ -254,6 +332,8 @@ def _weighted_rho4(img, x0, y0, mxx, mxy, myy):
     hy = math.sqrt(lim * myy)
     ylo = max(0, int(math.ceil(y0 - hy)))
     yhi = min(ny - 1, int(math.floor(y0 + hy)))
+    q = math.exp(-ixx)
+    direct = ixx > _RECURRENCE_MAX_IXX
     total = 0.0
     for y in range(ylo, yhi + 1):
         dy = y - y0
@@ -265,10 +345,25 @@ def _weighted_rho4(img, x0, y0, mxx, mxy, myy):
         xc = x0 + slope * dy
         xa = max(0, int(math.ceil(xc - half)))
         xb = min(nx - 1, int(math.floor(xc + half)))
-        for x in range(xa, xb + 1):
-            u = x - xc
-            rho2 = ixx * u * u + ry
-            total += img[y, x] * math.exp(-0.5 * rho2) * rho2 * rho2
+        if xa > xb:
+            continue
+        u = xa - xc
+        if direct:
+            for x in range(xa, xb + 1):
+                u = x - xc
+                rho2 = ixx * u * u + ry
+                total += img[y, x] * math.exp(-0.5 * rho2) * rho2 * rho2
+        else:
+            g = math.exp(-0.5 * (ixx * u * u + ry))
+            r = math.exp(-ixx * (u + 0.5))
+            row = 0.0
+            for x in range(xa, xb + 1):
+                rho2 = ixx * u * u + ry
+                row += img[y, x] * g * rho2 * rho2
+                g *= r
+                r *= q
+                u += 1.0
+            total += row
     return total
 
 
@@ -353,6 +448,8 @@ def _iterate(img, p, threshold, accelerate, want_rho4, res):
     ny, nx = img.shape
     lim = MAX_MOMENT_NSIG2
     s = np.empty(6)
+    row_i = np.empty((3, ny), dtype=np.int64)
+    row_f = np.empty((3, ny))
     d = np.empty(5)
     q = np.empty(5)
     new = np.empty(5)
@@ -379,7 +476,7 @@ def _iterate(img, p, threshold, accelerate, want_rho4, res):
                 or max(0.0, math.ceil(p[1] - hy)) > min(ny - 1.0, math.floor(p[1] + hy))):
             status = _S_FAILED
             break
-        _weighted_sums(img, p[0], p[1], mxx, mxy, myy, s)
+        _weighted_sums(img, p[0], p[1], mxx, mxy, myy, s, row_i, row_f)
         amp = s[0]
         for k in range(5):
             pe[k] = p[k]
@@ -510,10 +607,10 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
     """
     images = np.ascontiguousarray(images, dtype=np.float64)
     n = images.shape[0]
-    p = np.array([np.broadcast_to(np.asarray(v, dtype=float).reshape(-1), (n,))
-                  for v in (x0, y0, mxx, mxy, myy)])                     # (5, n)
-    act = (np.ones(n, dtype=np.bool_) if active is None
-           else np.ascontiguousarray(np.broadcast_to(np.asarray(active, bool).reshape(-1), (n,))))
+    p = np.empty((5, n))                                                 # (5, n)
+    p[0], p[1], p[2], p[3], p[4] = x0, y0, mxx, mxy, myy
+    act = np.empty(n, dtype=np.bool_)
+    act[:] = True if active is None else active
     res = np.empty((n, 9))
     _iterate_stack(images, p, act, float(threshold), bool(accelerate), bool(want_rho4), res)
     out = {"A": res[:, 0], "x0": res[:, 1], "y0": res[:, 2], "Mxx": res[:, 3], "Mxy": res[:, 4],
@@ -554,28 +651,208 @@ def _corrected_distortion(t_ratio, e1p, e2p, e1o, e2o, a4o):
     return _shear_compose(e1r / resolution, e2r / resolution, e1p, e2p)
 
 
-def _nonzero_bounds(images):
-    """Inclusive (ymin, ymax, xmin, xmax) of each image's non-zero pixels; (n, 4) int."""
-    nz = images != 0
-    rows = nz.any(axis=2)
-    cols = nz.any(axis=1)
-    ny, nx = images.shape[1:]
-    ymin = np.argmax(rows, axis=1)
-    ymax = ny - 1 - np.argmax(rows[:, ::-1], axis=1)
-    xmin = np.argmax(cols, axis=1)
-    xmax = nx - 1 - np.argmax(cols[:, ::-1], axis=1)
-    return np.stack([ymin, ymax, xmin, xmax], axis=1)
+@_jit
+def _nonzero_bounds(images, bounds):
+    """Inclusive ``(ymin, ymax, xmin, xmax)`` of each image's non-zero pixels, into
+    ``bounds (n, 4)``; ``(0, -1, 0, -1)`` for an all-zero image.  Scans inwards from
+    each edge and stops at the first non-zero pixel, so a stamp with non-zero
+    edges costs a few pixels."""
+    n, ny, nx = images.shape
+    for i in range(n):
+        img = images[i]
+        ymin = -1
+        for y in range(ny):
+            for x in range(nx):
+                if img[y, x] != 0.0:
+                    ymin = y
+                    break
+            if ymin >= 0:
+                break
+        if ymin < 0:
+            bounds[i, 0], bounds[i, 1], bounds[i, 2], bounds[i, 3] = 0, -1, 0, -1
+            continue
+        ymax = ymin
+        for y in range(ny - 1, ymin - 1, -1):
+            found = False
+            for x in range(nx):
+                if img[y, x] != 0.0:
+                    found = True
+                    break
+            if found:
+                ymax = y
+                break
+        xmin = nx - 1
+        for x in range(nx):
+            found = False
+            for y in range(ymin, ymax + 1):
+                if img[y, x] != 0.0:
+                    found = True
+                    break
+            if found:
+                xmin = x
+                break
+        xmax = xmin
+        for x in range(nx - 1, xmin - 1, -1):
+            found = False
+            for y in range(ymin, ymax + 1):
+                if img[y, x] != 0.0:
+                    found = True
+                    break
+            if found:
+                xmax = x
+                break
+        bounds[i, 0], bounds[i, 1], bounds[i, 2], bounds[i, 3] = ymin, ymax, xmin, xmax
 
 
-def _gaussian_on_grid(dx, dy, mxx, mxy, myy):
-    """exp(-rho^2/2) of covariance M on the grid dx (n, wx) x dy (n, wy); returns (n, wy, wx)."""
+@_jit
+def _good_fft_size(n):
+    """GalSim's goodFFTSize: the smallest 2^k or 3 * 2^k (even) that is >= n."""
+    if n <= 2:
+        return 2
+    p2 = 1 << max(1, int(math.ceil(math.log2(n * (1 - 1e-5)))))
+    k = max(1, int(math.ceil(math.log2(n * (1 - 1e-5) / 3.0))))
+    return min(p2, 3 * (1 << k))
+
+
+@_jit
+def _regauss_plan(gal, psf, psf_index, bounds, py, px, fpar, plan):
+    """Boxes, FFT sizes and the deconvolved Gaussian of HSM's re-Gaussianization, per image.
+
+    ``gal (n, 6)``: galaxy ``x0, y0, Mxx, Mxy, Myy, flux`` (flux = the
+    Gaussian-quartic flux that normalises G_f); ``psf (m, 6)`` the same for the
+    PSFs (flux = pixel sum).  Writes ``fpar (n, 5) = (fxx, fxy, fyy, ctr_x,
+    ctr_y)``: the covariance of G_f (``M_gal - M_PSF`` with eigenvalues
+    floored at 0.25 px^2, HSM's regauss_too_small = 1) and its centre in
+    offsets ``d = (galaxy pixel) - (PSF pixel)``; and ``plan (n, 9) = (N,
+    fx_lo, fx_hi, fy_lo, fy_hi, qx_lo, qx_hi, qy_lo, qy_hi)``: the FFT size and
+    the inclusive boxes of G_f (``NSIG_RG`` sigma, within the offsets that
+    reach the non-zero bounding box) and of the PSF residual (``NSIG_RG2``
+    galaxy sigma + ``NSIG_RG`` G_f sigma around the PSF centre, on the PSF grid).
+    """
+    for i in range(gal.shape[0]):
+        j = psf_index[i]
+        fxx = gal[i, 2] - psf[j, 2]
+        fxy = gal[i, 3] - psf[j, 3]
+        fyy = gal[i, 4] - psf[j, 4]
+        two_phi = math.atan2(2.0 * fxy, fxx - fyy)
+        c2, s2 = math.cos(two_phi), math.sin(two_phi)
+        a2 = 0.5 * (fxx + fyy + (fxx - fyy) * c2) + fxy * s2
+        b2 = fxx + fyy - a2
+        if a2 <= 0.25:
+            a2 = 0.25
+        if b2 <= 0.25:
+            b2 = 0.25
+        fxx = 0.5 * (a2 + b2 + (a2 - b2) * c2)
+        fyy = 0.5 * (a2 + b2 - (a2 - b2) * c2)
+        fxy = 0.5 * (a2 - b2) * s2
+        ctr_x = gal[i, 0] - psf[j, 0]
+        ctr_y = gal[i, 1] - psf[j, 1]
+        sig_x = math.sqrt(max(fxx, 1.0))
+        sig_y = math.sqrt(max(fyy, 1.0))
+        fx_lo = float(bounds[i, 2] - (px - 1))
+        fx_hi = float(bounds[i, 3])
+        fy_lo = float(bounds[i, 0] - (py - 1))
+        fy_hi = float(bounds[i, 1])
+        if fx_lo < ctr_x - NSIG_RG * sig_x:
+            fx_lo = math.floor(ctr_x - NSIG_RG * sig_x)
+        if fx_hi > ctr_x + NSIG_RG * sig_x:
+            fx_hi = math.ceil(ctr_x + NSIG_RG * sig_x)
+        if fy_lo < ctr_y - NSIG_RG * sig_y:
+            fy_lo = math.floor(ctr_y - NSIG_RG * sig_y)
+        if fy_hi > ctr_y + NSIG_RG * sig_y:
+            fy_hi = math.ceil(ctr_y + NSIG_RG * sig_y)
+        r_x = NSIG_RG2 * math.sqrt(gal[i, 2]) + NSIG_RG * sig_x
+        r_y = NSIG_RG2 * math.sqrt(gal[i, 4]) + NSIG_RG * sig_y
+        qx_lo = int(max(math.floor(psf[j, 0] - r_x), 0.0))
+        qx_hi = int(min(math.ceil(psf[j, 0] + r_x), px - 1.0))
+        qy_lo = int(max(math.floor(psf[j, 1] - r_y), 0.0))
+        qy_hi = int(min(math.ceil(psf[j, 1] + r_y), py - 1.0))
+        s1 = max(int(fx_hi) - int(fx_lo), int(fy_hi) - int(fy_lo)) + 1
+        s2b = max(qx_hi - qx_lo, qy_hi - qy_lo) + 1
+        n3 = max(bounds[i, 1] - bounds[i, 0], bounds[i, 3] - bounds[i, 2]) + 1
+        plan[i, 0] = _good_fft_size(max(max(s1 * 4 // 3, s2b * 4 // 3), n3))
+        plan[i, 1], plan[i, 2], plan[i, 3], plan[i, 4] = int(fx_lo), int(fx_hi), int(fy_lo), int(fy_hi)
+        plan[i, 5], plan[i, 6], plan[i, 7], plan[i, 8] = qx_lo, qx_hi, qy_lo, qy_hi
+        fpar[i, 0], fpar[i, 1], fpar[i, 2], fpar[i, 3], fpar[i, 4] = fxx, fxy, fyy, ctr_x, ctr_y
+
+
+@_jit
+def _gaussian_box(mxx, mxy, myy, cx, cy, x_lo, y_lo, out):
+    """``out[v, u] = exp(-rho^2 / 2)`` of covariance M at ``(x_lo + u - cx, y_lo + v - cy)``
+    for the whole of ``out``; returns its sum."""
     det = mxx * myy - mxy * mxy
-    ixx = (myy / det)[:, None]
-    iyy = (mxx / det)[:, None]
-    ixy = (mxy / det)[:, None, None]
-    arg = (-0.5 * ixx * dx * dx)[:, None, :] + (-0.5 * iyy * dy * dy)[:, :, None]
-    arg += ixy * dy[:, :, None] * dx[:, None, :]
-    return np.exp(arg)
+    ixx, ixy, iyy = myy / det, -mxy / det, mxx / det
+    total = 0.0
+    for v in range(out.shape[0]):
+        dy = y_lo + v - cy
+        for u in range(out.shape[1]):
+            dx = x_lo + u - cx
+            w = math.exp(-0.5 * (ixx * dx * dx + 2.0 * ixy * dx * dy + iyy * dy * dy))
+            out[v, u] = w
+            total += w
+    return total
+
+
+@_jit
+def _fill_deconvolved(sel, plan, fpar, scale, fg):
+    """G_f of the images ``sel`` on their boxes (cut to the FFT size), zero-padded into
+    ``fg (k, Ly, Lx)`` and normalised to sum to ``scale[i]`` (flux_gal / flux_psf)."""
+    for k in range(sel.size):
+        i = sel[k]
+        big_n = plan[i, 0]
+        lx = min(big_n, plan[i, 2] - plan[i, 1] + 1)
+        ly = min(big_n, plan[i, 4] - plan[i, 3] + 1)
+        fg[k] = 0.0
+        box = fg[k, :ly, :lx]
+        total = _gaussian_box(fpar[i, 0], fpar[i, 1], fpar[i, 2], fpar[i, 3], fpar[i, 4],
+                              plan[i, 1], plan[i, 3], box)
+        norm = scale[i] / total
+        for v in range(ly):
+            for u in range(lx):
+                box[v, u] *= norm
+
+
+@_jit
+def _fill_residual(psf_img, pmom, amp, big_n, qx_lo, qx_hi, qy_lo, qy_hi, out):
+    """``G_P - P`` on the PSF box (cut to the FFT size), zero-padded into ``out``."""
+    lx = min(big_n, qx_hi - qx_lo + 1)
+    ly = min(big_n, qy_hi - qy_lo + 1)
+    out[:] = 0.0
+    box = out[:ly, :lx]
+    _gaussian_box(pmom[2], pmom[3], pmom[4], pmom[0], pmom[1], qx_lo, qy_lo, box)
+    for v in range(ly):
+        for u in range(lx):
+            box[v, u] = amp * box[v, u] - psf_img[qy_lo + v, qx_lo + u]
+
+
+@_jit
+def _add_convolution(out, sel, conv, row0, size_y, size_x, plan, bounds):
+    """``out[i, p] += conv[k, p - o - (row0, 0)]`` for the images ``sel`` (``i = sel[k]``), where
+    ``o = (fy_lo + qy_lo, fx_lo + qx_lo)`` is the origin of the circular convolution
+    on the galaxy grid, over the part of the non-zero bounding box that its
+    ``size_y x size_x`` grid covers."""
+    for k in range(sel.size):
+        i = sel[k]
+        oy = plan[i, 3] + plan[i, 7]
+        ox = plan[i, 1] + plan[i, 5]
+        ylo = max(oy, bounds[i, 0])
+        yhi = min(oy + size_y - 1, bounds[i, 1])
+        xlo = max(ox, bounds[i, 2])
+        xhi = min(ox + size_x - 1, bounds[i, 3])
+        for y in range(ylo, yhi + 1):
+            for x in range(xlo, xhi + 1):
+                out[i, y, x] += conv[k, y - oy - row0, x - ox]
+
+
+@_jit
+def _multiply_spectra(spec, kres, which):
+    """``spec[k] *= kres[which[k]]`` in place."""
+    for k in range(spec.shape[0]):
+        kr = kres[which[k]]
+        sk = spec[k]
+        for a in range(sk.shape[0]):
+            for b in range(sk.shape[1]):
+                sk[a, b] *= kr[a, b]
 
 
 def _regaussianized(images, bounds, psfs, psf_index, gal, psf):
@@ -591,119 +868,83 @@ def _regaussianized(images, bounds, psfs, psf_index, gal, psf):
     Parameters
     ----------
     images : ndarray (n, ny, nx)
+        Galaxy images; overwritten with I' (pass a copy).
     bounds : int ndarray (n, 4)
         Non-zero bounding boxes (ymin, ymax, xmin, xmax).
     psfs : ndarray (m, py, px)
         PSF images; image k uses ``psfs[psf_index[k]]``.
-    gal : dict of ndarray (n,)
+    gal : ndarray (n, 6)
         Galaxy adaptive moments ``x0, y0, Mxx, Mxy, Myy`` and ``flux`` (the
         Gaussian-quartic flux that normalises G_f).
-    psf : dict of ndarray (m,)
+    psf : ndarray (m, 6)
         PSF adaptive moments ``x0, y0, Mxx, Mxy, Myy`` and ``flux`` (pixel sum).
+
+    Returns
+    -------
+    ndarray (n, ny, nx)
+        ``images``, holding I'.
     """
-    n, ny, nx = images.shape
+    n = images.shape[0]
     py, px = psfs.shape[1:]
-    pgal = {k: psf[k][psf_index] for k in ("x0", "y0", "Mxx", "Mxy", "Myy")}
-    # Deconvolved Gaussian covariance, eigenvalues floored (HSM regauss_too_small = 1).
-    fxx = gal["Mxx"] - pgal["Mxx"]
-    fxy = gal["Mxy"] - pgal["Mxy"]
-    fyy = gal["Myy"] - pgal["Myy"]
-    two_phi = np.arctan2(2.0 * fxy, fxx - fyy)
-    c2, s2 = np.cos(two_phi), np.sin(two_phi)
-    a2 = 0.5 * (fxx + fyy + (fxx - fyy) * c2) + fxy * s2
-    b2 = fxx + fyy - a2
-    a2 = np.where(a2 <= 0.25, 0.25, a2)
-    b2 = np.where(b2 <= 0.25, 0.25, b2)
-    fxx = 0.5 * (a2 + b2 + (a2 - b2) * c2)
-    fyy = 0.5 * (a2 + b2 - (a2 - b2) * c2)
-    fxy = 0.5 * (a2 - b2) * s2
-
-    # G_f lives on offsets d = (galaxy pixel) - (PSF pixel).
-    ctr_x = gal["x0"] - pgal["x0"]
-    ctr_y = gal["y0"] - pgal["y0"]
-    sig_x = np.sqrt(np.maximum(fxx, 1.0))
-    sig_y = np.sqrt(np.maximum(fyy, 1.0))
-    fx_lo = (bounds[:, 2] - (px - 1)).astype(float)
-    fx_hi = bounds[:, 3].astype(float)
-    fy_lo = (bounds[:, 0] - (py - 1)).astype(float)
-    fy_hi = bounds[:, 1].astype(float)
-    fx_lo = np.where(fx_lo < ctr_x - NSIG_RG * sig_x, np.floor(ctr_x - NSIG_RG * sig_x), fx_lo)
-    fx_hi = np.where(fx_hi > ctr_x + NSIG_RG * sig_x, np.ceil(ctr_x + NSIG_RG * sig_x), fx_hi)
-    fy_lo = np.where(fy_lo < ctr_y - NSIG_RG * sig_y, np.floor(ctr_y - NSIG_RG * sig_y), fy_lo)
-    fy_hi = np.where(fy_hi > ctr_y + NSIG_RG * sig_y, np.ceil(ctr_y + NSIG_RG * sig_y), fy_hi)
-    fx_lo, fx_hi, fy_lo, fy_hi = (v.astype(np.int64) for v in (fx_lo, fx_hi, fy_lo, fy_hi))
-
-    # PSF residual box, in PSF pixels.
-    r_x = NSIG_RG2 * np.sqrt(gal["Mxx"]) + NSIG_RG * sig_x
-    r_y = NSIG_RG2 * np.sqrt(gal["Myy"]) + NSIG_RG * sig_y
-    px_lo = np.maximum(np.floor(pgal["x0"] - r_x), 0).astype(np.int64)
-    px_hi = np.minimum(np.ceil(pgal["x0"] + r_x), px - 1).astype(np.int64)
-    py_lo = np.maximum(np.floor(pgal["y0"] - r_y), 0).astype(np.int64)
-    py_hi = np.minimum(np.ceil(pgal["y0"] + r_y), py - 1).astype(np.int64)
+    fpar = np.empty((n, 5))
+    plan = np.empty((n, 9), dtype=np.int64)
+    _regauss_plan(gal, psf, psf_index, bounds, py, px, fpar, plan)
+    scale = gal[:, 5] / psf[psf_index, 5]
+    amp = psf[:, 5] / (2.0 * np.pi * np.sqrt(psf[:, 2] * psf[:, 4] - psf[:, 3] ** 2))
 
     # I' = I + G_f (*) (G_P - P), computed as HSM does: a circular convolution on an
     # N x N grid with both boxes at its origin, N = goodFFTSize(max(4/3 box sizes,
     # galaxy image size)); where the two boxes together exceed N the tails wrap
-    # around, and reproducing that keeps I' identical to HSM's.
-    s1x, s1y = fx_hi - fx_lo + 1, fy_hi - fy_lo + 1
-    s2x, s2y = px_hi - px_lo + 1, py_hi - py_lo + 1
-    n3 = np.maximum(bounds[:, 1] - bounds[:, 0], bounds[:, 3] - bounds[:, 2]) + 1
-    size = np.maximum(np.maximum(np.maximum(s1x, s1y) * 4 // 3, np.maximum(s2x, s2y) * 4 // 3), n3)
-    fft_n = np.array([_good_fft_size(int(v)) for v in size])
-    pd = psf["Mxx"] * psf["Myy"] - psf["Mxy"] ** 2
-    amp = psf["flux"] / (2.0 * np.pi * np.sqrt(pd))
-    out = images.copy()
-    for big_n in np.unique(fft_n):
-        g = np.flatnonzero(fft_n == big_n)
-        # G_f on d = lo + u over its box (zero-padded to N by the transform),
-        # normalised to flux_gal / flux_psf.
-        ux = np.arange(min(big_n, s1x[g].max()))
-        uy = np.arange(min(big_n, s1y[g].max()))
-        fg = _gaussian_on_grid((fx_lo[g, None] + ux) - ctr_x[g, None], (fy_lo[g, None] + uy) - ctr_y[g, None],
-                               fxx[g], fxy[g], fyy[g])
-        fg *= (ux[None, :] < s1x[g, None])[:, None, :]
-        fg *= (uy[None, :] < s1y[g, None])[:, :, None]
-        fg *= (gal["flux"][g] / (fg.sum(axis=(1, 2)) * psf["flux"][psf_index[g]]))[:, None, None]
-        # G_P - P on q = plo + u within its box; one per distinct (PSF, box).
-        keys = np.stack([psf_index[g], px_lo[g], px_hi[g], py_lo[g], py_hi[g]], axis=1)
-        uniq, which = np.unique(keys, axis=0, return_inverse=True)
-        j, bx0, bx1, by0, by1 = uniq.T
-        vx = np.arange(min(big_n, (bx1 - bx0).max() + 1))
-        vy = np.arange(min(big_n, (by1 - by0).max() + 1))
-        qx = bx0[:, None] + vx
-        qy = by0[:, None] + vy
-        resid = amp[j, None, None] * _gaussian_on_grid(qx - psf["x0"][j, None], qy - psf["y0"][j, None],
-                                                       psf["Mxx"][j], psf["Mxy"][j], psf["Myy"][j])
-        resid -= psfs[j[:, None, None], np.minimum(qy, py - 1)[:, :, None], np.minimum(qx, px - 1)[:, None, :]]
-        resid *= (qx <= bx1[:, None])[:, None, :]
-        resid *= (qy <= by1[:, None])[:, :, None]
-        kres = scipy.fft.rfft2(resid.astype(_FFT_DTYPE), s=(big_n, big_n), workers=1)
-        if uniq.shape[0] > 1:
-            kres = kres[which.reshape(-1)]
-        conv = scipy.fft.irfft2(scipy.fft.rfft2(fg.astype(_FFT_DTYPE), s=(big_n, big_n), workers=1) * kres,
-                                s=(big_n, big_n), workers=1)
-        # Output pixel p receives conv[p - (d_lo + q_lo)] where that index is on the grid,
-        # inside the galaxy image's non-zero bounding box.
-        oy = fy_lo[g] + py_lo[g]
-        ox = fx_lo[g] + px_lo[g]
-        ylo = np.maximum(oy, bounds[g, 0])
-        yhi = np.minimum(oy + big_n - 1, bounds[g, 1])
-        xlo = np.maximum(ox, bounds[g, 2])
-        xhi = np.minimum(ox + big_n - 1, bounds[g, 3])
-        for k, i in enumerate(g):
-            if ylo[k] <= yhi[k] and xlo[k] <= xhi[k]:
-                out[i, ylo[k]:yhi[k] + 1, xlo[k]:xhi[k] + 1] += conv[
-                    k, ylo[k] - oy[k]:yhi[k] - oy[k] + 1, xlo[k] - ox[k]:xhi[k] - ox[k] + 1]
-    return out
-
-
-def _good_fft_size(n):
-    """GalSim's goodFFTSize: the smallest 2^k or 3 * 2^k (even) that is >= n."""
-    if n <= 2:
-        return 2
-    p2 = 1 << max(1, math.ceil(math.log2(n * (1 - 1e-5))))
-    k = max(1, math.ceil(math.log2(n * (1 - 1e-5) / 3.0)))
-    return min(p2, 3 * (1 << k))
+    # around, and reproducing that keeps I' identical to HSM's.  Along an axis where
+    # they do not (the boxes' lengths l_f + l_r - 1 <= N), the circular convolution
+    # is the linear one, which any transform length >= l_f + l_r - 1 gives exactly
+    # (to rounding): that axis uses the shortest fast length instead of N.  The
+    # transforms are done axis by axis so that the zero rows of the padded G_f boxes
+    # and the output rows off the image are skipped.
+    big = plan[:, 0]
+    lfx = np.minimum(big, plan[:, 2] - plan[:, 1] + 1)
+    lfy = np.minimum(big, plan[:, 4] - plan[:, 3] + 1)
+    lin_x = lfx + np.minimum(big, plan[:, 6] - plan[:, 5] + 1) - 1
+    lin_y = lfy + np.minimum(big, plan[:, 8] - plan[:, 7] + 1) - 1
+    group = big * 4 + 2 * (lin_x > big) + (lin_y > big)
+    for key in np.unique(group):
+        g = np.flatnonzero(group == key)
+        big_n = int(key // 4)
+        size_x = big_n if key & 2 else scipy.fft.next_fast_len(int(lin_x[g].max()), real=True)
+        size_y = big_n if key & 1 else scipy.fft.next_fast_len(int(lin_y[g].max()))
+        lx = int(lfx[g].max())
+        ly = int(lfy[g].max())
+        fg = np.empty((g.size, ly, lx))
+        _fill_deconvolved(g, plan, fpar, scale, fg)
+        # G_P - P: one per distinct (PSF, box).
+        # (box coordinates < 2^12 and PSF index < 2^15 pack into one int64 key)
+        keys = psf_index[g] << 48
+        for c, shift in zip(range(5, 9), (36, 24, 12, 0)):
+            keys |= plan[g, c] << shift
+        uniq, first, which = np.unique(keys, return_index=True, return_inverse=True)
+        which = which.reshape(-1)
+        ub = plan[g[first]]
+        rx = int(min(big_n, (ub[:, 6] - ub[:, 5]).max() + 1))
+        ry = int(min(big_n, (ub[:, 8] - ub[:, 7]).max() + 1))
+        resid = np.empty((uniq.size, ry, rx))
+        for u in range(uniq.size):
+            j = psf_index[g[first[u]]]
+            _fill_residual(psfs[j], psf[j], amp[j], big_n, *ub[u, 5:9], resid[u])
+        kres = scipy.fft.rfft2(resid, s=(size_y, size_x), workers=1)
+        spec = np.zeros((g.size, size_y, size_x // 2 + 1), dtype=complex)
+        spec[:, :ly] = scipy.fft.rfft(fg, n=size_x, axis=-1, workers=1)
+        spec = scipy.fft.fft(spec, axis=-2, workers=1, overwrite_x=True)
+        _multiply_spectra(spec, kres, which)
+        spec = scipy.fft.ifft(spec, axis=-2, workers=1, overwrite_x=True)
+        # Only the rows that land on the non-zero bounding box are needed.
+        oy = plan[g, 3] + plan[g, 7]
+        row_lo = int(max(0, (np.maximum(oy, bounds[g, 0]) - oy).min()))
+        row_hi = int(min(size_y - 1, (np.minimum(oy + size_y - 1, bounds[g, 1]) - oy).max()))
+        if row_hi < row_lo:
+            continue
+        conv = scipy.fft.irfft(spec[:, row_lo:row_hi + 1], n=size_x, axis=-1, workers=1)
+        _add_convolution(images, g, conv, row_lo, size_y, size_x, plan, bounds)
+    return images
 
 
 # --------------------------------------------------------------------------------------
@@ -788,12 +1029,14 @@ def _measure_native(stack, psfs, psf_index, sky):
     if n == 0:
         return out
 
+    stack = np.ascontiguousarray(stack, dtype=np.float64)
     # A sum is finite exactly when all its terms are (barring overflow near 1e308).
     finite = np.isfinite(stack.sum(axis=(1, 2)))
     flag[~finite] |= FLAGS["NAN_INPUT"]
     work = np.where(finite[:, None, None], stack, 0.0) if not finite.all() else stack
-    bounds = _nonzero_bounds(work)
-    empty = ~(work != 0).any(axis=(1, 2))
+    bounds = np.empty((n, 4), dtype=np.int64)
+    _nonzero_bounds(work, bounds)
+    empty = finite & (bounds[:, 1] < 0)
     flag[finite & empty] |= FLAGS["NO_FLUX"]
     ok = finite & ~empty
 
@@ -809,23 +1052,15 @@ def _measure_native(stack, psfs, psf_index, sky):
     used[psf_index[ok & ~bad_psf]] = True
 
     # Adaptive moments of the galaxies from a round weight of sigma 5 px at the stamp's
-    # true centre, and of the PSFs from sigma 3 px (HSM's defaults); in one iteration
-    # when the grids agree.
+    # true centre, and of the PSFs from sigma 3 px (HSM's defaults).
     xc, yc = 0.5 * (nx - 1), 0.5 * (ny - 1)
     g2, gp2 = GUESS_SIGMA ** 2, GUESS_SIGMA_PSF ** 2
     gal_start = (np.full(n, xc), np.full(n, yc), np.full(n, g2), np.zeros(n), np.full(n, g2))
     psf_start = (np.full(m, 0.5 * (px - 1)), np.full(m, 0.5 * (py - 1)), np.full(m, gp2),
                  np.zeros(m), np.full(m, gp2))
     want_rho4 = not _REPEAT_GALAXY_PASS
-    if (py, px) == (ny, nx):
-        both = adaptive_moments(np.concatenate([work, psf_work]),
-                                *(np.concatenate([g, q]) for g, q in zip(gal_start, psf_start)),
-                                active=np.concatenate([ok, psf_good & used]), want_rho4=want_rho4)
-        mom = {k: v[:n] for k, v in both.items()}
-        pm = {k: v[n:] for k, v in both.items()}
-    else:
-        mom = adaptive_moments(work, *gal_start, active=ok, want_rho4=want_rho4)
-        pm = adaptive_moments(psf_work, *psf_start, active=psf_good & used)
+    mom = adaptive_moments(work, *gal_start, active=ok, want_rho4=want_rho4)
+    pm = adaptive_moments(psf_work, *psf_start, active=psf_good & used)
     st = np.where(ok, mom["status"], 0)
     flag |= st.astype(np.uint32)
     ok &= st == 0
@@ -860,29 +1095,29 @@ def _measure_native(stack, psfs, psf_index, sky):
         gal = mom
 
     idx = np.flatnonzero(corr)
-    sub_psf_index = psf_index[idx]
-    galsub = {k: gal[k][idx] for k in ("x0", "y0", "Mxx", "Mxy", "Myy")}
-    galsub["flux"] = gal["rho4"][idx] * gal["A"][idx]
-    psfd = {k: pm[k] for k in ("x0", "y0", "Mxx", "Mxy", "Myy")}
-    psfd["flux"] = psf_flux
+    names = ("x0", "y0", "Mxx", "Mxy", "Myy")
+    galsub = np.stack([gal[k][idx] for k in names] + [gal["rho4"][idx] * gal["A"][idx]], axis=1)
     # Only the distinct PSFs that are used go into the residual computation.
-    uniq, inv = np.unique(sub_psf_index, return_inverse=True)
-    psfd = {k: v[uniq] for k, v in psfd.items()}
-    prime = _regaussianized(work[idx], bounds[idx], psf_work[uniq], inv.reshape(-1), galsub, psfd)
+    if psfs.shape[0] == 1:
+        uniq, inv = np.zeros(1, dtype=np.int64), np.zeros(idx.size, dtype=np.int64)
+    else:
+        uniq, inv = np.unique(psf_index[idx], return_inverse=True)
+        inv = inv.reshape(-1)
+    psfd = np.stack([pm[k][uniq] for k in names] + [psf_flux[uniq]], axis=1)
+    prime = _regaussianized(work[idx], bounds[idx], psf_work[uniq], inv, galsub, psfd)
 
-    rg = adaptive_moments(prime, galsub["x0"], galsub["y0"], galsub["Mxx"], galsub["Mxy"],
-                          galsub["Myy"], want_rho4=True, accelerate=_ACCELERATE_REGAUSS)
+    rg = adaptive_moments(prime, *galsub[:, :5].T, want_rho4=True, accelerate=_ACCELERATE_REGAUSS)
     with np.errstate(invalid="ignore", divide="ignore"):
         gxx, gxy, gyy = rg["Mxx"], rg["Mxy"], rg["Myy"]
         good = (rg["status"] == 0) & (gxx > 0) & (gyy > 0) & (gxx * gyy > gxy * gxy)
         tg = gxx + gyy
-        pxx, pxy, pyy = (psfd[k][inv] for k in ("Mxx", "Mxy", "Myy"))
+        pxx, pxy, pyy = psfd[inv, 2], psfd[inv, 3], psfd[inv, 4]
         tp = pxx + pyy
         e1c, e2c = _corrected_distortion(tp / tg, (pxx - pyy) / tp, 2.0 * pxy / tp,
                                          (gxx - gyy) / tg, 2.0 * gxy / tg, 0.5 * rg["rho4"] - 1.0)
         r2 = 1.0 - tp / tg
         sig_prime = (gxx * gyy - gxy * gxy) ** 0.25
-        sig_e = np.sqrt(4.0 * np.pi * sky[idx]) * sig_prime / (r2 * galsub["flux"])
+        sig_e = np.sqrt(4.0 * np.pi * sky[idx]) * sig_prime / (r2 * galsub[:, 5])
     good &= np.isfinite(e1c) & np.isfinite(e2c)
     small = good & ~(r2 > 0)
     f = np.zeros(idx.size, dtype=np.uint32)

@@ -40,14 +40,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version")):
+        # `shera-dask` alone, or with run options only, runs the main job
+        argv = ["run", *argv]
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
-        if args.command is None and "run" in parser._subparsers._group_actions[0].choices:
-            # `shera-dask` with no arguments runs the main job on the bundled sample
-            args = parser.parse_args(["run", *(argv or [])])
-        else:
-            parser.print_help()
-            return 1
+        parser.print_help()
+        return 1
     try:
         return int(args.func(args) or 0)
     except SheraError as exc:

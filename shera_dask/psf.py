@@ -38,6 +38,16 @@ KOLMOGOROV_OTF_CONSTANT = (24.0 / 5.0 * math.gamma(6.0 / 5.0)) ** (5.0 / 6.0)
 ALIAS_NEGLIGIBLE = 1e-12
 #: at most this many rings of aliases are folded in (a PSF needing more is grossly undersampled)
 MAX_ALIAS_ORDER = 4
+#: transforms kept per PSF, one per grid size (the kernel's internal grid varies between galaxies)
+CACHE_SIZES = 16
+
+
+def _remember(cache: dict, key, value):
+    """Store ``value`` in a small first-in-first-out cache and return it."""
+    if len(cache) >= CACHE_SIZES:
+        cache.pop(next(iter(cache)))
+    cache[key] = value
+    return value
 
 
 def output_frequencies(size: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +198,7 @@ class StampPSF(TargetPSF):
     def fourier_grid(self, size: int) -> np.ndarray:
         if size not in self._cache:
             kx, ky = output_frequencies(size, self.scale)
-            self._cache[size] = stamp_dtft(self.array, kx, ky, self.scale)
+            _remember(self._cache, size, stamp_dtft(self.array, kx, ky, self.scale))
         return self._cache[size]
 
     def image(self, size: int) -> np.ndarray:
@@ -248,7 +258,7 @@ class _AnalyticPSF(TargetPSF):
                     break
                 grids += ring_grids
                 offsets += [(mx * period, my * period) for mx, my in ring]
-            self._cache[size] = (np.array(grids), np.array(offsets, float))
+            _remember(self._cache, size, (np.array(grids), np.array(offsets, float)))
         return self._cache[size]
 
     @property
@@ -361,7 +371,12 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
 
         if "path" not in spec:
             raise ConfigError("target PSF of kind 'stamp' needs a 'path' (FITS file[:HDU])")
-        path, hdu = parse_path_hdu(str(spec.pop("path")))
+        text = str(spec.pop("path"))
+        if text.startswith("bundled:"):
+            from .catalog import bundled_path
+
+            text = str(bundled_path(text[len("bundled:"):]))
+        path, hdu = parse_path_hdu(text)
         bias = float(spec.pop("bias", 0.0))
         if spec:
             raise ConfigError(f"target PSF (stamp): unknown keys {sorted(spec)}")

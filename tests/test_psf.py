@@ -91,6 +91,9 @@ def test_config_builds_stamp_and_analytic_psfs():
     stamp = P.target_psf_from_config({"kind": "stamp", "path": f"{path}:0", "scale": 0.396, "bias": 1000})
     assert isinstance(stamp, P.StampPSF) and stamp.array.shape == (51, 51)
     assert 1.0 < stamp.fwhm < 1.6  # SDSS i-band seeing at this position
+    bundled = P.target_psf_from_config({"kind": "stamp", "path": "bundled:" + str(path.relative_to(bundled_path())),
+                                        "scale": 0.396, "bias": 1000})
+    np.testing.assert_array_equal(bundled.array, stamp.array)
     kol = P.target_psf_from_config({"kind": "kolmogorov", "fwhm": 0.7, "scale": 0.2})
     assert isinstance(kol, P.KolmogorovPSF) and kol.describe() == {"kind": "kolmogorov", "fwhm": 0.7, "scale": 0.2}
 

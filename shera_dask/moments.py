@@ -4,9 +4,9 @@ A vectorised re-implementation of the HSM shape measurements used by the paper
 (section 4.3 and 9.3; Hirata & Seljak 2003, Bernstein & Jarvis 2002) that
 reproduces ``galsim.hsm.FindAdaptiveMom`` and
 ``galsim.hsm.EstimateShear(shear_est="REGAUSS")`` with their default settings.
-Every image of a stack is iterated inside one numpy loop; images that have
-converged (or failed) drop out of the active set, so a stack costs about as
-much as its slowest member.
+The per-pixel work and the iterations run in compiled code (numba), image by
+image, so each image converges on its own and costs what its own iterations
+cost; the re-Gaussianization convolutions are batched FFTs over the stack.
 
 Conventions
 -----------
@@ -46,11 +46,15 @@ true centre; the PSF's from sigma 3 px; REGAUSS measures the galaxy again from
 a round weight of the measured size, builds ``I' = I + G_f * (G_P - P)`` with
 HSM's boxes and its circular FFT convolution, measures I' starting from the
 galaxy's moments, and applies the Bernstein & Jarvis correction with zero PSF
-kurtosis.  The galaxy and PSF iterations use an accelerated update
-(Gaussian solution + Anderson mixing, single-precision sums while far from
-convergence) with HSM's fixed point and stopping rule; the iteration on I'
-follows HSM's bounded steps, because at low resolution e_corr depends on
-where that iteration stops.
+kurtosis.  The galaxy and PSF iterations use an accelerated update (Gaussian
+solution + Anderson mixing) with HSM's fixed point and stopping rule, and
+fall back to HSM's steps where it fails; the iteration on I' follows HSM's
+bounded steps, because at low resolution e_corr depends on where that
+iteration stops.  The weight is
+evaluated only on HSM's pixel selection (an interval per row), by a
+multiplicative recurrence along each row instead of one exponential per pixel.
+Compiled functions are cached on disk (``cache=True``): the first call in a
+fresh environment compiles them (about 10 s), later processes load them.
 
 Failures never raise: each image gets a bit field ``flag`` (see :data:`FLAGS`)
 and NaN in the quantities it could not measure.  Adaptive-moment failures set
@@ -155,13 +159,24 @@ _MAX_ACCELERATED = 30
 # does.  Usually the same fixed point as the first pass, but not always on noisy
 # images (where it decides whether HSM reports R2 <= 0), so it is kept.
 _REPEAT_GALAXY_PASS = True
-# Accelerate the iteration on the re-Gaussianized image too.  Off: at low resolution
-# e_corr (through rho4 of the last evaluation) is so sensitive to where the
-# iteration stops that HSM's own path is followed there.
+# Which adaptive-moment passes use the accelerated update (the others follow HSM's
+# bounded steps exactly).  The iteration on the re-Gaussianized image never is: at
+# low resolution e_corr (through rho4 of the last evaluation) depends on where it
+# stops.  Following HSM's path in the PSF and second galaxy pass as well
+# (_ACCELERATE_PSF = _ACCELERATE_REGAUSS_GALAXY = False; speed within noise) brings e_corr
+# to within 2e-6 of GalSim's everywhere (accelerated: up to 2.5e-5 on the Sersic
+# sample and 6e-4 at R2 ~ 0.02), and flags REGAUSS_FAILED the low-S/N images on which
+# HSM's own iteration does not converge (S/N ~ 8: ~5% of images), as GalSim does;
+# the accelerated pass measures those.
+_ACCELERATE_GALAXY = True
+_ACCELERATE_PSF = True
+_ACCELERATE_REGAUSS_GALAXY = True
 _ACCELERATE_REGAUSS = False
-# Precision of the re-Gaussianization convolution: float32 moves e_corr of poorly
-# resolved images (R2 < 0.05) by up to 1e-3, so double.
-_FFT_DTYPE = np.float64
+# Re-Gaussianization convolution (in double precision: float32 moves e_corr of poorly
+# resolved images, R2 < 0.05, by up to 1e-3): an axis along which HSM's circular
+# convolution does not wrap is transformed at the shortest sufficient length instead
+# of HSM's N (same numbers to rounding; False uses N everywhere, as a check).
+_SHORTEN_LINEAR_AXES = True
 # Above this inverse variance (px^-2) of the weight along x, the row recurrence of
 # the weight could overflow; such (degenerate) weights are evaluated pixel by pixel.
 _RECURRENCE_MAX_IXX = 100.0
@@ -555,6 +570,9 @@ def _iterate_stack(images, p, active, threshold, accelerate, want_rho4, res):
     for i in range(images.shape[0]):
         if active[i]:
             _iterate(images[i], p[:, i], threshold, accelerate, want_rho4, res[i])
+            if accelerate and res[i, 8] != _OK:
+                # a failure is reported as HSM's own iteration meets it
+                _iterate(images[i], p[:, i], threshold, False, want_rho4, res[i])
         else:
             res[i, :] = math.nan
             res[i, 7] = 0
@@ -595,7 +613,9 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
         (Anderson(2)).  The fixed point and the stopping rule (HSM's update
         below ``threshold``) are unchanged, so results differ from HSM's only
         within HSM's own residual at stopping (~1e-7 relative), in fewer
-        iterations.  ``False`` follows HSM's bounded steps.
+        iterations.  An image whose accelerated iteration fails is iterated
+        again with HSM's steps, so failures are those of HSM's own path.
+        ``False`` follows HSM's bounded steps.
 
     Returns
     -------
@@ -906,7 +926,10 @@ def _regaussianized(images, bounds, psfs, psf_index, gal, psf):
     lfy = np.minimum(big, plan[:, 4] - plan[:, 3] + 1)
     lin_x = lfx + np.minimum(big, plan[:, 6] - plan[:, 5] + 1) - 1
     lin_y = lfy + np.minimum(big, plan[:, 8] - plan[:, 7] + 1) - 1
-    group = big * 4 + 2 * (lin_x > big) + (lin_y > big)
+    if _SHORTEN_LINEAR_AXES:
+        group = big * 4 + 2 * (lin_x > big) + (lin_y > big)
+    else:
+        group = big * 4 + 3
     for key in np.unique(group):
         g = np.flatnonzero(group == key)
         big_n = int(key // 4)
@@ -1059,8 +1082,8 @@ def _measure_native(stack, psfs, psf_index, sky):
     psf_start = (np.full(m, 0.5 * (px - 1)), np.full(m, 0.5 * (py - 1)), np.full(m, gp2),
                  np.zeros(m), np.full(m, gp2))
     want_rho4 = not _REPEAT_GALAXY_PASS
-    mom = adaptive_moments(work, *gal_start, active=ok, want_rho4=want_rho4)
-    pm = adaptive_moments(psf_work, *psf_start, active=psf_good & used)
+    mom = adaptive_moments(work, *gal_start, active=ok, want_rho4=want_rho4, accelerate=_ACCELERATE_GALAXY)
+    pm = adaptive_moments(psf_work, *psf_start, active=psf_good & used, accelerate=_ACCELERATE_PSF)
     st = np.where(ok, mom["status"], 0)
     flag |= st.astype(np.uint32)
     ok &= st == 0
@@ -1085,7 +1108,8 @@ def _measure_native(stack, psfs, psf_index, sky):
     if _REPEAT_GALAXY_PASS:
         sig2 = np.where(corr, out["sigma"] ** 2, 1.0)
         gal = adaptive_moments(work, np.where(corr, mom["x0"], xc), np.where(corr, mom["y0"], yc),
-                               sig2, np.zeros(n), sig2, want_rho4=True, active=corr)
+                               sig2, np.zeros(n), sig2, want_rho4=True, active=corr,
+                               accelerate=_ACCELERATE_REGAUSS_GALAXY)
         bad = corr & (gal["status"] != 0)
         flag[bad] |= FLAGS["REGAUSS_FAILED"]
         corr &= ~bad
@@ -1141,7 +1165,7 @@ def _galsim_flag(message, stage):
     if stage == "moments":
         if "too many iterations" in msg:
             return FLAGS["NOT_CONVERGED"]
-        if "positive definite" in msg or "positive-definite" in msg:
+        if "positive definite" in msg or "positive-definite" in msg or "singular" in msg:
             return FLAGS["NON_POSITIVE_DEFINITE"]
         if ("adaptive moment failed" in msg or "bounds" in msg or "nan" in msg
                 or "min/max" in msg):

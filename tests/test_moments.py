@@ -75,6 +75,8 @@ def _check_against_galsim(groups):
         assert np.max(np.abs(nat[k][both] - ref[k][both])) < 1e-5, k
     for k in ("sigma", "flux"):
         assert np.max(np.abs(nat[k][both] / ref[k][both] - 1)) < 1e-5, k
+    # the failure reasons agree too, not only whether an image failed
+    assert np.mean(nat["flag"] != ref["flag"]) <= 0.01
     for k in ("e1_corr", "e2_corr", "R2"):
         d = np.abs(nat[k][both] - ref[k][both])
         assert np.mean(d < 1e-4) >= 0.99, (k, np.sort(d)[-5:])
@@ -95,6 +97,62 @@ def test_matches_galsim_hsm_on_sersic_sample():
 def test_matches_galsim_hsm_on_600_images():
     """The issue's full comparison: >= 500 images, stamps of 24-64 pixels."""
     _check_against_galsim(_sersic_sample(seed=2024, n_per_size=150, sizes=(24, 32, 48, 64)))
+
+
+def test_odd_stamp_sizes_match_galsim_hsm():
+    """The workflow's target stamps are often odd-sized (25-45 px)."""
+    _check_against_galsim(_sersic_sample(seed=12, n_per_size=30, sizes=(25, 33, 45)))
+
+
+def test_zero_padded_stamps_match_galsim_hsm():
+    """HSM works on the non-zero bounding box: stamps padded with zero rows and columns."""
+    groups = _sersic_sample(seed=13, n_per_size=16, sizes=(28,))
+    imgs, psfs, sky = groups[0]
+    padded = np.zeros((len(imgs), 44, 40))
+    padded[:, 3:31, 9:37] = imgs                       # off-centre, unequal margins
+    pad_psf = np.zeros((len(imgs), 44, 40))
+    pad_psf[:, 8:36, 6:34] = psfs
+    nat = measure_arrays(padded, pad_psf, sky_variance=sky)
+    ref = measure_arrays(padded, pad_psf, sky_variance=sky, method="galsim")
+    ok = ref["flag"] == 0
+    assert ok.sum() >= 12
+    np.testing.assert_array_equal(nat["flag"], ref["flag"])
+    for k in ("e1", "e2", "x0", "y0"):
+        np.testing.assert_allclose(nat[k][ok], ref[k][ok], rtol=0, atol=1e-5, err_msg=k)
+    np.testing.assert_allclose(nat["sigma"][ok], ref["sigma"][ok], rtol=1e-5)
+    # Tighter than the issue's 1e-4: measuring on the whole stamp instead of the
+    # bounding box moves e_corr by ~5e-6 and R2 by ~1e-6 on this sample.
+    for k, tol in (("e1_corr", 2e-6), ("e2_corr", 2e-6), ("R2", 5e-7)):
+        np.testing.assert_allclose(nat[k][ok], ref[k][ok], rtol=0, atol=tol, err_msg=k)
+
+
+def test_shortened_transforms_equal_hsm_length(monkeypatch):
+    """Where HSM's circular convolution does not wrap, shorter transforms give the same I'."""
+    from shera_dask import moments
+
+    groups = _sersic_sample(seed=14, n_per_size=10, sizes=(24, 48))
+    short = [measure_arrays(i, p, sky_variance=s) for i, p, s in groups]
+    monkeypatch.setattr(moments, "_SHORTEN_LINEAR_AXES", False)
+    full = [measure_arrays(i, p, sky_variance=s) for i, p, s in groups]
+    for a, b in zip(short, full):
+        np.testing.assert_array_equal(a["flag"], b["flag"])
+        for k in ("e1_corr", "e2_corr", "R2", "sigma_e"):
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-11, err_msg=k)
+
+
+def test_nonzero_bounds():
+    from shera_dask.moments import _nonzero_bounds
+
+    rng = np.random.default_rng(4)
+    imgs = np.zeros((300, 9, 13))
+    for im in imgs:
+        for _ in range(rng.integers(0, 4)):
+            im[rng.integers(9), rng.integers(13)] = rng.normal()
+    bounds = np.empty((len(imgs), 4), dtype=np.int64)
+    _nonzero_bounds(imgs, bounds)
+    for im, b in zip(imgs, bounds):
+        y, x = np.nonzero(im)
+        assert tuple(b) == ((y.min(), y.max(), x.min(), x.max()) if y.size else (0, -1, 0, -1))
 
 
 def test_shared_psf_matches_galsim_and_per_image_path():

@@ -25,8 +25,11 @@ infinity, so no explicit padding is needed at all: the input FFT is only as
 large as the stamp (times finufft's oversampling).  The output stamp then
 comes from one inverse real FFT of size ``N_T``.
 
-Everything is vectorised over the variants (shear x rotation): all their
-frequencies go through one NUFFT call per input stamp.
+Everything is vectorised over the variants (shear x rotation): the image
+and the PSF (and their exact quarter turns, for 90-degree rotations) are
+transformed at all variants' frequencies in one NUFFT call.  The result is
+cut from a periodic grid that holds the sheared input plus a margin, so
+nothing wraps around (:func:`internal_grid_size`).
 """
 
 from __future__ import annotations
@@ -172,10 +175,10 @@ def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
 
 
 def pseudo_deconvolution_filter(psf_ft, threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT):
-    """The filter Y(k) = 1 / (1 + |threshold / G_C(k)|^exponent) (paper eq. E:f)."""
+    """The filter Y(k) = 1 / (1 + |threshold / G_C(k)|^exponent) (paper eq. E:f); 0 where G_C = 0."""
+    power = np.real(psf_ft) ** 2 + np.imag(psf_ft) ** 2
     with np.errstate(divide="ignore", over="ignore"):
-        ratio = np.abs(threshold / psf_ft)
-        return 1.0 / (1.0 + ratio**exponent)
+        return 1.0 / (1.0 + (threshold**2 / power) ** (0.5 * exponent))
 
 
 @dataclass
@@ -388,10 +391,10 @@ def _deconvolution_factor(gc: np.ndarray, threshold: float, exponent: float):
     is; there G_T must already be negligible, which the band-limit check verifies.
     Returns the factor and Y.
     """
+    y = pseudo_deconvolution_filter(gc, threshold, exponent)
     power = gc.real**2 + gc.imag**2
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         inv_gc = np.conj(gc) / power  # 1 / G_C
-        y = 1.0 / (1.0 + (threshold**2 / power) ** (0.5 * exponent))
     inv_gc[power == 0] = 0.0
     return np.where(y > Y_FLOOR, inv_gc, y * inv_gc), y
 

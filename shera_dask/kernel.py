@@ -34,6 +34,7 @@ nothing wraps around (:func:`internal_grid_size`).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,8 +99,6 @@ def dtft_stack(arrays, qx, qy, *, eps: float | None = None) -> np.ndarray:
     -------
     ndarray (len(arrays),) + S, complex
     """
-    import finufft
-
     qx, qy = np.broadcast_arrays(np.asarray(qx, float), np.asarray(qy, float))
     shape = qx.shape
     if qx.size == 0:
@@ -113,12 +112,35 @@ def dtft_stack(arrays, qx, qy, *, eps: float | None = None) -> np.ndarray:
     # fold into [-pi, pi): exact, since the DTFT is periodic
     fx = np.remainder(qx.ravel() + np.pi, 2.0 * np.pi) - np.pi
     fy = np.remainder(qy.ravel() + np.pi, 2.0 * np.pi) - np.pi
-    upsampfac = 1.25 if ny * nx > NUFFT_LOW_UPSAMPLING_PIXELS else 2.0
-    out = finufft.nufft2d2(fy, fx, coeffs if len(arrays) > 1 else coeffs[0], eps=eps or NUFFT_EPS, isign=-1,
-                           nthreads=1, upsampfac=upsampfac).reshape(len(arrays), -1)
+    plan = _nufft_plan(ny, nx, len(arrays), eps or NUFFT_EPS)
+    plan.setpts(fy, fx)
+    out = plan.execute(coeffs if len(arrays) > 1 else coeffs[0]).reshape(len(arrays), -1)
     # the zero frequency is the total flux: make it exact, so fluxes are conserved to round-off
     out[:, (fx == 0.0) & (fy == 0.0)] = coeffs.sum(axis=(-2, -1))[:, None]
     return out.reshape((len(arrays),) + shape)
+
+
+_PLANS = threading.local()
+#: finufft plans kept per thread (one per stamp shape and transform count); planning costs ~1 ms a call
+PLAN_CACHE_SIZE = 32
+
+
+def _nufft_plan(ny: int, nx: int, n_trans: int, eps: float):
+    """A reusable single-threaded type-2 finufft plan for (n_trans, ny, nx) stamps (per thread)."""
+    import finufft
+
+    cache = getattr(_PLANS, "plans", None)
+    if cache is None:
+        cache = _PLANS.plans = {}
+    key = (ny, nx, n_trans, eps)
+    plan = cache.get(key)
+    if plan is None:
+        if len(cache) >= PLAN_CACHE_SIZE:
+            cache.pop(next(iter(cache)))
+        upsampfac = 1.25 if ny * nx > NUFFT_LOW_UPSAMPLING_PIXELS else 2.0
+        plan = cache[key] = finufft.Plan(2, (ny, nx), n_trans=n_trans, eps=eps, isign=-1, nthreads=1,
+                                         upsampfac=upsampfac)
+    return plan
 
 
 def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:

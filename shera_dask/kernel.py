@@ -148,7 +148,7 @@ def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
 
     The intrinsic galaxy is first rotated counter-clockwise by each angle,
     then sheared (area-preserving form of DESIGN.md section 3) and magnified
-    by ``mu = 1 / ((1 - kappa)^2 - |g|^2 (1 - kappa)^2)``:
+    by ``mu = 1 / (1 - kappa)^2`` (``S(g)`` has unit determinant):
     ``x_i = A x_o`` with ``A = (1 - kappa) R(-theta) S(g)``.
 
     Parameters

@@ -61,3 +61,31 @@ def test_simulate_errors_are_one_line(tmp_path, capsys, change, message):
     rc = main(["simulate", *[t for kv in args.items() for t in kv]])
     err = capsys.readouterr().err
     assert rc == 2 and message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_simulate_with_noise_writes_every_realisation(tmp_path):
+    image, psf, sdss = paths()
+    out = tmp_path / "n.fits"
+    common = ["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf", sdss,
+              "--target-psf-bias", "1000", "--target-scale", "0.396", "--flux", "1000", "--size", "25"]
+    assert main([*common, "--noise", "white", "--noise-variance", "4.0", "--realizations", "3", "--seed", "9",
+                 "--out", str(out)]) == 0
+    with fits.open(out) as hdul:
+        noiseless = hdul["NOISELESS"].data
+        noisy = [hdul[0].data, hdul["NOISY1"].data, hdul["NOISY2"].data]
+        assert hdul[0].header["NREAL"] == 3 and hdul[0].header["NOISEVAR"] == 4.0
+    residuals = np.array([n - noiseless for n in noisy])
+    assert not np.allclose(residuals[0], residuals[1])
+    assert abs(residuals.var() / 4.0 - 1) < 0.1  # 1875 pixels: 3 sigma is 10%
+    again = tmp_path / "again.fits"
+    assert main([*common, "--noise", "white", "--noise-variance", "4.0", "--realizations", "3", "--seed", "9",
+                 "--out", str(again)]) == 0
+    np.testing.assert_array_equal(fits.getdata(again), noisy[0])  # same seed, same noise
+
+
+def test_simulate_refuses_whitening(tmp_path, capsys):
+    image, psf, sdss = paths()
+    rc = main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf", sdss,
+               "--target-psf-bias", "1000", "--target-scale", "0.396", "--noise", "white", "--noise-variance", "1",
+               "--whiten", "--out", str(tmp_path / "w.fits")])
+    assert rc == 2 and "shera-dask run" in capsys.readouterr().err

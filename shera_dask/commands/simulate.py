@@ -47,10 +47,8 @@ def add_parser(subparsers) -> None:
 
 
 def _add_noise_arguments(parser) -> None:
-    try:
-        from ..noise import add_noise_arguments
-    except ImportError:  # noise module not installed in this build
-        return
+    from ..noise import add_noise_arguments
+
     add_noise_arguments(parser)
 
 
@@ -93,7 +91,7 @@ def run(args) -> int:
                    pseudo_deconvolve=not args.no_pseudo_deconvolve, band_limit=args.band_limit)[0, 0]
     size = out.shape[-1]
     noise_info = {}
-    noisy = _noisy_image(out, args, noise_info)
+    noisy = _noisy_images(out, args, noise_info)
 
     header = fits.Header()
     header["ORIGIN"] = ("shera-dask", "SHEar Reconvolution Analysis")
@@ -116,23 +114,32 @@ def run(args) -> int:
     for key, value in noise_info.items():
         header[key] = value
     header.add_history(f"shera-dask {__version__}: simulate (exact target-grid Fourier reconvolution)")
-    fits.PrimaryHDU(data=(noisy if noisy is not None else out).astype(np.float64), header=header).writeto(
-        args.out, overwrite=True)
-    print(f"wrote {args.out}: {size}x{size} pixels at {args.target_scale}\"/pixel, flux {out.sum():.6g}")
+    if noisy is None:
+        hdus = [fits.PrimaryHDU(data=out.astype(np.float64), header=header)]
+    else:  # realisation 0 in the primary HDU, the others and the noiseless image after it
+        hdus = [fits.PrimaryHDU(data=noisy[0].astype(np.float64), header=header)]
+        hdus += [fits.ImageHDU(data=n.astype(np.float64), name=f"NOISY{i}") for i, n in enumerate(noisy[1:], 1)]
+        hdus.append(fits.ImageHDU(data=out.astype(np.float64), name="NOISELESS"))
+    fits.HDUList(hdus).writeto(args.out, overwrite=True)
+    print(f"wrote {args.out}: {size}x{size} pixels at {args.target_scale}\"/pixel, flux {out.sum():.6g}"
+          + (f", {len(noisy)} noisy realisation(s)" if noisy is not None else ""))
     return 0
 
 
-def _noisy_image(image, args, info):
-    """Apply the ``--noise`` options if the noise module offers them; None for a noiseless output."""
-    try:
-        from ..noise import noise_config_from_args, noise_realizations
-    except ImportError:
-        return None
+def _noisy_images(image, args, info):
+    """The ``--noise`` realisations (N, size, size), or None for a noiseless output."""
+    from ..noise import noise_config_from_args, noise_realizations
+
     config = noise_config_from_args(args)
     if config.kind == "none":
         return None
+    if config.whiten or config.padding != "zero":
+        raise InputError("--whiten and --padding noise need the propagated COSMOS noise of a catalogue galaxy: "
+                         "use `shera-dask run` (noise: {whiten: true, padding: noise})")
     seed = getattr(args, "seed", 0) or 0
-    noisy = noise_realizations(image[None, None], config, seed=seed, galaxy_id=0)[0, 0, 0]
+    noisy = noise_realizations(image[None, None], config, seed=seed, galaxy_id=0)[0, 0]
     info["NOISE"] = (config.kind, "noise model")
-    info["SEED"] = (seed, "noise seed")
+    info["NOISEVAR"] = (float(config.pixel_variance), "[counts^2] noise variance per pixel")
+    info["NREAL"] = (len(noisy), "noisy realisations; primary HDU = no. 0")
+    info["SEED"] = (seed, "noise seed (galaxy id 0, variant 0)")
     return noisy

@@ -35,6 +35,8 @@ root attribute ``galaxy_flag_bits``.
 
 from __future__ import annotations
 
+import asyncio
+
 import json
 import shutil
 import warnings
@@ -259,18 +261,29 @@ def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray])
     """Write arrays whose first axis is ``galaxy`` at galaxies ``start:start+len``.
 
     The caller owns that region's chunks (one batch), so writes never overlap.
-    ``completed`` (if given) is written last, after everything else is on disk.
+    The arrays are written concurrently through zarr's asynchronous API (~40
+    sequential small writes cost ~5 ms per galaxy); ``completed`` (if given)
+    is written last, after everything else is on disk.
     """
-    import zarr
+    from zarr.api import asynchronous as azarr
+    from zarr.core.sync import sync
 
-    group = zarr.open_group(str(path), mode="r+")
-    names = [k for k in arrays if k != "completed"] + (["completed"] if "completed" in arrays else [])
-    for name in names:
-        value = np.asarray(arrays[name])
-        target = group[name]
-        if value.shape[1:] != target.shape[1:]:
-            raise DataError(f"store array {name!r}: batch shape {value.shape} does not fit {target.shape}")
-        target[start:start + value.shape[0]] = value.astype(target.dtype, copy=False)
+    async def write_all():
+        group = await azarr.open_group(store=str(path), mode="r+")
+
+        async def write(name):
+            value = np.asarray(arrays[name])
+            target = await group.getitem(name)
+            if value.shape[1:] != target.shape[1:]:
+                raise DataError(f"store array {name!r}: batch shape {value.shape} does not fit {target.shape}")
+            selection = (slice(start, start + value.shape[0]),) + (slice(None),) * (value.ndim - 1)
+            await target.setitem(selection, value.astype(target.dtype, copy=False))
+
+        await asyncio.gather(*(write(name) for name in arrays if name != "completed"))
+        if "completed" in arrays:
+            await write("completed")
+
+    sync(write_all())
 
 
 def completed_mask(path: str | Path) -> np.ndarray:

@@ -231,6 +231,101 @@ def _stamp_from_hdul(hdul, index: int, path, bias: float = 0.0) -> np.ndarray:
     return image
 
 
+#: FITS BITPIX -> big-endian numpy dtype of the stored pixels
+_BITPIX_DTYPES = {8: ">u1", 16: ">i2", 32: ">i4", 64: ">i8", -32: ">f4", -64: ">f8"}
+#: files whose HDU layout a process keeps (see :func:`_hdu_layouts`)
+LAYOUT_CACHE_FILES = 64
+_LAYOUTS: dict = {}
+
+
+@dataclasses.dataclass(frozen=True)
+class _ImageLayout:
+    """Where a plain 2-D image HDU's pixels are in its file, and how to scale them."""
+
+    offset: int
+    shape: tuple[int, int]
+    dtype: str
+    bscale: float
+    bzero: float
+    blank: int | None
+
+
+def _hdu_layouts(path: str | os.PathLike, what: str) -> list:
+    """The layout of every HDU of a FITS file: an :class:`_ImageLayout` for plain 2-D images, else None.
+
+    astropy finds HDU k by parsing the k headers before it, so a batch of
+    galaxies near the end of a file with thousands of extensions would cost
+    thousands of header parses.  Every header is parsed once per process and
+    file (keyed by path, size and modification time, so a rewritten file is
+    indexed again); the pixels are then read directly from their offset.
+    """
+    path = os.fspath(path)
+    try:
+        st = os.stat(path)
+    except OSError:
+        st = None
+    key = (os.path.abspath(path), st.st_size, st.st_mtime_ns) if st else None
+    if key in _LAYOUTS:
+        return _LAYOUTS[key]
+    from astropy.io import fits
+
+    layouts = []
+    with _open_fits(path, what, raw_images=True) as hdul:
+        try:
+            hdul.readall()
+        except (OSError, ValueError) as exc:
+            raise DataError(f"cannot read {what} {path}: {exc}") from exc
+        for index, hdu in enumerate(hdul):
+            header = hdu.header
+            plain = type(hdu) in (fits.PrimaryHDU, fits.ImageHDU) and header.get("NAXIS") == 2 \
+                and header.get("BITPIX") in _BITPIX_DTYPES and not header.get("GROUPS", False)
+            if not plain:
+                layouts.append(None)
+                continue
+            blank = header.get("BLANK") if header["BITPIX"] > 0 else None
+            layouts.append(_ImageLayout(offset=int(hdul.fileinfo(index)["datLoc"]),
+                                        shape=(int(header["NAXIS2"]), int(header["NAXIS1"])),
+                                        dtype=_BITPIX_DTYPES[header["BITPIX"]],
+                                        bscale=float(header.get("BSCALE", 1.0)), bzero=float(header.get("BZERO", 0.0)),
+                                        blank=None if blank is None else int(blank)))
+    if key is not None:
+        if len(_LAYOUTS) >= LAYOUT_CACHE_FILES:
+            _LAYOUTS.pop(next(iter(_LAYOUTS)))
+        _LAYOUTS[key] = layouts
+    return layouts
+
+
+def _read_pixels(path: str | os.PathLike, index: int, what: str) -> np.ndarray:
+    """HDU ``index`` of a FITS file as a new float64 array (BLANK -> NaN, BSCALE/BZERO applied).
+
+    Plain images are read straight from their byte offset (:func:`_hdu_layouts`);
+    anything else (e.g. tile-compressed images) goes through astropy.
+    """
+    layouts = _hdu_layouts(path, what)
+    if not 0 <= index < len(layouts):
+        raise DataError(f"{os.fspath(path)} has no HDU {index}: it has {len(layouts)} HDUs "
+                        f"(0..{len(layouts) - 1})")
+    layout = layouts[index]
+    if layout is None:
+        with _open_fits(path, what, raw_images=True) as hdul:
+            return _stamp_from_hdul(hdul, index, path)
+    count = layout.shape[0] * layout.shape[1]
+    with open(path, "rb") as f:
+        f.seek(layout.offset)
+        data = np.fromfile(f, dtype=layout.dtype, count=count)
+    if data.size != count:
+        raise DataError(f"{os.fspath(path)} HDU {index} is truncated: {data.size} of {count} pixels")
+    data = data.reshape(layout.shape)
+    image = data.astype(np.float64)  # cast first: uint16 stored as int16 + BZERO must not wrap
+    if layout.blank is not None:
+        image[data == layout.blank] = np.nan
+    if layout.bscale != 1.0:
+        image *= layout.bscale
+    if layout.bzero != 0.0:
+        image += layout.bzero
+    return image
+
+
 def read_stamp(path: str | os.PathLike, hdu: int = 0, *, bias: float = 0.0) -> np.ndarray:
     """Read one image HDU of a FITS file as float64, subtracting a soft bias.
 
@@ -411,31 +506,20 @@ class Catalog:
         return self.read_batch([i])[0]
 
     def read_batch(self, indices) -> list[Galaxy]:
-        """Read several galaxies, opening each FITS file once; returns them in the order given.
+        """Read several galaxies; returns them in the order given.
 
-        astropy parses a file's headers sequentially up to the highest HDU asked for, so a
-        single :meth:`galaxy` call for HDU k of a big multi-extension file costs ~k header
-        parses (about 0.25 ms each here: 53 ms for HDU 99 of the bundled COSMOS files, against
-        0.6 ms per galaxy when all 100 are read in one batch).  Workers should read their
-        batch with one call.
+        A file's headers are parsed once per process (:func:`_hdu_layouts`, about
+        0.25 ms per HDU); after that a galaxy costs two direct reads of its pixels.
         """
         rows = [self._index(i) for i in indices]
         stamps: dict[tuple[str, int, int], np.ndarray] = {}
-        handles = {}
-        try:
-            for j in rows:
-                for kind in ("gal", "psf"):
-                    f = int(self._location[f"{kind}_file"][j])
-                    h = int(self._location[f"{kind}_hdu"][j])
-                    if (kind, f, h) in stamps:
-                        continue
-                    if f not in handles:
-                        what = f"{'image' if kind == 'gal' else 'PSF'} file of {self._name(j)}"
-                        handles[f] = _open_fits(self._files[f], what, raw_images=True)
-                    stamps[(kind, f, h)] = _stamp_from_hdul(handles[f], h, self._files[f])
-        finally:
-            for handle in handles.values():
-                handle.close()
+        for j in rows:
+            for kind in ("gal", "psf"):
+                f = int(self._location[f"{kind}_file"][j])
+                h = int(self._location[f"{kind}_hdu"][j])
+                if (kind, f, h) not in stamps:
+                    what = f"{'image' if kind == 'gal' else 'PSF'} file of {self._name(j)}"
+                    stamps[(kind, f, h)] = _read_pixels(self._files[f], h, what)
         out = []
         for j in rows:
             image = stamps[("gal", int(self._location["gal_file"][j]), int(self._location["gal_hdu"][j]))]

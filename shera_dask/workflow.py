@@ -104,10 +104,42 @@ def _catalog(source: str):
     return open_catalog(source)
 
 
+#: glibc malloc settings for worker processes (bytes): see :func:`_tune_malloc`
+MALLOC_TRIM_THRESHOLD = 64 * 2**20
+MALLOC_MMAP_THRESHOLD = 16 * 2**20
+
+
+@functools.lru_cache(maxsize=1)
+def _tune_malloc() -> bool:
+    """Let glibc keep the batch's temporary arrays on the heap; True if it applied.
+
+    Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536``.  Setting
+    any such variable also turns off glibc's adaptive mmap threshold, so every
+    array above 128 kB is a fresh ``mmap`` whose pages fault in on first touch
+    and go back to the kernel on ``free``: measured here, 28.4 ms of wall time
+    per galaxy (8.9 ms of it system time) against 20.4 ms with a 64 MiB trim
+    and a 16 MiB mmap threshold.  A worker holds at most ~64 MiB of free heap
+    more in exchange.  A no-op where the C library is not glibc.
+    """
+    import ctypes
+    import ctypes.util
+
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(m_trim_threshold, MALLOC_TRIM_THRESHOLD)) and bool(mallopt(m_mmap_threshold,
+                                                                                   MALLOC_MMAP_THRESHOLD))
+
+
 @functools.lru_cache(maxsize=4)
 def _setup(config_json: str):
     """Per-process cache of what every batch of a run shares."""
     from .kernel import jacobians
+
+    _tune_malloc()
 
     config = RunConfig.from_dict(json.loads(config_json), check=False)
     target = config.target_psf()

@@ -235,13 +235,13 @@ def test_read_stamp_and_path_hdu_spec():
 
 def test_open_reads_no_pixels_until_galaxy(monkeypatch):
     calls = []
-    real = cat_mod._stamp_from_hdul
+    real = cat_mod._read_pixels
 
-    def counting(hdul, index, path, bias=0.0):
+    def counting(path, index, what):
         calls.append((pathlib.Path(path).name, index))
-        return real(hdul, index, path, bias)
+        return real(path, index, what)
 
-    monkeypatch.setattr(cat_mod, "_stamp_from_hdul", counting)
+    monkeypatch.setattr(cat_mod, "_read_pixels", counting)
     cat = open_catalog()
     assert calls == []
     gal = cat.galaxy(3)
@@ -299,6 +299,41 @@ def test_psf_far_from_unit_sum_warns_and_is_recorded():
     with warnings.catch_warnings():
         warnings.simplefilter("error", PSFNormalisationWarning)  # COSMOS PSFs sum to 0.98: no warning
         open_catalog("cosmos26").galaxy(0)
+
+
+def test_direct_pixel_reads_equal_astropy_and_follow_rewritten_files(tmp_path):
+    """Batches read pixels from cached byte offsets: the same numbers as astropy for every HDU type."""
+    rng = np.random.default_rng(5)
+    u16 = rng.integers(0, 65535, size=(7, 9)).astype(np.uint16)  # stored as int16 + BZERO 32768
+    u16[0, :3] = [0, 1, 999]
+    scaled = fits.ImageHDU(rng.integers(-100, 100, size=(5, 5)).astype(np.int16))
+    scaled.header["BSCALE"], scaled.header["BZERO"] = 0.5, 10.0
+    blank = fits.ImageHDU(np.array([[1, 2], [-99, 4]], np.int32))
+    blank.header["BLANK"] = -99
+    hdus = [fits.PrimaryHDU(rng.normal(size=(6, 4)).astype(">f4")), fits.ImageHDU(u16), scaled, blank,
+            fits.ImageHDU(rng.normal(size=(3, 3))), fits.CompImageHDU(rng.normal(size=(8, 8)).astype(np.float32)),
+            fits.BinTableHDU.from_columns([fits.Column("a", "E", array=np.ones(3))])]
+    path = tmp_path / "mixed.fits"
+    fits.HDUList(hdus).writeto(path)
+    for index in range(6):
+        with fits.open(path) as hdul:
+            expected = np.asarray(hdul[index].data, np.float64)
+        if index == 3:
+            expected[1, 0] = np.nan
+        got = cat_mod._read_pixels(path, index, "test file")
+        assert got.dtype == np.float64
+        np.testing.assert_array_equal(got, expected)
+    assert cat_mod._read_pixels(path, 1, "t")[0, :3].tolist() == [0.0, 1.0, 999.0]  # no uint16 wrap-around
+    with pytest.raises(DataError, match="HDU 6 is not a 2-D image"):
+        cat_mod._read_pixels(path, 6, "t")
+    with pytest.raises(DataError, match="has no HDU 7: it has 7 HDUs"):
+        cat_mod._read_pixels(path, 7, "t")
+    # a rewritten file is indexed again (size/modification time are part of the cache key)
+    fits.HDUList([fits.PrimaryHDU(np.full((11, 3), 2.5))]).writeto(path, overwrite=True)
+    os.utime(path, ns=(1, 1))
+    np.testing.assert_array_equal(cat_mod._read_pixels(path, 0, "t"), np.full((11, 3), 2.5))
+    with pytest.raises(DataError, match="has no HDU 1: it has 1 HDUs"):
+        cat_mod._read_pixels(path, 1, "t")
 
 
 # ---------------------------------------------------------------- errors

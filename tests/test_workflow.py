@@ -343,3 +343,13 @@ def test_run_rows_repeat_and_limit():
     np.testing.assert_array_equal(rows, np.arange(250) % 107)
     assert len(workflow.run_rows(RunConfig.from_dict({"galaxies": 500}), 107)) == 107
     assert len(workflow.run_rows(RunConfig(), 107)) == 107
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or __import__("platform").libc_ver()[0] != "glibc",
+                    reason="mallopt is glibc's")
+def test_workers_tune_glibc_malloc():
+    """Batches set glibc's trim and mmap thresholds (dask's MALLOC_TRIM_THRESHOLD_ makes every array an mmap)."""
+    script = ("from shera_dask import workflow; print(workflow._tune_malloc())")
+    env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"

@@ -67,6 +67,9 @@ GT_NEGLIGIBLE = 1e-13
 #: the same for the aliases of an analytic target PSF (beyond the Nyquist frequency): each such
 #: frequency adds at most this fraction of the galaxy's flux to one output Fourier mode
 ALIAS_POINT_NEGLIGIBLE = 1e-9
+#: Jacobians equal to this many decimals share their Fourier evaluations in `rotation_classes`
+#: (a difference of 1e-12 in a shear moves the image by far less than the NUFFT tolerance)
+JACOBIAN_MATCH_DECIMALS = 12
 
 
 def dtft(array: np.ndarray, qx, qy, *, eps: float | None = None) -> np.ndarray:
@@ -305,6 +308,89 @@ def quarter_turn_classes(jac: np.ndarray):
     return np.array(reps, int), rep_of, turns
 
 
+def rotation_classes(jac: np.ndarray):
+    """Group Jacobians that differ by quarter turns of the galaxy *and* of the sky frame.
+
+    If ``QT[t] A_v QT[s]^T = A_u`` exactly (``QT[t]`` the counter-clockwise
+    turn by ``90 t`` degrees), then ``q_v(k) = QT[t]^T q_u(QT[s] k)``:
+    variant v is variant u of the galaxy (and PSF) turned by ``90 t`` degrees,
+    read at the output frequencies turned by ``90 s`` degrees -- a permutation
+    of the same square frequency grid.  A shear and its opposite are related
+    this way (``R(90) S(g) R(-90) = S(-g)``), so the 14 default shears x
+    rotations 0/90 need 7 sets of frequencies instead of 14.  Classes with
+    ``s = 0`` are those of :func:`quarter_turn_classes`; they are preferred.
+
+    Parameters
+    ----------
+    jac : ndarray (V, 2, 2)
+
+    Returns
+    -------
+    reps : ndarray (U,) of int
+        Indices of the representative Jacobians.
+    rep_of : ndarray (V,) of int
+        For each variant, the position in ``reps`` of its representative.
+    turns : ndarray (V,) of int
+        Quarter turns ``t`` (0..3) of the input stamps.
+    frame_turns : ndarray (V,) of int
+        Quarter turns ``s`` (0..3) of the output frequencies.
+    """
+    jac = np.asarray(jac, float)
+    # candidates[v, s, t] = QT[t] A_v QT[s]^T; s = 0 first, so that pure turns of the galaxy win.
+    # Matrices equal to 1e-12 (in keys rounded to 12 decimals, without negative zeros) are the same:
+    # e.g. shears (g1, g2) and (-g1, -g2) written as separately rounded decimals
+    candidates = np.round(np.einsum("tij,vjk,slk->vstil", _QUARTER_TURNS, jac, _QUARTER_TURNS),
+                          JACOBIAN_MATCH_DECIMALS) + 0.0
+    reps, keys = [], {}
+    rep_of, turns, frame_turns = (np.zeros(len(jac), int) for _ in range(3))
+    for v in range(len(jac)):
+        for s in range(4):
+            for t in range(4):
+                u = keys.get(candidates[v, s, t].tobytes())
+                if u is not None:
+                    rep_of[v], turns[v], frame_turns[v] = u, t, s
+                    break
+            else:
+                continue
+            break
+        else:
+            keys[candidates[v, 0, 0].tobytes()] = len(reps)
+            rep_of[v] = len(reps)
+            reps.append(v)
+    return np.array(reps, int), rep_of, turns, frame_turns
+
+
+def _frame_turn_lookup(k_int: np.ndarray, frame_turns):
+    """For each frame turn s: where ``QT[s] k`` is among the evaluated frequencies ``k_int``.
+
+    A real stamp's DTFT obeys ``F(-q) = conj F(q)``, so ``QT[s] k`` may also be
+    found as ``-k'``.  Returns ``{s: (index (P,), conjugate (P,) bool)}``, or
+    None if some turned frequency is not evaluated at all (a target PSF whose
+    ``|G_T|`` lacks the 90-degree symmetry).
+    """
+    k_int = np.asarray(k_int, np.int64)
+    span = 2 * int(np.abs(k_int).max(initial=0)) + 3
+    def encode(kk):
+        return kk[:, 0] * span + kk[:, 1]
+    keys = encode(k_int)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+
+    def find(query):
+        pos = np.minimum(np.searchsorted(sorted_keys, query), len(sorted_keys) - 1)
+        return order[pos], sorted_keys[pos] == query
+
+    out = {}
+    for s in sorted(set(int(x) for x in frame_turns)):
+        turned = k_int @ _QUARTER_TURNS[s].astype(np.int64).T
+        index, found = find(encode(turned))
+        neg_index, neg_found = find(encode(-turned))
+        if not np.all(found | neg_found):
+            return None
+        out[s] = (np.where(found, index, neg_index), ~found)
+    return out
+
+
 def quarter_turned(stamp: np.ndarray, turns: int) -> np.ndarray:
     """The stamp turned counter-clockwise (x right, y up) by ``90 * turns`` degrees about its centre pixel.
 
@@ -476,13 +562,19 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     k, gt = k_all[needed], gt_all[needed]
     flat_jac = jac.reshape(-1, 2, 2)
     det = np.abs(np.linalg.det(flat_jac))[:, None]
-    # variants that differ only by a quarter turn of the galaxy share their frequencies: they are
-    # computed from the input stamps turned by an exact index permutation instead
-    reps, rep_of, turns = quarter_turn_classes(flat_jac)
+    # variants that differ by quarter turns of the galaxy and of the output frame share their
+    # frequencies: they are read from the input stamps turned by an exact index permutation, at
+    # turned (permuted) output frequencies; a turn by 180 degrees is a complex conjugation
+    reps, rep_of, turns, frame_turns = rotation_classes(flat_jac)
+    lookup = _frame_turn_lookup(np.rint(k * (grid * target.scale / (2.0 * np.pi))), frame_turns)
+    if lookup is None:  # |G_T| without 90-degree symmetry: turn the galaxy only
+        reps, rep_of, turns = quarter_turn_classes(flat_jac)
+        frame_turns = np.zeros_like(turns)
+        lookup = {0: (np.arange(len(k)), np.zeros(len(k), bool))}
     inv_t = np.linalg.inv(flat_jac[reps]).swapaxes(-1, -2)  # A^(-T), (U, 2, 2)
     qx = (inv_t[:, 0, 0, None] * k[:, 0] + inv_t[:, 0, 1, None] * k[:, 1]) * pixel_scale  # (U, P) rad/pixel
     qy = (inv_t[:, 1, 0, None] * k[:, 0] + inv_t[:, 1, 1, None] * k[:, 1]) * pixel_scale
-    used_turns = sorted(set(turns.tolist()))
+    used_turns = sorted(set((turns % 2).tolist()))
     images_turned = [quarter_turned(image, t) for t in used_turns]
     psfs_turned = [quarter_turned(psf, t) for t in used_turns] if pseudo_deconvolve else []
     if image.size <= 4 * psf.size and psf.size <= 4 * image.size:
@@ -490,11 +582,18 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     else:  # very different sizes: padding the small stamp to the big one's FFT would cost more
         transforms = np.concatenate([dtft_stack(images_turned, qx, qy)]
                                     + ([dtft_stack(psfs_turned, qx, qy)] if psfs_turned else []))
-    slot = np.searchsorted(used_turns, turns)
-    img_q = transforms[slot, rep_of]  # (V, P)
+    slot = np.searchsorted(used_turns, turns % 2)[:, None]  # (V, 1)
+    points = np.stack([lookup[s][0] for s in frame_turns])  # (V, P)
+    conjugate = np.stack([lookup[s][1] for s in frame_turns]) ^ (turns >= 2)[:, None]
+
+    def gathered(offset):
+        values = transforms[offset + slot, rep_of[:, None], points]
+        return np.where(conjugate, np.conj(values), values)
+
+    img_q = gathered(0)  # (V, P)
     y = None
     if pseudo_deconvolve:
-        factor, y = _deconvolution_factor(transforms[len(used_turns) + slot, rep_of], threshold, exponent)
+        factor, y = _deconvolution_factor(gathered(len(used_turns)), threshold, exponent)
         values = img_q * factor * (gt / det)
     else:
         values = img_q * (gt / det)

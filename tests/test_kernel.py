@@ -98,11 +98,57 @@ def test_quarter_turn_path_equals_the_general_jacobian_path():
     target = GaussianPSF(0.9, 0.2)
     jac = kernel.jacobians([(0.02, 0.01)], [0.0, 90.0, 270.0])[0]
     turned = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=21).images
-    # perturbing the quarter-turn Jacobians in the last bits defeats the exact-match grouping
-    perturbed = jac * (1 + np.array([0, 4e-16, 9e-16]))[:, None, None]
+    # perturbing the Jacobians by 1e-10 defeats the grouping (which matches them to 1e-12)
+    perturbed = jac * (1 + np.array([0, 1e-10, 3e-10]))[:, None, None]
     assert len(kernel.quarter_turn_classes(perturbed)[0]) == 3
+    assert len(kernel.rotation_classes(perturbed)[0]) == 3
     general = kernel.reconvolve(image, psf, target, perturbed, pixel_scale=0.03, size=21).images
     assert np.abs(turned - general).max() <= 1e-9 * general.max()
+
+
+def test_rotation_classes_pair_opposite_shears_through_turned_frequencies():
+    from shera_dask.config import default_shears
+
+    jac = kernel.jacobians(default_shears(), [0.0, 90.0]).reshape(-1, 2, 2)
+    reps, rep_of, turns, frame = kernel.rotation_classes(jac)
+    assert len(reps) == 7  # 14 shears in +/- pairs x 2 rotations
+    qt = kernel._QUARTER_TURNS
+    for v in range(len(jac)):
+        np.testing.assert_allclose(qt[turns[v]] @ jac[v] @ qt[frame[v]].T, jac[reps[rep_of[v]]], atol=1e-12)
+    # without 90-degree partners nothing is grouped
+    assert len(kernel.rotation_classes(kernel.jacobians([(0.02, 0.01), (0.03, 0.0)], [0.0, 33.0]).reshape(-1, 2, 2))[0]) == 4
+
+
+def test_frame_turn_lookup_finds_turned_frequencies_or_refuses():
+    k = np.array([[u, v] for u in range(0, 4) for v in range(-3, 4) if u > 0 or v >= 0])  # a half plane
+    lookup = kernel._frame_turn_lookup(k, [0, 1, 2, 3])
+    for s, (index, conj) in lookup.items():
+        turned = k @ kernel._QUARTER_TURNS[s].astype(int).T
+        np.testing.assert_array_equal(np.where(conj[:, None], -k[index], k[index]), turned)
+    assert kernel._frame_turn_lookup(k[k[:, 1] < 3], [1]) is None  # not closed under the turn
+    assert kernel._frame_turn_lookup(k[k[:, 1] < 3], [0]) is not None
+
+
+@pytest.mark.parametrize("frame_turns", [True, False])
+def test_opposite_shear_path_equals_the_general_jacobian_path(frame_turns, monkeypatch):
+    """Variants read at turned output frequencies equal the same variants computed on their own."""
+    rng = np.random.default_rng(8)
+    image = gaussian_stamp((37, 44), 0.03, np.diag([0.12, 0.07]) ** 2) + 1e-3 * rng.normal(size=(37, 44))
+    psf = gaussian_stamp((30, 26), 0.03, np.diag([0.05, 0.045]) ** 2)
+    psf /= psf.sum()
+    tpsf = GaussianPSF(0.9, 0.2)
+    if not frame_turns:  # as for a target whose |G_T| lacks the 90-degree symmetry: galaxy turns only
+        monkeypatch.setattr(kernel, "_frame_turn_lookup", lambda k, turns: None)
+    shears = [(0.03, -0.02), (-0.03, 0.02), (0.0, 0.04), (0.0, -0.04)]
+    jac = kernel.jacobians(shears, [0.0, 90.0])
+    grouped = kernel.reconvolve(image, psf, tpsf, jac, pixel_scale=0.03, size=25)
+    for s in range(len(shears)):
+        for r in range(2):
+            alone = kernel.reconvolve(image, psf, tpsf, jac[s, r], pixel_scale=0.03, size=25)
+            assert np.abs(grouped.images[s, r] - alone.images).max() <= 1e-9 * alone.images.max()
+            np.testing.assert_allclose(grouped.band_limit_excess[s, r], alone.band_limit_excess, rtol=1e-6,
+                                       atol=1e-12)
+            np.testing.assert_allclose(grouped.total_flux[s, r], alone.total_flux, rtol=1e-12)
 
 
 def test_ninety_degree_rotation_is_an_index_permutation():

@@ -35,6 +35,7 @@ nothing wraps around (:func:`internal_grid_size`).
 from __future__ import annotations
 
 import threading
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -201,9 +202,27 @@ def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
 
 def pseudo_deconvolution_filter(psf_ft, threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT):
     """The filter Y(k) = 1 / (1 + |threshold / G_C(k)|^exponent) (paper eq. E:f); 0 where G_C = 0."""
-    power = np.real(psf_ft) ** 2 + np.imag(psf_ft) ** 2
-    with np.errstate(divide="ignore", over="ignore"):
-        return 1.0 / (1.0 + (threshold**2 / power) ** (0.5 * exponent))
+    return _filter_from_power(np.real(psf_ft) ** 2 + np.imag(psf_ft) ** 2, threshold, exponent)
+
+
+def _filter_from_power(power: np.ndarray, threshold: float, exponent: float) -> np.ndarray:
+    """Y from |G_C|^2; an even integer exponent is raised by repeated squaring (no pow())."""
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        ratio = threshold**2 / power  # |c / G_C|^2
+        half = 0.5 * exponent
+        if half == int(half) and 1 <= half <= 64:
+            n, result, base = int(half), None, ratio
+            while n:
+                if n & 1:
+                    result = base if result is None else result * base
+                n >>= 1
+                if n:
+                    base = base * base
+        else:
+            result = ratio**half
+        y = 1.0 / (1.0 + result)
+    y[power == 0] = 0.0
+    return y
 
 
 @dataclass
@@ -499,12 +518,82 @@ def _deconvolution_factor(gc: np.ndarray, threshold: float, exponent: float):
     is; there G_T must already be negligible, which the band-limit check verifies.
     Returns the factor and Y.
     """
-    y = pseudo_deconvolution_filter(gc, threshold, exponent)
     power = gc.real**2 + gc.imag**2
+    y = _filter_from_power(power, threshold, exponent)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_gc = np.conj(gc) / power  # 1 / G_C
-    inv_gc[power == 0] = 0.0
-    return np.where(y > Y_FLOOR, inv_gc, y * inv_gc), y
+        scale = np.where(y > Y_FLOOR, 1.0, y) / power  # 1 / |G_C|^2 (times Y below the floor)
+    scale[power == 0] = 0.0
+    return np.conj(gc) * scale, y
+
+
+@dataclass(frozen=True)
+class _FrequencyPlan:
+    """What a kernel call needs besides the stamps: the evaluated frequencies and variant classes."""
+
+    k: np.ndarray             # (P, 2) output frequencies (aliases included) where G_T has power, rad/arcsec
+    gt: np.ndarray            # (P,) G_T there
+    n_freq: int               # rfft bins of the internal grid
+    inv_t: np.ndarray         # (U, 2, 2) A^(-T) of the class representatives
+    used_turns: list          # quarter turns (0 and/or 1) of the input stamps that are transformed
+    slot: np.ndarray          # (V, 1) position in used_turns of each variant's turn
+    rep_of: np.ndarray        # (V,) class of each variant
+    points: np.ndarray        # (V, P) evaluated frequency each variant reads
+    conjugate: np.ndarray     # (V, P) bool: read the complex conjugate
+    gt_over_det: np.ndarray   # (V, P) G_T / |det A|
+    target_index: np.ndarray  # (V * P,) flat (variant, rfft bin) each value folds onto
+
+
+#: frequency plans kept per target PSF (keyed by grid size and Jacobians; up to a few MB each)
+PLAN_CACHE_PER_TARGET = 8
+_PLANS_BY_TARGET: "weakref.WeakKeyDictionary[TargetPSF, dict]" = weakref.WeakKeyDictionary()
+
+
+def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _FrequencyPlan:
+    """The frequencies and variant classes of a kernel call, cached on the target PSF.
+
+    Everything here depends only on the target, the internal grid size and the
+    Jacobians, which a workflow repeats for every galaxy with the same grid.
+    (Keyed by the target object: a target must not be changed after use.)
+    """
+    cache = _PLANS_BY_TARGET.setdefault(target, {})
+    key = (int(grid), flat_jac.tobytes())
+    plan = cache.get(key)
+    if plan is not None:
+        return plan
+    k_all, gt_all = _output_frequencies_with_aliases(target, grid)
+    n_freq = grid * (grid // 2 + 1)
+    threshold_per_point = np.where(np.arange(len(gt_all)) < n_freq, GT_NEGLIGIBLE, ALIAS_POINT_NEGLIGIBLE)
+    needed = np.flatnonzero(np.abs(gt_all) > threshold_per_point)
+    k, gt = k_all[needed], gt_all[needed]
+    det = np.abs(np.linalg.det(flat_jac))[:, None]
+    # variants that differ by quarter turns of the galaxy and of the output frame share their
+    # frequencies: they are read from the input stamps turned by an exact index permutation, at
+    # turned (permuted) output frequencies; a turn by 180 degrees is a complex conjugation
+    reps, rep_of, turns, frame_turns = rotation_classes(flat_jac)
+    lookup = _frame_turn_lookup(np.rint(k * (grid * target.scale / (2.0 * np.pi))), frame_turns)
+    if lookup is None:  # |G_T| without 90-degree symmetry: turn the galaxy only
+        reps, rep_of, turns = quarter_turn_classes(flat_jac)
+        frame_turns = np.zeros_like(turns)
+        lookup = {0: (np.arange(len(k)), np.zeros(len(k), bool))}
+    used_turns = sorted(set((turns % 2).tolist()))
+    plan = _FrequencyPlan(
+        k=k, gt=gt, n_freq=n_freq,
+        inv_t=np.linalg.inv(flat_jac[reps]).swapaxes(-1, -2),
+        used_turns=used_turns,
+        slot=np.searchsorted(used_turns, turns % 2)[:, None],
+        rep_of=rep_of,
+        points=np.stack([lookup[s][0] for s in frame_turns]),
+        conjugate=np.stack([lookup[s][1] for s in frame_turns]) ^ (turns >= 2)[:, None],
+        gt_over_det=gt[None, :] / det,
+        target_index=(np.arange(len(flat_jac))[:, None] * n_freq + (needed % n_freq)[None, :]).ravel(),
+    )
+    for array in (plan.k, plan.gt, plan.inv_t, plan.slot, plan.rep_of, plan.points, plan.conjugate,
+                  plan.gt_over_det, plan.target_index):
+        array.flags.writeable = False
+    if len(cache) >= PLAN_CACHE_PER_TARGET:
+        cache.pop(next(iter(cache)))
+    cache[key] = plan
+    return plan
 
 
 def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
@@ -554,54 +643,34 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     lead = jac.shape[:-2]
     grid = internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size,
                               wrap_margin=wrap_margin)
-    # the output frequencies (aliases included) where the target PSF has power: nothing else is evaluated
-    k_all, gt_all = _output_frequencies_with_aliases(target, grid)
-    n_freq = grid * (grid // 2 + 1)
-    threshold_per_point = np.where(np.arange(len(gt_all)) < n_freq, GT_NEGLIGIBLE, ALIAS_POINT_NEGLIGIBLE)
-    needed = np.flatnonzero(np.abs(gt_all) > threshold_per_point)
-    k, gt = k_all[needed], gt_all[needed]
     flat_jac = jac.reshape(-1, 2, 2)
-    det = np.abs(np.linalg.det(flat_jac))[:, None]
-    # variants that differ by quarter turns of the galaxy and of the output frame share their
-    # frequencies: they are read from the input stamps turned by an exact index permutation, at
-    # turned (permuted) output frequencies; a turn by 180 degrees is a complex conjugation
-    reps, rep_of, turns, frame_turns = rotation_classes(flat_jac)
-    lookup = _frame_turn_lookup(np.rint(k * (grid * target.scale / (2.0 * np.pi))), frame_turns)
-    if lookup is None:  # |G_T| without 90-degree symmetry: turn the galaxy only
-        reps, rep_of, turns = quarter_turn_classes(flat_jac)
-        frame_turns = np.zeros_like(turns)
-        lookup = {0: (np.arange(len(k)), np.zeros(len(k), bool))}
-    inv_t = np.linalg.inv(flat_jac[reps]).swapaxes(-1, -2)  # A^(-T), (U, 2, 2)
-    qx = (inv_t[:, 0, 0, None] * k[:, 0] + inv_t[:, 0, 1, None] * k[:, 1]) * pixel_scale  # (U, P) rad/pixel
-    qy = (inv_t[:, 1, 0, None] * k[:, 0] + inv_t[:, 1, 1, None] * k[:, 1]) * pixel_scale
-    used_turns = sorted(set((turns % 2).tolist()))
-    images_turned = [quarter_turned(image, t) for t in used_turns]
-    psfs_turned = [quarter_turned(psf, t) for t in used_turns] if pseudo_deconvolve else []
+    plan = _frequency_plan(target, grid, flat_jac)
+    k, gt = plan.k, plan.gt
+    qx = (plan.inv_t[:, 0, 0, None] * k[:, 0] + plan.inv_t[:, 0, 1, None] * k[:, 1]) * pixel_scale  # (U, P)
+    qy = (plan.inv_t[:, 1, 0, None] * k[:, 0] + plan.inv_t[:, 1, 1, None] * k[:, 1]) * pixel_scale
+    images_turned = [quarter_turned(image, t) for t in plan.used_turns]
+    psfs_turned = [quarter_turned(psf, t) for t in plan.used_turns] if pseudo_deconvolve else []
     if image.size <= 4 * psf.size and psf.size <= 4 * image.size:
         transforms = dtft_stack(images_turned + psfs_turned, qx, qy)  # (n_stamps, U, P)
     else:  # very different sizes: padding the small stamp to the big one's FFT would cost more
         transforms = np.concatenate([dtft_stack(images_turned, qx, qy)]
                                     + ([dtft_stack(psfs_turned, qx, qy)] if psfs_turned else []))
-    slot = np.searchsorted(used_turns, turns % 2)[:, None]  # (V, 1)
-    points = np.stack([lookup[s][0] for s in frame_turns])  # (V, P)
-    conjugate = np.stack([lookup[s][1] for s in frame_turns]) ^ (turns >= 2)[:, None]
 
     def gathered(offset):
-        values = transforms[offset + slot, rep_of[:, None], points]
-        return np.where(conjugate, np.conj(values), values)
+        values = transforms[offset + plan.slot, plan.rep_of[:, None], plan.points]  # (V, P)
+        np.conjugate(values, out=values, where=plan.conjugate)
+        return values
 
-    img_q = gathered(0)  # (V, P)
+    values = gathered(0)
     y = None
     if pseudo_deconvolve:
-        factor, y = _deconvolution_factor(gathered(len(used_turns)), threshold, exponent)
-        values = img_q * factor * (gt / det)
-    else:
-        values = img_q * (gt / det)
+        factor, y = _deconvolution_factor(gathered(len(plan.used_turns)), threshold, exponent)
+        values *= factor
+    values *= plan.gt_over_det
     # fold the aliases onto the rfft grid: one bincount over (variant, grid frequency)
-    target_index = (np.arange(len(flat_jac))[:, None] * n_freq + (needed % n_freq)[None, :]).ravel()
-    total = len(flat_jac) * n_freq
-    spectrum = (np.bincount(target_index, values.real.ravel(), total)
-                + 1j * np.bincount(target_index, values.imag.ravel(), total)).reshape(lead + (grid, grid // 2 + 1))
+    total = len(flat_jac) * plan.n_freq
+    spectrum = (np.bincount(plan.target_index, values.real.ravel(), total)
+                + 1j * np.bincount(plan.target_index, values.imag.ravel(), total)).reshape(lead + (grid, grid // 2 + 1))
     full = np.fft.fftshift(np.fft.irfft2(spectrum, s=(grid, grid)), axes=(-2, -1))
     start = grid // 2 - size // 2
     images = full[..., start:start + size, start:start + size]

@@ -14,7 +14,7 @@ thread each).  Printed:
 
 Timings on a shared machine are noisy; the ratio is the robust number.
 
-    python benchmarks/workflow_scaling.py [--galaxies 2000] [--batch-size 16] [--keep DIR]
+    python benchmarks/workflow_scaling.py [--galaxies 2000] [--batch-size K] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -95,11 +95,17 @@ def one_run(n_galaxies: int, workers: int, batch_size: int, out: Path) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--galaxies", type=int, default=2000)
-    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--batch-size", type=int, default=None, help="galaxies per task (default: automatic)")
     parser.add_argument("--keep", default=None, help="folder for the stores (default: a temporary one, removed)")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = parser.parse_args(argv)
 
+    from shera_dask.config import RunConfig
+
+    # one batch size for every run (the automatic one of the full run): worker memory depends on the
+    # batch size, so the memory comparison between catalogue lengths must keep it fixed
+    batch = args.batch_size or RunConfig().batch_size_for(args.galaxies)
+    print(f"batch size {batch} galaxies per task")
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="shera-scaling-"))
     base.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -107,7 +113,7 @@ def main(argv=None) -> int:
         for label, n, w in (("1 worker", args.galaxies, 1), ("2 workers", args.galaxies, 2),
                             ("2 workers, quarter", max(args.galaxies // 4, 1), 2)):
             t = time.perf_counter()
-            results[label] = one_run(n, w, args.batch_size, base / f"run-{n}-{w}.zarr")
+            results[label] = one_run(n, w, batch, base / f"run-{n}-{w}.zarr")
             r = results[label]
             print(f"{label:>20}: {n} galaxies x {r['images_per_galaxy']} images, compute {r['compute_s']:.1f} s "
                   f"-> {r['galaxies_per_s']:.2f} galaxies/s; peak worker RSS "

@@ -14,7 +14,7 @@ maps one to one onto it::
     rotations: [0, 90]          # degrees, counter-clockwise
     noise: {kind: white, variance: 0.40, realizations: 1}
     seed: 20121
-    batch_size: 16              # galaxies per task (and per Zarr chunk)
+    batch_size: null            # galaxies per task and Zarr chunk (null: automatic)
     out: shera-run.zarr
     cluster: {kind: local, workers: 2}
 
@@ -204,8 +204,9 @@ class RunConfig:
         white, sky, poisson; ``realizations``; ...).
     seed : int
         Run seed; each noise field comes from ``SeedSequence((seed, ident, variant, realization))``.
-    batch_size : int
-        Galaxies per task, and the Zarr chunk length along ``galaxy``.
+    batch_size : int or None
+        Galaxies per task, and the Zarr chunk length along ``galaxy``; None
+        chooses it from the number of galaxies (:meth:`batch_size_for`).
     out : str
         Output Zarr store.
     pseudo_deconvolve : bool
@@ -224,7 +225,7 @@ class RunConfig:
     rotations: tuple = (0.0, 90.0)
     noise: dict = field(default_factory=lambda: dict(DEEP_NOISE))
     seed: int = DEFAULT_SEED
-    batch_size: int = 16
+    batch_size: int | None = None
     out: str = DEFAULT_OUT
     pseudo_deconvolve: bool = True
     measurement: dict = field(default_factory=lambda: {"method": "native"})
@@ -278,7 +279,7 @@ class RunConfig:
             kwargs["noise"] = copy.deepcopy(noise)
         if "seed" in d:
             kwargs["seed"] = _integer("seed", d["seed"], 0)
-        if "batch_size" in d:
+        if "batch_size" in d and d["batch_size"] not in (None, "auto"):
             kwargs["batch_size"] = _integer("batch_size", d["batch_size"], 1)
         if "out" in d:
             if not isinstance(d["out"], (str, Path)) or not str(d["out"]).strip():
@@ -366,6 +367,20 @@ class RunConfig:
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
 
+    def batch_size_for(self, n_galaxies: int) -> int:
+        """Galaxies per task for a run of ``n_galaxies``: ``batch_size``, or automatic.
+
+        Automatic: ``ceil(n / AUTO_BATCHES)`` within ``[AUTO_BATCH_MIN,
+        AUTO_BATCH_MAX]``.  Small runs get ~16 tasks to balance over the
+        workers; large ones 64 galaxies per task, where the task's fixed cost
+        (~60 ms, mostly the ~45 store writes) is ~1 ms per galaxy and a batch
+        of 41-pixel stamps holds ~25 MB of images.  It depends only on the
+        number of galaxies, so a resumed run finds the same chunks.
+        """
+        if self.batch_size is not None:
+            return int(self.batch_size)
+        return int(min(AUTO_BATCH_MAX, max(AUTO_BATCH_MIN, math.ceil(n_galaxies / AUTO_BATCHES))))
+
     def science_dict(self) -> dict:
         """The keys that determine the store's contents (a resumed run must match them).
 
@@ -375,6 +390,12 @@ class RunConfig:
         for key in ("out", "cluster"):
             d.pop(key)
         return d
+
+
+#: the automatic batch size (RunConfig.batch_size_for): about this many tasks, within these bounds
+AUTO_BATCHES = 16
+AUTO_BATCH_MIN = 4
+AUTO_BATCH_MAX = 64
 
 
 def _shears(value: Any) -> tuple:

@@ -466,7 +466,7 @@ def _layout(config: RunConfig, catalog, noise):
         rotations=np.asarray(config.rotations, float),
         realizations=noise.realizations if noise.kind != "none" else 0,
         stamp_size=config.target.stamp_size,
-        batch_size=config.batch_size,
+        batch_size=config.batch_size_for(len(rows)),
         catalog={k: np.asarray(catalog.table[k], float)[rows] for k in CATALOG_COLUMNS},
         catalog_index=rows,
     )

@@ -160,3 +160,14 @@ def test_flux_from_magnitude():
     mag, c = np.array([18.0, 21.3]), 0.0063
     nmgy = 10 ** (-0.4 * (mag - 22.5))
     np.testing.assert_allclose(flux_from_magnitude(mag, 22.5 - 2.5 * np.log10(c)), nmgy / c, rtol=1e-12)
+
+
+def test_automatic_batch_size():
+    cfg = RunConfig()
+    assert cfg.batch_size is None
+    # ~16 tasks for small runs, within 4..64 galaxies per task
+    assert [cfg.batch_size_for(n) for n in (1, 10, 107, 1000, 2000, 17706)] == [4, 4, 7, 63, 64, 64]
+    assert RunConfig.from_dict({"batch_size": "auto"}).batch_size is None
+    assert RunConfig.from_dict({"batch_size": None}).batch_size is None
+    assert RunConfig.from_dict({"batch_size": 3}).batch_size_for(17706) == 3
+    assert RunConfig.from_dict(RunConfig().to_dict()).batch_size is None  # the stored form round-trips

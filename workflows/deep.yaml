@@ -21,6 +21,6 @@ shears: null                # null: the 14 default (g1, g2) pairs, |g| <= 0.05 (
 rotations: [0, 90]          # the original / rotated pair of the shear estimator
 noise: {kind: white, variance: 0.40, realizations: 1}
 seed: 20121
-batch_size: 16
+batch_size: null          # galaxies per task and Zarr chunk; null: automatic (ceil(n/16) within 4..64)
 out: deep.zarr
 cluster: {kind: local, workers: 2}

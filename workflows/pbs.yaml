@@ -8,7 +8,7 @@
 catalog: bundled
 out: shera-pbs.zarr
 seed: 20121
-batch_size: 16
+batch_size: null          # galaxies per task and Zarr chunk; null: automatic (ceil(n/16) within 4..64)
 rotations: [0, 90]
 noise: {kind: white, variance: 0.52, realizations: 1}
 

@@ -28,6 +28,6 @@ shears: null                # the 14 default pairs
 rotations: [0, 90]
 noise: {kind: sky, sky: 189.0, gain: 4.7, dark_variance: 6.0, realizations: 1}
 seed: 20121
-batch_size: 16
+batch_size: null          # galaxies per task and Zarr chunk; null: automatic (ceil(n/16) within 4..64)
 out: sdss.zarr
 cluster: {kind: local, workers: 2}

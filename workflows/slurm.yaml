@@ -10,7 +10,7 @@
 catalog: bundled
 out: shera-slurm.zarr
 seed: 20121
-batch_size: 16            # galaxies per task and per Zarr chunk
+batch_size: null          # galaxies per task and Zarr chunk; null: automatic (ceil(n/16) within 4..64)
 rotations: [0, 90]
 noise: {kind: white, variance: 0.52, realizations: 1}
 

@@ -1,0 +1,620 @@
+"""The SHERA Fourier reconvolution kernel, evaluated exactly on the target grid.
+
+Given a high-resolution galaxy stamp ``I_C`` and its PSF ``G_C`` (same pixel
+scale ``p_C``), a target PSF ``G_T`` (pixel scale ``p_T``, including the
+target pixel response) and lensing Jacobians ``A`` (observed -> intrinsic
+coordinates, ``x_i = A x_o``), the simulated target image has the Fourier
+transform (paper eqs. E:f, E:pdkern, E:linshearft)
+
+    H(k) = G_T(k) / |det A| * I_C(q) T(q) / Y(q),      q = A^(-T) k,
+    T(q) = Y(q) / G_C(q),    Y(q) = 1 / (1 + |c / G_C(q)|^n)   (c = 0.5, n = 20),
+
+i.e. the pseudo-deconvolved image sheared, divided by its (sheared)
+effective PSF ``Y`` and multiplied by the target PSF.  SHERA evaluated the
+sheared spectrum by cubic interpolation on the big high-resolution grid and
+then resampled the real-space image with ``congrid``; both steps are
+interpolation errors of ~1e-3 (paper section 8.1).
+
+Here nothing is interpolated.  ``H`` is band-limited by ``G_T``, so only the
+``N_T x N_T`` frequencies of the output stamp are needed.  At each of them
+``I_C(q)`` and ``G_C(q)`` are the discrete-time Fourier transforms of the
+*finite* input stamps, evaluated at the sheared, off-grid frequency ``q``
+with a type-2 non-uniform FFT (finufft) to ~1e-13 relative accuracy.  The
+DTFT of a finite stamp is the transform of that stamp zero-padded to
+infinity, so no explicit padding is needed at all: the input FFT is only as
+large as the stamp (times finufft's oversampling).  The output stamp then
+comes from one inverse real FFT of size ``N_T``.
+
+Everything is vectorised over the variants (shear x rotation): the image
+and the PSF (and their exact quarter turns, for 90-degree rotations) are
+transformed at all variants' frequencies in one NUFFT call.  The result is
+cut from a periodic grid that holds the sheared input plus a margin, so
+nothing wraps around (:func:`internal_grid_size`).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from .psf import TargetPSF, output_frequencies
+
+#: SHERA's pseudo-deconvolution threshold c and exponent n of Y = 1 / (1 + |c/G_C|^n)
+PD_THRESHOLD = 0.5
+PD_EXPONENT = 20
+#: Y below this counts as "the HST information is not fully there" for the band-limit check
+BAND_LIMIT_Y = 1.0 - 1e-3
+#: default tolerance on |G_T| where Y < BAND_LIMIT_Y (flag above it).  Real SDSS PSF models have a
+#: noise floor of a few 1e-3 in |G_T| at the corners of the Nyquist square (2.4e-3 for galaxy
+#: 147246, where Y = 0.99905), which a tolerance of 1e-3 would flag.
+BAND_LIMIT_TOL = 1e-2
+#: where the filter Y is below this, the division by Y is not undone (see `reconvolve`)
+Y_FLOOR = 1e-8
+#: requested relative accuracy of the non-uniform FFTs.  The kernel width it needs sets the speed
+#: (1e-7 is ~1.3x faster); the GalSim comparison of tests/test_simulation.py gives the same |de| and
+#: shear response (to 3 digits) for 1e-9, 1e-8 and 1e-7.  1e-9 keeps the exactness tests (flux,
+#: rotations, linearity) at the 1e-9 level.
+NUFFT_EPS = 1e-9
+#: stamps with more pixels than this use finufft's low oversampling (1.25; smaller FFT, wider kernel)
+NUFFT_LOW_UPSAMPLING_PIXELS = 200 * 200
+#: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side
+WRAP_MARGIN_FWHM = 4.0
+#: target-PSF transform values below this (relative to G_T(0) = 1) are treated as exactly zero:
+#: the frequencies where the output has no power are not evaluated at all
+GT_NEGLIGIBLE = 1e-13
+#: the same for the aliases of an analytic target PSF (beyond the Nyquist frequency): each such
+#: frequency adds at most this fraction of the galaxy's flux to one output Fourier mode
+ALIAS_POINT_NEGLIGIBLE = 1e-9
+#: Jacobians equal to this many decimals share their Fourier evaluations in `rotation_classes`
+#: (a difference of 1e-12 in a shear moves the image by far less than the NUFFT tolerance)
+JACOBIAN_MATCH_DECIMALS = 12
+
+
+def dtft(array: np.ndarray, qx, qy, *, eps: float | None = None) -> np.ndarray:
+    """Discrete-time Fourier transform of a 2-D stamp at arbitrary frequencies.
+
+    Parameters
+    ----------
+    array : ndarray (ny, nx), real or complex
+        The stamp; its origin is the centre pixel ``(ny // 2, nx // 2)``.
+    qx, qy : array_like, broadcastable to a common shape ``S``
+        Frequencies in radians per pixel (any value; the DTFT is 2 pi periodic).
+    eps : float, optional
+        Requested relative accuracy of the non-uniform FFT (default :data:`NUFFT_EPS`).
+
+    Returns
+    -------
+    ndarray S, complex
+        ``sum_{y,x} array[y, x] exp(-i (qx (x - nx//2) + qy (y - ny//2)))``.
+    """
+    return dtft_stack([array], qx, qy, eps=eps)[0]
+
+
+def dtft_stack(arrays, qx, qy, *, eps: float | None = None) -> np.ndarray:
+    """DTFTs of several stamps (any shapes) at the same frequencies, in one non-uniform FFT.
+
+    The stamps are zero-padded to a common shape with their centre pixels
+    aligned, which leaves each DTFT unchanged.
+
+    Returns
+    -------
+    ndarray (len(arrays),) + S, complex
+    """
+    qx, qy = np.broadcast_arrays(np.asarray(qx, float), np.asarray(qy, float))
+    shape = qx.shape
+    if qx.size == 0:
+        return np.zeros((len(arrays),) + shape, complex)
+    ny = max(a.shape[0] for a in arrays)
+    nx = max(a.shape[1] for a in arrays)
+    coeffs = np.zeros((len(arrays), ny, nx), complex)
+    for i, a in enumerate(arrays):
+        y0, x0 = ny // 2 - a.shape[0] // 2, nx // 2 - a.shape[1] // 2
+        coeffs[i, y0:y0 + a.shape[0], x0:x0 + a.shape[1]] = a
+    # fold into [-pi, pi): exact, since the DTFT is periodic
+    fx = np.remainder(qx.ravel() + np.pi, 2.0 * np.pi) - np.pi
+    fy = np.remainder(qy.ravel() + np.pi, 2.0 * np.pi) - np.pi
+    plan = _nufft_plan(ny, nx, len(arrays), eps or NUFFT_EPS)
+    plan.setpts(fy, fx)
+    out = plan.execute(coeffs if len(arrays) > 1 else coeffs[0]).reshape(len(arrays), -1)
+    # the zero frequency is the total flux: make it exact, so fluxes are conserved to round-off
+    out[:, (fx == 0.0) & (fy == 0.0)] = coeffs.sum(axis=(-2, -1))[:, None]
+    return out.reshape((len(arrays),) + shape)
+
+
+_PLANS = threading.local()
+#: finufft plans kept per thread (one per stamp shape and transform count); planning costs ~1 ms a call
+PLAN_CACHE_SIZE = 32
+
+
+def _nufft_plan(ny: int, nx: int, n_trans: int, eps: float):
+    """A reusable single-threaded type-2 finufft plan for (n_trans, ny, nx) stamps (per thread)."""
+    import finufft
+
+    cache = getattr(_PLANS, "plans", None)
+    if cache is None:
+        cache = _PLANS.plans = {}
+    key = (ny, nx, n_trans, eps)
+    plan = cache.get(key)
+    if plan is None:
+        if len(cache) >= PLAN_CACHE_SIZE:
+            cache.pop(next(iter(cache)))
+        upsampfac = 1.25 if ny * nx > NUFFT_LOW_UPSAMPLING_PIXELS else 2.0
+        plan = cache[key] = finufft.Plan(2, (ny, nx), n_trans=n_trans, eps=eps, isign=-1, nthreads=1,
+                                         upsampfac=upsampfac)
+    return plan
+
+
+def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
+    """Observed -> intrinsic coordinate maps for every shear x rotation pair.
+
+    The intrinsic galaxy is first rotated counter-clockwise by each angle,
+    then sheared (area-preserving form of DESIGN.md section 3) and magnified
+    by ``mu = 1 / (1 - kappa)^2`` (``S(g)`` has unit determinant):
+    ``x_i = A x_o`` with ``A = (1 - kappa) R(-theta) S(g)``.
+
+    Parameters
+    ----------
+    shears : array_like (S, 2)
+        Reduced shears (g1, g2), |g| < 1.
+    rotations : array_like (R,)
+        Rotation angles in degrees, counter-clockwise.  Multiples of 90 are
+        made exact (no rounding error in cos/sin).
+    kappa : float
+        Convergence; 0 for a pure, area-preserving shear.
+
+    Returns
+    -------
+    ndarray (S, R, 2, 2)
+        ``A[s, r]`` acting on column vectors (x, y).
+    """
+    from .errors import InputError
+
+    g = np.atleast_2d(np.asarray(shears, float))
+    if g.ndim != 2 or g.shape[-1] != 2:
+        raise InputError(f"shears must be a sequence of (g1, g2) pairs, got shape {np.shape(shears)}")
+    gsq = np.sum(g**2, axis=-1)
+    if np.any(gsq >= 1.0) or not np.all(np.isfinite(g)):
+        raise InputError("every shear must be finite with |g| < 1")
+    theta = np.deg2rad(np.atleast_1d(np.asarray(rotations, float)))
+    if theta.ndim != 1 or not np.all(np.isfinite(theta)):
+        raise InputError("rotations must be a 1-D sequence of finite angles in degrees")
+    cos, sin = np.cos(theta), np.sin(theta)
+    quarter = np.isclose(np.remainder(np.rad2deg(theta), 90.0), 0.0, atol=1e-12)
+    cos = np.where(quarter, np.round(cos), cos)
+    sin = np.where(quarter, np.round(sin), sin)
+    norm = 1.0 / np.sqrt(1.0 - gsq)
+    shear = np.empty(g.shape[:1] + (2, 2))
+    shear[:, 0, 0] = (1.0 - g[:, 0]) * norm
+    shear[:, 0, 1] = -g[:, 1] * norm
+    shear[:, 1, 0] = -g[:, 1] * norm
+    shear[:, 1, 1] = (1.0 + g[:, 0]) * norm
+    # R(-theta): rotating the galaxy counter-clockwise maps an observed point back clockwise
+    rot = np.empty(theta.shape + (2, 2))
+    rot[:, 0, 0] = cos
+    rot[:, 0, 1] = sin
+    rot[:, 1, 0] = -sin
+    rot[:, 1, 1] = cos
+    return (1.0 - kappa) * np.einsum("rij,sjk->srik", rot, shear)
+
+
+def pseudo_deconvolution_filter(psf_ft, threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT):
+    """The filter Y(k) = 1 / (1 + |threshold / G_C(k)|^exponent) (paper eq. E:f); 0 where G_C = 0."""
+    power = np.real(psf_ft) ** 2 + np.imag(psf_ft) ** 2
+    with np.errstate(divide="ignore", over="ignore"):
+        return 1.0 / (1.0 + (threshold**2 / power) ** (0.5 * exponent))
+
+
+@dataclass
+class Reconvolution:
+    """Result of :func:`reconvolve` for one galaxy.
+
+    Attributes
+    ----------
+    images : ndarray (..., size, size)
+        Noiseless target images in input flux units (counts per target pixel
+        if the input is in counts); leading dims are those of the Jacobians.
+    band_limit_excess : ndarray (...)
+        Largest |G_T(k)| over the output frequencies where the sheared
+        pseudo-deconvolution filter Y(A^(-T) k) < 1 - 1e-3 (0 if none; NaN
+        without pseudo-deconvolution).
+    band_limited : ndarray (...) of bool
+        ``band_limit_excess <= tolerance``: the variant satisfies the
+        condition k_c < S_- k_d of paper section 5.2.
+    worst_wavenumber : ndarray (..., 2)
+        (kx, ky) in rad/arcsec where the excess is largest (NaN if none).
+    input_flux : float
+        Sum of the input stamp's pixels.
+    total_flux : ndarray (...)
+        Flux of each simulated image on the whole internal grid (= input_flux / |det A|
+        to round-off); the stamp holds this minus what falls outside it.
+    grid_size : int
+        Side of the internal periodic grid (see :func:`internal_grid_size`).
+    """
+
+    images: np.ndarray
+    band_limit_excess: np.ndarray
+    band_limited: np.ndarray
+    worst_wavenumber: np.ndarray
+    input_flux: float
+    total_flux: np.ndarray
+    grid_size: int
+
+
+def _sheared_frequencies(jac: np.ndarray, size: int, target: TargetPSF, pixel_scale: float):
+    """Input-grid frequencies q = A^(-T) k (radians per input pixel) of the output grid and its aliases.
+
+    Returns
+    -------
+    qx, qy : ndarray (..., A, size, size//2+1)
+        For every variant (leading dims of ``jac``) and alias of the target PSF.
+    gt : ndarray (A, size, size//2+1)
+        The target PSF's transform at the same output frequencies.
+    k : ndarray (A, size, size//2+1, 2)
+        The output frequencies (kx, ky) in rad/arcsec, aliases included.
+    """
+    kx, ky = output_frequencies(size, target.scale)
+    gt, offsets = target.aliased_fourier_grid(size)
+    kxa = kx[np.newaxis] + offsets[:, 0, None, None]  # (A, 1, nh)
+    kya = ky[np.newaxis] + offsets[:, 1, None, None]  # (A, size, 1)
+    inv_t = np.linalg.inv(jac).swapaxes(-1, -2)  # A^(-T)
+    a = inv_t[..., 0, 0, None, None, None]
+    b = inv_t[..., 0, 1, None, None, None]
+    c = inv_t[..., 1, 0, None, None, None]
+    d = inv_t[..., 1, 1, None, None, None]
+    qx = (a * kxa + b * kya) * pixel_scale
+    qy = (c * kxa + d * kya) * pixel_scale
+    k = np.stack(np.broadcast_arrays(kxa, kya), axis=-1)
+    return qx, qy, gt, k
+
+
+_QUARTER_TURNS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]], float)
+
+
+def quarter_turn_classes(jac: np.ndarray):
+    """Group Jacobians that differ only by a counter-clockwise quarter turn of the galaxy.
+
+    Variant v with ``A_v = R(-90 t) A_u`` is variant u applied to the galaxy
+    (and its PSF) turned by ``90 t`` degrees, which is an exact permutation of
+    the stamp's pixels.  The comparison is exact: :func:`jacobians` builds
+    quarter turns from exact zeros and ones.
+
+    Parameters
+    ----------
+    jac : ndarray (V, 2, 2)
+
+    Returns
+    -------
+    reps : ndarray (U,) of int
+        Indices of the representative Jacobians.
+    rep_of : ndarray (V,) of int
+        For each variant, the position in ``reps`` of its representative.
+    turns : ndarray (V,) of int
+        Quarter turns (0..3) to apply to the input stamps.
+    """
+    reps, rep_of, turns = [], np.zeros(len(jac), int), np.zeros(len(jac), int)
+    keys = {}
+    for v, a in enumerate(jac):
+        for t in range(4):
+            key = (_QUARTER_TURNS[t] @ a).tobytes()
+            if key in keys:
+                rep_of[v], turns[v] = keys[key], t
+                break
+        else:
+            keys[a.tobytes()] = len(reps)
+            rep_of[v] = len(reps)
+            reps.append(v)
+    return np.array(reps, int), rep_of, turns
+
+
+def rotation_classes(jac: np.ndarray):
+    """Group Jacobians that differ by quarter turns of the galaxy *and* of the sky frame.
+
+    If ``QT[t] A_v QT[s]^T = A_u`` exactly (``QT[t]`` the counter-clockwise
+    turn by ``90 t`` degrees), then ``q_v(k) = QT[t]^T q_u(QT[s] k)``:
+    variant v is variant u of the galaxy (and PSF) turned by ``90 t`` degrees,
+    read at the output frequencies turned by ``90 s`` degrees -- a permutation
+    of the same square frequency grid.  A shear and its opposite are related
+    this way (``R(90) S(g) R(-90) = S(-g)``), so the 14 default shears x
+    rotations 0/90 need 7 sets of frequencies instead of 14.  Classes with
+    ``s = 0`` are those of :func:`quarter_turn_classes`; they are preferred.
+
+    Parameters
+    ----------
+    jac : ndarray (V, 2, 2)
+
+    Returns
+    -------
+    reps : ndarray (U,) of int
+        Indices of the representative Jacobians.
+    rep_of : ndarray (V,) of int
+        For each variant, the position in ``reps`` of its representative.
+    turns : ndarray (V,) of int
+        Quarter turns ``t`` (0..3) of the input stamps.
+    frame_turns : ndarray (V,) of int
+        Quarter turns ``s`` (0..3) of the output frequencies.
+    """
+    jac = np.asarray(jac, float)
+    # candidates[v, s, t] = QT[t] A_v QT[s]^T; s = 0 first, so that pure turns of the galaxy win.
+    # Matrices equal to 1e-12 (in keys rounded to 12 decimals, without negative zeros) are the same:
+    # e.g. shears (g1, g2) and (-g1, -g2) written as separately rounded decimals
+    candidates = np.round(np.einsum("tij,vjk,slk->vstil", _QUARTER_TURNS, jac, _QUARTER_TURNS),
+                          JACOBIAN_MATCH_DECIMALS) + 0.0
+    reps, keys = [], {}
+    rep_of, turns, frame_turns = (np.zeros(len(jac), int) for _ in range(3))
+    for v in range(len(jac)):
+        for s in range(4):
+            for t in range(4):
+                u = keys.get(candidates[v, s, t].tobytes())
+                if u is not None:
+                    rep_of[v], turns[v], frame_turns[v] = u, t, s
+                    break
+            else:
+                continue
+            break
+        else:
+            keys[candidates[v, 0, 0].tobytes()] = len(reps)
+            rep_of[v] = len(reps)
+            reps.append(v)
+    return np.array(reps, int), rep_of, turns, frame_turns
+
+
+def _frame_turn_lookup(k_int: np.ndarray, frame_turns):
+    """For each frame turn s: where ``QT[s] k`` is among the evaluated frequencies ``k_int``.
+
+    A real stamp's DTFT obeys ``F(-q) = conj F(q)``, so ``QT[s] k`` may also be
+    found as ``-k'``.  Returns ``{s: (index (P,), conjugate (P,) bool)}``, or
+    None if some turned frequency is not evaluated at all (a target PSF whose
+    ``|G_T|`` lacks the 90-degree symmetry).
+    """
+    k_int = np.asarray(k_int, np.int64)
+    span = 2 * int(np.abs(k_int).max(initial=0)) + 3
+    def encode(kk):
+        return kk[:, 0] * span + kk[:, 1]
+    keys = encode(k_int)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+
+    def find(query):
+        pos = np.minimum(np.searchsorted(sorted_keys, query), len(sorted_keys) - 1)
+        return order[pos], sorted_keys[pos] == query
+
+    out = {}
+    for s in sorted(set(int(x) for x in frame_turns)):
+        turned = k_int @ _QUARTER_TURNS[s].astype(np.int64).T
+        index, found = find(encode(turned))
+        neg_index, neg_found = find(encode(-turned))
+        if not np.all(found | neg_found):
+            return None
+        out[s] = (np.where(found, index, neg_index), ~found)
+    return out
+
+
+def quarter_turned(stamp: np.ndarray, turns: int) -> np.ndarray:
+    """The stamp turned counter-clockwise (x right, y up) by ``90 * turns`` degrees about its centre pixel.
+
+    Even sides are first padded with one zero row/column at the far end, so
+    that the centre pixel (index n//2) is the symmetry centre of the array;
+    zero padding leaves the stamp's DTFT unchanged.
+    """
+    turns %= 4
+    if turns == 0:
+        return stamp
+    ny, nx = stamp.shape
+    padded = np.pad(stamp, ((0, 1 - ny % 2), (0, 1 - nx % 2)))
+    # pad to a square with the centre kept (rectangular stamps turn into their transpose shape)
+    n = max(padded.shape)
+    sq = np.pad(padded, (((n - padded.shape[0]) // 2,) * 2, ((n - padded.shape[1]) // 2,) * 2))
+    return np.rot90(sq, k=-turns)
+
+
+def _output_frequencies_with_aliases(target: TargetPSF, size: int):
+    """All output frequencies, aliases included, as flat lists.
+
+    Returns ``k`` (A * size * (size//2+1), 2) in rad/arcsec and the target
+    PSF's transform ``gt`` at them; flat index ``i`` is alias ``i // n`` and
+    rfft-grid position ``i % n`` with ``n = size * (size//2+1)``.
+    """
+    _, _, gt, k = _sheared_frequencies(np.eye(2), size, target, 1.0)
+    return k.reshape(-1, 2), np.asarray(gt).reshape(-1)
+
+
+def internal_grid_size(input_shape, jac: np.ndarray, *, pixel_scale: float, target: TargetPSF,
+                       size: int, wrap_margin: float = WRAP_MARGIN_FWHM) -> int:
+    """Side of the periodic grid the kernel works on before cutting out the ``size`` x ``size`` stamp.
+
+    The output of a discrete Fourier method is periodic.  If its period were
+    smaller than the sheared input stamp plus the target PSF's reach, light
+    (and the stamp's own truncation edge) from one side would wrap onto the
+    other -- an error of ~1e-5 in the ellipticity for realistic HST stamps.
+    The grid therefore covers the sheared input's bounding box plus
+    ``wrap_margin`` target FWHMs on each side (default :data:`WRAP_MARGIN_FWHM`),
+    and is at least ``size``; ``wrap_margin=None`` uses ``size`` itself (a
+    periodic stamp, as SHERA's and GalSim's FFTs produce).  The result is odd,
+    so that the centre pixel is the grid's symmetry centre.
+    """
+    if wrap_margin is None:
+        return int(size)
+    ny, nx = input_shape
+    corners = np.array([[sx * (nx // 2 + 0.5), sy * (ny // 2 + 0.5)] for sx in (-1, 1) for sy in (-1, 1)]) * pixel_scale
+    inv = np.linalg.inv(np.asarray(jac, float).reshape(-1, 2, 2))  # observed = A^-1 intrinsic
+    half = np.abs(np.einsum("vij,cj->vci", inv, corners)).max()
+    half += wrap_margin * target.fwhm
+    n = max(int(size), int(np.ceil(2.0 * half / target.scale)) + 1)
+    return n + 1 - n % 2
+
+
+def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pixel_scale: float,
+                      size: int, pseudo_deconvolve: bool = True, threshold: float = PD_THRESHOLD,
+                      exponent: float = PD_EXPONENT):
+    """The linear map from an input stamp's DTFT to the output's real FFT.
+
+    For any input stamp ``I`` on the high-resolution grid,
+    ``numpy.fft.rfft2(numpy.fft.ifftshift(output, axes=(-2, -1)))`` equals
+    ``(T * dtft(I, qx, qy)).sum(axis=-3)`` (before flux renormalisation).  Used to
+    propagate the input's noise through the kernel.
+
+    Parameters
+    ----------
+    psf : ndarray (my, mx)
+        High-resolution PSF, normalised to unit sum.
+    target : TargetPSF
+        Target PSF (its ``scale`` is the output pixel scale).
+    jac : ndarray (..., 2, 2)
+        Observed -> intrinsic Jacobians (see :func:`jacobians`).
+    pixel_scale : float
+        Input pixel scale in arcsec/pixel.
+    size : int
+        Output stamp side in target pixels.
+    pseudo_deconvolve : bool
+        False: shear and convolve the input as if it were the intrinsic galaxy
+        (the HST PSF is sheared along; STEP2-like, paper section 8.3).
+
+    Returns
+    -------
+    T : ndarray (..., A, size, size//2+1), complex
+        One slice per alias of the target PSF (A = 1 for a stamp; see
+        :meth:`shera_dask.psf.TargetPSF.aliased_fourier_grid`); the output's
+        real FFT is the sum over the alias axis of ``T * dtft(I, qx, qy)``.
+    qx, qy : ndarray (..., A, size, size//2+1)
+        Input frequencies in radians per input pixel.
+    Y : ndarray (..., A, size, size//2+1) or None
+        The sheared pseudo-deconvolution filter (None without pseudo-deconvolution).
+    """
+    jac = np.asarray(jac, float)
+    qx, qy, gt, _ = _sheared_frequencies(jac, size, target, pixel_scale)
+    det = np.abs(np.linalg.det(jac))[..., None, None, None]
+    gt = np.broadcast_to(gt, qx.shape)
+    if not pseudo_deconvolve:
+        return gt / det, qx, qy, None
+    factor, y = _deconvolution_factor(dtft(psf, qx, qy), threshold, exponent)
+    return gt * factor / det, qx, qy, y
+
+
+def _deconvolution_factor(gc: np.ndarray, threshold: float, exponent: float):
+    """T(q) / Y(q) = 1 / G_C(q) with T = Y / G_C, undoing Y only where it is not vanishingly small.
+
+    Where Y < :data:`Y_FLOOR` the pseudo-deconvolution kernel T is kept as it
+    is; there G_T must already be negligible, which the band-limit check verifies.
+    Returns the factor and Y.
+    """
+    y = pseudo_deconvolution_filter(gc, threshold, exponent)
+    power = gc.real**2 + gc.imag**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_gc = np.conj(gc) / power  # 1 / G_C
+    inv_gc[power == 0] = 0.0
+    return np.where(y > Y_FLOOR, inv_gc, y * inv_gc), y
+
+
+def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
+               pixel_scale: float, size: int, pseudo_deconvolve: bool = True,
+               threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT,
+               band_limit_tol: float = BAND_LIMIT_TOL, wrap_margin: float | None = WRAP_MARGIN_FWHM
+               ) -> Reconvolution:
+    """Simulate the target-resolution images of one galaxy for all variants at once.
+
+    Parameters
+    ----------
+    image : ndarray (ny, nx)
+        High-resolution galaxy stamp (any size, need not be square), centred
+        on pixel (ny//2, nx//2); finite values (see :mod:`shera_dask.stamps`).
+    psf : ndarray (my, mx)
+        Its PSF on the same pixel scale, centred on (my//2, mx//2), unit sum.
+    target : TargetPSF
+        Target PSF, including the target pixel response; ``target.scale`` is
+        the output pixel scale.
+    jac : ndarray (..., 2, 2)
+        Observed -> intrinsic Jacobians, e.g. ``jacobians(shears, rotations)``.
+    pixel_scale : float
+        Input pixel scale in arcsec/pixel.
+    size : int
+        Output stamp side in target pixels; the galaxy centre lands on pixel size//2.
+    pseudo_deconvolve : bool
+        Pseudo-deconvolve the HST PSF (SHERA); False shears the PSF along (STEP2-like).
+    threshold, exponent : float
+        Parameters of the pseudo-deconvolution filter Y (paper eq. E:f).
+    band_limit_tol : float
+        Tolerance on |G_T| where Y < 1 - 1e-3.
+    wrap_margin : float or None
+        Target FWHMs of margin around the sheared input on the internal grid
+        (see :func:`internal_grid_size`); None: no internal grid, the stamp is
+        periodic (faster, with the wrap-around errors of SHERA and GalSim).
+
+    Returns
+    -------
+    Reconvolution
+        Images (..., size, size): the central part of the simulated sky,
+        computed on a periodic grid large enough that nothing wraps around
+        (:func:`internal_grid_size`); their total flux on that grid is
+        ``sum(image) / |det A|`` exactly, whatever the stamp truncation.
+        Plus band-limit diagnostics.
+    """
+    jac = np.asarray(jac, float)
+    lead = jac.shape[:-2]
+    grid = internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size,
+                              wrap_margin=wrap_margin)
+    # the output frequencies (aliases included) where the target PSF has power: nothing else is evaluated
+    k_all, gt_all = _output_frequencies_with_aliases(target, grid)
+    n_freq = grid * (grid // 2 + 1)
+    threshold_per_point = np.where(np.arange(len(gt_all)) < n_freq, GT_NEGLIGIBLE, ALIAS_POINT_NEGLIGIBLE)
+    needed = np.flatnonzero(np.abs(gt_all) > threshold_per_point)
+    k, gt = k_all[needed], gt_all[needed]
+    flat_jac = jac.reshape(-1, 2, 2)
+    det = np.abs(np.linalg.det(flat_jac))[:, None]
+    # variants that differ by quarter turns of the galaxy and of the output frame share their
+    # frequencies: they are read from the input stamps turned by an exact index permutation, at
+    # turned (permuted) output frequencies; a turn by 180 degrees is a complex conjugation
+    reps, rep_of, turns, frame_turns = rotation_classes(flat_jac)
+    lookup = _frame_turn_lookup(np.rint(k * (grid * target.scale / (2.0 * np.pi))), frame_turns)
+    if lookup is None:  # |G_T| without 90-degree symmetry: turn the galaxy only
+        reps, rep_of, turns = quarter_turn_classes(flat_jac)
+        frame_turns = np.zeros_like(turns)
+        lookup = {0: (np.arange(len(k)), np.zeros(len(k), bool))}
+    inv_t = np.linalg.inv(flat_jac[reps]).swapaxes(-1, -2)  # A^(-T), (U, 2, 2)
+    qx = (inv_t[:, 0, 0, None] * k[:, 0] + inv_t[:, 0, 1, None] * k[:, 1]) * pixel_scale  # (U, P) rad/pixel
+    qy = (inv_t[:, 1, 0, None] * k[:, 0] + inv_t[:, 1, 1, None] * k[:, 1]) * pixel_scale
+    used_turns = sorted(set((turns % 2).tolist()))
+    images_turned = [quarter_turned(image, t) for t in used_turns]
+    psfs_turned = [quarter_turned(psf, t) for t in used_turns] if pseudo_deconvolve else []
+    if image.size <= 4 * psf.size and psf.size <= 4 * image.size:
+        transforms = dtft_stack(images_turned + psfs_turned, qx, qy)  # (n_stamps, U, P)
+    else:  # very different sizes: padding the small stamp to the big one's FFT would cost more
+        transforms = np.concatenate([dtft_stack(images_turned, qx, qy)]
+                                    + ([dtft_stack(psfs_turned, qx, qy)] if psfs_turned else []))
+    slot = np.searchsorted(used_turns, turns % 2)[:, None]  # (V, 1)
+    points = np.stack([lookup[s][0] for s in frame_turns])  # (V, P)
+    conjugate = np.stack([lookup[s][1] for s in frame_turns]) ^ (turns >= 2)[:, None]
+
+    def gathered(offset):
+        values = transforms[offset + slot, rep_of[:, None], points]
+        return np.where(conjugate, np.conj(values), values)
+
+    img_q = gathered(0)  # (V, P)
+    y = None
+    if pseudo_deconvolve:
+        factor, y = _deconvolution_factor(gathered(len(used_turns)), threshold, exponent)
+        values = img_q * factor * (gt / det)
+    else:
+        values = img_q * (gt / det)
+    # fold the aliases onto the rfft grid: one bincount over (variant, grid frequency)
+    target_index = (np.arange(len(flat_jac))[:, None] * n_freq + (needed % n_freq)[None, :]).ravel()
+    total = len(flat_jac) * n_freq
+    spectrum = (np.bincount(target_index, values.real.ravel(), total)
+                + 1j * np.bincount(target_index, values.imag.ravel(), total)).reshape(lead + (grid, grid // 2 + 1))
+    full = np.fft.fftshift(np.fft.irfft2(spectrum, s=(grid, grid)), axes=(-2, -1))
+    start = grid // 2 - size // 2
+    images = full[..., start:start + size, start:start + size]
+
+    if y is None:
+        excess = np.full(lead, np.nan)
+        worst = np.full(lead + (2,), np.nan)
+    else:
+        short = np.where(y < BAND_LIMIT_Y, np.abs(gt), 0.0)  # (V, P)
+        idx = np.argmax(short, axis=-1) if short.shape[-1] else np.zeros(len(flat_jac), int)
+        excess = (np.take_along_axis(short, idx[:, None], axis=-1)[:, 0] if short.shape[-1]
+                  else np.zeros(len(flat_jac))).reshape(lead)
+        worst = np.where((excess > 0)[..., None], k[idx].reshape(lead + (2,)) if len(k) else np.nan, np.nan)
+    return Reconvolution(images=images, band_limit_excess=excess,
+                         band_limited=~(excess > band_limit_tol), worst_wavenumber=worst,
+                         input_flux=float(np.sum(image)), total_flux=full.sum(axis=(-2, -1)), grid_size=grid)

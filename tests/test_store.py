@@ -43,6 +43,13 @@ def test_layout_dims_coords_and_chunks(tmp_path):
     assert np.isnan(ds.noise_variance).all()                          # absent column -> NaN
     assert np.isnan(ds.e1).all() and not ds.completed.any()          # nothing written yet
     assert ds.attrs["seed"] == 3 and is_store(path)
+    # noiseless stamps: Blosc-LZ4 with byte shuffle; noisy stamps (incompressible) raw
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r")
+    assert [type(c).__name__ for c in group["noiseless"].compressors] == ["BloscCodec"]
+    assert group["noiseless"].compressors[0].shuffle.value == "shuffle"
+    assert group["noisy"].compressors == ()
 
 
 def test_region_writes_touch_only_their_chunk(tmp_path):

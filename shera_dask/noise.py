@@ -265,7 +265,7 @@ def add_noise_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise-correlation", choices=_CORRELATION, default=d.correlation,
                    help="input noise correlation: bundled COSMOS function or estimated per stamp")
     if not any("--seed" in a.option_strings for a in parser._actions):
-        g.add_argument("--seed", type=int, default=0, help="run seed for all random streams (default: 0)")
+        g.add_argument("--seed", type=int, default=0, help="run seed for all random streams")
 
 
 def noise_config_from_args(args: argparse.Namespace) -> NoiseConfig:

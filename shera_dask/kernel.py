@@ -27,9 +27,12 @@ comes from one inverse real FFT of size ``N_T``.
 
 Everything is vectorised over the variants (shear x rotation): the image
 and the PSF (and their exact quarter turns, for 90-degree rotations) are
-transformed at all variants' frequencies in one NUFFT call.  The result is
-cut from a periodic grid that holds the sheared input plus a margin, so
-nothing wraps around (:func:`internal_grid_size`).
+transformed at all variants' frequencies in one NUFFT call, and variants
+related by quarter turns of the galaxy and of the sky frame (opposite shears)
+share those frequencies (:func:`rotation_classes`).  One compiled pass
+(numba) then applies the deconvolution and the target PSF and folds the
+aliases onto the output spectra.  The result is cut from a periodic grid
+that holds the sheared input plus a margin (:func:`internal_grid_size`).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .psf import TargetPSF, output_frequencies
 
@@ -535,12 +539,13 @@ class _FrequencyPlan:
     n_freq: int               # rfft bins of the internal grid
     inv_t: np.ndarray         # (U, 2, 2) A^(-T) of the class representatives
     used_turns: list          # quarter turns (0 and/or 1) of the input stamps that are transformed
-    slot: np.ndarray          # (V, 1) position in used_turns of each variant's turn
+    slot: np.ndarray          # (V,) position in used_turns of each variant's turn
     rep_of: np.ndarray        # (V,) class of each variant
     points: np.ndarray        # (V, P) evaluated frequency each variant reads
     conjugate: np.ndarray     # (V, P) bool: read the complex conjugate
     gt_over_det: np.ndarray   # (V, P) G_T / |det A|
-    target_index: np.ndarray  # (V * P,) flat (variant, rfft bin) each value folds onto
+    abs_gt: np.ndarray        # (P,) |G_T|
+    bins: np.ndarray          # (P,) rfft bin (flat) each frequency folds onto (aliases share bins)
 
 
 #: frequency plans kept per target PSF (keyed by grid size and Jacobians; up to a few MB each)
@@ -580,20 +585,72 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
         k=k, gt=gt, n_freq=n_freq,
         inv_t=np.linalg.inv(flat_jac[reps]).swapaxes(-1, -2),
         used_turns=used_turns,
-        slot=np.searchsorted(used_turns, turns % 2)[:, None],
-        rep_of=rep_of,
-        points=np.stack([lookup[s][0] for s in frame_turns]),
+        slot=np.searchsorted(used_turns, turns % 2).astype(np.int64),
+        rep_of=np.asarray(rep_of, np.int64),
+        points=np.stack([lookup[s][0] for s in frame_turns]).astype(np.int64),
         conjugate=np.stack([lookup[s][1] for s in frame_turns]) ^ (turns >= 2)[:, None],
         gt_over_det=gt[None, :] / det,
-        target_index=(np.arange(len(flat_jac))[:, None] * n_freq + (needed % n_freq)[None, :]).ravel(),
+        abs_gt=np.abs(gt),
+        bins=(needed % n_freq).astype(np.int64),
     )
     for array in (plan.k, plan.gt, plan.inv_t, plan.slot, plan.rep_of, plan.points, plan.conjugate,
-                  plan.gt_over_det, plan.target_index):
+                  plan.gt_over_det, plan.abs_gt, plan.bins):
         array.flags.writeable = False
     if len(cache) >= PLAN_CACHE_PER_TARGET:
         cache.pop(next(iter(cache)))
     cache[key] = plan
     return plan
+
+
+@njit(cache=True, nogil=True)
+def _assembled_spectrum(transforms, n_image_slots, pseudo_deconvolve, slot, rep_of, points, conjugate,
+                        gt_over_det, abs_gt, bins, n_freq, threshold2, even_power, half_exponent, y_floor,
+                        band_limit_y):
+    """The output spectra from the stamps' transforms, in one pass over (variant, frequency).
+
+    For variant v and evaluated frequency p: read the image (and PSF) transform of v's class at
+    ``points[v, p]`` (conjugated where ``conjugate``), multiply by 1 / G_C (Y kept below ``y_floor``,
+    see :func:`_deconvolution_factor`) and by G_T / |det A|, and add it to rfft bin ``bins[p]``
+    (aliases of an analytic target share bins).  Also returns, per variant, the largest |G_T|
+    where Y < ``band_limit_y`` and its frequency index (the band-limit check).
+
+    Returns
+    -------
+    spectrum : ndarray (V, n_freq), complex
+    excess : ndarray (V,)
+    worst : ndarray (V,) of int
+    """
+    n_var, n_pts = points.shape
+    spectrum = np.zeros((n_var, n_freq), np.complex128)
+    excess = np.zeros(n_var)
+    worst = np.zeros(n_var, np.int64)
+    for v in range(n_var):
+        s = slot[v]
+        u = rep_of[v]
+        for p in range(n_pts):
+            j = points[v, p]
+            value = transforms[s, u, j]
+            flip = conjugate[v, p]
+            if flip:
+                value = value.conjugate()
+            if pseudo_deconvolve:
+                gc = transforms[n_image_slots + s, u, j]
+                if flip:
+                    gc = gc.conjugate()
+                power = gc.real * gc.real + gc.imag * gc.imag
+                if power > 0.0:
+                    ratio = threshold2 / power
+                    y = 1.0 / (1.0 + (ratio ** even_power if even_power > 0 else ratio ** half_exponent))
+                    scale = (1.0 if y > y_floor else y) / power
+                else:
+                    y = 0.0
+                    scale = 0.0
+                value = value * gc.conjugate() * scale
+                if y < band_limit_y and abs_gt[p] > excess[v]:
+                    excess[v] = abs_gt[p]
+                    worst[v] = p
+            spectrum[v, bins[p]] += value * gt_over_det[v, p]
+    return spectrum, excess, worst
 
 
 def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
@@ -656,34 +713,23 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         transforms = np.concatenate([dtft_stack(images_turned, qx, qy)]
                                     + ([dtft_stack(psfs_turned, qx, qy)] if psfs_turned else []))
 
-    def gathered(offset):
-        values = transforms[offset + plan.slot, plan.rep_of[:, None], plan.points]  # (V, P)
-        np.conjugate(values, out=values, where=plan.conjugate)
-        return values
-
-    values = gathered(0)
-    y = None
-    if pseudo_deconvolve:
-        factor, y = _deconvolution_factor(gathered(len(plan.used_turns)), threshold, exponent)
-        values *= factor
-    values *= plan.gt_over_det
-    # fold the aliases onto the rfft grid: one bincount over (variant, grid frequency)
-    total = len(flat_jac) * plan.n_freq
-    spectrum = (np.bincount(plan.target_index, values.real.ravel(), total)
-                + 1j * np.bincount(plan.target_index, values.imag.ravel(), total)).reshape(lead + (grid, grid // 2 + 1))
+    half = 0.5 * exponent
+    spectrum, excess, worst_index = _assembled_spectrum(
+        transforms, len(plan.used_turns), bool(pseudo_deconvolve), plan.slot, plan.rep_of, plan.points,
+        plan.conjugate, plan.gt_over_det, plan.abs_gt, plan.bins, plan.n_freq, float(threshold) ** 2,
+        int(half) if half == int(half) and half >= 1 else 0, float(half), Y_FLOOR, BAND_LIMIT_Y)
+    spectrum = spectrum.reshape(lead + (grid, grid // 2 + 1))
     full = np.fft.fftshift(np.fft.irfft2(spectrum, s=(grid, grid)), axes=(-2, -1))
     start = grid // 2 - size // 2
     images = full[..., start:start + size, start:start + size]
 
-    if y is None:
+    if not pseudo_deconvolve:
         excess = np.full(lead, np.nan)
         worst = np.full(lead + (2,), np.nan)
     else:
-        short = np.where(y < BAND_LIMIT_Y, np.abs(gt), 0.0)  # (V, P)
-        idx = np.argmax(short, axis=-1) if short.shape[-1] else np.zeros(len(flat_jac), int)
-        excess = (np.take_along_axis(short, idx[:, None], axis=-1)[:, 0] if short.shape[-1]
-                  else np.zeros(len(flat_jac))).reshape(lead)
-        worst = np.where((excess > 0)[..., None], k[idx].reshape(lead + (2,)) if len(k) else np.nan, np.nan)
+        excess = excess.reshape(lead)
+        worst = np.where((excess > 0)[..., None], k[worst_index].reshape(lead + (2,)) if len(k) else np.nan,
+                         np.nan)
     return Reconvolution(images=images, band_limit_excess=excess,
                          band_limited=~(excess > band_limit_tol), worst_wavenumber=worst,
                          input_flux=float(np.sum(image)), total_flux=full.sum(axis=(-2, -1)), grid_size=grid)

@@ -36,7 +36,6 @@ root attribute ``galaxy_flag_bits``.
 from __future__ import annotations
 
 import asyncio
-
 import json
 import shutil
 import warnings
@@ -166,28 +165,31 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
     return ds
 
 
-def _image_compressors(name: str):
-    """Codecs of the image arrays (None: zarr's default, zstd).
+def _compressors(name: str, batch_names) -> list | None:
+    """Codecs of an array (None: zarr's default, zstd).
 
     Measured on the bundled run: zstd stores noiseless float32 stamps at 91% of
     their size for 4.5 ms/MB; Blosc-LZ4 with byte shuffling at 73% for 2.2 ms/MB.
-    Noisy stamps do not compress (93% at best), so they are stored raw (0.6 ms/MB).
+    Noisy stamps do not compress (93% at best).  The other arrays a batch writes
+    are small (a 64-galaxy chunk of a measurement is 14 kB).  Both are stored
+    raw, so that :func:`write_region` can write their chunks directly.
     """
     from zarr.codecs import BloscCodec
 
     if name == "noiseless":
         return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
-    if name == "noisy":
+    if name in batch_names:
         return []
     return None
 
 
 def _encoding(ds, layout: StoreLayout) -> dict:
     enc = {}
+    batch_names = set(_variables(layout))
     for name, var in ds.variables.items():
         chunks = tuple(layout.batch_size if d == "galaxy" else ds.sizes[d] for d in var.dims)
         e: dict = {"chunks": chunks}
-        compressors = _image_compressors(name)
+        compressors = _compressors(name, batch_names)
         if compressors is not None:
             e["compressors"] = compressors
         if var.dtype.kind == "f":
@@ -276,33 +278,114 @@ def store_attrs(path: str | Path) -> dict:
         raise DataError(f"{str(path)!r} is not a readable Zarr store: {exc}") from None
 
 
+#: numpy dtypes of the zarr data types a raw chunk can hold (little-endian on disk)
+_RAW_DTYPES = {"float64": "<f8", "float32": "<f4", "uint32": "<u4", "int32": "<i4", "int64": "<i8",
+               "bool": "|b1"}
+_RAW_LAYOUTS: dict = {}
+
+
+@dataclass(frozen=True)
+class _RawChunks:
+    """An uncompressed, regularly chunked zarr v3 array: its chunks are plain files."""
+
+    shape: tuple
+    chunks: tuple
+    dtype: str
+    fill: object
+
+
+def _raw_chunks(path: Path, name: str) -> _RawChunks | None:
+    """The layout of array ``name`` if its chunks are raw little-endian bytes, else None (cached per process)."""
+    meta_path = path / name / "zarr.json"
+    try:
+        key = (str(meta_path.resolve()), meta_path.stat().st_mtime_ns)
+    except OSError:
+        return None
+    if key not in _RAW_LAYOUTS:
+        layout = None
+        try:
+            meta = json.loads(meta_path.read_text())
+            codecs = meta.get("codecs", [])
+            raw = (len(codecs) == 1 and codecs[0].get("name") == "bytes"
+                   and codecs[0].get("configuration", {}).get("endian", "little") == "little")
+            encoding = meta.get("chunk_key_encoding", {})
+            if (raw and meta.get("data_type") in _RAW_DTYPES and not meta.get("storage_transformers")
+                    and meta["chunk_grid"]["name"] == "regular" and encoding.get("name") == "default"
+                    and encoding.get("configuration", {}).get("separator", "/") == "/"):
+                shape = tuple(meta["shape"])
+                chunks = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
+                fill = meta.get("fill_value")
+                fill = np.nan if fill == "NaN" else fill
+                if chunks[1:] == shape[1:]:
+                    layout = _RawChunks(shape, chunks, _RAW_DTYPES[meta["data_type"]], fill)
+        except (OSError, ValueError, KeyError, TypeError):
+            layout = None
+        if len(_RAW_LAYOUTS) > 256:
+            _RAW_LAYOUTS.clear()
+        _RAW_LAYOUTS[key] = layout
+    return _RAW_LAYOUTS[key]
+
+
+def _write_raw_chunk(path: Path, name: str, layout: _RawChunks, start: int, value: np.ndarray) -> bool:
+    """Write ``value`` as the whole chunk starting at galaxy ``start``; False if it is not one whole chunk."""
+    n = value.shape[0]
+    if start % layout.chunks[0] or not (n == layout.chunks[0] or start + n == layout.shape[0]):
+        return False
+    chunk = np.full(layout.chunks, layout.fill, dtype=layout.dtype)  # an edge chunk is stored padded
+    chunk[:n] = value
+    target = path / name / "c" / str(start // layout.chunks[0])
+    for _ in layout.shape[1:]:
+        target = target / "0"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # a batch cut short before its `completed` record is written is recomputed, so no atomic rename
+    target.write_bytes(chunk.tobytes())
+    return True
+
+
 def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray]) -> None:
     """Write arrays whose first axis is ``galaxy`` at galaxies ``start:start+len``.
 
     The caller owns that region's chunks (one batch), so writes never overlap.
-    The arrays are written concurrently through zarr's asynchronous API (~40
-    sequential small writes cost ~5 ms per galaxy); ``completed`` (if given)
-    is written last, after everything else is on disk.
+    Raw (uncompressed) arrays whose region is one whole chunk are written as
+    chunk files directly: zarr-python costs ~1 ms per array write, ~45 ms per
+    batch, where the files take ~3 ms.  The others go concurrently through
+    zarr's asynchronous API.  ``completed`` (if given) is written last, after
+    everything else is on disk.
     """
     from zarr.api import asynchronous as azarr
     from zarr.core.sync import sync
 
-    async def write_all():
+    root = Path(path)
+
+    def check(name, value, shape):
+        if value.shape[1:] != tuple(shape[1:]) or start + value.shape[0] > shape[0]:
+            raise DataError(f"store array {name!r}: batch shape {value.shape} does not fit {tuple(shape)}")
+
+    def written_directly(name) -> bool:
+        layout = _raw_chunks(root, name)
+        if layout is None:
+            return False
+        value = np.asarray(arrays[name])
+        check(name, value, layout.shape)
+        return _write_raw_chunk(root, name, layout, start, value)
+
+    async def write_all(names):
         group = await azarr.open_group(store=str(path), mode="r+")
 
         async def write(name):
             value = np.asarray(arrays[name])
             target = await group.getitem(name)
-            if value.shape[1:] != target.shape[1:]:
-                raise DataError(f"store array {name!r}: batch shape {value.shape} does not fit {target.shape}")
+            check(name, value, target.shape)
             selection = (slice(start, start + value.shape[0]),) + (slice(None),) * (value.ndim - 1)
             await target.setitem(selection, value.astype(target.dtype, copy=False))
 
-        await asyncio.gather(*(write(name) for name in arrays if name != "completed"))
-        if "completed" in arrays:
-            await write("completed")
+        await asyncio.gather(*(write(name) for name in names))
 
-    sync(write_all())
+    rest = [name for name in arrays if name != "completed" and not written_directly(name)]
+    if rest:
+        sync(write_all(rest))
+    if "completed" in arrays and not written_directly("completed"):
+        sync(write_all(["completed"]))
 
 
 def completed_mask(path: str | Path) -> np.ndarray:

@@ -107,3 +107,41 @@ def test_prepare_output_rules(tmp_path):
 def test_open_results_refuses_other_things(tmp_path):
     with pytest.raises(DataError, match="not a shera-dask"):
         open_results(tmp_path)
+
+
+def test_direct_chunk_writes_equal_zarr_writes(tmp_path, monkeypatch):
+    """Raw arrays are written as chunk files without zarr: the same bytes on disk, edge chunk included."""
+    import zarr
+
+    from shera_dask import store as store_mod
+
+    layout = _layout(n=7, batch=3)
+    rng = np.random.default_rng(4)
+    batch = {name: (rng.normal(size=(1,) + _shape_of(layout, dims)[1:]) * 10).astype(dtype)
+             for name, (dims, dtype) in store_mod.batch_variables(layout).items()}
+    batch["completed"] = np.ones(1, bool)
+    direct, via_zarr = tmp_path / "direct.zarr", tmp_path / "zarr.zarr"
+    create_store(direct, layout)
+    create_store(via_zarr, layout)
+    calls = []
+    real = store_mod._write_raw_chunk
+    monkeypatch.setattr(store_mod, "_write_raw_chunk", lambda *a: calls.append(a[1]) or real(*a))
+    write_region(direct, 6, batch)  # the last, partial chunk (galaxy 6 of 0..6)
+    assert "noiseless" not in calls and {"e1", "noisy", "flag", "completed"} <= set(calls)
+    monkeypatch.setattr(store_mod, "_raw_chunks", lambda path, name: None)
+    write_region(via_zarr, 6, batch)
+    for name in batch:
+        a = zarr.open_group(str(direct), mode="r")[name]
+        b = zarr.open_group(str(via_zarr), mode="r")[name]
+        np.testing.assert_array_equal(a[:], b[:], err_msg=name)
+        np.testing.assert_array_equal(a[6:], batch[name], err_msg=name)
+        chunk = "c/2" + "/0" * (len(a.shape) - 1)
+        if name != "noiseless":
+            assert (direct / name / chunk).read_bytes() == (via_zarr / name / chunk).read_bytes(), name
+    np.testing.assert_array_equal(completed_mask(direct), [0, 0, 0, 0, 0, 0, 1])
+
+
+def _shape_of(layout, dims):
+    sizes = {"galaxy": layout.n_galaxies, "shear": len(layout.shears), "rotation": len(layout.rotations),
+             "realization": layout.realizations, "y": layout.stamp_size, "x": layout.stamp_size}
+    return tuple(sizes[d] for d in dims)

@@ -12,9 +12,11 @@ thread each).  Printed:
 * the extrapolated wall time of the paper's run, 17,706 galaxies x 56 images, on 2 workers
   (target <= 3 minutes), from the 2-worker throughput.
 
-Timings on a shared machine are noisy; the ratio is the robust number.
+Timings on a shared machine are noisy (the speed of this 2-core machine drifts by +-15% within
+minutes): with ``--repeat R`` (default 2) the three runs are repeated R times, interleaved, and the
+fastest run of each configuration is used (every run is printed).
 
-    python benchmarks/workflow_scaling.py [--galaxies 2000] [--batch-size K] [--keep DIR]
+    python benchmarks/workflow_scaling.py [--galaxies 2000] [--repeat 2] [--batch-size K] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -96,6 +98,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--galaxies", type=int, default=2000)
     parser.add_argument("--batch-size", type=int, default=None, help="galaxies per task (default: automatic)")
+    parser.add_argument("--repeat", type=int, default=2, help="interleaved repetitions; the fastest counts")
     parser.add_argument("--keep", default=None, help="folder for the stores (default: a temporary one, removed)")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = parser.parse_args(argv)
@@ -108,13 +111,16 @@ def main(argv=None) -> int:
     print(f"batch size {batch} galaxies per task")
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="shera-scaling-"))
     base.mkdir(parents=True, exist_ok=True)
-    results = {}
+    results, runs = {}, {}
     try:
-        for label, n, w in (("1 worker", args.galaxies, 1), ("2 workers", args.galaxies, 2),
-                            ("2 workers, quarter", max(args.galaxies // 4, 1), 2)):
+        for _, (label, n, w) in ((rep, case) for rep in range(max(args.repeat, 1)) for case in (
+                ("1 worker", args.galaxies, 1), ("2 workers", args.galaxies, 2),
+                ("2 workers, quarter", max(args.galaxies // 4, 1), 2))):
             t = time.perf_counter()
-            results[label] = one_run(n, w, batch, base / f"run-{n}-{w}.zarr")
-            r = results[label]
+            r = one_run(n, w, batch, base / f"run-{n}-{w}.zarr")
+            runs.setdefault(label, []).append(r)
+            if label not in results or r["galaxies_per_s"] > results[label]["galaxies_per_s"]:
+                results[label] = r
             print(f"{label:>20}: {n} galaxies x {r['images_per_galaxy']} images, compute {r['compute_s']:.1f} s "
                   f"-> {r['galaxies_per_s']:.2f} galaxies/s; peak worker RSS "
                   f"{', '.join(f'{m:.0f}' for m in r['peak_worker_rss_mb'])} MB; worker CPU "
@@ -127,9 +133,12 @@ def main(argv=None) -> int:
             shutil.rmtree(base, ignore_errors=True)
 
     one, two, small = results["1 worker"], results["2 workers"], results["2 workers, quarter"]
+    if args.repeat > 1:
+        print(f"\nfastest of {args.repeat} runs each: 1 worker {one['galaxies_per_s']:.2f}, 2 workers "
+              f"{two['galaxies_per_s']:.2f} galaxies/s")
     speedup = two["galaxies_per_s"] / one["galaxies_per_s"]
-    peak = max(two["peak_worker_rss_mb"])
-    peak_small = max(small["peak_worker_rss_mb"])
+    peak = max(max(r["peak_worker_rss_mb"]) for r in runs["2 workers"])
+    peak_small = max(max(r["peak_worker_rss_mb"]) for r in runs["2 workers, quarter"])
     paper_s = PAPER_GALAXIES / two["galaxies_per_s"]
     print()
     cpu_speedup = 2 * one["cpu_ms_per_galaxy"] / two["cpu_ms_per_galaxy"]
@@ -147,7 +156,7 @@ def main(argv=None) -> int:
           f"{paper_s:.0f} s = {paper_s / 60:.1f} min at the measured throughput, "
           f"{paper_cpu_s / 60:.1f} min with two free cores (target <= 3 min)")
     if args.json:
-        Path(args.json).write_text(json.dumps({"runs": results, "speedup": speedup, "cpu_speedup": cpu_speedup,
+        Path(args.json).write_text(json.dumps({"runs": runs, "fastest": results, "speedup": speedup, "cpu_speedup": cpu_speedup,
                                                "paper_run_s": paper_s, "paper_run_cpu_s": paper_cpu_s},
                                               indent=2))
     return 0

@@ -429,6 +429,7 @@ def job_script(config: ClusterConfig) -> str:
 # ------------------------------------------------------------------ clients
 
 def _local_cluster(config: ClusterConfig):
+    import dask
     from distributed import LocalCluster
 
     kwargs: dict[str, Any] = dict(
@@ -443,7 +444,11 @@ def _local_cluster(config: ClusterConfig):
     )
     if config.memory_limit is not None:
         kwargs["memory_limit"] = config.memory_limit
-    return LocalCluster(**kwargs)
+    # The workers' statistical profiler (a thread sampling every 10 ms) costs 3-7% of a worker's
+    # CPU time here and is seen only on the dashboard: keep it only where a dashboard runs.
+    # (The nanny hands this configuration to the worker processes it starts and restarts.)
+    with dask.config.set({"distributed.worker.profile.enabled": bool(config.dashboard and _bokeh_available())}):
+        return LocalCluster(**kwargs)
 
 
 def _bokeh_available() -> bool:

@@ -334,14 +334,15 @@ def quarter_turn_classes(jac: np.ndarray):
 def rotation_classes(jac: np.ndarray):
     """Group Jacobians that differ by quarter turns of the galaxy *and* of the sky frame.
 
-    If ``QT[t] A_v QT[s]^T = A_u`` exactly (``QT[t]`` the counter-clockwise
-    turn by ``90 t`` degrees), then ``q_v(k) = QT[t]^T q_u(QT[s] k)``:
+    If ``QT[t] A_v QT[s]^T = A_u`` (``QT[t]`` the counter-clockwise turn by
+    ``90 t`` degrees; equal to :data:`JACOBIAN_MATCH_DECIMALS` decimals), then
+    ``q_v(k) = QT[t]^T q_u(QT[s] k)``:
     variant v is variant u of the galaxy (and PSF) turned by ``90 t`` degrees,
     read at the output frequencies turned by ``90 s`` degrees -- a permutation
     of the same square frequency grid.  A shear and its opposite are related
     this way (``R(90) S(g) R(-90) = S(-g)``), so the 14 default shears x
-    rotations 0/90 need 7 sets of frequencies instead of 14.  Classes with
-    ``s = 0`` are those of :func:`quarter_turn_classes`; they are preferred.
+    rotations 0/90 need 7 sets of frequencies instead of 14.  Pure turns of
+    the galaxy (``s = 0``, as in :func:`quarter_turn_classes`) are preferred.
 
     Parameters
     ----------
@@ -393,6 +394,7 @@ def _frame_turn_lookup(k_int: np.ndarray, frame_turns):
     """
     k_int = np.asarray(k_int, np.int64)
     span = 2 * int(np.abs(k_int).max(initial=0)) + 3
+
     def encode(kk):
         return kk[:, 0] * span + kk[:, 1]
     keys = encode(k_int)
@@ -554,7 +556,7 @@ _PLANS_BY_TARGET: "weakref.WeakKeyDictionary[TargetPSF, dict]" = weakref.WeakKey
 
 
 def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _FrequencyPlan:
-    """The frequencies and variant classes of a kernel call, cached on the target PSF.
+    """The frequencies and variant classes of a kernel call, cached per target PSF.
 
     Everything here depends only on the target, the internal grid size and the
     Jacobians, which a workflow repeats for every galaxy with the same grid.

@@ -292,6 +292,12 @@ def _square(x):
     return x * x
 
 
+def _profiler_enabled():
+    import dask
+
+    return bool(dask.config.get("distributed.worker.profile.enabled"))
+
+
 def test_local_client_has_the_configured_workers_and_closes():
     cfg = ClusterConfig.from_dict({"workers": 2, "threads_per_worker": 1, "dashboard": False})
     with open_client(cfg, quiet=True) as client:
@@ -302,6 +308,8 @@ def test_local_client_has_the_configured_workers_and_closes():
         assert sum(client.gather(client.map(_square, range(10)))) == 285
         assert dashboard_link(client) is None
         assert describe(client) == "LocalCluster: 2 workers, 2 threads, dashboard off"
+        # no dashboard, no statistical profiler in the workers (it costs them 3-7% of their CPU time)
+        assert set(client.run(_profiler_enabled).values()) == {False}
         cluster = client.cluster
     assert client.status == "closed"
     assert cluster.status.name == "closed"

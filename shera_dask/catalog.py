@@ -213,21 +213,27 @@ def _stamp_from_hdul(hdul, index: int, path, bias: float = 0.0) -> np.ndarray:
     if data is None or getattr(data, "ndim", 0) != 2 or hasattr(hdu, "columns"):
         shape = None if data is None else getattr(data, "shape", None)
         raise DataError(f"{os.fspath(path)} HDU {index} is not a 2-D image (data shape {shape})")
-    # The cast comes first: an unsigned 16-bit pixel (stored as int16 + BZERO 32768) below the
-    # soft bias must become negative, not wrap around to ~65000.
-    image = np.array(data, dtype=np.float64, copy=True)
     header = hdu.header
-    if data.dtype.kind in "iu":
-        blank = header.get("BLANK")
-        if blank is not None:
-            image[np.asarray(data) == blank] = np.nan
-        bscale, bzero = float(header.get("BSCALE", 1.0)), float(header.get("BZERO", 0.0))
-        if bscale != 1.0:
-            image *= bscale
-        if bzero != 0.0:
-            image += bzero
+    image = _physical_values(data, header.get("BLANK") if data.dtype.kind in "iu" else None,
+                             float(header.get("BSCALE", 1.0)), float(header.get("BZERO", 0.0)))
     if bias:
         image -= float(bias)
+    return image
+
+
+def _physical_values(data: np.ndarray, blank, bscale: float, bzero: float) -> np.ndarray:
+    """Stored pixels as float64 physical values: BLANK (integer data) -> NaN, then ``bscale * x + bzero``.
+
+    The cast comes first: an unsigned 16-bit pixel (stored as int16 + BZERO 32768) below a
+    soft bias must become negative, not wrap around to ~65000.
+    """
+    image = np.array(data, dtype=np.float64, copy=True)
+    if blank is not None:
+        image[np.asarray(data) == blank] = np.nan
+    if bscale != 1.0:
+        image *= bscale
+    if bzero != 0.0:
+        image += bzero
     return image
 
 
@@ -315,15 +321,7 @@ def _read_pixels(path: str | os.PathLike, index: int, what: str) -> np.ndarray:
         data = np.fromfile(f, dtype=layout.dtype, count=count)
     if data.size != count:
         raise DataError(f"{os.fspath(path)} HDU {index} is truncated: {data.size} of {count} pixels")
-    data = data.reshape(layout.shape)
-    image = data.astype(np.float64)  # cast first: uint16 stored as int16 + BZERO must not wrap
-    if layout.blank is not None:
-        image[data == layout.blank] = np.nan
-    if layout.bscale != 1.0:
-        image *= layout.bscale
-    if layout.bzero != 0.0:
-        image += layout.bzero
-    return image
+    return _physical_values(data.reshape(layout.shape), layout.blank, layout.bscale, layout.bzero)
 
 
 def read_stamp(path: str | os.PathLike, hdu: int = 0, *, bias: float = 0.0) -> np.ndarray:

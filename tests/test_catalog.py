@@ -310,24 +310,31 @@ def test_direct_pixel_reads_equal_astropy_and_follow_rewritten_files(tmp_path):
     scaled.header["BSCALE"], scaled.header["BZERO"] = 0.5, 10.0
     blank = fits.ImageHDU(np.array([[1, 2], [-99, 4]], np.int32))
     blank.header["BLANK"] = -99
-    hdus = [fits.PrimaryHDU(rng.normal(size=(6, 4)).astype(">f4")), fits.ImageHDU(u16), scaled, blank,
+    fscaled = fits.ImageHDU(rng.normal(size=(4, 4)).astype(">f4"))
+    fscaled.header["BSCALE"], fscaled.header["BZERO"] = 2.0, -1.0
+    hdus = [fits.PrimaryHDU(rng.normal(size=(6, 4)).astype(">f4")), fits.ImageHDU(u16), scaled, blank, fscaled,
             fits.ImageHDU(rng.normal(size=(3, 3))), fits.CompImageHDU(rng.normal(size=(8, 8)).astype(np.float32)),
             fits.BinTableHDU.from_columns([fits.Column("a", "E", array=np.ones(3))])]
     path = tmp_path / "mixed.fits"
     fits.HDUList(hdus).writeto(path)
-    for index in range(6):
+    for index in range(7):
         with fits.open(path) as hdul:
             expected = np.asarray(hdul[index].data, np.float64)
         if index == 3:
             expected[1, 0] = np.nan
+        if index == 4:  # astropy scales float32 data in float32; the physical values in float64:
+            with fits.open(path, do_not_scale_image_data=True) as raw:
+                expected = 2.0 * raw[index].data.astype(np.float64) - 1.0
         got = cat_mod._read_pixels(path, index, "test file")
         assert got.dtype == np.float64
-        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_allclose(got, expected, rtol=1e-15, atol=0)
+        with fits.open(path, do_not_scale_image_data=True) as raw:  # the astropy path of read_stamp agrees
+            np.testing.assert_allclose(cat_mod._stamp_from_hdul(raw, index, path), expected, rtol=1e-15, atol=0)
     assert cat_mod._read_pixels(path, 1, "t")[0, :3].tolist() == [0.0, 1.0, 999.0]  # no uint16 wrap-around
-    with pytest.raises(DataError, match="HDU 6 is not a 2-D image"):
-        cat_mod._read_pixels(path, 6, "t")
-    with pytest.raises(DataError, match="has no HDU 7: it has 7 HDUs"):
+    with pytest.raises(DataError, match="HDU 7 is not a 2-D image"):
         cat_mod._read_pixels(path, 7, "t")
+    with pytest.raises(DataError, match="has no HDU 8: it has 8 HDUs"):
+        cat_mod._read_pixels(path, 8, "t")
     # a rewritten file is indexed again (size/modification time are part of the cache key)
     fits.HDUList([fits.PrimaryHDU(np.full((11, 3), 2.5))]).writeto(path, overwrite=True)
     os.utime(path, ns=(1, 1))

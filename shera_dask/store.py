@@ -316,7 +316,7 @@ def _raw_chunks(path: Path, name: str) -> _RawChunks | None:
                 chunks = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
                 fill = meta.get("fill_value")
                 fill = np.nan if fill == "NaN" else fill
-                if chunks[1:] == shape[1:]:
+                if chunks[1:] == shape[1:] and not isinstance(fill, str):  # other encoded fills: zarr's path
                     layout = _RawChunks(shape, chunks, _RAW_DTYPES[meta["data_type"]], fill)
         except (OSError, ValueError, KeyError, TypeError):
             layout = None

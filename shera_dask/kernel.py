@@ -300,38 +300,17 @@ def quarter_turn_classes(jac: np.ndarray):
 
     Variant v with ``A_v = R(-90 t) A_u`` is variant u applied to the galaxy
     (and its PSF) turned by ``90 t`` degrees, which is an exact permutation of
-    the stamp's pixels.  The comparison is exact: :func:`jacobians` builds
-    quarter turns from exact zeros and ones.
-
-    Parameters
-    ----------
-    jac : ndarray (V, 2, 2)
+    the stamp's pixels: :func:`rotation_classes` without turns of the frame.
 
     Returns
     -------
-    reps : ndarray (U,) of int
-        Indices of the representative Jacobians.
-    rep_of : ndarray (V,) of int
-        For each variant, the position in ``reps`` of its representative.
-    turns : ndarray (V,) of int
-        Quarter turns (0..3) to apply to the input stamps.
+    reps, rep_of, turns : ndarray
+        As for :func:`rotation_classes`.
     """
-    reps, rep_of, turns = [], np.zeros(len(jac), int), np.zeros(len(jac), int)
-    keys = {}
-    for v, a in enumerate(jac):
-        for t in range(4):
-            key = (_QUARTER_TURNS[t] @ a).tobytes()
-            if key in keys:
-                rep_of[v], turns[v] = keys[key], t
-                break
-        else:
-            keys[a.tobytes()] = len(reps)
-            rep_of[v] = len(reps)
-            reps.append(v)
-    return np.array(reps, int), rep_of, turns
+    return rotation_classes(jac, frame_turns=False)[:3]
 
 
-def rotation_classes(jac: np.ndarray):
+def rotation_classes(jac: np.ndarray, *, frame_turns: bool = True):
     """Group Jacobians that differ by quarter turns of the galaxy *and* of the sky frame.
 
     If ``QT[t] A_v QT[s]^T = A_u`` (``QT[t]`` the counter-clockwise turn by
@@ -347,6 +326,8 @@ def rotation_classes(jac: np.ndarray):
     Parameters
     ----------
     jac : ndarray (V, 2, 2)
+    frame_turns : bool
+        False: group by turns of the galaxy only (``s = 0``).
 
     Returns
     -------
@@ -366,13 +347,13 @@ def rotation_classes(jac: np.ndarray):
     candidates = np.round(np.einsum("tij,vjk,slk->vstil", _QUARTER_TURNS, jac, _QUARTER_TURNS),
                           JACOBIAN_MATCH_DECIMALS) + 0.0
     reps, keys = [], {}
-    rep_of, turns, frame_turns = (np.zeros(len(jac), int) for _ in range(3))
+    rep_of, turns, frame_of = (np.zeros(len(jac), int) for _ in range(3))
     for v in range(len(jac)):
-        for s in range(4):
+        for s in range(4 if frame_turns else 1):
             for t in range(4):
                 u = keys.get(candidates[v, s, t].tobytes())
                 if u is not None:
-                    rep_of[v], turns[v], frame_turns[v] = u, t, s
+                    rep_of[v], turns[v], frame_of[v] = u, t, s
                     break
             else:
                 continue
@@ -381,7 +362,7 @@ def rotation_classes(jac: np.ndarray):
             keys[candidates[v, 0, 0].tobytes()] = len(reps)
             rep_of[v] = len(reps)
             reps.append(v)
-    return np.array(reps, int), rep_of, turns, frame_turns
+    return np.array(reps, int), rep_of, turns, frame_of
 
 
 def _frame_turn_lookup(k_int: np.ndarray, frame_turns):

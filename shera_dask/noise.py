@@ -142,6 +142,11 @@ class NoiseConfig:
         Source of the input noise correlation function: the bundled COSMOS
         function scaled to the galaxy's NOISE_VARIANCE, or estimated from the
         stamp's empty pixels.
+    propagate : bool
+        Propagate the input's own noise through the kernel and store its
+        summary per galaxy and variant (``propagated_noise_variance``,
+        ``propagated_noise_power_max`` in the store) even without whitening,
+        which always propagates it.  Costs one extra NUFFT of the PSF per galaxy.
     """
 
     kind: str = "none"
@@ -154,6 +159,7 @@ class NoiseConfig:
     on_shortfall: str = "raise"
     padding: str = "zero"
     correlation: str = "cosmos"
+    propagate: bool = False
 
     def __post_init__(self):
         self.validate()
@@ -179,8 +185,9 @@ class NoiseConfig:
             bad("realizations", "must be an integer")
         if self.realizations < (0 if self.kind == "none" else 1):
             bad("realizations", "must be >= 1 when noise is added")
-        if not isinstance(self.whiten, (bool, np.bool_)):
-            bad("whiten", "must be true or false")
+        for key in ("whiten", "propagate"):
+            if not isinstance(getattr(self, key), (bool, np.bool_)):
+                bad(key, "must be true or false")
         if self.on_shortfall not in _SHORTFALL:
             bad("on_shortfall", f"must be one of {', '.join(_SHORTFALL)}")
         if self.padding not in _PADDING:

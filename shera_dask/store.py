@@ -115,6 +115,8 @@ def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype
                                    np.dtype("uint32") if key == "flag" else np.dtype("float64"))
     out["band_limit_excess"] = (img, np.dtype("float64"))
     out["edge_ratio"] = (img, np.dtype("float64"))
+    out["propagated_noise_variance"] = (img, np.dtype("float64"))
+    out["propagated_noise_power_max"] = (img, np.dtype("float64"))
     out["r_half"] = (("galaxy",), np.dtype("float64"))
     out["counts"] = (("galaxy",), np.dtype("float64"))
     out["ideal_size"] = (("galaxy",), np.dtype("int32"))

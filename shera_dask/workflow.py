@@ -184,7 +184,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     -------
     dict with ``noiseless`` (S, R, N, N) float32, ``noisy`` (S, R, n, N, N)
     float32 or None, measurements ``m`` (dict of (S, R, 1 + n) arrays), kernel
-    diagnostics, ``counts``, ``r_half``, ``ideal_size`` and ``flag``.
+    diagnostics, ``counts``, ``r_half``, ``ideal_size``, ``flag`` and, when
+    the input noise is propagated (``noise.whiten`` or ``noise.propagate``),
+    ``propagated_noise_variance`` / ``propagated_noise_power_max`` (S, R).
     """
     from . import stamps
     from .kernel import reconvolve, transfer_function
@@ -200,7 +202,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
 
     image = galaxy.image
     correlation = None
-    if noise.padding == "noise" or noise.whiten:
+    if noise.padding == "noise" or noise.whiten or noise.propagate:
         if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
             correlation = _unit_cosmos_correlation() * galaxy.noise_variance
     if noise.padding == "noise":
@@ -235,25 +237,35 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
 
     stack = noiseless.astype(np.float64)[:, :, None]
     out["noisy"] = None
-    if noise.kind != "none" and noise.realizations > 0:
-        from .noise import noise_realizations, propagated_noise_power, whitening_shortfall
+    power = None
+    if noise.whiten or noise.propagate:
+        from .noise import correlation_from_pixels, noise_summary, propagated_noise_power
 
         try:
+            if correlation is None:
+                correlation = correlation_from_pixels(galaxy.image)
+            tf, qx, qy, _ = transfer_function(galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale,
+                                              size=size, pseudo_deconvolve=config.pseudo_deconvolve)
+            # stationary input noise covering the output footprint: the output stamp is a cut-out
+            # of the kernel's internal grid, not the periodic grid of the stamp's own size
+            power = propagated_noise_power(correlation, tf, qx, qy, flux_scale=scale)
+            summary = noise_summary(power)
+            out["propagated_noise_variance"] = summary["noise_variance"]
+            out["propagated_noise_power_max"] = summary["noise_power_max"]
+        except SheraError:
+            flag |= GALAXY_FLAGS["NOISE_ERROR"]
             power = None
-            if noise.whiten:
-                if correlation is None:
-                    from .noise import correlation_from_pixels
+    if noise.kind != "none" and noise.realizations > 0:
+        from .noise import noise_realizations, whitening_shortfall
 
-                    correlation = correlation_from_pixels(galaxy.image)
-                tf, qx, qy, _ = transfer_function(galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale,
-                                                  size=size, pseudo_deconvolve=config.pseudo_deconvolve)
-                # stationary input noise covering the output footprint: the output stamp is a cut-out
-                # of the kernel's internal grid, not the periodic grid of the stamp's own size
-                power = propagated_noise_power(correlation, tf, qx, qy, flux_scale=scale)
+        try:
+            if noise.whiten:
+                if power is None:
+                    raise InputError("the propagated input noise could not be computed")
                 if noise.on_shortfall == "flag" and np.any(whitening_shortfall(power, noise.pixel_variance) > 0):
                     flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened as far as possible
             noisy = noise_realizations(stack[:, :, 0], noise, seed=config.seed, galaxy_id=galaxy.ident,
-                                       propagated_power=power).astype(np.float32)
+                                       propagated_power=power if noise.whiten else None).astype(np.float32)
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             noisy = np.full(noiseless.shape[:2] + (noise.realizations,) + noiseless.shape[2:], np.nan,
@@ -280,7 +292,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
             arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
     if realizations:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
-    for key in ("band_limit_excess", "edge_ratio"):
+    for key in ("band_limit_excess", "edge_ratio", "propagated_noise_variance", "propagated_noise_power_max"):
         arrays[key] = np.full((n, S, R), np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
@@ -338,6 +350,9 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             continue
         arrays["noiseless"][k] = res["noiseless"]
         arrays["edge_ratio"][k] = res["edge_ratio"]
+        for key in ("propagated_noise_variance", "propagated_noise_power_max"):
+            if key in res:
+                arrays[key][k] = res[key]
         for key in MEASUREMENT_KEYS:
             value = np.asarray(res["m"][key])
             arrays[key][k] = value[:, :, 0]

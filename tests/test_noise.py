@@ -22,7 +22,7 @@ from shera_dask.errors import ConfigError, InputError
 def test_config_from_dict_roundtrip_and_variance():
     cfg = N.NoiseConfig.from_dict({"kind": "sky", "sky": 100, "gain": 4.0, "dark_variance": 2.0,
                                    "realizations": 3, "whiten": True, "on_shortfall": "flag",
-                                   "padding": "noise"})
+                                   "padding": "noise", "propagate": True})
     assert cfg.pixel_variance == pytest.approx(100 / 4.0 + 2.0)
     assert N.NoiseConfig.from_dict(cfg.to_dict()) == cfg
     assert N.NoiseConfig.from_dict(None).kind == "none"
@@ -38,6 +38,7 @@ def test_config_from_dict_roundtrip_and_variance():
     ({"kind": "white", "variance": 1.0, "realizations": 0}, "noise.realizations"),
     ({"kind": "white", "variance": 1.0, "realizations": 2.5}, "noise.realizations"),
     ({"kind": "white", "variance": 1.0, "whiten": "maybe"}, "noise.whiten"),
+    ({"kind": "none", "propagate": "yes"}, "noise.propagate"),
     ({"kind": "none", "whiten": True}, "noise.whiten"),
     ({"kind": "white", "variance": 1.0, "on_shortfall": "ignore"}, "noise.on_shortfall"),
     ({"kind": "white", "variance": 1.0, "padding": "mirror"}, "noise.padding"),

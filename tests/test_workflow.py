@@ -338,6 +338,41 @@ def test_whitening_below_the_propagated_noise_is_flagged(client2, tmp_path):
     assert summary.flag_counts["NOISE_ERROR"] == 2
 
 
+def test_propagated_cosmos_noise_is_stored_per_galaxy_and_variant(client2, tmp_path):
+    """noise.propagate: the summary of the COSMOS noise carried through the kernel, per (galaxy, shear, rotation),
+    equal to noise_summary(propagated_noise_power(...)) computed here for each galaxy; NaN without it."""
+    from shera_dask import kernel
+    from shera_dask import noise as N
+    from shera_dask.catalog import open_catalog
+
+    cfg = _config(tmp_path, "prop.zarr", galaxies=3, batch_size=2,
+                  noise={"kind": "white", "variance": 0.4, "realizations": 1, "propagate": True})
+    workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    assert ds.propagated_noise_variance.dims == ("galaxy", "shear", "rotation")
+    cat = open_catalog("bundled")
+    target = cfg.target_psf()
+    jac = kernel.jacobians(np.asarray(cfg.shears, float), np.asarray(cfg.rotations, float))
+    for i in range(3):
+        gal = cat.galaxy(int(ds.catalog_index[i]))
+        scale = float(ds.counts[i]) / gal.image.sum()
+        T, qx, qy, _ = kernel.transfer_function(gal.psf, target, jac, pixel_scale=gal.pixel_scale,
+                                                size=cfg.target.stamp_size)
+        power = N.propagated_noise_power(N.cosmos_correlation(float(gal.noise_variance)), T, qx, qy,
+                                         flux_scale=scale)
+        expect = N.noise_summary(power)
+        np.testing.assert_allclose(ds.propagated_noise_variance[i].values, expect["noise_variance"], rtol=1e-10)
+        np.testing.assert_allclose(ds.propagated_noise_power_max[i].values, expect["noise_power_max"], rtol=1e-10)
+        assert (ds.propagated_noise_variance[i].values > 0).all()
+    # the noisy images are unchanged by storing the summary (same seeds, white noise on top)
+    plain = _config(tmp_path, "plain.zarr", galaxies=3, batch_size=2,
+                    noise={"kind": "white", "variance": 0.4, "realizations": 1})
+    workflow.run(plain, client=client2, progress=False)
+    other = xr.open_zarr(plain.out)
+    np.testing.assert_array_equal(other.noisy.values, ds.noisy.values)
+    assert np.isnan(other.propagated_noise_variance.values).all()
+
+
 def test_run_rows_repeat_and_limit():
     rows = workflow.run_rows(RunConfig.from_dict({"repeat": 3, "galaxies": 250}), 107)
     np.testing.assert_array_equal(rows, np.arange(250) % 107)

@@ -459,7 +459,10 @@ def load_config(path: str | Path | None = None, *, base: dict | None = None, **o
             cluster = data.get("cluster") or {}
             if isinstance(cluster, str):
                 cluster = {"kind": cluster}
-            data["cluster"] = {**cluster, key.split(".", 1)[1]: value}
+            name = key.split(".", 1)[1]
+            # a fixed job count and adaptive bounds exclude each other: overriding one drops the other
+            drop = {"jobs": ("min_jobs", "max_jobs"), "min_jobs": ("jobs",), "max_jobs": ("jobs",)}.get(name, ())
+            data["cluster"] = {**{k: v for k, v in cluster.items() if k not in drop}, name: value}
         else:
             data[key] = value
     return RunConfig.from_dict(data)

@@ -326,6 +326,22 @@ def test_run_parser_defaults():
     assert args.config is None and args.out is None and not args.resume and args.func is not None
 
 
+def test_run_job_flags_override_the_cluster_section():
+    """--jobs / --min-jobs --max-jobs replace the YAML's job settings (fixed and adaptive exclude each other)."""
+    from shera_dask.cli import build_parser
+    from shera_dask.commands.run import config_from_args
+
+    parse = build_parser().parse_args
+    slurm = str(REPO / "workflows" / "slurm.yaml")
+    assert config_from_args(parse(["run", slurm])).cluster["jobs"] == 4
+    adaptive = config_from_args(parse(["run", slurm, "--min-jobs", "1", "--max-jobs", "6"])).cluster_config()
+    assert (adaptive.jobs, adaptive.min_jobs, adaptive.max_jobs) == (None, 1, 6)
+    fixed = config_from_args(parse(["run", "--cluster", "pbs", "--jobs", "3"])).cluster_config()
+    assert (fixed.kind, fixed.jobs, fixed.min_jobs) == ("pbs", 3, None)
+    with pytest.raises(SystemExit):  # argparse: not both
+        parse(["run", "--jobs", "2", "--min-jobs", "1"])
+
+
 def test_whitening_below_the_propagated_noise_is_flagged(client2, tmp_path):
     # the COSMOS noise propagated to the target grid has ~1.8e-3 counts^2 per pixel for these
     # galaxies; asking for white noise of 1e-6 cannot be met: flagged, run completes

@@ -30,6 +30,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--cluster", default=None, metavar="local|ADDRESS|slurm|...",
                         help="where to run: a local cluster, a scheduler address (tcp://HOST:PORT) "
                              "or a batch system (dask-jobqueue)")
+    jobs = parser.add_mutually_exclusive_group()
+    jobs.add_argument("--jobs", type=int, default=None, metavar="N",
+                      help="batch jobs to submit (with --cluster slurm|pbs|...)")
+    jobs.add_argument("--min-jobs", type=int, default=None, metavar="N",
+                      help="adaptive scaling: at least N batch jobs (with --max-jobs)")
+    parser.add_argument("--max-jobs", type=int, default=None, metavar="N",
+                        help="adaptive scaling: at most N batch jobs (with --min-jobs)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true",
                       help="complete an interrupted run's store (without CONFIG.yaml: the configuration "
@@ -41,8 +48,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..config import load_config
     from ..workflow import run
+
+    summary = run(config_from_args(args), resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
+    print(summary)
+    return 0
+
+
+def config_from_args(args: argparse.Namespace):
+    """The run's :class:`~shera_dask.config.RunConfig`: the YAML file (or the store's record, or the
+    defaults) with the command-line flags on top."""
+    from ..config import load_config
 
     base = None
     if args.resume and args.config is None:
@@ -54,15 +70,13 @@ def main(args: argparse.Namespace) -> int:
         out = args.out or DEFAULT_OUT
         if is_store(out):
             base = json.loads(store_attrs(out)["config"])
-    config = load_config(
+    return load_config(
         args.config,
         base=base,
         out=args.out if base is None else out,
         seed=args.seed,
         batch_size=args.batch_size,
         galaxies=args.galaxies,
-        **{"cluster.kind": args.cluster, "cluster.workers": args.workers},
+        **{"cluster.kind": args.cluster, "cluster.workers": args.workers, "cluster.jobs": args.jobs,
+           "cluster.min_jobs": args.min_jobs, "cluster.max_jobs": args.max_jobs},
     )
-    summary = run(config, resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
-    print(summary)
-    return 0

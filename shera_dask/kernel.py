@@ -210,21 +210,9 @@ def pseudo_deconvolution_filter(psf_ft, threshold: float = PD_THRESHOLD, exponen
 
 
 def _filter_from_power(power: np.ndarray, threshold: float, exponent: float) -> np.ndarray:
-    """Y from |G_C|^2; an even integer exponent is raised by repeated squaring (no pow())."""
+    """Y from |G_C|^2 (0 where G_C = 0)."""
     with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        ratio = threshold**2 / power  # |c / G_C|^2
-        half = 0.5 * exponent
-        if half == int(half) and 1 <= half <= 64:
-            n, result, base = int(half), None, ratio
-            while n:
-                if n & 1:
-                    result = base if result is None else result * base
-                n >>= 1
-                if n:
-                    base = base * base
-        else:
-            result = ratio**half
-        y = 1.0 / (1.0 + result)
+        y = 1.0 / (1.0 + (threshold**2 / power) ** (0.5 * exponent))
     y[power == 0] = 0.0
     return y
 
@@ -518,7 +506,6 @@ class _FrequencyPlan:
     """What a kernel call needs besides the stamps: the evaluated frequencies and variant classes."""
 
     k: np.ndarray             # (P, 2) output frequencies (aliases included) where G_T has power, rad/arcsec
-    gt: np.ndarray            # (P,) G_T there
     n_freq: int               # rfft bins of the internal grid
     inv_t: np.ndarray         # (U, 2, 2) A^(-T) of the class representatives
     used_turns: list          # quarter turns (0 and/or 1) of the input stamps that are transformed
@@ -565,7 +552,7 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
         lookup = {0: (np.arange(len(k)), np.zeros(len(k), bool))}
     used_turns = sorted(set((turns % 2).tolist()))
     plan = _FrequencyPlan(
-        k=k, gt=gt, n_freq=n_freq,
+        k=k, n_freq=n_freq,
         inv_t=np.linalg.inv(flat_jac[reps]).swapaxes(-1, -2),
         used_turns=used_turns,
         slot=np.searchsorted(used_turns, turns % 2).astype(np.int64),
@@ -576,7 +563,7 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
         abs_gt=np.abs(gt),
         bins=(needed % n_freq).astype(np.int64),
     )
-    for array in (plan.k, plan.gt, plan.inv_t, plan.slot, plan.rep_of, plan.points, plan.conjugate,
+    for array in (plan.k, plan.inv_t, plan.slot, plan.rep_of, plan.points, plan.conjugate,
                   plan.gt_over_det, plan.abs_gt, plan.bins):
         array.flags.writeable = False
     if len(cache) >= PLAN_CACHE_PER_TARGET:
@@ -685,7 +672,7 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
                               wrap_margin=wrap_margin)
     flat_jac = jac.reshape(-1, 2, 2)
     plan = _frequency_plan(target, grid, flat_jac)
-    k, gt = plan.k, plan.gt
+    k = plan.k
     qx = (plan.inv_t[:, 0, 0, None] * k[:, 0] + plan.inv_t[:, 0, 1, None] * k[:, 1]) * pixel_scale  # (U, P)
     qy = (plan.inv_t[:, 1, 0, None] * k[:, 0] + plan.inv_t[:, 1, 1, None] * k[:, 1]) * pixel_scale
     images_turned = [quarter_turned(image, t) for t in plan.used_turns]

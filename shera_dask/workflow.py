@@ -57,6 +57,8 @@ NOT_SIMULATED = 1 << 31
 #: AB magnitude of 1 count/s in ACS/WFC F814W: the COSMOS stamps' unit (catalogue MAG =
 #: 25.937 - 2.5 log10(stamp_flux) for the bundled COSMOS galaxies); used only when a galaxy has no MAG
 HST_F814W_ZEROPOINT = 25.937
+#: store variables of the propagated input noise (per galaxy and variant) <- keys of noise.noise_summary
+PROPAGATED_NOISE = {"propagated_noise_variance": "noise_variance", "propagated_noise_power_max": "noise_power_max"}
 #: sentinel "variant" of the random stream used for noise padding of the input stamp
 PADDING_STREAM = 2**32 - 1
 
@@ -250,8 +252,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
             # of the kernel's internal grid, not the periodic grid of the stamp's own size
             power = propagated_noise_power(correlation, tf, qx, qy, flux_scale=scale)
             summary = noise_summary(power)
-            out["propagated_noise_variance"] = summary["noise_variance"]
-            out["propagated_noise_power_max"] = summary["noise_power_max"]
+            out.update({name: summary[key] for name, key in PROPAGATED_NOISE.items()})
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             power = None
@@ -292,7 +293,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
             arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
     if realizations:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
-    for key in ("band_limit_excess", "edge_ratio", "propagated_noise_variance", "propagated_noise_power_max"):
+    for key in ("band_limit_excess", "edge_ratio", *PROPAGATED_NOISE):
         arrays[key] = np.full((n, S, R), np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
@@ -350,7 +351,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             continue
         arrays["noiseless"][k] = res["noiseless"]
         arrays["edge_ratio"][k] = res["edge_ratio"]
-        for key in ("propagated_noise_variance", "propagated_noise_power_max"):
+        for key in PROPAGATED_NOISE:
             if key in res:
                 arrays[key][k] = res[key]
         for key in MEASUREMENT_KEYS:

@@ -19,11 +19,13 @@ Here nothing is interpolated.  ``H`` is band-limited by ``G_T``, so only the
 ``N_T x N_T`` frequencies of the output stamp are needed.  At each of them
 ``I_C(q)`` and ``G_C(q)`` are the discrete-time Fourier transforms of the
 *finite* input stamps, evaluated at the sheared, off-grid frequency ``q``
-with a type-2 non-uniform FFT (finufft) to ~1e-13 relative accuracy.  The
-DTFT of a finite stamp is the transform of that stamp zero-padded to
-infinity, so no explicit padding is needed at all: the input FFT is only as
-large as the stamp (times finufft's oversampling).  The output stamp then
-comes from one inverse real FFT of size ``N_T``.
+with a type-2 non-uniform FFT (finufft) to ~1e-9 relative accuracy
+(:data:`NUFFT_EPS`).  The DTFT of a finite stamp is the transform of that
+stamp zero-padded to infinity, so no explicit padding is needed at all: the
+input FFT is only as large as the stamp (times finufft's oversampling).  The
+output stamp then comes from one inverse real DFT: an FFT of the internal
+grid, or, where its side has a large prime factor, direct sums at the
+stamp's own pixels only.
 
 Everything is vectorised over the variants (shear x rotation): the image
 and the PSF (and their exact quarter turns, for 90-degree rotations) are
@@ -37,6 +39,7 @@ that holds the sheared input plus a margin (:func:`internal_grid_size`).
 
 from __future__ import annotations
 
+import functools
 import threading
 import weakref
 from dataclasses import dataclass
@@ -396,10 +399,11 @@ def quarter_turned(stamp: np.ndarray, turns: int) -> np.ndarray:
     if turns == 0:
         return stamp
     ny, nx = stamp.shape
-    padded = np.pad(stamp, ((0, 1 - ny % 2), (0, 1 - nx % 2)))
-    # pad to a square with the centre kept (rectangular stamps turn into their transpose shape)
-    n = max(padded.shape)
-    sq = np.pad(padded, (((n - padded.shape[0]) // 2,) * 2, ((n - padded.shape[1]) // 2,) * 2))
+    # odd sides, then a square with the centre kept (rectangular stamps turn into their transpose shape)
+    n = max(ny + 1 - ny % 2, nx + 1 - nx % 2)
+    sq = np.zeros((n, n), stamp.dtype)
+    y0, x0 = n // 2 - ny // 2, n // 2 - nx // 2
+    sq[y0:y0 + ny, x0:x0 + nx] = stamp
     return np.rot90(sq, k=-turns)
 
 
@@ -573,16 +577,49 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
 
 
 @njit(cache=True, nogil=True)
-def _assembled_spectrum(transforms, n_image_slots, pseudo_deconvolve, slot, rep_of, points, conjugate,
-                        gt_over_det, abs_gt, bins, n_freq, threshold2, even_power, half_exponent, y_floor,
-                        band_limit_y):
-    """The output spectra from the stamps' transforms, in one pass over (variant, frequency).
+def _deconvolved_transforms(transforms, n_image_slots, threshold2, even_power, half_exponent, y_floor):
+    """The images' transforms divided by G_C, and the filter Y, per (stamp turn, class, frequency).
 
-    For variant v and evaluated frequency p: read the image (and PSF) transform of v's class at
-    ``points[v, p]`` (conjugated where ``conjugate``), multiply by 1 / G_C (Y kept below ``y_floor``,
-    see :func:`_deconvolution_factor`) and by G_T / |det A|, and add it to rfft bin ``bins[p]``
-    (aliases of an analytic target share bins).  Also returns, per variant, the largest |G_T|
-    where Y < ``band_limit_y`` and its frequency index (the band-limit check).
+    ``transforms[:n_image_slots]`` are the image transforms, the rest the PSF's at the same
+    frequencies.  The division is 1 / G_C with Y kept below ``y_floor`` (see
+    :func:`_deconvolution_factor`); it depends only on |G_C|, so the variants that read a
+    frequency conjugated share it (conj(I) conj(conj G) = conj(I conj G), exactly).
+
+    Returns
+    -------
+    deconvolved : ndarray (n_image_slots, U, P), complex
+    y : ndarray (n_image_slots, U, P)
+    """
+    n_slots, n_rep, n_pts = n_image_slots, transforms.shape[1], transforms.shape[2]
+    deconvolved = np.empty((n_slots, n_rep, n_pts), np.complex128)
+    filt = np.empty((n_slots, n_rep, n_pts))
+    for s in range(n_slots):
+        for u in range(n_rep):
+            for j in range(n_pts):
+                gc = transforms[n_image_slots + s, u, j]
+                power = gc.real * gc.real + gc.imag * gc.imag
+                if power > 0.0:
+                    ratio = threshold2 / power
+                    y = 1.0 / (1.0 + (ratio ** even_power if even_power > 0 else ratio ** half_exponent))
+                    scale = (1.0 if y > y_floor else y) / power
+                else:
+                    y = 0.0
+                    scale = 0.0
+                deconvolved[s, u, j] = transforms[s, u, j] * gc.conjugate() * scale
+                filt[s, u, j] = y
+    return deconvolved, filt
+
+
+@njit(cache=True, nogil=True)
+def _assembled_spectrum(values, filt, check_band_limit, slot, rep_of, points, conjugate, gt_over_det, abs_gt,
+                        bins, n_freq, band_limit_y):
+    """The output spectra from the (deconvolved) transforms, in one pass over (variant, frequency).
+
+    For variant v and evaluated frequency p: read ``values`` of v's stamp turn and class at
+    ``points[v, p]`` (conjugated where ``conjugate``), multiply by G_T / |det A| and add it to rfft
+    bin ``bins[p]`` (aliases of an analytic target share bins).  With ``check_band_limit``, also
+    returns per variant the largest |G_T| where the filter ``filt`` < ``band_limit_y`` and its
+    frequency index (the band-limit check).
 
     Returns
     -------
@@ -599,28 +636,60 @@ def _assembled_spectrum(transforms, n_image_slots, pseudo_deconvolve, slot, rep_
         u = rep_of[v]
         for p in range(n_pts):
             j = points[v, p]
-            value = transforms[s, u, j]
-            flip = conjugate[v, p]
-            if flip:
+            value = values[s, u, j]
+            if conjugate[v, p]:
                 value = value.conjugate()
-            if pseudo_deconvolve:
-                gc = transforms[n_image_slots + s, u, j]
-                if flip:
-                    gc = gc.conjugate()
-                power = gc.real * gc.real + gc.imag * gc.imag
-                if power > 0.0:
-                    ratio = threshold2 / power
-                    y = 1.0 / (1.0 + (ratio ** even_power if even_power > 0 else ratio ** half_exponent))
-                    scale = (1.0 if y > y_floor else y) / power
-                else:
-                    y = 0.0
-                    scale = 0.0
-                value = value * gc.conjugate() * scale
-                if y < band_limit_y and abs_gt[p] > excess[v]:
-                    excess[v] = abs_gt[p]
-                    worst[v] = p
+            if check_band_limit and filt[s, u, j] < band_limit_y and abs_gt[p] > excess[v]:
+                excess[v] = abs_gt[p]
+                worst[v] = p
             spectrum[v, bins[p]] += value * gt_over_det[v, p]
     return spectrum, excess, worst
+
+
+#: grids whose sides have no prime factor above this are inverted with an FFT; others (e.g. a prime
+#: side, where pocketfft's generic pass is O(n^2) per line) by direct sums at the stamp's pixels only
+FFT_FRIENDLY_PRIME = 7
+
+
+def _largest_prime_factor(n: int) -> int:
+    n, p, largest = int(n), 2, 1
+    while p * p <= n:
+        while n % p == 0:
+            n //= p
+            largest = p
+        p += 1
+    return max(largest, n) if n > 1 else largest
+
+
+@functools.lru_cache(maxsize=64)
+def _inverse_dft_matrices(grid: int, size: int):
+    """Matrices of the inverse real DFT of a ``grid``-periodic spectrum at the stamp's pixels only.
+
+    Returns ``ey`` (size, grid) complex and ``cx``, ``sx`` (grid//2+1, size) real such that the
+    stamp is ``(ey @ S).real @ cx - (ey @ S).imag @ sx`` for an rfft-layout spectrum ``S``:
+    the central ``size`` x ``size`` pixels of ``fftshift(irfft2(S))`` (odd ``grid``).
+    """
+    offsets = np.arange(size) - size // 2
+    ky = np.fft.fftfreq(grid) * grid
+    ey = np.exp(2j * np.pi * np.outer(offsets, ky) / grid) / grid
+    kx = np.arange(grid // 2 + 1)
+    weight = np.where(kx == 0, 1.0, 2.0) / grid  # the half plane stands for both halves
+    phase = 2.0 * np.pi * np.outer(kx, offsets) / grid
+    matrices = ey, np.cos(phase) * weight[:, None], np.sin(phase) * weight[:, None]
+    for m in matrices:
+        m.flags.writeable = False  # cached: shared by every call with this grid and size
+    return matrices
+
+
+def _stamps_from_spectra(spectrum: np.ndarray, grid: int, size: int) -> np.ndarray:
+    """The central ``size`` x ``size`` pixels of the images with rfft spectra ``spectrum`` (..., grid, grid//2+1)."""
+    if size == grid or _largest_prime_factor(grid) <= FFT_FRIENDLY_PRIME:
+        full = np.fft.fftshift(np.fft.irfft2(spectrum, s=(grid, grid)), axes=(-2, -1))
+        start = grid // 2 - size // 2
+        return full[..., start:start + size, start:start + size]
+    ey, cx, sx = _inverse_dft_matrices(grid, size)
+    rows = ey @ spectrum
+    return rows.real @ cx - rows.imag @ sx
 
 
 def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
@@ -683,15 +752,21 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         transforms = np.concatenate([dtft_stack(images_turned, qx, qy)]
                                     + ([dtft_stack(psfs_turned, qx, qy)] if psfs_turned else []))
 
-    half = 0.5 * exponent
+    n_slots = len(plan.used_turns)
+    if pseudo_deconvolve:
+        half = 0.5 * exponent
+        values, filt = _deconvolved_transforms(transforms, n_slots, float(threshold) ** 2,
+                                               int(half) if half == int(half) and half >= 1 else 0, float(half),
+                                               Y_FLOOR)
+    else:
+        values, filt = transforms[:n_slots], np.ones((1, 1, 1))
     spectrum, excess, worst_index = _assembled_spectrum(
-        transforms, len(plan.used_turns), bool(pseudo_deconvolve), plan.slot, plan.rep_of, plan.points,
-        plan.conjugate, plan.gt_over_det, plan.abs_gt, plan.bins, plan.n_freq, float(threshold) ** 2,
-        int(half) if half == int(half) and half >= 1 else 0, float(half), Y_FLOOR, BAND_LIMIT_Y)
+        values, filt, bool(pseudo_deconvolve), plan.slot, plan.rep_of, plan.points, plan.conjugate,
+        plan.gt_over_det, plan.abs_gt, plan.bins, plan.n_freq, BAND_LIMIT_Y)
     spectrum = spectrum.reshape(lead + (grid, grid // 2 + 1))
-    full = np.fft.fftshift(np.fft.irfft2(spectrum, s=(grid, grid)), axes=(-2, -1))
-    start = grid // 2 - size // 2
-    images = full[..., start:start + size, start:start + size]
+    images = _stamps_from_spectra(spectrum, grid, size)
+    # the image's sum over the whole periodic grid is its zero-frequency bin
+    total_flux = spectrum[..., 0, 0].real.copy()
 
     if not pseudo_deconvolve:
         excess = np.full(lead, np.nan)
@@ -702,4 +777,4 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
                          np.nan)
     return Reconvolution(images=images, band_limit_excess=excess,
                          band_limited=~(excess > band_limit_tol), worst_wavenumber=worst,
-                         input_flux=float(np.sum(image)), total_flux=full.sum(axis=(-2, -1)), grid_size=grid)
+                         input_flux=float(np.sum(image)), total_flux=total_flux, grid_size=grid)

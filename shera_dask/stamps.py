@@ -96,16 +96,21 @@ def fwhm_from_moments(image: np.ndarray, iterations: int = 30) -> float:
     """
     img = np.asarray(image, float)
     x0, y0 = centroid(img)
-    ys, xs = np.indices(img.shape)
-    r2 = (xs - x0) ** 2 + (ys - y0) ** 2
+    # a circular Gaussian weight is separable: every sum below is a pair of matrix-vector products
+    dx2 = (np.arange(img.shape[1]) - x0) ** 2
+    dy2 = (np.arange(img.shape[0]) - y0) ** 2
     pos = np.clip(img, 0.0, None)
-    sigma2 = max((pos * r2).sum() / max(pos.sum(), 1e-300) / 2.0, 0.25)
+    pos_total = pos.sum()
+    pos_r2 = pos.sum(axis=0) @ dx2 + pos.sum(axis=1) @ dy2
+    sigma2 = max(pos_r2 / max(pos_total, 1e-300) / 2.0, 0.25)
     for _ in range(iterations):
-        w = img * np.exp(-0.5 * r2 / sigma2)
-        total = w.sum()
+        wx, wy = np.exp(-0.5 * dx2 / sigma2), np.exp(-0.5 * dy2 / sigma2)
+        rows = img @ wx  # (ny,): each row weighted along x
+        total = wy @ rows
         if not total > 0:
             break
-        new = (w * r2).sum() / total  # = 2 sigma^2 sigma_w^2 / (sigma^2 + sigma_w^2) for a Gaussian
+        # sum of w r^2 = sum w (dx^2 + dy^2); = 2 sigma^2 sigma_w^2 / (sigma^2 + sigma_w^2) for a Gaussian
+        new = (wy @ (img @ (wx * dx2)) + (wy * dy2) @ rows) / total
         sigma2 = max(new, 1e-6)
     return float(FWHM_PER_SIGMA * np.sqrt(sigma2))
 

@@ -376,7 +376,18 @@ def jobqueue_kwargs(config: ClusterConfig) -> dict:
     scheduler_options.setdefault("dashboard_address", ":0")
     scheduler_options.setdefault("dashboard", config.dashboard)
     kwargs["scheduler_options"] = scheduler_options
+    if not config.dashboard:
+        # as on local clusters (see _local_cluster): without a dashboard nobody sees the workers'
+        # profiler, which costs 3-7% of their CPU time; a prologue from the Dask configuration is kept
+        prologue = kwargs.get("job_script_prologue")
+        if prologue is None:
+            prologue = dask.config.get(f"jobqueue.{config.kind}.job-script-prologue", default=None) or []
+        kwargs["job_script_prologue"] = [*prologue, NO_WORKER_PROFILER]
     return kwargs
+
+
+#: the job-script line that turns the workers' statistical profiler off
+NO_WORKER_PROFILER = "export DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False"
 
 
 def _jobqueue_cluster(config: ClusterConfig, kwargs: dict | None = None):

@@ -20,6 +20,7 @@ from shera_dask.cli import main
 from shera_dask.cluster import (
     DEPRECATED_OPTIONS,
     JOBQUEUE_KINDS,
+    NO_WORKER_PROFILER,
     ClusterConfig,
     dashboard_link,
     describe,
@@ -173,7 +174,7 @@ def test_job_scripts_render_the_configured_options(kind):
         assert MEMORY <= found < 1.08 * MEMORY, (match.group(1), script)
     # the prologue runs before the worker, which gets processes, threads, interface and directory
     worker = next(i for i, line in enumerate(lines) if "distributed.cli.dask_worker" in line)
-    for line in COMMON["job_script_prologue"]:
+    for line in COMMON["job_script_prologue"] + [NO_WORKER_PROFILER]:
         assert lines.index(line) < worker
     command = lines[worker]
     assert "--nworkers 2" in command and "--nthreads 2" in command  # 4 cores / 2 processes
@@ -194,7 +195,8 @@ def test_htcondor_job_script_has_disk_memory_cores_and_prologue():
     assert "MY.DaskWorkerMemory = 8000000000" in script
     assert "MY.DaskWorkerDisk = 2000000000" in script
     assert '+AccountingGroup = "group_astro.user"' in script and "requirements = HasAVX2" in script
-    assert re.search(r"module load python/3\.11; \S+ -m distributed\.cli\.dask_worker", script)
+    assert re.search(r"module load python/3\.11; " + re.escape(NO_WORKER_PROFILER) + r"; \S+ -m distributed\.cli\.dask_worker",
+                     script)
 
 
 def test_options_override_the_dask_configuration_which_fills_the_rest():
@@ -211,6 +213,21 @@ def test_options_override_the_dask_configuration_which_fills_the_rest():
     assert "#SBATCH -p fromrun" in script and "fromdask" not in script
     assert "#SBATCH --cpus-per-task=3" in script and "#SBATCH -t 04:00:00" in script
     assert "#SBATCH --constraint=haswell" in script
+
+
+def test_workers_profile_only_where_a_dashboard_runs():
+    options = {"cores": 2, "memory": "4GB"}
+    with_dashboard = job_script({"kind": "slurm", "options": options, "dashboard": True})
+    assert NO_WORKER_PROFILER not in with_dashboard
+    # without a dashboard the line is added, after a prologue from the Dask configuration
+    with dask.config.set({"jobqueue.slurm.job-script-prologue": ["module load python"]}):
+        lines = job_script({"kind": "slurm", "options": options, "dashboard": False}).splitlines()
+    assert lines.index("module load python") < lines.index(NO_WORKER_PROFILER)
+    assert lines.index(NO_WORKER_PROFILER) < next(
+        i for i, line in enumerate(lines) if "distributed.cli.dask_worker" in line)
+    # the variable is what Dask reads for distributed.worker.profile.enabled
+    name, value = NO_WORKER_PROFILER.split()[1].split("=")
+    assert dask.config.collect(paths=[], env={name: value})["distributed"]["worker"]["profile"]["enabled"] is False
 
 
 def test_dask_jobqueue_environment_variables_are_read(monkeypatch):

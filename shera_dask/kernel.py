@@ -667,13 +667,14 @@ def _inverse_dft_matrices(grid: int, size: int):
 
     Returns ``ey`` (size, grid) complex and ``cx``, ``sx`` (grid//2+1, size) real such that the
     stamp is ``(ey @ S).real @ cx - (ey @ S).imag @ sx`` for an rfft-layout spectrum ``S``:
-    the central ``size`` x ``size`` pixels of ``fftshift(irfft2(S))`` (odd ``grid``).
+    the central ``size`` x ``size`` pixels of ``fftshift(irfft2(S))``.
     """
     offsets = np.arange(size) - size // 2
     ky = np.fft.fftfreq(grid) * grid
     ey = np.exp(2j * np.pi * np.outer(offsets, ky) / grid) / grid
     kx = np.arange(grid // 2 + 1)
-    weight = np.where(kx == 0, 1.0, 2.0) / grid  # the half plane stands for both halves
+    # the half plane stands for both halves, except the zero and (even grids) Nyquist columns
+    weight = np.where((kx == 0) | (2 * kx == grid), 1.0, 2.0) / grid
     phase = 2.0 * np.pi * np.outer(kx, offsets) / grid
     matrices = ey, np.cos(phase) * weight[:, None], np.sin(phase) * weight[:, None]
     for m in matrices:

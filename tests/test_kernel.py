@@ -193,7 +193,7 @@ def test_output_flux_is_exact_whatever_the_truncation():
     assert (res.images.sum(axis=(-2, -1)) < res.total_flux).all()  # a 9-pixel stamp misses the wings
 
 
-@pytest.mark.parametrize("grid, size", [(43, 29), (43, 43), (45, 31), (121, 81), (37, 1)])
+@pytest.mark.parametrize("grid, size", [(43, 29), (43, 43), (45, 31), (121, 81), (37, 1), (44, 30), (22, 21)])
 def test_stamps_from_spectra_are_the_centre_of_the_inverse_fft(grid, size):
     """Both inversion paths (FFT on smooth sides, direct sums at the stamp's pixels on others) agree."""
     rng = np.random.default_rng(grid + size)
@@ -204,7 +204,7 @@ def test_stamps_from_spectra_are_the_centre_of_the_inverse_fft(grid, size):
     got = kernel._stamps_from_spectra(spectra, grid, size)
     assert got.shape == (3, 2, size, size)
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * np.abs(images).max())
-    assert kernel._largest_prime_factor(grid) == {43: 43, 45: 5, 121: 11, 37: 37}[grid]
+    assert kernel._largest_prime_factor(grid) == {43: 43, 45: 5, 121: 11, 37: 37, 44: 11, 22: 11}[grid]
 
 
 def test_internal_grid_holds_the_sheared_input_and_the_psf():

@@ -209,15 +209,7 @@ def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
 
 def pseudo_deconvolution_filter(psf_ft, threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT):
     """The filter Y(k) = 1 / (1 + |threshold / G_C(k)|^exponent) (paper eq. E:f); 0 where G_C = 0."""
-    return _filter_from_power(np.real(psf_ft) ** 2 + np.imag(psf_ft) ** 2, threshold, exponent)
-
-
-def _filter_from_power(power: np.ndarray, threshold: float, exponent: float) -> np.ndarray:
-    """Y from |G_C|^2 (0 where G_C = 0)."""
-    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        y = 1.0 / (1.0 + (threshold**2 / power) ** (0.5 * exponent))
-    y[power == 0] = 0.0
-    return y
+    return _deconvolution_factor(psf_ft, threshold, exponent)[1]
 
 
 @dataclass
@@ -490,19 +482,49 @@ def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pi
     return gt * factor / det, qx, qy, y
 
 
-def _deconvolution_factor(gc: np.ndarray, threshold: float, exponent: float):
+def _deconvolution_factor(gc, threshold: float, exponent: float):
     """T(q) / Y(q) = 1 / G_C(q) with T = Y / G_C, undoing Y only where it is not vanishingly small.
 
     Where Y < :data:`Y_FLOOR` the pseudo-deconvolution kernel T is kept as it
     is; there G_T must already be negligible, which the band-limit check verifies.
-    Returns the factor and Y.
+
+    Parameters
+    ----------
+    gc : array_like, complex
+        The HST PSF's transform G_C at the frequencies of interest (any shape).
+
+    Returns
+    -------
+    factor : ndarray, complex, shape of ``gc``
+        1 / G_C (times Y where Y < :data:`Y_FLOOR`; 0 where G_C = 0).
+    y : ndarray, shape of ``gc``
+        The filter Y (0 where G_C = 0).
     """
-    power = gc.real**2 + gc.imag**2
-    y = _filter_from_power(power, threshold, exponent)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.where(y > Y_FLOOR, 1.0, y) / power  # 1 / |G_C|^2 (times Y below the floor)
-    scale[power == 0] = 0.0
-    return np.conj(gc) * scale, y
+    gc = np.asarray(gc, np.complex128)
+    half = 0.5 * exponent
+    even_power = int(half) if half == int(half) and half >= 1 else 0
+    factor, y = _deconvolution_factor_flat(gc.ravel(), float(threshold) ** 2, even_power, float(half), Y_FLOOR)
+    return factor.reshape(gc.shape), y.reshape(gc.shape)
+
+
+@njit(cache=True, nogil=True)
+def _deconvolution_factor_flat(gc, threshold2, even_power, half_exponent, y_floor):
+    """:func:`_deconvolution_factor` on a flat array (``threshold2`` = threshold^2; the power
+    |threshold / G_C|^exponent as ``(threshold2 / |G_C|^2) ** even_power`` when exponent / 2 is an integer)."""
+    factor = np.empty(gc.shape[0], np.complex128)
+    filt = np.empty(gc.shape[0])
+    for j in range(gc.shape[0]):
+        power = gc[j].real * gc[j].real + gc[j].imag * gc[j].imag
+        if power > 0.0:
+            ratio = threshold2 / power
+            y = 1.0 / (1.0 + (ratio ** even_power if even_power > 0 else ratio ** half_exponent))
+            scale = (1.0 if y > y_floor else y) / power  # 1 / |G_C|^2 (times Y below the floor)
+        else:
+            y = 0.0
+            scale = 0.0
+        factor[j] = gc[j].conjugate() * scale
+        filt[j] = y
+    return factor, filt
 
 
 @dataclass(frozen=True)
@@ -577,45 +599,12 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
 
 
 @njit(cache=True, nogil=True)
-def _deconvolved_transforms(transforms, n_image_slots, threshold2, even_power, half_exponent, y_floor):
-    """The images' transforms divided by G_C, and the filter Y, per (stamp turn, class, frequency).
-
-    ``transforms[:n_image_slots]`` are the image transforms, the rest the PSF's at the same
-    frequencies.  The division is 1 / G_C with Y kept below ``y_floor`` (see
-    :func:`_deconvolution_factor`); it depends only on |G_C|, so the variants that read a
-    frequency conjugated share it (conj(I) conj(conj G) = conj(I conj G), exactly).
-
-    Returns
-    -------
-    deconvolved : ndarray (n_image_slots, U, P), complex
-    y : ndarray (n_image_slots, U, P)
-    """
-    n_slots, n_rep, n_pts = n_image_slots, transforms.shape[1], transforms.shape[2]
-    deconvolved = np.empty((n_slots, n_rep, n_pts), np.complex128)
-    filt = np.empty((n_slots, n_rep, n_pts))
-    for s in range(n_slots):
-        for u in range(n_rep):
-            for j in range(n_pts):
-                gc = transforms[n_image_slots + s, u, j]
-                power = gc.real * gc.real + gc.imag * gc.imag
-                if power > 0.0:
-                    ratio = threshold2 / power
-                    y = 1.0 / (1.0 + (ratio ** even_power if even_power > 0 else ratio ** half_exponent))
-                    scale = (1.0 if y > y_floor else y) / power
-                else:
-                    y = 0.0
-                    scale = 0.0
-                deconvolved[s, u, j] = transforms[s, u, j] * gc.conjugate() * scale
-                filt[s, u, j] = y
-    return deconvolved, filt
-
-
-@njit(cache=True, nogil=True)
 def _assembled_spectrum(values, filt, check_band_limit, slot, rep_of, points, conjugate, gt_over_det, abs_gt,
                         bins, n_freq, band_limit_y):
     """The output spectra from the (deconvolved) transforms, in one pass over (variant, frequency).
 
-    For variant v and evaluated frequency p: read ``values`` of v's stamp turn and class at
+    For variant v and evaluated frequency p: read ``values`` (the image transforms, divided by G_C
+    with :func:`_deconvolution_factor`) of v's stamp turn and class at
     ``points[v, p]`` (conjugated where ``conjugate``), multiply by G_T / |det A| and add it to rfft
     bin ``bins[p]`` (aliases of an analytic target share bins).  With ``check_band_limit``, also
     returns per variant the largest |G_T| where the filter ``filt`` < ``band_limit_y`` and its
@@ -755,10 +744,10 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
 
     n_slots = len(plan.used_turns)
     if pseudo_deconvolve:
-        half = 0.5 * exponent
-        values, filt = _deconvolved_transforms(transforms, n_slots, float(threshold) ** 2,
-                                               int(half) if half == int(half) and half >= 1 else 0, float(half),
-                                               Y_FLOOR)
+        # per (stamp turn, class, frequency): the variants that read a frequency conjugated share it,
+        # since the factor depends on G_C only through conj(G_C) / |G_C|^2
+        factor, filt = _deconvolution_factor(transforms[n_slots:], threshold, exponent)
+        values = transforms[:n_slots] * factor
     else:
         values, filt = transforms[:n_slots], np.ones((1, 1, 1))
     spectrum, excess, worst_index = _assembled_spectrum(

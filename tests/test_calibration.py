@@ -11,6 +11,8 @@ from shera_dask import store
 from shera_dask.cli import main
 from shera_dask.errors import DataError, InputError
 
+from extras import require
+
 M_TRUE, C_TRUE = -0.02, 3e-4
 
 
@@ -372,7 +374,7 @@ REAL_CUTS = cal.Cuts.noiseless(r2_min=0.15)
 @pytest.fixture(scope="module")
 def real_runs(tmp_path_factory):
     """Noiseless runs of all 107 bundled galaxies, measured by the native and by the galsim backend."""
-    pytest.importorskip("galsim")
+    require("galsim")
     from shera_dask import workflow
     from shera_dask.cluster import ClusterConfig, open_client
     from shera_dask.config import RunConfig

@@ -30,7 +30,9 @@ from shera_dask.cluster import (
 )
 from shera_dask.errors import ConfigError, SheraError
 
-pytest.importorskip("dask_jobqueue")
+from extras import require  # noqa: E402
+
+require("dask_jobqueue")
 
 
 # ------------------------------------------------------------ configuration

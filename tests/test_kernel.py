@@ -67,8 +67,10 @@ def test_transfer_function_is_the_kernel():
     tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=grid)
     rfft = np.fft.rfft2(np.fft.ifftshift(res.images, axes=(-2, -1)))
     predicted = (tf * kernel.dtft(image, qx, qy)).sum(axis=-3)
-    # (the kernel skips frequencies where |G_T| < GT_NEGLIGIBLE, and aliases below ALIAS_POINT_NEGLIGIBLE)
-    assert np.abs(rfft - predicted).max() < 1e-8 * np.abs(predicted).max()
+    # (the kernel skips frequencies where |G_T| < GT_NEGLIGIBLE, and aliases below ALIAS_POINT_NEGLIGIBLE):
+    # measured 5.6e-10 of the largest coefficient, bound ~3.6x that
+    worst = np.abs(rfft - predicted).max() / np.abs(predicted).max()
+    assert worst < 2e-9, f"max |rfft - predicted| = {worst:.2e} of the largest coefficient (measured 5.6e-10)"
 
 
 def test_quarter_turn_classes_and_turned_stamps():

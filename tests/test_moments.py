@@ -11,7 +11,9 @@ import pytest
 from shera_dask.errors import InputError
 from shera_dask.moments import FLAGS, FLAG_DOC, KEYS, measure, measure_arrays
 
-galsim = pytest.importorskip("galsim")
+from extras import require
+
+galsim = require("galsim")
 
 
 def _draw(obj, size, method="auto"):
@@ -61,35 +63,46 @@ def _gaussian_pair(sigma_gal=2.5, e=(0.3, -0.2), sigma_psf=1.8, e_psf=(0.05, 0.0
 
 
 def _check_against_galsim(groups):
+    """Native vs galsim.hsm on a sample; bounds ~2x the worst measured on the 600-image sample.
+
+    README: ~1e-7 in e and sigma, ~1e-5 in e_corr.  Measured (seed 2024, 600 images; the 90-image
+    samples are 2-5x better): |de| 9.0e-7, |dx0|, |dy0| 1.4e-6, sigma and flux 8.3e-7 relative,
+    |de_corr| max 2.5e-5 (99th percentile 1.2e-6), |dR2| 2.1e-7, sigma_e 8.9e-7 relative.
+    """
     nat_all, ref_all = [], []
     for imgs, psfs, sky in groups:
         nat_all.append(measure_arrays(imgs, psfs, sky_variance=sky))
         ref_all.append(measure_arrays(imgs, psfs, sky_variance=sky, method="galsim"))
     nat = {k: np.concatenate([r[k] for r in nat_all]) for k in KEYS}
     ref = {k: np.concatenate([r[k] for r in ref_all]) for k in KEYS}
-    g_ok, n_ok = ref["flag"] == 0, nat["flag"] == 0
+    g_ok = ref["flag"] == 0
     assert g_ok.sum() >= 80
-    assert np.mean(g_ok != n_ok) <= 0.01
-    both = g_ok & n_ok
-    for k in ("e1", "e2", "x0", "y0"):
-        assert np.max(np.abs(nat[k][both] - ref[k][both])) < 1e-5, k
+    # flagged exactly where galsim.hsm fails, for the same reason (the failure modes themselves are
+    # exercised by test_every_failure_mode_is_flagged_like_galsim)
+    np.testing.assert_array_equal(nat["flag"], ref["flag"])
+    both = g_ok
+    for k, tol in (("e1", 2e-6), ("e2", 2e-6), ("x0", 3e-6), ("y0", 3e-6)):
+        d = np.max(np.abs(nat[k][both] - ref[k][both]))
+        assert d < tol, (k, d)
     for k in ("sigma", "flux"):
-        assert np.max(np.abs(nat[k][both] / ref[k][both] - 1)) < 1e-5, k
-    # the failure reasons agree too, not only whether an image failed
-    assert np.mean(nat["flag"] != ref["flag"]) <= 0.01
-    for k in ("e1_corr", "e2_corr", "R2"):
+        d = np.max(np.abs(nat[k][both] / ref[k][both] - 1))
+        assert d < 2e-6, (k, d)
+    for k in ("e1_corr", "e2_corr"):
         d = np.abs(nat[k][both] - ref[k][both])
-        assert np.mean(d < 1e-4) >= 0.99, (k, np.sort(d)[-5:])
+        assert d.max() < 5e-5 and np.percentile(d, 99) < 3e-6, (k, np.sort(d)[-5:])
+    d = np.abs(nat["R2"][both] - ref["R2"][both])
+    assert d.max() < 5e-7, ("R2", d.max())
     noisy = both & (ref["sigma_e"] > 0)
     assert noisy.sum() > 30
-    assert np.percentile(np.abs(nat["sigma_e"][noisy] / ref["sigma_e"][noisy] - 1), 99) < 1e-4
+    d = np.abs(nat["sigma_e"][noisy] / ref["sigma_e"][noisy] - 1)
+    assert d.max() < 2e-6, ("sigma_e", d.max())
     # the sample covers what it claims
     assert ref["R2"][g_ok].min() < 0.3 and ref["R2"][g_ok].max() > 0.85
     assert np.hypot(ref["e1"], ref["e2"])[g_ok].max() > 0.5
 
 
 def test_matches_galsim_hsm_on_sersic_sample():
-    """e, sigma to 1e-5 and e_corr, R2 to 1e-4 of galsim.hsm; the same images fail."""
+    """e, sigma to 2e-6 and e_corr to 5e-5 (99%: 3e-6) of galsim.hsm; the same images fail."""
     _check_against_galsim(_sersic_sample(seed=11, n_per_size=30))
 
 
@@ -189,13 +202,15 @@ def test_gaussian_moments_and_correction_are_exact():
     np.testing.assert_allclose(r["Mxy"], c[0, 1], atol=3e-6 * np.trace(c))
     np.testing.assert_allclose(r["sigma"], np.linalg.det(c) ** 0.25, rtol=3e-6)
     t = c[0, 0] + c[1, 1]
-    np.testing.assert_allclose([r["e1"], r["e2"]], [(c[0, 0] - c[1, 1]) / t, 2 * c[0, 1] / t], atol=3e-6)
+    # e is a ratio of moments: its convergence error cancels (measured 3e-8; bound 5x)
+    np.testing.assert_allclose([r["e1"], r["e2"]], [(c[0, 0] - c[1, 1]) / t, 2 * c[0, 1] / t], atol=1.5e-7)
     np.testing.assert_allclose(r["flux"], 1e3, rtol=3e-6)
     np.testing.assert_allclose([r["x0"], r["y0"]], [23.5, 23.5], atol=1e-7)   # true centre of 48 px
-    # PSF correction recovers the intrinsic distortion and the resolution
-    np.testing.assert_allclose([r["e1_corr"], r["e2_corr"]], [e1, e2], atol=2e-5)
+    # PSF correction recovers the intrinsic distortion and the resolution (measured 6.2e-8 in e_corr
+    # and 3.9e-7 in R2, a convergence-level error; bounds 5x)
+    np.testing.assert_allclose([r["e1_corr"], r["e2_corr"]], [e1, e2], atol=3e-7)
     tp = np.trace(cov(sp, 0.05, 0.02))
-    np.testing.assert_allclose(r["R2"], 1 - tp / t, atol=1e-5)
+    np.testing.assert_allclose(r["R2"], 1 - tp / t, atol=2e-6)
 
 
 def test_noise_quantities():
@@ -215,8 +230,9 @@ def test_stack_equals_images_one_by_one():
     for i in range(len(imgs)):
         one = measure_arrays(imgs[i], psfs[i], sky_variance=sky[i])
         assert one["flag"] == stack["flag"][i]
+        # the same arithmetic per image: measured 8e-16 apart (rounding of the batched sums)
         for k in ("e1", "e2", "sigma", "e1_corr", "e2_corr", "R2"):
-            np.testing.assert_allclose(one[k], stack[k][i], rtol=0, atol=1e-7, err_msg=k)
+            np.testing.assert_allclose(one[k], stack[k][i], rtol=0, atol=1e-14, err_msg=k)
 
 
 # --------------------------------------------------------------------------- interface

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-pytest.importorskip("matplotlib")
+from extras import require
+
+require("matplotlib")
 import matplotlib.image as mpimg  # noqa: E402
 
 from shera_dask import calibration as cal, plots, store  # noqa: E402

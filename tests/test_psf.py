@@ -6,7 +6,9 @@ import pytest
 from shera_dask import psf as P
 from shera_dask.errors import ConfigError, InputError
 
-galsim = pytest.importorskip("galsim")
+from extras import require
+
+galsim = require("galsim")
 
 
 @pytest.mark.parametrize("make, reference", [

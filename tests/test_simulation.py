@@ -11,6 +11,7 @@ from shera_dask.errors import BandLimitError, InputError
 from shera_dask.psf import KolmogorovPSF
 
 from analytic import gaussian_stamp, rotation
+from extras import require
 
 SHEARS = [(0.0, 0.0), (0.05, 0.0), (0.0, -0.05), (0.03, 0.03), (-0.02, 0.045)]
 ROTATIONS = [0.0, 90.0, 33.0]
@@ -19,7 +20,11 @@ ROTATIONS = [0.0, 90.0, 33.0]
 @pytest.mark.parametrize("pseudo_deconvolve", [True, False])
 @pytest.mark.parametrize("size", [31, 30])
 def test_elliptical_gaussian_matches_closed_form(pseudo_deconvolve, size):
-    """Gaussian galaxy x Gaussian HST PSF -> sheared, rotated, Gaussian-convolved, sampled: <= 1e-6 of peak."""
+    """Gaussian galaxy x Gaussian HST PSF -> sheared, rotated, Gaussian-convolved, sampled: <= 2e-9 of peak.
+
+    The README claims 1e-8 of the peak; measured 4.4e-10 (every case), so the bound is ~5x the
+    measured error: a 1e-7-level error anywhere in the kernel fails here.
+    """
     p_c, p_t, sig_h, sig_t = 0.03, 0.2, 0.05, 0.35
     cov_f = rotation(0.4) @ np.diag([0.35**2, 0.2**2]) @ rotation(0.4).T
     centre = np.array([0.011, -0.02])
@@ -39,7 +44,7 @@ def test_elliptical_gaussian_matches_closed_form(pseudo_deconvolve, size):
             truth = gaussian_stamp(size, p_t, inv @ cov_in @ inv.T + sig_t**2 * np.eye(2), flux=1000.0,
                                    centre=inv @ centre)
             worst = max(worst, np.abs(out[s, r] - truth).max() / truth.max())
-    assert worst <= 1e-6
+    assert worst <= 2e-9, f"max |image - closed form| = {worst:.2e} of the peak (measured 4.4e-10)"
 
 
 def test_flux_normalisation_and_default_size():
@@ -108,8 +113,7 @@ GALSIM_CASES = [(0.2, 0.7, 41), (0.396, 1.2, 21)]  # (target pixel scale, Kolmog
 
 @pytest.fixture(scope="module")
 def galsim_comparison():
-    import galsim
-
+    galsim = require("galsim")
     import galsim_truth as gt
 
     rows = []
@@ -135,7 +139,9 @@ def test_galsim_adaptive_moments_agree_per_image(galsim_comparison):
     de = np.array([np.subtract(r["ours"][:2], r["truth"][:2]) for r in galsim_comparison])
     dsigma = np.array([r["ours"][2] / r["truth"][2] - 1 for r in galsim_comparison])
     assert len(de) >= 6 * 2 * 4 * 2
+    # README: |de| max 9.7e-6 per image; measured here max 9.7e-6, median 7.9e-7, |dsigma| 5.2e-5
     assert np.abs(de).max() <= 1e-5, f"max |de| = {np.abs(de).max():.2e}"
+    assert np.median(np.abs(de)) <= 3e-6, f"median |de| = {np.median(np.abs(de)):.2e}"
     assert np.abs(dsigma).max() <= 1e-4, f"max |dsigma/sigma| = {np.abs(dsigma).max():.2e}"
 
 
@@ -157,7 +163,10 @@ def test_galsim_flux(galsim_comparison):
 
 
 def test_galsim_shear_response(galsim_comparison):
-    """e(g) - e(0) along the applied shear equals the truth's: <= 2e-4 per galaxy, <= 2e-5 on average."""
+    """e(g) - e(0) along the applied shear equals the truth's: <= 1e-4 per galaxy, <= 1.5e-5 on average.
+
+    README: 4.4e-5 per galaxy and 6e-6 on average; measured 4.4e-5 and 6.4e-6 (bounds ~2.3x).
+    """
     by_key = {(r["ident"], r["scale"], r["shear"], r["rot"]): r for r in galsim_comparison}
     biases = []
     for (ident, scale, s, rot), row in by_key.items():
@@ -170,15 +179,20 @@ def test_galsim_shear_response(galsim_comparison):
         resp_truth = np.dot(np.subtract(row["truth"][:2], base["truth"][:2]), direction)
         biases.append(resp_ours / resp_truth - 1)
     biases = np.array(biases)
-    assert np.abs(biases).max() <= 2e-4, f"max per-galaxy |m| = {np.abs(biases).max():.2e}"
-    assert abs(biases.mean()) <= 2e-5, f"mean m = {biases.mean():.2e}"
+    assert np.abs(biases).max() <= 1e-4, f"max per-galaxy |m| = {np.abs(biases).max():.2e}"
+    assert abs(biases.mean()) <= 1.5e-5, f"mean m = {biases.mean():.2e}"
 
 
 # --------------------------------------------------------------------------------------------
 # The original IDL SHERA output for COSMOS 147246 (SDSS PSF, 0.396"/pixel, shear (0.02, 0)).
 
 def test_matches_original_idl_shera_output():
-    galsim = pytest.importorskip("galsim")  # noqa: F841  (test dependency: adaptive moments)
+    """README: e1, e2 within 4.3e-4 and 5e-6, size within 0.033%; measured 4.30e-4, 5.5e-6, 3.3e-4.
+
+    The differences are IDL SHERA's interpolation errors (fixed); the bounds sit just above them
+    (1.16x, 1.8x, 1.2x) so that a kernel drift of ~1e-4 in e or size fails.
+    """
+    require("galsim")  # the adaptive moments are galsim.hsm's
     import galsim_truth as gt
     from shera_dask.catalog import bundled_path, open_catalog, read_stamp
 
@@ -188,8 +202,10 @@ def test_matches_original_idl_shera_output():
     ref = read_stamp(bundled_path("shera/147246.0_150.416558_1.998697.g1_0.02.g2_0.00.fits")) - 1000.0
     out = shera_dask.simulate(gal.image, gal.psf, sdss, pixel_scale=0.03, target_scale=0.396,
                               shears=[(0.02, 0.0)], flux=1000.0, size=ref.shape[0])[0, 0]
-    assert abs(out.sum() / ref.sum() - 1) <= 1e-3  # IDL normalised the stamp; here the total is 1000
+    # IDL normalised the stamp; here the total is 1000 (measured 5.4e-5 apart in the stamp)
+    assert abs(out.sum() / ref.sum() - 1) <= 2e-4
     e1, e2, sigma = gt.adaptive_moments(out)
     r1, r2, rsigma = gt.adaptive_moments(ref)
-    assert abs(e1 - r1) <= 1e-3 and abs(e2 - r2) <= 1e-3
-    assert abs(sigma / rsigma - 1) <= 1e-3
+    assert abs(e1 - r1) <= 5e-4, f"e1 - e1_IDL = {e1 - r1:.3e}"
+    assert abs(e2 - r2) <= 1e-5, f"e2 - e2_IDL = {e2 - r2:.3e}"
+    assert abs(sigma / rsigma - 1) <= 4e-4, f"sigma / sigma_IDL - 1 = {sigma / rsigma - 1:.3e}"

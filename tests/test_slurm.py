@@ -17,6 +17,8 @@ import time
 import numpy as np
 import pytest
 
+from extras import require
+
 pytestmark = pytest.mark.slurm
 
 REQUIRE = os.environ.get("SHERA_REQUIRE_SLURM") == "1"
@@ -39,7 +41,13 @@ def _squeue(name: str) -> list[tuple[str, str]]:
 @pytest.fixture(scope="module")
 def slurm():
     """The partition's name, once ``sinfo`` shows a usable node."""
-    pytest.importorskip("dask_jobqueue")
+    # SHERA_REQUIRE_SLURM first: in CI a missing dask-jobqueue fails instead of skipping
+    try:
+        import dask_jobqueue  # noqa: F401
+    except ImportError as err:
+        if REQUIRE:
+            _unavailable(f"dask_jobqueue cannot be imported ({err})")
+        require("dask_jobqueue")
     for tool in ("scontrol", "sinfo", "squeue", "sbatch", "scancel"):
         if shutil.which(tool) is None:
             _unavailable(f"SLURM is not installed ({tool} not found; run scripts/slurm-localhost.sh start)")

@@ -44,6 +44,13 @@ from .errors import DataError, InputError
 _SHAPE_VARS = ("e1_corr", "e2_corr", "R2", "sigma_e", "flag")
 #: the JSON keys of :func:`shear_bias_dict`, in print order
 RESULT_KEYS = ("m1", "m2", "c1", "c2", "m1_err", "m2_err", "c1_err", "c2_err", "n_galaxies")
+#: the PSF-leakage keys of :func:`shear_bias_dict` (NaN where the PSF ellipticity does not vary)
+LEAKAGE_KEYS = ("alpha1", "alpha2", "alpha1_err", "alpha2_err")
+#: per-galaxy target-PSF distortions (dim galaxy) that the leakage fit regresses on
+PSF_E_VARS = ("psf_e1", "psf_e2")
+#: a PSF distortion component whose range over the selected galaxies is at most this
+#: does not vary: no leakage is fitted for it (alpha NaN) and m, c are the plain fit's
+PSF_E_CONSTANT = 1e-8
 
 
 # ---------------------------------------------------------------------------
@@ -395,6 +402,75 @@ def _calibration_arrays(ds, noisy: bool, cuts: Cuts):
     return e1, e2, sig, w_cosmos, m, g
 
 
+def _psf_distortions(ds, mask):
+    """Per-galaxy target-PSF distortions for the leakage fit, or None when they do not vary.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Measurement Dataset; ``psf_e1, psf_e2`` (dim galaxy) when each galaxy had
+        its own target PSF (attributes or scalars of a global PSF do not count).
+    mask : ndarray of bool (G, S, N)
+        Selection.
+
+    Returns
+    -------
+    None, or (psf_e, varies)
+        ``psf_e`` ndarray (G, 2); ``varies`` bool (2,): the component's range
+        over the selected galaxies with finite values exceeds :data:`PSF_E_CONSTANT`.
+    """
+    if not all(v in ds.variables and ds[v].dims == ("galaxy",) for v in PSF_E_VARS):
+        return None
+    psf_e = np.stack([np.asarray(ds[v].values, float) for v in PSF_E_VARS], -1)
+    used = mask.any(axis=(1, 2))
+    varies = np.zeros(2, bool)
+    for a in (0, 1):
+        x = psf_e[used, a]
+        x = x[np.isfinite(x)]
+        varies[a] = x.size > 1 and float(x.max() - x.min()) > PSF_E_CONSTANT
+    return (psf_e, varies) if varies.any() else None
+
+
+def _leakage_terms(num_g, den_g, x):
+    """Per-galaxy sums of the leakage fit: X (G, S, 2), XX (G, S, 2), XY (G, S, 2).
+
+    ``x`` (G, 2) is the (shifted) PSF distortion, ``num_g, den_g`` as from
+    :func:`_pair_terms`; the shear-set sums of these and of ``den_g, num_g``
+    are all the within-shear-set regression needs.
+    """
+    return den_g[..., None] * x[:, None, :], den_g[..., None] * x[:, None, :] ** 2, num_g * x[:, None, :]
+
+
+def _leakage_fit(A, Y, X, XX, XY, scale):
+    """Leakage ``alpha`` and the per-shear mean shifted PSF distortion from shear-set sums.
+
+    The joint weighted least-squares fit of the per-galaxy shear estimates
+    ``y_is = Y_is / (A_is scale)`` against one intercept per shear set and
+    ``alpha x_i``: ``alpha = S_xy / S_xx`` with the within-shear-set sums
+    ``S_xx = sum_s (XX_s - X_s^2 / A_s)``, ``S_xy = sum_s (XY_s - X_s Y_s / A_s) / scale``.
+
+    Parameters
+    ----------
+    A : ndarray (..., S)
+        Summed weights.
+    Y, X, XX, XY : ndarray (..., S, 2)
+    scale : float or ndarray (...)
+        ``2 R S_sh``.
+
+    Returns
+    -------
+    alpha : ndarray (..., 2)
+    xbar : ndarray (..., S, 2)
+        Weighted mean (shifted) PSF distortion per shear set.
+    """
+    scale = np.asarray(scale, float)[..., None]
+    Ac = A[..., None]
+    sxx = np.sum(XX - X ** 2 / Ac, axis=-2)
+    sxy = np.sum(XY - X * Y / Ac, axis=-2) / scale
+    with np.errstate(all="ignore"):
+        return sxy / sxx, X / Ac
+
+
 def _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy, n_iter=20, tol=1e-12):
     """Fixed point of ``w(e_rms)`` and ``e_rms(w)``; returns (weights (G,S,N), e_rms)."""
     e_rms = 0.3
@@ -423,6 +499,21 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     standard deviations over ``n_bootstrap`` resamplings of the galaxies (with
     replacement; the responsivity is recomputed in each, the weights are kept).
 
+    PSF leakage: when the Dataset has per-galaxy target-PSF distortions
+    ``psf_e1, psf_e2`` (dim galaxy) that vary over the selected galaxies, the
+    model is ``e_hat = (1 + m) g + alpha e_PSF + c`` per component, with
+    ``e_hat`` the galaxy's own pair estimate ``sum_r e_r / (2 R S_sh)`` (per
+    realisation).  It is fitted jointly, with the pair weights, as one
+    intercept per shear set plus ``alpha e_PSF`` (``alpha`` is then the
+    within-shear-set regression slope); the intercepts, ``gamma_hat - alpha
+    <e_PSF>_s`` (the weighted mean PSF distortion of the shear set), are fitted
+    in ``gamma`` as without leakage, so ``c`` is the additive bias at zero PSF
+    ellipticity.  Galaxies without a finite PSF distortion are then left out.
+    Where a component does not vary (range <= :data:`PSF_E_CONSTANT`), or the
+    variables are absent, its ``alpha`` is NaN and ``m, c`` are exactly the
+    plain fit's.  ``alpha`` multiplies the PSF *distortion* (adaptive moments,
+    ``(Mxx - Myy, 2 Mxy) / (Mxx + Myy)``) and is dimensionless.
+
     Parameters
     ----------
     ds : xarray.Dataset
@@ -444,9 +535,12 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     -------
     xarray.Dataset
         Scalars ``m1, m2, c1, c2, m1_err, m2_err, c1_err, c2_err`` (and ``q1, q2,
-        q1_err, q2_err``), ``n_galaxies``, ``e_rms``, ``responsivity``; per shear set
-        ``gamma_hat (shear, component)``, ``gamma_hat_err``, ``gamma (shear, component)``;
-        attrs ``cuts`` (JSON), ``noisy``, ``n_bootstrap``, ``seed``.
+        q1_err, q2_err``), ``alpha1, alpha2, alpha1_err, alpha2_err`` (NaN without
+        varying PSF distortions), ``n_galaxies``, ``e_rms``, ``responsivity``; per
+        shear set ``gamma_hat (shear, component)`` (the ensemble estimate, not
+        corrected for leakage), ``gamma_hat_err``, ``gamma (shear, component)`` and,
+        with leakage, ``psf_e_mean (shear, component)``; attrs ``cuts`` (JSON),
+        ``noisy``, ``n_bootstrap``, ``seed``.
         :func:`shear_bias_dict` turns it into the JSON dict of ``shera-dask fit --json``.
     """
     import xarray as xr
@@ -457,6 +551,13 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
         raise DataError("noisy calibration asked for but the Dataset has no 'realization' dimension")
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
     e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, noisy, cuts)
+    leak = _psf_distortions(ds, mask)
+    if leak is not None:
+        psf_e, varies = leak
+        mask = mask & np.isfinite(psf_e[:, varies]).all(axis=1)[:, None, None]
+        # only varying components are regressed on (zero keeps the others out of the fit)
+        x0 = np.array([np.mean(psf_e[mask.any(axis=(1, 2)), a]) if varies[a] else 0.0 for a in (0, 1)])
+        x = np.where(varies, np.nan_to_num(psf_e - x0), 0.0)   # shifted for the sums' precision
     if not weighted:
         w_cosmos = np.ones_like(w_cosmos)
         sig = np.zeros_like(sig)
@@ -467,28 +568,49 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     weights, e_rms = _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy and weighted)
     s_sh = float(responsivity(e_rms))
     gamma_hat = ensemble_shear(e1, e2, weights, mask, s_sh)               # (S, 2)
-    coef = np.stack([linear_fit(g[:, a], gamma_hat[:, a], quadratic=quadratic) for a in (0, 1)])
+    num_g, den_g = _pair_terms(e1, e2, weights, mask)
+    scale = 2.0 * e1.shape[2]
+    if leak is not None:
+        lt = _leakage_terms(num_g, den_g, x)
+        alpha, xbar = _leakage_fit(den_g.sum(0), num_g.sum(0), *(t.sum(0) for t in lt), scale * s_sh)
+        alpha = np.where(varies, alpha, 0.0)
+        intercepts = gamma_hat - alpha * (xbar + x0)
+    else:
+        intercepts = gamma_hat
+    coef = np.stack([linear_fit(g[:, a], intercepts[:, a], quadratic=quadratic) for a in (0, 1)])
 
     # bootstrap over galaxies, on per-galaxy partial sums
     num_e, den_e = _erms_terms(e1, e2, weights, mask, sig if (noisy and weighted) else None)
-    num_g, den_g = _pair_terms(e1, e2, weights, mask)
     idx = np.flatnonzero(used)
     num_e, den_e, num_g, den_g = num_e[idx], den_e[idx], num_g[idx], den_g[idx]
+    if leak is not None:
+        lt = tuple(t[idx] for t in lt)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 5]))
-    boot_coef, boot_gh = [], []
+    boot_coef, boot_gh, boot_alpha = [], [], []
     block = max(1, int(2_000_000 // max(1, n_gal)))
     for start in range(0, n_bootstrap, block):
         nb = min(block, n_bootstrap - start)
         counts = rng.multinomial(n_gal, np.full(n_gal, 1.0 / n_gal), size=nb).astype(float)
         s_b = responsivity(np.sqrt(np.clip(0.5 * (counts @ num_e) / (counts @ den_e), 0, None)))
-        gh = np.einsum("bg,gsc->bsc", counts, num_g) / (
-            2.0 * e1.shape[2] * s_b[:, None, None] * (counts @ den_g)[:, :, None])
+        num_b, den_b = np.einsum("bg,gsc->bsc", counts, num_g), counts @ den_g
+        gh = num_b / (scale * s_b[:, None, None] * den_b[:, :, None])
         boot_gh.append(gh)
+        if leak is not None:
+            a_b, xbar_b = _leakage_fit(den_b, num_b, *(np.einsum("bg,gsc->bsc", counts, t) for t in lt),
+                                       scale * s_b)
+            a_b = np.where(varies, a_b, 0.0)
+            boot_alpha.append(a_b)
+            gh = gh - a_b[:, None, :] * (xbar_b + x0)
         boot_coef.append(np.stack([linear_fit(g[:, a], gh[..., a], quadratic=quadratic)
                                    for a in (0, 1)], 1))
     boot_coef = np.concatenate(boot_coef)                                   # (B, 2, P)
     boot_gh = np.concatenate(boot_gh)                                       # (B, S, 2)
     err = boot_coef.std(axis=0, ddof=1)
+    if leak is not None:
+        alpha_err = np.where(varies, np.concatenate(boot_alpha).std(axis=0, ddof=1), np.nan)
+        alpha = np.where(varies, alpha, np.nan)
+    else:
+        alpha = alpha_err = np.full(2, np.nan)
 
     out = xr.Dataset(
         {
@@ -508,15 +630,28 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
         for a in (0, 1):
             out[f"{name}{a + 1}"] = ((), float(coef[a, p]))
             out[f"{name}{a + 1}_err"] = ((), float(err[a, p]))
+    for a in (0, 1):
+        out[f"alpha{a + 1}"] = ((), float(alpha[a]))
+        out[f"alpha{a + 1}_err"] = ((), float(alpha_err[a]))
+    if leak is not None:
+        out["psf_e_mean"] = (("shear", "component"), np.where(varies, xbar + x0, np.nan))
+        out.attrs["estimator"] += ("; with per-galaxy PSFs: joint weighted fit of per-galaxy pair "
+                                   "estimates = shear-set intercept + alpha e_PSF")
     return out
 
 
 def shear_bias_dict(result) -> dict[str, Any]:
-    """The JSON-ready dict of a :func:`fit_shear_bias` result (keys :data:`RESULT_KEYS`, then extras)."""
+    """The JSON-ready dict of a :func:`fit_shear_bias` result.
+
+    Keys :data:`RESULT_KEYS`, then :data:`LEAKAGE_KEYS` (NaN where the PSF
+    ellipticity does not vary), then extras.
+    """
     d: dict[str, Any] = {}
     for k in RESULT_KEYS:
         v = result[k].item()
         d[k] = int(v) if k == "n_galaxies" else float(v)
+    for k in LEAKAGE_KEYS:
+        d[k] = float(result[k].item()) if k in result else float("nan")
     for k in ("q1", "q2", "q1_err", "q2_err", "e_rms", "responsivity"):
         if k in result:
             d[k] = float(result[k].item())
@@ -821,6 +956,77 @@ def shear_bias_trends(ds, *, cuts: Cuts | None = None, noisy: bool = False, bins
     return out
 
 
+def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
+    """Per-galaxy additive shear bias in bins of the galaxy's target-PSF distortion.
+
+    For every selected galaxy (pairs, and realisations for a noisy fit) the
+    weighted mean over shear sets of ``e_hat - (1 + m) g [- q g^2]``, with ``m``
+    (``q``) and the responsivity of ``result``; binned in ``psf_e1`` (component
+    1) and ``psf_e2`` (component 2) with the galaxies' summed pair weights.
+    With leakage the bins follow ``c + alpha e_PSF`` of the fit.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Measurement Dataset with per-galaxy ``psf_e1, psf_e2``.
+    result : xarray.Dataset
+        :func:`fit_shear_bias` of ``ds`` (its cuts, weighting, ``noisy`` are used).
+    n_bins : int
+        Equal-width bins between the 1st and 99th percentile of each component.
+
+    Returns
+    -------
+    dict
+        ``"psf_e1"``, ``"psf_e2"``: Datasets over ``psf_e<a>_bin`` with ``count,
+        mean, mean_err, median, median_err`` (:func:`binned_statistics`) and the
+        ``psf_e<a>_edges``, for the components that vary; ``"galaxies"``: per-galaxy
+        ``bias1, bias2, psf_e1, psf_e2, weight`` of the selected galaxies.
+
+    Raises
+    ------
+    DataError
+        If the PSF distortion does not vary over the selected galaxies.
+    """
+    import xarray as xr
+
+    noisy = bool(result.attrs.get("noisy", 0))
+    cuts = Cuts.from_dict(json.loads(result.attrs["cuts"]))
+    e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, noisy, cuts)
+    leak = _psf_distortions(ds, mask)
+    if leak is None:
+        raise DataError("the target-PSF distortions psf_e1, psf_e2 (galaxy) are absent or do not vary "
+                        "over the selected galaxies: no PSF leakage to show")
+    psf_e, varies = leak
+    mask = mask & np.isfinite(psf_e[:, varies]).all(axis=1)[:, None, None]
+    if not int(result.attrs.get("weighted", 1)):
+        w_cosmos, sig = np.ones_like(w_cosmos), np.zeros_like(sig)
+    weights = pair_weights(w_cosmos, sig, float(result["e_rms"]))
+    num_g, den_g = _pair_terms(e1, e2, weights, mask)
+    used = mask.any(axis=(1, 2))
+    W = den_g.sum(1)
+    out = {}
+    table = {"weight": W[used]}
+    for a in (0, 1):
+        model = (1.0 + float(result[f"m{a + 1}"])) * g[:, a]
+        if f"q{a + 1}" in result:
+            model = model + float(result[f"q{a + 1}"]) * g[:, a] ** 2
+        with np.errstate(all="ignore"):
+            bias = (num_g[:, :, a].sum(1) / (2.0 * e1.shape[2] * float(result["responsivity"]))
+                    - den_g @ model) / W
+        name = PSF_E_VARS[a]
+        table[f"bias{a + 1}"], table[name] = bias[used], psf_e[used, a]
+        if not varies[a]:
+            continue
+        lo, hi = np.percentile(psf_e[used, a], [1, 99])
+        edges = np.linspace(lo, hi, int(n_bins) + 1)
+        edges[-1] = np.nextafter(edges[-1], np.inf)
+        stats = binned_statistics(psf_e[used, a], bias[used], edges, W[used])
+        out[name] = _trend_dataset(name, stats, edges)
+    out["galaxies"] = xr.Dataset({k: ("galaxy", v) for k, v in table.items()},
+                                 coords={"galaxy": np.asarray(ds["galaxy"].values)[used]})
+    return out
+
+
 def erms_vs_magnitude(ds, *, cuts: Cuts | None = None, edges=None):
     """rms distortion per component in bins of catalogue magnitude (Fig. 8 of the paper).
 
@@ -892,7 +1098,8 @@ def ring_shears(n=14, g_max=0.05):
 
 def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0, 0.0),
                            m_of_r2=None, e_rms=0.3, sigma_e=None, n_realizations=0,
-                           rotations=(0.0, 90.0), seed=0):
+                           rotations=(0.0, 90.0), seed=0, alpha=(0.0, 0.0), psf_e=None,
+                           psf_e_mean=(0.0, 0.0)):
     """A measurement Dataset (store layout) of exactly sheared elliptical galaxies.
 
     Intrinsic distortions are drawn per galaxy (Gaussian components of rms
@@ -903,6 +1110,13 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
     function of R2) gives each galaxy its own multiplicative bias instead.  With
     ``n_realizations`` > 0 noisy versions add Gaussian noise of per-component rms
     ``sigma_e`` (drawn uniformly in [0.05, 0.3] per galaxy unless given).
+
+    PSF leakage: ``psf_e`` (a per-component rms, drawn Gaussian around
+    ``psf_e_mean`` from a stream of its own, or an array (G, 2)) gives every
+    galaxy a target-PSF distortion, stored as ``psf_e1, psf_e2`` (galaxy), and
+    adds ``alpha * psf_e`` per component to the galaxy's applied shear
+    ``g_true``, so that the fit finds ``alpha``.  Without ``psf_e`` the Dataset
+    (and its random numbers) are those of earlier versions.
 
     The ``*_corr`` variables hold these exact shapes; ``e1, e2`` are set equal
     to them; ``R2`` is uniform in [0.2, 0.95] per galaxy; flags are zero; the
@@ -931,6 +1145,16 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
     else:
         mg = np.asarray(m, float)[None, None, :]
     g_true = shears[None] * (1 + mg) + np.asarray(c, float)[None, None, :]  # (G, S, 2)
+    if psf_e is not None:
+        if np.ndim(psf_e) == 0:
+            prng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
+            psf_e = np.asarray(psf_e_mean, float) + float(psf_e) * prng.standard_normal((G, 2))
+        psf_e = np.asarray(psf_e, float)
+        if psf_e.shape != (G, 2):
+            raise InputError(f"psf_e must be a number or an array ({G}, 2), got shape {psf_e.shape}")
+        g_true = g_true + (np.asarray(alpha, float) * psf_e)[:, None, :]
+    elif np.any(np.asarray(alpha, float) != 0):
+        raise InputError("a PSF leakage alpha needs per-galaxy PSF distortions psf_e")
     gc = g_true[..., 0] + 1j * g_true[..., 1]
     phases = np.exp(2j * np.deg2rad(np.asarray(rotations, float)))
     e = sheared_distortion(e_int[:, None, None] * phases[None, None, :], gc[:, :, None])  # (G,S,R)
@@ -951,8 +1175,11 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
     ds["r_half"] = ("galaxy", rng.uniform(2, 20, G))
     ds["galaxy_flag"] = ("galaxy", np.zeros(G, np.int32))
     ds["sersic_n"] = ("galaxy", rng.uniform(0.5, 6, G))
-    ds.attrs["truth"] = json.dumps({"m": list(np.ravel(m)), "c": list(np.ravel(c)), "e_rms": e_rms,
-                                    "seed": seed})
+    truth = {"m": list(np.ravel(m)), "c": list(np.ravel(c)), "e_rms": e_rms, "seed": seed}
+    if psf_e is not None:
+        ds["psf_e1"], ds["psf_e2"] = ("galaxy", psf_e[:, 0]), ("galaxy", psf_e[:, 1])
+        truth["alpha"] = [float(v) for v in np.broadcast_to(np.asarray(alpha, float), (2,))]
+    ds.attrs["truth"] = json.dumps(truth)
     if n_realizations:
         N = int(n_realizations)
         sg = (rng.uniform(0.05, 0.3, G) if sigma_e is None

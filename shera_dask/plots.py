@@ -10,6 +10,8 @@ to ``path`` when given and returns the :class:`matplotlib.figure.Figure`.
 * :func:`plot_shear_fit` - Fig. 7: input vs estimated shears and the m/c fits;
 * :func:`plot_trends` - Fig. 6: shear bias against R2, |e| and Sersic n;
 * :func:`plot_erms_magnitude` - Fig. 8: e_rms against magnitude;
+* :func:`plot_psf_leakage` - the additive bias against the per-galaxy target-PSF
+  distortion and the leakage fit (runs with per-galaxy PSFs only);
 * validation figures (:mod:`shera_dask.validation`): :func:`plot_fourier_accuracy`,
   :func:`plot_rotation_test`, :func:`plot_orig_vs_rot` (Fig. 5),
   :func:`plot_pd_comparison` (Fig. 9).
@@ -171,6 +173,49 @@ def plot_trends(trends, path=None):
     return _finish(fig, path)
 
 
+def plot_psf_leakage(leakage, result, path=None):
+    """Additive shear bias against the target-PSF distortion, with the leakage fit ``c + alpha e_PSF``.
+
+    Parameters
+    ----------
+    leakage : dict
+        Output of :func:`shera_dask.calibration.additive_bias_vs_psf`.
+    result : xarray.Dataset
+        The :func:`shera_dask.calibration.fit_shear_bias` it was computed from.
+    """
+    plt = _pyplot()
+    names = [n for n in ("psf_e1", "psf_e2") if n in leakage]
+    fig, axes = plt.subplots(len(names), 1, figsize=(5.0, 3.4 * len(names)), squeeze=False)
+    table = leakage["galaxies"]
+    kind = "noisy" if int(result.attrs.get("noisy", 0)) else "noiseless"
+    for ax, name in zip(axes[:, 0], names):
+        k = name[-1]
+        t = leakage[name]
+        x = np.asarray(t[f"{name}_bin"].values)
+        good = np.asarray(t["count"].values) > 1
+        ax.errorbar(x[good], t["mean"].values[good], yerr=t["mean_err"].values[good], fmt="o", color="k",
+                    ms=4, label="binned galaxies (mean ± 1σ)")
+        edges = np.asarray(t[f"{name}_edges"].values)
+        xs = np.linspace(edges[0], edges[-1], 50)
+        c, a = float(result[f"c{k}"]), float(result[f"alpha{k}"])
+        ax.plot(xs, c + a * xs, "-", color="C0",
+                label=rf"$c_{k} + \alpha_{k} e^\mathrm{{PSF}}_{k}$: $\alpha_{k}$ = {a:+.4f} ± "
+                      f"{float(result[f'alpha{k}_err']):.4f}\n"
+                      f"c{k} = {c:+.2e} ± {float(result[f'c{k}_err']):.1e}")
+        ax.axhline(0, color="0.6", lw=0.8)
+        ax.set_xlabel(rf"target-PSF distortion $e^\mathrm{{PSF}}_{k}$")
+        ax.set_ylabel(rf"$\hat e_{k} - (1 + m_{k})\,g_{k}$  (per galaxy)")
+        ax.set_title(f"PSF leakage ({kind}): {int(result['n_galaxies'])} galaxies", fontsize=9)
+        ax.legend(fontsize=8, loc="best")
+        hist = ax.twinx()
+        vals = np.asarray(table[name].values)
+        hist.hist(vals[np.isfinite(vals)], bins=edges, color="0.85", zorder=0)
+        hist.set_ylabel("galaxies", color="0.5")
+        ax.set_zorder(hist.get_zorder() + 1)
+        ax.patch.set_visible(False)
+    return _finish(fig, path)
+
+
 def plot_erms_magnitude(erms, path=None):
     """The paper's Fig. 8: e_rms per component against magnitude, noiseless and noisy.
 
@@ -249,6 +294,10 @@ def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None):
         p = out / f"shear_fit_{'noisy' if kind else 'noiseless'}.png"
         plot_shear_fit(fits[kind], p)
         paths.append(p)
+        if np.isfinite([float(fits[kind]["alpha1"]), float(fits[kind]["alpha2"])]).any():
+            p = out / f"psf_leakage_{'noisy' if kind else 'noiseless'}.png"
+            plot_psf_leakage(cal.additive_bias_vs_psf(ds, fits[kind]), fits[kind], p)
+            paths.append(p)
     try:
         trends = cal.shear_bias_trends(ds)
         p = out / "shear_bias_trends.png"

@@ -59,6 +59,22 @@ def test_trend_and_erms_figures(tmp_path, noisy_ds):
     _check_png(tmp_path / "erms.png")
 
 
+def test_psf_leakage_figure(tmp_path):
+    ds = cal.synthetic_measurements(1500, m=(-0.02, -0.02), c=(3e-4, 3e-4), alpha=(0.08, -0.05), psf_e=0.03,
+                                    seed=3)
+    res = cal.fit_shear_bias(ds, n_bootstrap=100)
+    fig = plots.plot_psf_leakage(cal.additive_bias_vs_psf(ds, res), res, tmp_path / "leak.png")
+    assert len(fig.axes) == 4  # two components, each with its histogram axis
+    # the line drawn is the fitted c + alpha e_PSF
+    x, y = next(line for line in fig.axes[0].get_lines() if len(line.get_xdata()) == 50).get_data()
+    assert np.allclose(y, float(res["c1"]) + float(res["alpha1"]) * x)
+    _check_png(tmp_path / "leak.png")
+    # plot_run draws it for runs whose PSF ellipticity varies (and only for those)
+    names = [p.name for p in plots.plot_run(ds, tmp_path / "run", n_bootstrap=50)]
+    assert "psf_leakage_noiseless.png" in names
+    _check_png(tmp_path / "run" / "psf_leakage_noiseless.png")
+
+
 def test_plot_command_on_a_store(tmp_path, capsys, noisy_ds):
     ds = noisy_ds.copy()
     n = ds.sizes["galaxy"]

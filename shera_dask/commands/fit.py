@@ -1,6 +1,8 @@
 """``shera-dask fit STORE``: shear calibration bias (m, c) of a finished run.
 
-Prints the m/c table (or, with ``--json``, one JSON object) and stores the
+Prints the m/c table (or, with ``--json``, one JSON object) with the PSF
+leakage alpha of ``e_hat = (1 + m) g + alpha e_PSF + c`` where each galaxy had
+its own target PSF (NaN where the PSF ellipticity does not vary), and stores the
 result as the Dataset group ``calibration/noiseless`` or ``calibration/noisy``
 of the run's Zarr store.
 """
@@ -8,6 +10,7 @@ of the run's Zarr store.
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 
 from ..errors import DataError
@@ -60,10 +63,12 @@ def save_result(result, path, group: str) -> None:
 def format_table(d: dict) -> str:
     lines = [f"shear calibration ({'noisy' if d['noisy'] else 'noiseless'}), "
              f"{d['n_galaxies']} galaxies, e_rms = {d['e_rms']:.4f}, S_sh = {d['responsivity']:.4f}",
-             f"{'':4s}{'value':>14s}{'error':>14s}"]
-    for k in ("m1", "m2", "c1", "c2", "q1", "q2"):
+             f"{'':6s}{'value':>12s}{'error':>14s}"]
+    for k in ("m1", "m2", "c1", "c2", "q1", "q2", "alpha1", "alpha2"):
         if k in d:
-            lines.append(f"{k:4s}{d[k]:>14.3e}{d[k + '_err']:>14.3e}")
+            lines.append(f"{k:6s}{d[k]:>12.3e}{d[k + '_err']:>14.3e}")
+    if "alpha1" in d and not (math.isfinite(d["alpha1"]) or math.isfinite(d["alpha2"])):
+        lines.append("alpha (PSF leakage): NaN, the target-PSF ellipticity does not vary over the galaxies")
     cuts = ", ".join(f"{k}={v}" for k, v in d["cuts"].items())
     lines.append(f"cuts: {cuts}")
     return "\n".join(lines)

@@ -218,28 +218,62 @@ class StampPSF(TargetPSF):
                 "shape": list(self.array.shape), "original_sum": float(self.original_sum)}
 
 
+def shear_matrix(g1: float, g2: float) -> np.ndarray:
+    """The area-preserving shear ``S`` (2, 2) that maps a round profile's coordinates to sheared ones.
+
+    ``S = (1 - |g|^2)^(-1/2) [[1 + g1, g2], [g2, 1 - g1]]`` is the inverse of the
+    lensing Jacobian of DESIGN.md section 3: positive ``g1`` stretches along x,
+    positive ``g2`` along the x = y diagonal, and ``det S = 1``.  A profile
+    ``p(x)`` sheared by ``g`` is ``p(S^-1 x)``; its transform is ``P(S k)``
+    (``S`` is symmetric).
+    """
+    norm = 1.0 / math.sqrt(1.0 - g1 * g1 - g2 * g2)
+    return norm * np.array([[1.0 + g1, g2], [g2, 1.0 - g1]])
+
+
 @dataclass(eq=False)
 class _AnalyticPSF(TargetPSF):
-    """Common part of the analytic profiles: a FWHM (arcsec, before the pixel) and a pixel scale."""
+    """Common part of the analytic profiles.
+
+    A round profile of FWHM ``profile_fwhm`` (arcsec, before the pixel), sheared
+    by the reduced shear ``(g1, g2)`` (area-preserving, so ``fwhm`` stays the
+    geometric mean of the major- and minor-axis FWHMs), seen through square
+    pixels of ``scale`` arcsec.
+    """
 
     profile_fwhm: float
     scale: float
+    g1: float = 0.0
+    g2: float = 0.0
 
     def __post_init__(self):
+        name = type(self).__name__
         if not (self.profile_fwhm > 0 and np.isfinite(self.profile_fwhm)):
-            raise InputError(f"{type(self).__name__}: fwhm must be a positive number, got {self.profile_fwhm}")
+            raise InputError(f"{name}: fwhm must be a positive number, got {self.profile_fwhm}")
         if not (self.scale > 0 and np.isfinite(self.scale)):
-            raise InputError(f"{type(self).__name__}: pixel scale must be positive, got {self.scale}")
+            raise InputError(f"{name}: pixel scale must be positive, got {self.scale}")
+        self.g1, self.g2 = float(self.g1), float(self.g2)
+        if not (np.isfinite(self.g1) and np.isfinite(self.g2) and self.g1 ** 2 + self.g2 ** 2 < 1.0):
+            raise InputError(f"{name}: the PSF shear needs |g| < 1, got g1={self.g1}, g2={self.g2}")
         self._cache = {}
 
+    @property
+    def sheared(self) -> bool:
+        """Whether the profile is sheared (anisotropic)."""
+        return self.g1 != 0.0 or self.g2 != 0.0
+
     def profile_fourier(self, k) -> np.ndarray:
-        """Transform of the profile alone (no pixel) at |k| in rad/arcsec."""
+        """Transform of the round profile alone (no shear, no pixel) at |k| in rad/arcsec."""
         raise NotImplementedError
 
     def fourier(self, kx, ky) -> np.ndarray:
         kx = np.asarray(kx, float)
         ky = np.asarray(ky, float)
-        k = np.hypot(kx, ky)
+        if self.sheared:
+            (a, b), (_, d) = shear_matrix(self.g1, self.g2)
+            k = np.hypot(a * kx + b * ky, b * kx + d * ky)
+        else:
+            k = np.hypot(kx, ky)
         return (self.profile_fourier(k) * pixel_response(kx, ky, self.scale)).astype(complex)
 
     def fourier_grid(self, size: int) -> np.ndarray:
@@ -266,16 +300,19 @@ class _AnalyticPSF(TargetPSF):
         return self.profile_fwhm
 
     def describe(self) -> dict:
-        return {"kind": self.kind, "fwhm": self.profile_fwhm, "scale": self.scale}
+        out = {"kind": self.kind, "fwhm": self.profile_fwhm, "scale": self.scale}
+        if self.sheared:
+            out.update(g1=self.g1, g2=self.g2)
+        return out
 
 
 class GaussianPSF(_AnalyticPSF):
-    """Circular Gaussian of the given FWHM (arcsec), observed with square pixels of ``scale`` arcsec."""
+    """Gaussian of the given FWHM (arcsec), sheared by ``(g1, g2)``, observed with square pixels of ``scale`` arcsec."""
 
     kind = "gaussian"
 
-    def __init__(self, fwhm: float, scale: float):
-        super().__init__(fwhm, scale)
+    def __init__(self, fwhm: float, scale: float, g1: float = 0.0, g2: float = 0.0):
+        super().__init__(fwhm, scale, g1, g2)
 
     @property
     def sigma(self) -> float:
@@ -286,7 +323,7 @@ class GaussianPSF(_AnalyticPSF):
 
 
 class KolmogorovPSF(_AnalyticPSF):
-    """Long-exposure Kolmogorov seeing PSF of the given FWHM (arcsec), with square pixels.
+    """Long-exposure Kolmogorov seeing PSF of the given FWHM (arcsec), sheared by ``(g1, g2)``, with square pixels.
 
     Its optical transfer function is ``exp(-C (lambda f / r0)^(5/3))`` for
     spatial frequency ``f = k / 2 pi``, with C = ((24/5) Gamma(6/5))^(5/6) = 3.44198
@@ -295,8 +332,8 @@ class KolmogorovPSF(_AnalyticPSF):
 
     kind = "kolmogorov"
 
-    def __init__(self, fwhm: float, scale: float):
-        super().__init__(fwhm, scale)
+    def __init__(self, fwhm: float, scale: float, g1: float = 0.0, g2: float = 0.0):
+        super().__init__(fwhm, scale, g1, g2)
 
     def profile_fourier(self, k):
         lam_over_r0 = self.profile_fwhm / KOLMOGOROV_FWHM_PER_LAMBDA_OVER_R0
@@ -304,7 +341,7 @@ class KolmogorovPSF(_AnalyticPSF):
 
 
 class MoffatPSF(_AnalyticPSF):
-    """Untruncated Moffat profile ``(1 + (r/r_d)^2)^(-beta)`` (beta > 1) with square pixels.
+    """Untruncated Moffat profile ``(1 + (r/r_d)^2)^(-beta)`` (beta > 1), sheared by ``(g1, g2)``, with square pixels.
 
     Its transform is ``2^(2-beta) / Gamma(beta-1) (k r_d)^(beta-1) K_(beta-1)(k r_d)``.
     Moffat wings decay slowly in Fourier space only for small beta; the
@@ -313,11 +350,11 @@ class MoffatPSF(_AnalyticPSF):
 
     kind = "moffat"
 
-    def __init__(self, fwhm: float, scale: float, beta: float = 3.5):
+    def __init__(self, fwhm: float, scale: float, beta: float = 3.5, g1: float = 0.0, g2: float = 0.0):
         if not beta > 1:
             raise InputError(f"MoffatPSF: beta must be > 1 for a finite flux, got {beta}")
         self.beta = float(beta)
-        super().__init__(fwhm, scale)
+        super().__init__(fwhm, scale, g1, g2)
 
     @property
     def scale_radius(self) -> float:
@@ -350,7 +387,8 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
     spec : dict
         ``{"kind": "stamp", "path": "file.fits[:HDU]", "scale": 0.396, "bias": 1000}`` or
         ``{"kind": "gaussian"|"kolmogorov"|"moffat", "fwhm": arcsec, "scale": arcsec/pixel,
-        "beta": 3.5 (moffat only)}``.  A stamp ``path`` may name a bundled file as
+        "beta": 3.5 (moffat only), "g1": 0.0, "g2": 0.0}`` (``g1, g2``: the PSF's
+        reduced shear, DESIGN.md section 3).  A stamp ``path`` may name a bundled file as
         ``bundled:shera/<file>.fits``.
 
     Raises
@@ -384,9 +422,13 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
     if kind in _ANALYTIC:
         if "fwhm" not in spec:
             raise ConfigError(f"target PSF of kind {kind!r} needs 'fwhm' (arcsec)")
-        kwargs = {"fwhm": float(spec.pop("fwhm")), "scale": scale}
-        if kind == "moffat" and "beta" in spec:
-            kwargs["beta"] = float(spec.pop("beta"))
+        kwargs = {"scale": scale}
+        for key in ("fwhm", "g1", "g2") + (("beta",) if kind == "moffat" else ()):
+            if key in spec:
+                value = spec.pop(key)
+                if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+                    raise ConfigError(f"target PSF ({kind}): '{key}' must be a number, got {value!r}")
+                kwargs[key] = float(value)
         if spec:
             raise ConfigError(f"target PSF ({kind}): unknown keys {sorted(spec)}")
         try:
@@ -394,3 +436,52 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
         except InputError as exc:
             raise ConfigError(str(exc)) from None
     raise ConfigError(f"target PSF: unknown kind {kind!r}; use one of stamp, {', '.join(_ANALYTIC)}")
+
+
+def analytic_psf_from_string(spec: str, scale: float) -> TargetPSF | None:
+    """Parse the command-line form ``KIND:FWHM[:BETA][:KEY=VALUE...]`` of an analytic PSF.
+
+    ``KIND`` is gaussian, kolmogorov or moffat; ``FWHM`` in arcsec; a bare third
+    number is the Moffat ``beta``; ``KEY=VALUE`` items set ``beta``, ``g1`` or
+    ``g2`` (e.g. ``moffat:0.7:beta=3:g1=0.03:g2=-0.02``).
+
+    Returns
+    -------
+    TargetPSF or None
+        None when ``KIND`` is not an analytic profile (the caller reads a stamp).
+
+    Raises
+    ------
+    InputError
+        For a missing FWHM, a value that is not a number, or an unknown key.
+    """
+    head, _, rest = spec.partition(":")
+    kind = head.lower()
+    if kind not in _ANALYTIC:
+        return None
+    allowed = ("beta", "g1", "g2") if kind == "moffat" else ("g1", "g2")
+    form = f"{kind}:FWHM" + ("[:BETA]" if kind == "moffat" else "") + "[:g1=G1][:g2=G2]"
+    positional, named = [], {}
+    for item in rest.split(":") if rest else []:
+        key, eq, value = item.partition("=")
+        if eq:
+            key = key.strip().lower()
+            if key not in allowed or key in named:
+                raise InputError(f"--target-psf {spec!r}: unknown or repeated key {key!r}; expected {form}")
+        elif named or len(positional) >= (2 if kind == "moffat" else 1):
+            raise InputError(f"--target-psf {spec!r}: unexpected item {item!r}; expected {form}")
+        try:
+            number = float(value if eq else item)
+        except ValueError:
+            raise InputError(f"--target-psf {spec!r}: {item!r} is not a number; expected {form}") from None
+        if eq:
+            named[key] = number
+        else:
+            positional.append(number)
+    if not positional:
+        raise InputError(f"--target-psf {spec!r}: give the FWHM in arcsec, e.g. {kind}:0.8")
+    if len(positional) == 2:
+        if "beta" in named:
+            raise InputError(f"--target-psf {spec!r}: beta given twice")
+        named["beta"] = positional[1]
+    return _ANALYTIC[kind](positional[0], scale, **named)

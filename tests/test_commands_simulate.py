@@ -46,12 +46,28 @@ def test_simulate_with_an_analytic_target_and_no_pseudo_deconvolution(tmp_path):
         assert hdul[0].header["PSEUDODC"] is False and hdul[0].data.shape[0] % 2 == 1
 
 
+def test_simulate_with_a_sheared_analytic_target(tmp_path):
+    from shera_dask.psf import MoffatPSF
+
+    image, psf, _ = paths()
+    out = tmp_path / "m.fits"
+    assert main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf",
+                 "moffat:0.9:beta=3:g1=0.03:g2=-0.02", "--target-scale", "0.2", "--size", "31", "--flux", "100",
+                 "--out", str(out)]) == 0
+    expected = shera_dask.simulate(read_stamp(image), read_stamp(psf), MoffatPSF(0.9, 0.2, beta=3, g1=0.03, g2=-0.02),
+                                   pixel_scale=0.03, target_scale=0.2, flux=100.0, size=31)[0, 0]
+    with fits.open(out) as hdul:
+        np.testing.assert_array_equal(hdul[0].data, expected)
+        assert hdul[0].header["TPSF"] == "moffat:0.9:beta=3:g1=0.03:g2=-0.02"
+
+
 @pytest.mark.parametrize("change, message", [
     ({"--psf": "PSF:7"}, "HDU"),
     ({"--image": "/nonexistent.fits"}, "nonexistent"),
     ({"--target-scale": "0.02"}, "larger than the input pixel scale"),
     ({"--target-psf": "gaussian:0.05", "--target-scale": "0.04"}, "band limit"),
     ({"--target-psf": "kolmogorov:abc"}, "FWHM"),
+    ({"--target-psf": "kolmogorov:0.8:beta=3"}, "unknown or repeated key"),
 ])
 def test_simulate_errors_are_one_line(tmp_path, capsys, change, message):
     image, psf, sdss = paths()

@@ -105,3 +105,86 @@ def test_bad_psf_stamps():
         P.StampPSF(np.array([[1.0, np.inf]]), 0.2)
     with pytest.raises(InputError, match="beta"):
         P.MoffatPSF(1.0, 0.2, beta=1.0)
+
+
+SHEARED = [
+    (lambda: P.MoffatPSF(0.7, 0.2, beta=3, g1=0.03, g2=-0.02),
+     lambda: galsim.Moffat(beta=3, fwhm=0.7).shear(g1=0.03, g2=-0.02)),
+    (lambda: P.KolmogorovPSF(0.6, 0.2, g1=-0.05, g2=0.04), lambda: galsim.Kolmogorov(fwhm=0.6).shear(g1=-0.05, g2=0.04)),
+    (lambda: P.GaussianPSF(0.8, 0.2, g1=0.1, g2=0.05), lambda: galsim.Gaussian(fwhm=0.8).shear(g1=0.1, g2=0.05)),
+]
+
+
+@pytest.mark.parametrize("make, reference", SHEARED)
+def test_sheared_transforms_and_images_match_galsim(make, reference):
+    # GalSim's drawKImage sets the transform to 0 beyond its maxk: push that beyond the folded grid
+    precise = galsim.GSParams(kvalue_accuracy=1e-14, maxk_threshold=1e-14)
+    ours, ref = make(), galsim.Convolve(reference(), galsim.Pixel(0.2), gsparams=precise)
+    rng = np.random.default_rng(2)
+    kx, ky = rng.uniform(-15, 15, (2, 200))
+    theirs = np.array([ref.kValue(a, b) for a, b in zip(kx, ky)])
+    np.testing.assert_allclose(ours.fourier(kx, ky), theirs, rtol=1e-7, atol=1e-10)
+    from galsim_truth import periodic_truth
+
+    truth = periodic_truth(ref, 31, 0.2, rings=4)
+    np.testing.assert_allclose(ours.image(31), truth / truth.sum(), atol=1e-9 * truth.max() / truth.sum())
+
+
+@pytest.mark.parametrize("make, reference", SHEARED)
+def test_sheared_psf_adaptive_moments_match_galsim_drawing(make, reference):
+    ours = make()
+    img = ours.image(65)
+    drawn = reference().drawImage(nx=65, ny=65, scale=0.2).array  # pixel included (method 'auto')
+    mine = galsim.hsm.FindAdaptiveMom(galsim.Image(img)).observed_shape
+    theirs = galsim.hsm.FindAdaptiveMom(galsim.Image(drawn / drawn.sum())).observed_shape
+    assert mine.e1 == pytest.approx(theirs.e1, abs=1e-5) and mine.e2 == pytest.approx(theirs.e2, abs=1e-5)
+    # the distortion of a sheared round profile is 2 g / (1 + |g|^2), diluted a little by the round pixel
+    g2sum = ours.g1 ** 2 + ours.g2 ** 2
+    for e, g in ((mine.e1, ours.g1), (mine.e2, ours.g2)):
+        assert 0.9 * abs(2 * g / (1 + g2sum)) < abs(e) < abs(2 * g / (1 + g2sum)) and np.sign(e) == np.sign(g)
+
+
+def test_positive_g1_stretches_along_x():
+    img = P.GaussianPSF(0.8, 0.2, g1=0.2).image(31)
+    assert img[15, 18] > img[18, 15] and np.allclose(img, img[::-1, ::-1])
+    assert P.GaussianPSF(0.8, 0.2).fourier(3.0, 0.0) == pytest.approx(P.GaussianPSF(0.8, 0.2).fourier(0.0, 3.0))
+
+
+def test_sheared_config_and_description():
+    spec = {"kind": "moffat", "fwhm": 0.7, "beta": 3, "g1": 0.03, "g2": -0.02, "scale": 0.2}
+    psf = P.target_psf_from_config(spec)
+    assert isinstance(psf, P.MoffatPSF) and (psf.beta, psf.g1, psf.g2) == (3.0, 0.03, -0.02)
+    assert psf.describe() == {"kind": "moffat", "fwhm": 0.7, "scale": 0.2, "g1": 0.03, "g2": -0.02, "beta": 3.0}
+    again = P.target_psf_from_config(psf.describe())
+    np.testing.assert_array_equal(again.image(21), psf.image(21))
+    with pytest.raises(ConfigError, match=r"\|g\| < 1"):
+        P.target_psf_from_config({**spec, "g1": 0.9, "g2": 0.5})
+    with pytest.raises(ConfigError, match="'g1' must be a number"):
+        P.target_psf_from_config({**spec, "g1": "x"})
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("moffat:0.7:beta=3:g1=0.03:g2=-0.02", ("moffat", 0.7, 3.0, 0.03, -0.02)),
+    ("moffat:0.7:3", ("moffat", 0.7, 3.0, 0.0, 0.0)),
+    ("moffat:0.7", ("moffat", 0.7, 3.5, 0.0, 0.0)),
+    ("kolmogorov:0.6:g2=0.01", ("kolmogorov", 0.6, None, 0.0, 0.01)),
+    ("Gaussian:0.9", ("gaussian", 0.9, None, 0.0, 0.0)),
+])
+def test_command_line_form(text, expected):
+    psf = P.analytic_psf_from_string(text, 0.2)
+    kind, fwhm, beta, g1, g2 = expected
+    assert (psf.kind, psf.fwhm, getattr(psf, "beta", None), psf.g1, psf.g2, psf.scale) == (kind, fwhm, beta, g1, g2, 0.2)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("moffat", "give the FWHM"),
+    ("kolmogorov:0.6:beta=3", "unknown or repeated key"),
+    ("moffat:0.7:g1=0.1:g1=0.2", "unknown or repeated key"),
+    ("moffat:0.7:3:beta=3", "beta given twice"),
+    ("gaussian:0.7:0.1", "unexpected item"),
+    ("moffat:0.7:g1=x", "not a number"),
+])
+def test_command_line_form_errors(text, message):
+    with pytest.raises(InputError, match=message):
+        P.analytic_psf_from_string(text, 0.2)
+    assert P.analytic_psf_from_string("psf.fits:1", 0.2) is None

@@ -8,7 +8,7 @@ import pytest
 import shera_dask
 from shera_dask import kernel
 from shera_dask.errors import BandLimitError, InputError
-from shera_dask.psf import KolmogorovPSF
+from shera_dask.psf import KolmogorovPSF, MoffatPSF
 
 from analytic import gaussian_stamp, rotation
 
@@ -193,3 +193,24 @@ def test_matches_original_idl_shera_output():
     r1, r2, rsigma = gt.adaptive_moments(ref)
     assert abs(e1 - r1) <= 1e-3 and abs(e2 - r2) <= 1e-3
     assert abs(sigma / rsigma - 1) <= 1e-3
+
+
+def test_anisotropic_target_psf_matches_galsim_truth():
+    """A sheared Moffat target reaches every variant as it is (no turn of the PSF with the galaxy)."""
+    import galsim
+
+    import galsim_truth as gt
+
+    ident, gal = gt.bright_sample_galaxies(1)[0]
+    image, psf_image = gt.observed(gal, gt.hst_like_psf())
+    target = MoffatPSF(0.8, 0.2, beta=3.0, g1=0.04, g2=-0.03)
+    shears = [(0.0, 0.0), (0.05, 0.0), (-0.05, 0.0)]
+    out = shera_dask.simulate(image, psf_image, target, pixel_scale=gt.PIXEL_SCALE, target_scale=0.2,
+                              shears=shears, rotations=[0.0, 90.0], size=41, flux=gal.flux)
+    psf_profile = galsim.Moffat(beta=3.0, fwhm=0.8).shear(g1=0.04, g2=-0.03)
+    for s, g in enumerate(shears):
+        for r, rot in enumerate((0.0, 90.0)):
+            truth = gt.sky_truth(galsim.Convolve(gal.rotate(rot * galsim.degrees).shear(g1=g[0], g2=g[1]),
+                                                 psf_profile, galsim.Pixel(0.2)), 41, 0.2)
+            de = np.subtract(gt.adaptive_moments(out[s, r])[:2], gt.adaptive_moments(truth)[:2])
+            assert np.abs(de).max() <= 1e-5, (s, r, de)

@@ -8,8 +8,6 @@ import numpy as np
 
 from ..errors import InputError
 
-ANALYTIC_KINDS = ("gaussian", "kolmogorov", "moffat")
-
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -23,9 +21,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--image", required=True, metavar="PATH[:HDU]", help="high-resolution galaxy stamp")
     p.add_argument("--psf", required=True, metavar="PATH[:HDU]", help="its PSF, on the same pixel scale")
     p.add_argument("--pixel-scale", required=True, type=float, metavar="S", help="input pixel scale, arcsec/pixel")
-    p.add_argument("--target-psf", required=True, metavar="PATH[:HDU]|KIND:FWHM[:BETA]",
+    p.add_argument("--target-psf", required=True, metavar="PATH[:HDU]|KIND:FWHM[:BETA][:g1=G1][:g2=G2]",
                    help="target PSF stamp sampled at --target-scale (already including the pixel), or an "
-                        "analytic profile: gaussian:FWHM, kolmogorov:FWHM, moffat:FWHM[:BETA] (arcsec)")
+                        "analytic profile: gaussian:FWHM, kolmogorov:FWHM, moffat:FWHM[:BETA] (arcsec), "
+                        "optionally sheared by the PSF shear g1, g2 (e.g. moffat:0.7:beta=3:g1=0.03:g2=-0.02)")
     p.add_argument("--target-psf-bias", type=float, default=0.0, metavar="B",
                    help="soft bias to subtract from the target PSF stamp (1000 for SDSS psField stamps)")
     p.add_argument("--target-scale", required=True, type=float, metavar="S", help="output pixel scale, arcsec/pixel")
@@ -53,22 +52,13 @@ def _add_noise_arguments(parser) -> None:
 
 
 def target_from_argument(spec: str, scale: float, bias: float):
-    """Parse ``--target-psf``: a FITS stamp ``PATH[:HDU]`` or ``KIND:FWHM[:BETA]``."""
+    """Parse ``--target-psf``: a FITS stamp ``PATH[:HDU]`` or ``KIND:FWHM[:BETA][:g1=G1][:g2=G2]``."""
     from ..catalog import parse_path_hdu, read_stamp
-    from ..psf import GaussianPSF, KolmogorovPSF, MoffatPSF, StampPSF
+    from ..psf import StampPSF, analytic_psf_from_string
 
-    head, _, rest = spec.partition(":")
-    if head.lower() in ANALYTIC_KINDS:
-        try:
-            values = [float(v) for v in rest.split(":")] if rest else []
-        except ValueError:
-            raise InputError(f"--target-psf {spec!r}: expected {head}:FWHM[:BETA] with numbers in arcsec") from None
-        if not values:
-            raise InputError(f"--target-psf {spec!r}: give the FWHM in arcsec, e.g. {head}:0.8")
-        kind = head.lower()
-        if kind == "moffat":
-            return MoffatPSF(values[0], scale, *values[1:2])
-        return (GaussianPSF if kind == "gaussian" else KolmogorovPSF)(values[0], scale)
+    analytic = analytic_psf_from_string(spec, scale)
+    if analytic is not None:
+        return analytic
     path, hdu = parse_path_hdu(spec)
     return StampPSF(read_stamp(path, hdu), scale, bias=bias, name=f"{path}:{hdu}")
 

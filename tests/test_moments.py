@@ -101,6 +101,100 @@ def _check_against_galsim(groups):
     assert np.hypot(ref["e1"], ref["e2"])[g_ok].max() > 0.5
 
 
+def _failure_sample():
+    """Images (32 px unless stated) that make HSM fail in each of its ways, with their PSFs.
+
+    Returns (images, psfs, labels), one label per image naming how it was built.
+    """
+    rng = np.random.default_rng(7)
+    psf = _draw(galsim.Gaussian(sigma=1.5).shear(e1=0.03, e2=-0.02), 32, method="no_pixel")
+    gal = _draw(galsim.Gaussian(sigma=2.5, flux=1e3), 32, method="no_pixel")
+    cases = []
+    for s in (0.5, 0.7, 0.9, 1.1):             # narrower than the PSF: R2 <= 0
+        cases.append((f"smaller than PSF {s}", _draw(galsim.Gaussian(sigma=s, flux=1e3).shear(e1=0.1), 32,
+                                                       method="no_pixel"), psf))
+    cases.append(("PSF wider than galaxy", _draw(galsim.Gaussian(sigma=2.0, flux=1e3), 32, method="no_pixel"),
+                  _draw(galsim.Gaussian(sigma=3.0), 32, method="no_pixel")))
+    # pure noise: the adaptive moments wander (non-convergent, diverging) or end unresolved; the 7th
+    # draw of this seed is a known disagreement (test_known_flag_disagreements_with_galsim)
+    for i, img in enumerate(rng.normal(size=(8, 32, 32))):
+        if i != 6:
+            cases.append((f"noise {i}", img, psf))
+    for i in range(3):                          # one-pixel-wide lines: singular moments
+        line = np.zeros((32, 32))
+        line[10 + 5 * i, :] = 1.0
+        cases.append((f"row {i}", line, psf))
+        cases.append((f"column {i}", line.T * 2.0, psf))
+    for d in (6, 8):                            # two stars: REGAUSS fails, or the moments oscillate
+        pair = galsim.Gaussian(sigma=1.0, flux=1e3).shift(-d, 0) + galsim.Gaussian(sigma=1.0, flux=1e3).shift(d, 0)
+        cases.append((f"two stars {d}", _draw(pair, 32, method="no_pixel"), psf))
+    cases.append(("e = 0.99", _draw(galsim.Gaussian(sigma=3, flux=1e3).shear(e1=0.99), 32, method="no_pixel"), psf))
+    for f in (1e2, 1e3):                        # negative flux: HSM measures it (negative amplitude)
+        neg = -_draw(galsim.Gaussian(sigma=2.5, flux=f).shear(e1=0.2), 32, method="no_pixel")
+        cases.append((f"negative flux {f:g}", neg, psf))
+        cases.append((f"negative flux {f:g} noisy", neg + rng.normal(0, 0.1, neg.shape), psf))
+    for i in range(3):                          # PSF without adaptive moments
+        cases.append((f"noise PSF {i}", gal, rng.normal(size=(32, 32)) + 0.1))
+    point = np.zeros((32, 32))
+    point[16, 16] = 1.0
+    cases.append(("point PSF", gal, point))
+    cases.append(("line PSF", gal, np.where(np.arange(32)[:, None] == 16, 1.0, np.zeros((32, 32)))))
+    nan = gal.copy()
+    nan[3, 4] = np.nan
+    cases += [("NaN pixel", nan, psf), ("all zero", np.zeros((32, 32)), psf),
+              ("NaN PSF", gal, np.full((32, 32), np.nan)), ("negative PSF", gal, -psf)]
+    imgs, psfs, labels = [], [], []
+    for label, img, p in cases:
+        imgs.append(img), psfs.append(p), labels.append(label)
+    # far off the stamp centre (64 px stamps): HSM's 15-pixel centroid-shift limit, or no convergence
+    for shift in (20, 25, 28):
+        imgs.append(_draw(galsim.Gaussian(sigma=2.0, flux=1e3).shift(shift, 3), 64, method="no_pixel"))
+        psfs.append(_draw(galsim.Gaussian(sigma=1.5), 64, method="no_pixel"))
+        labels.append(f"{shift} px off centre")
+    return imgs, psfs, labels
+
+
+def test_every_failure_mode_is_flagged_like_galsim():
+    """Each HSM failure mode is in the sample, and native and galsim.hsm flag the same images, for
+    the same reason, with the same numbers where they measure."""
+    imgs, psfs, labels = _failure_sample()
+    names = {bit: name for name, bit in FLAGS.items()}
+    seen = set()
+    for size in (32, 64):   # one stack per stamp size, per-image PSFs (a NaN PSF flags its image only)
+        idx = [i for i, im in enumerate(imgs) if im.shape[0] == size]
+        stack, psf_stack = np.array([imgs[i] for i in idx]), np.array([psfs[i] for i in idx])
+        nat = measure_arrays(stack, psf_stack)
+        ref = measure_arrays(stack, psf_stack, method="galsim")
+        for j, i in enumerate(idx):
+            nf, rf = int(nat["flag"][j]), int(ref["flag"][j])
+            assert nf == rf, (labels[i], [names[b] for b in names if nf & b], [names[b] for b in names if rf & b])
+            seen.add(rf)
+        for k in KEYS[:-1]:
+            np.testing.assert_array_equal(np.isnan(nat[k]), np.isnan(ref[k]), err_msg=k)
+        ok = ref["flag"] == 0
+        for k in ("e1", "e2", "e1_corr", "e2_corr", "R2"):
+            np.testing.assert_allclose(nat[k][ok], ref[k][ok], rtol=0, atol=3e-6, err_msg=k)
+    # every bit galsim.hsm can report here occurs (GALSIM_ERROR is for unclassified galsim messages)
+    assert {names[f] for f in seen if f} == set(FLAGS) - {"GALSIM_ERROR"}
+    assert 0 in seen  # and measured negative-flux images
+
+
+@pytest.mark.xfail(strict=True, reason="known: the native backend's accelerated iterations converge where "
+                   "HSM's bounded steps do not (REGAUSS_FAILED / NOT_CONVERGED in galsim.hsm), and a single "
+                   "bright pixel ends NOT_CONVERGED where galsim.hsm reports NON_POSITIVE_DEFINITE")
+@pytest.mark.parametrize("case", ["noise", "point", "sigma 0.3"])
+def test_known_flag_disagreements_with_galsim(case):
+    psf = _draw(galsim.Gaussian(sigma=1.5).shear(e1=0.03, e2=-0.02), 32, method="no_pixel")
+    if case == "noise":
+        img = np.random.default_rng(7).normal(size=(8, 32, 32))[6]
+    elif case == "point":
+        img = np.zeros((32, 32))
+        img[16, 16] = 100.0
+    else:
+        img = _draw(galsim.Gaussian(sigma=0.3, flux=1e3), 32)
+    assert measure_arrays(img, psf)["flag"] == measure_arrays(img, psf, method="galsim")["flag"]
+
+
 def test_matches_galsim_hsm_on_sersic_sample():
     """e, sigma to 2e-6 and e_corr to 5e-5 (99%: 3e-6) of galsim.hsm; the same images fail."""
     _check_against_galsim(_sersic_sample(seed=11, n_per_size=30))

@@ -333,7 +333,9 @@ def _kernel_setup():
 
 @pytest.fixture(scope="module")
 def propagated():
-    return _propagate()
+    # 500 realisations: the 5% amplitude control is rejected with chi^2 >= 105 against an acceptance
+    # of 47.7 (measured; at 200 realisations the weakest variant reached only 49)
+    return _propagate(R=500)
 
 
 def _through_kernel(kernel, psf, target, jac, fields, M, ps=0.03, eps=1e-9):
@@ -444,10 +446,10 @@ def test_propagated_power_matches_kernel_output(propagated):
             keep = pred > 1e-6 * pred.max()
             chi2, nb = _binned_chi2(pw[:, s, r], pred, M, keep)
             assert chi2 < _accept(nb, S * Rot), (s, r, chi2, nb)
-            # negative controls: a 7% amplitude error, and the periodic power without the cut-out's
+            # negative controls: a 5% amplitude error, and the periodic power without the cut-out's
             # Fejer smoothing, are rejected
-            chi2_7, _ = _binned_chi2(pw[:, s, r], 1.07 * pred, M, keep)
-            assert chi2_7 > _accept(nb, S * Rot), (s, r, chi2_7)
+            chi2_5, _ = _binned_chi2(pw[:, s, r], 1.05 * pred, M, keep)
+            assert chi2_5 > _accept(nb, S * Rot), (s, r, chi2_5)
             chi2_p, _ = _binned_chi2(pw[:, s, r], P["periodic"][s, r], M, keep)
             assert chi2_p > stats.chi2.ppf(1 - 1e-12, nb), (s, r, chi2_p)
 
@@ -456,8 +458,11 @@ def test_propagated_shear_is_seen_in_the_power():
     """The shear of the noise: with a correlation function whose spectrum falls steeply inside the
     pass band (Gaussian, sigma 4 input pixels) the power's quadrupole is predicted per variant and
     the shear-free prediction is excluded.  (For COSMOS noise the sheared and unsheared output
-    powers differ by < 1% in the quadrupole, below this test's reach at 300 realisations.)"""
-    P = _propagate(R=150, xi=_gaussian_correlation(4.0, half=30), M=24, n=140)
+    powers differ by < 1% in the quadrupole, below this test's reach at 300 realisations.)
+
+    At 300 realisations (measured): shear-free chi^2 >= 171 (bound: the 1 - 1e-12 quantile, 96) and
+    quadrupole z >= 8.0 (bound 6); at the former 150 they were 90 and 4.35."""
+    P = _propagate(R=300, xi=_gaussian_correlation(4.0, half=30), M=24, n=140)
     M = P["M"]
     pw = _power(P["outs"])
     S, Rot = P["pred"].shape[:2]
@@ -468,13 +473,13 @@ def test_propagated_shear_is_seen_in_the_power():
             chi2, nb = _binned_chi2(pw[:, s, r], pred, M, keep)
             assert chi2 < _accept(nb, S * Rot), (s, r, chi2, nb)
             chi2_0, _ = _binned_chi2(pw[:, s, r], P["pred0"], M, keep)
-            assert chi2_0 > stats.chi2.ppf(1 - 1e-6, nb), (s, r, chi2_0)
+            assert chi2_0 > stats.chi2.ppf(1 - 1e-12, nb), (s, r, chi2_0)
             q = _quadrupole(pw[:, s, r], M, keep)                     # (R, 2)
             err = q.std(axis=0, ddof=1) / np.sqrt(q.shape[0])
             z = (q.mean(axis=0) - _quadrupole(pred, M, keep)) / err
             z0 = (q.mean(axis=0) - _quadrupole(P["pred0"], M, keep)) / err
             assert np.all(np.abs(z) < 4), (s, r, z)
-            assert np.max(np.abs(z0)) > 4, (s, r, z0)
+            assert np.max(np.abs(z0)) > 6, (s, r, z0)
 
 
 def test_propagated_variance_and_correlation(propagated):

@@ -15,8 +15,10 @@ Four things live here (DESIGN.md section 4 "Noise", paper sections 6.4, 8.5, 10)
   (:func:`correlation_from_pixels`) and noise padding (:func:`pad_with_noise`);
 * propagation of that noise through the (linear) reconvolution kernel
   (:func:`propagated_noise_power`, :func:`output_correlation`,
-  :func:`noise_summary`) and whitening (:func:`whitening_shortfall`,
-  :func:`whitening_noise`).
+  :func:`noise_summary`), whitening (:func:`whitening_shortfall`,
+  :func:`whitening_noise`) and N-fold symmetrization, the cheaper alternative
+  (:func:`symmetrized_power`, :func:`symmetrization_shortfall`,
+  :func:`symmetrizing_noise`).
 
 Normalisation used throughout
 -----------------------------
@@ -87,6 +89,9 @@ __all__ = [
     "noise_summary",
     "whitening_shortfall",
     "whitening_noise",
+    "symmetrized_power",
+    "symmetrization_shortfall",
+    "symmetrizing_noise",
     "noise_field_through_transfer",
     "cosmos_noise_shear_test",
     "cosmos_noise_shear_validation",
@@ -132,10 +137,16 @@ class NoiseConfig:
     whiten : bool
         Top the propagated COSMOS noise up to white noise of the requested
         background variance instead of adding white noise on top of it.
+    symmetrize : int
+        0 (off) or N, even, >= 4: add only the noise that makes the propagated
+        COSMOS noise power N-fold symmetric (:func:`symmetrized_power`), plus
+        white noise up to the requested background variance; cheaper than
+        whitening (less added noise), not white.  Excludes ``whiten``.
     on_shortfall : {"raise", "flag"}
         What whitening does where the requested variance is below the propagated
-        noise at some wavenumber: raise :class:`~shera_dask.errors.InputError`, or
-        add what it can and let the caller flag the galaxy.
+        noise at some wavenumber (symmetrization: where it is below the variance
+        of the symmetrized noise): raise :class:`~shera_dask.errors.InputError`,
+        or add what it can and let the caller flag the galaxy.
     padding : {"zero", "noise"}
         How input stamps are padded to the kernel's input size.
     correlation : {"cosmos", "estimate"}
@@ -156,6 +167,7 @@ class NoiseConfig:
     dark_variance: float = 0.0
     realizations: int = 1
     whiten: bool = False
+    symmetrize: int = 0
     on_shortfall: str = "raise"
     padding: str = "zero"
     correlation: str = "cosmos"
@@ -200,6 +212,13 @@ class NoiseConfig:
             bad("sky", "sky/gain + dark_variance must be > 0 for kind 'sky'")
         if self.whiten and self.kind == "none":
             bad("whiten", "needs a noise kind other than 'none' (the level to whiten to)")
+        n = self.symmetrize
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or (n != 0 and (n < 4 or n % 2)):
+            bad("symmetrize", "must be 0 (off) or an even integer >= 4 (N-fold symmetry)")
+        if n and self.whiten:
+            bad("symmetrize", "cannot be combined with whiten (whitening already makes the noise symmetric)")
+        if n and self.kind == "none":
+            bad("symmetrize", "needs a noise kind other than 'none' (the background variance to reach)")
 
     @property
     def pixel_variance(self) -> float:
@@ -222,6 +241,8 @@ class NoiseConfig:
             if key not in fields:
                 raise ConfigError(f"noise.{key}: unknown key (known: {', '.join(fields)})")
         values = dict(data)
+        if values.get("symmetrize", 0) is None or values.get("symmetrize") is False:
+            values["symmetrize"] = 0
         for key in ("variance", "sky", "gain", "dark_variance"):
             if key in values and isinstance(values[key], str):
                 try:
@@ -245,7 +266,7 @@ def add_noise_arguments(parser: argparse.ArgumentParser) -> None:
     (counts^2, kind white), ``--sky S`` (counts/pixel), ``--gain G``
     (e-/count), ``--dark-variance D`` (counts^2), ``--realizations N``,
     ``--whiten`` (top the propagated COSMOS noise up to white noise),
-    ``--on-shortfall {raise,flag}``, ``--padding {zero,noise}``,
+    ``--symmetrize N`` (make it N-fold symmetric instead), ``--on-shortfall {raise,flag}``, ``--padding {zero,noise}``,
     ``--noise-correlation {cosmos,estimate}`` and ``--seed`` (run seed; added
     only if the parser has no ``--seed`` yet).
     """
@@ -265,8 +286,10 @@ def add_noise_arguments(parser: argparse.ArgumentParser) -> None:
                    help="independent noise realisations per image (default: %(default)s)")
     g.add_argument("--whiten", action="store_true",
                    help="whiten the propagated COSMOS noise to the requested level")
+    g.add_argument("--symmetrize", type=int, default=d.symmetrize, metavar="N",
+                   help="make the propagated COSMOS noise N-fold symmetric (N even >= 4; 0: off)")
     g.add_argument("--on-shortfall", choices=_SHORTFALL, default=d.on_shortfall,
-                   help="when whitening is impossible: raise or flag the galaxy")
+                   help="when whitening or symmetrizing is impossible: raise or flag the galaxy")
     g.add_argument("--padding", choices=_PADDING, default=d.padding,
                    help="pad input stamps with zeros or with correlated noise")
     g.add_argument("--noise-correlation", choices=_CORRELATION, default=d.correlation,
@@ -288,6 +311,7 @@ def noise_config_from_args(args: argparse.Namespace) -> NoiseConfig:
         dark_variance=float(args.dark_variance),
         realizations=int(args.realizations),
         whiten=bool(args.whiten),
+        symmetrize=int(getattr(args, "symmetrize", 0) or 0),
         on_shortfall=args.on_shortfall,
         padding=args.padding,
         correlation=args.noise_correlation,
@@ -344,9 +368,10 @@ def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int
     propagated_power : ndarray (S, R, ny, nx//2+1), optional
         Expected output power of the input's own (COSMOS) noise, from
         :func:`propagated_noise_power` (needed, and only used, when
-        ``config.whiten``): the background noise added is then the whitening
-        field that tops it up to ``config.pixel_variance`` instead of white
-        noise of that variance.  Images must be square for whitening.
+        ``config.whiten`` or ``config.symmetrize``): the background noise added
+        is then the whitening field that tops it up to ``config.pixel_variance``
+        (or the symmetrizing field, :func:`symmetrizing_noise`) instead of white
+        noise of that variance.  Images must be square for both.
 
     Returns
     -------
@@ -358,10 +383,10 @@ def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int
     -----
     ``kind="poisson"``: counts ``Poisson(gain * max(image + sky, 0)) / gain - sky``
     plus Gaussian dark noise; negative expected counts (kernel ringing) are
-    clipped to zero in the Poisson rate.  With whitening, the object part stays
-    Poisson (``Poisson(gain*max(image,0))/gain``) and the background
-    (sky/gain + dark) is the Gaussian whitening field, a large-count
-    approximation of the sky's Poisson noise.
+    clipped to zero in the Poisson rate.  With whitening (or symmetrization), the
+    object part stays Poisson (``Poisson(gain*max(image,0))/gain``) and the
+    background (sky/gain + dark) is the Gaussian whitening (symmetrizing) field,
+    a large-count approximation of the sky's Poisson noise.
     """
     images = np.asarray(images, dtype=np.float64)
     if images.ndim != 4:
@@ -371,16 +396,19 @@ def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int
     out = np.repeat(images[:, :, None], N, axis=2)
     if config.kind == "none":
         return out
-    if config.whiten:
+    shaped = config.whiten or bool(config.symmetrize)
+    if shaped:
         if propagated_power is None:
-            raise InputError("noise_realizations: whitening needs the propagated noise power")
+            raise InputError("noise_realizations: whitening and symmetrization need the propagated noise power")
         propagated_power = np.asarray(propagated_power, dtype=np.float64)
         if propagated_power.shape != (S, R, ny, nx // 2 + 1) or ny != nx:
             raise InputError(
                 f"noise_realizations: propagated_power shape {propagated_power.shape} does not match "
                 f"square images {images.shape} (expected {(S, R, ny, nx // 2 + 1)})")
-        if config.on_shortfall == "raise":
+        if config.on_shortfall == "raise" and config.whiten:
             whitening_shortfall(propagated_power, config.pixel_variance, check=True)
+        elif config.on_shortfall == "raise":
+            symmetrization_shortfall(propagated_power, config.symmetrize, config.pixel_variance, check=True)
     sigma = math.sqrt(config.pixel_variance)
     dark = math.sqrt(config.dark_variance)
     for s in range(S):
@@ -388,9 +416,13 @@ def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int
             for n in range(N):
                 rng = rng_for(seed, galaxy_id, s * R + r, n)
                 img = images[s, r]
-                if config.whiten:
-                    background = whitening_noise(propagated_power[s, r], config.pixel_variance, rng,
-                                                 on_shortfall="flag")
+                if shaped:
+                    if config.whiten:
+                        background = whitening_noise(propagated_power[s, r], config.pixel_variance, rng,
+                                                     on_shortfall="flag")
+                    else:
+                        background = symmetrizing_noise(propagated_power[s, r], config.symmetrize,
+                                                        config.pixel_variance, rng, on_shortfall="flag")
                     if config.kind == "poisson":
                         lam = config.gain * np.clip(img, 0.0, None)
                         out[s, r, n] = rng.poisson(lam) / config.gain + background
@@ -1006,6 +1038,175 @@ def whitening_noise(propagated_power, target_variance: float, rng: np.random.Gen
     topup = np.clip(float(target_variance) - power / M ** 2, 0.0, None)  # spectral density, counts^2
     white = rng.standard_normal(power.shape[:-1] + (M,))
     return np.fft.irfft2(np.sqrt(topup) * np.fft.rfft2(white, axes=(-2, -1)), s=(M, M), axes=(-2, -1))
+
+
+# --------------------------------------------------------------------------- symmetrization
+
+
+def _check_order(order) -> int:
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 4 or order % 2:
+        raise InputError(f"symmetrization order must be an even integer >= 4, got {order!r}")
+    return int(order)
+
+
+def _full_plane(power, M: int) -> np.ndarray:
+    """The full (..., M, M) spectrum of an rfft2 half-plane (..., M, M//2+1) of a real field: P(-k) = P(k)."""
+    full = np.empty(power.shape[:-1] + (M,))
+    h = M // 2 + 1
+    full[..., :h] = power
+    kx = np.arange(h, M)
+    full[..., kx] = power[..., (-np.arange(M) % M)[:, None], (M - kx)[None, :]]
+    return full
+
+
+def _periodic_bilinear(full, fy, fx) -> np.ndarray:
+    """Bilinear interpolation of a periodic (..., M, M) grid at fractional indices (fy, fx) (any shape)."""
+    M = full.shape[-1]
+    y0, x0 = np.floor(fy), np.floor(fx)
+    ty, tx = fy - y0, fx - x0
+    y0, x0 = y0.astype(int) % M, x0.astype(int) % M
+    y1, x1 = (y0 + 1) % M, (x0 + 1) % M
+    return ((1 - ty) * (1 - tx) * full[..., y0, x0] + (1 - ty) * tx * full[..., y0, x1]
+            + ty * (1 - tx) * full[..., y1, x0] + ty * tx * full[..., y1, x1])
+
+
+def symmetrized_power(propagated_power, order: int) -> np.ndarray:
+    """The smallest N-fold symmetric power at or above the propagated noise power.
+
+    At every output frequency ``k`` the result is the largest propagated power
+    over the members of ``k``'s orbit under the rotations by ``2 pi j / N``
+    (j = 0..N-1) that lie in the band of the grid (``|kx|, |ky| <= pi``).
+    The orbit's in-band members share one value, so the power is unchanged by
+    every rotation of the group that keeps a frequency in the band.  The
+    correlation function of real noise is always symmetric under 180 degrees
+    (``P(-k) = P(k)``), hence N even: rotations by ``pi + theta`` add nothing to
+    rotations by ``theta``.
+
+    What is exact: the rotations by multiples of 90 degrees map the DFT grid
+    onto itself (and the band, the square, onto itself; for even M the Nyquist
+    row and column onto each other, as the periodic grid identifies +pi with
+    -pi), so for ``N = 4`` the result is exactly 4-fold symmetric on the grid,
+    and for N divisible by 4 the 90-degree part of the group is exact.  No other
+    rotation maps grid frequencies onto grid frequencies: the propagated power
+    at those rotated frequencies is interpolated bilinearly from the grid
+    (accurate where the power varies slowly over a grid spacing 2 pi / M), and
+    in the corners of the band (``|k| > pi``) some rotated copies leave the band
+    and are not part of the orbit there.
+
+    Parameters
+    ----------
+    propagated_power : ndarray (..., M, M//2+1)
+        Expected output power (:func:`propagated_noise_power`), counts^2.
+    order : int
+        N, even, >= 4.
+
+    Returns
+    -------
+    ndarray (..., M, M//2+1), >= ``propagated_power`` everywhere.
+    """
+    order = _check_order(order)
+    power = np.asarray(propagated_power, dtype=np.float64)
+    M = power.shape[-2]
+    if power.ndim < 2 or power.shape[-1] != M // 2 + 1:
+        raise InputError(f"symmetrized_power: power shape {power.shape} is not an rfft2 of a square grid")
+    full = _full_plane(power, M)
+    fy = np.fft.fftfreq(M, 1.0 / M)[:, None] * np.ones((1, M // 2 + 1))    # signed, grid units
+    fx = np.arange(M // 2 + 1, dtype=float)[None, :] * np.ones((M, 1))
+    out = power.copy()
+    for j in range(1, order // 2):
+        if (4 * j) % order == 0:   # a multiple of 90 degrees: an exact grid permutation
+            quarter = (4 * j) // order
+            ry, rx = fy, fx
+            for _ in range(quarter):
+                ry, rx = rx, -ry
+            val = full[..., np.rint(ry).astype(int) % M, np.rint(rx).astype(int) % M]
+            out = np.maximum(out, val)
+            continue
+        th = 2.0 * np.pi * j / order
+        rx = fx * np.cos(th) - fy * np.sin(th)
+        ry = fx * np.sin(th) + fy * np.cos(th)
+        inband = (np.abs(rx) <= M / 2 + 1e-9) & (np.abs(ry) <= M / 2 + 1e-9)
+        out = np.where(inband, np.maximum(out, _periodic_bilinear(full, ry, rx)), out)
+    return out
+
+
+def symmetrization_shortfall(propagated_power, order: int, target_variance, *, check: bool = False) -> np.ndarray:
+    """How far N-fold symmetrized propagated noise exceeds the requested variance.
+
+    Returns
+    -------
+    ndarray (...)
+        Per-pixel variance of the symmetrized noise (:func:`symmetrized_power`,
+        mean over k of ``power / M^2``) minus ``target_variance`` (counts^2); > 0
+        means the symmetrized noise alone is noisier than requested.
+
+    Raises
+    ------
+    InputError
+        With ``check=True``, if any variant has a positive shortfall.
+    """
+    sym = symmetrized_power(propagated_power, order)
+    var = noise_summary(sym)["noise_variance"]
+    short = var - float(target_variance)
+    if check and np.any(short > 0):
+        worst = np.unravel_index(np.argmax(short), short.shape) if short.ndim else ()
+        raise InputError(
+            f"cannot symmetrize ({order}-fold) at variance {float(target_variance):.6g}: the symmetrized "
+            f"propagated input noise has variance {float(np.max(var)):.6g} counts^2"
+            + (f" (variant {tuple(int(i) for i in worst)})" if worst else "")
+            + f"; request a variance of at least {float(np.max(var)):.6g} or flag the galaxy "
+            "(noise.on_shortfall: flag)")
+    return short
+
+
+def symmetrizing_noise(propagated_power, order: int, target_variance: float, rng: np.random.Generator, *,
+                       on_shortfall: str = "raise") -> np.ndarray:
+    """The noise field that makes propagated noise N-fold symmetric at a given per-pixel variance.
+
+    A stationary Gaussian field of power ``symmetrized_power - propagated_power``
+    (the least noise that makes the total N-fold symmetric) plus white noise of
+    variance ``target_variance - v_sym`` (``v_sym`` the per-pixel variance of
+    the symmetrized noise): added to an image holding the propagated noise, the
+    total noise power is ``symmetrized_power + M^2 (target_variance - v_sym)``,
+    N-fold symmetric (not white) with mean per-pixel variance
+    ``target_variance``.  The cheaper alternative to :func:`whitening_noise`:
+    it adds only ``v_sym - v_prop`` where whitening adds ``max_k P/M^2 - v_prop``.
+
+    Like whitening this acts on the power spectrum only (pad with noise).
+
+    Parameters
+    ----------
+    propagated_power : ndarray (..., M, M//2+1)
+        Expected output power (:func:`propagated_noise_power`), counts^2.
+    order : int
+        N, even, >= 4 (:func:`symmetrized_power` says what is exact).
+    target_variance : float
+        Requested per-pixel variance of the total background noise, counts^2.
+    rng : numpy.random.Generator
+    on_shortfall : {"raise", "flag"}
+        Where ``v_sym > target_variance``: raise :class:`InputError`, or add
+        the symmetrizing part only (the noise is symmetric and noisier than
+        requested; the caller flags the galaxy with :func:`symmetrization_shortfall`).
+
+    Returns
+    -------
+    ndarray (..., M, M) float64
+        Real-space field, counts.
+    """
+    power = np.asarray(propagated_power, dtype=np.float64)
+    M = power.shape[-2]
+    if power.shape[-1] != M // 2 + 1:
+        raise InputError(f"symmetrizing_noise: power shape {power.shape} is not an rfft2 of a square grid")
+    if on_shortfall not in _SHORTFALL:
+        raise InputError(f"symmetrizing_noise: on_shortfall must be one of {_SHORTFALL}, got {on_shortfall!r}")
+    sym = symmetrized_power(power, order)
+    short = noise_summary(sym)["noise_variance"] - float(target_variance)
+    if on_shortfall == "raise" and np.any(short > 0):
+        symmetrization_shortfall(power, order, target_variance, check=True)   # raises with the message
+    white_part = np.clip(-short, 0.0, None)[..., None, None]
+    added = np.clip(sym - power, 0.0, None) / M ** 2 + white_part     # spectral density, counts^2
+    white = rng.standard_normal(power.shape[:-1] + (M,))
+    return np.fft.irfft2(np.sqrt(added) * np.fft.rfft2(white, axes=(-2, -1)), s=(M, M), axes=(-2, -1))
 
 
 # --------------------------------------------------------------------------- section 8.5 test

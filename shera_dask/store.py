@@ -117,6 +117,7 @@ def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype
     out["edge_ratio"] = (img, np.dtype("float64"))
     out["propagated_noise_variance"] = (img, np.dtype("float64"))
     out["propagated_noise_power_max"] = (img, np.dtype("float64"))
+    out["symmetrized_noise_variance"] = (img, np.dtype("float64"))
     out["r_half"] = (("galaxy",), np.dtype("float64"))
     out["counts"] = (("galaxy",), np.dtype("float64"))
     out["ideal_size"] = (("galaxy",), np.dtype("int32"))

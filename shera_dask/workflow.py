@@ -48,7 +48,7 @@ GALAXY_FLAGS = {
     "BAND_LIMIT": 4,         # some variant violates the band-limit condition (paper section 5.2)
     "EDGE": 8,               # some noiseless image has edge flux > 0.01 of its peak (section 8.2.1)
     "STAMP_TOO_SMALL": 16,   # the galaxy's ideal stamp (section 4.1) is larger than the run's stamp_size
-    "NOISE_ERROR": 32,       # noise failed, or whitening fell short of the propagated COSMOS noise
+    "NOISE_ERROR": 32,       # noise failed, or whitening/symmetrization fell short of the propagated COSMOS noise
     "FAILED": 64,            # unexpected error while simulating; message in the batch table
 }
 #: per-image ``flag`` bit set when the galaxy never reached the measurement
@@ -59,6 +59,9 @@ NOT_SIMULATED = 1 << 31
 HST_F814W_ZEROPOINT = 25.937
 #: store variables of the propagated input noise (per galaxy and variant) <- keys of noise.noise_summary
 PROPAGATED_NOISE = {"propagated_noise_variance": "noise_variance", "propagated_noise_power_max": "noise_power_max"}
+#: per-variant noise records of the store: the propagated noise and, with ``noise.symmetrize``,
+#: the per-pixel variance of the N-fold symmetrized noise (the least variance symmetrization reaches)
+NOISE_RECORDS = (*PROPAGATED_NOISE, "symmetrized_noise_variance")
 #: sentinel "variant" of the random stream used for noise padding of the input stamp
 PADDING_STREAM = 2**32 - 1
 
@@ -187,8 +190,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     dict with ``noiseless`` (S, R, N, N) float32, ``noisy`` (S, R, n, N, N)
     float32 or None, measurements ``m`` (dict of (S, R, 1 + n) arrays), kernel
     diagnostics, ``counts``, ``r_half``, ``ideal_size``, ``flag`` and, when
-    the input noise is propagated (``noise.whiten`` or ``noise.propagate``),
-    ``propagated_noise_variance`` / ``propagated_noise_power_max`` (S, R).
+    the input noise is propagated (``noise.whiten``, ``noise.symmetrize`` or
+    ``noise.propagate``), ``propagated_noise_variance`` / ``propagated_noise_power_max``
+    (S, R), and with ``noise.symmetrize`` ``symmetrized_noise_variance`` (S, R).
     """
     from . import stamps
     from .kernel import reconvolve, transfer_function
@@ -204,7 +208,8 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
 
     image = galaxy.image
     correlation = None
-    if noise.padding == "noise" or noise.whiten or noise.propagate:
+    shaped = noise.whiten or bool(noise.symmetrize)   # the added noise depends on the propagated one
+    if noise.padding == "noise" or shaped or noise.propagate:
         if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
             correlation = _unit_cosmos_correlation() * galaxy.noise_variance
     if noise.padding == "noise":
@@ -240,8 +245,8 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     stack = noiseless.astype(np.float64)[:, :, None]
     out["noisy"] = None
     power = None
-    if noise.whiten or noise.propagate:
-        from .noise import correlation_from_pixels, noise_summary, propagated_noise_power
+    if shaped or noise.propagate:
+        from .noise import correlation_from_pixels, noise_summary, propagated_noise_power, symmetrized_power
 
         try:
             if correlation is None:
@@ -253,6 +258,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
             power = propagated_noise_power(correlation, tf, qx, qy, flux_scale=scale)
             summary = noise_summary(power)
             out.update({name: summary[key] for name, key in PROPAGATED_NOISE.items()})
+            if noise.symmetrize:
+                out["symmetrized_noise_variance"] = noise_summary(
+                    symmetrized_power(power, noise.symmetrize))["noise_variance"]
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             power = None
@@ -260,13 +268,17 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
         from .noise import noise_realizations, whitening_shortfall
 
         try:
-            if noise.whiten:
+            if shaped:
                 if power is None:
                     raise InputError("the propagated input noise could not be computed")
-                if noise.on_shortfall == "flag" and np.any(whitening_shortfall(power, noise.pixel_variance) > 0):
-                    flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened as far as possible
+                if noise.whiten:
+                    short = whitening_shortfall(power, noise.pixel_variance)
+                else:
+                    short = out["symmetrized_noise_variance"] - noise.pixel_variance
+                if noise.on_shortfall == "flag" and np.any(short > 0):
+                    flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened / symmetrized as far as possible
             noisy = noise_realizations(stack[:, :, 0], noise, seed=config.seed, galaxy_id=galaxy.ident,
-                                       propagated_power=power if noise.whiten else None).astype(np.float32)
+                                       propagated_power=power if shaped else None).astype(np.float32)
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             noisy = np.full(noiseless.shape[:2] + (noise.realizations,) + noiseless.shape[2:], np.nan,
@@ -293,7 +305,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
             arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
     if realizations:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
-    for key in ("band_limit_excess", "edge_ratio", *PROPAGATED_NOISE):
+    for key in ("band_limit_excess", "edge_ratio", *NOISE_RECORDS):
         arrays[key] = np.full((n, S, R), np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
@@ -351,7 +363,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             continue
         arrays["noiseless"][k] = res["noiseless"]
         arrays["edge_ratio"][k] = res["edge_ratio"]
-        for key in PROPAGATED_NOISE:
+        for key in NOISE_RECORDS:
             if key in res:
                 arrays[key][k] = res[key]
         for key in MEASUREMENT_KEYS:

@@ -14,7 +14,13 @@ noiseless, per-image elliptical Moffat PSFs, stamps of 24-64 pixels) plus
 the kernel's own outputs (``shera_dask.simulate``) on bundled COSMOS
 galaxies, and prints the distribution of the differences.
 
-Run:  python benchmarks/moments_vs_galsim.py [--repeat 5]
+The first table times every built-in estimator (regauss, ksb, bj, linear)
+*through the public* ``shera_dask.measure()`` (Dataset returned; warm,
+steady state, best of ``--repeat``) against ``galsim.hsm.FindAdaptiveMom``
++ ``EstimateShear(shear_est=...)`` on stacks of 20 GalSim-drawn galaxies of
+32-64 px, noiseless and noisy (``--estimators-only`` stops after it).
+
+Run:  python benchmarks/moments_vs_galsim.py [--repeat 5] [--estimators-only]
       python benchmarks/moments_vs_galsim.py --accuracy 600
 """
 
@@ -59,6 +65,53 @@ def time_galsim(stack, psf_image, galsim):
         galsim.hsm.FindAdaptiveMom(im, strict=False)
         galsim.hsm.EstimateShear(im, psf_im, shear_est="REGAUSS", strict=False)
     return _clock() - t0
+
+
+def time_galsim_estimator(stack, psf_image, galsim, shear_est):
+    psf_im = galsim.Image(psf_image)
+    t0 = _clock()
+    for img in stack:
+        im = galsim.Image(img)
+        galsim.hsm.FindAdaptiveMom(im, strict=False)
+        galsim.hsm.EstimateShear(im, psf_im, shear_est=shear_est, strict=False)
+    return _clock() - t0
+
+
+def time_measure(stack, psf_image, measure, estimator):
+    t0 = _clock()
+    measure(stack, psf_image, estimator=estimator)
+    return _clock() - t0
+
+
+def estimator_speed(rng, repeat, galsim):
+    """Per-image time of each built-in estimator through measure() vs galsim.hsm."""
+    from shera_dask import measure
+
+    estimators = ("regauss", "ksb", "bj", "linear")
+    stacks = []
+    for size in (32, 48, 64):
+        stack, psf_image = make_stack(rng, 20, size, galsim)
+        stacks.append((size, "none", stack, psf_image))
+        noisy = stack + rng.normal(0.0, stack.max() / 30.0, stack.shape)
+        stacks.append((size, "S/N~", noisy, psf_image))
+    print("built-in estimators through shera_dask.measure() (Dataset), stacks of 20 images:")
+    print(f"{'estimator':>9} {'size':>4} {'noise':>6} {'measure ms/img':>15} {'galsim ms/img':>14} {'ratio':>6}")
+    summary = {}
+    for est in estimators:
+        ratios = []
+        for size, label, data, psf_image in stacks:
+            measure(data[:2], psf_image, estimator=est)          # warm-up (compilation)
+            tn, tg = np.inf, np.inf
+            for _ in range(repeat):                               # interleaved, best of
+                tn = min(tn, time_measure(data, psf_image, measure, est))
+                tg = min(tg, time_galsim_estimator(data, psf_image, galsim, est.upper()))
+            ratios.append(tg / tn)
+            print(f"{est:>9} {size:4d} {label:>6} {1e3 * tn / len(data):15.3f} {1e3 * tg / len(data):14.3f} "
+                  f"{tg / tn:6.2f}")
+        summary[est] = ratios
+    for est, ratios in summary.items():
+        print(f"{est}: galsim/measure median {np.median(ratios):.2f} (min {np.min(ratios):.2f}); target >= 3")
+    print()
 
 
 def time_native(stack, psf_image, measure_arrays):
@@ -187,11 +240,16 @@ def main(argv=None):
     parser.add_argument("--accuracy", type=int, default=0, metavar="N",
                         help="compare the numbers on N Sersic images (+ kernel outputs) instead")
     parser.add_argument("--kernel-galaxies", type=int, default=12)
+    parser.add_argument("--estimators-only", action="store_true",
+                        help="only the per-estimator table through measure()")
     args = parser.parse_args(argv)
     if args.accuracy:
         accuracy(args.accuracy, args.seed, args.kernel_galaxies)
         return
     rng = np.random.default_rng(args.seed)
+    estimator_speed(rng, args.repeat, galsim)
+    if args.estimators_only:
+        return
 
     print(f"{'images':>6} {'size':>4} {'noise':>6} {'native ms/img':>14} {'galsim ms/img':>14} {'ratio':>6}")
     ratios = []

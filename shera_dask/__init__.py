@@ -12,7 +12,7 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "simulate": "shera_dask.simulation",
-    "measure": "shera_dask.moments",
+    "measure": "shera_dask.measurement",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -1,0 +1,761 @@
+"""Adaptive moments of image stacks: HSM's elliptical iteration and KSB's circular one.
+
+Compiled (numba) kernels that work image by image, so that each image
+converges on its own and costs what its own iterations cost.
+
+* :func:`adaptive_moments` -- the elliptical-Gaussian adaptive moments of
+  Bernstein & Jarvis (2002) as HSM iterates them (GalSim
+  ``FindAdaptiveMom``), with an optional accelerated update that keeps HSM's
+  fixed point and stopping rule.
+* :func:`circular_moments` -- KSB's circular adaptive weight (HSM's
+  ``find_mom_2``): centre and size of the round Gaussian weight whose
+  weighted centroid vanishes and whose radial moment matches, and the
+  Gauss-Hermite (shapelet) moments of the image under it up to a given order.
+
+Pixel ``[j, i]`` has its centre at ``x = i, y = j`` (0-based array
+coordinates); moments are in pixels^2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .flags import FLAGS
+
+__all__ = ["adaptive_moments", "circular_moments", "shapelet_moments"]
+
+# GalSim's HSMParams defaults, which these routines reproduce.
+GUESS_SIGMA = 5.0          # initial weight sigma of the galaxy, pixels
+GUESS_SIGMA_PSF = 3.0      # initial weight sigma of the PSF, pixels
+CONVERGENCE_THRESHOLD = 1e-6
+MAX_ITERATIONS = 400
+BOUND_CORRECT_WT = 0.25    # largest step per iteration, in units of the weight's minor axis
+MAX_AMOMENT = 8000.0       # pixels^2
+MAX_ASHIFT = 15.0          # pixels, from the initial centroid guess
+NSIG_RG = 3.0              # truncation of the deconvolved Gaussian, sigma
+NSIG_RG2 = 3.6             # truncation of the PSF residual, galaxy sigma
+# Pixels with weight below convergence_threshold/10 are left out of the sums.
+MAX_MOMENT_NSIG2 = -2.0 * math.log(CONVERGENCE_THRESHOLD / 10.0)
+
+# Status codes of the adaptive-moment iteration (internal).
+_OK, _ACTIVE = 0, -1
+_S_NOT_CONVERGED = FLAGS["NOT_CONVERGED"]
+_S_NON_PD = FLAGS["NON_POSITIVE_DEFINITE"]
+_S_FAILED = FLAGS["MOMENTS_FAILED"]
+
+# --------------------------------------------------------------------------------------
+# adaptive moments
+# --------------------------------------------------------------------------------------
+
+# Anderson-accelerated steps are tried for at most this many iterations; after
+# that an image continues with plain HSM steps.
+_MAX_ACCELERATED = 30
+# Above this inverse variance (px^-2) of the weight along x, the row recurrence of
+# the weight could overflow; such (degenerate) weights are evaluated pixel by pixel.
+_RECURRENCE_MAX_IXX = 100.0
+
+# The compiled kernels below work on one image at a time (a Python loop over an
+# iteration costs more than the pixel sums of a small stamp); numba's "numpy" error
+# model gives IEEE results (inf, NaN) instead of ZeroDivisionError, which the
+# failure tests rely on.
+_jit = njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def _weighted_sums(img, x0, y0, mxx, mxy, myy, s, row_i, row_f):
+    """Elliptical-Gaussian weighted sums of one image, with HSM's pixel selection.
+
+    ``s[:] = sum(I w) * (1, dx, dy, dx^2, dx dy, dy^2)`` with ``dx = x - x0``,
+    ``dy = y - y0``, ``w = exp(-rho^2 / 2)``, ``rho^2 = d^T M^-1 d``, over the
+    pixels with ``rho^2 < MAX_MOMENT_NSIG2``.  Row by row, rho^2 is
+    ``ixx (dx - c)^2 + dy^2 / Myy`` with ``c = dy Mxy / Myy``: the pixels kept
+    are an interval, and along it the weight is a Gaussian in ``dx`` evaluated
+    by a two-term multiplicative recurrence (two exponentials per row instead
+    of one per pixel; relative error ~ (row length)^2 * 1e-16).  ``M`` must be
+    positive-definite.  ``row_i (3, ny)`` int64 and ``row_f (3, ny)`` float64
+    are scratch space: the rows' intervals and exponentials are set up in a
+    first pass, so that the exponentials of different rows overlap in the CPU.
+    """
+    ny, nx = img.shape
+    lim = MAX_MOMENT_NSIG2
+    det = mxx * myy - mxy * mxy
+    ixx = myy / det
+    inv_ixx = det / myy
+    inv_myy = 1.0 / myy
+    slope = mxy / myy
+    hy = math.sqrt(lim * myy)
+    ylo = max(0, int(math.ceil(y0 - hy)))
+    yhi = min(ny - 1, int(math.floor(y0 + hy)))
+    q = math.exp(-ixx)
+    q2 = q * q
+    q4 = q2 * q2
+    q6 = q4 * q2
+    q16 = (q4 * q4) * (q4 * q4)
+    direct = ixx > _RECURRENCE_MAX_IXX
+    for k in range(6):
+        s[k] = 0.0
+    nrow = 0
+    for y in range(ylo, yhi + 1):
+        dy = y - y0
+        ry = dy * dy * inv_myy
+        rem = lim - ry
+        if rem <= 0.0:
+            continue
+        half = math.sqrt(rem * inv_ixx)
+        xc = x0 + slope * dy
+        xa = max(0, int(math.ceil(xc - half)))
+        xb = min(nx - 1, int(math.floor(xc + half)))
+        if xa > xb:
+            continue
+        u = xa - xc
+        row_i[0, nrow] = y
+        row_i[1, nrow] = xa
+        row_i[2, nrow] = xb
+        row_f[0, nrow] = -0.5 * (ixx * u * u + ry)
+        row_f[1, nrow] = -ixx * (u + 0.5)
+        row_f[2, nrow] = xc
+        nrow += 1
+    if not direct:
+        for k in range(nrow):
+            row_f[0, k] = math.exp(row_f[0, k])
+            row_f[1, k] = math.exp(row_f[1, k])
+    for k in range(nrow):
+        y = row_i[0, k]
+        xa = row_i[1, k]
+        xb = row_i[2, k]
+        xc = row_f[2, k]
+        dy = y - y0
+        ry = dy * dy * inv_myy
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        u = xa - xc
+        if direct:
+            for x in range(xa, xb + 1):
+                u = x - xc
+                v = img[y, x] * math.exp(-0.5 * (ixx * u * u + ry))
+                dx = x - x0
+                s0 += v
+                s1 += v * dx
+                s2 += v * dx * dx
+        else:
+            # Four interleaved chains (pixels xa + j + 4t, j = 0..3): lane j's weight
+            # steps by m_j = r_j r_(j+1) r_(j+2) r_(j+3), where r_k = g_(k+1) / g_k, and
+            # m_j itself by q^16; independent chains let the pixels pipeline.
+            g0 = row_f[0, k]
+            r = row_f[1, k]
+            g1 = g0 * r
+            g2 = g1 * (r * q)
+            g3 = g2 * (r * q2)
+            m0 = (r * r) * (r * r) * q6
+            m1 = m0 * q4
+            m2 = m1 * q4
+            m3 = m2 * q4
+            a0 = a1 = a2 = a3 = 0.0
+            b0 = b1 = b2 = b3 = 0.0
+            c0 = c1 = c2 = c3 = 0.0
+            dx = xa - x0
+            x = xa
+            rl = 1.0              # q^(x - xa)
+            while x + 3 <= xb:
+                v0 = img[y, x] * g0
+                v1 = img[y, x + 1] * g1
+                v2 = img[y, x + 2] * g2
+                v3 = img[y, x + 3] * g3
+                a0 += v0
+                a1 += v1
+                a2 += v2
+                a3 += v3
+                b0 += v0 * dx
+                b1 += v1 * (dx + 1.0)
+                b2 += v2 * (dx + 2.0)
+                b3 += v3 * (dx + 3.0)
+                c0 += v0 * dx * dx
+                c1 += v1 * (dx + 1.0) * (dx + 1.0)
+                c2 += v2 * (dx + 2.0) * (dx + 2.0)
+                c3 += v3 * (dx + 3.0) * (dx + 3.0)
+                g0 *= m0
+                g1 *= m1
+                g2 *= m2
+                g3 *= m3
+                m0 *= q16
+                m1 *= q16
+                m2 *= q16
+                m3 *= q16
+                rl *= q4
+                dx += 4.0
+                x += 4
+            # the last 0-3 pixels continue lane 0
+            rr = r * rl
+            while x <= xb:
+                v0 = img[y, x] * g0
+                a0 += v0
+                b0 += v0 * dx
+                c0 += v0 * dx * dx
+                g0 *= rr
+                rr *= q
+                dx += 1.0
+                x += 1
+            s0 = (a0 + a1) + (a2 + a3)
+            s1 = (b0 + b1) + (b2 + b3)
+            s2 = (c0 + c1) + (c2 + c3)
+        s[0] += s0
+        s[1] += s1
+        s[2] += dy * s0
+        s[3] += s2
+        s[4] += dy * s1
+        s[5] += dy * dy * s0
+
+
+@_jit
+def _weighted_rho4(img, x0, y0, mxx, mxy, myy):
+    """``sum(I w rho^4)`` over HSM's pixel selection (see :func:`_weighted_sums`); evaluated once
+    per image, so with a single recurrence chain."""
+    ny, nx = img.shape
+    lim = MAX_MOMENT_NSIG2
+    det = mxx * myy - mxy * mxy
+    ixx = myy / det
+    inv_myy = 1.0 / myy
+    slope = mxy / myy
+    hy = math.sqrt(lim * myy)
+    ylo = max(0, int(math.ceil(y0 - hy)))
+    yhi = min(ny - 1, int(math.floor(y0 + hy)))
+    q = math.exp(-ixx)
+    direct = ixx > _RECURRENCE_MAX_IXX
+    total = 0.0
+    for y in range(ylo, yhi + 1):
+        dy = y - y0
+        ry = dy * dy * inv_myy
+        rem = lim - ry
+        if rem <= 0.0:
+            continue
+        half = math.sqrt(rem / ixx)
+        xc = x0 + slope * dy
+        xa = max(0, int(math.ceil(xc - half)))
+        xb = min(nx - 1, int(math.floor(xc + half)))
+        if xa > xb:
+            continue
+        u = xa - xc
+        if direct:
+            for x in range(xa, xb + 1):
+                u = x - xc
+                rho2 = ixx * u * u + ry
+                total += img[y, x] * math.exp(-0.5 * rho2) * rho2 * rho2
+        else:
+            g = math.exp(-0.5 * (ixx * u * u + ry))
+            r = math.exp(-ixx * (u + 0.5))
+            row = 0.0
+            for x in range(xa, xb + 1):
+                rho2 = ixx * u * u + ry
+                row += img[y, x] * g * rho2 * rho2
+                g *= r
+                r *= q
+                u += 1.0
+            total += row
+    return total
+
+
+@_jit
+def _hsm_step(s, p, d):
+    """HSM's bounded update of the weight, from the weighted sums ``s`` (see :func:`_weighted_sums`).
+
+    Writes the step into ``d`` (new parameters ``p + d``) and returns
+    ``(conv, semi_b2)``: HSM's convergence measure (largest bounded update, in
+    units of the weight's minor axis; NaN if any update is NaN) and the
+    weight's minor-axis variance.
+    """
+    amp = s[0]
+    mxx, mxy, myy = p[2], p[3], p[4]
+    semi_b2 = 0.5 * (mxx + myy - math.hypot(mxx - myy, 2.0 * mxy))
+    shift = math.sqrt(semi_b2)
+    d[0] = 2.0 * s[1] / (amp * shift)
+    d[1] = 2.0 * s[2] / (amp * shift)
+    d[2] = 4.0 * (s[3] / amp - 0.5 * mxx) / semi_b2
+    d[3] = 4.0 * (s[4] / amp - 0.5 * mxy) / semi_b2
+    d[4] = 4.0 * (s[5] / amp - 0.5 * myy) / semi_b2
+    conv = 0.0
+    for k in range(5):
+        v = d[k]
+        if v > BOUND_CORRECT_WT:
+            v = BOUND_CORRECT_WT
+        elif v < -BOUND_CORRECT_WT:
+            v = -BOUND_CORRECT_WT
+        conv = max(conv, abs(v))
+        d[k] = v * (shift if k < 2 else semi_b2)
+    for k in range(5):
+        if math.isnan(d[k]):
+            conv = math.nan
+    return conv, semi_b2
+
+
+@_jit
+def _gaussian_solution(s, p, q):
+    """Weight parameters that would be exact if the object were an elliptical Gaussian.
+
+    For a Gaussian object (centre xo, covariance O) under a Gaussian weight
+    (x0, M): with b = B/A and S2 = C/A - b b^T, S2 = (M^-1 + O^-1)^-1 and
+    b = S2 O^-1 (xo - x0).  Solving for (xo, O) gives a Newton-like map with
+    HSM's fixed point (b = 0, C/A = M/2), written into ``q``.  Returns
+    whether it is usable: S2 and O positive-definite, O within a factor 4 of
+    M in trace and xo within one minor-axis sigma of x0.
+    """
+    amp = s[0]
+    b1, b2 = s[1] / amp, s[2] / amp
+    s11 = s[3] / amp - b1 * b1
+    s12 = s[4] / amp - b1 * b2
+    s22 = s[5] / amp - b2 * b2
+    ds = s11 * s22 - s12 * s12
+    mxx, mxy, myy = p[2], p[3], p[4]
+    dm = mxx * myy - mxy * mxy
+    p11 = s22 / ds - myy / dm
+    p12 = -s12 / ds + mxy / dm
+    p22 = s11 / ds - mxx / dm
+    dp = p11 * p22 - p12 * p12
+    q[2], q[3], q[4] = p22 / dp, -p12 / dp, p11 / dp
+    u1 = (s22 * b1 - s12 * b2) / ds
+    u2 = (s11 * b2 - s12 * b1) / ds
+    d1 = q[2] * u1 + q[3] * u2
+    d2 = q[3] * u1 + q[4] * u2
+    q[0] = p[0] + d1
+    q[1] = p[1] + d2
+    t_new, t_old = q[2] + q[4], mxx + myy
+    semi_b2 = 0.5 * (t_old - math.hypot(mxx - myy, 2.0 * mxy))
+    return ((ds > 0) and (s11 > 0) and (dp > 0) and (p11 > 0) and (t_new < 4.0 * t_old)
+            and (t_new > 0.25 * t_old) and (d1 * d1 + d2 * d2 < semi_b2))
+
+
+@_jit
+def _iterate(img, p, threshold, accelerate, want_rho4, res):
+    """Adaptive moments of one image from the start ``p = (x0, y0, Mxx, Mxy, Myy)``.
+
+    Writes ``res = (A, x0, y0, Mxx, Mxy, Myy, rho4, niter, status)``: ``A`` and
+    ``rho4`` (``sum(I w rho^4) / A``, NaN unless requested and converged) of the
+    last evaluation, the final parameters, the iteration count and the status
+    (``_OK`` or a failure bit).  See :func:`adaptive_moments`.
+    """
+    ny, nx = img.shape
+    lim = MAX_MOMENT_NSIG2
+    s = np.empty(6)
+    row_i = np.empty((3, ny), dtype=np.int64)
+    row_f = np.empty((3, ny))
+    d = np.empty(5)
+    q = np.empty(5)
+    new = np.empty(5)
+    pe = np.empty(5)
+    fs = np.empty(5)
+    qh = np.zeros((2, 5))       # Anderson history: the last two Gaussian solutions
+    fh = np.zeros((2, 5))       # and their scaled residuals
+    p = p.copy()
+    sx, sy = p[0], p[1]
+    amp = math.nan
+    shift0 = 0.0
+    n_hist = 0
+    niter = 0
+    status = _ACTIVE
+    while status == _ACTIVE:
+        mxx, mxy, myy = p[2], p[3], p[4]
+        if not (mxx * myy - mxy * mxy > 0 and mxx > 0 and myy > 0):
+            status = _S_NON_PD
+            break
+        # the weight's support must overlap the image
+        hx = math.sqrt(lim * mxx)
+        hy = math.sqrt(lim * myy)
+        if (max(0.0, math.ceil(p[0] - hx)) > min(nx - 1.0, math.floor(p[0] + hx))
+                or max(0.0, math.ceil(p[1] - hy)) > min(ny - 1.0, math.floor(p[1] + hy))):
+            status = _S_FAILED
+            break
+        _weighted_sums(img, p[0], p[1], mxx, mxy, myy, s, row_i, row_f)
+        amp = s[0]
+        for k in range(5):
+            pe[k] = p[k]
+        conv, semi_b2 = _hsm_step(s, p, d)
+        shift = math.sqrt(semi_b2)
+        if niter == 0:
+            shift0 = shift
+        if shift < shift0:
+            conv = conv * shift0 / shift
+        for k in range(5):
+            new[k] = p[k] + d[k]
+        if accelerate:
+            use = niter < _MAX_ACCELERATED and _gaussian_solution(s, p, q)
+            # Anderson(2) mixing with the last two Gaussian solutions, residuals scaled
+            # by the weight's size (2x2 least squares in closed form).
+            for k in range(5):
+                fs[k] = (q[k] - p[k]) / (shift if k < 2 else semi_b2)
+            g00 = g01 = g11 = r0 = r1 = 0.0
+            for k in range(5):
+                d0 = fs[k] - fh[0, k] if n_hist > 0 else 0.0
+                d1 = fs[k] - fh[1, k] if n_hist > 1 else 0.0
+                g00 += d0 * d0
+                g01 += d0 * d1
+                g11 += d1 * d1
+                r0 += d0 * fs[k]
+                r1 += d1 * fs[k]
+            ridge = 1e-10 * (g00 + g11) + 1e-300
+            g00 += ridge
+            g11 += ridge
+            det2 = g00 * g11 - g01 * g01
+            c0 = (g11 * r0 - g01 * r1) / det2
+            c1 = (g00 * r1 - g01 * r0) / det2
+            mix = use and abs(c0) + abs(c1) < 5.0
+            for k in range(5):
+                d[k] = q[k] - c0 * (q[k] - qh[0, k]) - c1 * (q[k] - qh[1, k])
+                fh[1, k] = fh[0, k]
+                qh[1, k] = qh[0, k]
+                fh[0, k] = fs[k]
+                qh[0, k] = q[k]
+            mix = mix and d[2] > 0 and d[4] > 0 and d[2] * d[4] > d[3] * d[3]
+            n_hist = min(n_hist + 1, 2) if use else 0
+            if use:
+                for k in range(5):
+                    new[k] = d[k] if mix else q[k]
+        for k in range(5):
+            p[k] = new[k]
+        niter += 1
+
+        if conv <= threshold:
+            status = _OK
+        bad = math.isnan(conv)
+        for k in range(5):
+            bad = bad or math.isnan(new[k])
+        if bad:
+            status = _S_FAILED
+        if niter > MAX_ITERATIONS:
+            status = _S_NOT_CONVERGED
+        if (abs(new[2]) > MAX_AMOMENT or abs(new[3]) > MAX_AMOMENT or abs(new[4]) > MAX_AMOMENT
+                or abs(new[0] - sx) > MAX_ASHIFT or abs(new[1] - sy) > MAX_ASHIFT):
+            status = _S_FAILED
+        if not semi_b2 > 0:
+            status = _S_NON_PD
+    res[0] = amp
+    for k in range(5):
+        res[1 + k] = p[k]
+    res[6] = math.nan
+    if want_rho4 and status == _OK:
+        res[6] = _weighted_rho4(img, pe[0], pe[1], pe[2], pe[3], pe[4]) / amp
+    res[7] = niter
+    res[8] = status
+
+
+@_jit
+def _iterate_stack(images, p, active, threshold, accelerate, want_rho4, res):
+    """:func:`_iterate` on each active image of ``images (n, ny, nx)``; ``p (5, n)``, ``res (n, 9)``."""
+    for i in range(images.shape[0]):
+        if active[i]:
+            _iterate(images[i], p[:, i], threshold, accelerate, want_rho4, res[i])
+            if accelerate and res[i, 8] != _OK:
+                # a failure is reported as HSM's own iteration meets it
+                _iterate(images[i], p[:, i], threshold, False, want_rho4, res[i])
+        else:
+            res[i, :] = math.nan
+            res[i, 7] = 0
+            res[i, 8] = _S_FAILED
+
+
+def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THRESHOLD,
+                     want_rho4=False, active=None, accelerate=True):
+    """Adaptive (elliptical-Gaussian-weighted) moments of a stack, iterated to convergence.
+
+    HSM's iteration (Bernstein & Jarvis 2002; Hirata & Seljak 2003): the
+    weighted centroid offset and covariance of the image under the current
+    weight give updates of the weight's centre and covariance, each bounded
+    by ``BOUND_CORRECT_WT`` in units of the weight's minor axis, until the
+    largest update is below ``threshold``.  HSM's failure tests are applied
+    (moments above ``MAX_AMOMENT``, centroid more than ``MAX_ASHIFT`` from the
+    start, more than ``MAX_ITERATIONS`` iterations, non-positive-definite
+    moments, weight off the image, NaN).  Each image iterates on its own, in
+    compiled code.
+
+    Parameters
+    ----------
+    images : ndarray (n, ny, nx)
+        Images in counts per pixel, finite.
+    x0, y0 : array_like (n,)
+        Initial centroid guesses (0-based pixel coordinates).
+    mxx, mxy, myy : array_like (n,)
+        Initial weight covariances, pixels^2.
+    threshold : float
+        Convergence criterion on HSM's (dimensionless) update.
+    want_rho4 : bool
+        Also return ``rho4 = sum(I w rho^4) / sum(I w)`` of the last evaluation.
+    active : bool array_like (n,), optional
+        Images to measure (default all); the others get status ``MOMENTS_FAILED``.
+    accelerate : bool
+        Where well behaved, replace HSM's bounded step by the Gaussian solution
+        (:func:`_gaussian_solution`) mixed with the previous iterate
+        (Anderson(2)).  The fixed point and the stopping rule (HSM's update
+        below ``threshold``) are unchanged, so results differ from HSM's only
+        within HSM's own residual at stopping (~1e-7 relative), in fewer
+        iterations.  An image whose accelerated iteration fails is iterated
+        again with HSM's steps, so failures are those of HSM's own path.
+        ``False`` follows HSM's bounded steps.
+
+    Returns
+    -------
+    dict of ndarray (n,)
+        ``A`` (``sum(I w)`` of the last evaluation), ``x0, y0, Mxx, Mxy, Myy``
+        (final), ``rho4`` (if requested), ``niter`` and ``status`` (0 on success,
+        else one of the ``FLAGS`` bits ``NOT_CONVERGED``, ``NON_POSITIVE_DEFINITE``,
+        ``MOMENTS_FAILED``).
+    """
+    images = np.ascontiguousarray(images, dtype=np.float64)
+    n = images.shape[0]
+    p = np.empty((5, n))                                                 # (5, n)
+    p[0], p[1], p[2], p[3], p[4] = x0, y0, mxx, mxy, myy
+    act = np.empty(n, dtype=np.bool_)
+    act[:] = True if active is None else active
+    res = np.empty((n, 9))
+    _iterate_stack(images, p, act, float(threshold), bool(accelerate), bool(want_rho4), res)
+    out = {"A": res[:, 0], "x0": res[:, 1], "y0": res[:, 2], "Mxx": res[:, 3], "Mxy": res[:, 4],
+           "Myy": res[:, 5], "niter": res[:, 7].astype(np.int64), "status": res[:, 8].astype(np.int64)}
+    if want_rho4:
+        out["rho4"] = res[:, 6]
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# circular (KSB) adaptive moments
+# --------------------------------------------------------------------------------------
+
+#: Highest order of the shapelet moments KSB uses (HSM's ksb_moments_max).
+KSB_ORDER = 4
+# Hermite functions are evaluated within this many weight sigmas of the centre; beyond
+# it the weight is below 1e-31 of its peak (times a polynomial of order 4, < 1e-26).
+_HERMITE_NSIG = 12.0
+_SQRT2 = math.sqrt(2.0)
+
+
+@_jit
+def _hermite_functions(start, n, sigma, order, psi):
+    """``psi[j, k] = h_k((start + j) / sigma) / sqrt(sigma)``, ``j < n``, ``k <= order``.
+
+    ``h_k`` are the orthonormal Hermite functions of the weight
+    ``exp(-x^2 / (2 sigma^2))`` (``h_0 = pi^(-1/4) exp(-u^2/2)``), built by
+    their three-term recurrence.
+    """
+    beta = 1.0 / sigma
+    c0 = 0.75112554446494248 * math.sqrt(beta)          # pi^(-1/4) sigma^(-1/2)
+    for j in range(n):
+        u = (start + j) * beta
+        p0 = c0 * math.exp(-0.5 * u * u)
+        psi[j, 0] = p0
+        if order >= 1:
+            psi[j, 1] = _SQRT2 * u * p0
+        for k in range(1, order):
+            psi[j, k + 1] = (math.sqrt(2.0 / (k + 1.0)) * u * psi[j, k]
+                             - math.sqrt(k / (k + 1.0)) * psi[j, k - 1])
+
+
+@_jit
+def _shapelet_sums(img, x0, y0, sigma, order, psix, psiy, tmp, out):
+    """``out[a, b] = sum_xy I(x, y) psi_a(x - x0) psi_b(y - y0)`` (``a`` the x order).
+
+    ``psix (nx, order + 1)``, ``psiy (ny, order + 1)`` and ``tmp (order + 1,)`` are
+    scratch space.  NaN everywhere when ``sigma`` is not positive.
+    """
+    ny, nx = img.shape
+    out[:, :] = 0.0
+    if not sigma > 0.0 or not math.isfinite(x0) or not math.isfinite(y0):
+        out[:, :] = math.nan
+        return
+    h = _HERMITE_NSIG * sigma
+    xa = max(0, int(math.ceil(x0 - h)))
+    xb = min(nx - 1, int(math.floor(x0 + h)))
+    ya = max(0, int(math.ceil(y0 - h)))
+    yb = min(ny - 1, int(math.floor(y0 + h)))
+    if xa > xb or ya > yb:
+        return
+    _hermite_functions(xa - x0, xb - xa + 1, sigma, order, psix)
+    _hermite_functions(ya - y0, yb - ya + 1, sigma, order, psiy)
+    if order == 2:
+        # the adaptive iteration's case, unrolled (three independent accumulators)
+        for y in range(ya, yb + 1):
+            t0 = t1 = t2 = 0.0
+            for x in range(xa, xb + 1):
+                v = img[y, x]
+                t0 += v * psix[x - xa, 0]
+                t1 += v * psix[x - xa, 1]
+                t2 += v * psix[x - xa, 2]
+            p0, p1, p2 = psiy[y - ya, 0], psiy[y - ya, 1], psiy[y - ya, 2]
+            out[0, 0] += t0 * p0
+            out[0, 1] += t0 * p1
+            out[0, 2] += t0 * p2
+            out[1, 0] += t1 * p0
+            out[1, 1] += t1 * p1
+            out[1, 2] += t1 * p2
+            out[2, 0] += t2 * p0
+            out[2, 1] += t2 * p1
+            out[2, 2] += t2 * p2
+        return
+    for y in range(ya, yb + 1):
+        for k in range(order + 1):
+            tmp[k] = 0.0
+        for x in range(xa, xb + 1):
+            v = img[y, x]
+            for k in range(order + 1):
+                tmp[k] += v * psix[x - xa, k]
+        for a in range(order + 1):
+            for b in range(order + 1):
+                out[a, b] += tmp[a] * psiy[y - ya, b]
+
+
+@_jit
+def _circular_iterate(img, x0, y0, sigma, threshold, order, accelerate, res, mom):
+    """HSM's circular adaptive weight of one image from ``(x0, y0, sigma)``.
+
+    Each HSM step moves the centre by twice the weighted centroid offset and
+    scales sigma by the weighted radial moment (``(m20 + m02) / (sqrt 2 m00)``
+    in shapelet terms), each bounded by ``BOUND_CORRECT_WT``, until the
+    largest step (scaled by ``sigma_start / sigma`` once sigma shrank) is
+    below ``threshold``.  With ``accelerate``, the step taken (not the
+    stopping rule) is the one that would be exact for a round Gaussian object,
+    where it is usable.  Writes ``res = (x0, y0, sigma, niter, status)`` and
+    the shapelet moments up to ``order`` at the final weight into ``mom``.
+    """
+    ny, nx = img.shape
+    psix = np.empty((nx, max(order, 2) + 1))
+    psiy = np.empty((ny, max(order, 2) + 1))
+    tmp = np.empty(max(order, 2) + 1)
+    m = np.empty((3, 3))
+    sigma0 = sigma
+    conv = 1.0
+    niter = 0
+    status = _OK
+    b = BOUND_CORRECT_WT
+    while conv > threshold:
+        _shapelet_sums(img, x0, y0, sigma, 2, psix, psiy, tmp, m)
+        dx = _SQRT2 * m[1, 0] / m[0, 0]
+        dy = _SQRT2 * m[0, 1] / m[0, 0]
+        ds = (m[2, 0] + m[0, 2]) / (_SQRT2 * m[0, 0])
+        cx = min(max(dx, -b), b) if dx == dx else dx
+        cy = min(max(dy, -b), b) if dy == dy else dy
+        cs = min(max(ds, -b), b) if ds == ds else ds
+        conv = max(abs(cx), abs(cy), abs(cs))
+        if sigma < sigma0:
+            conv *= sigma0 / sigma
+        step_done = False
+        if accelerate and niter < _MAX_ACCELERATED:
+            # A round Gaussian object (centre xo, variance s^2) under the weight (x0, sigma^2):
+            # weighted offset (xo - x0) sigma^2 / (sigma^2 + s^2), weighted variance per axis
+            # v = sigma^2 s^2 / (sigma^2 + s^2).  HSM's fixed point is sigma = s at xo.
+            ux, uy = dx / 2.0, dy / 2.0                       # weighted mean offset / sigma
+            vx = 0.5 * (_SQRT2 * m[2, 0] / m[0, 0] + 1.0) - ux * ux
+            vy = 0.5 * (_SQRT2 * m[0, 2] / m[0, 0] + 1.0) - uy * uy
+            v = 0.5 * (vx + vy)                               # in units of sigma^2
+            if 0.2 < v < 0.8:
+                s2 = v / (1.0 - v)                            # s^2 / sigma^2
+                if abs(ux) < 1.0 and abs(uy) < 1.0:
+                    x0 += ux * (1.0 + s2) * sigma
+                    y0 += uy * (1.0 + s2) * sigma
+                    sigma *= math.sqrt(s2)
+                    step_done = True
+        if not step_done:
+            x0 += cx * sigma
+            y0 += cy * sigma
+            sigma += cs * sigma
+        niter += 1
+        if niter > MAX_ITERATIONS:
+            status = _S_NOT_CONVERGED
+            break
+        if math.isnan(conv) or math.isnan(x0) or math.isnan(y0) or math.isnan(sigma):
+            status = _S_FAILED
+            break
+    res[0], res[1], res[2], res[3], res[4] = x0, y0, sigma, niter, status
+    if status == _OK:
+        _shapelet_sums(img, x0, y0, sigma, order, psix, psiy, tmp, mom)
+    else:
+        mom[:, :] = math.nan
+
+
+@_jit
+def _circular_stack(images, start, active, threshold, order, accelerate, res, mom):
+    for i in range(images.shape[0]):
+        if active[i]:
+            _circular_iterate(images[i], start[0, i], start[1, i], start[2, i], threshold, order,
+                              accelerate, res[i], mom[i])
+            if accelerate and res[i, 4] != _OK:
+                # a failure is reported as HSM's own iteration meets it
+                _circular_iterate(images[i], start[0, i], start[1, i], start[2, i], threshold, order,
+                                  False, res[i], mom[i])
+        else:
+            res[i, :] = math.nan
+            res[i, 3] = 0
+            res[i, 4] = _S_FAILED
+            mom[i, :, :] = math.nan
+
+
+@_jit
+def _shapelet_stack(images, x0, y0, sigma, order, mom):
+    ny, nx = images.shape[1:]
+    psix = np.empty((nx, order + 1))
+    psiy = np.empty((ny, order + 1))
+    tmp = np.empty(order + 1)
+    for i in range(images.shape[0]):
+        _shapelet_sums(images[i], x0[i], y0[i], sigma[i], order, psix, psiy, tmp, mom[i])
+
+
+def circular_moments(images, x0, y0, sigma, *, order=KSB_ORDER, threshold=CONVERGENCE_THRESHOLD,
+                     active=None, accelerate=True):
+    """Circular adaptive Gaussian weights of a stack and the shapelet moments under them.
+
+    HSM's ``find_mom_2`` (used by its KSB estimator): iterates the centre and
+    width of a round Gaussian weight until the weighted centroid offset
+    vanishes and the weighted radial moment matches the weight.  Unlike the
+    elliptical iteration, it has no divergence tests besides the iteration
+    limit (and NaN).
+
+    Parameters
+    ----------
+    images : ndarray (n, ny, nx)
+        Finite images in counts per pixel.
+    x0, y0, sigma : array_like (n,)
+        Starting centre (0-based pixel coordinates) and weight sigma (pixels).
+    order : int
+        Highest order of the returned shapelet moments.
+    threshold : float
+        Convergence criterion on the (dimensionless) step.
+    active : bool array_like (n,), optional
+        Images to measure (default all); the others get status ``MOMENTS_FAILED``.
+    accelerate : bool
+        Where well behaved, step to the weight that would be exact for a round
+        Gaussian object instead of HSM's bounded step; the fixed point and the
+        stopping rule are HSM's, so the results differ within HSM's residual at
+        stopping.  An image whose accelerated iteration fails is iterated again
+        with HSM's steps.
+
+    Returns
+    -------
+    dict
+        ``x0, y0, sigma`` (n,) of the converged weight, ``niter`` and
+        ``status`` (n,) int (0 or ``NOT_CONVERGED`` / ``MOMENTS_FAILED``), and
+        ``moments (n, order + 1, order + 1)``: ``sum I psi_a(x - x0) psi_b(y -
+        y0)`` with the orthonormal Hermite functions of the weight (``a`` the
+        x order); NaN where the iteration failed.
+    """
+    images = np.ascontiguousarray(images, dtype=np.float64)
+    n = images.shape[0]
+    start = np.empty((3, n))
+    start[0], start[1], start[2] = x0, y0, sigma
+    act = np.empty(n, dtype=np.bool_)
+    act[:] = True if active is None else active
+    res = np.empty((n, 5))
+    mom = np.empty((n, order + 1, order + 1))
+    _circular_stack(images, start, act, float(threshold), int(order), bool(accelerate), res, mom)
+    return {"x0": res[:, 0], "y0": res[:, 1], "sigma": res[:, 2], "niter": res[:, 3].astype(np.int64),
+            "status": res[:, 4].astype(np.int64), "moments": mom}
+
+
+def shapelet_moments(images, x0, y0, sigma, order=KSB_ORDER):
+    """Shapelet moments ``(n, order + 1, order + 1)`` of ``images (n, ny, nx)`` under fixed round
+    Gaussian weights of centre ``(x0, y0)`` and width ``sigma`` (arrays (n,)); see
+    :func:`circular_moments`."""
+    images = np.ascontiguousarray(images, dtype=np.float64)
+    n = images.shape[0]
+    mom = np.empty((n, order + 1, order + 1))
+    _shapelet_stack(images, np.broadcast_to(np.asarray(x0, float), (n,)).copy(),
+                    np.broadcast_to(np.asarray(y0, float), (n,)).copy(),
+                    np.broadcast_to(np.asarray(sigma, float), (n,)).copy(), int(order), mom)
+    return mom

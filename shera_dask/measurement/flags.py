@@ -1,0 +1,69 @@
+"""Per-image flag bits and output variables shared by every estimator.
+
+Failures never raise: each image gets a bit field ``flag`` (:data:`FLAGS`)
+and NaN in the quantities it could not measure.  ``flag == 0`` means every
+number is valid.
+"""
+
+from __future__ import annotations
+
+__all__ = ["FLAGS", "FLAG_DOC", "VARIABLES"]
+
+#: Bit values of the per-image ``flag``.
+FLAGS = {
+    "NAN_INPUT": 1,
+    "NO_FLUX": 2,
+    "NOT_CONVERGED": 4,
+    "NON_POSITIVE_DEFINITE": 8,
+    "MOMENTS_FAILED": 16,
+    "BAD_PSF": 32,
+    "PSF_MOMENTS_FAILED": 64,
+    "REGAUSS_FAILED": 128,
+    "SMALLER_THAN_PSF": 256,
+    "GALSIM_ERROR": 512,
+    "CORRECTION_FAILED": 1024,
+    "ESTIMATOR_ERROR": 2048,
+    "ESTIMATOR_FLAGGED": 4096,
+}
+
+#: What each flag bit means.
+FLAG_DOC = {
+    "NAN_INPUT": "image has NaN or infinite pixels; nothing measured",
+    "NO_FLUX": "image is all zeros; nothing measured",
+    "NOT_CONVERGED": "adaptive moments did not converge within 400 iterations",
+    "NON_POSITIVE_DEFINITE": "adaptive moments or weight became non-positive-definite",
+    "MOMENTS_FAILED": ("adaptive moments diverged: a moment above 8000 px^2, centroid moved more than "
+                       "15 px from the initial guess, weight window off the image, or NaN"),
+    "BAD_PSF": "this image's PSF has NaN pixels or a non-positive sum; no PSF correction",
+    "PSF_MOMENTS_FAILED": "adaptive moments of the PSF failed; no PSF correction",
+    "REGAUSS_FAILED": "adaptive moments of the re-Gaussianized image failed; no PSF correction",
+    "SMALLER_THAN_PSF": "resolution R2 <= 0 (galaxy smaller than the PSF); no PSF correction",
+    "GALSIM_ERROR": "method='galsim' only: galsim.hsm raised an error not classified above",
+    "CORRECTION_FAILED": ("ksb/bj/linear: the moments of the PSF-correction step failed (second "
+                          "adaptive-moment pass, KSB's circular moments) or gave a non-finite estimate"),
+    "ESTIMATOR_ERROR": ("plugin estimator: it raised, returned a wrong shape or lacked e1/e2, or "
+                        "returned NaN without flagging the image (message logged once)"),
+    "ESTIMATOR_FLAGGED": "plugin estimator: the plugin's own flag is non-zero (its value: plugin_flag)",
+}
+
+#: Output variables of the HSM estimators and their units.
+VARIABLES = {
+    "flux": ("counts", "adaptive-moment flux 2*sum(I w) (GalSim moments_amp of FindAdaptiveMom)"),
+    "x0": ("pixel", "adaptive centroid x, 0-based array column (GalSim moments_centroid.x - 1)"),
+    "y0": ("pixel", "adaptive centroid y, 0-based array row (GalSim moments_centroid.y - 1)"),
+    "Mxx": ("pixel^2", "adaptive second moment xx"),
+    "Myy": ("pixel^2", "adaptive second moment yy"),
+    "Mxy": ("pixel^2", "adaptive second moment xy"),
+    "sigma": ("pixel", "det(M)^(1/4)"),
+    "e1": ("1", "observed distortion (Mxx-Myy)/(Mxx+Myy)"),
+    "e2": ("1", "observed distortion 2 Mxy/(Mxx+Myy)"),
+    "e1_corr": ("1", "PSF-corrected distortion e1 (GalSim corrected_e1)"),
+    "e2_corr": ("1", "PSF-corrected distortion e2 (GalSim corrected_e2)"),
+    "g1_corr": ("1", "KSB PSF-corrected shear estimate g1 (GalSim corrected_g1)"),
+    "g2_corr": ("1", "KSB PSF-corrected shear estimate g2 (GalSim corrected_g2)"),
+    "R2": ("1", "resolution factor (GalSim resolution_factor)"),
+    "sigma_e": ("1", "per-component error of the corrected estimate for white sky noise "
+                     "(GalSim corrected_shape_err)"),
+    "snr": ("1", "S/N of the adaptive amplitude, flux/(sigma sqrt(4 pi sky_variance)); inf if no noise"),
+    "flag": ("bit field", "0 = all valid; bits in attrs flag_<name>"),
+}

@@ -1,0 +1,110 @@
+"""The HSM estimators of shera_dask.measurement.hsm against galsim.hsm.EstimateShear.
+
+Same tolerances as the REGAUSS comparison of tests/test_moments.py: the
+corrected estimate and R2 within 1e-4 of GalSim's on >= 99% of the images
+both measure, sigma_e within 1e-4 (relative), the same images flagged.
+"""
+
+import numpy as np
+import pytest
+
+from shera_dask.measurement import FLAGS, measure_arrays, result_keys
+
+from hsm_samples import sersic_sample
+
+galsim = pytest.importorskip("galsim")
+
+
+def _compare(groups, estimator, centroid=False):
+    nat_all, ref_all = [], []
+    for imgs, psfs, sky, centres in groups:
+        guess = None
+        if centroid:
+            guess = (centres[:, 0] + 0.4, centres[:, 1] - 0.3)     # a guess, not the truth
+        nat_all.append(measure_arrays(imgs, psfs, sky_variance=sky, estimator=estimator, centroid=guess))
+        ref_all.append(measure_arrays(imgs, psfs, sky_variance=sky, estimator=estimator, centroid=guess,
+                                      method="galsim"))
+    keys = result_keys(estimator)
+    nat = {k: np.concatenate([r[k] for r in nat_all]) for k in keys}
+    ref = {k: np.concatenate([r[k] for r in ref_all]) for k in keys}
+    return nat, ref
+
+
+def _check(nat, ref, estimator, min_ok):
+    g_ok, n_ok = ref["flag"] == 0, nat["flag"] == 0
+    assert g_ok.sum() >= min_ok
+    assert np.mean(nat["flag"] != ref["flag"]) <= 0.01
+    both = g_ok & n_ok
+    for k in ("e1", "e2", "x0", "y0"):
+        assert np.max(np.abs(nat[k][both] - ref[k][both])) < 1e-5, k
+    corr = ("g1_corr", "g2_corr") if estimator == "ksb" else ("e1_corr", "e2_corr")
+    for k in corr + ("R2",):
+        d = np.abs(nat[k][both] - ref[k][both])
+        assert np.mean(d < 1e-4) >= 0.99, (k, np.sort(d)[-5:])
+    noisy = both & (ref["sigma_e"] > 0)
+    assert noisy.sum() > 0.5 * both.sum()
+    assert np.percentile(np.abs(nat["sigma_e"][noisy] / ref["sigma_e"][noisy] - 1), 99) < 1e-4
+    # the sample covers what it claims
+    assert ref["R2"][g_ok].min() < 0.35 and ref["R2"][g_ok].max() > 0.8
+
+
+@pytest.mark.parametrize("estimator", ["ksb", "bj", "linear"])
+def test_estimators_match_galsim_hsm(estimator):
+    groups = sersic_sample(galsim, seed=21, n_per_size=20, sizes=(24, 33, 48))
+    nat, ref = _compare(groups, estimator)
+    _check(nat, ref, estimator, min_ok=50)
+
+
+@pytest.mark.parametrize("estimator", ["regauss", "ksb", "bj", "linear"])
+def test_off_centre_galaxies_with_centroid_guess_match_galsim(estimator):
+    """Galaxies 6-10 px off the stamp centre, measured from a guess near them, as GalSim's
+    own HSM regression images are."""
+    rng = np.random.default_rng(5)
+    groups = sersic_sample(galsim, seed=22, n_per_size=14, sizes=(48, 64), offset=0.0)
+    shifted = []
+    for imgs, psfs, sky, centres in groups:
+        # move each galaxy by whole pixels (np.roll keeps the pixels; the edges are ~0)
+        out, cen = np.empty_like(imgs), centres.copy()
+        for i in range(len(imgs)):
+            dx, dy = rng.integers(6, 11, 2) * rng.choice([-1, 1], 2)
+            out[i] = np.roll(imgs[i], (dy, dx), axis=(0, 1))
+            cen[i] += (dx, dy)
+        shifted.append((out, psfs, sky, cen))
+    nat, ref = _compare(shifted, estimator, centroid=True)
+    _check(nat, ref, estimator, min_ok=20)
+    # the guess matters: from the stamp centre some of them fail or land elsewhere
+    imgs, psfs, sky, cen = shifted[0]
+    blind = measure_arrays(imgs, psfs, sky_variance=sky, estimator=estimator)
+    guided = measure_arrays(imgs, psfs, sky_variance=sky, estimator=estimator,
+                            centroid=(cen[:, 0], cen[:, 1]))
+    ok = guided["flag"] == 0
+    assert np.all(np.abs(guided["x0"][ok] - cen[ok, 0]) < 1.5)
+    moved = (blind["flag"] != 0) | ~(np.abs(blind["x0"] - cen[:, 0]) < 1.5)
+    assert moved.any()
+
+
+def test_ksb_reports_shears_and_others_distortions():
+    img = galsim.Gaussian(sigma=3.0).shear(g1=0.2, g2=-0.1)
+    psf = galsim.Gaussian(sigma=1.5)
+    image = galsim.Convolve(img, psf).drawImage(nx=48, ny=48, scale=1.0, method="no_pixel").array
+    p = psf.drawImage(nx=48, ny=48, scale=1.0, method="no_pixel").array
+    ksb = measure_arrays(image, p, estimator="ksb")
+    assert "g1_corr" in ksb and "e1_corr" not in ksb
+    for est in ("regauss", "bj", "linear"):
+        res = measure_arrays(image, p, estimator=est)
+        assert res["flag"] == 0
+        # a Gaussian through a Gaussian PSF: every correction gives the intrinsic distortion
+        e = galsim.Shear(g1=0.2, g2=-0.1)
+        np.testing.assert_allclose([res["e1_corr"], res["e2_corr"]], [e.e1, e.e2], atol=2e-3)
+    assert ksb["flag"] == 0 and abs(ksb["g1_corr"] - 0.2) < 0.05
+
+
+def test_failures_are_flagged_per_image():
+    good = galsim.Gaussian(sigma=2.5).drawImage(nx=32, ny=32, scale=1.0).array
+    psf = galsim.Gaussian(sigma=1.2).drawImage(nx=32, ny=32, scale=1.0).array
+    stack = np.stack([good, np.full_like(good, np.nan), np.zeros_like(good), good])
+    for est in ("ksb", "bj", "linear"):
+        res = measure_arrays(stack, psf, estimator=est)
+        np.testing.assert_array_equal(res["flag"], [0, FLAGS["NAN_INPUT"], FLAGS["NO_FLUX"], 0])
+        k = "g1_corr" if est == "ksb" else "e1_corr"
+        assert np.isfinite(res[k][[0, 3]]).all() and np.isnan(res[k][[1, 2]]).all()

@@ -1,8 +1,9 @@
 """The HSM estimators of shera_dask.measurement.hsm against galsim.hsm.EstimateShear.
 
-Same tolerances as the REGAUSS comparison of tests/test_moments.py: the
-corrected estimate and R2 within 1e-4 of GalSim's on >= 99% of the images
-both measure, sigma_e within 1e-4 (relative), the same images flagged.
+Same tolerances as the REGAUSS comparison of tests/test_moments.py: the same
+images flagged for the same reasons, e and centroids within 2-3e-6, sizes
+2e-6 relative, the corrected estimate within 5e-5 (99% within 3e-6), R2
+within 5e-7, sigma_e 2e-6 relative.
 """
 
 import numpy as np
@@ -31,19 +32,26 @@ def _compare(groups, estimator, centroid=False):
 
 
 def _check(nat, ref, estimator, min_ok):
-    g_ok, n_ok = ref["flag"] == 0, nat["flag"] == 0
+    g_ok = ref["flag"] == 0
     assert g_ok.sum() >= min_ok
-    assert np.mean(nat["flag"] != ref["flag"]) <= 0.01
-    both = g_ok & n_ok
-    for k in ("e1", "e2", "x0", "y0"):
-        assert np.max(np.abs(nat[k][both] - ref[k][both])) < 1e-5, k
+    np.testing.assert_array_equal(nat["flag"], ref["flag"])
+    both = g_ok
+    for k, tol in (("e1", 2e-6), ("e2", 2e-6), ("x0", 3e-6), ("y0", 3e-6)):
+        d = np.max(np.abs(nat[k][both] - ref[k][both]))
+        assert d < tol, (k, d)
+    for k in ("sigma", "flux"):
+        d = np.max(np.abs(nat[k][both] / ref[k][both] - 1))
+        assert d < 2e-6, (k, d)
     corr = ("g1_corr", "g2_corr") if estimator == "ksb" else ("e1_corr", "e2_corr")
-    for k in corr + ("R2",):
+    for k in corr:
         d = np.abs(nat[k][both] - ref[k][both])
-        assert np.mean(d < 1e-4) >= 0.99, (k, np.sort(d)[-5:])
+        assert d.max() < 5e-5 and np.percentile(d, 99) < 3e-6, (k, np.sort(d)[-5:])
+    d = np.abs(nat["R2"][both] - ref["R2"][both])
+    assert d.max() < 5e-7, ("R2", d.max())
     noisy = both & (ref["sigma_e"] > 0)
     assert noisy.sum() > 0.5 * both.sum()
-    assert np.percentile(np.abs(nat["sigma_e"][noisy] / ref["sigma_e"][noisy] - 1), 99) < 1e-4
+    d = np.abs(nat["sigma_e"][noisy] / ref["sigma_e"][noisy] - 1)
+    assert d.max() < 2e-6, ("sigma_e", d.max())
     # the sample covers what it claims
     assert ref["R2"][g_ok].min() < 0.35 and ref["R2"][g_ok].max() > 0.8
 

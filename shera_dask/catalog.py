@@ -209,7 +209,10 @@ def _hdu(hdul, index: int, path: str | os.PathLike):
 def _stamp_from_hdul(hdul, index: int, path, bias: float = 0.0) -> np.ndarray:
     """Pixels of one image HDU as a new float64 array, integer data cast before subtracting ``bias``."""
     hdu = _hdu(hdul, index, path)
-    data = hdu.data
+    try:
+        data = hdu.data
+    except (TypeError, ValueError, OSError) as exc:  # e.g. a file cut short: "buffer is too small"
+        raise DataError(f"cannot read {os.fspath(path)} HDU {index}: truncated or corrupt pixel data ({exc})") from None
     if data is None or getattr(data, "ndim", 0) != 2 or hasattr(hdu, "columns"):
         shape = None if data is None else getattr(data, "shape", None)
         raise DataError(f"{os.fspath(path)} HDU {index} is not a 2-D image (data shape {shape})")

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import warnings
 
 from .errors import SheraError
 
@@ -48,14 +50,62 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
-    try:
-        return int(args.func(args) or 0)
-    except SheraError as exc:
-        print(f"shera-dask {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"shera-dask {args.command}: interrupted", file=sys.stderr)
-        return 130
+    prefix = f"shera-dask {args.command}"
+    with warnings.catch_warnings():
+        _show_warnings_as_notices(prefix)
+        try:
+            return int(args.func(args) or 0)
+        except SheraError as exc:
+            return _error(prefix, _one_line(exc))
+        except OSError as exc:  # files and folders: "No such file or directory: 'x'"
+            where = f": {exc.filename!r}" if getattr(exc, "filename", None) else ""
+            return _error(prefix, f"{exc.strerror or exc}{where}")
+        except KeyboardInterrupt:
+            hint = ("; nothing computed is lost: finish it with `shera-dask run --out STORE --resume`"
+                    if args.command == "run" else "")
+            print(f"\n{prefix}: interrupted{hint}", file=sys.stderr)
+            return 130
+        except Exception as exc:  # noqa: BLE001 - a bug: still one line, the traceback on request
+            if os.environ.get(TRACEBACK_VARIABLE):
+                raise
+            return _error(prefix, f"unexpected {type(exc).__name__}: {_one_line(exc)} (a shera-dask bug; "
+                                  f"set {TRACEBACK_VARIABLE}=1 for the traceback and report it)")
+
+
+#: environment variable that lets unexpected errors end in their traceback
+TRACEBACK_VARIABLE = "SHERA_DASK_TRACEBACK"
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _error(prefix: str, message: str) -> int:
+    print(f"{prefix}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _show_warnings_as_notices(prefix: str) -> None:
+    """Print every warning as one line ``shera-dask CMD: note: ...`` (no source line, no file:line).
+
+    Inside a ``warnings.catch_warnings()`` block.  astropy, when imported, routes its own
+    warnings through its logger (``WARNING: ... [module]``, messages over several lines); for
+    the commands that read FITS files its warnings logging is turned off so that they come here too.
+    """
+    def notice(message, category, filename, lineno, file=None, line=None):
+        text = _one_line(message) if isinstance(message, Warning) else " ".join(str(message).split())
+        print(f"{prefix}: note: {text}", file=sys.stderr if file is None else file)
+
+    if "astropy" in sys.modules or prefix.split()[-1] in FITS_COMMANDS:
+        from astropy import log  # installs astropy's handler now, before ours
+
+        if log.warnings_logging_enabled():
+            log.disable_warnings_logging()
+    warnings.showwarning = notice
+
+
+#: the commands that read FITS files (and import astropy anyway)
+FITS_COMMANDS = ("run", "simulate", "validate", "info")
 
 
 if __name__ == "__main__":  # pragma: no cover

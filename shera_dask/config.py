@@ -123,6 +123,31 @@ def _number(key: str, value: Any, *, positive: bool = False, finite: bool = True
     return value
 
 
+#: numeric keys of a target PSF specification (psf.target_psf_from_config) and whether they must be > 0
+_PSF_NUMBERS = {"fwhm": True, "scale": True, "beta": True, "bias": False}
+
+
+def _check_psf_values(section: str, spec: dict) -> None:
+    """Type checks of a PSF mapping's values, each failure naming its key (``target.psf.fwhm``)."""
+    for key, positive in _PSF_NUMBERS.items():
+        if key in spec:
+            _number(f"{section}.{key}", spec[key], positive=positive)
+    for key in ("kind", "path"):
+        if key in spec and not isinstance(spec[key], str):
+            _fail(f"{section}.{key}", "must be a string", spec[key])
+
+
+def _keyed_error(section: str, exc: Exception) -> ConfigError:
+    """``config key 'noise.X': ...`` from a section's own message (``noise.X: ...`` / ``cluster.X must ...``)."""
+    import re
+
+    text = str(exc)
+    match = re.match(rf"({section}(?:\.[\w.\[\]]+)?):? (.*)", text, re.S)
+    if match:
+        return ConfigError(f"config key '{match.group(1)}': {match.group(2)}")
+    return ConfigError(f"config key '{section}': {text}")
+
+
 def _integer(key: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         _fail(key, f"must be an integer >= {minimum}", value)
@@ -331,6 +356,7 @@ class RunConfig:
         from .psf import target_psf_from_config
 
         spec = dict(self.target.psf)
+        _check_psf_values("target.psf", spec)
         path = spec.get("path")
         if isinstance(path, str) and path.startswith(BUNDLED_PREFIX):
             from .catalog import bundled_path
@@ -348,13 +374,16 @@ class RunConfig:
         try:
             return NoiseConfig.from_dict(self.noise)
         except ConfigError as exc:
-            raise ConfigError(f"config key 'noise': {exc}") from None
+            raise _keyed_error("noise", exc) from None
 
     def cluster_config(self):
         """The :class:`shera_dask.cluster.ClusterConfig` of ``cluster``."""
         from .cluster import ClusterConfig
 
-        return ClusterConfig.from_dict(self.cluster)
+        try:
+            return ClusterConfig.from_dict(self.cluster)
+        except ConfigError as exc:
+            raise _keyed_error("cluster", exc) from None
 
     # --------------------------------------------------------- serialise
     def to_dict(self) -> dict:

@@ -8,7 +8,8 @@ batch task then writes exactly its own chunks with :func:`write_region`, so no
 two tasks ever touch the same chunk and no locking is needed.  The last thing
 a batch writes is its ``completed`` flags: a rerun (``resume``) skips batches
 whose galaxies are all completed (:func:`completed_mask`).  Metadata are
-consolidated once, by :func:`finalize`.
+consolidated when the store is created (batch writes never change them) and
+again by :func:`finalize`, so the store opens quietly at every stage.
 
 ``xarray.open_zarr(STORE)`` (or :func:`open_results`) then gives one Dataset:
 
@@ -217,10 +218,14 @@ def is_store(path: str | Path) -> bool:
 def prepare_output(path: str | Path, *, resume: bool = False, overwrite: bool = False) -> str:
     """Decide what to do with the output path before a run.
 
+    Nothing is deleted or created here: an existing store to overwrite is
+    only replaced once the run has its workers (:func:`replace_store`).
+
     Returns
     -------
     str
-        ``"create"`` (absent or empty: a new store is needed) or ``"resume"``.
+        ``"create"`` (absent or empty: a new store is needed), ``"overwrite"``
+        (an existing shera-dask store is to be replaced) or ``"resume"``.
 
     Raises
     ------
@@ -245,14 +250,17 @@ def prepare_output(path: str | Path, *, resume: bool = False, overwrite: bool = 
         if not is_store(path):
             raise ConfigError(f"refusing to overwrite {str(path)!r}: it exists and is not a shera-dask "
                               "Zarr store; remove it yourself or choose another --out")
-        shutil.rmtree(path)
-        return "create"
+        return "overwrite"
     raise ConfigError(f"output path {str(path)!r} exists and is not empty; pass --resume to complete "
                       "that run or --overwrite to replace it")
 
 
 def create_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = None) -> None:
-    """Create the store with its full layout (no image data are written).
+    """Create the store with its full layout (no image data are written), metadata consolidated.
+
+    The batch writes change chunks only, never metadata, so the consolidated
+    metadata written here stay true: ``xarray.open_zarr`` opens the store
+    quietly at any stage of the run (interrupted, resumed, finished).
 
     Parameters
     ----------
@@ -268,6 +276,60 @@ def create_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = 
         warnings.simplefilter("ignore")
         ds.to_zarr(str(path), mode="w", compute=False, consolidated=False, zarr_format=3,
                    encoding=_encoding(ds, layout))
+    finalize(path)
+
+
+def replace_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = None) -> None:
+    """Replace the store at ``path`` by a new, empty one of ``layout`` (``--overwrite``).
+
+    The new store is built beside the old one and swapped in by renames, so a
+    failure while building it leaves the old store untouched.  Call it only
+    when the run is about to compute (workers up, inputs checked).
+    """
+    path = Path(path)
+    fresh = path.with_name(f".{path.name}.new")
+    stale = path.with_name(f".{path.name}.old")
+    for leftover in (fresh, stale):  # from an earlier replacement cut short
+        if leftover.exists():
+            shutil.rmtree(leftover)
+    try:
+        create_store(fresh, layout, attrs)
+    except BaseException:
+        shutil.rmtree(fresh, ignore_errors=True)
+        raise
+    if path.exists():
+        path.rename(stale)
+    fresh.rename(path)
+    shutil.rmtree(stale, ignore_errors=True)
+
+
+#: group of the store holding the ``shera-dask fit`` results
+CALIBRATION_GROUP = "calibration"
+
+
+def clear_calibration(path: str | Path) -> list[str]:
+    """Delete the ``calibration/*`` groups of a store (fits of an earlier state of the run).
+
+    A resumed run changes the measurements, so a fit stored before it is
+    stale.  The metadata are reconsolidated at once.
+
+    Returns
+    -------
+    list of str, the deleted group names (``calibration/noiseless``, ...).
+    """
+    group = Path(path) / CALIBRATION_GROUP
+    if not group.is_dir():
+        return []
+    names = sorted(f"{CALIBRATION_GROUP}/{p.name}" for p in group.iterdir() if p.is_dir())
+    shutil.rmtree(group)
+    finalize(path)
+    return names
+
+
+def completion(path: str | Path) -> tuple[int, int]:
+    """(completed galaxies, galaxies) of a store."""
+    done = completed_mask(path)
+    return int(done.sum()), int(done.size)
 
 
 def store_attrs(path: str | Path) -> dict:

@@ -33,6 +33,7 @@ thresholds, and writes a Markdown report, the figures and the numbers (JSON).
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import time
 
@@ -446,13 +447,32 @@ def _fmt(x, spec=".2e"):
     return f"{x:{spec}}" if isinstance(x, (float, int, np.floating)) else str(x)
 
 
+#: what a report row says when its number could not be computed from the galaxies given
+NOT_RUN = "not run (too few galaxies)"
+
+
+def _undefined(value) -> bool:
+    """Whether a reported number (float, complex or a tuple of them) is NaN somewhere."""
+    values = value if isinstance(value, (tuple, list)) else (value,)
+    numbers = []
+    for v in values:
+        if isinstance(v, complex):
+            numbers += [v.real, v.imag]
+        elif isinstance(v, (float, int, np.floating)):
+            numbers.append(float(v))
+    return any(not math.isfinite(v) for v in numbers)
+
+
 def checks(results) -> list[dict]:
     """Every reported number with the paper's value, the threshold and pass/fail (None: no threshold)."""
     rows = []
 
     def add(test, name, value, paper, threshold=None, passed=None):
-        rows.append({"test": test, "quantity": name, "value": value, "paper": paper,
-                     "threshold": threshold, "passed": passed})
+        row = {"test": test, "quantity": name, "value": value, "paper": paper, "threshold": threshold,
+               "passed": passed}
+        if _undefined(value):  # e.g. no galaxy with R2 > 1/3 among a few: the test did not run
+            row.update(passed=None, not_run=NOT_RUN)
+        rows.append(row)
 
     f = results.get("fourier")
     if f:
@@ -511,7 +531,7 @@ def report_markdown(results, figures=()) -> str:
     for row in checks(results):
         paper = "-" if row["paper"] is None else _fmt(row["paper"])
         thr = row["threshold"] or "-"
-        ok = {True: "yes", False: "**NO**", None: "-"}[row["passed"]]
+        ok = row.get("not_run") or {True: "yes", False: "**NO**", None: "-"}[row["passed"]]
         lines.append(f"| {row['test']} | {row['quantity']} | {_fmt(row['value'])} | {paper} | {thr} | {ok} |")
     lines.append("")
     notes = {
@@ -567,9 +587,11 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
     dict
         The per-test results, plus ``checks`` (the report's rows) and ``passed`` (all thresholds met).
     """
+    if max_galaxies is not None and max_galaxies < 1:
+        raise InputError(f"--galaxies {max_galaxies}: give at least 1 galaxy (or leave it out for all)")
+    cat = _catalog(catalog)  # inputs first: a bad catalogue leaves no report folder behind
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cat = _catalog(catalog)
     tests = tuple(tests or ("fourier", "rotation", "orig_rot", "pd", "noise"))
     t0 = time.perf_counter()
     results = {"catalog": str(catalog), "errors": {}}

@@ -420,8 +420,9 @@ class RunSummary:
     calibration_error : str or None
         Why the calibration could not be computed.
     timings : dict
-        Seconds spent in ``plan`` (store creation), ``compute`` (the batches, including
-        cluster start-up when :func:`run` starts its own), ``finalize`` and ``calibration``.
+        Seconds spent in ``plan`` (inputs and layout), ``compute`` (store creation and the
+        batches, including cluster start-up when :func:`run` starts its own), ``finalize`` and
+        ``calibration``.
     """
 
     store: str
@@ -524,6 +525,20 @@ def _check_resume(path, config: RunConfig) -> None:
         raise ConfigError(f"cannot resume {str(path)!r} with a different configuration ({detail})")
 
 
+def _stage(progress: bool, message: str) -> None:
+    """One line on stderr saying what the run is doing (a long phase is never silent)."""
+    if progress:
+        print(f"shera-dask: {message}", file=sys.stderr, flush=True)
+
+
+def _cluster_stage(cluster) -> str:
+    if cluster.is_address:
+        return f"connecting to the scheduler at {cluster.kind}"
+    if cluster.is_local:
+        return f"starting a local cluster of {cluster.workers} worker(s)"
+    return f"submitting the {cluster.kind} job(s) and waiting for the first worker"
+
+
 def _open_client(config: RunConfig, quiet: bool):
     from .cluster import open_client
 
@@ -573,43 +588,61 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         a resume with a different configuration, an unreachable scheduler.
     """
     from .catalog import open_catalog
-    from .store import completed_mask, create_store, finalize, prepare_output
+    from .store import clear_calibration, completed_mask, create_store, finalize, prepare_output, replace_store
 
     t0 = time.perf_counter()
     if not isinstance(config, RunConfig):
         config = RunConfig.from_dict(config)
     config.validate()
     store_path = str(Path(config.out).expanduser().resolve())
+    # every input is checked before anything is written: a failure up to the cluster start
+    # leaves the output path as it was (no skeleton store, an overwritten store intact)
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
+    _stage(progress, f"opening the catalogue {config.catalog!r}")
     catalog = open_catalog(config.catalog)
     target = config.target_psf()
     noise = config.noise_config()
     layout = _layout(config, catalog, noise)
     if layout.n_galaxies == 0:
         raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+    batches = layout.batches()
     if action == "resume":
         _check_resume(store_path, config)
+        done = completed_mask(store_path)
+        todo = [b for b in batches if not done[b[0]:b[1]].all()]
     else:
-        psf_image = target.image(config.target.stamp_size)
-        create_store(store_path, layout, _root_attrs(config, target, noise, psf_image))
-    batches = layout.batches()
-    done = completed_mask(store_path)
-    todo = [b for b in batches if not done[b[0]:b[1]].all()]
+        todo = list(batches)
+    _stage(progress, f"{layout.n_galaxies} galaxies in {len(batches)} batch(es) of {layout.batch_size}"
+           + (f", {len(todo)} to compute" if action == "resume" else ""))
     config_json = config.to_json()
-    t_plan = time.perf_counter()
 
+    def start_store():
+        """Create / replace / clean the store: only once the run is about to compute."""
+        if action == "resume":
+            cleared = clear_calibration(store_path) if todo else []
+            if cleared:
+                _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
+            return
+        attrs = _root_attrs(config, target, noise, target.image(config.target.stamp_size))
+        (replace_store if action == "overwrite" else create_store)(store_path, layout, attrs)
+
+    t_plan = time.perf_counter()
     tables: list = []
     dashboard = None
-    if todo:
-        if client is None:
-            with _open_client(config, quiet=not progress) as own:
-                dashboard = _dashboard(own)
-                tables = _compute(own, todo, config_json, store_path, progress)
-        else:
-            dashboard = _dashboard(client)
-            if progress:
-                print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
-            tables = _compute(client, todo, config_json, store_path, progress)
+    if not todo:
+        start_store()
+    elif client is None:
+        _stage(progress, _cluster_stage(config.cluster_config()))
+        with _open_client(config, quiet=not progress) as own:
+            dashboard = _dashboard(own)
+            start_store()
+            tables = _compute(own, todo, config_json, store_path, progress)
+    else:
+        dashboard = _dashboard(client)
+        if progress:
+            print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
+        start_store()
+        tables = _compute(client, todo, config_json, store_path, progress)
     t_compute = time.perf_counter()
     finalize(store_path)
     t_finalize = time.perf_counter()

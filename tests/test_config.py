@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -171,3 +172,27 @@ def test_automatic_batch_size():
     assert RunConfig.from_dict({"batch_size": None}).batch_size is None
     assert RunConfig.from_dict({"batch_size": 3}).batch_size_for(17706) == 3
     assert RunConfig.from_dict(RunConfig().to_dict()).batch_size is None  # the stored form round-trips
+
+
+@pytest.mark.parametrize("psf, key", [
+    ({"kind": "kolmogorov", "fwhm": "0.8 arcsec", "scale": 0.2}, "target.psf.fwhm"),
+    ({"kind": "kolmogorov", "fwhm": [0.8], "scale": 0.2}, "target.psf.fwhm"),
+    ({"kind": "moffat", "fwhm": 0.8, "beta": "x", "scale": 0.2}, "target.psf.beta"),
+    ({"kind": "gaussian", "fwhm": 0.8, "scale": "0.2 arcsec"}, "target.psf.scale"),
+    ({"kind": "stamp", "path": "bundled:shera/shera_target_PSF.fits", "bias": "1000 counts", "scale": 0.396},
+     "target.psf.bias"),
+    ({"kind": ["kolmogorov"], "fwhm": 0.8, "scale": 0.2}, "target.psf.kind"),
+])
+def test_every_psf_value_of_the_wrong_type_names_its_key(psf, key):
+    with pytest.raises(ConfigError, match=rf"^config key '{re.escape(key)}': must be"):
+        RunConfig.from_dict({"target": {"psf": psf}})
+
+
+@pytest.mark.parametrize("section, key", [
+    ({"noise": {"kind": "white", "variance": "0.4 counts"}}, "noise.variance"),
+    ({"noise": {"kind": "white", "variance": 0.4, "realizations": "2"}}, "noise.realizations"),
+    ({"cluster": {"kind": "local", "workers": "2"}}, "cluster.workers"),
+])
+def test_noise_and_cluster_values_name_their_key(section, key):
+    with pytest.raises(ConfigError, match=rf"^config key '{re.escape(key)}': must be"):
+        RunConfig.from_dict(section)

@@ -101,7 +101,66 @@ def test_prepare_output_rules(tmp_path):
     assert prepare_output(store, resume=True) == "resume"
     with pytest.raises(ConfigError, match="not both"):
         prepare_output(store, resume=True, overwrite=True)
-    assert prepare_output(store, overwrite=True) == "create" and not store.exists()
+    # nothing is deleted before the run computes: replace_store swaps the new store in then
+    assert prepare_output(store, overwrite=True) == "overwrite" and is_store(store)
+
+
+def test_replace_store_builds_beside_and_swaps(tmp_path, monkeypatch):
+    from shera_dask import store as store_module
+
+    path = tmp_path / "s.zarr"
+    create_store(path, _layout(n=7))
+    write_region(path, 0, {"completed": np.ones(3, bool)})
+    # a failure while building the new store leaves the old one as it was, and nothing beside it
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(store_module, "layout_dataset", broken)
+    with pytest.raises(OSError, match="disk full"):
+        store_module.replace_store(path, _layout(n=4))
+    np.testing.assert_array_equal(completed_mask(path), [1, 1, 1, 0, 0, 0, 0])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]
+    monkeypatch.undo()
+    store_module.replace_store(path, _layout(n=4))
+    assert completed_mask(path).tolist() == [False] * 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]
+
+
+def test_store_opens_quietly_at_every_stage(tmp_path):
+    import warnings
+
+    def open_as_the_readme_shows():
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # xarray's consolidated-metadata RuntimeWarning would raise
+            return xr.open_zarr(str(path))
+
+    path = tmp_path / "s.zarr"
+    create_store(path, _layout())
+    assert open_as_the_readme_shows().completed.sum() == 0                  # just created
+    write_region(path, 3, {"e1": np.ones((3, 3, 2)), "completed": np.ones(3, bool)})
+    ds = open_as_the_readme_shows()                                         # interrupted
+    assert (ds.e1[3:6] == 1).all() and ds.completed.sum() == 3
+    finalize(path)
+    assert open_as_the_readme_shows().completed.sum() == 3                  # finished
+
+
+def test_clear_calibration_removes_the_fit_groups(tmp_path):
+    import warnings
+
+    from shera_dask.store import clear_calibration
+
+    path = tmp_path / "s.zarr"
+    create_store(path, _layout())
+    assert clear_calibration(path) == []
+    fit = xr.Dataset({"m1": ((), 0.1)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit.to_zarr(str(path), group="calibration/noiseless", mode="w", consolidated=False)
+    assert clear_calibration(path) == ["calibration/noiseless"]
+    assert not (path / "calibration").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        xr.open_zarr(str(path))
 
 
 def test_open_results_refuses_other_things(tmp_path):

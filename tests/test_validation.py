@@ -115,3 +115,24 @@ def test_noise_step_and_cli(tmp_path, bright, capsys):
     assert main(["validate", "--out", str(tmp_path / "bad"), "--tests", "nonsense"]) == 2
     with pytest.raises(InputError):
         V.run_validation(tmp_path / "bad2", tests=("nonsense",))
+
+
+def test_validate_with_too_few_galaxies_marks_tests_not_run(tmp_path, capsys):
+    from shera_dask.cli import main
+
+    out = tmp_path / "v"
+    rc = main(["validate", "--galaxies", "3", "--tests", "orig_rot,pd", "--no-figures", "--out", str(out)])
+    text = capsys.readouterr()
+    assert "Traceback" not in text.err and rc == 0, text
+    report = (out / "report.md").read_text()
+    assert "not run (too few galaxies)" in report and "**NO**" not in report
+    assert "FAIL" not in text.out and "not run (too few galaxies)" in text.out
+
+
+def test_validate_refuses_zero_galaxies(tmp_path, capsys):
+    from shera_dask.cli import main
+
+    assert main(["validate", "--galaxies", "0", "--out", str(tmp_path / "v")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("shera-dask validate: error: --galaxies 0") and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "v").exists()

@@ -30,17 +30,42 @@ def add_parser(subparsers) -> None:
     p.add_argument("--quadratic", action="store_true", help="also fit a quadratic term q gamma^2")
     p.add_argument("--unweighted", action="store_true", help="all galaxy weights equal to 1")
     p.add_argument("--no-save", action="store_true", help="do not write the result into the store")
+    p.add_argument("--partial", action="store_true",
+                   help="fit an unfinished run's completed galaxies (otherwise refused; the result says so)")
     p.set_defaults(func=run, noisy=False)
 
 
-def open_measurements(path):
-    """The measurement Dataset of a store (``store.open_results`` when available)."""
+def open_measurements(path, *, partial: bool = False):
+    """The measurement Dataset of a finished store.
+
+    An unfinished store (some galaxies not ``completed``) is refused unless
+    ``partial``: then only its completed galaxies are returned, and the
+    Dataset's attribute ``partial`` says ``"<done> of <total> galaxies"``.
+
+    Raises
+    ------
+    DataError
+        No such store, or an unfinished one without ``partial``.
+    """
+    import numpy as np
+
     path = pathlib.Path(path)
     if not path.exists():
         raise DataError(f"no such store: {path}")
     from ..store import open_results
 
-    return open_results(path)
+    ds = open_results(path)
+    done = np.asarray(ds["completed"].values, bool)
+    if done.all():
+        return ds
+    fraction = f"{int(done.sum())} of {done.size} galaxies"
+    if not partial:
+        raise DataError(f"{str(path)!r} is an unfinished run ({fraction} completed, {done.mean():.0%}): "
+                        f"complete it with `shera-dask run --out {path} --resume`, or pass --partial "
+                        "to use the completed galaxies only")
+    ds = ds.isel(galaxy=np.flatnonzero(done))
+    ds.attrs["partial"] = fraction
+    return ds
 
 
 def save_result(result, path, group: str) -> None:
@@ -72,7 +97,7 @@ def format_table(d: dict) -> str:
 def run(args) -> int:
     from .. import calibration as cal
 
-    ds = open_measurements(args.store)
+    ds = open_measurements(args.store, partial=args.partial)
     base = cal.Cuts.noisy() if args.noisy else cal.Cuts.noiseless()
     changes = {k: v for k, v in (("mag_max", args.mag_max), ("mag_min", args.mag_min),
                                  ("r2_min", args.r2_min)) if v is not None}
@@ -80,12 +105,16 @@ def run(args) -> int:
     result = cal.fit_shear_bias(ds, noisy=args.noisy, cuts=cuts, n_bootstrap=args.bootstrap,
                                 seed=args.seed, quadratic=args.quadratic, weighted=not args.unweighted)
     d = cal.shear_bias_dict(result)
+    if "partial" in ds.attrs:  # an unfinished run: recorded with the result and said first
+        result.attrs["partial"] = d["partial"] = ds.attrs["partial"]
     group = f"calibration/{'noisy' if args.noisy else 'noiseless'}"
     if not args.no_save:
         save_result(result, args.store, group)
     if args.json:
         print(json.dumps(d))
     else:
+        if "partial" in d:
+            print(f"PARTIAL: an unfinished run, fitted on the {d['partial']} completed so far")
         print(format_table(d))
         if not args.no_save:
             print(f"stored as group {group!r} of {args.store}")

@@ -18,6 +18,8 @@ def add_parser(subparsers) -> None:
                    help="folder for the PNG files (default: STORE's folder / <store name>_plots)")
     p.add_argument("--galaxy", type=int, default=None, help="IDENT of the galaxy of the stamp figure")
     p.add_argument("--bootstrap", type=int, default=200, metavar="N", help="bootstrap resamplings (200)")
+    p.add_argument("--partial", action="store_true",
+                   help="plot an unfinished run's completed galaxies (otherwise refused)")
     p.set_defaults(func=run)
 
 
@@ -25,7 +27,9 @@ def run(args) -> int:
     from ..plots import plot_run
     from .fit import open_measurements
 
-    ds = open_measurements(args.store)
+    ds = open_measurements(args.store, partial=args.partial)
+    if "partial" in ds.attrs:
+        print(f"PARTIAL: an unfinished run, plotted from the {ds.attrs['partial']} completed so far")
     store = pathlib.Path(args.store)
     out = pathlib.Path(args.out) if args.out else store.parent / f"{store.name.split('.')[0]}_plots"
     paths = plot_run(ds, out, n_bootstrap=args.bootstrap, galaxy=args.galaxy)

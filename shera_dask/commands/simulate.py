@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 import numpy as np
 
@@ -52,6 +53,14 @@ def _add_noise_arguments(parser) -> None:
     add_noise_arguments(parser)
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def target_from_argument(spec: str, scale: float, bias: float):
     """Parse ``--target-psf``: a FITS stamp ``PATH[:HDU]`` or ``KIND:FWHM[:BETA]``."""
     from ..catalog import parse_path_hdu, read_stamp
@@ -69,8 +78,43 @@ def target_from_argument(spec: str, scale: float, bias: float):
         if kind == "moffat":
             return MoffatPSF(values[0], scale, *values[1:2])
         return (GaussianPSF if kind == "gaussian" else KolmogorovPSF)(values[0], scale)
+    if rest and not os.path.exists(spec) and not os.path.exists(head) and _is_number(rest.split(":")[0]):
+        raise InputError(f"--target-psf {spec!r}: unknown profile {head!r} (and no such file); "
+                         f"use {', '.join(k + ':FWHM' for k in ANALYTIC_KINDS)} or a FITS stamp PATH[:HDU]")
     path, hdu = parse_path_hdu(spec)
     return StampPSF(read_stamp(path, hdu), scale, bias=bias, name=f"{path}:{hdu}")
+
+
+def check_output_path(out, inputs: dict) -> None:
+    """Refuse an ``--out`` that is one of the inputs, a folder, or in a folder that does not exist.
+
+    Parameters
+    ----------
+    out : str
+        The output FITS path.
+    inputs : dict
+        Option name -> input FITS path (without ``:HDU``).
+
+    Raises
+    ------
+    InputError
+    """
+    import os
+
+    target = os.path.realpath(os.path.expanduser(str(out)))
+    for option, path in inputs.items():
+        path = os.path.expanduser(str(path))
+        same = os.path.realpath(path) == target
+        if not same and os.path.exists(path) and os.path.exists(target):
+            same = os.path.samefile(path, target)
+        if same:
+            raise InputError(f"--out {out!r} is the {option} input file: refusing to overwrite it; "
+                             "choose another --out")
+    if os.path.isdir(target):
+        raise InputError(f"--out {out!r} is a folder; give a FITS file name, e.g. {os.path.join(str(out), 'sheared.fits')}")
+    parent = os.path.dirname(target)
+    if not os.path.isdir(parent):
+        raise InputError(f"--out {out!r}: the folder {os.path.dirname(str(out)) or parent!r} does not exist")
 
 
 def run(args) -> int:
@@ -82,13 +126,25 @@ def run(args) -> int:
 
     image_path, image_hdu = parse_path_hdu(args.image)
     psf_path, psf_hdu = parse_path_hdu(args.psf)
+    inputs = {"--image": image_path, "--psf": psf_path}
+    head = args.target_psf.partition(":")[0]
+    if head.lower() not in ANALYTIC_KINDS:
+        inputs["--target-psf"] = parse_path_hdu(args.target_psf)[0]
+    check_output_path(args.out, inputs)
     image = read_stamp(image_path, image_hdu)
     psf = read_stamp(psf_path, psf_hdu)
+    if args.flux is not None and not (np.isfinite(args.flux) and args.flux > 0):
+        raise InputError(f"--flux {args.flux:g}: the output's total counts must be a positive number")
+    if args.flux is None and not np.nansum(image) > 0:
+        raise InputError(f"--image {args.image}: the stamp's total flux is {np.nansum(image):g}; it must be "
+                         "positive (or give --flux)")
     target = target_from_argument(args.target_psf, args.target_scale, args.target_psf_bias)
     shear = [(args.g1, args.g2)]
     out = simulate(image, psf, target, pixel_scale=args.pixel_scale, target_scale=args.target_scale,
                    shears=shear, rotations=[args.rotation], flux=args.flux, size=args.size,
                    pseudo_deconvolve=not args.no_pseudo_deconvolve, band_limit=args.band_limit)[0, 0]
+    if not np.all(np.isfinite(out)):
+        raise InputError(f"the simulated image is not finite (check --image {args.image} and --psf {args.psf})")
     size = out.shape[-1]
     noise_info = {}
     noisy = _noisy_images(out, args, noise_info)

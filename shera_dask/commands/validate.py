@@ -34,7 +34,7 @@ def run(args) -> int:
                          seed=args.seed)
     width = max(len(r["test"]) + len(r["quantity"]) for r in res["checks"]) + 3
     for r in res["checks"]:
-        ok = {True: "ok", False: "FAIL", None: ""}[r["passed"]]
+        ok = r.get("not_run") or {True: "ok", False: "FAIL", None: ""}[r["passed"]]
         paper = "-" if r["paper"] is None else _fmt(r["paper"])
         print(f"{r['test'] + ': ' + r['quantity']:<{width}} {_fmt(r['value']):>26}   paper {paper:<22} {ok}")
     for name, msg in res["errors"].items():

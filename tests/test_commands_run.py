@@ -1,0 +1,78 @@
+"""`shera-dask run` (and `validate`): inputs are checked before anything is written, and an
+overwritten store survives until the new run computes."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+from distributed import Client
+
+from shera_dask import workflow
+from shera_dask.cli import main
+from shera_dask.config import RunConfig
+from shera_dask.store import completed_mask
+
+SMALL = {"galaxies": 4, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "stamp_size": 25},
+         "shears": [[0.02, 0.0], [0.0, -0.02]], "rotations": [0, 90], "noise": {"kind": "none"}, "batch_size": 2}
+
+
+@pytest.fixture(scope="module")
+def client():
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
+        yield c
+
+
+def _yaml(tmp_path, **changes):
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump({**SMALL, **changes}))
+    return str(path)
+
+
+def completion(path):
+    done = completed_mask(path)
+    return int(done.sum()), int(done.size)
+
+
+#: clusters that cannot start: an unreachable scheduler, a SLURM cluster without `cores`
+NO_CLUSTER = [{"kind": "tcp://127.0.0.1:1", "connect_timeout": 1},
+              {"kind": "slurm", "options": {"memory": "1GB"}}]
+
+
+@pytest.mark.parametrize("cluster", NO_CLUSTER, ids=["unreachable", "slurm-without-cores"])
+def test_overwrite_keeps_the_finished_store_when_the_cluster_cannot_start(tmp_path, capsys, client, cluster):
+    out = tmp_path / "keep.zarr"
+    workflow.run(RunConfig.from_dict({**SMALL, "out": str(out)}), client=client, progress=False)
+    assert completion(out) == (4, 4)
+    rc = main(["run", _yaml(tmp_path, cluster=cluster), "--out", str(out), "--overwrite", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("shera-dask run: error:") and "Traceback" not in err, err
+    assert completion(out) == (4, 4)                                  # the old store is intact
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.zarr", "run.yaml"]  # nothing beside it
+
+
+@pytest.mark.parametrize("cluster", NO_CLUSTER, ids=["unreachable", "slurm-without-cores"])
+def test_a_run_that_cannot_start_creates_nothing(tmp_path, capsys, cluster):
+    out = tmp_path / "new.zarr"
+    rc = main(["run", _yaml(tmp_path, cluster=cluster), "--out", str(out), "--quiet"])
+    assert rc == 2 and "Traceback" not in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_bad_catalogue_creates_nothing(tmp_path, capsys):
+    out = tmp_path / "new.zarr"
+    assert main(["run", _yaml(tmp_path, catalog=str(tmp_path / "missing.fits")), "--out", str(out)]) == 2
+    assert "Traceback" not in capsys.readouterr().err and not out.exists()
+    report = tmp_path / "report"
+    assert main(["validate", "--catalog", "/nonexistent", "--out", str(report)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("shera-dask validate: error:") and len(err.strip().splitlines()) == 1, err
+    assert not report.exists()
+
+
+def test_overwrite_replaces_the_store_when_the_run_computes(tmp_path, client):
+    out = tmp_path / "s.zarr"
+    workflow.run(RunConfig.from_dict({**SMALL, "out": str(out)}), client=client, progress=False)
+    summary = workflow.run(RunConfig.from_dict({**SMALL, "galaxies": 2, "out": str(out)}), overwrite=True,
+                           client=client, progress=False)
+    assert summary.n_galaxies == 2 and completion(out) == (2, 2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]

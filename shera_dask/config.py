@@ -124,7 +124,7 @@ def _number(key: str, value: Any, *, positive: bool = False, finite: bool = True
 
 
 #: numeric keys of a target PSF specification (psf.target_psf_from_config) and whether they must be > 0
-_PSF_NUMBERS = {"fwhm": True, "scale": True, "beta": True, "bias": False}
+_PSF_NUMBERS = {"fwhm": True, "scale": True, "beta": True, "bias": False, "g1": False, "g2": False}
 
 
 def _check_psf_values(section: str, spec: dict) -> None:

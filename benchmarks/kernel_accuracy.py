@@ -6,7 +6,7 @@ Input: the galaxy convolved with an HST-like PSF and drawn at 0.03" (the same st
   * "cosmos": a real COSMOS PSF stamp of the bundled catalogue, as a GalSim InterpolatedImage
     (GalSim's interpolation of the stamp then limits the truth itself).
 Truth: GalSim's Convolve(galaxy.rotate(theta).shear(g), Kolmogorov) sampled on the target grid from
-its exact Fourier transform (tests/galsim_truth.py).  Targets: Kolmogorov 0.7" (0.9" with the COSMOS PSF) at 0.2" and 1.2" at 0.396".
+its exact Fourier transform (tests/galsim_truth.py).  Targets: Kolmogorov 0.7" at 0.2" and 1.2" at 0.396".
 Reported: adaptive-moment |de| per image, the shear response per galaxy and its mean (the
 simulation's multiplicative bias m), for shera-dask and for galsim.RealGalaxy on the same input.
 
@@ -33,10 +33,9 @@ from shera_dask.psf import KolmogorovPSF  # noqa: E402
 
 SHEARS = [(0.0, 0.0), (0.05, 0.0), (0.0, 0.05), (-0.035, 0.035)]
 ROTATIONS = [0.0, 90.0]
-#: (target pixel scale, Kolmogorov FWHM, stamp size); a real COSMOS PSF's transform falls to 0.7 at
-#: |k| ~ 10 rad/arcsec, where a 0.7" Kolmogorov still has 1.4% of its power: the band-limit check
-#: refuses that pair, so the COSMOS-PSF runs use 0.9" at 0.2"
-CASES = {"airy": [(0.2, 0.7, 41), (0.396, 1.2, 21)], "cosmos": [(0.2, 0.9, 41), (0.396, 1.2, 21)]}
+#: (target pixel scale, Kolmogorov FWHM, stamp size); the band-limit check of the kernel (docs/interfaces.md)
+#: accepts 0.7" at 0.2" with the real COSMOS PSFs too
+CASES = {"airy": [(0.2, 0.7, 41), (0.396, 1.2, 21)], "cosmos": [(0.2, 0.7, 41), (0.396, 1.2, 21)]}
 
 
 def realgalaxy_images(image, psf_image, fwhm, scale, size):

@@ -6,13 +6,13 @@ maps one to one onto it::
     catalog: bundled            # bundled sample name, or a RealGalaxyCatalog FITS path
     galaxies: null              # only the first N galaxies (null: all)
     target:
-      psf: {kind: kolmogorov, fwhm: 0.8, scale: 0.2}
+      psf: {kind: kolmogorov, fwhm: 0.7, scale: 0.2}
       zeropoint: 30.0           # magnitude of one output count
       mag_offset: -0.03         # catalogue (F814W) -> target band magnitude
       stamp_size: 41            # output stamps, target pixels, one size per run
     shears: [[0.05, 0.0], ...]  # (g1, g2) pairs; default: the 14 of default_shears()
     rotations: [0, 90]          # degrees, counter-clockwise
-    noise: {kind: white, variance: 0.40, realizations: 1}
+    noise: {kind: white, variance: 0.52, realizations: 1}
     seed: 20121
     batch_size: null            # galaxies per task and Zarr chunk (null: automatic)
     out: shera-run.zarr
@@ -64,26 +64,26 @@ def default_shears() -> tuple[tuple[float, float], ...]:
 
 
 #: the default target: a deep ground-based survey (LSST/HSC-like i-band coadd).
-#: Kolmogorov seeing of FWHM 0.8" sampled at 0.2" pixels.  (At 0.7" the target PSF
-#: keeps |G_T| ~ 1.2% -- above the kernel's 1% band-limit tolerance -- at the
-#: wavenumbers where the COSMOS pseudo-deconvolution filter Y drops below 0.999,
-#: and 85 of the 107 bundled galaxies would be flagged for the 14 default shears;
-#: at 0.8" the largest excess is 0.64% and none is.)  Counts are in arbitrary coadd
+#: Kolmogorov seeing of FWHM 0.7" (LSST-like) sampled at 0.2" pixels.  The kernel's
+#: band-limit bound (largest pixel error / flux from the frequencies where the division
+#: by the COSMOS filter is not undone) is at most 1e-10 for the 107 bundled galaxies
+#: and the 14 default shears (tolerance 1e-7), and against GalSim truth with real Tiny
+#: Tim PSFs the images agree to |de| < 3e-6.  Counts are in arbitrary coadd
 #: units with a zeropoint of 30 (a galaxy of i = 30 gives one count); white sky
-#: noise of variance 0.40 counts^2 per pixel puts the 5-sigma point-source depth at
-#: i = 26.8: F_5 = 10**(-0.4 (26.8 - 30)) = 19.1 counts and, for optimal
+#: noise of variance 0.52 counts^2 per pixel puts the 5-sigma point-source depth at
+#: i = 26.8: F_5 = 10**(-0.4 (26.8 - 30)) = 19.05 counts and, for optimal
 #: (PSF-weighted) photometry, sigma_F^2 = sigma_pix^2 * 4 pi sigma_psf^2 with
-#: sigma_psf = 0.8 / 2.355 / 0.2 = 1.70 pixels, so sigma_pix^2 = (19.1/5)^2 / 36.3.
+#: sigma_psf = 0.7 / 2.355 / 0.2 = 1.486 pixels, so sigma_pix^2 = (19.05/5)^2 / 27.76.
 #: stamp_size 41: the section 4.1 rule L = 11 sqrt((1.5 r_half)^2 + (FWHM/2.35)^2)
-#: applied to the bundled sample gives a median of 27 and a 90th percentile of 39
-#: target pixels; 41 covers 92% of the galaxies (the others get STAMP_TOO_SMALL).
+#: applied to the bundled sample gives a median of 25 and a 90th percentile of 35
+#: target pixels; 41 covers 95% of the galaxies (the others get STAMP_TOO_SMALL).
 DEEP_TARGET = {
-    "psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2},
+    "psf": {"kind": "kolmogorov", "fwhm": 0.7, "scale": 0.2},
     "zeropoint": 30.0,
     "mag_offset": -0.03,
     "stamp_size": 41,
 }
-DEEP_NOISE = {"kind": "white", "variance": 0.40, "realizations": 1}
+DEEP_NOISE = {"kind": "white", "variance": 0.52, "realizations": 1}
 
 DEFAULT_SEED = 20121
 #: prefix of a path inside the package data (``bundled:shera/<file>.fits``)

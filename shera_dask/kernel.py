@@ -35,6 +35,22 @@ share those frequencies (:func:`rotation_classes`).  One compiled pass
 (numba) then applies the deconvolution and the target PSF and folds the
 aliases onto the output spectra.  The result is cut from a periodic grid
 that holds the sheared input plus a margin (:func:`internal_grid_size`).
+
+The band limit (paper section 5.2), for this kernel.  ``T / Y = 1 / G_C`` is
+applied wherever ``Y >= Y_FLOOR`` (|G_C| >= 0.199): there the output is the
+sheared galaxy times G_T exactly, whatever Y (0.999 or 0.5).  Only where
+``Y < Y_FLOOR`` is the filter kept, and the output misses
+``G_T(k) (1 - Y(q)) I(q)`` of the galaxy's PSF-free transform I.  With
+``|I(q)| <= flux``, every output pixel is wrong by at most ``flux * B``,
+
+    B = (1 / N^2) sum_{k: Y(q) < Y_FLOOR} |G_T(k)| (1 - Y(q))
+
+over the ``N x N`` internal grid's frequencies (aliases included):
+:attr:`Reconvolution.band_limit_excess`, flagged above :data:`BAND_LIMIT_TOL`.
+The input noise is multiplied by ``|G_T(k) / G_C(q)|`` (``Y / G_C`` below the
+floor); its maximum, :attr:`Reconvolution.noise_gain`, is 1 at k = 0 and
+must not exceed it (:data:`NOISE_GAIN_TOL`): a larger gain means the target is
+sharper than the HST PSF somewhere and the HST noise would be amplified.
 """
 
 from __future__ import annotations
@@ -52,14 +68,19 @@ from .psf import TargetPSF, output_frequencies
 #: SHERA's pseudo-deconvolution threshold c and exponent n of Y = 1 / (1 + |c/G_C|^n)
 PD_THRESHOLD = 0.5
 PD_EXPONENT = 20
-#: Y below this counts as "the HST information is not fully there" for the band-limit check
-BAND_LIMIT_Y = 1.0 - 1e-3
-#: default tolerance on |G_T| where Y < BAND_LIMIT_Y (flag above it).  Real SDSS PSF models have a
-#: noise floor of a few 1e-3 in |G_T| at the corners of the Nyquist square (2.4e-3 for galaxy
-#: 147246, where Y = 0.99905), which a tolerance of 1e-3 would flag.
-BAND_LIMIT_TOL = 1e-2
-#: where the filter Y is below this, the division by Y is not undone (see `reconvolve`)
+#: where the filter Y is below this, the division by Y is not undone (see `reconvolve`): there the
+#: output lacks the factor 1 - Y of the galaxy's true transform.  Y = 1e-8 is |G_C| = 0.5 * 10^(-8/20)
+#: = 0.199 (SHERA's c = 0.5, n = 20); above it the kernel divides by G_C exactly.
 Y_FLOOR = 1e-8
+#: default tolerance on the band-limit bound (`Reconvolution.band_limit_excess`): the largest output
+#: pixel error, as a fraction of the output's total flux, that the frequencies where the division by Y
+#: is not undone can cause.  1e-7 of the flux is ~1e-6 of the peak of a PSF-sized image; a target
+#: sharper than the HST PSF gives 1e-2 to 1e-1, a broad one 1e-12 or less (docs/interfaces.md).
+BAND_LIMIT_TOL = 1e-7
+#: default tolerance on the noise gain (`Reconvolution.noise_gain`): the largest factor by which the
+#: kernel multiplies the input's Fourier amplitude, max |G_T(k) / G_C(A^(-T) k)|.  Above 1 the output
+#: is sharper than the HST image at some frequency and the HST noise there is amplified.
+NOISE_GAIN_TOL = 1.0 + 1e-6  # the gain is 1 at k = 0 (to round-off and NUFFT_EPS)
 #: requested relative accuracy of the non-uniform FFTs.  The kernel width it needs sets the speed
 #: (1e-7 is ~1.3x faster); the GalSim comparison of tests/test_simulation.py gives the same |de| and
 #: shear response (to 3 digits) for 1e-9, 1e-8 and 1e-7.  1e-9 keeps the exactness tests (flux,
@@ -222,14 +243,18 @@ class Reconvolution:
         Noiseless target images in input flux units (counts per target pixel
         if the input is in counts); leading dims are those of the Jacobians.
     band_limit_excess : ndarray (...)
-        Largest |G_T(k)| over the output frequencies where the sheared
-        pseudo-deconvolution filter Y(A^(-T) k) < 1 - 1e-3 (0 if none; NaN
-        without pseudo-deconvolution).
+        Bound on the largest output pixel error caused by the band limit, as a
+        fraction of the image's total flux: ``(1 / N^2) sum_k |G_T(k)| (1 - Y(q))``
+        over the output frequencies k of the ``N x N`` internal grid (aliases
+        included) where the division by the sheared filter Y(q), q = A^(-T) k, is
+        not undone (Y < :data:`Y_FLOOR`).  0 if there are none; NaN without
+        pseudo-deconvolution.
     band_limited : ndarray (...) of bool
-        ``band_limit_excess <= tolerance``: the variant satisfies the
-        condition k_c < S_- k_d of paper section 5.2.
+        ``band_limit_excess <= band_limit_tol`` and ``noise_gain <= noise_gain_tol``:
+        the variant satisfies the band-limit condition of paper section 5.2 for
+        this kernel.
     worst_wavenumber : ndarray (..., 2)
-        (kx, ky) in rad/arcsec where the excess is largest (NaN if none).
+        (kx, ky) in rad/arcsec of the largest term of ``band_limit_excess`` (NaN if none).
     input_flux : float
         Sum of the input stamp's pixels.
     total_flux : ndarray (...)
@@ -237,6 +262,11 @@ class Reconvolution:
         to round-off); the stamp holds this minus what falls outside it.
     grid_size : int
         Side of the internal periodic grid (see :func:`internal_grid_size`).
+    noise_gain : ndarray (...)
+        Largest factor by which the kernel multiplies the input's Fourier
+        amplitude: ``max_k |G_T(k)| |F(q)|`` with F = 1/G_C (Y/G_C below the floor).
+        At most 1 for a target broader than the HST PSF at every frequency; NaN
+        without pseudo-deconvolution.
     """
 
     images: np.ndarray
@@ -246,6 +276,7 @@ class Reconvolution:
     input_flux: float
     total_flux: np.ndarray
     grid_size: int
+    noise_gain: np.ndarray | None = None
 
 
 def _sheared_frequencies(jac: np.ndarray, size: int, target: TargetPSF, pixel_scale: float):
@@ -541,6 +572,7 @@ class _FrequencyPlan:
     conjugate: np.ndarray     # (V, P) bool: read the complex conjugate
     gt_over_det: np.ndarray   # (V, P) G_T / |det A|
     abs_gt: np.ndarray        # (P,) |G_T|
+    plane_weight: np.ndarray  # (P,) 1 / grid^2 times the number of full-plane frequencies a point stands for
     bins: np.ndarray          # (P,) rfft bin (flat) each frequency folds onto (aliases share bins)
 
 
@@ -587,10 +619,11 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
         conjugate=np.stack([lookup[s][1] for s in frame_turns]) ^ (turns >= 2)[:, None],
         gt_over_det=gt[None, :] / det,
         abs_gt=np.abs(gt),
+        plane_weight=_plane_weights(needed % n_freq, grid),
         bins=(needed % n_freq).astype(np.int64),
     )
     for array in (plan.k, plan.inv_t, plan.slot, plan.rep_of, plan.points, plan.conjugate,
-                  plan.gt_over_det, plan.abs_gt, plan.bins):
+                  plan.gt_over_det, plan.abs_gt, plan.plane_weight, plan.bins):
         array.flags.writeable = False
     if len(cache) >= PLAN_CACHE_PER_TARGET:
         cache.pop(next(iter(cache)))
@@ -598,41 +631,67 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
     return plan
 
 
+def _plane_weights(bins: np.ndarray, grid: int) -> np.ndarray:
+    """Per rfft bin (flat index): 1 / grid^2 times the number of full-plane frequencies it stands for.
+
+    A bin of the half plane stands for itself and its mirror image -k, except on the zero (and, on
+    even grids, the Nyquist) column, which holds both halves already.  Summing ``weight * |X(k)|``
+    over the bins is then ``(1 / grid^2) sum_k |X(k)|`` over the whole plane: a bound on the largest
+    pixel of the image whose spectrum is X.
+    """
+    column = np.asarray(bins) % (grid // 2 + 1)
+    return np.where((column == 0) | (2 * column == grid), 1.0, 2.0) / float(grid) ** 2
+
+
 @njit(cache=True, nogil=True)
-def _assembled_spectrum(values, filt, check_band_limit, slot, rep_of, points, conjugate, gt_over_det, abs_gt,
-                        bins, n_freq, band_limit_y):
+def _assembled_spectrum(values, filt, factor, check_band_limit, slot, rep_of, points, conjugate, gt_over_det,
+                        abs_gt, plane_weight, bins, n_freq, y_floor):
     """The output spectra from the (deconvolved) transforms, in one pass over (variant, frequency).
 
     For variant v and evaluated frequency p: read ``values`` (the image transforms, divided by G_C
     with :func:`_deconvolution_factor`) of v's stamp turn and class at
     ``points[v, p]`` (conjugated where ``conjugate``), multiply by G_T / |det A| and add it to rfft
     bin ``bins[p]`` (aliases of an analytic target share bins).  With ``check_band_limit``, also
-    returns per variant the largest |G_T| where the filter ``filt`` < ``band_limit_y`` and its
-    frequency index (the band-limit check).
+    returns per variant the band-limit bound ``sum plane_weight |G_T| (1 - Y)`` over the
+    frequencies where the filter ``filt`` < ``y_floor`` (the division by Y is not undone there),
+    the frequency index of its largest term, and the noise gain ``max |G_T| |factor|``.
 
     Returns
     -------
     spectrum : ndarray (V, n_freq), complex
     excess : ndarray (V,)
     worst : ndarray (V,) of int
+        -1 where no frequency has Y < ``y_floor``.
+    gain : ndarray (V,)
     """
     n_var, n_pts = points.shape
     spectrum = np.zeros((n_var, n_freq), np.complex128)
     excess = np.zeros(n_var)
-    worst = np.zeros(n_var, np.int64)
+    gain = np.zeros(n_var)
+    worst = np.full(n_var, -1, np.int64)
     for v in range(n_var):
         s = slot[v]
         u = rep_of[v]
+        largest = 0.0
         for p in range(n_pts):
             j = points[v, p]
             value = values[s, u, j]
             if conjugate[v, p]:
                 value = value.conjugate()
-            if check_band_limit and filt[s, u, j] < band_limit_y and abs_gt[p] > excess[v]:
-                excess[v] = abs_gt[p]
-                worst[v] = p
+            if check_band_limit:
+                y = filt[s, u, j]
+                if y < y_floor:
+                    term = abs_gt[p] * (1.0 - y)
+                    excess[v] += plane_weight[p] * term
+                    if term > largest:
+                        largest = term
+                        worst[v] = p
+                f = factor[s, u, j]
+                amplification = abs_gt[p] * np.sqrt(f.real * f.real + f.imag * f.imag)
+                if amplification > gain[v]:
+                    gain[v] = amplification
             spectrum[v, bins[p]] += value * gt_over_det[v, p]
-    return spectrum, excess, worst
+    return spectrum, excess, worst, gain
 
 
 #: grids whose sides have no prime factor above this are inverted with an FFT; others (e.g. a prime
@@ -685,8 +744,8 @@ def _stamps_from_spectra(spectrum: np.ndarray, grid: int, size: int) -> np.ndarr
 def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
                pixel_scale: float, size: int, pseudo_deconvolve: bool = True,
                threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT,
-               band_limit_tol: float = BAND_LIMIT_TOL, wrap_margin: float | None = WRAP_MARGIN_FWHM
-               ) -> Reconvolution:
+               band_limit_tol: float = BAND_LIMIT_TOL, wrap_margin: float | None = WRAP_MARGIN_FWHM,
+               noise_gain_tol: float = NOISE_GAIN_TOL) -> Reconvolution:
     """Simulate the target-resolution images of one galaxy for all variants at once.
 
     Parameters
@@ -710,11 +769,13 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     threshold, exponent : float
         Parameters of the pseudo-deconvolution filter Y (paper eq. E:f).
     band_limit_tol : float
-        Tolerance on |G_T| where Y < 1 - 1e-3.
+        Tolerance on the band-limit bound ``band_limit_excess`` (largest pixel error / total flux).
     wrap_margin : float or None
         Target FWHMs of margin around the sheared input on the internal grid
         (see :func:`internal_grid_size`); None: no internal grid, the stamp is
         periodic (faster, with the wrap-around errors of SHERA and GalSim).
+    noise_gain_tol : float
+        Tolerance on the noise gain max |G_T / G_C| (``noise_gain``).
 
     Returns
     -------
@@ -749,10 +810,10 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         factor, filt = _deconvolution_factor(transforms[n_slots:], threshold, exponent)
         values = transforms[:n_slots] * factor
     else:
-        values, filt = transforms[:n_slots], np.ones((1, 1, 1))
-    spectrum, excess, worst_index = _assembled_spectrum(
-        values, filt, bool(pseudo_deconvolve), plan.slot, plan.rep_of, plan.points, plan.conjugate,
-        plan.gt_over_det, plan.abs_gt, plan.bins, plan.n_freq, BAND_LIMIT_Y)
+        values, filt, factor = transforms[:n_slots], np.ones((1, 1, 1)), np.ones((1, 1, 1), complex)
+    spectrum, excess, worst_index, gain = _assembled_spectrum(
+        values, filt, factor, bool(pseudo_deconvolve), plan.slot, plan.rep_of, plan.points, plan.conjugate,
+        plan.gt_over_det, plan.abs_gt, plan.plane_weight, plan.bins, plan.n_freq, Y_FLOOR)
     spectrum = spectrum.reshape(lead + (grid, grid // 2 + 1))
     images = _stamps_from_spectra(spectrum, grid, size)
     # the image's sum over the whole periodic grid is its zero-frequency bin
@@ -760,11 +821,16 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
 
     if not pseudo_deconvolve:
         excess = np.full(lead, np.nan)
+        gain = np.full(lead, np.nan)
         worst = np.full(lead + (2,), np.nan)
     else:
         excess = excess.reshape(lead)
-        worst = np.where((excess > 0)[..., None], k[worst_index].reshape(lead + (2,)) if len(k) else np.nan,
-                         np.nan)
+        gain = gain.reshape(lead)
+        worst = np.full(worst_index.shape + (2,), np.nan)
+        found = worst_index >= 0
+        worst[found] = k[worst_index[found]]
+        worst = worst.reshape(lead + (2,))
     return Reconvolution(images=images, band_limit_excess=excess,
-                         band_limited=~(excess > band_limit_tol), worst_wavenumber=worst,
+                         band_limited=~((excess > band_limit_tol) | (gain > noise_gain_tol)),
+                         worst_wavenumber=worst, noise_gain=gain,
                          input_flux=float(np.sum(image)), total_flux=total_flux, grid_size=grid)

@@ -25,16 +25,24 @@ def as_target_psf(target_psf, target_scale: float) -> TargetPSF:
     return StampPSF(np.asarray(target_psf), target_scale, name="target_psf")
 
 
-def band_limit_message(result: kernel.Reconvolution, target: TargetPSF, tol: float) -> str:
-    """Explain which variants break the band limit, naming the PSFs and the wavenumber."""
+def band_limit_message(result: kernel.Reconvolution, target: TargetPSF, tol: float,
+                       gain_tol: float = kernel.NOISE_GAIN_TOL) -> str:
+    """Explain which variants break the band limit, naming the PSFs, the bound and the wavenumber."""
     bad = np.argwhere(~result.band_limited)
-    worst = np.unravel_index(np.nanargmax(result.band_limit_excess), result.band_limit_excess.shape)
-    kx, ky = result.worst_wavenumber[worst]
-    return (f"{len(bad)} of {result.band_limited.size} variants violate the band limit: the target PSF "
-            f"({target.describe()['kind']}, FWHM {target.fwhm:.3g}\", {target.scale}\"/pixel) has "
-            f"|G_T| = {result.band_limit_excess[worst]:.3g} > {tol:g} at k = ({kx:.3g}, {ky:.3g}) rad/arcsec "
-            f"(|k| = {np.hypot(kx, ky):.3g}), where the HST PSF's pseudo-deconvolution filter is below "
-            f"{kernel.BAND_LIMIT_Y}: the target PSF must be broader than the HST PSF (paper section 5.2)")
+    psf = f"the target PSF ({target.describe()['kind']}, FWHM {target.fwhm:.3g}\", {target.scale}\"/pixel)"
+    head = f"{len(bad)} of {result.band_limited.size} variants violate the band limit: "
+    tail = ": the target PSF must be broader than the HST PSF (paper section 5.2)"
+    excess = np.nan_to_num(result.band_limit_excess, nan=0.0)
+    if excess.max() > tol:
+        worst = np.unravel_index(np.argmax(excess), excess.shape)
+        kx, ky = result.worst_wavenumber[worst]
+        return (f"{head}{psf} has power where the HST PSF's pseudo-deconvolution filter is below "
+                f"{kernel.Y_FLOOR:g} (|G_HST| < {kernel.PD_THRESHOLD * kernel.Y_FLOOR ** (1 / kernel.PD_EXPONENT):.2g}),"
+                f" largest at k = ({kx:.3g}, {ky:.3g}) rad/arcsec (|k| = {np.hypot(kx, ky):.3g}); the output pixels "
+                f"may be wrong by up to {excess[worst]:.3g} of the flux (tolerance {tol:g}){tail}")
+    gain = np.nan_to_num(result.noise_gain, nan=0.0)
+    return (f"{head}{psf} is sharper than the HST PSF at some frequency: |G_T / G_HST| = {gain.max():.4g} > "
+            f"{gain_tol:.7g}, so the HST noise there would be amplified{tail}")
 
 
 def simulate(image, psf, target_psf, *, pixel_scale, target_scale, shears=((0.0, 0.0),), rotations=(0.0,),
@@ -71,9 +79,14 @@ def simulate(image, psf, target_psf, *, pixel_scale, target_scale, shears=((0.0,
         False shears and convolves the image without removing the HST PSF.
     band_limit : {"raise", "warn", "ignore"}
         What to do when the target PSF is not band-limited well inside the
-        HST PSF's support (paper section 5.2).
+        HST PSF's support (paper section 5.2): when the bound on the output
+        pixel error from the frequencies where the division by the filter is
+        not undone exceeds ``band_limit_tol`` of the flux, or the kernel would
+        amplify the HST noise at some frequency (see
+        :class:`shera_dask.kernel.Reconvolution`).
     band_limit_tol : float
-        Largest |G_T| tolerated where the pseudo-deconvolution filter < 1 - 1e-3.
+        Largest tolerated bound on the output pixel error / total flux
+        (``Reconvolution.band_limit_excess``).
     kappa : float
         Convergence (magnification) applied with every shear.
     wrap_margin : float or None

@@ -20,7 +20,7 @@ variable                         dims                                        dty
 measurements (``e1``, ``R2``...) galaxy, shear, rotation                     float64
 ``<name>_noisy``                 galaxy, shear, rotation, realization        float64
 ``band_limit_excess``,           galaxy, shear, rotation                     float64
-``edge_ratio``
+``noise_gain``, ``edge_ratio``
 ``mag, weight, noise_variance``  galaxy (catalogue columns)                  float64
 ``r_half, counts, ideal_size``,  galaxy (written by the batch)
 ``galaxy_flag``, ``completed``
@@ -114,6 +114,7 @@ def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype
             out[f"{key}_noisy"] = (img + ("realization",),
                                    np.dtype("uint32") if key == "flag" else np.dtype("float64"))
     out["band_limit_excess"] = (img, np.dtype("float64"))
+    out["noise_gain"] = (img, np.dtype("float64"))
     out["edge_ratio"] = (img, np.dtype("float64"))
     out["propagated_noise_variance"] = (img, np.dtype("float64"))
     out["propagated_noise_power_max"] = (img, np.dtype("float64"))

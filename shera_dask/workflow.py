@@ -218,6 +218,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     rec = reconvolve(image, galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale, size=size,
                      pseudo_deconvolve=config.pseudo_deconvolve)
     out["band_limit_excess"] = np.asarray(rec.band_limit_excess, float)
+    out["noise_gain"] = np.asarray(rec.noise_gain, float)
     if not np.all(rec.band_limited):
         flag |= GALAXY_FLAGS["BAND_LIMIT"]
     mag = galaxy.mag
@@ -293,7 +294,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
             arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
     if realizations:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
-    for key in ("band_limit_excess", "edge_ratio", *PROPAGATED_NOISE):
+    for key in ("band_limit_excess", "noise_gain", "edge_ratio", *PROPAGATED_NOISE):
         arrays[key] = np.full((n, S, R), np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
@@ -347,6 +348,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         for key in ("r_half", "counts", "ideal_size"):
             arrays[key][k] = res[key]
         arrays["band_limit_excess"][k] = res["band_limit_excess"]
+        arrays["noise_gain"][k] = res["noise_gain"]
         if "noiseless" not in res:
             continue
         arrays["noiseless"][k] = res["noiseless"]

@@ -134,3 +134,68 @@ def bright_sample_galaxies(count: int = 6, max_hlr: float = 0.6, trunc: float = 
             out.append((int(fits["ident"][i]), gal.withFlux(flux)))
             break
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Truth with a real (Tiny Tim) PSF stamp as the HST PSF (issue 11).  A PSF stamp is not a GalSim
+# profile, but its DTFT is exactly the PSF the kernel removes if the input is made *discretely*:
+# the galaxy convolved with the 0.03" pixel (and a narrow Gaussian that bounds GalSim's FFT sizes) is
+# sampled without further pixel response and convolved with the stamp; the truth is that
+# pixel-convolved galaxy, rotated and sheared, convolved with the target PSF.
+
+#: sigma (arcsec) of the Gaussian the galaxy is convolved with before sampling (bounds GalSim's k range)
+SMOOTHING_SIGMA = 0.015
+
+
+def pixel_convolved(galaxy, scale: float = PIXEL_SCALE):
+    """The galaxy as the samples of `discretely_observed` represent it: with the pixel and the smoothing."""
+    return galsim.Convolve(galaxy, galsim.Pixel(scale), galsim.Gaussian(sigma=SMOOTHING_SIGMA))
+
+
+def discretely_observed(galaxy, psf_stamp: np.ndarray, size: int = INPUT_SIZE, scale: float = PIXEL_SCALE):
+    """Samples of ``pixel_convolved(galaxy)`` on an odd ``size`` grid, fully convolved with ``psf_stamp``.
+
+    Returns the input stamp, ``(size + my - 1, size + mx - 1)``, whose DTFT is the samples' DTFT times
+    the stamp's (the full discrete convolution, nothing cut), centred as the kernel expects when the
+    PSF's sides are odd.
+    """
+    from scipy.signal import fftconvolve
+
+    assert psf_stamp.shape[0] % 2 == 1 and psf_stamp.shape[1] % 2 == 1
+    samples = periodic_truth(pixel_convolved(galaxy, scale), size, scale, rings=1)
+    return fftconvolve(samples, psf_stamp / psf_stamp.sum(), mode="full")
+
+
+def stamp_target_truth(profile, stamp: np.ndarray, grid: int, size: int, scale: float) -> np.ndarray:
+    """Truth for a target PSF given as a stamp on the target grid (its DTFT is the PSF, one alias).
+
+    The profile's exact transform (no pixel: the stamp holds it) on the rfft frequencies of the
+    odd ``grid``-periodic target grid, times the stamp's DTFT, inverted; the central ``size`` pixels.
+    """
+    assert grid % 2 == 1
+    dk = 2.0 * np.pi / (grid * scale)
+    kimage = galsim.ImageCD(galsim.BoundsI(-(grid // 2), grid // 2, -(grid // 2), grid // 2), scale=dk)
+    profile.drawKImage(kimage)
+    spectrum = np.fft.ifftshift(kimage.array)
+    freq = 2.0 * np.pi * np.fft.fftfreq(grid) / scale
+    ny, nx = stamp.shape
+    ex = np.exp(-1j * np.outer(freq, (np.arange(nx) - nx // 2) * scale))
+    ey = np.exp(-1j * np.outer(freq, (np.arange(ny) - ny // 2) * scale))
+    gt = ey @ (stamp / stamp.sum()) @ ex.T
+    full = np.fft.fftshift(np.fft.ifft2(spectrum * gt).real)
+    start = grid // 2 - size // 2
+    return full[start:start + size, start:start + size]
+
+
+def tiny_tim_sample(count: int):
+    """(ident, galaxy, Tiny Tim PSF stamp with odd sides) for `bright_sample_galaxies`, each its own PSF."""
+    from shera_dask.catalog import open_catalog
+
+    cat = open_catalog("cosmos23.5")
+    out = []
+    for ident, gal in bright_sample_galaxies(count):
+        psf, _ = cat.psf(cat.index_of(ident))
+        ny, nx = psf.shape
+        # odd sides, keeping the centre pixel (ny // 2, nx // 2): drop the first row / column of even sides
+        out.append((ident, gal, psf[1 - ny % 2:, 1 - nx % 2:]))
+    return out

@@ -174,7 +174,8 @@ def test_band_limit_flags_a_target_sharper_than_the_hst_psf():
     assert broad.band_limited.all() and (broad.band_limit_excess < 1e-6).all()
     sharp = kernel.reconvolve(image, psf, GaussianPSF(0.1, 0.04), jac, pixel_scale=0.03, size=31)
     assert not sharp.band_limited.any()
-    assert (sharp.band_limit_excess > 0.3).all()
+    # the bound on the pixel error (fraction of the flux) and the noise gain |G_T / G_C|
+    assert (sharp.band_limit_excess > 1e-2).all() and (sharp.noise_gain > 2.0).all()
     assert np.isfinite(sharp.worst_wavenumber).all()
     nopd = kernel.reconvolve(image, psf, GaussianPSF(0.1, 0.04), jac, pixel_scale=0.03, size=31,
                              pseudo_deconvolve=False)
@@ -229,3 +230,61 @@ def test_big_input_does_not_wrap_into_a_small_stamp():
     big = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=101).images
     cut = slice(50 - 7, 50 + 8)
     assert np.abs(small - big[..., cut, cut]).max() <= 1e-9 * big.max()
+
+
+# --------------------------------------------------------------------------------------------
+# The band-limit check of this kernel (issue 11): what it bounds, and that the bound is attained.
+
+def test_band_limit_bound_is_attained_by_a_point_source():
+    """A point source seen through the HST PSF: the output must be the target PSF itself.
+
+    Its transform is 1 at every frequency, so the kernel's only error is the factor Y where the
+    division by Y is not undone; at the centre pixel it sums to the bound ``band_limit_excess``.
+    """
+    psf = gaussian_stamp(41, 0.03, 0.06**2 * np.eye(2))
+    psf /= psf.sum()
+    target = StampPSF(gaussian_stamp(31, 0.04, 0.04**2 * np.eye(2)), 0.04)  # sharper than the HST PSF
+    jac = kernel.jacobians([(0.0, 0.0), (0.05, -0.02)], [0.0, 33.0])
+    res = kernel.reconvolve(psf, psf, target, jac, pixel_scale=0.03, size=31, band_limit_tol=np.inf)
+    truth = target.array  # a sheared point is a point
+    error = np.abs(res.images - truth).max(axis=(-2, -1))
+    assert (res.band_limit_excess > 1e-3).all() and not res.band_limited.any()  # via the noise gain
+    np.testing.assert_allclose(error, res.band_limit_excess, rtol=1e-3)
+    # the largest term sits where |G_C(A^-T k)| < 0.2 (Y < Y_FLOOR), far out
+    q = np.einsum("srji,srj->sri", np.linalg.inv(jac), res.worst_wavenumber)
+    assert (np.exp(-0.5 * (0.06 * np.hypot(q[..., 0], q[..., 1])) ** 2) < 0.2).all()
+
+
+def test_band_limit_bound_without_undivided_frequencies_is_zero():
+    """Where Y >= Y_FLOOR everywhere the target has power, the division is exact: no band-limit error."""
+    psf = gaussian_stamp(41, 0.03, 0.06**2 * np.eye(2))
+    psf /= psf.sum()
+    target = StampPSF(gaussian_stamp(31, 0.2, 0.3**2 * np.eye(2)), 0.2)
+    jac = kernel.jacobians([(0.05, -0.02)], [0.0])
+    res = kernel.reconvolve(psf, psf, target, jac, pixel_scale=0.03, size=31)
+    assert (res.band_limit_excess == 0).all() and np.isnan(res.worst_wavenumber).all()
+    assert res.band_limited.all() and (res.noise_gain <= 1 + 1e-9).all()
+    assert np.abs(res.images - target.array).max() <= 1e-9 * target.array.max()
+
+
+def test_noise_gain_is_the_largest_ratio_of_target_to_hst_transform():
+    """noise_gain = max |G_T(k) / G_C(A^-T k)| (independent direct sums), flagged above 1."""
+    psf = gaussian_stamp(41, 0.03, np.diag([0.06, 0.05]) ** 2)
+    psf /= psf.sum()
+    jac = kernel.jacobians([(0.04, 0.0)], [0.0])[0, 0]
+    for sigma, flagged in ((0.3, False), (0.045, True)):
+        target = StampPSF(gaussian_stamp(41, 0.04, sigma**2 * np.eye(2)), 0.04)
+        res = kernel.reconvolve(psf, psf, target, jac, pixel_scale=0.03, size=41, band_limit_tol=np.inf)
+        n = res.grid_size
+        kx = 2 * np.pi * np.fft.rfftfreq(n) / 0.04
+        ky = 2 * np.pi * np.fft.fftfreq(n) / 0.04
+        kxx, kyy = np.meshgrid(kx, ky)
+        inv_t = np.linalg.inv(jac).T
+        qx = (inv_t[0, 0] * kxx + inv_t[0, 1] * kyy) * 0.03
+        qy = (inv_t[1, 0] * kxx + inv_t[1, 1] * kyy) * 0.03
+        gc = direct_dtft(psf, qx, qy)
+        gt = direct_dtft(target.array, kxx * 0.04, kyy * 0.04)
+        y = 1 / (1 + np.abs(0.5 / gc) ** 20)
+        ratio = np.where(y >= kernel.Y_FLOOR, np.abs(gt / gc), np.abs(gt) * y / np.abs(gc))
+        np.testing.assert_allclose(res.noise_gain, ratio.max(), rtol=1e-7)
+        assert bool(res.band_limited) is not flagged

@@ -193,3 +193,99 @@ def test_matches_original_idl_shera_output():
     r1, r2, rsigma = gt.adaptive_moments(ref)
     assert abs(e1 - r1) <= 1e-3 and abs(e2 - r2) <= 1e-3
     assert abs(sigma / rsigma - 1) <= 1e-3
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 11: the band-limit check of this kernel accepts LSST/HSC seeing and the original SHERA
+# example, and those stay exact against GalSim truth made with real Tiny Tim PSF stamps.
+
+TINY_TIM_SHEARS = [(0.0, 0.0), (0.05, 0.0), (0.0, 0.05), (-0.035, 0.035)]
+
+
+def _tiny_tim_targets():
+    from shera_dask.catalog import bundled_path, read_stamp
+    from shera_dask.psf import MoffatPSF, StampPSF
+
+    import galsim
+
+    return [  # (name, our target, GalSim target or None for a stamp, output size)
+        ("kolmogorov 0.6", KolmogorovPSF(0.6, 0.2), galsim.Kolmogorov(fwhm=0.6), 41),
+        ("kolmogorov 0.7", KolmogorovPSF(0.7, 0.2), galsim.Kolmogorov(fwhm=0.7), 41),
+        ("moffat 0.7", MoffatPSF(0.7, 0.2, beta=3.0), galsim.Moffat(beta=3.0, fwhm=0.7), 41),
+        ("shera example", StampPSF(read_stamp(bundled_path("shera/shera_target_PSF.fits")), 0.24), None, 35),
+    ]
+
+
+@pytest.fixture(scope="module")
+def tiny_tim_comparison():
+    import galsim
+
+    import galsim_truth as gt
+
+    rows = []
+    jac = kernel.jacobians(TINY_TIM_SHEARS, [0.0, 90.0])
+    for ident, gal, psf in gt.tiny_tim_sample(2):
+        image = gt.discretely_observed(gal, psf)
+        profile = gt.pixel_convolved(gal)
+        for name, target, galsim_target, size in _tiny_tim_targets():
+            # band_limit="raise" (the default): these targets must be accepted
+            out = shera_dask.simulate(image, psf, target, pixel_scale=gt.PIXEL_SCALE, target_scale=target.scale,
+                                      shears=TINY_TIM_SHEARS, rotations=[0.0, 90.0], size=size, flux=gal.flux)
+            grid = kernel.internal_grid_size(image.shape, jac, pixel_scale=gt.PIXEL_SCALE, target=target, size=size)
+            for s, g in enumerate(TINY_TIM_SHEARS):
+                for r, rot in enumerate((0.0, 90.0)):
+                    sheared = profile.rotate(rot * galsim.degrees).shear(g1=g[0], g2=g[1])
+                    if galsim_target is None:
+                        truth = gt.stamp_target_truth(sheared, target.array, grid, size, target.scale)
+                    else:
+                        truth = gt.sky_truth(galsim.Convolve(sheared, galsim_target, galsim.Pixel(target.scale)),
+                                             size, target.scale)
+                    rows.append(dict(ident=ident, case=name, shear=s, rot=r, ours=gt.adaptive_moments(out[s, r]),
+                                     truth=gt.adaptive_moments(truth)))
+    return rows
+
+
+def test_tiny_tim_truth_adaptive_moments_agree_per_image(tiny_tim_comparison):
+    de = np.array([np.subtract(r["ours"][:2], r["truth"][:2]) for r in tiny_tim_comparison])
+    assert len(de) == 2 * 4 * len(TINY_TIM_SHEARS) * 2
+    assert np.abs(de).max() <= 1e-5, f"max |de| = {np.abs(de).max():.2e}"
+
+
+def test_tiny_tim_truth_shear_response_per_galaxy(tiny_tim_comparison):
+    by_key = {(r["ident"], r["case"], r["shear"], r["rot"]): r for r in tiny_tim_comparison}
+    biases = []
+    for (ident, case, s, rot), row in by_key.items():
+        if s == 0:
+            continue
+        base = by_key[(ident, case, 0, rot)]
+        direction = np.array(TINY_TIM_SHEARS[s]) / np.hypot(*TINY_TIM_SHEARS[s])
+        resp_ours = np.dot(np.subtract(row["ours"][:2], base["ours"][:2]), direction)
+        resp_truth = np.dot(np.subtract(row["truth"][:2], base["truth"][:2]), direction)
+        biases.append(resp_ours / resp_truth - 1)
+    assert len(biases) == 2 * 4 * 3 * 2
+    assert np.abs(biases).max() <= 2e-4, f"max per-galaxy |m| = {np.abs(biases).max():.2e}"
+
+
+def test_band_limit_accepts_lsst_seeing_and_the_shera_example_on_real_galaxies():
+    from shera_dask.catalog import bundled_path, open_catalog, read_stamp
+    from shera_dask.psf import GaussianPSF, StampPSF
+
+    gal = open_catalog("test100533").galaxy(0)
+    shears, rotations = [(0.05, 0.0), (0.0, -0.05), (0.035, 0.035)], [0.0, 90.0]
+    jac = kernel.jacobians(shears, rotations)
+    shera_target = StampPSF(read_stamp(bundled_path("shera/shera_target_PSF.fits")), 0.24)
+    for target in (shera_target, KolmogorovPSF(0.6, 0.2), KolmogorovPSF(0.7, 0.2)):
+        res = kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=0.03, size=41)
+        assert res.band_limited.all(), target.describe()
+        assert (res.band_limit_excess <= 1e-9).all() and (res.noise_gain <= 1 + 1e-9).all()
+        shera_dask.simulate(gal.image, gal.psf, target, pixel_scale=0.03, target_scale=target.scale,
+                            shears=shears, rotations=rotations, size=41)  # no BandLimitError
+    cosmos = open_catalog("cosmos26")
+    for i in (0, 17, 42):
+        g = cosmos.galaxy(i)
+        res = kernel.reconvolve(g.image, g.psf, KolmogorovPSF(0.6, 0.2), jac, pixel_scale=0.03, size=31)
+        assert res.band_limited.all()
+    # a target sharper than the HST PSF is still refused, with the reason
+    with pytest.raises(BandLimitError, match=r"may be wrong by up to .* of the flux.*broader than the HST PSF"):
+        shera_dask.simulate(gal.image, gal.psf, GaussianPSF(0.1, 0.04), pixel_scale=0.03, target_scale=0.04,
+                            shears=shears, size=41)

@@ -8,7 +8,7 @@ import pytest
 import shera_dask
 from shera_dask import kernel
 from shera_dask.errors import BandLimitError, InputError
-from shera_dask.psf import KolmogorovPSF
+from shera_dask.psf import KolmogorovPSF, MoffatPSF
 
 from analytic import gaussian_stamp, rotation
 
@@ -195,6 +195,27 @@ def test_matches_original_idl_shera_output():
     assert abs(sigma / rsigma - 1) <= 1e-3
 
 
+def test_anisotropic_target_psf_matches_galsim_truth():
+    """A sheared Moffat target reaches every variant as it is (no turn of the PSF with the galaxy)."""
+    import galsim
+
+    import galsim_truth as gt
+
+    ident, gal = gt.bright_sample_galaxies(1)[0]
+    image, psf_image = gt.observed(gal, gt.hst_like_psf())
+    target = MoffatPSF(0.8, 0.2, beta=3.0, g1=0.04, g2=-0.03)
+    shears = [(0.0, 0.0), (0.05, 0.0), (-0.05, 0.0)]
+    out = shera_dask.simulate(image, psf_image, target, pixel_scale=gt.PIXEL_SCALE, target_scale=0.2,
+                              shears=shears, rotations=[0.0, 90.0], size=41, flux=gal.flux)
+    psf_profile = galsim.Moffat(beta=3.0, fwhm=0.8).shear(g1=0.04, g2=-0.03)
+    for s, g in enumerate(shears):
+        for r, rot in enumerate((0.0, 90.0)):
+            truth = gt.sky_truth(galsim.Convolve(gal.rotate(rot * galsim.degrees).shear(g1=g[0], g2=g[1]),
+                                                 psf_profile, galsim.Pixel(0.2)), 41, 0.2)
+            de = np.subtract(gt.adaptive_moments(out[s, r])[:2], gt.adaptive_moments(truth)[:2])
+            assert np.abs(de).max() <= 1e-5, (s, r, de)
+
+
 # --------------------------------------------------------------------------------------------
 # Issue 11: the band-limit check of this kernel accepts LSST/HSC seeing and the original SHERA
 # example, and those stay exact against GalSim truth made with real Tiny Tim PSF stamps.
@@ -211,7 +232,8 @@ def _tiny_tim_targets():
     return [  # (name, our target, GalSim target or None for a stamp, output size)
         ("kolmogorov 0.6", KolmogorovPSF(0.6, 0.2), galsim.Kolmogorov(fwhm=0.6), 41),
         ("kolmogorov 0.7", KolmogorovPSF(0.7, 0.2), galsim.Kolmogorov(fwhm=0.7), 41),
-        ("moffat 0.7", MoffatPSF(0.7, 0.2, beta=3.0), galsim.Moffat(beta=3.0, fwhm=0.7), 41),
+        ("elliptical moffat 0.7", MoffatPSF(0.7, 0.2, beta=3.0, g1=0.03, g2=-0.02),
+         galsim.Moffat(beta=3.0, fwhm=0.7).shear(g1=0.03, g2=-0.02), 41),
         ("shera example", StampPSF(read_stamp(bundled_path("shera/shera_target_PSF.fits")), 0.24), None, 35),
     ]
 
@@ -268,16 +290,18 @@ def test_tiny_tim_truth_shear_response_per_galaxy(tiny_tim_comparison):
 
 def test_band_limit_accepts_lsst_seeing_and_the_shera_example_on_real_galaxies():
     from shera_dask.catalog import bundled_path, open_catalog, read_stamp
-    from shera_dask.psf import GaussianPSF, StampPSF
+    from shera_dask.psf import GaussianPSF, MoffatPSF, StampPSF
 
     gal = open_catalog("test100533").galaxy(0)
     shears, rotations = [(0.05, 0.0), (0.0, -0.05), (0.035, 0.035)], [0.0, 90.0]
     jac = kernel.jacobians(shears, rotations)
     shera_target = StampPSF(read_stamp(bundled_path("shera/shera_target_PSF.fits")), 0.24)
-    for target in (shera_target, KolmogorovPSF(0.6, 0.2), KolmogorovPSF(0.7, 0.2)):
+    for target in (shera_target, KolmogorovPSF(0.6, 0.2), KolmogorovPSF(0.7, 0.2),
+                   MoffatPSF(0.7, 0.2, beta=3.0, g1=0.03, g2=-0.02)):
         res = kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=0.03, size=41)
         assert res.band_limited.all(), target.describe()
-        assert (res.band_limit_excess <= 1e-9).all() and (res.noise_gain <= 1 + 1e-9).all()
+        # (Moffat wings: ~3e-9; Kolmogorov: < 1e-10)
+        assert (res.band_limit_excess <= 1e-8).all() and (res.noise_gain <= 1 + 1e-9).all()
         shera_dask.simulate(gal.image, gal.psf, target, pixel_scale=0.03, target_scale=target.scale,
                             shears=shears, rotations=rotations, size=41)  # no BandLimitError
     cosmos = open_catalog("cosmos26")

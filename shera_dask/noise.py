@@ -39,8 +39,9 @@ Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
     power = propagated_noise_power(xi, T, qx, qy, flux_scale=flux / input_flux)   # n_input=None
     summary = noise_summary(power)                        # per (shear, rotation): store it
     shortfall = whitening_shortfall(power, cfg.pixel_variance)   # > 0: flag (on_shortfall "flag")
+    # symmetrize instead of whiten: symmetrization_shortfall(power, cfg.symmetrize, cfg.pixel_variance)
     noisy = noise_realizations(images, cfg, seed=seed, galaxy_id=ident,
-                               propagated_power=power if cfg.whiten else None)
+                               propagated_power=power if (cfg.whiten or cfg.symmetrize) else None)
 
 ``T`` is computed at the output stamp size M (not the kernel's internal grid):
 the stationary power ``M^2 P_out`` on the stamp's own frequencies is what
@@ -1172,7 +1173,15 @@ def symmetrizing_noise(propagated_power, order: int, target_variance: float, rng
     ``target_variance``.  The cheaper alternative to :func:`whitening_noise`:
     it adds only ``v_sym - v_prop`` where whitening adds ``max_k P/M^2 - v_prop``.
 
-    Like whitening this acts on the power spectrum only (pad with noise).
+    Like whitening this acts on the power spectrum only (pad with noise).  The
+    kernel's output stamp is a cut-out of its larger internal grid: there the
+    propagated noise keeps its stationary correlation function, and the added
+    field (periodic on the stamp) adds its own, so the total correlation
+    function at lag d is N-fold symmetric up to the propagated correlation
+    beyond ``M - |d|`` (the periodic power's wrap-around).  The squared DFT of a
+    finite cut-out is the Fejer-smoothed power (:func:`cropped_noise_power`),
+    which is not symmetric where the propagated power changes over 2 pi / M;
+    the tests therefore check the symmetry on the correlation function.
 
     Parameters
     ----------

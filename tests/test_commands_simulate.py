@@ -105,3 +105,7 @@ def test_simulate_refuses_whitening(tmp_path, capsys):
                "--target-psf-bias", "1000", "--target-scale", "0.396", "--noise", "white", "--noise-variance", "1",
                "--whiten", "--out", str(tmp_path / "w.fits")])
     assert rc == 2 and "shera-dask run" in capsys.readouterr().err
+    rc = main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf", sdss,
+               "--target-psf-bias", "1000", "--target-scale", "0.396", "--noise", "white", "--noise-variance", "1",
+               "--symmetrize", "4", "--out", str(tmp_path / "s.fits")])
+    assert rc == 2 and "shera-dask run" in capsys.readouterr().err

@@ -389,6 +389,47 @@ def test_propagated_cosmos_noise_is_stored_per_galaxy_and_variant(client2, tmp_p
     assert np.isnan(other.propagated_noise_variance.values).all()
 
 
+def test_symmetrized_noise_is_stored_applied_and_flagged(client2, tmp_path):
+    """noise.symmetrize: the stored symmetrized variance is that of symmetrized_power of the propagated
+    power computed here; the noisy images are the noiseless ones + symmetrizing_noise from the variant's
+    stream; a variance below the symmetrized noise is flagged and the run completes."""
+    from shera_dask import kernel
+    from shera_dask import noise as N
+    from shera_dask.catalog import open_catalog
+
+    cfg = _config(tmp_path, "sym.zarr", galaxies=2, batch_size=2,
+                  noise={"kind": "white", "variance": 0.4, "realizations": 1, "symmetrize": 4})
+    workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    assert (ds.galaxy_flag.values == 0).all()
+    cat = open_catalog("bundled")
+    target = cfg.target_psf()
+    jac = kernel.jacobians(np.asarray(cfg.shears, float), np.asarray(cfg.rotations, float))
+    R = len(cfg.rotations)
+    for i in range(2):
+        gal = cat.galaxy(int(ds.catalog_index[i]))
+        T, qx, qy, _ = kernel.transfer_function(gal.psf, target, jac, pixel_scale=gal.pixel_scale,
+                                                size=cfg.target.stamp_size)
+        power = N.propagated_noise_power(N.cosmos_correlation(float(gal.noise_variance)), T, qx, qy,
+                                         flux_scale=float(ds.counts[i]) / gal.image.sum())
+        v_sym = N.noise_summary(N.symmetrized_power(power, 4))["noise_variance"]
+        np.testing.assert_allclose(ds.symmetrized_noise_variance[i].values, v_sym, rtol=1e-10)
+        assert (v_sym > ds.propagated_noise_variance[i].values).all()
+        s, r = 1, 1
+        rng = N.rng_for(cfg.seed, int(ds.galaxy[i]), N.variant_index(s, r, R), 0)
+        expect = (ds.noiseless[i, s, r].values.astype(np.float64)
+                  + N.symmetrizing_noise(power[s, r], 4, 0.4, rng)).astype(np.float32)
+        np.testing.assert_array_equal(ds.noisy[i, s, r, 0].values, expect)
+    low = _config(tmp_path, "symlow.zarr", galaxies=2, batch_size=2,
+                  noise={"kind": "white", "variance": 1e-6, "realizations": 1, "symmetrize": 4,
+                         "on_shortfall": "flag"})
+    summary = workflow.run(low, client=client2, progress=False)
+    low_ds = xr.open_zarr(low.out)
+    assert ((low_ds.galaxy_flag.values & workflow.GALAXY_FLAGS["NOISE_ERROR"]) > 0).all()
+    assert np.isfinite(low_ds.e1.values).all() and bool(low_ds.completed.all())
+    assert summary.flag_counts["NOISE_ERROR"] == 2
+
+
 def test_run_rows_repeat_and_limit():
     rows = workflow.run_rows(RunConfig.from_dict({"repeat": 3, "galaxies": 250}), 107)
     np.testing.assert_array_equal(rows, np.arange(250) % 107)

@@ -183,9 +183,9 @@ def _noisy_images(image, args, info):
     config = noise_config_from_args(args)
     if config.kind == "none":
         return None
-    if config.whiten or config.padding != "zero":
-        raise InputError("--whiten and --padding noise need the propagated COSMOS noise of a catalogue galaxy: "
-                         "use `shera-dask run` (noise: {whiten: true, padding: noise})")
+    if config.whiten or config.symmetrize or config.padding != "zero":
+        raise InputError("--whiten, --symmetrize and --padding noise need the propagated COSMOS noise of a "
+                         "catalogue galaxy: use `shera-dask run` (noise: {whiten: true, padding: noise})")
     seed = getattr(args, "seed", 0) or 0
     noisy = noise_realizations(image[None, None], config, seed=seed, galaxy_id=0)[0, 0]
     info["NOISE"] = (config.kind, "noise model")

@@ -88,19 +88,17 @@ def _error(prefix: str, message: str) -> int:
 def _show_warnings_as_notices(prefix: str) -> None:
     """Print every warning as one line ``shera-dask CMD: note: ...`` (no source line, no file:line).
 
-    Inside a ``warnings.catch_warnings()`` block.  astropy, when imported, routes its own
-    warnings through its logger (``WARNING: ... [module]``, messages over several lines); for
-    the commands that read FITS files its warnings logging is turned off so that they come here too.
+    Inside a ``warnings.catch_warnings()`` block.  astropy, when imported, replaces
+    ``warnings.showwarning`` by its logger (``WARNING: ... [module]``, messages over several
+    lines): the commands that read FITS files import it first, so that ours is the one in place.
     """
     def notice(message, category, filename, lineno, file=None, line=None):
         text = _one_line(message) if isinstance(message, Warning) else " ".join(str(message).split())
         print(f"{prefix}: note: {text}", file=sys.stderr if file is None else file)
 
-    if "astropy" in sys.modules or prefix.split()[-1] in FITS_COMMANDS:
-        from astropy import log  # installs astropy's handler now, before ours
+    if prefix.split()[-1] in FITS_COMMANDS:
+        import astropy  # noqa: F401 - astropy wraps warnings.showwarning on import: before ours, not after
 
-        if log.warnings_logging_enabled():
-            log.disable_warnings_logging()
     warnings.showwarning = notice
 
 

@@ -58,6 +58,8 @@ def open_measurements(path, *, partial: bool = False):
     from ..store import open_results
 
     ds = open_results(path)
+    if "completed" not in ds:  # a store written without completion records counts as finished
+        return ds
     done = np.asarray(ds["completed"].values, bool)
     if done.all():
         return ds

@@ -1028,17 +1028,30 @@ def whitening_noise(propagated_power, target_variance: float, rng: np.random.Gen
     ndarray (..., M, M) float64
         Real-space field, counts (square output grids only).
     """
-    power = np.asarray(propagated_power, dtype=np.float64)
+    power = _checked_power(propagated_power, on_shortfall, "whitening_noise")
     M = power.shape[-2]
-    if power.shape[-1] != M // 2 + 1:
-        raise InputError(f"whitening_noise: power shape {power.shape} is not an rfft2 of a square grid")
-    if on_shortfall not in _SHORTFALL:
-        raise InputError(f"whitening_noise: on_shortfall must be one of {_SHORTFALL}, got {on_shortfall!r}")
     if on_shortfall == "raise":
         whitening_shortfall(power, target_variance, check=True)
     topup = np.clip(float(target_variance) - power / M ** 2, 0.0, None)  # spectral density, counts^2
-    white = rng.standard_normal(power.shape[:-1] + (M,))
-    return np.fft.irfft2(np.sqrt(topup) * np.fft.rfft2(white, axes=(-2, -1)), s=(M, M), axes=(-2, -1))
+    return _gaussian_field(topup, rng)
+
+
+def _checked_power(propagated_power, on_shortfall: str, caller: str) -> np.ndarray:
+    """The propagated power as float64 (..., M, M//2+1) of a square grid; checks ``on_shortfall``."""
+    power = np.asarray(propagated_power, dtype=np.float64)
+    M = power.shape[-2]
+    if power.shape[-1] != M // 2 + 1:
+        raise InputError(f"{caller}: power shape {power.shape} is not an rfft2 of a square grid")
+    if on_shortfall not in _SHORTFALL:
+        raise InputError(f"{caller}: on_shortfall must be one of {_SHORTFALL}, got {on_shortfall!r}")
+    return power
+
+
+def _gaussian_field(density, rng: np.random.Generator) -> np.ndarray:
+    """Stationary periodic Gaussian field (..., M, M) of spectral density ``density`` (..., M, M//2+1), counts^2."""
+    M = density.shape[-2]
+    white = rng.standard_normal(density.shape[:-1] + (M,))
+    return np.fft.irfft2(np.sqrt(density) * np.fft.rfft2(white, axes=(-2, -1)), s=(M, M), axes=(-2, -1))
 
 
 # --------------------------------------------------------------------------- symmetrization
@@ -1202,20 +1215,15 @@ def symmetrizing_noise(propagated_power, order: int, target_variance: float, rng
     ndarray (..., M, M) float64
         Real-space field, counts.
     """
-    power = np.asarray(propagated_power, dtype=np.float64)
+    power = _checked_power(propagated_power, on_shortfall, "symmetrizing_noise")
     M = power.shape[-2]
-    if power.shape[-1] != M // 2 + 1:
-        raise InputError(f"symmetrizing_noise: power shape {power.shape} is not an rfft2 of a square grid")
-    if on_shortfall not in _SHORTFALL:
-        raise InputError(f"symmetrizing_noise: on_shortfall must be one of {_SHORTFALL}, got {on_shortfall!r}")
     sym = symmetrized_power(power, order)
     short = noise_summary(sym)["noise_variance"] - float(target_variance)
     if on_shortfall == "raise" and np.any(short > 0):
         symmetrization_shortfall(power, order, target_variance, check=True)   # raises with the message
     white_part = np.clip(-short, 0.0, None)[..., None, None]
     added = np.clip(sym - power, 0.0, None) / M ** 2 + white_part     # spectral density, counts^2
-    white = rng.standard_normal(power.shape[:-1] + (M,))
-    return np.fft.irfft2(np.sqrt(added) * np.fft.rfft2(white, axes=(-2, -1)), s=(M, M), axes=(-2, -1))
+    return _gaussian_field(added, rng)
 
 
 # --------------------------------------------------------------------------- section 8.5 test

@@ -176,6 +176,24 @@ def _nufft_plan(ny: int, nx: int, n_trans: int, eps: float):
 
 
 def jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
+    """Observed -> intrinsic coordinate maps for every shear x rotation pair (see :func:`_jacobians`).
+
+    The result for the same shears, rotations and convergence is computed once (a loop over
+    galaxies repeats them); each call gets its own copy.
+    """
+    g = np.asarray(shears, float)
+    r = np.asarray(rotations, float)
+    return _cached_jacobians(g.tobytes(), g.shape, r.tobytes(), r.shape, float(kappa)).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_jacobians(g_bytes, g_shape, r_bytes, r_shape, kappa):
+    g = np.frombuffer(g_bytes, float).reshape(g_shape)
+    r = np.frombuffer(r_bytes, float).reshape(r_shape)
+    return _jacobians(g, r, kappa)
+
+
+def _jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
     """Observed -> intrinsic coordinate maps for every shear x rotation pair.
 
     The intrinsic galaxy is first rotated counter-clockwise by each angle,
@@ -457,12 +475,20 @@ def internal_grid_size(input_shape, jac: np.ndarray, *, pixel_scale: float, targ
     """
     if wrap_margin is None:
         return int(size)
+    jac = np.ascontiguousarray(jac, float)
+    return _cached_grid_size(tuple(int(n) for n in input_shape), jac.tobytes(), float(pixel_scale),
+                             float(target.fwhm), float(target.scale), int(size), float(wrap_margin))
+
+
+@functools.lru_cache(maxsize=256)
+def _cached_grid_size(input_shape, jac_bytes, pixel_scale, fwhm, scale, size, wrap_margin) -> int:
+    """:func:`internal_grid_size` from hashable arguments (the Jacobians as bytes)."""
     ny, nx = input_shape
     corners = np.array([[sx * (nx // 2 + 0.5), sy * (ny // 2 + 0.5)] for sx in (-1, 1) for sy in (-1, 1)]) * pixel_scale
-    inv = np.linalg.inv(np.asarray(jac, float).reshape(-1, 2, 2))  # observed = A^-1 intrinsic
+    inv = np.linalg.inv(np.frombuffer(jac_bytes, float).reshape(-1, 2, 2))  # observed = A^-1 intrinsic
     half = np.abs(np.einsum("vij,cj->vci", inv, corners)).max()
-    half += wrap_margin * target.fwhm
-    n = max(int(size), int(np.ceil(2.0 * half / target.scale)) + 1)
+    half += wrap_margin * fwhm
+    n = max(int(size), int(np.ceil(2.0 * half / scale)) + 1)
     return n + 1 - n % 2
 
 
@@ -581,12 +607,68 @@ PLAN_CACHE_PER_TARGET = 8
 _PLANS_BY_TARGET: "weakref.WeakKeyDictionary[TargetPSF, dict]" = weakref.WeakKeyDictionary()
 
 
+#: targets kept by :func:`canonical_target` (with their cached transforms, moments and plans)
+CANONICAL_TARGETS = 8
+_CANONICAL: dict = {}
+_CANONICAL_LOCK = threading.Lock()
+
+
+def _content_key(target: TargetPSF):
+    """A hashable key of everything a target PSF is made of, or None where it cannot be formed.
+
+    The target's type and its public instance attributes: numbers and strings as they are, arrays
+    by dtype, shape and a digest of their bytes.  Cached properties (stored on the instance once
+    computed, e.g. a stamp's FWHM) and private caches are not content and are skipped.
+    """
+    import hashlib
+
+    cls = type(target)
+    items = []
+    for name, value in sorted(vars(target).items()):
+        # (a value stored under the name of a class descriptor is a computed cache, e.g. a cached_property)
+        if name.startswith("_") or hasattr(type(getattr(cls, name, None)), "__get__"):
+            continue
+        if isinstance(value, np.ndarray):
+            # (a digest of the content, not a security measure; sha1 is the fastest hashlib has here)
+            digest = hashlib.sha1(np.ascontiguousarray(value).view(np.uint8)).digest()
+            items.append((name, value.dtype.str, value.shape, digest))
+        elif isinstance(value, (bool, int, float, str, np.number)) or value is None:
+            items.append((name, value))
+        else:
+            return None
+    return (cls.__module__, cls.__qualname__, tuple(items))
+
+
+def canonical_target(target: TargetPSF) -> TargetPSF:
+    """The first target seen with the same content as ``target`` (else ``target`` itself, remembered).
+
+    A workflow or a loop over ``simulate`` typically builds a new, equal target object per call
+    (e.g. :class:`~shera_dask.psf.StampPSF` from the same SDSS stamp); handing the kernel the
+    canonical one reuses everything cached on it -- its transforms, its FWHM (moments) and the
+    frequency plans of :func:`_frequency_plan` -- instead of recomputing them every call.  Equal
+    content means equal results, so the substitution changes nothing but the speed.  The last
+    :data:`CANONICAL_TARGETS` contents are kept.
+    """
+    key = _content_key(target)
+    if key is None:
+        return target
+    with _CANONICAL_LOCK:
+        found = _CANONICAL.pop(key, None)
+        if found is None:
+            found = target
+            if len(_CANONICAL) >= CANONICAL_TARGETS:
+                _CANONICAL.pop(next(iter(_CANONICAL)))
+        _CANONICAL[key] = found  # most recently used last
+    return found
+
+
 def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _FrequencyPlan:
     """The frequencies and variant classes of a kernel call, cached per target PSF.
 
     Everything here depends only on the target, the internal grid size and the
     Jacobians, which a workflow repeats for every galaxy with the same grid.
-    (Keyed by the target object: a target must not be changed after use.)
+    (Keyed by the target object, which :func:`reconvolve` makes the canonical one of
+    its content (:func:`canonical_target`): a target must not be changed after use.)
     """
     cache = _PLANS_BY_TARGET.setdefault(target, {})
     key = (int(grid), flat_jac.tobytes())
@@ -788,6 +870,7 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     """
     jac = np.asarray(jac, float)
     lead = jac.shape[:-2]
+    target = canonical_target(target)
     grid = internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size,
                               wrap_margin=wrap_margin)
     flat_jac = jac.reshape(-1, 2, 2)

@@ -21,8 +21,9 @@ def as_target_psf(target_psf, target_scale: float) -> TargetPSF:
     if isinstance(target_psf, TargetPSF):
         if not np.isclose(target_psf.scale, target_scale, rtol=1e-9, atol=0):
             raise InputError(f"target PSF has pixel scale {target_psf.scale} but target_scale={target_scale}")
-        return target_psf
-    return StampPSF(np.asarray(target_psf), target_scale, name="target_psf")
+        return kernel.canonical_target(target_psf)
+    # the same stamp in every call gives the same object: its moments and plans are computed once
+    return kernel.canonical_target(StampPSF(np.asarray(target_psf), target_scale, name="target_psf"))
 
 
 def band_limit_message(result: kernel.Reconvolution, target: TargetPSF, tol: float,

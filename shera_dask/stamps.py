@@ -71,8 +71,9 @@ def centroid(image: np.ndarray) -> tuple[float, float]:
     if not total > 0:
         ny, nx = image.shape
         return float(nx // 2), float(ny // 2)
-    ys, xs = np.indices(image.shape)
-    return float((w * xs).sum() / total), float((w * ys).sum() / total)
+    # separable: the column and row sums carry the first moments
+    xs, ys = np.arange(image.shape[1]), np.arange(image.shape[0])
+    return float(w.sum(axis=0) @ xs / total), float(w.sum(axis=1) @ ys / total)
 
 
 def half_light_radius(image: np.ndarray) -> float:
@@ -85,6 +86,10 @@ def half_light_radius(image: np.ndarray) -> float:
     FLUX_RADIUS in the paper, only to size the output stamp.
     """
     return float(fwhm_from_moments(image) / FWHM_PER_SIGMA * math.sqrt(2.0 * math.log(2.0)))
+
+
+#: relative change of the weight's variance at which `fwhm_from_moments` stops
+MOMENT_RTOL = 1e-12
 
 
 def fwhm_from_moments(image: np.ndarray, iterations: int = 30) -> float:
@@ -103,15 +108,32 @@ def fwhm_from_moments(image: np.ndarray, iterations: int = 30) -> float:
     pos_total = pos.sum()
     pos_r2 = pos.sum(axis=0) @ dx2 + pos.sum(axis=1) @ dy2
     sigma2 = max(pos_r2 / max(pos_total, 1e-300) / 2.0, 0.25)
+    # the fixed point sigma_w^2 = m(sigma_w^2) of the weighted moment; the plain iteration
+    # sigma_w^2 <- m converges linearly (rate 1/2 for a Gaussian), the secant steps on
+    # f(w) = m(w) - w superlinearly to the same point; a secant step that leaves the bracket of the
+    # last two points' range by far falls back to the plain step
+    prev = None
     for _ in range(iterations):
         wx, wy = np.exp(-0.5 * dx2 / sigma2), np.exp(-0.5 * dy2 / sigma2)
-        rows = img @ wx  # (ny,): each row weighted along x
+        # (ny, 2): each row weighted along x by w and by w dx^2, in one pass over the stamp
+        rows, rows_dx2 = (img @ np.stack([wx, wx * dx2], axis=1)).T
         total = wy @ rows
         if not total > 0:
             break
         # sum of w r^2 = sum w (dx^2 + dy^2); = 2 sigma^2 sigma_w^2 / (sigma^2 + sigma_w^2) for a Gaussian
-        new = (wy @ (img @ (wx * dx2)) + (wy * dy2) @ rows) / total
-        sigma2 = max(new, 1e-6)
+        m = (wy @ rows_dx2 + (wy * dy2) @ rows) / total
+        new = m
+        if prev is not None and prev[1] != m - sigma2:
+            w0, f0 = prev
+            secant = sigma2 - (m - sigma2) * (sigma2 - w0) / ((m - sigma2) - f0)
+            if 0.25 * min(m, sigma2) < secant < 4.0 * max(m, sigma2):
+                new = secant
+        prev = (sigma2, m - sigma2)
+        new = max(new, 1e-6)
+        done = abs(new - sigma2) <= MOMENT_RTOL * sigma2
+        sigma2 = new
+        if done:
+            break
     return float(FWHM_PER_SIGMA * np.sqrt(sigma2))
 
 

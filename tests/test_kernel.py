@@ -290,3 +290,37 @@ def test_noise_gain_is_the_largest_ratio_of_target_to_hst_transform():
         ratio = np.where(y >= kernel.Y_FLOOR, np.abs(gt / gc), np.abs(gt) * y / np.abs(gc))
         np.testing.assert_allclose(res.noise_gain, ratio.max(), rtol=1e-7)
         assert bool(res.band_limited) is not flagged
+
+
+# --------------------------------------------------------------------------------------------
+# Per-call overheads (issue 13): the plan and the target's moments are cached by content.
+
+def test_frequency_plans_are_cached_by_target_content(monkeypatch):
+    from shera_dask.psf import KolmogorovPSF
+
+    builds = []
+    original = kernel._output_frequencies_with_aliases
+    monkeypatch.setattr(kernel, "_output_frequencies_with_aliases",
+                        lambda target, size: builds.append(size) or original(target, size))
+    rng = np.random.default_rng(12)
+    image = gaussian_stamp(33, 0.03, 0.1**2 * np.eye(2)) + 1e-3 * rng.normal(size=(33, 33))
+    psf = gaussian_stamp(25, 0.03, 0.05**2 * np.eye(2))
+    psf /= psf.sum()
+    jac = kernel.jacobians([(0.02, 0.01)], [0.0, 90.0])
+    stamp = gaussian_stamp(25, 0.25, 0.5**2 * np.eye(2)) + 1e-4 * rng.uniform(size=(25, 25))
+    first = kernel.reconvolve(image, psf, StampPSF(stamp, 0.25), jac, pixel_scale=0.03, size=15)
+    n = len(builds)
+    assert n == 1
+    again = kernel.reconvolve(image, psf, StampPSF(stamp.copy(), 0.25), jac, pixel_scale=0.03, size=15)
+    assert len(builds) == n  # a new object with the same pixels: the same plan
+    assert np.array_equal(first.images, again.images)
+    changed = stamp.copy()
+    changed[3, 4] += 1e-12
+    kernel.reconvolve(image, psf, StampPSF(changed, 0.25), jac, pixel_scale=0.03, size=15)
+    assert len(builds) == n + 1  # other pixels: another plan
+    for target, new in ((KolmogorovPSF(0.7, 0.2), 1), (KolmogorovPSF(0.7, 0.2), 0),
+                        (KolmogorovPSF(0.7, 0.2, g1=0.01), 1), (KolmogorovPSF(0.71, 0.2), 1)):
+        before = len(builds)
+        kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=15)
+        assert len(builds) - before == new, target.describe()
+    assert kernel.canonical_target(StampPSF(stamp, 0.25)) is kernel.canonical_target(StampPSF(stamp, 0.25))

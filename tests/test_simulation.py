@@ -328,3 +328,18 @@ def test_band_limit_accepts_lsst_seeing_and_the_shera_example_on_real_galaxies()
     with pytest.raises(BandLimitError, match=r"may be wrong by up to .* of the flux.*broader than the HST PSF"):
         shera_dask.simulate(gal.image, gal.psf, GaussianPSF(0.1, 0.04), pixel_scale=0.03, target_scale=0.04,
                             shears=shears, size=41)
+
+
+def test_repeated_simulate_with_an_array_target_computes_its_moments_once(monkeypatch):
+    from shera_dask import stamps
+
+    calls = []
+    original = stamps.fwhm_from_moments
+    monkeypatch.setattr(stamps, "fwhm_from_moments", lambda img, *a, **k: calls.append(img.shape) or original(img, *a, **k))
+    image = gaussian_stamp(31, 0.03, 0.12**2 * np.eye(2))
+    psf = gaussian_stamp(21, 0.03, 0.05**2 * np.eye(2))
+    target = gaussian_stamp(17, 0.3, 0.45**2 * np.eye(2)) * (1 + 1e-3 * np.arange(17))[:, None]  # a new stamp
+    out = [shera_dask.simulate(image, psf, target.copy(), pixel_scale=0.03, target_scale=0.3, size=15)
+           for _ in range(3)]
+    assert calls.count((17, 17)) <= 1  # the target's FWHM, once
+    assert np.array_equal(out[0], out[2])

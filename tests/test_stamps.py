@@ -53,3 +53,24 @@ def test_edge_flux_ratio_flags_light_at_the_border():
     ratios = stamps.edge_flux_ratio(np.stack([centred, shifted]))
     assert ratios[0] < 1e-5 < stamps.EDGE_FLUX_LIMIT < ratios[1]
     assert stamps.edge_flux_ratio(np.zeros((5, 5))) == np.inf
+
+
+def test_fwhm_from_moments_reaches_the_fixed_point_of_the_weighted_moment():
+    """The secant steps converge to where the plain iteration sigma_w^2 <- m(sigma_w^2) converges."""
+    from shera_dask.catalog import open_catalog
+
+    def plain(image, iterations=400):
+        ys, xs = np.indices(image.shape)
+        x0, y0 = stamps.centroid(image)
+        r2 = (xs - x0) ** 2 + (ys - y0) ** 2
+        w2 = 4.0
+        for _ in range(iterations):
+            w = np.exp(-0.5 * r2 / w2)
+            w2 = (w * r2 * image).sum() / (w * image).sum()
+        return stamps.FWHM_PER_SIGMA * np.sqrt(w2)
+
+    cat = open_catalog("cosmos26")
+    for i in (0, 5, 33, 71):
+        gal = cat.galaxy(i)
+        for image in (gal.image, gal.psf):
+            assert stamps.fwhm_from_moments(image) == pytest.approx(plain(image), rel=1e-11)

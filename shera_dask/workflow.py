@@ -48,7 +48,7 @@ GALAXY_FLAGS = {
     "BAND_LIMIT": 4,         # some variant violates the band-limit condition (paper section 5.2)
     "EDGE": 8,               # some noiseless image has edge flux > 0.01 of its peak (section 8.2.1)
     "STAMP_TOO_SMALL": 16,   # the galaxy's ideal stamp (section 4.1) is larger than the run's stamp_size
-    "NOISE_ERROR": 32,       # noise failed, or whitening fell short of the propagated COSMOS noise
+    "NOISE_ERROR": 32,       # noise failed, or whitening/symmetrization fell short of the propagated COSMOS noise
     "FAILED": 64,            # unexpected error while simulating; message in the batch table
 }
 #: per-image ``flag`` bit set when the galaxy never reached the measurement
@@ -59,6 +59,9 @@ NOT_SIMULATED = 1 << 31
 HST_F814W_ZEROPOINT = 25.937
 #: store variables of the propagated input noise (per galaxy and variant) <- keys of noise.noise_summary
 PROPAGATED_NOISE = {"propagated_noise_variance": "noise_variance", "propagated_noise_power_max": "noise_power_max"}
+#: per-variant noise records of the store: the propagated noise and, with ``noise.symmetrize``,
+#: the per-pixel variance of the N-fold symmetrized noise (the least variance symmetrization reaches)
+NOISE_RECORDS = (*PROPAGATED_NOISE, "symmetrized_noise_variance")
 #: sentinel "variant" of the random stream used for noise padding of the input stamp
 PADDING_STREAM = 2**32 - 1
 
@@ -187,8 +190,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     dict with ``noiseless`` (S, R, N, N) float32, ``noisy`` (S, R, n, N, N)
     float32 or None, measurements ``m`` (dict of (S, R, 1 + n) arrays), kernel
     diagnostics, ``counts``, ``r_half``, ``ideal_size``, ``flag`` and, when
-    the input noise is propagated (``noise.whiten`` or ``noise.propagate``),
-    ``propagated_noise_variance`` / ``propagated_noise_power_max`` (S, R).
+    the input noise is propagated (``noise.whiten``, ``noise.symmetrize`` or
+    ``noise.propagate``), ``propagated_noise_variance`` / ``propagated_noise_power_max``
+    (S, R), and with ``noise.symmetrize`` ``symmetrized_noise_variance`` (S, R).
     """
     from . import stamps
     from .kernel import reconvolve, transfer_function
@@ -204,7 +208,8 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
 
     image = galaxy.image
     correlation = None
-    if noise.padding == "noise" or noise.whiten or noise.propagate:
+    shaped = noise.whiten or bool(noise.symmetrize)   # the added noise depends on the propagated one
+    if noise.padding == "noise" or shaped or noise.propagate:
         if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
             correlation = _unit_cosmos_correlation() * galaxy.noise_variance
     if noise.padding == "noise":
@@ -218,6 +223,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     rec = reconvolve(image, galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale, size=size,
                      pseudo_deconvolve=config.pseudo_deconvolve)
     out["band_limit_excess"] = np.asarray(rec.band_limit_excess, float)
+    out["noise_gain"] = np.asarray(rec.noise_gain, float)
     if not np.all(rec.band_limited):
         flag |= GALAXY_FLAGS["BAND_LIMIT"]
     mag = galaxy.mag
@@ -240,8 +246,8 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     stack = noiseless.astype(np.float64)[:, :, None]
     out["noisy"] = None
     power = None
-    if noise.whiten or noise.propagate:
-        from .noise import correlation_from_pixels, noise_summary, propagated_noise_power
+    if shaped or noise.propagate:
+        from .noise import correlation_from_pixels, noise_summary, propagated_noise_power, symmetrized_power
 
         try:
             if correlation is None:
@@ -253,6 +259,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
             power = propagated_noise_power(correlation, tf, qx, qy, flux_scale=scale)
             summary = noise_summary(power)
             out.update({name: summary[key] for name, key in PROPAGATED_NOISE.items()})
+            if noise.symmetrize:
+                out["symmetrized_noise_variance"] = noise_summary(
+                    symmetrized_power(power, noise.symmetrize))["noise_variance"]
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             power = None
@@ -260,13 +269,17 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
         from .noise import noise_realizations, whitening_shortfall
 
         try:
-            if noise.whiten:
+            if shaped:
                 if power is None:
                     raise InputError("the propagated input noise could not be computed")
-                if noise.on_shortfall == "flag" and np.any(whitening_shortfall(power, noise.pixel_variance) > 0):
-                    flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened as far as possible
+                if noise.whiten:
+                    short = whitening_shortfall(power, noise.pixel_variance)
+                else:
+                    short = out["symmetrized_noise_variance"] - noise.pixel_variance
+                if noise.on_shortfall == "flag" and np.any(short > 0):
+                    flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened / symmetrized as far as possible
             noisy = noise_realizations(stack[:, :, 0], noise, seed=config.seed, galaxy_id=galaxy.ident,
-                                       propagated_power=power if noise.whiten else None).astype(np.float32)
+                                       propagated_power=power if shaped else None).astype(np.float32)
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             noisy = np.full(noiseless.shape[:2] + (noise.realizations,) + noiseless.shape[2:], np.nan,
@@ -293,7 +306,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
             arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
     if realizations:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
-    for key in ("band_limit_excess", "edge_ratio", *PROPAGATED_NOISE):
+    for key in ("band_limit_excess", "noise_gain", "edge_ratio", *NOISE_RECORDS):
         arrays[key] = np.full((n, S, R), np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
@@ -347,11 +360,12 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         for key in ("r_half", "counts", "ideal_size"):
             arrays[key][k] = res[key]
         arrays["band_limit_excess"][k] = res["band_limit_excess"]
+        arrays["noise_gain"][k] = res["noise_gain"]
         if "noiseless" not in res:
             continue
         arrays["noiseless"][k] = res["noiseless"]
         arrays["edge_ratio"][k] = res["edge_ratio"]
-        for key in PROPAGATED_NOISE:
+        for key in NOISE_RECORDS:
             if key in res:
                 arrays[key][k] = res[key]
         for key in MEASUREMENT_KEYS:
@@ -420,8 +434,9 @@ class RunSummary:
     calibration_error : str or None
         Why the calibration could not be computed.
     timings : dict
-        Seconds spent in ``plan`` (store creation), ``compute`` (the batches, including
-        cluster start-up when :func:`run` starts its own), ``finalize`` and ``calibration``.
+        Seconds spent in ``plan`` (inputs and layout), ``compute`` (store creation and the
+        batches, including cluster start-up when :func:`run` starts its own), ``finalize`` and
+        ``calibration``.
     """
 
     store: str
@@ -524,6 +539,20 @@ def _check_resume(path, config: RunConfig) -> None:
         raise ConfigError(f"cannot resume {str(path)!r} with a different configuration ({detail})")
 
 
+def _stage(progress: bool, message: str) -> None:
+    """One line on stderr saying what the run is doing (a long phase is never silent)."""
+    if progress:
+        print(f"shera-dask: {message}", file=sys.stderr, flush=True)
+
+
+def _cluster_stage(cluster) -> str:
+    if cluster.is_address:
+        return f"connecting to the scheduler at {cluster.kind}"
+    if cluster.is_local:
+        return f"starting a local cluster of {cluster.workers} worker(s)"
+    return f"submitting the {cluster.kind} job(s) and waiting for the first worker"
+
+
 def _open_client(config: RunConfig, quiet: bool):
     from .cluster import open_client
 
@@ -573,43 +602,61 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         a resume with a different configuration, an unreachable scheduler.
     """
     from .catalog import open_catalog
-    from .store import completed_mask, create_store, finalize, prepare_output
+    from .store import clear_calibration, completed_mask, create_store, finalize, prepare_output, replace_store
 
     t0 = time.perf_counter()
     if not isinstance(config, RunConfig):
         config = RunConfig.from_dict(config)
     config.validate()
     store_path = str(Path(config.out).expanduser().resolve())
+    # every input is checked before anything is written: a failure up to the cluster start
+    # leaves the output path as it was (no skeleton store, an overwritten store intact)
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
+    _stage(progress, f"opening the catalogue {config.catalog!r}")
     catalog = open_catalog(config.catalog)
     target = config.target_psf()
     noise = config.noise_config()
     layout = _layout(config, catalog, noise)
     if layout.n_galaxies == 0:
         raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+    batches = layout.batches()
     if action == "resume":
         _check_resume(store_path, config)
+        done = completed_mask(store_path)
+        todo = [b for b in batches if not done[b[0]:b[1]].all()]
     else:
-        psf_image = target.image(config.target.stamp_size)
-        create_store(store_path, layout, _root_attrs(config, target, noise, psf_image))
-    batches = layout.batches()
-    done = completed_mask(store_path)
-    todo = [b for b in batches if not done[b[0]:b[1]].all()]
+        todo = list(batches)
+    _stage(progress, f"{layout.n_galaxies} galaxies in {len(batches)} batch(es) of {layout.batch_size}"
+           + (f", {len(todo)} to compute" if action == "resume" else ""))
     config_json = config.to_json()
-    t_plan = time.perf_counter()
 
+    def start_store():
+        """Create / replace / clean the store: only once the run is about to compute."""
+        if action == "resume":
+            cleared = clear_calibration(store_path) if todo else []
+            if cleared:
+                _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
+            return
+        attrs = _root_attrs(config, target, noise, target.image(config.target.stamp_size))
+        (replace_store if action == "overwrite" else create_store)(store_path, layout, attrs)
+
+    t_plan = time.perf_counter()
     tables: list = []
     dashboard = None
-    if todo:
-        if client is None:
-            with _open_client(config, quiet=not progress) as own:
-                dashboard = _dashboard(own)
-                tables = _compute(own, todo, config_json, store_path, progress)
-        else:
-            dashboard = _dashboard(client)
-            if progress:
-                print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
-            tables = _compute(client, todo, config_json, store_path, progress)
+    if not todo:
+        start_store()
+    elif client is None:
+        _stage(progress, _cluster_stage(config.cluster_config()))
+        with _open_client(config, quiet=not progress) as own:
+            dashboard = _dashboard(own)
+            start_store()
+            tables = _compute(own, todo, config_json, store_path, progress)
+    else:
+        dashboard = _dashboard(client)
+        if progress:
+            print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
+        start_store()
+        tables = _compute(client, todo, config_json, store_path, progress)
     t_compute = time.perf_counter()
     finalize(store_path)
     t_finalize = time.perf_counter()

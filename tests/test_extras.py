@@ -9,7 +9,7 @@ import extras
 
 def test_no_test_skips_a_missing_extra_silently():
     here = Path(__file__).parent
-    offenders = [p.name for p in here.glob("*.py") if p.name not in ("extras.py", "test_extras.py") and "importorskip" in p.read_text()]
+    offenders = [p.name for p in here.rglob("*.py") if p.name not in ("extras.py", "test_extras.py") and "importorskip" in p.read_text()]
     assert not offenders, f"use extras.require instead of pytest.importorskip in {offenders}"
 
 

@@ -174,8 +174,11 @@ def test_every_failure_mode_is_flagged_like_galsim():
         ok = ref["flag"] == 0
         for k in ("e1", "e2", "e1_corr", "e2_corr", "R2"):
             np.testing.assert_allclose(nat[k][ok], ref[k][ok], rtol=0, atol=3e-6, err_msg=k)
-    # every bit galsim.hsm can report here occurs (GALSIM_ERROR is for unclassified galsim messages)
-    assert {names[f] for f in seen if f} == set(FLAGS) - {"GALSIM_ERROR"}
+    # every bit REGAUSS can report occurs (GALSIM_ERROR is for unclassified galsim messages; the
+    # other estimators' bits are tested in tests/measurement)
+    assert {names[f] for f in seen if f} == {"NAN_INPUT", "NO_FLUX", "NOT_CONVERGED", "NON_POSITIVE_DEFINITE",
+                                              "MOMENTS_FAILED", "BAD_PSF", "PSF_MOMENTS_FAILED", "REGAUSS_FAILED",
+                                              "SMALLER_THAN_PSF"}
     assert 0 in seen  # and measured negative-flux images
 
 

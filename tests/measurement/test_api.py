@@ -6,8 +6,9 @@ import pytest
 from shera_dask import measure
 from shera_dask.errors import InputError
 from shera_dask.measurement import FLAGS, measure_arrays, result_keys
+from extras import require
 
-galsim = pytest.importorskip("galsim")
+galsim = require("galsim")
 
 
 def _images():

@@ -9,8 +9,9 @@ from shera_dask.errors import InputError
 from shera_dask.measurement import FLAGS, Estimator, measure, measure_arrays, resolve_estimator, run_plugin
 
 import plugins_for_tests
+from extras import require
 
-galsim = pytest.importorskip("galsim")
+galsim = require("galsim")
 
 
 def _stack(n=4, size=32):

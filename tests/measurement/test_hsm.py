@@ -12,8 +12,9 @@ import pytest
 from shera_dask.measurement import FLAGS, measure_arrays, result_keys
 
 from hsm_samples import sersic_sample
+from extras import require
 
-galsim = pytest.importorskip("galsim")
+galsim = require("galsim")
 
 
 def _compare(groups, estimator, centroid=False):

@@ -38,8 +38,6 @@ import sys
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterator
 
-import dask.config
-
 from .errors import ConfigError
 
 #: batch systems reachable through dask-jobqueue: kind -> cluster class name
@@ -334,6 +332,8 @@ def _check_options(kind: str, options: dict) -> None:
 
 def _check_dask_config(kind: str) -> None:
     """Refuse deprecated names set in the Dask configuration for ``kind``."""
+    import dask.config  # here, not at module level: `shera-dask --help` imports this module
+
     section = dask.config.get(f"jobqueue.{kind}", default={}) or {}
     for key, value in section.items():
         k = key.replace("-", "_")
@@ -354,6 +354,8 @@ def jobqueue_kwargs(config: ClusterConfig) -> dict:
     reads them from the Dask configuration (``jobqueue.<kind>``).  ``cores``
     and ``memory`` must be known from one or the other.
     """
+    import dask.config
+
     if not config.is_jobqueue:
         raise ConfigError(f"cluster.kind {config.kind!r} is not a batch system")
     _check_options(config.kind, config.options)
@@ -409,6 +411,8 @@ def job_script(config: ClusterConfig) -> str:
     closed before returning; the address in the script is therefore a
     placeholder for the one a real run will have.
     """
+    import dask.config
+
     if isinstance(config, dict):
         config = ClusterConfig.from_dict(config)
     kwargs = jobqueue_kwargs(config)

@@ -1307,10 +1307,12 @@ def measure(images, psf, *, sky_variance=0.0, method="native"):
     lead = res["flag"].shape
     if dims is None:
         dims = tuple(f"image_{i}" for i in range(len(lead)))
-    ds = xr.Dataset(coords=coords)
-    for k in KEYS:
-        units, desc = VARIABLES[k]
-        ds[k] = xr.DataArray(res[k], dims=dims, attrs={"units": units, "description": desc})
+    # fastpath: the results are plain numpy arrays, and xarray's general path would import
+    # dask.array (when installed) to check for dask arrays: 0.2-0.3 s of the first call
+    variables = {k: xr.Variable(dims, np.ascontiguousarray(res[k]),
+                                {"units": VARIABLES[k][0], "description": VARIABLES[k][1]}, fastpath=True)
+                 for k in KEYS}
+    ds = xr.Dataset(variables, coords=coords)
     ds.attrs.update({
         "method": method,
         "centroid_convention": "0-based numpy pixel coordinates, x = column, y = row; "

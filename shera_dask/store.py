@@ -131,7 +131,7 @@ def batch_variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.
 
 
 def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
-    """The store's contents as a lazy :class:`xarray.Dataset` (batch arrays are dask zeros).
+    """The store's contents as a lazy :class:`xarray.Dataset` (batch arrays are dask zeros, one chunk each).
 
     Writing it with ``to_zarr(compute=False)`` creates every array's metadata
     and writes only the coordinates and catalogue columns.
@@ -158,8 +158,9 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
     data_vars = {}
     for name, (dims, dtype) in _variables(layout).items():
         shape = tuple(sizes[d] for d in dims)
-        chunks = tuple(layout.batch_size if d == "galaxy" else sizes[d] for d in dims)
-        data_vars[name] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks))
+        # one dask chunk per array: the store's chunks come from the encoding (one batch long),
+        # and a graph of one task per array, not per batch, keeps planning ~O(1) in the run size
+        data_vars[name] = (dims, da.zeros(shape, dtype=dtype, chunks=shape))
     for name in CATALOG_COLUMNS:
         values = np.asarray(layout.catalog.get(name, np.full(g, np.nan)), float)
         data_vars[name] = ("galaxy", values)

@@ -374,6 +374,86 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
     }
 
 
+def _warm(config_json: str) -> None:
+    """Import everything a batch uses and load its compiled code, by simulating one galaxy (discarded)."""
+    from . import store  # noqa: F401 - zarr and the raw chunk writer
+
+    config, target, noise, jac, psf_image = _setup(config_json)
+    catalog = _catalog(config.catalog)
+    rows = run_rows(config, len(catalog))[:1]
+    for galaxy, _ in _read_galaxies(catalog, rows):
+        if galaxy is not None:
+            _simulate_galaxy(galaxy, config, target, noise, jac, psf_image)
+
+
+def _warm_up_plugin(config_json: str):
+    from distributed import WorkerPlugin
+
+    class WarmUp(WorkerPlugin):
+        """Runs :func:`_warm` when a worker starts or joins (off the worker's event loop)."""
+
+        name = "shera-dask-warm-up"
+
+        def __init__(self, config_json: str):
+            self.config_json = config_json
+
+        async def setup(self, worker):
+            import asyncio
+
+            def warm():
+                try:
+                    _warm(self.config_json)
+                except Exception:  # noqa: BLE001 - best effort: the batches report real errors
+                    pass
+
+            await asyncio.get_running_loop().run_in_executor(None, warm)
+
+    return WarmUp(config_json)
+
+
+def warm_up(client, config_json: str) -> None:
+    """Warm every worker of ``client`` up for the run ``config_json``; returns when they are warm.
+
+    A new worker process spends ~2 s importing the numerical modules and
+    loading their compiled (numba) code on its first galaxy.  This runs that
+    first galaxy (the run's first, discarded) on every worker now, and on
+    every worker that joins later (batch-system jobs, restarted workers),
+    through a worker plugin.  :func:`run` calls it from the thread that
+    starts its cluster, so that it overlaps with the client's planning.
+    Errors are ignored here (the batches report them).
+    """
+    client.register_plugin(_warm_up_plugin(config_json))
+
+
+class _ClusterInBackground:
+    """The run's own cluster, started and warmed up (:func:`warm_up`) in a thread while the client plans."""
+
+    def __init__(self, config: RunConfig, quiet: bool, config_json: str):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._context = _open_client(config, quiet)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="shera-dask-cluster")
+        self._started = self._pool.submit(self._start, config_json)
+
+    def _start(self, config_json: str):
+        client = self._context.__enter__()
+        try:
+            warm_up(client, config_json)
+        except Exception:  # noqa: BLE001 - warming up is an optimisation
+            pass
+        return client
+
+    def client(self):
+        """The connected client (waits for the start; raises what the start raised)."""
+        return self._started.result()
+
+    def close(self) -> None:
+        """Close the cluster (after waiting for its start to finish)."""
+        self._pool.shutdown(wait=True)
+        if self._started.exception() is None:  # a failed start has cleaned up after itself
+            self._context.__exit__(None, None, None)
+
+
 # ------------------------------------------------------------------ client side
 
 def package_versions() -> dict:
@@ -421,7 +501,8 @@ class RunSummary:
         Why the calibration could not be computed.
     timings : dict
         Seconds spent in ``plan`` (store creation), ``compute`` (the batches, including
-        cluster start-up when :func:`run` starts its own), ``finalize`` and ``calibration``.
+        whatever the start of :func:`run`'s own cluster and the workers' warm-up take beyond
+        the planning they overlap with), ``finalize`` and ``calibration``.
     """
 
     store: str
@@ -559,8 +640,10 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     progress : bool
         Print the dashboard address and a progress bar to the terminal.
     client : distributed.Client, optional
-        Use this client; by default a cluster is started from ``config.cluster``
-        (:func:`shera_dask.cluster.open_client`) and closed at the end.
+        Use this client (its workers are not warmed up); by default a cluster is
+        started from ``config.cluster`` (:func:`shera_dask.cluster.open_client`), in a
+        thread while the run is planned, its workers are warmed up (:func:`warm_up`),
+        and it is closed at the end.
 
     Returns
     -------
@@ -581,35 +664,43 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     config.validate()
     store_path = str(Path(config.out).expanduser().resolve())
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
-    catalog = open_catalog(config.catalog)
-    target = config.target_psf()
-    noise = config.noise_config()
-    layout = _layout(config, catalog, noise)
-    if layout.n_galaxies == 0:
-        raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
-    if action == "resume":
-        _check_resume(store_path, config)
-    else:
-        psf_image = target.image(config.target.stamp_size)
-        create_store(store_path, layout, _root_attrs(config, target, noise, psf_image))
-    batches = layout.batches()
-    done = completed_mask(store_path)
-    todo = [b for b in batches if not done[b[0]:b[1]].all()]
     config_json = config.to_json()
-    t_plan = time.perf_counter()
+    background = None
+    if client is None and not (action == "resume" and completed_mask(store_path).all()):
+        # the cluster starts (and its workers warm up) while this thread plans the run
+        background = _ClusterInBackground(config, not progress, config_json)
+    try:
+        catalog = open_catalog(config.catalog)
+        target = config.target_psf()
+        noise = config.noise_config()
+        layout = _layout(config, catalog, noise)
+        if layout.n_galaxies == 0:
+            raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+        if action == "resume":
+            _check_resume(store_path, config)
+        else:
+            psf_image = target.image(config.target.stamp_size)
+            create_store(store_path, layout, _root_attrs(config, target, noise, psf_image))
+        batches = layout.batches()
+        done = completed_mask(store_path)
+        todo = [b for b in batches if not done[b[0]:b[1]].all()]
+        t_plan = time.perf_counter()
 
-    tables: list = []
-    dashboard = None
-    if todo:
-        if client is None:
-            with _open_client(config, quiet=not progress) as own:
+        tables: list = []
+        dashboard = None
+        if todo:
+            if background is not None:
+                own = background.client()
                 dashboard = _dashboard(own)
                 tables = _compute(own, todo, config_json, store_path, progress)
-        else:
-            dashboard = _dashboard(client)
-            if progress:
-                print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
-            tables = _compute(client, todo, config_json, store_path, progress)
+            else:
+                dashboard = _dashboard(client)
+                if progress:
+                    print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
+                tables = _compute(client, todo, config_json, store_path, progress)
+    finally:
+        if background is not None:
+            background.close()
     t_compute = time.perf_counter()
     finalize(store_path)
     t_finalize = time.perf_counter()

@@ -404,3 +404,21 @@ def test_workers_tune_glibc_malloc():
     env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+
+
+def _warm_state():
+    import sys as _sys
+
+    from shera_dask import workflow as wf
+    return wf._setup.cache_info().misses, wf._catalog.cache_info().currsize, "shera_dask.moments" in _sys.modules
+
+
+def test_warm_up_runs_a_galaxy_on_every_worker(client2, tmp_path):
+    """warm_up leaves every worker with the run's set-up, its catalogue open and the kernels loaded."""
+    cfg = _config(tmp_path, "warm.zarr", shears=[[0.01, 0.0]], seed=6)  # a set-up no other test made
+    before = client2.run(_warm_state)
+    workflow.warm_up(client2, cfg.to_json())
+    after = client2.run(_warm_state)
+    assert len(after) == 2
+    for worker, (n_setup, n_catalogs, moments_loaded) in after.items():
+        assert n_setup == before[worker][0] + 1 and n_catalogs >= 1 and moments_loaded

@@ -10,8 +10,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-import yaml
-
 from ..cluster import JOBQUEUE_KINDS, ClusterConfig, job_script
 from ..errors import ConfigError
 
@@ -53,6 +51,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _cluster_section(path: str | None) -> dict:
     if path is None:
         return {}
+    import yaml
+
     try:
         with open(path) as f:
             doc = yaml.safe_load(f) or {}
@@ -71,6 +71,8 @@ def _cluster_section(path: str | None) -> dict:
 
 
 def _parse_option(text: str) -> tuple[str, object]:
+    import yaml
+
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise ConfigError(f"--option expects KEY=VALUE, got {text!r}")

@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
-from ..catalog import BUNDLED_SAMPLES, open_catalog
-from ..errors import DataError
+# numpy and the catalogue reader are imported by the functions that use them: `shera-dask --help`
+# builds this parser and must not pay for them
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -21,12 +19,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0],
     )
     p.add_argument("source", nargs="?", default="bundled",
-                   help=f"bundled sample ({', '.join(BUNDLED_SAMPLES)}) or catalogue path (default: bundled)")
+                   help="bundled sample name (bundled, cosmos26, aegis, ...: an unknown name lists them all) "
+                        "or catalogue path (default: bundled)")
     p.set_defaults(func=run)
     return p
 
 
-def _range(values: np.ndarray, fmt: str = ".2f") -> str:
+def _range(values, fmt: str = ".2f") -> str:
+    import numpy as np
+
     finite = values[np.isfinite(values)]
     if finite.size == 0:
         return "unknown"
@@ -38,6 +39,11 @@ def _range(values: np.ndarray, fmt: str = ".2f") -> str:
 
 def summary_lines(source: str = "bundled") -> list[str]:
     """The lines ``shera-dask info`` prints for ``source``."""
+    import numpy as np
+
+    from ..catalog import open_catalog
+    from ..errors import DataError
+
     cat = open_catalog(source)
     t = cat.table
     names, counts = np.unique(t["source"], return_counts=True)

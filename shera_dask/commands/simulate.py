@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
 from ..errors import InputError
 
 ANALYTIC_KINDS = ("gaussian", "kolmogorov", "moffat")
@@ -74,6 +72,7 @@ def target_from_argument(spec: str, scale: float, bias: float):
 
 
 def run(args) -> int:
+    import numpy as np
     from astropy.io import fits
 
     from .. import __version__, stamps

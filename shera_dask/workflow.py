@@ -218,6 +218,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     rec = reconvolve(image, galaxy.psf, target, jac, pixel_scale=galaxy.pixel_scale, size=size,
                      pseudo_deconvolve=config.pseudo_deconvolve)
     out["band_limit_excess"] = np.asarray(rec.band_limit_excess, float)
+    out["noise_gain"] = np.asarray(rec.noise_gain, float)
     if not np.all(rec.band_limited):
         flag |= GALAXY_FLAGS["BAND_LIMIT"]
     mag = galaxy.mag
@@ -293,7 +294,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
             arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
     if realizations:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
-    for key in ("band_limit_excess", "edge_ratio", *PROPAGATED_NOISE):
+    for key in ("band_limit_excess", "noise_gain", "edge_ratio", *PROPAGATED_NOISE):
         arrays[key] = np.full((n, S, R), np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
@@ -347,6 +348,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         for key in ("r_half", "counts", "ideal_size"):
             arrays[key][k] = res[key]
         arrays["band_limit_excess"][k] = res["band_limit_excess"]
+        arrays["noise_gain"][k] = res["noise_gain"]
         if "noiseless" not in res:
             continue
         arrays["noiseless"][k] = res["noiseless"]
@@ -500,9 +502,10 @@ class RunSummary:
     calibration_error : str or None
         Why the calibration could not be computed.
     timings : dict
-        Seconds spent in ``plan`` (store creation), ``compute`` (the batches, including
-        whatever the start of :func:`run`'s own cluster and the workers' warm-up take beyond
-        the planning they overlap with), ``finalize`` and ``calibration``.
+        Seconds spent in ``plan`` (inputs, layout and the store's attributes), ``compute``
+        (store creation and the batches, including whatever the start of :func:`run`'s own
+        cluster and the workers' warm-up take beyond the planning they overlap with),
+        ``finalize`` and ``calibration``.
     """
 
     store: str
@@ -605,6 +608,30 @@ def _check_resume(path, config: RunConfig) -> None:
         raise ConfigError(f"cannot resume {str(path)!r} with a different configuration ({detail})")
 
 
+def _stage(progress: bool, message: str) -> None:
+    """One line on stderr saying what the run is doing (a long phase is never silent)."""
+    if progress:
+        print(f"shera-dask: {message}", file=sys.stderr, flush=True)
+
+
+def _cluster_stage(cluster) -> str:
+    if cluster.is_address:
+        return f"connecting to the scheduler at {cluster.kind}"
+    if cluster.is_local:
+        return f"starting a local cluster of {cluster.workers} worker(s)"
+    return f"submitting the {cluster.kind} job(s) and waiting for the first worker"
+
+
+def _all_completed(store_path: str) -> bool:
+    """Whether a store to resume is already complete (then no cluster is started); False if unreadable."""
+    from .store import completed_mask
+
+    try:
+        return bool(completed_mask(store_path).all())
+    except Exception:  # noqa: BLE001 - the planning reports what is wrong with the store
+        return False
+
+
 def _open_client(config: RunConfig, quiet: bool):
     from .cluster import open_client
 
@@ -656,48 +683,67 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         a resume with a different configuration, an unreachable scheduler.
     """
     from .catalog import open_catalog
-    from .store import completed_mask, create_store, finalize, prepare_output
+    from .store import clear_calibration, completed_mask, create_store, finalize, prepare_output, replace_store
 
     t0 = time.perf_counter()
     if not isinstance(config, RunConfig):
         config = RunConfig.from_dict(config)
     config.validate()
     store_path = str(Path(config.out).expanduser().resolve())
+    # every input is checked before anything is written: a failure up to the cluster start
+    # leaves the output path as it was (no skeleton store, an overwritten store intact)
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
     config_json = config.to_json()
     background = None
-    if client is None and not (action == "resume" and completed_mask(store_path).all()):
-        # the cluster starts (and its workers warm up) while this thread plans the run
+    if client is None and not (action == "resume" and _all_completed(store_path)):
+        # the cluster starts (and its workers warm up) in a thread while this one plans the run
+        _stage(progress, _cluster_stage(config.cluster_config()))
         background = _ClusterInBackground(config, not progress, config_json)
     try:
+        _stage(progress, f"opening the catalogue {config.catalog!r}")
         catalog = open_catalog(config.catalog)
         target = config.target_psf()
         noise = config.noise_config()
         layout = _layout(config, catalog, noise)
         if layout.n_galaxies == 0:
             raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+        batches = layout.batches()
         if action == "resume":
             _check_resume(store_path, config)
+            done = completed_mask(store_path)
+            todo = [b for b in batches if not done[b[0]:b[1]].all()]
         else:
-            psf_image = target.image(config.target.stamp_size)
-            create_store(store_path, layout, _root_attrs(config, target, noise, psf_image))
-        batches = layout.batches()
-        done = completed_mask(store_path)
-        todo = [b for b in batches if not done[b[0]:b[1]].all()]
-        t_plan = time.perf_counter()
+            todo = list(batches)
+        _stage(progress, f"{layout.n_galaxies} galaxies in {len(batches)} batch(es) of {layout.batch_size}"
+               + (f", {len(todo)} to compute" if action == "resume" else ""))
+        attrs = None if action == "resume" else _root_attrs(config, target, noise,
+                                                            target.image(config.target.stamp_size))
 
+        def start_store():
+            """Create / replace / clean the store: only once the run is about to compute."""
+            if action == "resume":
+                cleared = clear_calibration(store_path) if todo else []
+                if cleared:
+                    _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
+                return
+            (replace_store if action == "overwrite" else create_store)(store_path, layout, attrs)
+
+        t_plan = time.perf_counter()
         tables: list = []
         dashboard = None
-        if todo:
-            if background is not None:
-                own = background.client()
-                dashboard = _dashboard(own)
-                tables = _compute(own, todo, config_json, store_path, progress)
-            else:
-                dashboard = _dashboard(client)
-                if progress:
-                    print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
-                tables = _compute(client, todo, config_json, store_path, progress)
+        if not todo:
+            start_store()
+        elif background is not None:
+            own = background.client()
+            dashboard = _dashboard(own)
+            start_store()
+            tables = _compute(own, todo, config_json, store_path, progress)
+        else:
+            dashboard = _dashboard(client)
+            if progress:
+                print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
+            start_store()
+            tables = _compute(client, todo, config_json, store_path, progress)
     finally:
         if background is not None:
             background.close()

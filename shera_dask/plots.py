@@ -99,6 +99,9 @@ def plot_stamps(cosmos, ground, sheared, *, cosmos_scale=0.03, ground_scale=0.39
 def plot_shear_fit(result, path=None):
     """The paper's Fig. 7: input and estimated shears, and ``gamma_hat - gamma`` against gamma with the fit.
 
+    With PSF leakage fitted (per-galaxy PSFs) the estimates shown are the fit's intercepts,
+    ``gamma_hat - alpha <e_PSF>`` per shear set, to which the line ``m gamma + c`` is fitted.
+
     Parameters
     ----------
     result : xarray.Dataset
@@ -108,6 +111,10 @@ def plot_shear_fit(result, path=None):
     g = np.asarray(result["gamma"].values)
     gh = np.asarray(result["gamma_hat"].values)
     err = np.asarray(result["gamma_hat_err"].values)
+    if "psf_e_mean" in result:
+        # with PSF leakage the m, c fit is to gamma_hat - alpha <e_PSF> of each shear set: show that
+        alpha = np.array([float(result["alpha1"]), float(result["alpha2"])])
+        gh = gh - np.nan_to_num(alpha * np.asarray(result["psf_e_mean"].values))
     fig, axes = plt.subplots(3, 1, figsize=(5.0, 10.5))
     ax = axes[0]
     ax.plot(g[:, 0], g[:, 1], "o", mfc="none", color="k", label="input")
@@ -129,7 +136,8 @@ def plot_shear_fit(result, path=None):
                       f"c{k} = {c:+.2e} ± {float(result[f'c{k}_err']):.1e}")
         ax.axhline(0, color="0.6", lw=0.8)
         ax.set_xlabel(rf"$\gamma_{k}$")
-        ax.set_ylabel(rf"$\hat\gamma_{k} - \gamma_{k}$")
+        ax.set_ylabel(rf"$\hat\gamma_{k} - \gamma_{k}$"
+                      + (r"  $- \alpha \langle e^\mathrm{PSF}\rangle$" if "psf_e_mean" in result else ""))
         ax.legend(fontsize=8)
     return _finish(fig, path)
 

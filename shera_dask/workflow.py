@@ -482,9 +482,13 @@ def _calibration_table(result) -> str:
         n = int(result["n_galaxies"])
     except Exception:  # noqa: BLE001 - an unexpected result type is shown as it is
         return str(result)
-    return (f"m1 = {m['m1']:+.2e} +- {m['m1_err']:.1e}   c1 = {m['c1']:+.2e} +- {m['c1_err']:.1e}\n"
-            f"m2 = {m['m2']:+.2e} +- {m['m2_err']:.1e}   c2 = {m['c2']:+.2e} +- {m['c2_err']:.1e}\n"
-            f"({n} galaxies)")
+    text = (f"m1 = {m['m1']:+.2e} +- {m['m1_err']:.1e}   c1 = {m['c1']:+.2e} +- {m['c1_err']:.1e}\n"
+            f"m2 = {m['m2']:+.2e} +- {m['m2_err']:.1e}   c2 = {m['c2']:+.2e} +- {m['c2_err']:.1e}\n")
+    alpha = {k: float(result[k]) for k in ("alpha1", "alpha2", "alpha1_err", "alpha2_err") if k in result}
+    if len(alpha) == 4 and np.isfinite([alpha["alpha1"], alpha["alpha2"]]).any():  # per-galaxy PSFs
+        text += (f"alpha1 = {alpha['alpha1']:+.3e} +- {alpha['alpha1_err']:.1e}   "
+                 f"alpha2 = {alpha['alpha2']:+.3e} +- {alpha['alpha2_err']:.1e}   (PSF leakage)\n")
+    return text + f"({n} galaxies)"
 
 
 def _layout(config: RunConfig, catalog, noise):

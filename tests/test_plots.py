@@ -71,6 +71,12 @@ def test_psf_leakage_figure(tmp_path):
     x, y = next(line for line in fig.axes[0].get_lines() if len(line.get_xdata()) == 50).get_data()
     assert np.allclose(y, float(res["c1"]) + float(res["alpha1"]) * x)
     _check_png(tmp_path / "leak.png")
+    # Fig. 7 then shows the intercepts the m, c line is fitted to: gamma_hat - alpha <e_PSF>
+    fit = plots.plot_shear_fit(res)
+    shown = fit.axes[1].containers[0].lines[0].get_ydata()
+    g = res["gamma"].values[:, 0]
+    expect = res["gamma_hat"].values[:, 0] - float(res["alpha1"]) * res["psf_e_mean"].values[:, 0] - g
+    np.testing.assert_allclose(shown, expect, rtol=1e-12)
     # plot_run draws it for runs whose PSF ellipticity varies (and only for those)
     names = [p.name for p in plots.plot_run(ds, tmp_path / "run", n_bootstrap=50)]
     assert "psf_leakage_noiseless.png" in names

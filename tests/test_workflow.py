@@ -430,6 +430,17 @@ def test_symmetrized_noise_is_stored_applied_and_flagged(client2, tmp_path):
     assert summary.flag_counts["NOISE_ERROR"] == 2
 
 
+def test_run_summary_shows_psf_leakage_only_with_varying_psfs():
+    from shera_dask import calibration as cal
+
+    leaky = cal.synthetic_measurements(400, alpha=(0.08, -0.05), psf_e=0.03, seed=1)
+    res = cal.fit_shear_bias(leaky, n_bootstrap=50)
+    text = workflow._calibration_table(res)
+    assert f"alpha1 = {float(res['alpha1']):+.3e}" in text and "m1 = " in text
+    plain = workflow._calibration_table(cal.fit_shear_bias(leaky.drop_vars(["psf_e1", "psf_e2"]), n_bootstrap=50))
+    assert "alpha" not in plain and "m2 = " in plain
+
+
 def test_run_rows_repeat_and_limit():
     rows = workflow.run_rows(RunConfig.from_dict({"repeat": 3, "galaxies": 250}), 107)
     np.testing.assert_array_equal(rows, np.arange(250) % 107)

@@ -430,6 +430,17 @@ def test_symmetrized_noise_is_stored_applied_and_flagged(client2, tmp_path):
     assert summary.flag_counts["NOISE_ERROR"] == 2
 
 
+def test_run_summary_shows_psf_leakage_only_with_varying_psfs():
+    from shera_dask import calibration as cal
+
+    leaky = cal.synthetic_measurements(400, alpha=(0.08, -0.05), psf_e=0.03, seed=1)
+    res = cal.fit_shear_bias(leaky, n_bootstrap=50)
+    text = workflow._calibration_table(res)
+    assert f"alpha1 = {float(res['alpha1']):+.3e}" in text and "m1 = " in text
+    plain = workflow._calibration_table(cal.fit_shear_bias(leaky.drop_vars(["psf_e1", "psf_e2"]), n_bootstrap=50))
+    assert "alpha" not in plain and "m2 = " in plain
+
+
 def test_run_rows_repeat_and_limit():
     rows = workflow.run_rows(RunConfig.from_dict({"repeat": 3, "galaxies": 250}), 107)
     np.testing.assert_array_equal(rows, np.arange(250) % 107)
@@ -445,3 +456,21 @@ def test_workers_tune_glibc_malloc():
     env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+
+
+def _warm_state():
+    import sys as _sys
+
+    from shera_dask import workflow as wf
+    return wf._setup.cache_info().misses, wf._catalog.cache_info().currsize, "shera_dask.moments" in _sys.modules
+
+
+def test_warm_up_runs_a_galaxy_on_every_worker(client2, tmp_path):
+    """warm_up leaves every worker with the run's set-up, its catalogue open and the kernels loaded."""
+    cfg = _config(tmp_path, "warm.zarr", shears=[[0.01, 0.0]], seed=6)  # a set-up no other test made
+    before = client2.run(_warm_state)
+    workflow.warm_up(client2, cfg.to_json())
+    after = client2.run(_warm_state)
+    assert len(after) == 2
+    for worker, (n_setup, n_catalogs, moments_loaded) in after.items():
+        assert n_setup == before[worker][0] + 1 and n_catalogs >= 1 and moments_loaded

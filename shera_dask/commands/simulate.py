@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 
-import numpy as np
-
 from ..errors import InputError
 
 #: the analytic --target-psf profiles (KIND:FWHM...)
@@ -112,6 +110,7 @@ def check_output_path(out, inputs: dict) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
     from astropy.io import fits
 
     from .. import __version__, stamps

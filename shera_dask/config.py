@@ -16,6 +16,7 @@ maps one to one onto it::
     seed: 20121
     batch_size: null            # galaxies per task and Zarr chunk (null: automatic)
     out: shera-run.zarr
+    store: {images: all}        # images kept in the store: all | noiseless | none (measurements always)
     cluster: {kind: local, workers: 2}
 
 Every section has defaults that run as they are: the bundled real COSMOS
@@ -240,6 +241,10 @@ class RunConfig:
         ``method``: ``native`` or ``galsim`` (:func:`shera_dask.moments.measure_arrays`).
     cluster : dict
         The ``cluster:`` section (:class:`shera_dask.cluster.ClusterConfig`).
+    store : dict
+        ``images``: which images the store keeps (:data:`STORE_IMAGES`): ``all`` (noiseless
+        and noisy, the default), ``noiseless``, or ``none``; the measurements, flags and
+        per-galaxy records are always stored.
     """
 
     catalog: str = "bundled"
@@ -255,6 +260,7 @@ class RunConfig:
     pseudo_deconvolve: bool = True
     measurement: dict = field(default_factory=lambda: {"method": "native"})
     cluster: dict = field(default_factory=lambda: {"kind": "local", "workers": 2})
+    store: dict = field(default_factory=lambda: {"images": "all"})
 
     # ---------------------------------------------------------------- build
     @classmethod
@@ -327,6 +333,11 @@ class RunConfig:
             if not isinstance(cluster, dict):
                 _fail("cluster", "expected a mapping such as {kind: local, workers: 2}", cluster)
             kwargs["cluster"] = copy.deepcopy(cluster)
+        if "store" in d:
+            images = _check_keys("store", d["store"], ["images"]).get("images", "all")
+            if images not in STORE_IMAGES:
+                _fail("store.images", f"must be one of {', '.join(STORE_IMAGES)}", images)
+            kwargs["store"] = {"images": images}
         config = cls(**kwargs)
         if check:
             config.validate()
@@ -420,6 +431,9 @@ class RunConfig:
             d.pop(key)
         return d
 
+
+#: values of ``store.images``: the images a run's store keeps (measurements are always kept)
+STORE_IMAGES = ("all", "noiseless", "none")
 
 #: the automatic batch size (RunConfig.batch_size_for): about this many tasks, within these bounds
 AUTO_BATCHES = 16

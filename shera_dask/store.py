@@ -27,7 +27,9 @@ measurements (``e1``, ``R2``...) galaxy, shear, rotation                     flo
 ``galaxy_flag``, ``completed``
 ===============================  ==========================================  =========
 
-with coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
+(``noisy`` only with the run's ``store: {images: all}``, the default; ``noiseless`` also
+with ``images: noiseless``; with ``images: none`` neither: measurements only), with
+coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
 ``shear`` with ``g1(shear)``, ``g2(shear)``, ``rotation`` (degrees),
 ``realization``, ``y``, ``x``.  The measurement flag is uint32
 (:data:`shera_dask.moments.FLAGS`); ``galaxy_flag`` bits are listed in the
@@ -80,6 +82,9 @@ class StoreLayout:
         Per-galaxy catalogue columns (:data:`CATALOG_COLUMNS`).
     catalog_index : ndarray (G,) int64
         Row of each galaxy in its catalogue.
+    images : {"all", "noiseless", "none"}
+        Which image arrays the store has (``store.images`` of the run): ``noiseless`` and
+        ``noisy``, only ``noiseless``, or none (measurements and records only).
     """
 
     ids: np.ndarray
@@ -90,6 +95,7 @@ class StoreLayout:
     batch_size: int
     catalog: Mapping[str, np.ndarray] = field(default_factory=dict)
     catalog_index: np.ndarray | None = None
+    images: str = "all"
 
     @property
     def n_galaxies(self) -> int:
@@ -104,13 +110,14 @@ class StoreLayout:
 def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype]]:
     """name -> (dims, dtype) of every array a batch writes."""
     img = ("galaxy", "shear", "rotation")
-    out: dict[str, tuple[tuple[str, ...], np.dtype]] = {
-        "noiseless": (img + ("y", "x"), np.dtype("float32")),
-    }
+    out: dict[str, tuple[tuple[str, ...], np.dtype]] = {}
+    if layout.images in ("all", "noiseless"):
+        out["noiseless"] = (img + ("y", "x"), np.dtype("float32"))
     for key in MEASUREMENT_KEYS:
         out[key] = (img, np.dtype("uint32") if key == "flag" else np.dtype("float64"))
     if layout.realizations > 0:
-        out["noisy"] = (img + ("realization", "y", "x"), np.dtype("float32"))
+        if layout.images == "all":
+            out["noisy"] = (img + ("realization", "y", "x"), np.dtype("float32"))
         for key in MEASUREMENT_KEYS:
             out[f"{key}_noisy"] = (img + ("realization",),
                                    np.dtype("uint32") if key == "flag" else np.dtype("float64"))

@@ -375,6 +375,10 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
                 arrays[f"{key}_noisy"][k] = value[:, :, 1:]
         if nr:
             arrays["noisy"][k] = res["noisy"]
+    if config.store["images"] != "all":  # store.images: images the store does not keep
+        arrays.pop("noisy", None)
+        if config.store["images"] == "none":
+            arrays.pop("noiseless")
     write_region(store_path, start, arrays)
     return {
         "start": start,
@@ -513,6 +517,8 @@ class RunSummary:
         Result of :func:`shera_dask.calibration.fit_shear_bias` when available.
     calibration_error : str or None
         Why the calibration could not be computed.
+    store_bytes : int
+        Size of the store's files on disk.
     timings : dict
         Seconds spent in ``plan`` (inputs, layout and the store's attributes), ``compute``
         (store creation and the batches, including whatever the start of :func:`run`'s own
@@ -534,6 +540,7 @@ class RunSummary:
     calibration: object = None
     calibration_error: str | None = None
     timings: dict = field(default_factory=dict)
+    store_bytes: int = 0
 
     def __str__(self) -> str:
         lines = [
@@ -542,7 +549,8 @@ class RunSummary:
             f"  flagged galaxies: {self.n_flagged}"
             + (" (" + ", ".join(f"{k.lower()} {v}" for k, v in self.flag_counts.items() if v) + ")"
                if self.n_flagged else ""),
-            f"  store: {self.store}",
+            f"  store: {self.store} ({self.store_bytes / 1e6:.1f} MB on disk, "
+            f"{self.store_bytes / max(self.n_galaxies, 1) / 1e3:.1f} kB per galaxy)",
             f"  open it: python -c \"import xarray as xr; ds = xr.open_zarr('{self.store}'); print(ds)\"",
         ]
         for ident, message in self.errors[:5]:
@@ -585,6 +593,7 @@ def _layout(config: RunConfig, catalog, noise):
         batch_size=config.batch_size_for(len(rows)),
         catalog={k: np.asarray(catalog.table[k], float)[rows] for k in CATALOG_COLUMNS},
         catalog_index=rows,
+        images=config.store["images"],
     )
 
 
@@ -796,9 +805,15 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
     )
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
     summary.seconds = time.perf_counter() - t0
+    summary.store_bytes = _disk_usage(store_path)
     summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
                        "calibration": t0 + summary.seconds - t_finalize}
     return summary
+
+
+def _disk_usage(path) -> int:
+    """Bytes of the files under ``path``."""
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(path) for f in files)
 
 
 def _dashboard(client):

@@ -112,6 +112,8 @@ def test_sdss_workflow_is_the_papers_case():
     ({"measurement": {"method": "ksb"}}, "measurement.method"),
     ({"pseudo_deconvolve": "yes"}, "pseudo_deconvolve"),
     ({"cluster": {"kind": "local", "workers": 0}}, "cluster.workers"),
+    ({"store": {"images": "some"}}, "store.images"),
+    ({"store": {"image": "all"}}, "store.image"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError) as err:

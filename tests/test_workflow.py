@@ -474,3 +474,17 @@ def test_warm_up_runs_a_galaxy_on_every_worker(client2, tmp_path):
     assert len(after) == 2
     for worker, (n_setup, n_catalogs, moments_loaded) in after.items():
         assert n_setup == before[worker][0] + 1 and n_catalogs >= 1 and moments_loaded
+
+
+@pytest.mark.parametrize("images", ["noiseless", "none"])
+def test_store_images_choice_drops_only_images(reference, client2, tmp_path, images):
+    """store.images: the chosen image arrays are left out; every other variable equals the full run's."""
+    cfg_ref, _ = reference
+    cfg = _config(tmp_path, f"{images}.zarr", store={"images": images})
+    workflow.run(cfg, client=client2, progress=False)
+    full, part = xr.open_zarr(cfg_ref.out), xr.open_zarr(cfg.out)
+    dropped = {"noisy"} if images == "noiseless" else {"noisy", "noiseless"}
+    assert set(full.variables) - set(part.variables) == dropped
+    assert set(part.variables) <= set(full.variables)
+    for name in part.variables:
+        assert np.asarray(part[name].values).tobytes() == np.asarray(full[name].values).tobytes(), name

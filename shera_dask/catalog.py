@@ -292,7 +292,9 @@ def _hdu_layouts(path: str | os.PathLike, what: str) -> list:
                 layouts.append(None)
                 continue
             blank = header.get("BLANK") if header["BITPIX"] > 0 else None
-            layouts.append(_ImageLayout(offset=int(hdul.fileinfo(index)["datLoc"]),
+            # the HDU's own fileinfo(): HDUList.fileinfo(index) re-serialises every header of the
+            # file to check for resizing (O(n) per call: 35 s for a 1,000-extension file)
+            layouts.append(_ImageLayout(offset=int(hdu.fileinfo()["datLoc"]),
                                         shape=(int(header["NAXIS2"]), int(header["NAXIS1"])),
                                         dtype=_BITPIX_DTYPES[header["BITPIX"]],
                                         bscale=float(header.get("BSCALE", 1.0)), bzero=float(header.get("BZERO", 0.0)),

@@ -301,6 +301,32 @@ def test_psf_far_from_unit_sum_warns_and_is_recorded():
         open_catalog("cosmos26").galaxy(0)
 
 
+def test_header_scan_gives_astropy_layouts(tmp_path):
+    """The block-by-block header scan finds the offsets, shapes and scalings astropy finds, every HDU type."""
+    rng = np.random.default_rng(6)
+    scaled = fits.ImageHDU(rng.integers(-100, 100, size=(5, 7)).astype(np.int16), name="SCALED")
+    scaled.header["BSCALE"], scaled.header["BZERO"] = 0.5, 10.0
+    blank = fits.ImageHDU(np.array([[1, 2], [-99, 4]], np.int32))
+    blank.header["BLANK"] = -99
+    long_header = fits.ImageHDU(rng.normal(size=(4, 3)).astype(">f4"))
+    for k in range(60):  # a header of more than one 2880-byte block
+        long_header.header[f"KEY{k}"] = (k * 0.5, "a comment / with a slash")
+    hdus = [fits.PrimaryHDU(), scaled, blank, long_header, fits.ImageHDU(rng.normal(size=(2, 3, 4))),
+            fits.CompImageHDU(rng.normal(size=(8, 8)).astype(np.float32)),
+            fits.BinTableHDU.from_columns([fits.Column("a", "E", array=np.ones(3))]), fits.ImageHDU(np.ones((3, 3)))]
+    mixed = tmp_path / "mixed.fits"
+    fits.HDUList(hdus).writeto(mixed)
+    files = [mixed, *sorted((pathlib.Path(cat_mod.__file__).parent / "data" / "cosmos").glob("*images*.fits"))]
+    for path in files:
+        scanned = cat_mod._scanned_layouts(str(path))
+        assert scanned is not None and scanned == cat_mod._astropy_layouts(str(path), "t"), path.name
+    assert [x is None for x in cat_mod._scanned_layouts(str(mixed))] == [True, False, False, False, True, True,
+                                                                        True, False]
+    truncated = tmp_path / "truncated.fits"
+    truncated.write_bytes(mixed.read_bytes()[:-2880])
+    assert cat_mod._scanned_layouts(str(truncated)) is None  # astropy decides what is wrong with it
+
+
 def test_direct_pixel_reads_equal_astropy_and_follow_rewritten_files(tmp_path):
     """Batches read pixels from cached byte offsets: the same numbers as astropy for every HDU type."""
     rng = np.random.default_rng(5)

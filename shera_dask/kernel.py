@@ -90,12 +90,10 @@ NUFFT_EPS = 1e-9
 NUFFT_LOW_UPSAMPLING_PIXELS = 200 * 200
 #: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side
 WRAP_MARGIN_FWHM = 4.0
-#: target-PSF transform values below this (relative to G_T(0) = 1) are treated as exactly zero:
-#: the frequencies where the output has no power are not evaluated at all
-GT_NEGLIGIBLE = 1e-13
-#: the same for the aliases of an analytic target PSF (beyond the Nyquist frequency): each such
-#: frequency adds at most this fraction of the galaxy's flux to one output Fourier mode
-ALIAS_POINT_NEGLIGIBLE = 1e-9
+#: output frequencies (aliases of an analytic target included) where |G_T| (relative to G_T(0) = 1)
+#: is below this are not evaluated: each would add at most this fraction of the flux to one output
+#: mode, and all of them together at most `Reconvolution.truncation_bound` of the flux to any pixel
+GT_NEGLIGIBLE = 1e-8
 #: Jacobians equal to this many decimals share their Fourier evaluations in `rotation_classes`
 #: (a difference of 1e-12 in a shear moves the image by far less than the NUFFT tolerance)
 JACOBIAN_MATCH_DECIMALS = 12
@@ -285,6 +283,10 @@ class Reconvolution:
         amplitude: ``max_k |G_T(k)| |F(q)|`` with F = 1/G_C (Y/G_C below the floor).
         At most 1 for a target broader than the HST PSF at every frequency; NaN
         without pseudo-deconvolution.
+    truncation_bound : float
+        Bound on the largest output pixel error, as a fraction of the total flux,
+        from the frequencies not evaluated at all (|G_T| < :data:`GT_NEGLIGIBLE`):
+        ``(1 / N^2) sum |G_T|`` over them (they carry at most the flux each).
     """
 
     images: np.ndarray
@@ -295,6 +297,7 @@ class Reconvolution:
     total_flux: np.ndarray
     grid_size: int
     noise_gain: np.ndarray | None = None
+    truncation_bound: float = 0.0
 
 
 def _sheared_frequencies(jac: np.ndarray, size: int, target: TargetPSF, pixel_scale: float):
@@ -499,7 +502,8 @@ def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pi
 
     For any input stamp ``I`` on the high-resolution grid,
     ``numpy.fft.rfft2(numpy.fft.ifftshift(output, axes=(-2, -1)))`` equals
-    ``(T * dtft(I, qx, qy)).sum(axis=-3)`` (before flux renormalisation).  Used to
+    ``(T * dtft(I, qx, qy)).sum(axis=-3)`` (before flux renormalisation); T is 0 where
+    |G_T| < :data:`GT_NEGLIGIBLE`, as the kernel does not evaluate those frequencies.  Used to
     propagate the input's noise through the kernel.
 
     Parameters
@@ -532,7 +536,7 @@ def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pi
     jac = np.asarray(jac, float)
     qx, qy, gt, _ = _sheared_frequencies(jac, size, target, pixel_scale)
     det = np.abs(np.linalg.det(jac))[..., None, None, None]
-    gt = np.broadcast_to(gt, qx.shape)
+    gt = np.broadcast_to(np.where(np.abs(gt) >= GT_NEGLIGIBLE, gt, 0.0), qx.shape)  # as the kernel evaluates
     if not pseudo_deconvolve:
         return gt / det, qx, qy, None
     factor, y = _deconvolution_factor(dtft(psf, qx, qy), threshold, exponent)
@@ -600,6 +604,7 @@ class _FrequencyPlan:
     abs_gt: np.ndarray        # (P,) |G_T|
     plane_weight: np.ndarray  # (P,) 1 / grid^2 times the number of full-plane frequencies a point stands for
     bins: np.ndarray          # (P,) rfft bin (flat) each frequency folds onto (aliases share bins)
+    truncation_bound: float   # (1/grid^2) sum of |G_T| over the frequencies not evaluated
 
 
 #: frequency plans kept per target PSF (keyed by grid size and Jacobians; up to a few MB each)
@@ -677,8 +682,8 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
         return plan
     k_all, gt_all = _output_frequencies_with_aliases(target, grid)
     n_freq = grid * (grid // 2 + 1)
-    threshold_per_point = np.where(np.arange(len(gt_all)) < n_freq, GT_NEGLIGIBLE, ALIAS_POINT_NEGLIGIBLE)
-    needed = np.flatnonzero(np.abs(gt_all) > threshold_per_point)
+    keep = np.abs(gt_all) >= GT_NEGLIGIBLE
+    needed, dropped = np.flatnonzero(keep), np.flatnonzero(~keep)
     k, gt = k_all[needed], gt_all[needed]
     det = np.abs(np.linalg.det(flat_jac))[:, None]
     # variants that differ by quarter turns of the galaxy and of the output frame share their
@@ -703,6 +708,7 @@ def _frequency_plan(target: TargetPSF, grid: int, flat_jac: np.ndarray) -> _Freq
         abs_gt=np.abs(gt),
         plane_weight=_plane_weights(needed % n_freq, grid),
         bins=(needed % n_freq).astype(np.int64),
+        truncation_bound=float(np.sum(_plane_weights(dropped % n_freq, grid) * np.abs(gt_all[dropped]))),
     )
     for array in (plan.k, plan.inv_t, plan.slot, plan.rep_of, plan.points, plan.conjugate,
                   plan.gt_over_det, plan.abs_gt, plan.plane_weight, plan.bins):
@@ -915,5 +921,5 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         worst = worst.reshape(lead + (2,))
     return Reconvolution(images=images, band_limit_excess=excess,
                          band_limited=~((excess > band_limit_tol) | (gain > noise_gain_tol)),
-                         worst_wavenumber=worst, noise_gain=gain,
+                         worst_wavenumber=worst, noise_gain=gain, truncation_bound=plan.truncation_bound,
                          input_flux=float(np.sum(image)), total_flux=total_flux, grid_size=grid)

@@ -67,7 +67,7 @@ def test_transfer_function_is_the_kernel():
     tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=grid)
     rfft = np.fft.rfft2(np.fft.ifftshift(res.images, axes=(-2, -1)))
     predicted = (tf * kernel.dtft(image, qx, qy)).sum(axis=-3)
-    # (the kernel skips frequencies where |G_T| < GT_NEGLIGIBLE, and aliases below ALIAS_POINT_NEGLIGIBLE):
+    # (the kernel skips frequencies where |G_T| < GT_NEGLIGIBLE, and so does the transfer function):
     # measured 5.6e-10 of the largest coefficient, bound ~3.6x that
     worst = np.abs(rfft - predicted).max() / np.abs(predicted).max()
     assert worst < 2e-9, f"max |rfft - predicted| = {worst:.2e} of the largest coefficient (measured 5.6e-10)"
@@ -266,7 +266,8 @@ def test_band_limit_bound_without_undivided_frequencies_is_zero():
     res = kernel.reconvolve(psf, psf, target, jac, pixel_scale=0.03, size=31)
     assert (res.band_limit_excess == 0).all() and np.isnan(res.worst_wavenumber).all()
     assert res.band_limited.all() and (res.noise_gain <= 1 + 1e-9).all()
-    assert np.abs(res.images - target.array).max() <= 1e-9 * target.array.max()
+    # exact up to the frequencies with |G_T| < GT_NEGLIGIBLE, which the kernel does not evaluate
+    assert np.abs(res.images - target.array).max() <= 1e-9 * target.array.max() + res.truncation_bound
 
 
 def test_noise_gain_is_the_largest_ratio_of_target_to_hst_transform():
@@ -324,3 +325,22 @@ def test_frequency_plans_are_cached_by_target_content(monkeypatch):
         kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=15)
         assert len(builds) - before == new, target.describe()
     assert kernel.canonical_target(StampPSF(stamp, 0.25)) is kernel.canonical_target(StampPSF(stamp, 0.25))
+
+
+def test_truncation_bound_bounds_the_frequencies_not_evaluated(monkeypatch):
+    """Dropping |G_T| < GT_NEGLIGIBLE changes any pixel by at most truncation_bound of the flux."""
+    psf = gaussian_stamp(41, 0.03, 0.06**2 * np.eye(2))
+    psf /= psf.sum()
+    jac = kernel.jacobians([(0.05, -0.02)], [0.0, 33.0])
+    for target in (GaussianPSF(0.6, 0.2), StampPSF(gaussian_stamp(31, 0.2, 0.3**2 * np.eye(2)), 0.2)):
+        # a point source: its transform is 1 everywhere, the worst case for the bound
+        res = kernel.reconvolve(psf, psf, target, jac, pixel_scale=0.03, size=31)
+        monkeypatch.setattr(kernel, "GT_NEGLIGIBLE", 1e-15)
+        kernel._PLANS_BY_TARGET.clear()
+        full = kernel.reconvolve(psf, psf, target, jac, pixel_scale=0.03, size=31)
+        monkeypatch.undo()
+        kernel._PLANS_BY_TARGET.clear()
+        assert 0 < res.truncation_bound <= kernel.GT_NEGLIGIBLE  # each dropped mode < GT_NEGLIGIBLE
+        assert full.truncation_bound < 1e-14
+        change = np.abs(res.images - full.images).max()
+        assert 0 < change <= res.truncation_bound + 1e-12

@@ -1,0 +1,33 @@
+"""The kernel as it was before the decimated-field redesign (issue 13), as a plain-numpy test reference.
+
+Per variant: the DTFTs of the image and the PSF at every sheared output frequency (aliases of an
+analytic target included, |G_T| > 1e-13, aliases > 1e-9), ``I_C / G_C`` (``Y / G_C`` where Y <
+Y_FLOOR), times G_T / |det A|, folded onto the rfft bins of the internal grid and inverted.  No
+grouping of variants, no window, no decimation.
+"""
+
+import numpy as np
+
+from shera_dask import kernel
+
+
+def reference_reconvolve(image, psf, target, jac, *, pixel_scale, size, wrap_margin=kernel.WRAP_MARGIN_FWHM):
+    """Images (..., size, size) of the original kernel design for the Jacobians ``jac`` (..., 2, 2)."""
+    jac = np.asarray(jac, float)
+    lead = jac.shape[:-2]
+    flat = jac.reshape(-1, 2, 2)
+    grid = kernel.internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size,
+                                     wrap_margin=wrap_margin)
+    k_all, gt_all = kernel._output_frequencies_with_aliases(target, grid)
+    n_freq = grid * (grid // 2 + 1)
+    threshold = np.where(np.arange(len(gt_all)) < n_freq, 1e-13, 1e-9)
+    keep = np.flatnonzero(np.abs(gt_all) > threshold)
+    k, gt, bins = k_all[keep], gt_all[keep], keep % n_freq
+    spectra = np.zeros((len(flat), n_freq), complex)
+    for v, a in enumerate(flat):
+        q = (np.linalg.inv(a).T @ k.T) * pixel_scale  # (2, P)
+        img_ft, psf_ft = kernel.dtft_stack([image, psf], q[0], q[1])
+        factor, _ = kernel._deconvolution_factor(psf_ft, kernel.PD_THRESHOLD, kernel.PD_EXPONENT)
+        np.add.at(spectra[v], bins, img_ft * factor * gt / abs(np.linalg.det(a)))
+    spectra = spectra.reshape(lead + (grid, grid // 2 + 1))
+    return kernel._stamps_from_spectra(spectra, grid, size)

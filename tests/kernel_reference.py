@@ -1,9 +1,9 @@
-"""The kernel as it was before the decimated-field redesign (issue 13), as a plain-numpy test reference.
+"""The kernel written out plainly, one variant at a time, as a test reference.
 
 Per variant: the DTFTs of the image and the PSF at every sheared output frequency (aliases of an
-analytic target included, |G_T| > 1e-13, aliases > 1e-9), ``I_C / G_C`` (``Y / G_C`` where Y <
-Y_FLOOR), times G_T / |det A|, folded onto the rfft bins of the internal grid and inverted.  No
-grouping of variants, no window, no decimation.
+analytic target included, |G_T| >= GT_NEGLIGIBLE), ``I_C / G_C`` (``Y / G_C`` where Y < Y_FLOOR),
+times G_T / |det A|, folded onto the rfft bins of the internal grid and inverted.  No grouping of
+variants by quarter turns or opposite shears, no compiled assembly.
 """
 
 import numpy as np
@@ -20,8 +20,7 @@ def reference_reconvolve(image, psf, target, jac, *, pixel_scale, size, wrap_mar
                                      wrap_margin=wrap_margin)
     k_all, gt_all = kernel._output_frequencies_with_aliases(target, grid)
     n_freq = grid * (grid // 2 + 1)
-    threshold = np.where(np.arange(len(gt_all)) < n_freq, 1e-13, 1e-9)
-    keep = np.flatnonzero(np.abs(gt_all) > threshold)
+    keep = np.flatnonzero(np.abs(gt_all) >= kernel.GT_NEGLIGIBLE)
     k, gt, bins = k_all[keep], gt_all[keep], keep % n_freq
     spectra = np.zeros((len(flat), n_freq), complex)
     for v, a in enumerate(flat):

@@ -344,3 +344,18 @@ def test_truncation_bound_bounds_the_frequencies_not_evaluated(monkeypatch):
         assert full.truncation_bound < 1e-14
         change = np.abs(res.images - full.images).max()
         assert 0 < change <= res.truncation_bound + 1e-12
+
+
+def test_kernel_equals_its_plain_per_variant_form():
+    """Grouped classes, frame turns, conjugation and the compiled assembly equal a plain evaluation."""
+    from shera_dask.catalog import open_catalog
+    from shera_dask.psf import KolmogorovPSF
+
+    from kernel_reference import reference_reconvolve
+
+    gal = open_catalog("cosmos26").galaxy(3)
+    jac = kernel.jacobians([(0.05, 0.0), (-0.05, 0.0), (0.02, -0.04)], [0.0, 90.0, 33.0])
+    for target in (KolmogorovPSF(0.8, 0.2), KolmogorovPSF(0.6, 0.2, g1=0.03)):
+        ours = kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=0.03, size=31).images
+        ref = reference_reconvolve(gal.image, gal.psf, target, jac, pixel_scale=0.03, size=31)
+        assert np.abs(ours - ref).max() <= 1e-9 * np.abs(ref).max()

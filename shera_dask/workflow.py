@@ -48,7 +48,7 @@ GALAXY_FLAGS = {
     "BAND_LIMIT": 4,         # some variant violates the band-limit condition (paper section 5.2)
     "EDGE": 8,               # some noiseless image has edge flux > 0.01 of its peak (section 8.2.1)
     "STAMP_TOO_SMALL": 16,   # the galaxy's ideal stamp (section 4.1) is larger than the run's stamp_size
-    "NOISE_ERROR": 32,       # noise failed, or whitening fell short of the propagated COSMOS noise
+    "NOISE_ERROR": 32,       # noise failed, or whitening/symmetrization fell short of the propagated COSMOS noise
     "FAILED": 64,            # unexpected error while simulating; message in the batch table
 }
 #: per-image ``flag`` bit set when the galaxy never reached the measurement
@@ -59,6 +59,9 @@ NOT_SIMULATED = 1 << 31
 HST_F814W_ZEROPOINT = 25.937
 #: store variables of the propagated input noise (per galaxy and variant) <- keys of noise.noise_summary
 PROPAGATED_NOISE = {"propagated_noise_variance": "noise_variance", "propagated_noise_power_max": "noise_power_max"}
+#: per-variant noise records of the store: the propagated noise and, with ``noise.symmetrize``,
+#: the per-pixel variance of the N-fold symmetrized noise (the least variance symmetrization reaches)
+NOISE_RECORDS = (*PROPAGATED_NOISE, "symmetrized_noise_variance")
 #: sentinel "variant" of the random stream used for noise padding of the input stamp
 PADDING_STREAM = 2**32 - 1
 
@@ -187,8 +190,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     dict with ``noiseless`` (S, R, N, N) float32, ``noisy`` (S, R, n, N, N)
     float32 or None, measurements ``m`` (dict of (S, R, 1 + n) arrays), kernel
     diagnostics, ``counts``, ``r_half``, ``ideal_size``, ``flag`` and, when
-    the input noise is propagated (``noise.whiten`` or ``noise.propagate``),
-    ``propagated_noise_variance`` / ``propagated_noise_power_max`` (S, R).
+    the input noise is propagated (``noise.whiten``, ``noise.symmetrize`` or
+    ``noise.propagate``), ``propagated_noise_variance`` / ``propagated_noise_power_max``
+    (S, R), and with ``noise.symmetrize`` ``symmetrized_noise_variance`` (S, R).
     """
     from . import stamps
     from .kernel import reconvolve, transfer_function
@@ -204,7 +208,8 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
 
     image = galaxy.image
     correlation = None
-    if noise.padding == "noise" or noise.whiten or noise.propagate:
+    shaped = noise.whiten or bool(noise.symmetrize)   # the added noise depends on the propagated one
+    if noise.padding == "noise" or shaped or noise.propagate:
         if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
             correlation = _unit_cosmos_correlation() * galaxy.noise_variance
     if noise.padding == "noise":
@@ -241,8 +246,8 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
     stack = noiseless.astype(np.float64)[:, :, None]
     out["noisy"] = None
     power = None
-    if noise.whiten or noise.propagate:
-        from .noise import correlation_from_pixels, noise_summary, propagated_noise_power
+    if shaped or noise.propagate:
+        from .noise import correlation_from_pixels, noise_summary, propagated_noise_power, symmetrized_power
 
         try:
             if correlation is None:
@@ -254,6 +259,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
             power = propagated_noise_power(correlation, tf, qx, qy, flux_scale=scale)
             summary = noise_summary(power)
             out.update({name: summary[key] for name, key in PROPAGATED_NOISE.items()})
+            if noise.symmetrize:
+                out["symmetrized_noise_variance"] = noise_summary(
+                    symmetrized_power(power, noise.symmetrize))["noise_variance"]
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             power = None
@@ -261,13 +269,17 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
         from .noise import noise_realizations, whitening_shortfall
 
         try:
-            if noise.whiten:
+            if shaped:
                 if power is None:
                     raise InputError("the propagated input noise could not be computed")
-                if noise.on_shortfall == "flag" and np.any(whitening_shortfall(power, noise.pixel_variance) > 0):
-                    flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened as far as possible
+                if noise.whiten:
+                    short = whitening_shortfall(power, noise.pixel_variance)
+                else:
+                    short = out["symmetrized_noise_variance"] - noise.pixel_variance
+                if noise.on_shortfall == "flag" and np.any(short > 0):
+                    flag |= GALAXY_FLAGS["NOISE_ERROR"]  # whitened / symmetrized as far as possible
             noisy = noise_realizations(stack[:, :, 0], noise, seed=config.seed, galaxy_id=galaxy.ident,
-                                       propagated_power=power if noise.whiten else None).astype(np.float32)
+                                       propagated_power=power if shaped else None).astype(np.float32)
         except SheraError:
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             noisy = np.full(noiseless.shape[:2] + (noise.realizations,) + noiseless.shape[2:], np.nan,
@@ -294,7 +306,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
             arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
     if realizations:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
-    for key in ("band_limit_excess", "noise_gain", "edge_ratio", *PROPAGATED_NOISE):
+    for key in ("band_limit_excess", "noise_gain", "edge_ratio", *NOISE_RECORDS):
         arrays[key] = np.full((n, S, R), np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
@@ -353,7 +365,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             continue
         arrays["noiseless"][k] = res["noiseless"]
         arrays["edge_ratio"][k] = res["edge_ratio"]
-        for key in PROPAGATED_NOISE:
+        for key in NOISE_RECORDS:
             if key in res:
                 arrays[key][k] = res[key]
         for key in MEASUREMENT_KEYS:
@@ -363,6 +375,10 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
                 arrays[f"{key}_noisy"][k] = value[:, :, 1:]
         if nr:
             arrays["noisy"][k] = res["noisy"]
+    if config.store["images"] != "all":  # store.images: images the store does not keep
+        arrays.pop("noisy", None)
+        if config.store["images"] == "none":
+            arrays.pop("noiseless")
     write_region(store_path, start, arrays)
     return {
         "start": start,
@@ -374,6 +390,86 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         "seconds": time.perf_counter() - t0,
         "pid": os.getpid(),
     }
+
+
+def _warm(config_json: str) -> None:
+    """Import everything a batch uses and load its compiled code, by simulating one galaxy (discarded)."""
+    from . import store  # noqa: F401 - zarr and the raw chunk writer
+
+    config, target, noise, jac, psf_image = _setup(config_json)
+    catalog = _catalog(config.catalog)
+    rows = run_rows(config, len(catalog))[:1]
+    for galaxy, _ in _read_galaxies(catalog, rows):
+        if galaxy is not None:
+            _simulate_galaxy(galaxy, config, target, noise, jac, psf_image)
+
+
+def _warm_up_plugin(config_json: str):
+    from distributed import WorkerPlugin
+
+    class WarmUp(WorkerPlugin):
+        """Runs :func:`_warm` when a worker starts or joins (off the worker's event loop)."""
+
+        name = "shera-dask-warm-up"
+
+        def __init__(self, config_json: str):
+            self.config_json = config_json
+
+        async def setup(self, worker):
+            import asyncio
+
+            def warm():
+                try:
+                    _warm(self.config_json)
+                except Exception:  # noqa: BLE001 - best effort: the batches report real errors
+                    pass
+
+            await asyncio.get_running_loop().run_in_executor(None, warm)
+
+    return WarmUp(config_json)
+
+
+def warm_up(client, config_json: str) -> None:
+    """Warm every worker of ``client`` up for the run ``config_json``; returns when they are warm.
+
+    A new worker process spends ~2 s importing the numerical modules and
+    loading their compiled (numba) code on its first galaxy.  This runs that
+    first galaxy (the run's first, discarded) on every worker now, and on
+    every worker that joins later (batch-system jobs, restarted workers),
+    through a worker plugin.  :func:`run` calls it from the thread that
+    starts its cluster, so that it overlaps with the client's planning.
+    Errors are ignored here (the batches report them).
+    """
+    client.register_plugin(_warm_up_plugin(config_json))
+
+
+class _ClusterInBackground:
+    """The run's own cluster, started and warmed up (:func:`warm_up`) in a thread while the client plans."""
+
+    def __init__(self, config: RunConfig, quiet: bool, config_json: str):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._context = _open_client(config, quiet)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="shera-dask-cluster")
+        self._started = self._pool.submit(self._start, config_json)
+
+    def _start(self, config_json: str):
+        client = self._context.__enter__()
+        try:
+            warm_up(client, config_json)
+        except Exception:  # noqa: BLE001 - warming up is an optimisation
+            pass
+        return client
+
+    def client(self):
+        """The connected client (waits for the start; raises what the start raised)."""
+        return self._started.result()
+
+    def close(self) -> None:
+        """Close the cluster (after waiting for its start to finish)."""
+        self._pool.shutdown(wait=True)
+        if self._started.exception() is None:  # a failed start has cleaned up after itself
+            self._context.__exit__(None, None, None)
 
 
 # ------------------------------------------------------------------ client side
@@ -421,10 +517,13 @@ class RunSummary:
         Result of :func:`shera_dask.calibration.fit_shear_bias` when available.
     calibration_error : str or None
         Why the calibration could not be computed.
+    store_bytes : int
+        Size of the store's files on disk.
     timings : dict
-        Seconds spent in ``plan`` (inputs and layout), ``compute`` (store creation and the
-        batches, including cluster start-up when :func:`run` starts its own), ``finalize`` and
-        ``calibration``.
+        Seconds spent in ``plan`` (inputs, layout and the store's attributes), ``compute``
+        (store creation and the batches, including whatever the start of :func:`run`'s own
+        cluster and the workers' warm-up take beyond the planning they overlap with),
+        ``finalize`` and ``calibration``.
     """
 
     store: str
@@ -441,6 +540,7 @@ class RunSummary:
     calibration: object = None
     calibration_error: str | None = None
     timings: dict = field(default_factory=dict)
+    store_bytes: int = 0
 
     def __str__(self) -> str:
         lines = [
@@ -449,7 +549,8 @@ class RunSummary:
             f"  flagged galaxies: {self.n_flagged}"
             + (" (" + ", ".join(f"{k.lower()} {v}" for k, v in self.flag_counts.items() if v) + ")"
                if self.n_flagged else ""),
-            f"  store: {self.store}",
+            f"  store: {self.store} ({self.store_bytes / 1e6:.1f} MB on disk, "
+            f"{self.store_bytes / max(self.n_galaxies, 1) / 1e3:.1f} kB per galaxy)",
             f"  open it: python -c \"import xarray as xr; ds = xr.open_zarr('{self.store}'); print(ds)\"",
         ]
         for ident, message in self.errors[:5]:
@@ -470,9 +571,13 @@ def _calibration_table(result) -> str:
         n = int(result["n_galaxies"])
     except Exception:  # noqa: BLE001 - an unexpected result type is shown as it is
         return str(result)
-    return (f"m1 = {m['m1']:+.2e} +- {m['m1_err']:.1e}   c1 = {m['c1']:+.2e} +- {m['c1_err']:.1e}\n"
-            f"m2 = {m['m2']:+.2e} +- {m['m2_err']:.1e}   c2 = {m['c2']:+.2e} +- {m['c2_err']:.1e}\n"
-            f"({n} galaxies)")
+    text = (f"m1 = {m['m1']:+.2e} +- {m['m1_err']:.1e}   c1 = {m['c1']:+.2e} +- {m['c1_err']:.1e}\n"
+            f"m2 = {m['m2']:+.2e} +- {m['m2_err']:.1e}   c2 = {m['c2']:+.2e} +- {m['c2_err']:.1e}\n")
+    alpha = {k: float(result[k]) for k in ("alpha1", "alpha2", "alpha1_err", "alpha2_err") if k in result}
+    if len(alpha) == 4 and np.isfinite([alpha["alpha1"], alpha["alpha2"]]).any():  # per-galaxy PSFs
+        text += (f"alpha1 = {alpha['alpha1']:+.3e} +- {alpha['alpha1_err']:.1e}   "
+                 f"alpha2 = {alpha['alpha2']:+.3e} +- {alpha['alpha2_err']:.1e}   (PSF leakage)\n")
+    return text + f"({n} galaxies)"
 
 
 def _layout(config: RunConfig, catalog, noise):
@@ -488,6 +593,7 @@ def _layout(config: RunConfig, catalog, noise):
         batch_size=config.batch_size_for(len(rows)),
         catalog={k: np.asarray(catalog.table[k], float)[rows] for k in CATALOG_COLUMNS},
         catalog_index=rows,
+        images=config.store["images"],
     )
 
 
@@ -541,6 +647,16 @@ def _cluster_stage(cluster) -> str:
     return f"submitting the {cluster.kind} job(s) and waiting for the first worker"
 
 
+def _all_completed(store_path: str) -> bool:
+    """Whether a store to resume is already complete (then no cluster is started); False if unreadable."""
+    from .store import completed_mask
+
+    try:
+        return bool(completed_mask(store_path).all())
+    except Exception:  # noqa: BLE001 - the planning reports what is wrong with the store
+        return False
+
+
 def _open_client(config: RunConfig, quiet: bool):
     from .cluster import open_client
 
@@ -576,8 +692,10 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     progress : bool
         Print the dashboard address and a progress bar to the terminal.
     client : distributed.Client, optional
-        Use this client; by default a cluster is started from ``config.cluster``
-        (:func:`shera_dask.cluster.open_client`) and closed at the end.
+        Use this client (its workers are not warmed up); by default a cluster is
+        started from ``config.cluster`` (:func:`shera_dask.cluster.open_client`), in a
+        thread while the run is planned, its workers are warmed up (:func:`warm_up`),
+        and it is closed at the end.
 
     Returns
     -------
@@ -600,51 +718,60 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     # every input is checked before anything is written: a failure up to the cluster start
     # leaves the output path as it was (no skeleton store, an overwritten store intact)
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
-    _stage(progress, f"opening the catalogue {config.catalog!r}")
-    catalog = open_catalog(config.catalog)
-    target = config.target_psf()
-    noise = config.noise_config()
-    layout = _layout(config, catalog, noise)
-    if layout.n_galaxies == 0:
-        raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
-    batches = layout.batches()
-    if action == "resume":
-        _check_resume(store_path, config)
-        done = completed_mask(store_path)
-        todo = [b for b in batches if not done[b[0]:b[1]].all()]
-    else:
-        todo = list(batches)
-    _stage(progress, f"{layout.n_galaxies} galaxies in {len(batches)} batch(es) of {layout.batch_size}"
-           + (f", {len(todo)} to compute" if action == "resume" else ""))
     config_json = config.to_json()
-
-    def start_store():
-        """Create / replace / clean the store: only once the run is about to compute."""
-        if action == "resume":
-            cleared = clear_calibration(store_path) if todo else []
-            if cleared:
-                _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
-            return
-        attrs = _root_attrs(config, target, noise, target.image(config.target.stamp_size))
-        (replace_store if action == "overwrite" else create_store)(store_path, layout, attrs)
-
-    t_plan = time.perf_counter()
-    tables: list = []
-    dashboard = None
-    if not todo:
-        start_store()
-    elif client is None:
+    background = None
+    if client is None and not (action == "resume" and _all_completed(store_path)):
+        # the cluster starts (and its workers warm up) in a thread while this one plans the run
         _stage(progress, _cluster_stage(config.cluster_config()))
-        with _open_client(config, quiet=not progress) as own:
+        background = _ClusterInBackground(config, not progress, config_json)
+    try:
+        _stage(progress, f"opening the catalogue {config.catalog!r}")
+        catalog = open_catalog(config.catalog)
+        target = config.target_psf()
+        noise = config.noise_config()
+        layout = _layout(config, catalog, noise)
+        if layout.n_galaxies == 0:
+            raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+        batches = layout.batches()
+        if action == "resume":
+            _check_resume(store_path, config)
+            done = completed_mask(store_path)
+            todo = [b for b in batches if not done[b[0]:b[1]].all()]
+        else:
+            todo = list(batches)
+        _stage(progress, f"{layout.n_galaxies} galaxies in {len(batches)} batch(es) of {layout.batch_size}"
+               + (f", {len(todo)} to compute" if action == "resume" else ""))
+        attrs = None if action == "resume" else _root_attrs(config, target, noise,
+                                                            target.image(config.target.stamp_size))
+
+        def start_store():
+            """Create / replace / clean the store: only once the run is about to compute."""
+            if action == "resume":
+                cleared = clear_calibration(store_path) if todo else []
+                if cleared:
+                    _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
+                return
+            (replace_store if action == "overwrite" else create_store)(store_path, layout, attrs)
+
+        t_plan = time.perf_counter()
+        tables: list = []
+        dashboard = None
+        if not todo:
+            start_store()
+        elif background is not None:
+            own = background.client()
             dashboard = _dashboard(own)
             start_store()
             tables = _compute(own, todo, config_json, store_path, progress)
-    else:
-        dashboard = _dashboard(client)
-        if progress:
-            print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
-        start_store()
-        tables = _compute(client, todo, config_json, store_path, progress)
+        else:
+            dashboard = _dashboard(client)
+            if progress:
+                print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
+            start_store()
+            tables = _compute(client, todo, config_json, store_path, progress)
+    finally:
+        if background is not None:
+            background.close()
     t_compute = time.perf_counter()
     finalize(store_path)
     t_finalize = time.perf_counter()
@@ -678,9 +805,15 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
     )
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
     summary.seconds = time.perf_counter() - t0
+    summary.store_bytes = _disk_usage(store_path)
     summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
                        "calibration": t0 + summary.seconds - t_finalize}
     return summary
+
+
+def _disk_usage(path) -> int:
+    """Bytes of the files under ``path``."""
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(path) for f in files)
 
 
 def _dashboard(client):

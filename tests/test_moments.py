@@ -321,6 +321,24 @@ def test_noise_quantities():
     np.testing.assert_allclose(r["sigma_e"][1], ref["sigma_e"], rtol=1e-5)
 
 
+def test_snr_against_the_scatter_of_flux_over_noise_realisations():
+    """snr = flux / (sigma sqrt(4 pi v)) is the S/N of the amplitude at fixed size; the adaptive fit
+    also fits the size, which doubles the flux variance for a Gaussian (Fisher matrix of amplitude
+    and size): over noise realisations mean(flux) / std(flux) = snr / sqrt(2)."""
+    image, psf_image = _gaussian_pair(size=48)
+    n = 1000
+    for sky in (4.0, 25.0):
+        rng = np.random.default_rng(int(sky))
+        r = measure_arrays(image + rng.normal(0.0, np.sqrt(sky), (n,) + image.shape), psf_image, sky_variance=sky)
+        assert np.all(r["flag"] == 0)
+        measured = r["flux"].mean() / r["flux"].std(ddof=1)
+        snr = measure_arrays(image, psf_image, sky_variance=sky)["snr"]
+        tol = 4 / np.sqrt(2 * n)    # 4 sigma of a standard deviation from n samples
+        assert abs(measured / (snr / np.sqrt(2)) - 1) < tol, (sky, measured, snr)
+        assert abs(measured / snr - 1) > 2 * tol   # the fixed-size S/N (29% off) is excluded
+        assert abs(np.median(r["snr"]) / snr - 1) < 0.02
+
+
 def test_stack_equals_images_one_by_one():
     imgs, psfs, sky = _sersic_sample(seed=3, n_per_size=6, sizes=(32,))[0]
     stack = measure_arrays(imgs, psfs, sky_variance=sky)

@@ -143,10 +143,28 @@ def test_independent_of_batching_and_order():
     ids = [3, 147246, 100533, 7]
     imgs = {i: rng.uniform(0, 50, (3, 2, 12, 12)) for i in ids}
     one_batch = {i: N.noise_realizations(imgs[i], cfg, seed=21, galaxy_id=i) for i in ids}
-    # another "worker" doing the galaxies in reverse order, with other draws in between
+    # another "worker" doing the galaxies in reverse order, reseeding and drawing numpy's global
+    # generator in between (a stream drawn from global state would change)
     for i in reversed(ids):
-        np.random.default_rng(99).standard_normal(1000)
+        np.random.seed(i)
+        np.random.standard_normal(1000)
         np.testing.assert_array_equal(N.noise_realizations(imgs[i], cfg, seed=21, galaxy_id=i), one_batch[i])
+    # a worker's threads drawing at the same time (thread switches forced every microsecond): any
+    # state shared between calls (a global or cached generator) would interleave the draws
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    big = {i: rng.uniform(0, 50, (3, 2, 48, 48)) for i in ids}
+    serial = {i: N.noise_realizations(big[i], cfg, seed=21, galaxy_id=i) for i in ids}
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        with ThreadPoolExecutor(8) as pool:
+            got = list(pool.map(lambda i: (i, N.noise_realizations(big[i], cfg, seed=21, galaxy_id=i)), ids * 6))
+    finally:
+        sys.setswitchinterval(interval)
+    for i, noisy in got:
+        np.testing.assert_array_equal(noisy, serial[i])
     # more realisations extend, never reshuffle, the first ones
     more = N.noise_realizations(imgs[7], N.NoiseConfig(kind="poisson", sky=20.0, gain=2.0, dark_variance=1.0,
                                                        realizations=4), seed=21, galaxy_id=7)
@@ -182,6 +200,10 @@ def test_cosmos_correlation_scaled_and_positive():
     assert xi[40, 40] == pytest.approx(7.5e-6)
     np.testing.assert_array_equal(xi, xi[::-1, ::-1])
     assert xi[40, 41] / xi[40, 40] > 0.4          # strongly correlated neighbours (drizzle)
+    # positive: a correlation function's power spectrum is >= 0 (its DTFT, sampled finely)
+    power = np.fft.rfft2(np.fft.ifftshift(np.pad(xi, 60))).real
+    assert power.min() >= -1e-9 * power.max(), power.min() / power.max()
+    # and the noise drawn with it has that correlation (test_correlated_noise_has_the_correlation_function)
 
 
 def test_correlated_noise_has_the_correlation_function():
@@ -602,9 +624,23 @@ def test_whitening_refuses_impossible_level(propagated):
     assert short.max() == pytest.approx(top - level)
     with pytest.raises(InputError, match=f"exceeds it by up to {short.max():.6g}"):
         N.whitening_noise(pred, level, np.random.default_rng(0))
-    # flag mode: adds what it can, the caller flags with whitening_shortfall
+    # flag mode: adds what it can, the caller flags with whitening_shortfall: nothing at the modes
+    # where the propagated power exceeds the level, the top-up power elsewhere
     field = N.whitening_noise(pred, level, np.random.default_rng(0), on_shortfall="flag")
-    assert field.shape == pred.shape[:-1] + (pred.shape[-2],)
+    M = pred.shape[-2]
+    assert field.shape == pred.shape[:-1] + (M,)
+    spectrum = np.abs(np.fft.rfft2(field)) ** 2
+    over = pred >= M ** 2 * level
+    assert over.any() and (~over).any()
+    assert spectrum[over].max() <= 1e-20 * spectrum.max()
+    fields = N.whitening_noise(np.broadcast_to(pred[0, 0], (400,) + pred.shape[-2:]), level,
+                               np.random.default_rng(1), on_shortfall="flag")
+    mean_power = (np.abs(np.fft.rfft2(fields)) ** 2).mean(axis=0)
+    topup = M ** 2 * level - pred[0, 0]
+    ok = topup > 0.05 * M ** 2 * level
+    # per mode an exponential variable (chi^2 with 2 dof, or 1 on the real modes): 400 draws
+    assert np.all(np.abs(mean_power[ok] / topup[ok] - 1) < 6 * np.sqrt(2 / 400)), \
+        np.abs(mean_power[ok] / topup[ok] - 1).max()
     cfg = N.NoiseConfig(kind="white", variance=level, whiten=True, realizations=1)
     images = np.zeros(pred.shape[:2] + (propagated["M"],) * 2)
     with pytest.raises(InputError, match="cannot whiten"):

@@ -154,9 +154,28 @@ def test_images_flux_noise_and_measurements(reference):
     for key in ("e1", "e2", "e1_corr", "R2", "sigma_e", "flag"):
         np.testing.assert_array_equal(m[key][:, :, 0], ds[key].values[3])
         np.testing.assert_array_equal(m[key][:, :, 1:], ds[f"{key}_noisy"].values[3])
-    # shear response: sheared orig/rot pairs move e_corr the right way (g1 = +0.02 vs g1 = -0.01)
-    de1 = (ds.e1_corr.sel(shear=0) - ds.e1_corr.sel(shear=2)).mean("rotation").values[ok]
-    assert np.median(de1) > 0
+    # shear response: the orig/rot-averaged change of e1_corr between g1 = +0.02 and g1 = -0.01 equals
+    # the shear-composition law applied to the galaxy's own e_corr at zero shear (kernel images at
+    # g = 0, measured): within 3% for the well-resolved galaxies (R2 > 0.3; measured 0.986-1.019;
+    # REGAUSS's own bias grows below)
+    from shera_dask.measurement.corrections import shear_compose
+
+    de1 = (ds.e1_corr.sel(shear=0) - ds.e1_corr.sel(shear=2)).mean("rotation").values
+    resolved = np.flatnonzero(ok & (ds.R2.min(("shear", "rotation")).values > 0.3))
+    assert len(resolved) >= 2      # galaxies 0 and 9
+    ratios = []
+    for g in resolved:
+        gal = open_catalog("bundled").galaxy(int(g))
+        zero = reconvolve(gal.image, gal.psf, cfg.target_psf(), jacobians([(0.0, 0.0)], BASE["rotations"]),
+                          pixel_scale=gal.pixel_scale, size=33)
+        m0 = measure_arrays(zero.images[0], psf)
+        pred = []
+        for s in (0, 2):
+            gg = np.array(BASE["shears"][s])
+            dist = 2 * gg / (1 + gg @ gg)             # the distortion of a shear g
+            pred.append(shear_compose(m0["e1_corr"], m0["e2_corr"], dist[0], dist[1])[0])
+        ratios.append(de1[g] / np.mean(pred[0] - pred[1]))
+    np.testing.assert_allclose(ratios, 1.0, atol=0.03)
 
 
 def test_deterministic_for_1_worker_and_another_batch_size(reference, tmp_path):

@@ -309,7 +309,7 @@ class RunConfig:
 
     def validate(self) -> None:
         """Run the checks owned by other modules; raise ConfigError on failure."""
-        self.target_psf()
+        self.psf_source()
         self.noise_config()
         self.cluster_config()
         if not math.isfinite(self.target.zeropoint):
@@ -326,9 +326,13 @@ class RunConfig:
         return RunConfig.from_dict(d)
 
     # ------------------------------------------------------------- objects
-    def target_psf(self):
-        """The :class:`shera_dask.psf.TargetPSF` of ``target.psf``."""
-        from .psf import target_psf_from_config
+    def psf_source(self):
+        """Where each galaxy's target PSF comes from (:func:`shera_dask.survey.psf_source_from_config`).
+
+        One global PSF (``kind`` stamp / gaussian / moffat / kolmogorov), one
+        stamp per galaxy (``per_galaxy``) or a drawn ``population``.
+        """
+        from .survey import psf_source_from_config
 
         spec = dict(self.target.psf)
         path = spec.get("path")
@@ -337,18 +341,37 @@ class RunConfig:
 
             spec["path"] = str(bundled_path(path[len(BUNDLED_PREFIX):]))
         try:
-            return target_psf_from_config(spec)
+            return psf_source_from_config(spec)
         except SheraError as exc:
-            raise ConfigError(f"config key 'target.psf': {exc}") from None
+            message = str(exc)
+            prefix = "config key 'target.psf"
+            raise ConfigError(message if message.startswith(prefix) else f"{prefix}': {message}") from None
+
+    def target_psf(self):
+        """The :class:`shera_dask.psf.TargetPSF` of a global ``target.psf`` (ConfigError for a per-galaxy kind)."""
+        source = self.psf_source()
+        if not source.shared:
+            raise ConfigError(f"config key 'target.psf': kind {self.target.psf.get('kind')!r} gives each galaxy "
+                              "its own PSF; there is no single target PSF")
+        return source.target
 
     def noise_config(self):
-        """The :class:`shera_dask.noise.NoiseConfig` of ``noise``."""
+        """The :class:`shera_dask.noise.NoiseConfig` of ``noise``.
+
+        Per-galaxy levels (``variance`` / ``sky`` given as a distribution or a
+        catalogue column, :func:`shera_dask.survey.split_noise`) are replaced
+        by a representative value here; :func:`shera_dask.survey.conditions_from_config`
+        gives each galaxy its own.
+        """
         from .noise import NoiseConfig
+        from .survey import split_noise
 
         try:
-            return NoiseConfig.from_dict(self.noise)
+            return NoiseConfig.from_dict(split_noise(self.noise)[0])
         except ConfigError as exc:
-            raise ConfigError(f"config key 'noise': {exc}") from None
+            message = str(exc)
+            raise ConfigError(message if message.startswith("config key") else
+                              f"config key 'noise': {message}") from None
 
     def cluster_config(self):
         """The :class:`shera_dask.cluster.ClusterConfig` of ``cluster``."""

@@ -21,6 +21,9 @@ measurements (``e1``, ``R2``...) galaxy, shear, rotation                     flo
 ``<name>_noisy``                 galaxy, shear, rotation, realization        float64
 ``band_limit_excess``,           galaxy, shear, rotation                     float64
 ``edge_ratio``
+``target_psf``                   galaxy, psf_y, psf_x                        float64
+``psf_fwhm, psf_e1, psf_e2``,    galaxy                                      float64
+``psf_sigma, sky_variance``
 ``mag, weight, noise_variance``  galaxy (catalogue columns)                  float64
 ``r_half, counts, ideal_size``,  galaxy (written by the batch)
 ``galaxy_flag``, ``completed``
@@ -28,7 +31,12 @@ measurements (``e1``, ``R2``...) galaxy, shear, rotation                     flo
 
 with coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
 ``shear`` with ``g1(shear)``, ``g2(shear)``, ``rotation`` (degrees),
-``realization``, ``y``, ``x``.  The measurement flag is uint32
+``realization``, ``y``, ``x``, ``psf_y``, ``psf_x``.  ``target_psf`` is the image of each
+galaxy's target PSF on the output grid (pixel included, sum 1), as used for the
+reconvolution and the measurement; ``psf_*`` are its adaptive moments (``psf_sigma``
+in pixels, ``psf_e1, psf_e2`` the distortion, ``psf_fwhm`` = 2.3548 psf_sigma x pixel
+scale in arcsec); ``sky_variance`` is the background variance per pixel the galaxy's
+noise had and its measurement assumed (0 without noise).  The measurement flag is uint32
 (:data:`shera_dask.moments.FLAGS`); ``galaxy_flag`` bits are listed in the
 root attribute ``galaxy_flag_bits``.
 """
@@ -52,6 +60,8 @@ MEASUREMENT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2"
                     "R2", "sigma_e", "snr", "flag")
 #: per-galaxy columns copied from the catalogue when the store is created
 CATALOG_COLUMNS = ("mag", "weight", "noise_variance")
+#: per-galaxy variables of the target PSF (its adaptive moments) and of the noise each galaxy was given
+PSF_VARIABLES = ("psf_fwhm", "psf_e1", "psf_e2", "psf_sigma", "sky_variance")
 #: root attribute marking a shera-dask store (and its layout version)
 STORE_MARKER = "shera_dask_store"
 LAYOUT_VERSION = 1
@@ -117,6 +127,9 @@ def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype
     out["edge_ratio"] = (img, np.dtype("float64"))
     out["propagated_noise_variance"] = (img, np.dtype("float64"))
     out["propagated_noise_power_max"] = (img, np.dtype("float64"))
+    out["target_psf"] = (("galaxy", "psf_y", "psf_x"), np.dtype("float64"))
+    for name in PSF_VARIABLES:
+        out[name] = (("galaxy",), np.dtype("float64"))
     out["r_half"] = (("galaxy",), np.dtype("float64"))
     out["counts"] = (("galaxy",), np.dtype("float64"))
     out["ideal_size"] = (("galaxy",), np.dtype("int32"))
@@ -141,7 +154,7 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
 
     g, s, r = layout.n_galaxies, len(layout.shears), len(layout.rotations)
     n, nr = layout.stamp_size, layout.realizations
-    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n}
+    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n, "psf_y": n, "psf_x": n}
     coords = {
         "galaxy": ("galaxy", np.asarray(layout.ids, np.int64)),
         "catalog_index": ("galaxy", np.asarray(
@@ -152,6 +165,8 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
         "rotation": ("rotation", np.asarray(layout.rotations, float)),
         "y": ("y", np.arange(n, dtype=np.int64)),
         "x": ("x", np.arange(n, dtype=np.int64)),
+        "psf_y": ("psf_y", np.arange(n, dtype=np.int64)),
+        "psf_x": ("psf_x", np.arange(n, dtype=np.int64)),
     }
     if nr > 0:
         coords["realization"] = ("realization", np.arange(nr, dtype=np.int64))
@@ -178,7 +193,7 @@ def _compressors(name: str, batch_names) -> list | None:
     """
     from zarr.codecs import BloscCodec
 
-    if name == "noiseless":
+    if name in ("noiseless", "target_psf"):  # a shared target PSF repeats in every galaxy: compresses away
         return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
     if name in batch_names:
         return []

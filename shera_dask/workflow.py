@@ -25,6 +25,7 @@ noised and measured on its own, from its own seeds.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -40,6 +41,7 @@ import numpy as np
 
 from .config import RunConfig
 from .errors import BandLimitError, ConfigError, DataError, InputError, SheraError
+from .survey import conditions_from_config
 
 #: bits of the per-galaxy ``galaxy_flag``
 GALAXY_FLAGS = {
@@ -144,11 +146,40 @@ def _setup(config_json: str):
     _tune_malloc()
 
     config = RunConfig.from_dict(json.loads(config_json), check=False)
-    target = config.target_psf()
-    noise = config.noise_config()
+    conditions = conditions_from_config(config)
     jac = jacobians(np.asarray(config.shears, float), np.asarray(config.rotations, float))
-    psf_image = target.image(config.target.stamp_size)
-    return config, target, noise, jac, psf_image
+    shared = None
+    if conditions.psf.shared:
+        # one PSF for the run: its image and moments once per process, its kernel plans reused
+        target = conditions.psf.target
+        psf_image = target.image(config.target.stamp_size)
+        shared = (target, psf_image, psf_moments(psf_image, target.scale))
+    return config, conditions, jac, shared
+
+
+def psf_moments(psf_image: np.ndarray, scale: float) -> dict:
+    """Adaptive moments of a target PSF image: the store's ``psf_fwhm, psf_e1, psf_e2, psf_sigma``.
+
+    Parameters
+    ----------
+    psf_image : ndarray (N, N)
+        The PSF as used for the measurement (pixel included).
+    scale : float
+        Its pixel scale, arcsec/pixel.
+
+    Returns
+    -------
+    dict of float
+        ``psf_sigma`` = det(M)^(1/4) in pixels, ``psf_e1, psf_e2`` the distortion,
+        ``psf_fwhm`` = 2 sqrt(2 ln 2) psf_sigma * scale in arcsec (the FWHM of the
+        Gaussian with those moments); NaN where the moments fail.
+    """
+    from .moments import measure_arrays
+
+    m = measure_arrays(psf_image[None], psf_image, sky_variance=0.0)
+    sigma = float(m["sigma"][0])
+    return {"psf_sigma": sigma, "psf_e1": float(m["e1"][0]), "psf_e2": float(m["e2"][0]),
+            "psf_fwhm": sigma * 2.0 * math.sqrt(2.0 * math.log(2.0)) * float(scale)}
 
 
 @functools.lru_cache(maxsize=1)
@@ -281,7 +312,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
 
 
 def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
-    from .store import MEASUREMENT_KEYS
+    from .store import MEASUREMENT_KEYS, PSF_VARIABLES
 
     S, R, N = len(config.shears), len(config.rotations), config.target.stamp_size
     arrays = {"noiseless": np.full((n, S, R, N, N), np.nan, np.float32)}
@@ -295,6 +326,9 @@ def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
         arrays["noisy"] = np.full((n, S, R, realizations, N, N), np.nan, np.float32)
     for key in ("band_limit_excess", "edge_ratio", *PROPAGATED_NOISE):
         arrays[key] = np.full((n, S, R), np.nan)
+    arrays["target_psf"] = np.full((n, N, N), np.nan)
+    for key in PSF_VARIABLES:
+        arrays[key] = np.full(n, np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
     arrays["ideal_size"] = np.zeros(n, np.int32)
@@ -320,18 +354,38 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
 
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
-    config, target, noise, jac, psf_image = _setup(config_json)
+    config, conditions, jac, shared = _setup(config_json)
     catalog = _catalog(config.catalog)
     rows = run_rows(config, len(catalog))[start:stop]
     n = stop - start
-    nr = noise.realizations if noise.kind != "none" else 0
+    nr = conditions.noise.realizations if conditions.noise.kind != "none" else 0
     arrays = _empty_batch(config, n, nr)
     errors = []
+    given = conditions.for_batch(catalog, rows, np.arange(start, stop))
     for k, (galaxy, message) in enumerate(_read_galaxies(catalog, rows)):
         if galaxy is None:
             arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
             errors.append((int(catalog.ids[rows[k]]), message))
             continue
+        target, noise = given[k].target, given[k].noise
+        if target is None:
+            arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
+            errors.append((galaxy.ident, given[k].error))
+            continue
+        if shared is not None:
+            psf_image, psf_m = shared[1], shared[2]
+        else:
+            psf_image = target.image(config.target.stamp_size)
+            psf_m = psf_moments(psf_image, target.scale)
+        arrays["target_psf"][k] = psf_image
+        for key, value in psf_m.items():
+            arrays[key][k] = value
+        if noise is None:  # an invalid per-galaxy noise level: noiseless images and their measurements only
+            arrays["galaxy_flag"][k] |= GALAXY_FLAGS["NOISE_ERROR"]
+            errors.append((galaxy.ident, given[k].error))
+            noise = dataclasses.replace(conditions.noise, kind="none", realizations=0, whiten=False)
+        else:
+            arrays["sky_variance"][k] = noise.pixel_variance
         try:
             res = _simulate_galaxy(galaxy, config, target, noise, jac, psf_image)
         except (InputError, BandLimitError, DataError) as exc:
@@ -343,7 +397,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             last = traceback.extract_tb(exc.__traceback__)[-1]
             errors.append((galaxy.ident, f"{type(exc).__name__}: {exc} ({Path(last.filename).name}:{last.lineno})"))
             continue
-        arrays["galaxy_flag"][k] = res["flag"]
+        arrays["galaxy_flag"][k] |= res["flag"]
         for key in ("r_half", "counts", "ideal_size"):
             arrays[key][k] = res[key]
         arrays["band_limit_excess"][k] = res["band_limit_excess"]
@@ -357,9 +411,9 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         for key in MEASUREMENT_KEYS:
             value = np.asarray(res["m"][key])
             arrays[key][k] = value[:, :, 0]
-            if nr:
+            if nr and value.shape[2] > 1:
                 arrays[f"{key}_noisy"][k] = value[:, :, 1:]
-        if nr:
+        if nr and res["noisy"] is not None:
             arrays["noisy"][k] = res["noisy"]
     write_region(store_path, start, arrays)
     return {
@@ -488,25 +542,37 @@ def _layout(config: RunConfig, catalog, noise):
     )
 
 
-def _root_attrs(config: RunConfig, target, noise, psf_image) -> dict:
-    from .moments import measure_arrays
-
-    psf_m = measure_arrays(psf_image[None], psf_image, sky_variance=0.0)
-    return {
+def _root_attrs(config: RunConfig, conditions) -> dict:
+    attrs = {
         "config": config.to_json(),
         "versions": package_versions(),
         "seed": config.seed,
         "title": "shera-dask reconvolved COSMOS galaxies and their shape measurements",
-        "target_psf": json.dumps(target.describe(), default=str),
-        "pixel_scale": target.scale,
-        "psf_sigma": float(psf_m["sigma"][0]),
-        "psf_e1": float(psf_m["e1"][0]),
-        "psf_e2": float(psf_m["e2"][0]),
-        "measurement_sky_variance": noise.pixel_variance,
+        "target_psf": json.dumps(conditions.psf.describe(), default=str),
+        "pixel_scale": conditions.psf.scale,
         "galaxy_flag_bits": json.dumps(GALAXY_FLAGS),
         "image_flag_not_simulated": NOT_SIMULATED,
         "noise_seeding": "numpy.random.SeedSequence((seed, galaxy, shear * n_rotation + rotation, realization))",
+        "per_galaxy_psf": not conditions.psf.shared,
+        "per_galaxy_noise": sorted(conditions.levels),
     }
+    if conditions.psf.shared:  # one PSF: its moments also as attributes (the variables hold them per galaxy)
+        target = conditions.psf.target
+        attrs.update({k: v for k, v in psf_moments(target.image(config.target.stamp_size), target.scale).items()
+                      if k != "psf_fwhm"})
+    else:
+        from .survey import PSF_STREAM
+
+        attrs["psf_seeding"] = (f"parameter p of a population PSF: numpy.random.SeedSequence((seed, galaxy, "
+                                f"{PSF_STREAM}, p)), p = index in (fwhm, g1, g2, beta)")
+    if not conditions.levels:
+        attrs["measurement_sky_variance"] = conditions.noise.pixel_variance
+    else:
+        from .survey import NOISE_LEVEL_STREAM
+
+        attrs["noise_level_seeding"] = (f"per-galaxy noise level p: numpy.random.SeedSequence((seed, galaxy, "
+                                        f"{NOISE_LEVEL_STREAM}, p)), p = index in (variance, sky)")
+    return attrs
 
 
 def _check_resume(path, config: RunConfig) -> None:
@@ -582,16 +648,15 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     store_path = str(Path(config.out).expanduser().resolve())
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
     catalog = open_catalog(config.catalog)
-    target = config.target_psf()
-    noise = config.noise_config()
-    layout = _layout(config, catalog, noise)
+    conditions = conditions_from_config(config)
+    layout = _layout(config, catalog, conditions.noise)
     if layout.n_galaxies == 0:
         raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+    conditions.check(catalog, layout.catalog_index)
     if action == "resume":
         _check_resume(store_path, config)
     else:
-        psf_image = target.image(config.target.stamp_size)
-        create_store(store_path, layout, _root_attrs(config, target, noise, psf_image))
+        create_store(store_path, layout, _root_attrs(config, conditions))
     batches = layout.batches()
     done = completed_mask(store_path)
     todo = [b for b in batches if not done[b[0]:b[1]].all()]

@@ -86,7 +86,8 @@ def test_summary_and_store_query_like_a_user(reference):
     assert cfg.out in text and "xr.open_zarr" in text
 
     ds = xr.open_zarr(cfg.out)  # consolidated metadata: nothing but xarray needed
-    assert dict(ds.sizes) == {"galaxy": 10, "shear": 3, "rotation": 2, "realization": 2, "y": 33, "x": 33}
+    assert dict(ds.sizes) == {"galaxy": 10, "shear": 3, "rotation": 2, "realization": 2, "y": 33, "x": 33,
+                              "psf_y": 33, "psf_x": 33}
     assert bool(ds.completed.all())
     from shera_dask.catalog import open_catalog
 
@@ -104,6 +105,10 @@ def test_summary_and_store_query_like_a_user(reference):
     assert json.loads(ds.attrs["config"]) == cfg.to_dict()
     assert ds.attrs["seed"] == 5 and "numpy" in ds.attrs["versions"]
     assert ds.attrs["psf_sigma"] > 0 and abs(ds.attrs["psf_e1"]) < 1e-6
+    # what each galaxy was given: the one global PSF, its moments, the noise level
+    np.testing.assert_array_equal(ds.target_psf.values, np.broadcast_to(cfg.target_psf().image(33), (10, 33, 33)))
+    np.testing.assert_array_equal(ds.psf_sigma.values, np.full(10, ds.attrs["psf_sigma"]))
+    np.testing.assert_array_equal(ds.sky_variance.values, np.full(10, cfg.noise_config().pixel_variance))
     # flags are consistent with the per-image diagnostics they summarise
     flags = ds.galaxy_flag.values
     edge = (ds.edge_ratio.max(("shear", "rotation")) > 0.01).values

@@ -1,0 +1,502 @@
+"""Per-galaxy observing conditions: the target PSF and the noise level each galaxy is seen with.
+
+A survey does not observe every galaxy through the same PSF and sky.  The run
+configuration's ``target.psf`` may therefore name, besides one global PSF
+(:func:`shera_dask.psf.target_psf_from_config`):
+
+* ``{kind: per_galaxy, path: FILE, scale: S[, bias: B]}`` -- one PSF stamp per
+  galaxy from a FITS file: a cube ``(n, ny, nx)`` in catalogue row order, or one
+  image HDU per galaxy carrying an ``IDENT`` keyword (matched to the catalogue);
+* ``{kind: population, profile: kolmogorov|moffat|gaussian, scale: S, fwhm: ...,
+  g1: ..., g2: ..., beta: ...}`` -- an analytic PSF whose parameters are numbers
+  or distributions (``{uniform: [a, b]}``, ``{normal: [mu, sigma]}``) drawn per
+  galaxy.
+
+and ``noise.variance`` / ``noise.sky`` may be a distribution or the name of a
+numeric catalogue column (:attr:`shera_dask.catalog.Catalog.table`).
+
+Every draw for galaxy ``IDENT`` comes from
+``SeedSequence((seed, IDENT, stream, slot))`` (:func:`shera_dask.noise.rng_for`)
+with a stream of its own (:data:`PSF_STREAM`, :data:`NOISE_LEVEL_STREAM`) and
+one slot per parameter, so a galaxy's conditions depend on neither the batch
+nor the worker that simulates it, nor on which other parameters are drawn.
+
+This module is orchestration-free: it builds :class:`~shera_dask.psf.TargetPSF`
+objects and :class:`~shera_dask.noise.NoiseConfig` values; the workflow asks
+it for a batch's conditions (:meth:`Conditions.for_batch`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, DataError, InputError
+
+#: the ``variant`` sentinel of :func:`shera_dask.noise.rng_for` for per-galaxy PSF parameters
+PSF_STREAM = 2 ** 31 + 16
+#: the ``variant`` sentinel for per-galaxy noise levels
+NOISE_LEVEL_STREAM = 2 ** 31 + 17
+#: PSF kinds with one PSF per galaxy
+PER_GALAXY_KINDS = ("per_galaxy", "population")
+#: population parameters, in their fixed draw slots (adding one never changes another's draws)
+POPULATION_PARAMETERS = ("fwhm", "g1", "g2", "beta")
+#: noise keys that may vary per galaxy, in their draw slots
+NOISE_LEVEL_KEYS = ("variance", "sky")
+DISTRIBUTIONS = ("uniform", "normal")
+
+
+# ------------------------------------------------------------------ distributions
+
+@dataclass(frozen=True)
+class Distribution:
+    """A per-galaxy value: a constant, a random distribution or a catalogue column.
+
+    Attributes
+    ----------
+    kind : {"fixed", "uniform", "normal", "column"}
+    params : tuple
+        ``(value,)``, ``(low, high)``, ``(mean, sigma)`` or ``(column_name,)``.
+    """
+
+    kind: str
+    params: tuple
+
+    @property
+    def varies(self) -> bool:
+        """Whether galaxies can get different values."""
+        return self.kind != "fixed" and not (self.kind == "uniform" and self.params[0] == self.params[1]) \
+            and not (self.kind == "normal" and self.params[1] == 0)
+
+    @property
+    def typical(self) -> float:
+        """A representative value (for validating the rest of a section): fixed value, mid-range, mean; NaN for a column."""
+        if self.kind == "fixed":
+            return self.params[0]
+        if self.kind == "uniform":
+            return 0.5 * (self.params[0] + self.params[1])
+        if self.kind == "normal":
+            return self.params[0]
+        return math.nan
+
+    def value(self, seed: int, ident: int, stream: int, slot: int, column_value: float = math.nan) -> float:
+        """The value for one galaxy (``column_value``: its row of the named column)."""
+        if self.kind == "fixed":
+            return self.params[0]
+        if self.kind == "column":
+            return float(column_value)
+        from .noise import rng_for
+
+        rng = rng_for(seed, ident, stream, slot)
+        if self.kind == "uniform":
+            return float(rng.uniform(self.params[0], self.params[1]))
+        return float(rng.normal(self.params[0], self.params[1]))
+
+    def to_config(self):
+        """The configuration form (inverse of :func:`distribution_from_config`)."""
+        if self.kind == "fixed":
+            return self.params[0]
+        if self.kind == "column":
+            return self.params[0]
+        return {self.kind: list(self.params)}
+
+
+def distribution_from_config(key: str, value: Any, *, columns: bool = False) -> Distribution:
+    """Parse a number, ``{uniform: [a, b]}``, ``{normal: [mu, sigma]}`` (or, with ``columns``, a column name).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` for anything else, a non-finite bound, ``b < a`` or ``sigma < 0``.
+    """
+    def bad(why):
+        raise ConfigError(f"config key '{key}': {why}, got {value!r}")
+
+    if isinstance(value, bool):
+        bad("must be a number or a distribution")
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        if not math.isfinite(value):
+            bad("must be finite")
+        return Distribution("fixed", (float(value),))
+    if isinstance(value, str):
+        if not columns:
+            bad("must be a number or a distribution such as {uniform: [0.6, 0.9]}")
+        return Distribution("column", (value,))
+    if isinstance(value, dict):
+        if len(value) != 1 or next(iter(value)) not in DISTRIBUTIONS:
+            bad(f"a distribution is one of {{uniform: [low, high]}}, {{normal: [mean, sigma]}}")
+        kind, params = next(iter(value.items()))
+        if (not isinstance(params, (list, tuple)) or len(params) != 2
+                or any(isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) for p in params)):
+            bad(f"{kind} needs two finite numbers")
+        a, b = float(params[0]), float(params[1])
+        if kind == "uniform" and b < a:
+            bad("uniform [low, high] needs low <= high")
+        if kind == "normal" and b < 0:
+            bad("normal [mean, sigma] needs sigma >= 0")
+        return Distribution(kind, (a, b))
+    what = "a number, a distribution" + (" or a catalogue column name" if columns else "")
+    bad(f"must be {what}")
+
+
+# ------------------------------------------------------------------ target PSFs
+
+class PSFSource:
+    """Where each galaxy's target PSF comes from.
+
+    Attributes
+    ----------
+    scale : float
+        Target pixel scale, arcsec/pixel (the same for every galaxy).
+    shared : bool
+        One PSF object for every galaxy (the kernel's frequency plans are then reused).
+    """
+
+    scale: float
+    shared: bool = False
+
+    def check(self, catalog, rows) -> None:
+        """Raise ConfigError before any work when the source cannot serve these catalogue rows."""
+
+    def psfs(self, catalog, rows, positions, seed: int) -> list:
+        """The target PSF of each galaxy: a list of TargetPSF, or of InputError for a galaxy without one."""
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        raise NotImplementedError
+
+
+@dataclass(eq=False)
+class SharedPSF(PSFSource):
+    """One target PSF for the whole run."""
+
+    target: Any
+
+    shared = True
+
+    @property
+    def scale(self) -> float:
+        return self.target.scale
+
+    def psfs(self, catalog, rows, positions, seed):
+        return [self.target] * len(rows)
+
+    def describe(self) -> dict:
+        return self.target.describe()
+
+
+@dataclass(eq=False)
+class PopulationPSF(PSFSource):
+    """An analytic profile with parameters drawn per galaxy from (seed, IDENT)."""
+
+    profile: str
+    scale: float
+    params: dict  # name -> Distribution
+
+    def psf_for(self, ident: int, seed: int):
+        """The target PSF of galaxy ``ident`` (InputError for an impossible draw, e.g. fwhm <= 0)."""
+        from .psf import _ANALYTIC
+
+        values = {name: dist.value(seed, int(ident), PSF_STREAM, POPULATION_PARAMETERS.index(name))
+                  for name, dist in self.params.items()}
+        return _ANALYTIC[self.profile](scale=self.scale, **values)
+
+    def psfs(self, catalog, rows, positions, seed):
+        out = []
+        for row in rows:
+            try:
+                out.append(self.psf_for(int(catalog.ids[row]), seed))
+            except InputError as exc:
+                out.append(InputError(f"population target PSF: {exc}"))
+        return out
+
+    def describe(self) -> dict:
+        return {"kind": "population", "profile": self.profile, "scale": self.scale,
+                **{name: dist.to_config() for name, dist in self.params.items()}}
+
+
+@dataclass(eq=False)
+class PerGalaxyPSF(PSFSource):
+    """One PSF stamp per galaxy from a FITS file (cube in catalogue order, or HDUs with IDENT)."""
+
+    path: str
+    scale: float
+    bias: float = 0.0
+
+    def _index(self):
+        return _psf_file_index(self.path, Path(self.path).stat().st_mtime_ns)
+
+    def check(self, catalog, rows) -> None:
+        self._lookup(catalog, rows, np.arange(len(rows)))
+
+    def _lookup(self, catalog, rows, positions):
+        """For each galaxy, (HDU, plane) of its stamp (plane None: a 2-D HDU)."""
+        try:
+            index = self._index()
+        except OSError as exc:
+            raise ConfigError(f"config key 'target.psf': cannot read per-galaxy PSF file {self.path!r}: {exc}") from None
+        rows = np.asarray(rows, np.int64)
+        if index["kind"] == "cube":
+            n = index["planes"]
+            if n == len(catalog):
+                return [(index["hdu"], int(r)) for r in rows]
+            if n == len(rows) and np.array_equal(rows, np.arange(len(rows))):
+                return [(index["hdu"], int(p)) for p in positions]
+            raise ConfigError(f"config key 'target.psf': per-galaxy PSF cube {self.path!r} has {n} planes, "
+                              f"but the catalogue has {len(catalog)} galaxies (one plane per catalogue row)")
+        by_ident = index["idents"]
+        ids = catalog.ids[rows]
+        missing = [int(i) for i in ids if int(i) not in by_ident]
+        if missing:
+            raise ConfigError(f"config key 'target.psf': per-galaxy PSF file {self.path!r} has no HDU with IDENT "
+                              f"{missing[0]}" + (f" (nor for {len(missing) - 1} more galaxies)" if len(missing) > 1
+                                                 else ""))
+        known = set(int(i) for i in catalog.ids)
+        stray = [i for i in by_ident if i not in known]
+        if stray:
+            raise ConfigError(f"config key 'target.psf': per-galaxy PSF file {self.path!r} has an HDU with IDENT "
+                              f"{stray[0]}, which is not in the catalogue")
+        return [(by_ident[int(i)], None) for i in ids]
+
+    def psfs(self, catalog, rows, positions, seed):
+        from astropy.io import fits
+
+        from .psf import StampPSF
+
+        where = self._lookup(catalog, rows, positions)
+        out = []
+        with fits.open(self.path, memmap=True) as hdul:
+            for hdu, plane in where:
+                name = f"{self.path}[{hdu}]" + (f"[{plane}]" if plane is not None else "")
+                try:
+                    data = hdul[hdu].data if plane is None else hdul[hdu].section[plane]
+                    out.append(StampPSF(np.array(data, dtype=np.float64), self.scale, bias=self.bias, name=name))
+                except InputError as exc:
+                    out.append(exc)
+        return out
+
+    def describe(self) -> dict:
+        return {"kind": "per_galaxy", "path": self.path, "scale": self.scale, "bias": self.bias}
+
+
+@functools.lru_cache(maxsize=8)
+def _psf_file_index(path: str, mtime_ns: int) -> dict:
+    """What a per-galaxy PSF file holds: ``{kind: cube, hdu, planes}`` or ``{kind: ident, idents: {IDENT: hdu}}``."""
+    from astropy.io import fits
+
+    try:
+        hdul = fits.open(path, memmap=True)
+    except OSError:
+        raise
+    except Exception as exc:  # astropy raises several types for a file that is not FITS
+        raise OSError(f"not a FITS file ({exc})") from None
+    with hdul:
+        images = [(i, h) for i, h in enumerate(hdul) if h.is_image and h.header.get("NAXIS", 0) > 0]
+        cubes = [(i, h) for i, h in images if h.header["NAXIS"] == 3]
+        if cubes:
+            if len(images) != 1:
+                raise DataError(f"per-galaxy PSF file {path!r}: a cube must be its only image HDU")
+            i, h = cubes[0]
+            return {"kind": "cube", "hdu": i, "planes": int(h.header["NAXIS3"])}
+        idents: dict = {}
+        for i, h in images:
+            if h.header["NAXIS"] != 2:
+                raise DataError(f"per-galaxy PSF file {path!r}: HDU {i} is neither a 2-D stamp nor a cube")
+            if "IDENT" not in h.header:
+                raise DataError(f"per-galaxy PSF file {path!r}: HDU {i} has no IDENT keyword (needed to "
+                                "match its stamp to a galaxy; or give a cube in catalogue order)")
+            ident = int(h.header["IDENT"])
+            if ident in idents:
+                raise DataError(f"per-galaxy PSF file {path!r}: IDENT {ident} appears in HDUs {idents[ident]} and {i}")
+            idents[ident] = i
+        if not idents:
+            raise DataError(f"per-galaxy PSF file {path!r} holds no image")
+        return {"kind": "ident", "idents": idents}
+
+
+def psf_source_from_config(spec: dict) -> PSFSource:
+    """Build the PSF source of a ``target.psf`` mapping (global, per_galaxy or population).
+
+    Raises
+    ------
+    ConfigError
+        For an invalid specification (checks needing the catalogue are in :meth:`PSFSource.check`).
+    """
+    from .psf import _ANALYTIC, target_psf_from_config
+
+    spec = dict(spec)
+    kind = str(spec.get("kind", "")).lower()
+    if kind not in PER_GALAXY_KINDS:
+        return SharedPSF(target_psf_from_config(spec))
+    spec.pop("kind")
+    try:
+        scale = float(spec.pop("scale"))
+    except KeyError:
+        raise ConfigError(f"target PSF ({kind}): 'scale' (target pixel scale in arcsec/pixel) is required") from None
+    except (TypeError, ValueError):
+        raise ConfigError(f"target PSF ({kind}): 'scale' must be a number (arcsec/pixel)") from None
+    if not (scale > 0 and math.isfinite(scale)):
+        raise ConfigError(f"target PSF ({kind}): 'scale' must be positive, got {scale}")
+    if kind == "per_galaxy":
+        if "path" not in spec:
+            raise ConfigError("target PSF of kind 'per_galaxy' needs a 'path' (FITS cube or HDUs with IDENT)")
+        path = str(spec.pop("path"))
+        bias = spec.pop("bias", 0.0)
+        if isinstance(bias, bool) or not isinstance(bias, (int, float)):
+            raise ConfigError(f"target PSF (per_galaxy): 'bias' must be a number, got {bias!r}")
+        if spec:
+            raise ConfigError(f"target PSF (per_galaxy): unknown keys {sorted(spec)}")
+        if not Path(path).is_file():
+            raise ConfigError(f"target PSF (per_galaxy): file {path!r} not found")
+        source = PerGalaxyPSF(path, scale, float(bias))
+        try:
+            source._index()
+        except (OSError, DataError) as exc:
+            raise ConfigError(f"target PSF (per_galaxy): {exc}") from None
+        return source
+    profile = str(spec.pop("profile", "")).lower()
+    if profile not in _ANALYTIC:
+        raise ConfigError(f"target PSF (population): 'profile' must be one of {', '.join(_ANALYTIC)}, "
+                          f"got {profile!r}")
+    allowed = [p for p in POPULATION_PARAMETERS if p != "beta" or profile == "moffat"]
+    unknown = sorted(set(spec) - set(allowed))
+    if unknown:
+        raise ConfigError(f"target PSF (population, {profile}): unknown keys {unknown}; allowed: {', '.join(allowed)}")
+    if "fwhm" not in spec:
+        raise ConfigError("target PSF (population): 'fwhm' (a number or a distribution, arcsec) is required")
+    params = {name: distribution_from_config(f"target.psf.{name}", spec[name]) for name in allowed if name in spec}
+    source = PopulationPSF(profile, scale, params)
+    # the typical member must be a valid PSF (a uniform range must be, at both ends)
+    corners = [{n: d.typical for n, d in params.items()}]
+    for name, dist in params.items():
+        if dist.kind == "uniform":
+            corners += [{**corners[0], name: bound} for bound in dist.params]
+    for values in corners:
+        try:
+            _ANALYTIC[profile](scale=scale, **values)
+        except InputError as exc:
+            raise ConfigError(f"target PSF (population): {exc}") from None
+    return source
+
+
+# ------------------------------------------------------------------ noise levels
+
+def split_noise(noise: dict | None) -> tuple[dict | None, dict]:
+    """Separate the per-galaxy noise levels from the rest of a ``noise:`` section.
+
+    Returns
+    -------
+    base : dict or None
+        The section with each per-galaxy level replaced by a representative
+        number (what :class:`shera_dask.noise.NoiseConfig` validates).
+    levels : dict
+        ``{"variance" | "sky": Distribution}`` of the levels that are not plain numbers.
+    """
+    if not isinstance(noise, dict):
+        return noise, {}
+    base, levels = dict(noise), {}
+    for key in NOISE_LEVEL_KEYS:
+        value = base.get(key)
+        if isinstance(value, (dict, str)) and not _is_number_string(value):
+            dist = distribution_from_config(f"noise.{key}", value, columns=True)
+            levels[key] = dist
+            typical = dist.typical
+            base[key] = typical if math.isfinite(typical) and typical > 0 else 1.0
+    return base, levels
+
+
+def _is_number_string(value) -> bool:
+    if not isinstance(value, str):
+        return False
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+# ------------------------------------------------------------------ the run's conditions
+
+@dataclass(frozen=True)
+class GalaxyConditions:
+    """What one galaxy is observed with.
+
+    Attributes
+    ----------
+    target : TargetPSF or None
+        Its target PSF (None when it has none: ``error`` says why).
+    noise : NoiseConfig or None
+        Its noise model (None when its level is invalid: ``error`` says why).
+    error : str or None
+    """
+
+    target: Any
+    noise: Any
+    error: str | None = None
+
+
+@dataclass(eq=False)
+class Conditions:
+    """The observing conditions of a run: the PSF source and the noise model with its per-galaxy levels."""
+
+    psf: PSFSource
+    noise: Any              # NoiseConfig of the representative levels
+    levels: dict            # key -> Distribution
+    seed: int
+
+    @property
+    def shared(self) -> bool:
+        """One PSF and one noise model for every galaxy."""
+        return self.psf.shared and not self.levels
+
+    def check(self, catalog, rows) -> None:
+        """Every check that needs the catalogue (ConfigError before any work starts)."""
+        self.psf.check(catalog, rows)
+        for key, dist in self.levels.items():
+            if dist.kind == "column":
+                column = catalog.table.get(dist.params[0])
+                numeric = [k for k, v in catalog.table.items() if np.asarray(v).dtype.kind in "fiu" and k != "ident"]
+                if column is None or np.asarray(column).dtype.kind not in "fiu":
+                    raise ConfigError(f"config key 'noise.{key}': {dist.params[0]!r} is not a numeric catalogue "
+                                      f"column; the catalogue has {', '.join(numeric)}")
+
+    def for_batch(self, catalog, rows, positions) -> list[GalaxyConditions]:
+        """The conditions of each galaxy of a batch (catalogue ``rows``, run ``positions``)."""
+        psfs = self.psf.psfs(catalog, rows, positions, self.seed)
+        out = []
+        for row, target in zip(rows, psfs):
+            error = None
+            if isinstance(target, Exception):
+                error, target = str(target), None
+            noise = self.noise
+            if self.levels:
+                noise, noise_error = self.noise_for(catalog, int(row))
+                error = error or noise_error
+            out.append(GalaxyConditions(target, noise, error))
+        return out
+
+    def noise_for(self, catalog, row: int):
+        """(NoiseConfig, None) of one galaxy, or (None, message) when its drawn level is invalid."""
+        ident = int(catalog.ids[row])
+        values = {}
+        for key, dist in self.levels.items():
+            column_value = float(catalog.table[dist.params[0]][row]) if dist.kind == "column" else math.nan
+            values[key] = dist.value(self.seed, ident, NOISE_LEVEL_STREAM, NOISE_LEVEL_KEYS.index(key), column_value)
+        try:
+            return dataclasses.replace(self.noise, **values), None
+        except ConfigError as exc:
+            return None, f"per-galaxy noise level: {exc}"
+
+
+def conditions_from_config(config) -> Conditions:
+    """The :class:`Conditions` of a :class:`shera_dask.config.RunConfig`."""
+    from .noise import NoiseConfig
+
+    base, levels = split_noise(config.noise)
+    return Conditions(config.psf_source(), NoiseConfig.from_dict(base), levels, int(config.seed))

@@ -403,22 +403,13 @@ def split_noise(noise: dict | None) -> tuple[dict | None, dict]:
     base, levels = dict(noise), {}
     for key in NOISE_LEVEL_KEYS:
         value = base.get(key)
-        if isinstance(value, (dict, str)) and not _is_number_string(value):
+        # a column is named by an identifier; any other string is left to NoiseConfig's number check
+        if isinstance(value, dict) or (isinstance(value, str) and value.isidentifier()):
             dist = distribution_from_config(f"noise.{key}", value, columns=True)
             levels[key] = dist
             typical = dist.typical
             base[key] = typical if math.isfinite(typical) and typical > 0 else 1.0
     return base, levels
-
-
-def _is_number_string(value) -> bool:
-    if not isinstance(value, str):
-        return False
-    try:
-        float(value)
-    except ValueError:
-        return False
-    return True
 
 
 # ------------------------------------------------------------------ the run's conditions

@@ -129,13 +129,10 @@ def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype
     out["edge_ratio"] = (img, np.dtype("float64"))
     out["propagated_noise_variance"] = (img, np.dtype("float64"))
     out["propagated_noise_power_max"] = (img, np.dtype("float64"))
-<<<<<<< HEAD
+    out["symmetrized_noise_variance"] = (img, np.dtype("float64"))
     out["target_psf"] = (("galaxy", "psf_y", "psf_x"), np.dtype("float64"))
     for name in PSF_VARIABLES:
         out[name] = (("galaxy",), np.dtype("float64"))
-=======
-    out["symmetrized_noise_variance"] = (img, np.dtype("float64"))
->>>>>>> main
     out["r_half"] = (("galaxy",), np.dtype("float64"))
     out["counts"] = (("galaxy",), np.dtype("float64"))
     out["ideal_size"] = (("galaxy",), np.dtype("int32"))

@@ -24,7 +24,9 @@ raises :class:`~shera_dask.errors.ConfigError` with a message naming the bad
 key and value.
 
 Sections owned by other modules are validated by them: ``target.psf`` by
-:func:`shera_dask.psf.target_psf_from_config`, ``noise`` by
+:func:`shera_dask.survey.psf_source_from_config` (a global PSF by
+:func:`shera_dask.psf.target_psf_from_config`), per-galaxy noise levels by
+:func:`shera_dask.survey.split_noise`, ``noise`` by
 :class:`shera_dask.noise.NoiseConfig`, ``cluster`` by
 :class:`shera_dask.cluster.ClusterConfig`.
 """
@@ -167,8 +169,10 @@ class TargetConfig:
     Attributes
     ----------
     psf : dict
-        Target PSF specification for :func:`shera_dask.psf.target_psf_from_config`
-        (``kind`` stamp / gaussian / moffat / kolmogorov, ``scale`` in arcsec/pixel, ...).
+        Target PSF specification: one global PSF for :func:`shera_dask.psf.target_psf_from_config`
+        (``kind`` stamp / gaussian / moffat / kolmogorov, ``scale`` in arcsec/pixel, ``g1, g2``
+        PSF shear, ...) or one per galaxy for :func:`shera_dask.survey.psf_source_from_config`
+        (``kind`` per_galaxy / population).
     zeropoint : float
         Magnitude of one output count: a galaxy of target-band magnitude ``m``
         gets ``10**(-0.4 (m - zeropoint))`` counts in total.

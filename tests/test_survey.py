@@ -270,3 +270,21 @@ def test_a_global_psf_is_one_object_and_one_image_per_process():
     assert all(c.target is target for c in given) and conditions.shared
     assert moments["psf_e1"] > 0.03 and abs(moments["psf_e2"]) < 1e-6
     assert workflow._setup(cfg.to_json())[3] is shared
+
+
+def test_bundled_survey_workflow_draws_lsst_hsc_like_conditions():
+    from shera_dask.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "workflows" / "survey.yaml")
+    cat = open_catalog(cfg.catalog)
+    rows = np.arange(len(cat))
+    cond = survey.conditions_from_config(cfg)
+    cond.check(cat, rows)
+    given = cond.for_batch(cat, rows, rows)
+    fwhm = np.array([c.target.fwhm for c in given])
+    assert fwhm.min() >= 0.55 and fwhm.max() <= 0.9 and fwhm.std() > 0.07
+    e1 = np.array([m for m in shera_dask.measure(np.array([c.target.image(41) for c in given[:40]]),
+                                                 KolmogorovPSF(0.7, 0.2).image(41)).e1.values])
+    assert 0.01 < e1.std() < 0.04  # PSF distortions of a few per cent
+    var = np.array([c.noise.variance for c in given])
+    assert var.min() >= 0.4 and var.max() <= 0.65 and cond.noise.kind == "white"

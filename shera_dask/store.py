@@ -30,7 +30,9 @@ measurements (``e1``, ``R2``...) galaxy, shear, rotation                     flo
 ``galaxy_flag``, ``completed``
 ===============================  ==========================================  =========
 
-with coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
+(``noisy`` only with the run's ``store: {images: all}``, the default; ``noiseless`` also
+with ``images: noiseless``; with ``images: none`` neither: measurements only), with
+coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
 ``shear`` with ``g1(shear)``, ``g2(shear)``, ``rotation`` (degrees),
 ``realization``, ``y``, ``x``, ``psf_y``, ``psf_x``.  ``target_psf`` is the image of each
 galaxy's target PSF on the output grid (pixel included, sum 1), as used for the
@@ -90,6 +92,9 @@ class StoreLayout:
         Per-galaxy catalogue columns (:data:`CATALOG_COLUMNS`).
     catalog_index : ndarray (G,) int64
         Row of each galaxy in its catalogue.
+    images : {"all", "noiseless", "none"}
+        Which image arrays the store has (``store.images`` of the run): ``noiseless`` and
+        ``noisy``, only ``noiseless``, or none (measurements and records only).
     """
 
     ids: np.ndarray
@@ -100,6 +105,7 @@ class StoreLayout:
     batch_size: int
     catalog: Mapping[str, np.ndarray] = field(default_factory=dict)
     catalog_index: np.ndarray | None = None
+    images: str = "all"
 
     @property
     def n_galaxies(self) -> int:
@@ -114,13 +120,14 @@ class StoreLayout:
 def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype]]:
     """name -> (dims, dtype) of every array a batch writes."""
     img = ("galaxy", "shear", "rotation")
-    out: dict[str, tuple[tuple[str, ...], np.dtype]] = {
-        "noiseless": (img + ("y", "x"), np.dtype("float32")),
-    }
+    out: dict[str, tuple[tuple[str, ...], np.dtype]] = {}
+    if layout.images in ("all", "noiseless"):
+        out["noiseless"] = (img + ("y", "x"), np.dtype("float32"))
     for key in MEASUREMENT_KEYS:
         out[key] = (img, np.dtype("uint32") if key == "flag" else np.dtype("float64"))
     if layout.realizations > 0:
-        out["noisy"] = (img + ("realization", "y", "x"), np.dtype("float32"))
+        if layout.images == "all":
+            out["noisy"] = (img + ("realization", "y", "x"), np.dtype("float32"))
         for key in MEASUREMENT_KEYS:
             out[f"{key}_noisy"] = (img + ("realization",),
                                    np.dtype("uint32") if key == "flag" else np.dtype("float64"))

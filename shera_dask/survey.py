@@ -233,10 +233,14 @@ class PerGalaxyPSF(PSFSource):
         return _psf_file_index(self.path, Path(self.path).stat().st_mtime_ns)
 
     def check(self, catalog, rows) -> None:
-        self._lookup(catalog, rows, np.arange(len(rows)))
+        self._lookup(catalog, rows, np.arange(len(rows)), whole_run=True)
 
-    def _lookup(self, catalog, rows, positions):
-        """For each galaxy, (HDU, plane) of its stamp (plane None: a 2-D HDU)."""
+    def _lookup(self, catalog, rows, positions, *, whole_run=False):
+        """For each galaxy, (HDU, plane) of its stamp (plane None: a 2-D HDU).
+
+        A cube has one plane per catalogue row, or (checked on the whole run) exactly one
+        per galaxy of a run that takes the catalogue's first rows in order.
+        """
         try:
             index = self._index()
         except OSError as exc:
@@ -246,10 +250,12 @@ class PerGalaxyPSF(PSFSource):
             n = index["planes"]
             if n == len(catalog):
                 return [(index["hdu"], int(r)) for r in rows]
-            if n == len(rows) and np.array_equal(rows, np.arange(len(rows))):
+            positions = np.asarray(positions, np.int64)
+            if np.array_equal(rows, positions) and (n == len(rows) if whole_run else positions.max(initial=-1) < n):
                 return [(index["hdu"], int(p)) for p in positions]
             raise ConfigError(f"config key 'target.psf': per-galaxy PSF cube {self.path!r} has {n} planes, "
-                              f"but the catalogue has {len(catalog)} galaxies (one plane per catalogue row)")
+                              f"but the catalogue has {len(catalog)} galaxies (one plane per catalogue row, or per galaxy of "
+                              f"a run of the first catalogue rows)")
         by_ident = index["idents"]
         ids = catalog.ids[rows]
         missing = [int(i) for i in ids if int(i) not in by_ident]

@@ -288,3 +288,28 @@ def test_bundled_survey_workflow_draws_lsst_hsc_like_conditions():
     assert 0.01 < e1.std() < 0.04  # PSF distortions of a few per cent
     var = np.array([c.noise.variance for c in given])
     assert var.min() >= 0.4 and var.max() <= 0.65 and cond.noise.kind == "white"
+
+
+def test_per_galaxy_cube_planes_follow_catalogue_rows_and_a_bad_plane_costs_its_galaxy(tmp_path):
+    cat = open_catalog("bundled")
+    g1s = np.linspace(-0.1, 0.1, len(cat))
+    cube = _psf_images(len(cat), g1s)
+    cube[4, 0, 0] = np.nan
+    path = tmp_path / "cube.fits"
+    fits.PrimaryHDU(cube).writeto(path)
+    cond = survey.conditions_from_config(_config(tmp_path, "unused.zarr",
+                                                 psf={"kind": "per_galaxy", "path": str(path), "scale": 0.2}))
+    rows = np.array([2, 4, 50, 106])
+    cond.check(cat, rows)
+    given = cond.for_batch(cat, rows, np.arange(4))
+    for row, c in zip(rows, given):
+        if row == 4:
+            assert c.target is None and "non-finite" in c.error
+        else:
+            np.testing.assert_array_equal(c.target.array, cube[row] / cube[row].sum())
+    # a cube with exactly the run's galaxies (the first N rows) is read in run order too
+    fits.PrimaryHDU(cube[:N]).writeto(tmp_path / "short.fits")
+    short = survey.conditions_from_config(_config(tmp_path, "unused.zarr", psf={
+        "kind": "per_galaxy", "path": str(tmp_path / "short.fits"), "scale": 0.2}))
+    short.check(cat, np.arange(N))
+    np.testing.assert_array_equal(short.for_batch(cat, [5], [5])[0].target.array, cube[5] / cube[5].sum())

@@ -76,7 +76,7 @@ class Distribution:
 
     @property
     def typical(self) -> float:
-        """A representative value (for validating the rest of a section): fixed value, mid-range, mean; NaN for a column."""
+        """A representative value (to validate the rest of a section): the value, mid-range, mean; NaN for a column."""
         if self.kind == "fixed":
             return self.params[0]
         if self.kind == "uniform":
@@ -244,7 +244,8 @@ class PerGalaxyPSF(PSFSource):
         try:
             index = self._index()
         except OSError as exc:
-            raise ConfigError(f"config key 'target.psf': cannot read per-galaxy PSF file {self.path!r}: {exc}") from None
+            raise ConfigError(f"config key 'target.psf': cannot read per-galaxy PSF file {self.path!r}: "
+                              f"{exc}") from None
         rows = np.asarray(rows, np.int64)
         if index["kind"] == "cube":
             n = index["planes"]
@@ -254,8 +255,8 @@ class PerGalaxyPSF(PSFSource):
             if np.array_equal(rows, positions) and (n == len(rows) if whole_run else positions.max(initial=-1) < n):
                 return [(index["hdu"], int(p)) for p in positions]
             raise ConfigError(f"config key 'target.psf': per-galaxy PSF cube {self.path!r} has {n} planes, "
-                              f"but the catalogue has {len(catalog)} galaxies (one plane per catalogue row, or per galaxy of "
-                              f"a run of the first catalogue rows)")
+                              f"but the catalogue has {len(catalog)} galaxies (one plane per catalogue row, "
+                              "or per galaxy of a run of the first catalogue rows)")
         by_ident = index["idents"]
         ids = catalog.ids[rows]
         missing = [int(i) for i in ids if int(i) not in by_ident]

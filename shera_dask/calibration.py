@@ -487,8 +487,18 @@ def _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy, n_iter=20, tol=1e-12):
     return pair_weights(w_cosmos, sig, e_rms), e_rms
 
 
+def _pair_factor(kind: str, e_rms):
+    """``S`` of ``gamma_hat = sum w sum_r e / (2 R S sum w)``: the responsivity for distortions; 1/2
+    for shear estimates, whose weighted mean over each rotation pair estimates g directly."""
+    if kind == "shear":
+        return np.full(np.shape(e_rms), 0.5)
+    if kind != "distortion":
+        raise InputError(f"estimate kind must be 'shear' or 'distortion', got {kind!r}")
+    return responsivity(e_rms)
+
+
 def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_bootstrap: int = 500,
-                   seed: int = 0, quadratic: bool = False, weighted: bool = True):
+                   seed: int = 0, quadratic: bool = False, weighted: bool = True, kind: str | None = None):
     """Multiplicative and additive shear bias of the run (``E:calibbias``).
 
     Selects galaxies (``cuts``), computes weights and e_rms self-consistently
@@ -530,6 +540,11 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
         Also fit a ``q gamma^2`` term (then ``q1, q2`` are in the result).
     weighted : bool
         Use the weights of ``E:weightfunc`` (``False``: all weights 1).
+    kind : {"distortion", "shear"}, optional
+        What ``e1_corr, e2_corr`` estimate (default: the Dataset's attribute
+        ``estimate_kind``, else distortion): distortions (REGAUSS, BJ, LINEAR) go
+        through the responsivity ``S_sh`` as in the paper; shear estimates (KSB)
+        are averaged directly (``responsivity`` is then reported as 1).
 
     Returns
     -------
@@ -550,6 +565,9 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     if noisy and ds.sizes.get("realization", 0) == 0:
         raise DataError("noisy calibration asked for but the Dataset has no 'realization' dimension")
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
+    if kind is None:
+        kind = ds.attrs.get("estimate_kind", "distortion")
+    _pair_factor(kind, 0.0)  # checks the kind before any work
     e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, noisy, cuts)
     leak = _psf_distortions(ds, mask)
     if leak is not None:
@@ -566,7 +584,7 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     if n_gal < 2:
         raise DataError(f"only {n_gal} galaxies pass the selection {cuts}; cannot fit shear bias")
     weights, e_rms = _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy and weighted)
-    s_sh = float(responsivity(e_rms))
+    s_sh = float(_pair_factor(kind, e_rms))
     gamma_hat = ensemble_shear(e1, e2, weights, mask, s_sh)               # (S, 2)
     num_g, den_g = _pair_terms(e1, e2, weights, mask)
     scale = 2.0 * e1.shape[2]
@@ -591,7 +609,7 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     for start in range(0, n_bootstrap, block):
         nb = min(block, n_bootstrap - start)
         counts = rng.multinomial(n_gal, np.full(n_gal, 1.0 / n_gal), size=nb).astype(float)
-        s_b = responsivity(np.sqrt(np.clip(0.5 * (counts @ num_e) / (counts @ den_e), 0, None)))
+        s_b = _pair_factor(kind, np.sqrt(np.clip(0.5 * (counts @ num_e) / (counts @ den_e), 0, None)))
         num_b, den_b = np.einsum("bg,gsc->bsc", counts, num_g), counts @ den_g
         gh = num_b / (scale * s_b[:, None, None] * den_b[:, :, None])
         boot_gh.append(gh)
@@ -619,11 +637,12 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
             "gamma": (("shear", "component"), g),
             "n_galaxies": ((), n_gal),
             "e_rms": ((), e_rms),
-            "responsivity": ((), s_sh),
+            "responsivity": ((), s_sh if kind == "distortion" else 1.0),
         },
         coords={"shear": np.asarray(ds["shear"].values), "component": [1, 2]},
         attrs={"cuts": json.dumps(cuts.to_dict()), "noisy": int(noisy),
                "n_bootstrap": int(n_bootstrap), "seed": int(seed), "weighted": int(weighted),
+               "estimate_kind": kind,
                "estimator": "E:shearest pairs; fit gamma_hat - gamma = m gamma + c (E:calibbias)"},
     )
     for p, name in enumerate(("m", "c", "q")[: coef.shape[1]]):
@@ -656,6 +675,7 @@ def shear_bias_dict(result) -> dict[str, Any]:
         if k in result:
             d[k] = float(result[k].item())
     d["noisy"] = bool(result.attrs.get("noisy", 0))
+    d["estimate_kind"] = result.attrs.get("estimate_kind", "distortion")
     d["cuts"] = json.loads(result.attrs["cuts"])
     return d
 
@@ -1011,7 +1031,8 @@ def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
         if f"q{a + 1}" in result:
             model = model + float(result[f"q{a + 1}"]) * g[:, a] ** 2
         with np.errstate(all="ignore"):
-            bias = (num_g[:, :, a].sum(1) / (2.0 * e1.shape[2] * float(result["responsivity"]))
+            s = 0.5 if result.attrs.get("estimate_kind") == "shear" else float(result["responsivity"])
+            bias = (num_g[:, :, a].sum(1) / (2.0 * e1.shape[2] * s)
                     - den_g @ model) / W
         name = PSF_E_VARS[a]
         table[f"bias{a + 1}"], table[name] = bias[used], psf_e[used, a]

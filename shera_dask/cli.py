@@ -17,7 +17,7 @@ import warnings
 from .errors import SheraError
 
 #: sub-command modules, in the order ``--help`` lists them
-COMMANDS = ("run", "simulate", "fit", "validate", "plot", "info", "cluster_script")
+COMMANDS = ("run", "simulate", "measure", "fit", "validate", "plot", "info", "cluster_script")
 
 
 def build_parser() -> argparse.ArgumentParser:

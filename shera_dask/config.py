@@ -156,6 +156,28 @@ def _integer(key: str, value: Any, minimum: int) -> int:
 
 # ------------------------------------------------------------------ sections
 
+def _estimator_entries(value) -> list:
+    """The ``measurement.estimators`` list as normalised dicts (ConfigError on a bad entry)."""
+    from .errors import InputError
+    from .measurement.estimators import resolve_estimator
+
+    if isinstance(value, (str, dict)) or not isinstance(value, (list, tuple)) or not value:
+        _fail("measurement.estimators", "must be a non-empty list of names or {name, function, kind, "
+              "options} entries", value)
+    out = []
+    for k, entry in enumerate(value):
+        try:
+            out.append(resolve_estimator(entry).to_dict())
+        except InputError as exc:
+            _fail(f"measurement.estimators[{k}]", str(exc), entry)
+    names = [e["name"] for e in out]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        _fail("measurement.estimators", f"names must be unique (each is a store group); repeated: {dup}",
+              value)
+    return out
+
+
 @dataclass(frozen=True)
 class TargetConfig:
     """The survey the galaxies are simulated for.
@@ -237,7 +259,10 @@ class RunConfig:
     pseudo_deconvolve : bool
         ``False`` runs the STEP2-style shear-and-convolve comparison (paper section 8.3).
     measurement : dict
-        ``method``: ``native`` or ``galsim`` (:func:`shera_dask.moments.measure_arrays`).
+        ``method``: ``native`` or ``galsim`` (:func:`shera_dask.measurement.measure_arrays`);
+        ``estimators`` (absent: ``[regauss]``): the estimators run on every image, each as
+        ``{name, kind}`` (built-in) or ``{name, function, kind, options}`` (plugin); see
+        ``docs/estimators.md`` and :meth:`estimators`.
     cluster : dict
         The ``cluster:`` section (:class:`shera_dask.cluster.ClusterConfig`).
     """
@@ -315,11 +340,17 @@ class RunConfig:
                 _fail("pseudo_deconvolve", "must be true or false", d["pseudo_deconvolve"])
             kwargs["pseudo_deconvolve"] = d["pseudo_deconvolve"]
         if "measurement" in d:
-            m = _check_keys("measurement", d["measurement"], ["method"])
+            m = _check_keys("measurement", d["measurement"], ["method", "estimators"])
             method = m.get("method", "native")
             if method not in ("native", "galsim"):
                 _fail("measurement.method", "must be 'native' or 'galsim'", method)
             kwargs["measurement"] = {"method": method}
+            if m.get("estimators") is not None:
+                ests = _estimator_entries(m["estimators"])
+                # the default (REGAUSS alone) is not recorded, so that stores written before
+                # estimators existed keep their configuration record (resume compares it)
+                if ests != [{"name": "regauss", "kind": "distortion"}]:
+                    kwargs["measurement"]["estimators"] = ests
         if "cluster" in d:
             cluster = d["cluster"]
             if isinstance(cluster, str):
@@ -409,6 +440,12 @@ class RunConfig:
         if self.batch_size is not None:
             return int(self.batch_size)
         return int(min(AUTO_BATCH_MAX, max(AUTO_BATCH_MIN, math.ceil(n_galaxies / AUTO_BATCHES))))
+
+    def estimators(self) -> list:
+        """The run's estimators (:class:`shera_dask.measurement.Estimator`), the default first."""
+        from .measurement.estimators import resolve_estimator
+
+        return [resolve_estimator(e) for e in self.measurement.get("estimators", ["regauss"])]
 
     def science_dict(self) -> dict:
         """The keys that determine the store's contents (a resumed run must match them).

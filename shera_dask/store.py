@@ -80,6 +80,9 @@ class StoreLayout:
         Per-galaxy catalogue columns (:data:`CATALOG_COLUMNS`).
     catalog_index : ndarray (G,) int64
         Row of each galaxy in its catalogue.
+    groups : tuple of (name, keys, attrs)
+        Estimator groups ``measurements/<name>`` created with the store
+        (:func:`create_measurement_group`).
     """
 
     ids: np.ndarray
@@ -90,6 +93,7 @@ class StoreLayout:
     batch_size: int
     catalog: Mapping[str, np.ndarray] = field(default_factory=dict)
     catalog_index: np.ndarray | None = None
+    groups: tuple = ()
 
     @property
     def n_galaxies(self) -> int:
@@ -277,6 +281,8 @@ def create_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = 
         warnings.simplefilter("ignore")
         ds.to_zarr(str(path), mode="w", compute=False, consolidated=False, zarr_format=3,
                    encoding=_encoding(ds, layout))
+    for name, keys, group_attrs in layout.groups:
+        create_measurement_group(path, layout, name, keys, group_attrs)
     finalize(path)
 
 
@@ -302,6 +308,108 @@ def replace_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None =
         path.rename(stale)
     fresh.rename(path)
     shutil.rmtree(stale, ignore_errors=True)
+
+
+#: parent group of the per-estimator results ``measurements/<name>``
+MEASUREMENTS_GROUP = "measurements"
+
+
+def measurement_group(name: str) -> str:
+    """Store group of estimator ``name``."""
+    return f"{MEASUREMENTS_GROUP}/{name}"
+
+
+def _group_variables(layout: StoreLayout, keys) -> dict:
+    img = ("galaxy", "shear", "rotation")
+
+    def dtype(key):
+        return np.dtype("uint32") if key == "flag" else np.dtype("int64") if key == "plugin_flag" \
+            else np.dtype("float64")
+
+    out = {key: (img, dtype(key)) for key in keys}
+    if layout.realizations > 0:
+        out.update({f"{key}_noisy": (img + ("realization",), dtype(key)) for key in keys})
+    out["completed"] = (("galaxy",), np.dtype("bool"))
+    return out
+
+
+def create_measurement_group(path: str | Path, layout: StoreLayout, name: str, keys, attrs=None) -> None:
+    """Create (empty) the estimator group ``measurements/<name>`` of a store.
+
+    Its per-image variables ``keys`` (and ``<key>_noisy`` with noise) are
+    chunked one batch long along ``galaxy`` like the root's, stored raw so that
+    batches write whole chunks directly; ``completed (galaxy)`` records which
+    galaxies a batch has measured.  Coordinates: ``galaxy``, ``shear`` with
+    ``g1, g2``, ``rotation``, ``realization``.  An existing group of that name
+    is replaced.  Metadata are reconsolidated.
+    """
+    import dask.array as da
+    import xarray as xr
+
+    g, s, r, nr = layout.n_galaxies, len(layout.shears), len(layout.rotations), layout.realizations
+    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr}
+    coords = {
+        "galaxy": ("galaxy", np.asarray(layout.ids, np.int64)),
+        "shear": ("shear", np.arange(s, dtype=np.int64)),
+        "g1": ("shear", np.asarray(layout.shears, float)[:, 0]),
+        "g2": ("shear", np.asarray(layout.shears, float)[:, 1]),
+        "rotation": ("rotation", np.asarray(layout.rotations, float)),
+    }
+    if nr > 0:
+        coords["realization"] = ("realization", np.arange(nr, dtype=np.int64))
+    data_vars, enc = {}, {}
+    for key, (dims, dtype) in _group_variables(layout, keys).items():
+        shape = tuple(sizes[d] for d in dims)
+        chunks = tuple(layout.batch_size if d == "galaxy" else sizes[d] for d in dims)
+        data_vars[key] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks))
+        enc[key] = {"chunks": chunks, "compressors": [],
+                    "_FillValue": np.nan if dtype.kind == "f" else None}
+    ds = xr.Dataset(data_vars, coords=coords, attrs=dict(attrs or {}))
+    group_path = Path(path) / measurement_group(name)
+    if group_path.exists():
+        shutil.rmtree(group_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds.to_zarr(str(path), group=measurement_group(name), mode="w", compute=False, consolidated=False,
+                   zarr_format=3, encoding=enc)
+    finalize(path)
+
+
+def measurement_groups(path: str | Path) -> list[str]:
+    """Names of the estimator groups of a store, in creation order when recorded (root attribute
+    ``estimators``), else alphabetical."""
+    root = Path(path) / MEASUREMENTS_GROUP
+    found = sorted(p.name for p in root.iterdir() if (p / "zarr.json").is_file()) if root.is_dir() else []
+    try:
+        recorded = [e["name"] for e in json.loads(store_attrs(path).get("estimators", "[]"))]
+    except (ValueError, TypeError, KeyError, DataError):
+        recorded = []
+    return [n for n in recorded if n in found] + [n for n in found if n not in recorded]
+
+
+def open_measurement_group(path: str | Path, name: str):
+    """The group ``measurements/<name>`` as an :class:`xarray.Dataset` (lazy)."""
+    import xarray as xr
+
+    if not (Path(path) / measurement_group(name) / "zarr.json").is_file():
+        have = measurement_groups(path)
+        raise DataError(f"store {str(path)!r} has no estimator group {measurement_group(name)!r}; "
+                        f"it has {', '.join(have) if have else 'none'}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", category=RuntimeWarning)
+        return xr.open_zarr(str(path), group=measurement_group(name), consolidated=False)
+
+
+def layout_of_store(path: str | Path) -> StoreLayout:
+    """The :class:`StoreLayout` (ids, shears, rotations, realizations, batch size) of an existing store."""
+    import zarr
+
+    root = zarr.open_group(str(path), mode="r")
+    g = np.asarray(root["galaxy"][:], np.int64)
+    shears = np.stack([np.asarray(root["g1"][:], float), np.asarray(root["g2"][:], float)], -1)
+    nr = int(root["realization"].shape[0]) if "realization" in root else 0
+    return StoreLayout(ids=g, shears=shears, rotations=np.asarray(root["rotation"][:], float), realizations=nr,
+                       stamp_size=int(root["noiseless"].shape[-1]), batch_size=int(root["noiseless"].chunks[0]))
 
 
 #: group of the store holding the ``shera-dask fit`` results

@@ -13,7 +13,9 @@ worker (:func:`process_batch`):
 3. draws the noise realisations, each seeded from
    ``SeedSequence((seed, ident, variant, realization))``
    (:func:`shera_dask.noise.noise_realizations`);
-4. measures every image, noiseless and noisy (:func:`shera_dask.moments.measure_arrays`);
+4. measures every image, noiseless and noisy, with each of the run's estimators
+   (``measurement.estimators``; :mod:`shera_dask.measurement`), each into its
+   store group ``measurements/<name>``, the first also into the top-level variables;
 5. writes its own chunks of the store (:mod:`shera_dask.store`), its
    completion flags last, and returns a small per-galaxy table.
 
@@ -151,6 +153,49 @@ def _setup(config_json: str):
     return config, target, noise, jac, psf_image
 
 
+@functools.lru_cache(maxsize=8)
+def _store_groups(config_json: str, store_path: str):
+    """The estimators a batch runs, with the plugins' extra keys, as recorded in the store's root
+    attribute ``estimators``: ``(groups, stored)``; a store written before estimator groups
+    existed records none: then REGAUSS fills the top-level variables only (``stored`` False)."""
+    from .measurement.estimators import resolve_estimator
+    from .store import store_attrs
+
+    record = store_attrs(store_path).get("estimators")
+    if record is None:
+        return [(resolve_estimator("regauss"), ())], False
+    groups = []
+    for entry in json.loads(record):
+        entry = dict(entry)
+        extra = tuple(entry.pop("extra", ()))
+        groups.append((resolve_estimator(entry), extra))
+    return groups, True
+
+
+def run_groups(config: RunConfig, psf_image) -> list:
+    """``(Estimator, extra keys)`` of every estimator of a run: the plugins are imported and
+    called once on a test image to learn their extra outputs (ConfigError if one cannot be imported)."""
+    from .measurement.estimators import plugin_keys
+
+    groups = []
+    for est in config.estimators():
+        try:
+            extra = () if est.builtin else plugin_keys(est, psf_image)
+        except InputError as exc:
+            raise ConfigError(f"config key 'measurement.estimators': {exc}") from None
+        groups.append((est, extra))
+    return groups
+
+
+def _group_attrs(est, extra, method: str) -> dict:
+    from .measurement.flags import FLAG_DOC, FLAGS
+
+    return {"estimator": json.dumps(est.to_dict()), "name": est.name, "kind": est.kind,
+            "method": method if est.builtin else "plugin", "extra_keys": json.dumps(list(extra)),
+            "e1_e2": ("the PSF-corrected estimate: " + ("shear g" if est.kind == "shear" else "distortion e")),
+            "flag_meanings": "; ".join(f"{k}={b}: {FLAG_DOC[k]}" for k, b in FLAGS.items())}
+
+
 @functools.lru_cache(maxsize=1)
 def _unit_cosmos_correlation() -> np.ndarray:
     from .noise import cosmos_correlation
@@ -179,21 +224,25 @@ def _read_galaxies(catalog, rows):
             return out
 
 
-def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
+def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, groups=None):
     """Everything about one galaxy except the store write; pure computation.
 
     Returns
     -------
     dict with ``noiseless`` (S, R, N, N) float32, ``noisy`` (S, R, n, N, N)
-    float32 or None, measurements ``m`` (dict of (S, R, 1 + n) arrays), kernel
+    float32 or None, measurements ``m`` (dict of (S, R, 1 + n) arrays: the top-level
+    variables, from the first of ``groups``), ``groups`` (estimator name -> its store
+    group's variables, same shapes), kernel
     diagnostics, ``counts``, ``r_half``, ``ideal_size``, ``flag`` and, when
     the input noise is propagated (``noise.whiten`` or ``noise.propagate``),
     ``propagated_noise_variance`` / ``propagated_noise_power_max`` (S, R).
     """
     from . import stamps
     from .kernel import reconvolve, transfer_function
-    from .moments import measure_arrays
+    from .measurement.results import measure_for_store, top_level_values
 
+    if groups is None:
+        groups = [(est, ()) for est in config.estimators()]
     size = config.target.stamp_size
     flag = 0
     r_half = galaxy.r_half if np.isfinite(galaxy.r_half) else stamps.half_light_radius(galaxy.image)
@@ -275,17 +324,36 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image):
         out["noisy"] = noisy
         stack = np.concatenate([stack, noisy.astype(np.float64)], axis=2)
     # one call per galaxy: the numbers cannot depend on which galaxies share a batch
-    out["m"] = measure_arrays(stack, psf_image, sky_variance=noise.pixel_variance,
-                              method=config.measurement["method"])
+    method = config.measurement["method"]
+    out["groups"] = {est.name: measure_for_store(est, stack, psf_image, noise.pixel_variance, method=method,
+                                                 extra=extra) for est, extra in groups}
+    out["m"] = top_level_values(groups[0][0], out["groups"][groups[0][0].name])
     out["flag"] = flag
     return out
 
 
-def _empty_batch(config: RunConfig, n: int, realizations: int) -> dict:
-    from .store import MEASUREMENT_KEYS
+def _empty_group(keys, n: int, S: int, R: int, realizations: int) -> dict:
+    """Arrays of an estimator group for ``n`` galaxies not (yet) measured: NaN, ``flag`` NOT_SIMULATED."""
+    arrays = {}
+    for key in keys:
+        fill = NOT_SIMULATED if key == "flag" else 0 if key == "plugin_flag" else np.nan
+        dtype = np.uint32 if key == "flag" else np.int64 if key == "plugin_flag" else np.float64
+        arrays[key] = np.full((n, S, R), fill, dtype)
+        if realizations:
+            arrays[f"{key}_noisy"] = np.full((n, S, R, realizations), fill, dtype)
+    return arrays
+
+
+def _empty_batch(config: RunConfig, n: int, realizations: int, groups=()) -> dict:
+    from .measurement.results import group_keys
+    from .store import MEASUREMENT_KEYS, measurement_group
 
     S, R, N = len(config.shears), len(config.rotations), config.target.stamp_size
     arrays = {"noiseless": np.full((n, S, R, N, N), np.nan, np.float32)}
+    for est, extra in groups:
+        for key, value in _empty_group(group_keys(est, extra), n, S, R, realizations).items():
+            arrays[f"{measurement_group(est.name)}/{key}"] = value
+        arrays[f"{measurement_group(est.name)}/completed"] = np.ones(n, bool)
     for key in MEASUREMENT_KEYS:
         fill = NOT_SIMULATED if key == "flag" else np.nan
         dtype = np.uint32 if key == "flag" else np.float64
@@ -317,16 +385,17 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         (n,: noiseless images with a non-zero measurement flag), ``errors``
         (list of (ident, message)), ``seconds``, ``pid``.
     """
-    from .store import MEASUREMENT_KEYS, write_region
+    from .store import MEASUREMENT_KEYS, measurement_group, write_region
 
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
     config, target, noise, jac, psf_image = _setup(config_json)
+    groups, stored = _store_groups(config_json, store_path)
     catalog = _catalog(config.catalog)
     rows = run_rows(config, len(catalog))[start:stop]
     n = stop - start
     nr = noise.realizations if noise.kind != "none" else 0
-    arrays = _empty_batch(config, n, nr)
+    arrays = _empty_batch(config, n, nr, groups if stored else ())
     errors = []
     for k, (galaxy, message) in enumerate(_read_galaxies(catalog, rows)):
         if galaxy is None:
@@ -334,7 +403,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             errors.append((int(catalog.ids[rows[k]]), message))
             continue
         try:
-            res = _simulate_galaxy(galaxy, config, target, noise, jac, psf_image)
+            res = _simulate_galaxy(galaxy, config, target, noise, jac, psf_image, groups)
         except (InputError, BandLimitError, DataError) as exc:
             arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
             errors.append((galaxy.ident, str(exc)))
@@ -361,6 +430,12 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             arrays[key][k] = value[:, :, 0]
             if nr:
                 arrays[f"{key}_noisy"][k] = value[:, :, 1:]
+        if stored:
+            for name, values in res["groups"].items():
+                for key, value in values.items():
+                    arrays[f"{measurement_group(name)}/{key}"][k] = value[:, :, 0]
+                    if nr:
+                        arrays[f"{measurement_group(name)}/{key}_noisy"][k] = value[:, :, 1:]
         if nr:
             arrays["noisy"][k] = res["noisy"]
     write_region(store_path, start, arrays)
@@ -475,7 +550,8 @@ def _calibration_table(result) -> str:
             f"({n} galaxies)")
 
 
-def _layout(config: RunConfig, catalog, noise):
+def _layout(config: RunConfig, catalog, noise, groups=()):
+    from .measurement.results import group_keys
     from .store import CATALOG_COLUMNS, StoreLayout
 
     rows = run_rows(config, len(catalog))
@@ -488,11 +564,13 @@ def _layout(config: RunConfig, catalog, noise):
         batch_size=config.batch_size_for(len(rows)),
         catalog={k: np.asarray(catalog.table[k], float)[rows] for k in CATALOG_COLUMNS},
         catalog_index=rows,
+        groups=tuple((est.name, group_keys(est, extra), _group_attrs(est, extra, config.measurement["method"]))
+                     for est, extra in groups),
     )
 
 
-def _root_attrs(config: RunConfig, target, noise, psf_image) -> dict:
-    from .moments import measure_arrays
+def _root_attrs(config: RunConfig, target, noise, psf_image, groups=()) -> dict:
+    from .measurement import measure_arrays
 
     psf_m = measure_arrays(psf_image[None], psf_image, sky_variance=0.0)
     return {
@@ -509,6 +587,8 @@ def _root_attrs(config: RunConfig, target, noise, psf_image) -> dict:
         "galaxy_flag_bits": json.dumps(GALAXY_FLAGS),
         "image_flag_not_simulated": NOT_SIMULATED,
         "noise_seeding": "numpy.random.SeedSequence((seed, galaxy, shear * n_rotation + rotation, realization))",
+        # the run's estimators (first: the top-level variables and `fit`'s default), plugin extra keys
+        "estimators": json.dumps([{**est.to_dict(), "extra": list(extra)} for est, extra in groups]),
     }
 
 
@@ -604,7 +684,8 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     catalog = open_catalog(config.catalog)
     target = config.target_psf()
     noise = config.noise_config()
-    layout = _layout(config, catalog, noise)
+    groups = run_groups(config, target.image(config.target.stamp_size))
+    layout = _layout(config, catalog, noise, groups)
     if layout.n_galaxies == 0:
         raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
     batches = layout.batches()
@@ -625,7 +706,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
             if cleared:
                 _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
             return
-        attrs = _root_attrs(config, target, noise, target.image(config.target.stamp_size))
+        attrs = _root_attrs(config, target, noise, target.image(config.target.stamp_size), groups)
         (replace_store if action == "overwrite" else create_store)(store_path, layout, attrs)
 
     t_plan = time.perf_counter()

@@ -5,6 +5,13 @@ leakage alpha of ``e_hat = (1 + m) g + alpha e_PSF + c`` where each galaxy had
 its own target PSF (NaN where the PSF ellipticity does not vary), and stores the
 result as the Dataset group ``calibration/noiseless`` or ``calibration/noisy``
 of the run's Zarr store.
+
+``--estimator NAME`` calibrates the estimator of the store group
+``measurements/NAME`` (a run's ``measurement.estimators`` or ``shera-dask
+measure``; default: the run's first estimator, i.e. the top-level variables):
+shear estimates are averaged directly, distortions go through the
+responsivity, and the table says which.  Its result is stored as
+``calibration/NAME/noiseless`` (or ``noisy``).
 """
 
 from __future__ import annotations
@@ -35,15 +42,22 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-save", action="store_true", help="do not write the result into the store")
     p.add_argument("--partial", action="store_true",
                    help="fit an unfinished run's completed galaxies (otherwise refused; the result says so)")
+    p.add_argument("--estimator", default=None, metavar="NAME",
+                   help="calibrate the estimator of group measurements/NAME (default: the run's first)")
     p.set_defaults(func=run, noisy=False)
 
 
-def open_measurements(path, *, partial: bool = False):
+def open_measurements(path, *, partial: bool = False, estimator: str | None = None):
     """The measurement Dataset of a finished store.
 
     An unfinished store (some galaxies not ``completed``) is refused unless
     ``partial``: then only its completed galaxies are returned, and the
     Dataset's attribute ``partial`` says ``"<done> of <total> galaxies"``.
+
+    ``estimator``: the estimate of group ``measurements/<estimator>`` takes the
+    place of the top-level ``e1_corr, e2_corr, R2, sigma_e, flag`` (and their
+    ``_noisy``), see :func:`estimator_view`.  The attributes ``estimator`` and
+    ``estimate_kind`` say what the Dataset holds.
 
     Raises
     ------
@@ -58,6 +72,11 @@ def open_measurements(path, *, partial: bool = False):
     from ..store import open_results
 
     ds = open_results(path)
+    if estimator is not None:
+        ds = estimator_view(ds, path, estimator)
+    else:
+        first = default_estimator(path)
+        ds.attrs["estimator"], ds.attrs["estimate_kind"] = first["name"], first["kind"]
     done = np.asarray(ds["completed"].values, bool)
     if done.all():
         return ds
@@ -68,6 +87,55 @@ def open_measurements(path, *, partial: bool = False):
                         "to use the completed galaxies only")
     ds = ds.isel(galaxy=np.flatnonzero(done))
     ds.attrs["partial"] = fraction
+    return ds
+
+
+def default_estimator(path) -> dict:
+    """``{name, kind}`` of a store's first estimator (REGAUSS for stores from before estimators)."""
+    from ..store import store_attrs
+
+    record = store_attrs(path).get("estimators")
+    if record:
+        first = json.loads(record)[0]
+        return {"name": first["name"], "kind": first["kind"]}
+    return {"name": "regauss", "kind": "distortion"}
+
+
+#: top-level calibration variables <- the group's
+_ESTIMATE_VARS = {"e1_corr": "e1", "e2_corr": "e2", "R2": "R2", "sigma_e": "sigma_e", "flag": "flag"}
+
+
+def estimator_view(ds, path, name: str):
+    """The store Dataset ``ds`` with estimator ``name``'s estimate in the calibration variables.
+
+    ``e1_corr, e2_corr, R2, sigma_e, flag`` (and ``*_noisy``) become the group's
+    ``e1, e2, R2, sigma_e, flag``; ``completed`` also requires the group's.  A
+    group without a usable ``R2`` or ``sigma_e`` (all NaN: a plugin that does not
+    return them) gets the attribute ``missing`` listing them, so that the
+    caller can switch the cuts on them off.
+    """
+    import numpy as np
+
+    from ..store import open_measurement_group
+
+    grp = open_measurement_group(path, name)
+    ds = ds.copy()
+    missing = []
+    for dst, src in _ESTIMATE_VARS.items():
+        for suffix in ("", "_noisy"):
+            if dst + suffix not in ds.variables and suffix:
+                continue
+            if src + suffix in grp.variables:
+                ds[dst + suffix] = grp[src + suffix].assign_coords(galaxy=ds["galaxy"])
+            elif suffix == "":
+                raise DataError(f"group measurements/{name} lacks {src!r}")
+    for src in ("R2", "sigma_e"):
+        if not np.isfinite(np.asarray(grp[src].values, float)).any():
+            missing.append(src)
+    ds["completed"] = ds["completed"] & grp["completed"].assign_coords(galaxy=ds["galaxy"]).astype(bool)
+    ds.attrs["estimator"] = name
+    ds.attrs["estimate_kind"] = grp.attrs.get("kind", "distortion")
+    ds.attrs["missing"] = ",".join(missing)
     return ds
 
 
@@ -86,8 +154,15 @@ def save_result(result, path, group: str) -> None:
 
 
 def format_table(d: dict) -> str:
+    if d.get("estimate_kind") == "shear":
+        how = "shear estimates, averaged directly (no responsivity)"
+        size = f"g_rms = {d['e_rms']:.4f}"
+    else:
+        how = f"distortions, through the responsivity S_sh = {d['responsivity']:.4f}"
+        size = f"e_rms = {d['e_rms']:.4f}"
     lines = [f"shear calibration ({'noisy' if d['noisy'] else 'noiseless'}), "
-             f"{d['n_galaxies']} galaxies, e_rms = {d['e_rms']:.4f}, S_sh = {d['responsivity']:.4f}",
+             f"{d['n_galaxies']} galaxies, {size}",
+             f"estimator {d.get('estimator', 'regauss')}: {how}",
              f"{'':6s}{'value':>12s}{'error':>14s}"]
     for k in ("m1", "m2", "c1", "c2", "q1", "q2", "alpha1", "alpha2"):
         if k in d:
@@ -96,23 +171,34 @@ def format_table(d: dict) -> str:
         lines.append("alpha (PSF leakage): NaN, the target-PSF ellipticity does not vary over the galaxies")
     cuts = ", ".join(f"{k}={v}" for k, v in d["cuts"].items())
     lines.append(f"cuts: {cuts}")
+    if d.get("cuts_off"):
+        lines.append(f"cuts switched off: {d['cuts_off']} (the estimator reports no such quantity)")
     return "\n".join(lines)
 
 
 def run(args) -> int:
     from .. import calibration as cal
 
-    ds = open_measurements(args.store, partial=args.partial)
+    ds = open_measurements(args.store, partial=args.partial, estimator=args.estimator)
     base = cal.Cuts.noisy() if args.noisy else cal.Cuts.noiseless()
     changes = {k: v for k, v in (("mag_max", args.mag_max), ("mag_min", args.mag_min),
                                  ("r2_min", args.r2_min)) if v is not None}
+    cuts_off = [c for c, var in (("r2_min", "R2"), ("sigma_gamma_max", "sigma_e"))
+                if var in ds.attrs.get("missing", "").split(",") and getattr(base, c) is not None]
+    changes.update({c: None for c in cuts_off})
     cuts = cal.Cuts.from_dict({**base.to_dict(), **changes})
     result = cal.fit_shear_bias(ds, noisy=args.noisy, cuts=cuts, n_bootstrap=args.bootstrap,
-                                seed=args.seed, quadratic=args.quadratic, weighted=not args.unweighted)
+                                seed=args.seed, quadratic=args.quadratic, weighted=not args.unweighted,
+                                kind=ds.attrs["estimate_kind"])
     d = cal.shear_bias_dict(result)
+    d["estimator"] = result.attrs["estimator_name"] = ds.attrs["estimator"]
+    if cuts_off:
+        d["cuts_off"] = result.attrs["cuts_off"] = ",".join(cuts_off)
     if "partial" in ds.attrs:  # an unfinished run: recorded with the result and said first
         result.attrs["partial"] = d["partial"] = ds.attrs["partial"]
     group = f"calibration/{'noisy' if args.noisy else 'noiseless'}"
+    if args.estimator is not None:
+        group = f"calibration/{args.estimator}/{'noisy' if args.noisy else 'noiseless'}"
     if not args.no_save:
         save_result(result, args.store, group)
     if args.json:

@@ -20,6 +20,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--bootstrap", type=int, default=200, metavar="N", help="bootstrap resamplings (200)")
     p.add_argument("--partial", action="store_true",
                    help="plot an unfinished run's completed galaxies (otherwise refused)")
+    p.add_argument("--estimator", default=None, metavar="NAME",
+                   help="the fits of the estimator of group measurements/NAME (default: the run's first)")
     p.set_defaults(func=run)
 
 
@@ -27,7 +29,7 @@ def run(args) -> int:
     from ..plots import plot_run
     from .fit import open_measurements
 
-    ds = open_measurements(args.store, partial=args.partial)
+    ds = open_measurements(args.store, partial=args.partial, estimator=args.estimator)
     if "partial" in ds.attrs:
         print(f"PARTIAL: an unfinished run, plotted from the {ds.attrs['partial']} completed so far")
     store = pathlib.Path(args.store)

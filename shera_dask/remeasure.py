@@ -1,0 +1,188 @@
+"""Measure an existing run's store again with one estimator (``shera-dask measure``).
+
+The stored noiseless and noisy images of every galaxy go through the
+estimator on the cluster, one task per galaxy batch (= one chunk along
+``galaxy``), each task the only writer of its chunks of the group
+``measurements/<name>``; the group's ``completed`` record is written last by
+each task, so an interrupted measurement resumes where it stopped.  The
+numbers are those the run itself would have stored for that estimator: the
+same images, PSF, sky variance and one call per galaxy.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, DataError, InputError
+
+
+def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra: tuple, method: str) -> dict:
+    """Measure galaxies ``bounds = (start, stop)`` of a store into ``measurements/<name>``; on a worker.
+
+    Returns ``{"start", "stop", "n_measured", "seconds"}``.
+    """
+    import zarr
+
+    from .measurement.estimators import resolve_estimator
+    from .measurement.results import group_keys, measure_for_store
+    from .store import measurement_group, store_attrs, write_region
+    from .workflow import _empty_group, _setup
+
+    t0 = time.perf_counter()
+    start, stop = int(bounds[0]), int(bounds[1])
+    est = resolve_estimator(json.loads(estimator_json))
+    config_json = store_attrs(store_path)["config"]
+    config, _, noise, _, psf_image = _setup(config_json)
+    root = zarr.open_group(store_path, mode="r")
+    noiseless = np.asarray(root["noiseless"][start:stop])
+    noisy = np.asarray(root["noisy"][start:stop]) if "noisy" in root else None
+    n, S, R = noiseless.shape[:3]
+    nr = 0 if noisy is None else noisy.shape[3]
+    keys = group_keys(est, extra)
+    arrays = _empty_group(keys, n, S, R, nr)
+    measured = 0
+    for k in range(n):
+        if not np.isfinite(noiseless[k]).any():     # never simulated (galaxy_flag says why)
+            continue
+        # exactly the workflow's stack: float32 images, measured in float64, noiseless first
+        stack = noiseless[k].astype(np.float64)[:, :, None]
+        if nr:
+            stack = np.concatenate([stack, noisy[k].astype(np.float64)], axis=2)
+        values = measure_for_store(est, stack, psf_image, noise.pixel_variance, method=method, extra=extra)
+        for key in keys:
+            arrays[key][k] = values[key][:, :, 0]
+            if nr:
+                arrays[f"{key}_noisy"][k] = values[key][:, :, 1:]
+        measured += 1
+    group = measurement_group(name)
+    out = {f"{group}/{key}": value for key, value in arrays.items()}
+    out[f"{group}/completed"] = np.ones(n, bool)
+    write_region(store_path, start, out)
+    return {"start": start, "stop": stop, "n_measured": measured, "seconds": time.perf_counter() - t0}
+
+
+def measure_store(store, estimator, *, name=None, kind=None, options=None, overwrite=False, cluster=None,
+                  client=None, progress=True) -> dict:
+    """Add the group ``measurements/<name>`` to a finished run's store.
+
+    Parameters
+    ----------
+    store : str or Path
+        A finished ``shera-dask run`` store.
+    estimator : str
+        A built-in (``regauss``, ``ksb``, ``bj``, ``linear``) or a plugin ``"package.module:function"``.
+    name, kind, options
+        The group name (default: the built-in's, or the plugin function's name),
+        a plugin's kind (``shear`` or ``distortion``, default distortion) and its options.
+    overwrite : bool
+        Replace an existing group of that name.  Without it an existing group
+        is an error, except an unfinished one of the same estimator, which is
+        completed (resumed).
+    cluster : dict, optional
+        ``cluster:`` section (default: the run's recorded one).
+    client : distributed.Client, optional
+        Use this client instead of starting a cluster.
+    progress : bool
+        Progress messages and bar on stderr.
+
+    Returns
+    -------
+    dict
+        ``group``, ``estimator`` (its dict), ``batches``, ``computed``,
+        ``n_measured``, ``seconds``.
+
+    Raises
+    ------
+    DataError
+        Not a store, an unfinished run.
+    ConfigError
+        Bad estimator; the group exists (see ``overwrite``).
+    """
+    from .config import RunConfig
+    from .measurement.estimators import plugin_keys, resolve_estimator
+    from .measurement.results import group_keys
+    from .store import (completed_mask, create_measurement_group, finalize, is_store, layout_of_store,
+                        measurement_group, store_attrs)
+    from .workflow import _group_attrs, _setup
+
+    t0 = time.perf_counter()
+    path = Path(store).expanduser().resolve()
+    if not is_store(path):
+        raise DataError(f"{str(store)!r} is not a shera-dask Zarr store")
+    done = completed_mask(path)
+    if not done.all():
+        raise DataError(f"{str(store)!r} is an unfinished run ({int(done.sum())} of {done.size} galaxies): "
+                        f"complete it with `shera-dask run --out {store} --resume` first")
+    try:
+        est = resolve_estimator(estimator, name=name, kind=kind, options=options)
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
+    attrs = store_attrs(path)
+    config_json = attrs["config"]
+    config = RunConfig.from_dict(json.loads(config_json), check=False)
+    method = config.measurement.get("method", "native")
+    psf_image = _setup(config_json)[4]
+    try:
+        extra = () if est.builtin else plugin_keys(est, psf_image)
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
+    layout = layout_of_store(path)
+    group = measurement_group(est.name)
+    group_dir = path / group
+    resume = False
+    if (group_dir / "zarr.json").is_file() and not overwrite:
+        import zarr
+
+        g = zarr.open_group(str(path), path=group, mode="r")
+        same = g.attrs.get("estimator") == json.dumps(est.to_dict()) and \
+            g.attrs.get("extra_keys") == json.dumps(list(extra)) and "completed" in g
+        finished = same and bool(np.asarray(g["completed"][:]).all())
+        if not same or finished:
+            what = "a complete measurement" if finished else "another estimator's results"
+            raise ConfigError(f"store group {group!r} exists ({what}); pass --overwrite to replace it, "
+                              "or --name to write another group")
+        resume = True
+    if not resume:
+        group_attrs = {**_group_attrs(est, extra, method), "source": "shera-dask measure"}
+        create_measurement_group(path, layout, est.name, group_keys(est, extra), group_attrs)
+    import zarr
+
+    gdone = np.asarray(zarr.open_group(str(path), path=group, mode="r")["completed"][:], bool)
+    batches = layout.batches()
+    todo = [b for b in batches if not gdone[b[0]:b[1]].all()]
+    if progress:
+        print(f"shera-dask measure: {est.name} ({est.kind}) on {layout.n_galaxies} galaxies, "
+              f"{len(todo)} of {len(batches)} batch(es) to compute" + (" (resuming)" if resume else ""),
+              file=sys.stderr)
+    tables = []
+    args = (str(path), est.name, json.dumps(est.to_dict()), tuple(extra), method)
+    if todo:
+        if client is not None:
+            tables = _compute(client, todo, args, progress)
+        else:
+            from .cluster import open_client
+
+            section = cluster if cluster is not None else config.cluster
+            with open_client(section, quiet=not progress) as own:
+                tables = _compute(own, todo, args, progress)
+    finalize(path)
+    return {"group": group, "estimator": est.to_dict(), "batches": len(batches), "computed": len(todo),
+            "n_measured": int(sum(t["n_measured"] for t in tables)), "seconds": time.perf_counter() - t0}
+
+
+def _compute(client, todo, args, progress):
+    import dask.bag as db
+
+    bag = db.from_sequence(todo, partition_size=1).map(measure_chunk, *args)
+    future = client.compute(bag)
+    if progress:
+        from distributed import progress as show_progress
+
+        show_progress(future)
+        print(file=sys.stderr)
+    return future.result()

@@ -1,0 +1,139 @@
+"""Several estimators per run, `shera-dask measure` on a finished store, `fit --estimator`.
+
+One small run (6 bundled galaxies, 2 shears x 2 rotations x (noiseless + 1 noisy), 33 px stamps)
+with estimators [regauss, ksb, the example plugin] on one local worker; the other tests read it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from shera_dask import measure, workflow
+from shera_dask.cli import main as cli_main
+from shera_dask.config import RunConfig
+from shera_dask.errors import ConfigError
+from shera_dask.measurement import example_plugin
+
+PLUGIN = {"name": "example", "function": "shera_dask.measurement.example_plugin:measure",
+          "kind": "distortion", "options": {"sigma": 3.0}}
+BASE = {
+    "catalog": "bundled",
+    "galaxies": 6,
+    "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "zeropoint": 30.0,
+               "mag_offset": -0.03, "stamp_size": 33},
+    "shears": [[0.02, 0.0], [0.0, -0.02]],
+    "rotations": [0, 90],
+    "noise": {"kind": "white", "variance": 0.4, "realizations": 1},
+    "seed": 5,
+    "batch_size": 4,
+    "cluster": {"kind": "local", "workers": 1, "dashboard": False},
+    "measurement": {"method": "native", "estimators": ["regauss", "ksb", PLUGIN]},
+}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    cfg = RunConfig.from_dict({**BASE, "out": str(tmp_path_factory.mktemp("est") / "run.zarr")})
+    workflow.run(cfg, progress=False)
+    return cfg
+
+
+def _stored(cfg):
+    ds = xr.open_zarr(cfg.out)
+    psf = cfg.target_psf().image(cfg.target.stamp_size)
+    return ds, psf, float(ds.attrs["measurement_sky_variance"])
+
+
+def test_config_estimators_are_checked_and_the_default_is_not_recorded():
+    assert RunConfig.from_dict({}).estimators()[0].name == "regauss"
+    assert "estimators" not in RunConfig.from_dict({"measurement": {"estimators": ["regauss"]}}).measurement
+    cfg = RunConfig.from_dict(BASE)
+    assert [e.name for e in cfg.estimators()] == ["regauss", "ksb", "example"]
+    assert RunConfig.from_dict(cfg.to_dict()) == cfg
+    for bad in (["regauss", "regauss"], [], ["hsm"], [{"function": "x"}], "ksb"):
+        with pytest.raises(ConfigError, match="measurement.estimators"):
+            RunConfig.from_dict({"measurement": {"estimators": bad}})
+
+
+def test_run_writes_one_group_per_estimator(store):
+    ds, psf, sky = _stored(store)
+    groups = {name: xr.open_zarr(store.out, group=f"measurements/{name}") for name in ("regauss", "ksb", "example")}
+    for name, g in groups.items():
+        assert g.e1.dims == ("galaxy", "shear", "rotation")
+        assert g.e1_noisy.dims == ("galaxy", "shear", "rotation", "realization")
+        assert {"e1", "e2", "flag", "e1_noisy", "e2_noisy", "flag_noisy", "completed"} <= set(g.variables)
+        np.testing.assert_array_equal(g.galaxy.values, ds.galaxy.values)
+        assert g.completed.values.all()
+    assert groups["ksb"].attrs["kind"] == "shear" and groups["regauss"].attrs["kind"] == "distortion"
+    # the first estimator also fills today's top-level variables
+    for top, key in (("e1_corr", "e1"), ("e2_corr", "e2"), ("R2", "R2"), ("flag", "flag"), ("e1", "e1_observed")):
+        np.testing.assert_array_equal(ds[top].values, groups["regauss"][key].values)
+        np.testing.assert_array_equal(ds[top + "_noisy"].values, groups["regauss"][key + "_noisy"].values)
+    # each group holds what a direct call on the stored images gives
+    img = ds.noiseless.values.astype(np.float64)
+    noisy = ds.noisy.values.astype(np.float64)
+    ksb = measure(img, psf, sky_variance=sky, estimator="ksb")
+    np.testing.assert_array_equal(groups["ksb"].e1.values, ksb.g1_corr.values)
+    np.testing.assert_array_equal(groups["ksb"].flag.values, ksb.flag.values)
+    shape = img.shape[:3]
+    n = int(np.prod(shape))
+    unit = np.repeat((psf / psf.sum())[None], n, 0)
+    direct = example_plugin.measure(img.reshape(n, 33, 33), unit, np.full(n, sky), sigma=3.0)
+    for key in ("e1", "e2", "R2", "weight", "flux_w"):
+        np.testing.assert_array_equal(groups["example"][key].values, direct[key].reshape(shape), err_msg=key)
+    direct_noisy = example_plugin.measure(noisy.reshape(n, 33, 33), unit, np.full(n, sky), sigma=3.0)
+    np.testing.assert_array_equal(groups["example"].e1_noisy.values[..., 0], direct_noisy["e1"].reshape(shape))
+    assert np.isfinite(groups["example"].e1.values).all()
+
+
+def test_measure_command_adds_a_group_equal_to_measure(store, tmp_path, capsys):
+    path = str(tmp_path / "copy.zarr")
+    shutil.copytree(store.out, path)
+    assert cli_main(["measure", path, "--estimator", "linear", "--workers", "1", "--quiet"]) == 0
+    ds, psf, sky = _stored(store)
+    g = xr.open_zarr(path, group="measurements/linear")
+    ref = measure(ds.noiseless.values.astype(np.float64), psf, sky_variance=sky, estimator="linear")
+    np.testing.assert_array_equal(g.e1.values, ref.e1_corr.values)
+    np.testing.assert_array_equal(g.flag.values, ref.flag.values)
+    ref_noisy = measure(ds.noisy.values.astype(np.float64), psf, sky_variance=sky, estimator="linear")
+    np.testing.assert_array_equal(g.e2_noisy.values, ref_noisy.e2_corr.values)
+    # a complete group is not replaced without --overwrite
+    capsys.readouterr()
+    assert cli_main(["measure", path, "--estimator", "linear", "--workers", "1", "--quiet"]) != 0
+    assert "--overwrite" in capsys.readouterr().err
+    # an interrupted measurement resumes: forget one batch's completion, run again
+    import zarr
+
+    done = zarr.open_group(path, path="measurements/linear", mode="r+")["completed"]
+    done[:4] = False
+    e1 = zarr.open_group(path, path="measurements/linear", mode="r+")["e1"]
+    e1[:4] = np.nan
+    assert cli_main(["measure", path, "--estimator", "linear", "--workers", "1", "--quiet"]) == 0
+    assert "1 batch" in capsys.readouterr().out
+    np.testing.assert_array_equal(xr.open_zarr(path, group="measurements/linear").e1.values, ref.e1_corr.values)
+
+
+def test_fit_every_estimator(store, capsys):
+    out = {}
+    for name in ("regauss", "ksb", "example", None):
+        argv = ["fit", store.out, "--json", "--bootstrap", "20", "--r2-min", "0.1", "--no-save"]
+        if name:
+            argv += ["--estimator", name]
+        assert cli_main(argv) == 0
+        out[name] = json.loads(capsys.readouterr().out)
+        for k in ("m1", "m2", "c1", "c2"):
+            assert np.isfinite(out[name][k]), (name, k)
+    assert out["ksb"]["estimate_kind"] == "shear" and out["ksb"]["responsivity"] == 1.0
+    assert out["regauss"]["estimate_kind"] == "distortion" and out["regauss"]["responsivity"] < 1
+    assert out[None] == out["regauss"]                       # the default is the run's first estimator
+    assert out["ksb"]["m1"] != out["regauss"]["m1"]
+    assert cli_main(["fit", store.out, "--estimator", "ksb", "--bootstrap", "20", "--r2-min", "0.1",
+                     "--no-save"]) == 0
+    assert "shear estimates, averaged directly" in capsys.readouterr().out
+    assert cli_main(["fit", store.out, "--estimator", "nope", "--no-save"]) != 0
+    assert "no estimator group" in capsys.readouterr().err

@@ -77,6 +77,8 @@ def open_measurements(path, *, partial: bool = False, estimator: str | None = No
     else:
         first = default_estimator(path)
         ds.attrs["estimator"], ds.attrs["estimate_kind"] = first["name"], first["kind"]
+    if "completed" not in ds:  # a store written without completion records counts as finished
+        return ds
     done = np.asarray(ds["completed"].values, bool)
     if done.all():
         return ds
@@ -132,7 +134,8 @@ def estimator_view(ds, path, name: str):
     for src in ("R2", "sigma_e"):
         if not np.isfinite(np.asarray(grp[src].values, float)).any():
             missing.append(src)
-    ds["completed"] = ds["completed"] & grp["completed"].assign_coords(galaxy=ds["galaxy"]).astype(bool)
+    group_done = grp["completed"].assign_coords(galaxy=ds["galaxy"]).astype(bool)
+    ds["completed"] = ds["completed"] & group_done if "completed" in ds else group_done
     ds.attrs["estimator"] = name
     ds.attrs["estimate_kind"] = grp.attrs.get("kind", "distortion")
     ds.attrs["missing"] = ",".join(missing)

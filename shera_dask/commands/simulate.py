@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 
-import numpy as np
-
 from ..errors import InputError
 
 #: the analytic --target-psf profiles (KIND:FWHM...)
@@ -112,6 +110,7 @@ def check_output_path(out, inputs: dict) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
     from astropy.io import fits
 
     from .. import __version__, stamps
@@ -183,9 +182,9 @@ def _noisy_images(image, args, info):
     config = noise_config_from_args(args)
     if config.kind == "none":
         return None
-    if config.whiten or config.padding != "zero":
-        raise InputError("--whiten and --padding noise need the propagated COSMOS noise of a catalogue galaxy: "
-                         "use `shera-dask run` (noise: {whiten: true, padding: noise})")
+    if config.whiten or config.symmetrize or config.padding != "zero":
+        raise InputError("--whiten, --symmetrize and --padding noise need the propagated COSMOS noise of a "
+                         "catalogue galaxy: use `shera-dask run` (noise: {whiten: true, padding: noise})")
     seed = getattr(args, "seed", 0) or 0
     noisy = noise_realizations(image[None, None], config, seed=seed, galaxy_id=0)[0, 0]
     info["NOISE"] = (config.kind, "noise model")

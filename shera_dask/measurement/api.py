@@ -186,11 +186,14 @@ def measure(images, psf, *, sky_variance=0.0, method="native", estimator="regaus
     if dims is None:
         dims = tuple(f"image_{i}" for i in range(len(lead)))
     # xr.Variable objects straight into the constructor: no per-variable alignment or
-    # index building, which is what made the Dataset cost milliseconds per call.
+    # index building, which is what made the Dataset cost milliseconds per call.  fastpath
+    # (the values are numpy arrays): xarray's general path imports dask.array, when it is
+    # installed, to look for dask arrays -- 0.2-0.3 s of a new process's first measure().
     variables = {}
     for k, v in res.items():
         units, desc = VARIABLES.get(k, ("", f"returned by the estimator {est.name}"))
-        variables[k] = xr.Variable(dims, v, attrs={"units": units, "description": desc})
+        variables[k] = xr.Variable(dims, np.asarray(v), attrs={"units": units, "description": desc},
+                                   fastpath=True)
     attrs = {
         "method": method if est.builtin else "plugin",
         "estimator": est.name,

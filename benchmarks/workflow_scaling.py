@@ -50,7 +50,7 @@ def _warm(client) -> None:
     """Import the numerical modules on every worker, so that start-up is not timed as work."""
     def load():
         import shera_dask.kernel  # noqa: F401
-        import shera_dask.moments  # noqa: F401
+        import shera_dask.measurement.hsm  # noqa: F401
         import shera_dask.noise  # noqa: F401
         import shera_dask.workflow  # noqa: F401
         import zarr  # noqa: F401

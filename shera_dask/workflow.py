@@ -54,7 +54,7 @@ GALAXY_FLAGS = {
     "FAILED": 64,            # unexpected error while simulating; message in the batch table
 }
 #: per-image ``flag`` bit set when the galaxy never reached the measurement
-#: (outside the bits of :data:`shera_dask.moments.FLAGS`)
+#: (outside the bits of :data:`shera_dask.measurement.FLAGS`)
 NOT_SIMULATED = 1 << 31
 #: AB magnitude of 1 count/s in ACS/WFC F814W: the COSMOS stamps' unit (catalogue MAG =
 #: 25.937 - 2.5 log10(stamp_flux) for the bundled COSMOS galaxies); used only when a galaxy has no MAG

@@ -462,7 +462,8 @@ def _warm_state():
     import sys as _sys
 
     from shera_dask import workflow as wf
-    return wf._setup.cache_info().misses, wf._catalog.cache_info().currsize, "shera_dask.moments" in _sys.modules
+    return (wf._setup.cache_info().misses, wf._catalog.cache_info().currsize,
+            "shera_dask.measurement.hsm" in _sys.modules)
 
 
 def test_warm_up_runs_a_galaxy_on_every_worker(client2, tmp_path):

@@ -522,9 +522,10 @@ def adaptive_moments(images, x0, y0, mxx, mxy, myy, *, threshold=CONVERGENCE_THR
 
 #: Highest order of the shapelet moments KSB uses (HSM's ksb_moments_max).
 KSB_ORDER = 4
-# Hermite functions are evaluated within this many weight sigmas of the centre; beyond
-# it the weight is below 1e-31 of its peak (times a polynomial of order 4, < 1e-26).
-_HERMITE_NSIG = 12.0
+# Hermite functions are evaluated within this many weight sigmas of the centre (HSM sums
+# every pixel); beyond it the weight is below 1.3e-14 of its peak, times a polynomial of
+# order 4: the moments change by < 1e-10 relative, far below the 1e-6 convergence step.
+_HERMITE_NSIG = 8.0
 _SQRT2 = math.sqrt(2.0)
 
 
@@ -603,16 +604,17 @@ def _shapelet_sums(img, x0, y0, sigma, order, psix, psiy, tmp, out):
 
 
 @_jit
-def _circular_iterate(img, x0, y0, sigma, threshold, order, accelerate, res, mom):
+def _circular_iterate(img, x0, y0, sigma, threshold, order, res, mom):
     """HSM's circular adaptive weight of one image from ``(x0, y0, sigma)``.
 
     Each HSM step moves the centre by twice the weighted centroid offset and
     scales sigma by the weighted radial moment (``(m20 + m02) / (sqrt 2 m00)``
     in shapelet terms), each bounded by ``BOUND_CORRECT_WT``, until the
     largest step (scaled by ``sigma_start / sigma`` once sigma shrank) is
-    below ``threshold``.  With ``accelerate``, the step taken (not the
-    stopping rule) is the one that would be exact for a round Gaussian object,
-    where it is usable.  Writes ``res = (x0, y0, sigma, niter, status)`` and
+    below ``threshold``.  HSM's own path is followed: the iteration converges
+    linearly and KSB's shear depends on where it stops at the 1e-5 level, so
+    an accelerated iteration (tried: Anderson mixing, 40% fewer iterations)
+    would land measurably off GalSim's numbers.  Writes ``res = (x0, y0, sigma, niter, status)`` and
     the shapelet moments up to ``order`` at the final weight into ``mom``.
     """
     ny, nx = img.shape
@@ -636,26 +638,9 @@ def _circular_iterate(img, x0, y0, sigma, threshold, order, accelerate, res, mom
         conv = max(abs(cx), abs(cy), abs(cs))
         if sigma < sigma0:
             conv *= sigma0 / sigma
-        step_done = False
-        if accelerate and niter < _MAX_ACCELERATED:
-            # A round Gaussian object (centre xo, variance s^2) under the weight (x0, sigma^2):
-            # weighted offset (xo - x0) sigma^2 / (sigma^2 + s^2), weighted variance per axis
-            # v = sigma^2 s^2 / (sigma^2 + s^2).  HSM's fixed point is sigma = s at xo.
-            ux, uy = dx / 2.0, dy / 2.0                       # weighted mean offset / sigma
-            vx = 0.5 * (_SQRT2 * m[2, 0] / m[0, 0] + 1.0) - ux * ux
-            vy = 0.5 * (_SQRT2 * m[0, 2] / m[0, 0] + 1.0) - uy * uy
-            v = 0.5 * (vx + vy)                               # in units of sigma^2
-            if 0.2 < v < 0.8:
-                s2 = v / (1.0 - v)                            # s^2 / sigma^2
-                if abs(ux) < 1.0 and abs(uy) < 1.0:
-                    x0 += ux * (1.0 + s2) * sigma
-                    y0 += uy * (1.0 + s2) * sigma
-                    sigma *= math.sqrt(s2)
-                    step_done = True
-        if not step_done:
-            x0 += cx * sigma
-            y0 += cy * sigma
-            sigma += cs * sigma
+        x0 += cx * sigma
+        y0 += cy * sigma
+        sigma += cs * sigma
         niter += 1
         if niter > MAX_ITERATIONS:
             status = _S_NOT_CONVERGED
@@ -671,15 +656,11 @@ def _circular_iterate(img, x0, y0, sigma, threshold, order, accelerate, res, mom
 
 
 @_jit
-def _circular_stack(images, start, active, threshold, order, accelerate, res, mom):
+def _circular_stack(images, start, active, threshold, order, res, mom):
     for i in range(images.shape[0]):
         if active[i]:
             _circular_iterate(images[i], start[0, i], start[1, i], start[2, i], threshold, order,
-                              accelerate, res[i], mom[i])
-            if accelerate and res[i, 4] != _OK:
-                # a failure is reported as HSM's own iteration meets it
-                _circular_iterate(images[i], start[0, i], start[1, i], start[2, i], threshold, order,
-                                  False, res[i], mom[i])
+                              res[i], mom[i])
         else:
             res[i, :] = math.nan
             res[i, 3] = 0
@@ -698,7 +679,7 @@ def _shapelet_stack(images, x0, y0, sigma, order, mom):
 
 
 def circular_moments(images, x0, y0, sigma, *, order=KSB_ORDER, threshold=CONVERGENCE_THRESHOLD,
-                     active=None, accelerate=True):
+                     active=None):
     """Circular adaptive Gaussian weights of a stack and the shapelet moments under them.
 
     HSM's ``find_mom_2`` (used by its KSB estimator): iterates the centre and
@@ -719,12 +700,6 @@ def circular_moments(images, x0, y0, sigma, *, order=KSB_ORDER, threshold=CONVER
         Convergence criterion on the (dimensionless) step.
     active : bool array_like (n,), optional
         Images to measure (default all); the others get status ``MOMENTS_FAILED``.
-    accelerate : bool
-        Where well behaved, step to the weight that would be exact for a round
-        Gaussian object instead of HSM's bounded step; the fixed point and the
-        stopping rule are HSM's, so the results differ within HSM's residual at
-        stopping.  An image whose accelerated iteration fails is iterated again
-        with HSM's steps.
 
     Returns
     -------
@@ -743,7 +718,7 @@ def circular_moments(images, x0, y0, sigma, *, order=KSB_ORDER, threshold=CONVER
     act[:] = True if active is None else active
     res = np.empty((n, 5))
     mom = np.empty((n, order + 1, order + 1))
-    _circular_stack(images, start, act, float(threshold), int(order), bool(accelerate), res, mom)
+    _circular_stack(images, start, act, float(threshold), int(order), res, mom)
     return {"x0": res[:, 0], "y0": res[:, 1], "sigma": res[:, 2], "niter": res[:, 3].astype(np.int64),
             "status": res[:, 4].astype(np.int64), "moments": mom}
 

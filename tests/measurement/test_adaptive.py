@@ -12,18 +12,17 @@ def _gaussian(n, x0, y0, s, flux=1e3):
 
 def test_circular_weight_of_a_round_gaussian_is_the_gaussian():
     imgs = np.stack([_gaussian(48, 23.3, 24.8, 3.0), _gaussian(48, 21.0, 22.5, 4.5)])
-    for accelerate in (True, False):
-        res = circular_moments(imgs, [23.5, 23.5], [23.5, 23.5], [5.0, 5.0], accelerate=accelerate)
-        np.testing.assert_array_equal(res["status"], 0)
-        np.testing.assert_allclose(res["x0"], [23.3, 21.0], atol=1e-5)
-        np.testing.assert_allclose(res["y0"], [24.8, 22.5], atol=1e-5)
-        np.testing.assert_allclose(res["sigma"], [3.0, 4.5], rtol=1e-5)
-        # at the fixed point the odd and the second-order radial moments vanish
-        m = res["moments"]
-        assert np.all(np.abs(m[:, 1, 0] / m[:, 0, 0]) < 1e-5)
-        assert np.all(np.abs((m[:, 2, 0] + m[:, 0, 2]) / m[:, 0, 0]) < 1e-5)
-        # flux = sqrt(4 pi) sigma m00 for a Gaussian matched by its weight
-        np.testing.assert_allclose(np.sqrt(4 * np.pi) * res["sigma"] * m[:, 0, 0], 1e3, rtol=1e-5)
+    res = circular_moments(imgs, [23.5, 23.5], [23.5, 23.5], [5.0, 5.0])
+    np.testing.assert_array_equal(res["status"], 0)
+    np.testing.assert_allclose(res["x0"], [23.3, 21.0], atol=1e-5)
+    np.testing.assert_allclose(res["y0"], [24.8, 22.5], atol=1e-5)
+    np.testing.assert_allclose(res["sigma"], [3.0, 4.5], rtol=1e-5)
+    # at the fixed point the odd and the second-order radial moments vanish
+    m = res["moments"]
+    assert np.all(np.abs(m[:, 1, 0] / m[:, 0, 0]) < 1e-5)
+    assert np.all(np.abs((m[:, 2, 0] + m[:, 0, 2]) / m[:, 0, 0]) < 1e-5)
+    # flux = sqrt(4 pi) sigma m00 for a Gaussian matched by its weight
+    np.testing.assert_allclose(np.sqrt(4 * np.pi) * res["sigma"] * m[:, 0, 0], 1e3, rtol=1e-5)
 
 
 def test_shapelet_moments_equal_direct_sums():

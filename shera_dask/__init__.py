@@ -2,7 +2,8 @@
 
 The two entry points most users need are :func:`simulate` (one galaxy, all
 shear x rotation variants, noiseless) and :func:`measure` (batched adaptive
-moments and re-Gaussianization).  The parallel job lives in
+moments and a PSF-corrected shape: REGAUSS, KSB, BJ, LINEAR or a plugin;
+:mod:`shera_dask.measurement`).  The parallel job lives in
 :mod:`shera_dask.workflow` and the ``shera-dask`` command.
 """
 

@@ -16,6 +16,7 @@ maps one to one onto it::
     seed: 20121
     batch_size: null            # galaxies per task and Zarr chunk (null: automatic)
     out: shera-run.zarr
+    store: {images: all}        # images kept in the store: all | noiseless | none (measurements always)
     cluster: {kind: local, workers: 2}
 
 Every section has defaults that run as they are: the bundled real COSMOS
@@ -24,7 +25,9 @@ raises :class:`~shera_dask.errors.ConfigError` with a message naming the bad
 key and value.
 
 Sections owned by other modules are validated by them: ``target.psf`` by
-:func:`shera_dask.psf.target_psf_from_config`, ``noise`` by
+:func:`shera_dask.survey.psf_source_from_config` (a global PSF by
+:func:`shera_dask.psf.target_psf_from_config`), per-galaxy noise levels by
+:func:`shera_dask.survey.split_noise`, ``noise`` by
 :class:`shera_dask.noise.NoiseConfig`, ``cluster`` by
 :class:`shera_dask.cluster.ClusterConfig`.
 """
@@ -128,9 +131,13 @@ _PSF_NUMBERS = {"fwhm": True, "scale": True, "beta": True, "bias": False, "g1": 
 
 
 def _check_psf_values(section: str, spec: dict) -> None:
-    """Type checks of a PSF mapping's values, each failure naming its key (``target.psf.fwhm``)."""
+    """Type checks of a PSF mapping's values, each failure naming its key (``target.psf.fwhm``).
+
+    A ``population`` PSF's parameters may be distributions: :mod:`shera_dask.survey` checks those.
+    """
+    per_galaxy = str(spec.get("kind", "")).lower() == "population"
     for key, positive in _PSF_NUMBERS.items():
-        if key in spec:
+        if key in spec and not (per_galaxy and isinstance(spec[key], dict)):
             _number(f"{section}.{key}", spec[key], positive=positive)
     for key in ("kind", "path"):
         if key in spec and not isinstance(spec[key], str):
@@ -185,8 +192,10 @@ class TargetConfig:
     Attributes
     ----------
     psf : dict
-        Target PSF specification for :func:`shera_dask.psf.target_psf_from_config`
-        (``kind`` stamp / gaussian / moffat / kolmogorov, ``scale`` in arcsec/pixel, ...).
+        Target PSF specification: one global PSF for :func:`shera_dask.psf.target_psf_from_config`
+        (``kind`` stamp / gaussian / moffat / kolmogorov, ``scale`` in arcsec/pixel, ``g1, g2``
+        PSF shear, ...) or one per galaxy for :func:`shera_dask.survey.psf_source_from_config`
+        (``kind`` per_galaxy / population).
     zeropoint : float
         Magnitude of one output count: a galaxy of target-band magnitude ``m``
         gets ``10**(-0.4 (m - zeropoint))`` counts in total.
@@ -265,6 +274,10 @@ class RunConfig:
         ``docs/estimators.md`` and :meth:`estimators`.
     cluster : dict
         The ``cluster:`` section (:class:`shera_dask.cluster.ClusterConfig`).
+    store : dict
+        ``images``: which images the store keeps (:data:`STORE_IMAGES`): ``all`` (noiseless
+        and noisy, the default), ``noiseless``, or ``none``; the measurements, flags and
+        per-galaxy records are always stored.
     """
 
     catalog: str = "bundled"
@@ -280,6 +293,7 @@ class RunConfig:
     pseudo_deconvolve: bool = True
     measurement: dict = field(default_factory=lambda: {"method": "native"})
     cluster: dict = field(default_factory=lambda: {"kind": "local", "workers": 2})
+    store: dict = field(default_factory=lambda: {"images": "all"})
 
     # ---------------------------------------------------------------- build
     @classmethod
@@ -358,6 +372,11 @@ class RunConfig:
             if not isinstance(cluster, dict):
                 _fail("cluster", "expected a mapping such as {kind: local, workers: 2}", cluster)
             kwargs["cluster"] = copy.deepcopy(cluster)
+        if "store" in d:
+            images = _check_keys("store", d["store"], ["images"]).get("images", "all")
+            if images not in STORE_IMAGES:
+                _fail("store.images", f"must be one of {', '.join(STORE_IMAGES)}", images)
+            kwargs["store"] = {"images": images}
         config = cls(**kwargs)
         if check:
             config.validate()
@@ -365,7 +384,7 @@ class RunConfig:
 
     def validate(self) -> None:
         """Run the checks owned by other modules; raise ConfigError on failure."""
-        self.target_psf()
+        self.psf_source()
         self.noise_config()
         self.cluster_config()
         if not math.isfinite(self.target.zeropoint):
@@ -382,9 +401,13 @@ class RunConfig:
         return RunConfig.from_dict(d)
 
     # ------------------------------------------------------------- objects
-    def target_psf(self):
-        """The :class:`shera_dask.psf.TargetPSF` of ``target.psf``."""
-        from .psf import target_psf_from_config
+    def psf_source(self):
+        """Where each galaxy's target PSF comes from (:func:`shera_dask.survey.psf_source_from_config`).
+
+        One global PSF (``kind`` stamp / gaussian / moffat / kolmogorov), one
+        stamp per galaxy (``per_galaxy``) or a drawn ``population``.
+        """
+        from .survey import psf_source_from_config
 
         spec = dict(self.target.psf)
         _check_psf_values("target.psf", spec)
@@ -394,18 +417,36 @@ class RunConfig:
 
             spec["path"] = str(bundled_path(path[len(BUNDLED_PREFIX):]))
         try:
-            return target_psf_from_config(spec)
+            return psf_source_from_config(spec)
         except SheraError as exc:
-            raise ConfigError(f"config key 'target.psf': {exc}") from None
+            message = str(exc)
+            prefix = "config key 'target.psf"
+            raise ConfigError(message if message.startswith(prefix) else f"{prefix}': {message}") from None
+
+    def target_psf(self):
+        """The :class:`shera_dask.psf.TargetPSF` of a global ``target.psf`` (ConfigError for a per-galaxy kind)."""
+        source = self.psf_source()
+        if not source.shared:
+            raise ConfigError(f"config key 'target.psf': kind {self.target.psf.get('kind')!r} gives each galaxy "
+                              "its own PSF; there is no single target PSF")
+        return source.target
 
     def noise_config(self):
-        """The :class:`shera_dask.noise.NoiseConfig` of ``noise``."""
+        """The :class:`shera_dask.noise.NoiseConfig` of ``noise``.
+
+        Per-galaxy levels (``variance`` / ``sky`` given as a distribution or a
+        catalogue column, :func:`shera_dask.survey.split_noise`) are replaced
+        by a representative value here; :func:`shera_dask.survey.conditions_from_config`
+        gives each galaxy its own.
+        """
         from .noise import NoiseConfig
+        from .survey import split_noise
 
         try:
-            return NoiseConfig.from_dict(self.noise)
+            return NoiseConfig.from_dict(split_noise(self.noise)[0])
         except ConfigError as exc:
-            raise _keyed_error("noise", exc) from None
+            message = str(exc)
+            raise ConfigError(message) if message.startswith("config key") else _keyed_error("noise", exc) from None
 
     def cluster_config(self):
         """The :class:`shera_dask.cluster.ClusterConfig` of ``cluster``."""
@@ -457,6 +498,9 @@ class RunConfig:
             d.pop(key)
         return d
 
+
+#: values of ``store.images``: the images a run's store keeps (measurements are always kept)
+STORE_IMAGES = ("all", "noiseless", "none")
 
 #: the automatic batch size (RunConfig.batch_size_for): about this many tasks, within these bounds
 AUTO_BATCHES = 16

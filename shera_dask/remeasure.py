@@ -6,7 +6,9 @@ estimator on the cluster, one task per galaxy batch (= one chunk along
 ``measurements/<name>``; the group's ``completed`` record is written last by
 each task, so an interrupted measurement resumes where it stopped.  The
 numbers are those the run itself would have stored for that estimator: the
-same images, PSF, sky variance and one call per galaxy.
+same images, per-galaxy PSF (``target_psf``) and sky variance (``sky_variance``) and
+one call per galaxy.  A store that kept only its noiseless images
+(``store.images: noiseless``) gets noiseless measurements only.
 """
 
 from __future__ import annotations
@@ -30,15 +32,14 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
 
     from .measurement.estimators import resolve_estimator
     from .measurement.results import group_keys, measure_for_store
-    from .store import measurement_group, store_attrs, write_region
-    from .workflow import _empty_group, _setup
+    from .store import measurement_group, write_region
+    from .workflow import _empty_group
 
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
     est = resolve_estimator(json.loads(estimator_json))
-    config_json = store_attrs(store_path)["config"]
-    config, _, noise, _, psf_image = _setup(config_json)
     root = zarr.open_group(store_path, mode="r")
+    psfs, skys = galaxy_conditions(store_path, start, stop)
     noiseless = np.asarray(root["noiseless"][start:stop])
     noisy = np.asarray(root["noisy"][start:stop]) if "noisy" in root else None
     n, S, R = noiseless.shape[:3]
@@ -53,7 +54,7 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
         stack = noiseless[k].astype(np.float64)[:, :, None]
         if nr:
             stack = np.concatenate([stack, noisy[k].astype(np.float64)], axis=2)
-        values = measure_for_store(est, stack, psf_image, noise.pixel_variance, method=method, extra=extra)
+        values = measure_for_store(est, stack, psfs[k], skys[k], method=method, extra=extra)
         for key in keys:
             arrays[key][k] = values[key][:, :, 0]
             if nr:
@@ -64,6 +65,38 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
     out[f"{group}/completed"] = np.ones(n, bool)
     write_region(store_path, start, out)
     return {"start": start, "stop": stop, "n_measured": measured, "seconds": time.perf_counter() - t0}
+
+
+def galaxy_conditions(store_path, start: int, stop: int):
+    """Each galaxy's measurement PSF ``(n, N, N)`` and sky variance ``(n,)`` as the run recorded them.
+
+    The store's ``target_psf`` and ``sky_variance`` (per galaxy); a store written before
+    they existed: the configuration's target PSF and the root attribute
+    ``measurement_sky_variance``.  A galaxy without a recorded sky variance (an invalid
+    per-galaxy noise level, or not simulated) gets the run's, else 0.
+    """
+    import zarr
+
+    from .store import store_attrs
+
+    root = zarr.open_group(str(store_path), mode="r")
+    attrs = store_attrs(store_path)
+    n = stop - start
+    default_sky = float(attrs.get("measurement_sky_variance", 0.0) or 0.0)
+    if "target_psf" in root:
+        psfs = np.asarray(root["target_psf"][start:stop], float)
+    else:
+        from .config import RunConfig
+
+        config = RunConfig.from_dict(json.loads(attrs["config"]), check=False)
+        size = int(root["flag"].shape[-1]) if "noiseless" not in root else int(root["noiseless"].shape[-1])
+        psfs = np.repeat(config.target_psf().image(size)[None], n, axis=0)
+    if "sky_variance" in root:
+        skys = np.asarray(root["sky_variance"][start:stop], float)
+        skys = np.where(np.isfinite(skys), skys, default_sky)
+    else:
+        skys = np.full(n, default_sky)
+    return psfs, skys
 
 
 def measure_store(store, estimator, *, name=None, kind=None, options=None, overwrite=False, cluster=None,
@@ -108,7 +141,7 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     from .measurement.results import group_keys
     from .store import (completed_mask, create_measurement_group, finalize, is_store, layout_of_store,
                         measurement_group, store_attrs)
-    from .workflow import _group_attrs, _setup
+    from .workflow import _group_attrs
 
     t0 = time.perf_counter()
     path = Path(store).expanduser().resolve()
@@ -122,11 +155,16 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
         est = resolve_estimator(estimator, name=name, kind=kind, options=options)
     except InputError as exc:
         raise ConfigError(str(exc)) from None
+    import zarr
+
+    if "noiseless" not in zarr.open_group(str(path), mode="r"):
+        raise DataError(f"{str(store)!r} keeps no images (store.images: none): nothing to measure again")
     attrs = store_attrs(path)
-    config_json = attrs["config"]
-    config = RunConfig.from_dict(json.loads(config_json), check=False)
+    config = RunConfig.from_dict(json.loads(attrs["config"]), check=False)
     method = config.measurement.get("method", "native")
-    psf_image = _setup(config_json)[4]
+    psf_image = galaxy_conditions(path, 0, 1)[0][0]
+    if not np.isfinite(psf_image).all():   # the first galaxy was not simulated: any PSF shape will do
+        psf_image = np.ones_like(psf_image)
     try:
         extra = () if est.builtin else plugin_keys(est, psf_image)
     except InputError as exc:
@@ -136,8 +174,6 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     group_dir = path / group
     resume = False
     if (group_dir / "zarr.json").is_file() and not overwrite:
-        import zarr
-
         g = zarr.open_group(str(path), path=group, mode="r")
         same = g.attrs.get("estimator") == json.dumps(est.to_dict()) and \
             g.attrs.get("extra_keys") == json.dumps(list(extra)) and "completed" in g
@@ -150,8 +186,6 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     if not resume:
         group_attrs = {**_group_attrs(est, extra, method), "source": "shera-dask measure"}
         create_measurement_group(path, layout, est.name, group_keys(est, extra), group_attrs)
-    import zarr
-
     gdone = np.asarray(zarr.open_group(str(path), path=group, mode="r")["completed"][:], bool)
     batches = layout.batches()
     todo = [b for b in batches if not gdone[b[0]:b[1]].all()]

@@ -86,7 +86,8 @@ def test_summary_and_store_query_like_a_user(reference):
     assert cfg.out in text and "xr.open_zarr" in text
 
     ds = xr.open_zarr(cfg.out)  # consolidated metadata: nothing but xarray needed
-    assert dict(ds.sizes) == {"galaxy": 10, "shear": 3, "rotation": 2, "realization": 2, "y": 33, "x": 33}
+    assert dict(ds.sizes) == {"galaxy": 10, "shear": 3, "rotation": 2, "realization": 2, "y": 33, "x": 33,
+                              "psf_y": 33, "psf_x": 33}
     assert bool(ds.completed.all())
     from shera_dask.catalog import open_catalog
 
@@ -104,6 +105,10 @@ def test_summary_and_store_query_like_a_user(reference):
     assert json.loads(ds.attrs["config"]) == cfg.to_dict()
     assert ds.attrs["seed"] == 5 and "numpy" in ds.attrs["versions"]
     assert ds.attrs["psf_sigma"] > 0 and abs(ds.attrs["psf_e1"]) < 1e-6
+    # what each galaxy was given: the one global PSF, its moments, the noise level
+    np.testing.assert_array_equal(ds.target_psf.values, np.broadcast_to(cfg.target_psf().image(33), (10, 33, 33)))
+    np.testing.assert_array_equal(ds.psf_sigma.values, np.full(10, ds.attrs["psf_sigma"]))
+    np.testing.assert_array_equal(ds.sky_variance.values, np.full(10, cfg.noise_config().pixel_variance))
     # flags are consistent with the per-image diagnostics they summarise
     flags = ds.galaxy_flag.values
     edge = (ds.edge_ratio.max(("shear", "rotation")) > 0.01).values
@@ -475,3 +480,17 @@ def test_warm_up_runs_a_galaxy_on_every_worker(client2, tmp_path):
     assert len(after) == 2
     for worker, (n_setup, n_catalogs, moments_loaded) in after.items():
         assert n_setup == before[worker][0] + 1 and n_catalogs >= 1 and moments_loaded
+
+
+@pytest.mark.parametrize("images", ["noiseless", "none"])
+def test_store_images_choice_drops_only_images(reference, client2, tmp_path, images):
+    """store.images: the chosen image arrays are left out; every other variable equals the full run's."""
+    cfg_ref, _ = reference
+    cfg = _config(tmp_path, f"{images}.zarr", store={"images": images})
+    workflow.run(cfg, client=client2, progress=False)
+    full, part = xr.open_zarr(cfg_ref.out), xr.open_zarr(cfg.out)
+    dropped = {"noisy"} if images == "noiseless" else {"noisy", "noiseless"}
+    assert set(full.variables) - set(part.variables) == dropped
+    assert set(part.variables) <= set(full.variables)
+    for name in part.variables:
+        assert np.asarray(part[name].values).tobytes() == np.asarray(full[name].values).tobytes(), name

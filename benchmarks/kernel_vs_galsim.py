@@ -53,6 +53,21 @@ def time_shera(gal, size, repeat, wrap_margin=kernel.WRAP_MARGIN_FWHM):
     return best, images
 
 
+def galsim_images(gal, size, target, scale=SCALE, method="auto"):
+    """GalSim's 28 images of ``gal``: RealGalaxy, rotated, sheared, convolved with ``target``, drawn."""
+    import galsim
+
+    real = galsim.RealGalaxy.makeFromImage(galsim.Image(gal.image, scale=gal.pixel_scale),
+                                           galsim.InterpolatedImage(galsim.Image(gal.psf, scale=gal.pixel_scale)),
+                                           xi=galsim.UncorrelatedNoise(1e-30, scale=gal.pixel_scale))
+    images = np.empty((len(SHEARS), len(ROTATIONS), size, size))
+    for s, g in enumerate(SHEARS):
+        for r, rot in enumerate(ROTATIONS):
+            obj = galsim.Convolve(real.rotate(rot * galsim.degrees).shear(g1=g[0], g2=g[1]), target)
+            images[s, r] = obj.drawImage(nx=size, ny=size, scale=scale, method=method).array
+    return images
+
+
 def time_galsim(gal, size, repeat):
     import galsim
 
@@ -60,14 +75,7 @@ def time_galsim(gal, size, repeat):
     best = np.inf
     for _ in range(repeat):
         t0 = time.perf_counter()
-        real = galsim.RealGalaxy.makeFromImage(galsim.Image(gal.image, scale=gal.pixel_scale),
-                                               galsim.InterpolatedImage(galsim.Image(gal.psf, scale=gal.pixel_scale)),
-                                               xi=galsim.UncorrelatedNoise(1e-30, scale=gal.pixel_scale))
-        images = np.empty((len(SHEARS), len(ROTATIONS), size, size))
-        for s, g in enumerate(SHEARS):
-            for r, rot in enumerate(ROTATIONS):
-                obj = galsim.Convolve(real.rotate(rot * galsim.degrees).shear(g1=g[0], g2=g[1]), target)
-                images[s, r] = obj.drawImage(nx=size, ny=size, scale=SCALE).array
+        images = galsim_images(gal, size, target)
         best = min(best, time.perf_counter() - t0)
     return best, images
 

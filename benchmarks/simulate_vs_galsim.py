@@ -20,6 +20,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "FINU
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import pathlib  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 
@@ -30,8 +32,9 @@ from shera_dask import kernel, stamps  # noqa: E402
 from shera_dask.catalog import open_catalog, read_stamp  # noqa: E402
 from shera_dask.psf import StampPSF  # noqa: E402
 
-SHEARS = [(0.05 * np.cos(a), 0.05 * np.sin(a)) for a in np.linspace(0, 2 * np.pi, 15)[:-1]]
-ROTATIONS = [0.0, 90.0]
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from kernel_vs_galsim import ROTATIONS, SHEARS, galsim_images  # noqa: E402
+
 SCALE = 0.396
 
 
@@ -80,16 +83,7 @@ def main(argv=None):
             return kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=gal.pixel_scale, size=size).images
 
         def run_galsim():
-            real = galsim.RealGalaxy.makeFromImage(
-                galsim.Image(gal.image, scale=gal.pixel_scale),
-                galsim.InterpolatedImage(galsim.Image(gal.psf, scale=gal.pixel_scale)),
-                xi=galsim.UncorrelatedNoise(1e-30, scale=gal.pixel_scale))
-            images = np.empty((len(SHEARS), len(ROTATIONS), size, size))
-            for s, g in enumerate(SHEARS):
-                for r, rot in enumerate(ROTATIONS):
-                    obj = galsim.Convolve(real.rotate(rot * galsim.degrees).shear(g1=g[0], g2=g[1]), gs_target)
-                    images[s, r] = obj.drawImage(nx=size, ny=size, scale=SCALE, method="no_pixel").array
-            return images
+            return galsim_images(gal, size, gs_target, scale=SCALE, method="no_pixel")
 
         run_simulate(), run_kernel()  # warm-up (plans, compiled code)
         t_sim = t_ker = t_gs = np.inf

@@ -202,7 +202,25 @@ def _completed(path):
         return None
 
 
+def _gate_env(gate, run_first):
+    """Environment under which a run computes its first ``run_first`` batches and holds the others
+    until ``gate / "open"`` exists (tests/batch_gate/sitecustomize.py)."""
+    gate.mkdir()
+    path = os.pathsep.join([str(REPO / "tests" / "batch_gate"), str(REPO), os.environ.get("PYTHONPATH", "")])
+    return {"PYTHONPATH": path, "SHERA_TEST_GATE": str(gate), "SHERA_TEST_GATE_RUN": str(run_first)}
+
+
+def _wait_for(predicate, what, timeout=300.0):
+    """Block until ``predicate()`` (an event in the store), polling; fail with ``what`` after timeout."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
 def test_resume_after_killing_the_process(reference, tmp_path):
+    """Kill a `shera-dask run` once two batches are complete (the others are held, so the kill lands
+    mid-run by construction), then resume it from the store alone."""
     cfg_ref, _ = reference
     out = tmp_path / "resume.zarr"
     d = json.loads(json.dumps(BASE))
@@ -210,41 +228,46 @@ def test_resume_after_killing_the_process(reference, tmp_path):
     conf = tmp_path / "run.yaml"
     conf.write_text(yaml.safe_dump(d))
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    held = {**os.environ, **_gate_env(tmp_path / "gate", run_first=2)}
     cmd = [sys.executable, "-m", "shera_dask", "run", str(conf), "--quiet"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, start_new_session=True,
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=held, start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        deadline = time.time() + 60
-        while proc.poll() is None and time.time() < deadline:
+        def two_done():
+            assert proc.poll() is None, "the run ended before its batches were held"
             done = _completed(out)
-            if done is not None and done.sum() >= 2:
-                os.killpg(proc.pid, signal.SIGKILL)  # the run and its worker processes
-                break
-            time.sleep(0.02)
+            return done is not None and done.sum() >= 2
+        _wait_for(two_done, "two completed batches")
+        os.killpg(proc.pid, signal.SIGKILL)  # the run and its worker processes
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
-    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be interrupted"
+    assert proc.returncode == -signal.SIGKILL
     done = completed_mask(out)
     k = int(done.sum())
-    assert 2 <= k < N_GALAXIES
+    assert k == 2   # the held batches never completed
     finished = [i for i in range(N_GALAXIES) if done[i]]
     chunk = {i: out / "noiseless" / "c" / str(i) / "0" / "0" / "0" / "0" for i in finished}
     mtimes = {i: p.stat().st_mtime_ns for i, p in chunk.items()}
 
     # no configuration file: the one recorded in the store is resumed
     again = subprocess.run([sys.executable, "-m", "shera_dask", "run", "--out", str(out), "--resume", "--quiet"],
-                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert f"({N_GALAXIES - k} batches computed, {k} already complete)" in again.stdout
     assert {i: p.stat().st_mtime_ns for i, p in chunk.items()} == mtimes  # finished batches untouched
     _assert_identical_values(cfg_ref.out, out)
 
 
-def test_worker_loss_mid_run(reference, tmp_path):
+def test_worker_loss_mid_run(reference, tmp_path, monkeypatch):
+    """Kill a worker once one batch is complete, while both workers hold later batches (so the loss
+    lands mid-run, on a running task, by construction); the run completes bit-identically."""
     cfg_ref, _ = reference
     cfg = _config(tmp_path, "loss.zarr", batch_size=1)
+    gate = tmp_path / "gate"
+    for key, value in _gate_env(gate, run_first=1).items():
+        monkeypatch.setenv(key, value)   # inherited by the worker processes started below
     result, killed = {}, {}
 
     with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
@@ -256,19 +279,23 @@ def test_worker_loss_mid_run(reference, tmp_path):
 
         thread = threading.Thread(target=target)
         thread.start()
-        deadline = time.time() + 60
-        while thread.is_alive() and time.time() < deadline:
-            done = _completed(cfg.out)
-            if done is not None and done.sum() >= 1:
-                pids = client.run(os.getpid)
-                victim = sorted(pids.values())[0]
-                killed["at"] = int(completed_mask(cfg.out).sum())
-                os.kill(victim, signal.SIGKILL)  # one worker process of our own LocalCluster
-                break
-            time.sleep(0.02)
-        thread.join(timeout=120)
+        try:
+            def one_done():
+                assert thread.is_alive(), f"the run ended before its batches were held: {result}"
+                done = _completed(cfg.out)
+                return done is not None and done.sum() >= 1
+            _wait_for(one_done, "a completed batch")
+            # both workers are now inside a held batch
+            _wait_for(lambda: sum(len(v) for v in client.processing().values()) >= 2, "two running batches")
+            pids = client.run(os.getpid)
+            victim = sorted(pids.values())[0]
+            killed["at"] = int(completed_mask(cfg.out).sum())
+            os.kill(victim, signal.SIGKILL)  # one worker process of our own LocalCluster
+        finally:
+            (gate / "open").touch()
+            thread.join(timeout=300)
     assert "error" not in result, result.get("error")
-    assert killed and killed["at"] < N_GALAXIES, "the run finished before a worker could be killed"
+    assert killed["at"] == 1
     assert result["summary"].n_galaxies == N_GALAXIES
     assert completed_mask(cfg.out).all()
     _assert_identical_values(cfg_ref.out, cfg.out)

@@ -1196,7 +1196,8 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
     ds["r_half"] = ("galaxy", rng.uniform(2, 20, G))
     ds["galaxy_flag"] = ("galaxy", np.zeros(G, np.int32))
     ds["sersic_n"] = ("galaxy", rng.uniform(0.5, 6, G))
-    truth = {"m": list(np.ravel(m)), "c": list(np.ravel(c)), "e_rms": e_rms, "seed": seed}
+    truth = {"m": [float(v) for v in np.ravel(m)], "c": [float(v) for v in np.ravel(c)], "e_rms": e_rms,
+             "seed": seed}
     if psf_e is not None:
         ds["psf_e1"], ds["psf_e2"] = ("galaxy", psf_e[:, 0]), ("galaxy", psf_e[:, 1])
         truth["alpha"] = [float(v) for v in np.broadcast_to(np.asarray(alpha, float), (2,))]

@@ -105,6 +105,52 @@ def test_fit_recovers_m_and_c_within_bootstrap_errors(exact_ds):
     assert float(cal.fit_shear_bias(exact_ds, n_bootstrap=400, seed=1)["m1_err"]) != float(res["m1_err"])
 
 
+def _direct_fit(ds, weights, quadratic):
+    """The paper's estimator written out from the formulas (E:erms-nonoise, S_sh = 1 - e_rms^2,
+    E:shearest, least squares), for noiseless data with sigma_e = 0 (pair weights ~ w_COSMOS)."""
+    e = ds["e1_corr"].values + 1j * ds["e2_corr"].values               # (G, S, R)
+    keep = (ds["R2"].isel(shear=0, rotation=0).values > 1 / 3)        # the default noiseless cut
+    e, w = e[keep], weights[keep]
+    e_rms2 = 0.5 * np.sum(w[:, None, None] * np.abs(e) ** 2) / (w.sum() * e.shape[1] * e.shape[2])
+    s_sh = 1 - e_rms2
+    g_hat = np.einsum("g,gsr->s", w, e) / (2 * e.shape[2] * s_sh * w.sum())
+    g = ds["g1"].values + 1j * ds["g2"].values
+    out = {"e_rms": np.sqrt(e_rms2), "responsivity": s_sh, "gamma_hat": np.stack([g_hat.real, g_hat.imag], -1)}
+    for a, (gt, gh) in enumerate(((g.real, g_hat.real), (g.imag, g_hat.imag)), start=1):
+        coef = np.polyfit(gt, gh - gt, 2 if quadratic else 1)
+        out[f"m{a}"], out[f"c{a}"] = coef[-2], coef[-1]
+        if quadratic:
+            out[f"q{a}"] = coef[0]
+    return out
+
+
+@pytest.mark.parametrize("quadratic", [False, True])
+@pytest.mark.parametrize("weighted", [True, False])
+def test_fit_outputs_equal_the_formulas(quadratic, weighted):
+    """m, c (and q), e_rms, responsivity and gamma_hat of fit_shear_bias, weighted or not, against
+    the estimator written out directly; a quadratic shear response is recovered by quadratic=True."""
+    ds = cal.synthetic_measurements(400, m=(0.03, -0.02), c=(2e-4, -1e-4), seed=5)
+    rng = np.random.default_rng(6)
+    w_cosmos = rng.uniform(0.2, 3.0, ds.sizes["galaxy"])
+    ds["weight"] = ("galaxy", w_cosmos)
+    if quadratic:   # a q g^2 term in the response: shift every image's shape by q g_a^2 per component
+        q = (4.0, -3.0)
+        g = ds["g1"].values, ds["g2"].values
+        for a in (0, 1):
+            ds[f"e{a + 1}_corr"] = ds[f"e{a + 1}_corr"] + xr.DataArray(2 * 0.9 * q[a] * g[a] ** 2, dims="shear")
+    res = cal.fit_shear_bias(ds, n_bootstrap=4, quadratic=quadratic, weighted=weighted)
+    direct = _direct_fit(ds, w_cosmos if weighted else np.ones_like(w_cosmos), quadratic)
+    np.testing.assert_allclose(res["gamma_hat"].values, direct["gamma_hat"], rtol=1e-10, atol=1e-14)
+    for key in ("e_rms", "responsivity", "m1", "m2", "c1", "c2") + (("q1", "q2") if quadratic else ()):
+        np.testing.assert_allclose(float(res[key]), direct[key], rtol=1e-9, atol=1e-12, err_msg=key)
+    if quadratic:
+        assert abs(float(res["q1"]) - 4.0 * 0.9 / direct["responsivity"]) < 0.5
+        assert abs(float(res["q2"]) + 3.0 * 0.9 / direct["responsivity"]) < 0.5
+    # the weights matter on this sample: the other choice gives another gamma_hat
+    other = _direct_fit(ds, np.ones_like(w_cosmos) if weighted else w_cosmos, quadratic)
+    assert np.abs(other["gamma_hat"] - direct["gamma_hat"]).max() > 1e-6
+
+
 def test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term():
     # Every galaxy in 4 orientations (x 2 rotations): <e1^2> = <e2^2> exactly, so only the
     # estimator's own second-order error is left.  Expanding E:shearest with the exact

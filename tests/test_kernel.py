@@ -359,3 +359,63 @@ def test_kernel_equals_its_plain_per_variant_form():
         ours = kernel.reconvolve(gal.image, gal.psf, target, jac, pixel_scale=0.03, size=31).images
         ref = reference_reconvolve(gal.image, gal.psf, target, jac, pixel_scale=0.03, size=31)
         assert np.abs(ours - ref).max() <= 1e-9 * np.abs(ref).max()
+
+
+def test_dtft_stack_matches_direct_sums_of_each_stamp():
+    """Stamps of different (odd and even) shapes in one NUFFT: each one's own DTFT, centre at n//2."""
+    rng = np.random.default_rng(8)
+    stamps = [rng.normal(size=shape) for shape in ((17, 17), (16, 23), (9, 30), (31, 12))]
+    qx, qy = rng.uniform(-4, 4, 60), rng.uniform(-4, 4, 60)
+    got = kernel.dtft_stack(stamps, qx, qy)
+    assert got.shape == (4, 60)
+    for stamp, row in zip(stamps, got):
+        assert np.abs(row - direct_dtft(stamp, qx, qy)).max() <= 1e-9 * np.abs(stamp).sum()
+
+
+@pytest.mark.parametrize("threshold, exponent", [(0.3, 8.0), (0.7, 40.0)])
+def test_threshold_and_exponent_reach_the_filter_and_the_kernel(threshold, exponent):
+    """Y = 1 / (1 + |threshold / G_C|^exponent) with the given parameters, and reconvolve uses them."""
+    rng = np.random.default_rng(3)
+    gc = rng.uniform(0.0, 1.0, 200) * np.exp(1j * rng.uniform(0, 2 * np.pi, 200))
+    y = kernel.pseudo_deconvolution_filter(gc, threshold=threshold, exponent=exponent)
+    np.testing.assert_allclose(y, 1 / (1 + np.abs(threshold / gc) ** exponent), rtol=1e-12, atol=1e-300)
+    image = gaussian_stamp(41, 0.03, np.diag([0.1, 0.06]) ** 2) + 1e-3 * rng.normal(size=(41, 41))
+    psf = gaussian_stamp(61, 0.03, 0.2**2 * np.eye(2))    # broad: Y < 1 inside the target band
+    psf /= psf.sum()
+    target = GaussianPSF(0.9, 0.2)
+    jac = kernel.jacobians([(0.02, 0.01)], [0.0, 90.0])
+    grid = kernel.internal_grid_size(image.shape, jac, pixel_scale=0.03, target=target, size=15)
+    kw = dict(pixel_scale=0.03, size=grid, band_limit_tol=1.0, noise_gain_tol=np.inf)
+    res = kernel.reconvolve(image, psf, target, jac, threshold=threshold, exponent=exponent, **kw)
+    tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=grid, threshold=threshold,
+                                             exponent=exponent)
+    rfft = np.fft.rfft2(np.fft.ifftshift(res.images, axes=(-2, -1)))
+    predicted = (tf * kernel.dtft(image, qx, qy)).sum(axis=-3)
+    assert np.abs(rfft - predicted).max() < 2e-9 * np.abs(predicted).max()
+    default = kernel.reconvolve(image, psf, target, jac, **kw)
+    assert np.abs(default.images - res.images).max() > 1e-4 * np.abs(res.images).max()
+
+
+@pytest.mark.parametrize("size", [15, 16])
+def test_wrap_margin_none_is_the_periodic_stamp(size):
+    """wrap_margin=None: the stamp itself is the periodic grid (SHERA's and GalSim's convention): the
+    closed-form Gaussian summed over the stamp's periods, to 3e-9 of the peak (measured 6.8e-10),
+    and 5.7e-3 away from the sky's cut-out that the default margin gives."""
+    p_c, p_t, sig_t = 0.03, 0.2, 0.35
+    cov_f = np.diag([0.35**2, 0.2**2])
+    image = gaussian_stamp((128, 140), p_c, cov_f + 0.05**2 * np.eye(2), flux=1000.0)
+    psf = gaussian_stamp((65, 51), p_c, 0.05**2 * np.eye(2))
+    psf /= psf.sum()
+    target = StampPSF(gaussian_stamp(41, p_t, sig_t**2 * np.eye(2)), p_t)
+    jac = kernel.jacobians([(0.05, 0.0), (0.03, 0.03)], [0.0, 33.0])
+    periodic = kernel.reconvolve(image, psf, target, jac, pixel_scale=p_c, size=size, wrap_margin=None).images
+    sky = kernel.reconvolve(image, psf, target, jac, pixel_scale=p_c, size=size).images
+    period = size * p_t
+    for v, a in enumerate(jac.reshape(-1, 2, 2)):
+        inv = np.linalg.inv(a)
+        cov = inv @ cov_f @ inv.T + sig_t**2 * np.eye(2)
+        truth = sum(gaussian_stamp(size, p_t, cov, flux=1000.0, centre=(i * period, j * period))
+                    for i in range(-3, 4) for j in range(-3, 4))
+        got = periodic.reshape(-1, size, size)[v]
+        assert np.abs(got - truth).max() <= 3e-9 * truth.max()
+        assert np.abs(sky.reshape(-1, size, size)[v] - truth).max() > 1e-3 * truth.max()

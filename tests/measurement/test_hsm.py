@@ -117,3 +117,30 @@ def test_failures_are_flagged_per_image():
         np.testing.assert_array_equal(res["flag"], [0, FLAGS["NAN_INPUT"], FLAGS["NO_FLUX"], 0])
         k = "g1_corr" if est == "ksb" else "e1_corr"
         assert np.isfinite(res[k][[0, 3]]).all() and np.isnan(res[k][[1, 2]]).all()
+
+
+@pytest.mark.parametrize("estimator", ["regauss", "ksb", "bj", "linear"])
+def test_non_square_masked_stamps_match_galsim(estimator):
+    """Atlas-like stamps: non-square galaxy (41 x 53) and PSF (31 x 25) grids, zero background
+    outside the footprint, galaxies up to 6 px off centre, measured from a guess near them."""
+    rng = np.random.default_rng(7)
+    imgs, psfs, cens = [], [], []
+    for _ in range(12):
+        psf = galsim.Moffat(beta=3, fwhm=rng.uniform(2, 3.5)).shear(e1=0.05, e2=-0.03)
+        gal = galsim.Sersic(n=rng.uniform(0.8, 3), half_light_radius=rng.uniform(1.5, 4), flux=5e3).shear(
+            e=rng.uniform(0, 0.5), beta=rng.uniform(0, 3) * galsim.radians)
+        shift = rng.uniform(-6, 6, 2)
+        im = galsim.Convolve(gal, psf).shift(*shift).drawImage(nx=53, ny=41, scale=1.0).array
+        imgs.append(im * (im > 1e-3 * im.max()))
+        psfs.append(psf.drawImage(nx=25, ny=31, scale=1.0).array)
+        cens.append((26 + shift[0] + 0.3, 20 + shift[1] - 0.2))
+    imgs, psfs, cens = np.array(imgs), np.array(psfs), np.array(cens)
+    guess = (cens[:, 0], cens[:, 1])
+    nat = measure_arrays(imgs, psfs, estimator=estimator, centroid=guess, sky_variance=0.1)
+    ref = measure_arrays(imgs, psfs, estimator=estimator, centroid=guess, sky_variance=0.1, method="galsim")
+    np.testing.assert_array_equal(nat["flag"], ref["flag"])
+    assert np.all(ref["flag"] == 0)
+    corr = ("g1_corr", "g2_corr") if estimator == "ksb" else ("e1_corr", "e2_corr")
+    for k in corr:
+        np.testing.assert_allclose(nat[k], ref[k], rtol=0, atol=3e-6, err_msg=k)
+    np.testing.assert_allclose(nat["R2"], ref["R2"], rtol=0, atol=5e-7)

@@ -98,34 +98,49 @@ _R38 = np.sqrt(3.0 / 8.0)
 
 
 def _ksb_tensors(s):
-    """KSB's polarisation ``e`` (2,), shear polarisability ``P_sh`` (2, 2) and smear
-    polarisability ``P_sm`` (2, 2) from shapelet moments ``s (..., 5, 5)`` (x order first).
+    """KSB's polarisation ``e``, shear polarisability ``P_sh`` and smear polarisability ``P_sm``
+    from shapelet moments ``s (..., 5, 5)`` (x order first), as tuples of arrays:
+    ``e = (e_Q, e_U)``, ``P = (P_QQ, P_QU, P_UQ, P_UU)``.
 
     Written in the polar shapelet components of the moments: ``z2`` (spin 2, second
     order), ``z4`` (spin 4) and ``z31`` (spin 2, fourth order), the monopoles
     ``r11`` (second order) and ``q22`` (fourth order), ``T = s00 + r11``.
     """
+    r2 = np.sqrt(2.0)
     s00 = s[..., 0, 0]
-    z2 = 0.5 * (s[..., 2, 0] - s[..., 0, 2]) + 1j * s[..., 1, 1] / np.sqrt(2.0)
-    r11 = (s[..., 2, 0] + s[..., 0, 2]) / np.sqrt(2.0)
-    z4 = (0.25 * (s[..., 4, 0] + s[..., 0, 4]) - _R38 * s[..., 2, 2]
-          + 0.5j * (s[..., 3, 1] - s[..., 1, 3]))
-    z31 = 0.5 * (s[..., 4, 0] - s[..., 0, 4]) + 0.5j * (s[..., 3, 1] + s[..., 1, 3])
+    z2r, z2i = 0.5 * (s[..., 2, 0] - s[..., 0, 2]), s[..., 1, 1] / r2
+    r11 = (s[..., 2, 0] + s[..., 0, 2]) / r2
+    z4r = 0.25 * (s[..., 4, 0] + s[..., 0, 4]) - _R38 * s[..., 2, 2]
+    z4i = 0.5 * (s[..., 3, 1] - s[..., 1, 3])
+    z31r, z31i = 0.5 * (s[..., 4, 0] - s[..., 0, 4]), 0.5 * (s[..., 3, 1] + s[..., 1, 3])
     q22 = _R38 * (s[..., 4, 0] + s[..., 0, 4]) + 0.5 * s[..., 2, 2]
-    t = s00 + r11
-    e = np.sqrt(2.0) * z2 / t
-    e_sh = -(np.sqrt(2.0) * z2 + _R6 * z31) / t
-    e_sm = (-np.sqrt(2.0) * z2 + _R6 * z31) / (4.0 * t)
-    ev = np.stack([e.real, e.imag], axis=-1)                                   # (..., 2)
-    # the spin-4 part is a traceless symmetric matrix [[Re, Im], [Im, -Re]]
-    spin4 = np.stack([np.stack([z4.real, z4.imag], -1), np.stack([z4.imag, -z4.real], -1)], -2)
-    eye = np.eye(2)
-    p_sh = (-ev[..., :, None] * np.stack([e_sh.real, e_sh.imag], -1)[..., None, :] - _R6 * spin4 / t[..., None, None]
-            + (2.0 - (s00 + 2.0 * r11 + q22) / t)[..., None, None] * eye)
-    p_sm = (-ev[..., :, None] * np.stack([e_sm.real, e_sm.imag], -1)[..., None, :]
-            + _R6 * spin4 / (4.0 * t[..., None, None])
-            + ((s00 - 2.0 * r11 + q22) / (2.0 * t))[..., None, None] * eye)
-    return ev, p_sh, p_sm
+    inv_t = 1.0 / (s00 + r11)
+    eq, eu = r2 * z2r * inv_t, r2 * z2i * inv_t
+    # shear response of e and spin-4 part (a traceless symmetric matrix [[Re, Im], [Im, -Re]])
+    gq, gu = -(r2 * z2r + _R6 * z31r) * inv_t, -(r2 * z2i + _R6 * z31i) * inv_t
+    a4r, a4i = _R6 * z4r * inv_t, _R6 * z4i * inv_t
+    iso_sh = 2.0 - (s00 + 2.0 * r11 + q22) * inv_t
+    p_sh = (-eq * gq - a4r + iso_sh, -eq * gu - a4i, -eu * gq - a4i, -eu * gu + a4r + iso_sh)
+    mq, mu = 0.25 * (-r2 * z2r + _R6 * z31r) * inv_t, 0.25 * (-r2 * z2i + _R6 * z31i) * inv_t
+    iso_sm = 0.5 * (s00 - 2.0 * r11 + q22) * inv_t
+    p_sm = (-eq * mq + 0.25 * a4r + iso_sm, -eq * mu + 0.25 * a4i, -eu * mq + 0.25 * a4i,
+            -eu * mu - 0.25 * a4r + iso_sm)
+    return (eq, eu), p_sh, p_sm
+
+
+def _mat_mul(a, b):
+    """Product of 2x2 matrices given as (xx, xy, yx, yy) tuples of arrays."""
+    return (a[0] * b[0] + a[1] * b[2], a[0] * b[1] + a[1] * b[3],
+            a[2] * b[0] + a[3] * b[2], a[2] * b[1] + a[3] * b[3])
+
+
+def _mat_inv(a):
+    det = a[0] * a[3] - a[1] * a[2]
+    return (a[3] / det, -a[1] / det, -a[2] / det, a[0] / det)
+
+
+def _mat_vec(a, v):
+    return (a[0] * v[0] + a[1] * v[1], a[2] * v[0] + a[3] * v[1])
 
 
 def ksb_shear(gal_moments, psf_moments):
@@ -147,25 +162,16 @@ def ksb_shear(gal_moments, psf_moments):
     -------
     (g1, g2) : ndarrays
         The PSF-corrected shear estimate (its mean over an isotropic
-        population estimates the reduced shear).
+        population estimates the reduced shear); NaN or inf where a matrix is
+        singular, never raising.
     """
-    eo, psh_o, psm_o = _ksb_tensors(gal_moments)
-    ep, psh_p, psm_p = _ksb_tensors(psf_moments)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        psm_p_inv = _inverse(psm_p)
-        aniso = np.einsum("...ij,...j->...i", psm_p_inv, ep)
-        e_round = eo - np.einsum("...ij,...j->...i", psm_o, aniso)
-        p_gamma = psh_o - psm_o @ psh_p @ psm_p_inv
-        g = np.einsum("...ij,...j->...i", _inverse(p_gamma), e_round)
-    return g[..., 0], g[..., 1]
-
-
-def _inverse(m):
-    """Inverses of 2x2 matrices ``m (..., 2, 2)`` (inf/NaN where singular, never raising)."""
-    det = m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0]
-    inv = np.empty_like(m)
-    inv[..., 0, 0] = m[..., 1, 1] / det
-    inv[..., 1, 1] = m[..., 0, 0] / det
-    inv[..., 0, 1] = -m[..., 0, 1] / det
-    inv[..., 1, 0] = -m[..., 1, 0] / det
-    return inv
+        eo, psh_o, psm_o = _ksb_tensors(gal_moments)
+        ep, psh_p, psm_p = _ksb_tensors(psf_moments)
+        psm_p_inv = _mat_inv(psm_p)
+        aniso = _mat_vec(psm_p_inv, ep)
+        smear = _mat_vec(psm_o, aniso)
+        e_round = (eo[0] - smear[0], eo[1] - smear[1])
+        corr = _mat_mul(_mat_mul(psm_o, psh_p), psm_p_inv)
+        p_gamma = tuple(x - y for x, y in zip(psh_o, corr))
+        return _mat_vec(_mat_inv(p_gamma), e_round)

@@ -504,3 +504,13 @@ def test_info_command(capsys):
     assert "100 galaxies" in out and "unknown (image file not found" in out and "real_galaxy_images.fits" in out
     assert main(["info", "/nonexistent/cat.fits"]) == 2
     assert "cat.fits" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("alias, name", [("test", "test100533"), ("cosmos23.5-psf", "cosmos23.5")])
+def test_catalogue_aliases_open_the_named_sample(alias, name):
+    from shera_dask.catalog import open_catalog
+
+    a, b = open_catalog(alias), open_catalog(name)
+    assert len(a) == len(b) > 0
+    np.testing.assert_array_equal(a.ids, b.ids)
+    np.testing.assert_array_equal(a.table["mag"], b.table["mag"])

@@ -183,6 +183,29 @@ def test_images_flux_noise_and_measurements(reference):
     np.testing.assert_allclose(ratios, 1.0, atol=0.03)
 
 
+def test_store_attributes_and_kernel_diagnostics(reference):
+    """Root attributes galaxy_flag_bits, measurement_sky_variance, target_psf and the per-image
+    band_limit_excess hold what they name."""
+    from shera_dask.catalog import open_catalog
+    from shera_dask.kernel import jacobians, reconvolve
+
+    cfg, _ = reference
+    ds = xr.open_zarr(cfg.out)
+    assert json.loads(ds.attrs["galaxy_flag_bits"]) == workflow.GALAXY_FLAGS
+    assert ds.attrs["measurement_sky_variance"] == pytest.approx(0.4, rel=1e-15)  # white noise, variance 0.4
+    assert json.loads(ds.attrs["target_psf"]) == json.loads(json.dumps(cfg.target_psf().describe(), default=str))
+    described = json.loads(ds.attrs["target_psf"])
+    assert "kolmogorov" in json.dumps(described).lower() and described.get("fwhm") == pytest.approx(0.8)
+    cat = open_catalog("bundled")
+    for g in (0, 4):
+        gal = cat.galaxy(g)
+        rec = reconvolve(gal.image, gal.psf, cfg.target_psf(), jacobians(BASE["shears"], BASE["rotations"]),
+                         pixel_scale=gal.pixel_scale, size=33)
+        np.testing.assert_allclose(ds.band_limit_excess.values[g], rec.band_limit_excess, rtol=1e-12, atol=0)
+    # sersic_n is optional (docs/interfaces.md): the bundled catalogue has no Sersic fits
+    assert "sersic_n" not in ds.data_vars
+
+
 def test_deterministic_for_1_worker_and_another_batch_size(reference, tmp_path):
     cfg_ref, _ = reference
     cfg = _config(tmp_path, "one.zarr", batch_size=4)

@@ -564,7 +564,7 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     used = mask.any(axis=(1, 2))
     n_gal = int(used.sum())
     if n_gal < 2:
-        raise DataError(f"only {n_gal} galaxies pass the selection {cuts}; cannot fit shear bias")
+        raise DataError(f"only {n_gal} galaxies pass the selection ({describe_cuts(cuts)}); cannot fit shear bias")
     weights, e_rms = _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy and weighted)
     s_sh = float(responsivity(e_rms))
     gamma_hat = ensemble_shear(e1, e2, weights, mask, s_sh)               # (S, 2)
@@ -1197,3 +1197,86 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
     ds["e_int1"] = ("galaxy", e_int.real)
     ds["e_int2"] = ("galaxy", e_int.imag)
     return ds
+
+
+# ---------------------------------------------------------------------------
+# the selection in words
+# ---------------------------------------------------------------------------
+
+#: fewer galaxies than this make a fit a demonstration, not a calibration statement: with
+#: e_rms ~ 0.4 and 14 shears of |g| <= 0.05 the statistical error of m is then above ~0.5%
+#: (the paper's 17,706 galaxies give ~0.1%)
+MIN_CALIBRATION_GALAXIES = 100
+
+
+def _cut_words(cuts: Cuts) -> list[tuple[str, dict]]:
+    """(words, the cut's field values) of every active cut, in the order they are applied."""
+    steps = []
+    if cuts.galaxy_flags:
+        steps.append(("without a galaxy flag", {"galaxy_flags": True}))
+    if cuts.measurement_flags:
+        steps.append(("measured without a flag", {"measurement_flags": True}))
+    if cuts.edge_ratio_max is not None:
+        steps.append((f"edge/peak flux <= {cuts.edge_ratio_max:g}", {"edge_ratio_max": cuts.edge_ratio_max}))
+    if cuts.r2_min is not None:
+        steps.append((f"resolution R2 > {cuts.r2_min:.3g}", {"r2_min": cuts.r2_min}))
+    if cuts.sigma_gamma_max is not None:
+        steps.append((f"sigma_gamma < {cuts.sigma_gamma_max:g}", {"sigma_gamma_max": cuts.sigma_gamma_max}))
+    if cuts.e_tot_max is not None:
+        steps.append((f"|e| < {cuts.e_tot_max:g}", {"e_tot_max": cuts.e_tot_max}))
+    if cuts.mag_min is not None:
+        steps.append((f"mag >= {cuts.mag_min:g}", {"mag_min": cuts.mag_min}))
+    if cuts.mag_max is not None:
+        steps.append((f"mag < {cuts.mag_max:g}", {"mag_max": cuts.mag_max}))
+    return steps
+
+
+def describe_cuts(cuts: Cuts) -> str:
+    """The selection in words, e.g. ``resolution R2 > 0.333, |e| < 2, ...``."""
+    words = [w for w, _ in _cut_words(cuts)]
+    if cuts.all_shears:
+        words.append("in every shear")
+    return ", ".join(words) or "no cuts"
+
+
+def cut_counts(ds, cuts: Cuts | None = None, *, noisy: bool = False) -> list[tuple[str, int]]:
+    """Galaxies left after each cut, applied one after the other.
+
+    Returns
+    -------
+    list of (words, count): first ``("measured", n)`` (completed galaxies with
+    finite shapes), then one entry per active cut of ``cuts`` in the order of
+    :func:`_cut_words`; the last count is the number of galaxies fitted.
+    """
+    cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
+    none = Cuts(r2_min=None, sigma_gamma_max=None, e_tot_max=None, edge_ratio_max=None,
+                measurement_flags=False, galaxy_flags=False, all_shears=cuts.all_shears)
+    dims = ("shear", "realization") if noisy else ("shear",)
+    _check_dataset(ds, noisy)
+    ds = _loaded(ds, [*_names(noisy).values(), "weight", "g1", "g2", "mag", "galaxy_flag", "edge_ratio",
+                      "completed"])  # read once, not once per cut
+
+    def count(c):
+        return int(selection_mask(ds, c, noisy=noisy).any(dims).sum())
+
+    out = [("with shapes", count(none))]
+    active: dict = {}
+    for words, fields_ in _cut_words(cuts):
+        active.update(fields_)
+        out.append((words, count(dataclasses.replace(none, **active))))
+    return out
+
+
+def cut_counts_in_words(counts: list[tuple[str, int]]) -> str:
+    """``107 galaxies with shapes; 105 without a galaxy flag; ...`` from :func:`cut_counts`."""
+    return "; ".join(f"{n} {words}" if i else f"{n} galaxies {words}" for i, (words, n) in enumerate(counts))
+
+
+def sample_size_note(n_galaxies: int) -> str | None:
+    """A warning line when a fit rests on too few galaxies to be a calibration statement, else None."""
+    if n_galaxies >= MIN_CALIBRATION_GALAXIES:
+        return None
+    count = "1 galaxy" if n_galaxies == 1 else f"{n_galaxies} galaxies"
+    return (f"{count} is too small a sample to be a calibration statement (it shows that the "
+            f"pipeline runs; fit at least {MIN_CALIBRATION_GALAXIES}, e.g. a larger catalogue or a resolution "
+            "cut that suits the target PSF)")

@@ -84,6 +84,8 @@ _SHERA_PIECES = {"shera147246": "shera/147246.0_150.416558_1.998697"}
 
 #: names accepted by :func:`open_catalog` besides a path
 BUNDLED_SAMPLES = ("bundled", "cosmos26", "test100533", "aegis", "shera147246", "cosmos23.5")
+#: bundled samples without images (metadata, PSFs and fits only): nothing to simulate
+METADATA_ONLY_SAMPLES = ("cosmos23.5",)
 #: other spellings accepted by :func:`open_catalog` (names used in docs/interfaces.md)
 _ALIASES = {"test": "test100533", "cosmos23.5-psf": "cosmos23.5"}
 #: the pieces that make up ``"bundled"`` (real galaxies whose pixels are bundled)

@@ -61,8 +61,10 @@ def main(argv: list[str] | None = None) -> int:
             where = f": {exc.filename!r}" if getattr(exc, "filename", None) else ""
             return _error(prefix, f"{exc.strerror or exc}{where}")
         except KeyboardInterrupt:
-            hint = ("; nothing computed is lost: finish it with `shera-dask run --out STORE --resume`"
-                    if args.command == "run" else "")
+            hint = ""
+            if args.command == "run":
+                again = [a for a in argv if a not in ("--overwrite", "--resume")]
+                hint = f"; nothing computed is lost: finish it with `shera-dask {' '.join(again)} --resume`"
             print(f"\n{prefix}: interrupted{hint}", file=sys.stderr)
             return 130
         except Exception as exc:  # noqa: BLE001 - a bug: still one line, the traceback on request

@@ -458,8 +458,29 @@ def _local_cluster(config: ClusterConfig):
     # The workers' statistical profiler (a thread sampling every 10 ms) costs 3-7% of a worker's
     # CPU time here and is seen only on the dashboard: keep it only where a dashboard runs.
     # (The nanny hands this configuration to the worker processes it starts and restarts.)
-    with dask.config.set({"distributed.worker.profile.enabled": bool(config.dashboard and _bokeh_available())}):
+    with dask.config.set({"distributed.worker.profile.enabled": bool(config.dashboard and _bokeh_available())}), \
+            _workers_ignore_ctrl_c():
         return LocalCluster(**kwargs)
+
+
+@contextlib.contextmanager
+def _workers_ignore_ctrl_c():
+    """Start worker processes with SIGINT ignored (inherited through exec), then restore our handler.
+
+    Ctrl-C in a terminal signals the whole process group: the workers would each print a
+    KeyboardInterrupt traceback.  This process handles it and closes the cluster instead.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _bokeh_available() -> bool:
@@ -473,6 +494,20 @@ def _wait_for_worker(client, config: ClusterConfig, where: str) -> None:
         raise ConfigError(
             f"no Dask worker joined {where} within {config.worker_timeout:g} s ({exc or 'timed out'})"
         ) from None
+
+
+def _check_submit_command(kind: str) -> None:
+    """Refuse a batch system whose submit command (sbatch, qsub, ...) is not on PATH, before anything starts."""
+    import shutil
+
+    job_cls = getattr(_cluster_class(kind), "job_cls", None)
+    command = str(getattr(job_cls, "submit_command", "") or "").split()
+    if command and shutil.which(command[0]) is None:
+        raise ConfigError(
+            f"cluster.kind {kind!r}: the batch system's submit command {command[0]!r} was not found on PATH; "
+            f"run shera-dask where {command[0]} works (the cluster's login node), or choose another cluster "
+            "(--cluster local, or a scheduler address tcp://HOST:PORT)"
+        )
 
 
 def _scale_and_submit(cluster, jobs: int, kind: str) -> None:
@@ -534,6 +569,7 @@ def open_client(config: ClusterConfig, *, quiet: bool = False) -> Iterator[Any]:
                 raise ConfigError(f"cannot reach scheduler at {config.kind}: {exc}") from None
             _wait_for_worker(client, config, f"the scheduler at {config.kind}")
         else:
+            _check_submit_command(config.kind)
             cluster = _jobqueue_cluster(config)
             if config.min_jobs is not None:
                 cluster.adapt(minimum_jobs=config.min_jobs, maximum_jobs=config.max_jobs)

@@ -137,6 +137,19 @@ def _check_psf_values(section: str, spec: dict) -> None:
             _fail(f"{section}.{key}", "must be a string", spec[key])
 
 
+def _warn_on_pedestal(psf) -> None:
+    """Warn when a target PSF stamp still carries a soft bias (``target.psf.bias`` forgotten)."""
+    import warnings
+
+    from .stamps import stamp_pedestal
+
+    array = getattr(psf, "array", None)
+    if array is not None and stamp_pedestal(array) is not None:
+        warnings.warn(f"config key 'target.psf': the stamp {getattr(psf, 'name', '')} sits on a constant pedestal "
+                      f"({stamp_pedestal(array) / max(float(array.max()), 1e-300):.1%} of its peak at the border); "
+                      "give its soft bias as target.psf.bias (1000 for SDSS psField stamps)", UserWarning, stacklevel=3)
+
+
 def _keyed_error(section: str, exc: Exception) -> ConfigError:
     """``config key 'noise.X': ...`` from a section's own message (``noise.X: ...`` / ``cluster.X must ...``)."""
     import re
@@ -363,9 +376,11 @@ class RunConfig:
 
             spec["path"] = str(bundled_path(path[len(BUNDLED_PREFIX):]))
         try:
-            return target_psf_from_config(spec)
+            psf = target_psf_from_config(spec)
         except SheraError as exc:
             raise ConfigError(f"config key 'target.psf': {exc}") from None
+        _warn_on_pedestal(psf)
+        return psf
 
     def noise_config(self):
         """The :class:`shera_dask.noise.NoiseConfig` of ``noise``."""

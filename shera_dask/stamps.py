@@ -159,3 +159,23 @@ def edge_flux_ratio(images: np.ndarray) -> np.ndarray:
     peak = img.reshape(img.shape[:-2] + (-1,)).max(axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(peak > 0, edge.max(axis=-1) / peak, np.inf)
+
+
+#: a target PSF stamp whose border median exceeds this fraction of its peak (above the border) has a pedestal
+PEDESTAL_FRACTION = 0.01
+
+
+def stamp_pedestal(stamp: np.ndarray) -> float | None:
+    """The constant pedestal of a PSF stamp (its border median), or None when there is none to speak of.
+
+    A PSF falls to ~0 at its stamp's border; a border median above
+    :data:`PEDESTAL_FRACTION` of the peak (counted above the border) is a
+    soft bias left in (SDSS psField stamps carry 1000 counts).
+    """
+    stamp = np.asarray(stamp, float)
+    border = np.concatenate([stamp[0], stamp[-1], stamp[1:-1, 0], stamp[1:-1, -1]])
+    level = float(np.median(border))
+    height = float(np.nanmax(stamp)) - level
+    if height > 0 and abs(level) > PEDESTAL_FRACTION * height:
+        return level
+    return None

@@ -569,6 +569,10 @@ def _jsonable(obj):
     return obj
 
 
+#: the tests ``run_validation(tests=...)`` and ``shera-dask validate --tests`` accept
+VALIDATION_TESTS = ("fourier", "rotation", "orig_rot", "pd", "noise")
+
+
 def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None, figures=True,
                    noise_realizations=4, seed=0):
     """Run the section 8 tests, write ``report.md``, ``results.json`` and the PNG figures.
@@ -589,10 +593,18 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
     """
     if max_galaxies is not None and max_galaxies < 1:
         raise InputError(f"--galaxies {max_galaxies}: give at least 1 galaxy (or leave it out for all)")
+    if isinstance(catalog, str):
+        from .workflow import _refuse_metadata_only
+
+        _refuse_metadata_only(catalog)
     cat = _catalog(catalog)  # inputs first: a bad catalogue leaves no report folder behind
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tests = tuple(tests or ("fourier", "rotation", "orig_rot", "pd", "noise"))
+    tests = tuple(tests or VALIDATION_TESTS)
+    unknown = [t for t in tests if t not in VALIDATION_TESTS]
+    if unknown:
+        raise InputError(f"unknown validation test(s) {', '.join(map(repr, unknown))}; "
+                         f"known: {', '.join(VALIDATION_TESTS)}")
     t0 = time.perf_counter()
     results = {"catalog": str(catalog), "errors": {}}
     runners = {

@@ -441,6 +441,7 @@ class RunSummary:
     calibration: object = None
     calibration_error: str | None = None
     timings: dict = field(default_factory=dict)
+    cut_counts: list | None = None
 
     def __str__(self) -> str:
         lines = [
@@ -461,6 +462,13 @@ class RunSummary:
             lines.extend("    " + line for line in _calibration_table(self.calibration).splitlines())
         elif self.calibration_error:
             lines.append(f"  shear calibration not computed: {self.calibration_error}")
+        if self.cut_counts and (self.calibration is not None or self.calibration_error):
+            from .calibration import cut_counts_in_words, sample_size_note
+
+            lines.append(f"  selection: {cut_counts_in_words(self.cut_counts)}")
+            note = sample_size_note(self.cut_counts[-1][1])
+            if note:
+                lines.append(f"  NOTE: {note}")
         return "\n".join(lines)
 
 
@@ -525,6 +533,15 @@ def _check_resume(path, config: RunConfig) -> None:
     if differ:
         detail = "; ".join(f"{k}: store {stored.get(k)!r}, now {current.get(k)!r}" for k in differ[:3])
         raise ConfigError(f"cannot resume {str(path)!r} with a different configuration ({detail})")
+
+
+def _refuse_metadata_only(catalog: str) -> None:
+    from .catalog import _ALIASES, BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES
+
+    if _ALIASES.get(catalog, catalog) in METADATA_ONLY_SAMPLES:
+        runnable = ", ".join(s for s in BUNDLED_SAMPLES if s not in METADATA_ONLY_SAMPLES)
+        raise ConfigError(f"config key 'catalog': {catalog!r} is metadata only (its galaxy images are not "
+                          f"bundled, so nothing can be simulated); use one of {runnable} or a catalogue FITS path")
 
 
 def _stage(progress: bool, message: str) -> None:
@@ -600,6 +617,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     # every input is checked before anything is written: a failure up to the cluster start
     # leaves the output path as it was (no skeleton store, an overwritten store intact)
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
+    _refuse_metadata_only(config.catalog)
     _stage(progress, f"opening the catalogue {config.catalog!r}")
     catalog = open_catalog(config.catalog)
     target = config.target_psf()
@@ -677,6 +695,8 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
         errors=[e for t in tables for e in t["errors"]],
     )
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
+    if summary.calibration is not None or summary.calibration_error:
+        summary.cut_counts = _cut_counts(ds)
     summary.seconds = time.perf_counter() - t0
     summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
                        "calibration": t0 + summary.seconds - t_finalize}
@@ -689,6 +709,16 @@ def _dashboard(client):
 
         return dashboard_link(client)
     except Exception:  # noqa: BLE001 - the dashboard is a convenience
+        return None
+
+
+def _cut_counts(ds):
+    """Galaxies left after each default cut (:func:`shera_dask.calibration.cut_counts`), or None."""
+    from .calibration import cut_counts
+
+    try:
+        return cut_counts(ds)
+    except SheraError:
         return None
 
 

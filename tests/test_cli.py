@@ -111,3 +111,45 @@ def test_bad_input_through_the_installed_command_has_no_traceback(tmp_path):
         assert all(line.startswith(f"shera-dask {argv[0]}: ") for line in proc.stderr.strip().splitlines()), \
             (argv, proc.stderr)
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "v").exists()
+
+
+def _subparsers():
+    return build_parser()._subparsers._group_actions[0].choices
+
+
+@pytest.mark.parametrize("name", sorted(c.replace("_", "-") for c in COMMANDS))
+def test_help_is_plain_complete_and_says_defaults_once(name):
+    parser = _subparsers()[name]
+    text = parser.format_help()
+    assert "``" not in text and ":func:" not in text and ":mod:" not in text
+    assert "(default: None)" not in text and "(default: False)" not in text
+    for action in parser._actions:
+        if action.help == "==SUPPRESS==" or action.dest == "help":
+            continue
+        assert action.help, f"{name} {action.option_strings or action.dest} has no help"
+    # no option says its default twice ("(default: X) (default: X)")
+    flat = " ".join(text.split())
+    assert "(default: the paper's section 4.1 rule) (default" not in flat
+    for chunk in flat.split("--")[1:]:
+        assert chunk.count("(default:") <= 1, chunk
+
+
+def test_validate_tests_option_lists_what_is_accepted(tmp_path, capsys):
+    from shera_dask.commands.validate import TESTS
+    from shera_dask.validation import VALIDATION_TESTS
+
+    assert TESTS == VALIDATION_TESTS
+    assert ",".join(VALIDATION_TESTS) in " ".join(_subparsers()["validate"].format_help().split())
+    assert main(["validate", "--tests", "rotation_pixel", "--out", str(tmp_path / "v")]) == 2
+    assert "unknown validation test(s) 'rotation_pixel'" in capsys.readouterr().err
+
+
+def test_metadata_only_sample_is_not_offered_as_runnable(tmp_path, capsys):
+    assert "cosmos23.5: metadata only" in " ".join(_subparsers()["info"].format_help().split())
+    config = tmp_path / "c.yaml"
+    config.write_text("catalog: cosmos23.5\n")
+    assert main(["run", str(config), "--out", str(tmp_path / "x.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert "'cosmos23.5' is metadata only" in err and not (tmp_path / "x.zarr").exists()
+    assert main(["validate", "--catalog", "cosmos23.5", "--out", str(tmp_path / "v")]) == 2
+    assert "metadata only" in capsys.readouterr().err and not (tmp_path / "v").exists()

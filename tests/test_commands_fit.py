@@ -78,3 +78,25 @@ def test_finished_store_fits_without_partial(finished, capsys):
     assert main(["fit", str(finished), *FIT, "--json", "--no-save"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert "partial" not in d and d["n_galaxies"] == 7
+
+
+def test_fit_prints_each_cut_in_words_and_says_when_the_sample_is_too_small(finished, capsys):
+    assert main(["fit", str(finished), *FIT, "--no-save"]) == 0
+    text = capsys.readouterr().out
+    selection = next(line for line in text.splitlines() if line.startswith("selection: "))
+    assert selection.startswith("selection: 8 galaxies with shapes; 7 without a galaxy flag; ")
+    assert selection.endswith("; 7 resolution R2 > 0; 7 |e| < 2")
+    assert "Cuts(" not in text and "r2_min=" not in text
+    assert "NOTE: 7 galaxies is too small a sample to be a calibration statement" in text
+    assert main(["fit", str(finished), *FIT, "--no-save", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["cut_counts"][0] == ["with shapes", 8] and d["cut_counts"][-1][1] == d["n_galaxies"] == 7
+
+
+def test_run_summary_counts_the_cuts(finished, client, tmp_path):
+    config = {**CONFIG, "out": str(tmp_path / "s.zarr")}
+    text = str(workflow.run(RunConfig.from_dict(config), client=client, progress=False))
+    assert "Cuts(" not in text and "0.3333333333333333" not in text
+    line = next(line for line in text.splitlines() if line.strip().startswith("selection: "))
+    assert "8 galaxies with shapes" in line and "resolution R2 > 0.333" in line
+    assert "too small a sample to be a calibration statement" in text

@@ -76,3 +76,47 @@ def test_overwrite_replaces_the_store_when_the_run_computes(tmp_path, client):
                            client=client, progress=False)
     assert summary.n_galaxies == 2 and completion(out) == (2, 2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]
+
+
+def test_a_batch_system_without_its_submit_command_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch here
+    out = tmp_path / "new.zarr"
+    cluster = {"kind": "slurm", "jobs": 1, "options": {"cores": 1, "memory": "1GB"}}
+    rc = main(["run", _yaml(tmp_path, cluster=cluster), "--out", str(out)])
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if "error" in line.lower()]
+    assert rc == 2 and "Traceback" not in err and len(errors) == 1, err
+    assert "'sbatch' was not found on PATH" in errors[0] and not out.exists()
+
+
+def test_ctrl_c_is_one_line_with_the_resume_command(tmp_path):
+    """SIGINT to the whole process group, as Ctrl-C in a terminal: no worker tracebacks."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "c.zarr"
+    config = _yaml(tmp_path, galaxies=12, batch_size=1, cluster={"kind": "local", "workers": 1, "dashboard": False})
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-m", "shera_dask", "run", config, "--out", str(out)], env=env,
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.time() + 90
+        while proc.poll() is None and time.time() < deadline and not (out / "completed" / "c").exists():
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last == f"shera-dask run: interrupted; nothing computed is lost: finish it with `shera-dask run {config} " \
+                   f"--out {out} --resume`"
+    assert 0 < completion(out)[0] < 12

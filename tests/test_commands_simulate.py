@@ -105,3 +105,36 @@ def test_simulate_refuses_whitening(tmp_path, capsys):
                "--target-psf-bias", "1000", "--target-scale", "0.396", "--noise", "white", "--noise-variance", "1",
                "--whiten", "--out", str(tmp_path / "w.fits")])
     assert rc == 2 and "shera-dask run" in capsys.readouterr().err
+
+
+def test_simulate_reports_the_stamp_flux_and_the_conserved_flux(tmp_path, capsys):
+    image, psf, sdss = paths()
+    out = tmp_path / "f.fits"
+    assert main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf", sdss,
+                 "--target-psf-bias", "1000", "--target-scale", "0.396", "--flux", "1000", "--size", "25",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    with fits.open(out) as hdul:
+        data, hdr = hdul[0].data, hdul[0].header
+    assert hdr["FLUXGRID"] == 1000.0 and hdr["FLUX"] == pytest.approx(data.sum(), rel=1e-12)
+    assert data.sum() < 1000.0  # the wings beyond the 25-pixel stamp
+    assert f"flux {data.sum():.6g} in the stamp (1000 before the stamp cut" in text
+
+
+def test_simulate_warns_about_a_pedestal_and_reports_only_a_measured_fwhm(tmp_path, capsys):
+    image, psf, sdss = paths()
+    common = ["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-scale", "0.396",
+              "--size", "25"]
+    assert main([*common, "--target-psf", sdss, "--out", str(tmp_path / "a.fits")]) == 0  # no --target-psf-bias
+    err = capsys.readouterr().err
+    assert "pedestal of 1000 counts" in err and "--target-psf-bias" in err and "Warning" not in err
+    assert main([*common, "--target-psf", sdss, "--target-psf-bias", "1000", "--out", str(tmp_path / "b.fits")]) == 0
+    assert "pedestal" not in capsys.readouterr().err
+    sharp = np.zeros((25, 25))
+    sharp[12, 12] = 1.0
+    fits.writeto(tmp_path / "sharp.fits", sharp)
+    assert main([*common, "--target-psf", str(tmp_path / "sharp.fits"), "--band-limit", "ignore",
+                 "--out", str(tmp_path / "c.fits")]) == 0
+    assert "target PSF FWHM not measured" in capsys.readouterr().out
+    assert "TPSFFWHM" not in fits.getheader(tmp_path / "c.fits")
+    assert 1.0 < fits.getheader(tmp_path / "b.fits")["TPSFFWHM"] < 1.6

@@ -14,11 +14,12 @@ import math
 import pathlib
 
 from ..errors import DataError
+from . import plain
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("fit", help="fit the shear calibration bias m, c of a run's measurements",
-                              description=__doc__.splitlines()[0])
+                              description=plain(__doc__, 2))
     p.add_argument("store", help="Zarr store written by `shera-dask run`")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--noisy", dest="noisy", action="store_true", help="use the noisy measurements")
@@ -96,8 +97,15 @@ def format_table(d: dict) -> str:
             lines.append(f"{k:6s}{d[k]:>12.3e}{d[k + '_err']:>14.3e}")
     if "alpha1" in d and not (math.isfinite(d["alpha1"]) or math.isfinite(d["alpha2"])):
         lines.append("alpha (PSF leakage): NaN, the target-PSF ellipticity does not vary over the galaxies")
-    cuts = ", ".join(f"{k}={v}" for k, v in d["cuts"].items())
-    lines.append(f"cuts: {cuts}")
+    if "cut_counts" in d:
+        from ..calibration import cut_counts_in_words, sample_size_note
+
+        lines.append(f"selection: {cut_counts_in_words(d['cut_counts'])}")
+        note = sample_size_note(d["n_galaxies"])
+        if note:
+            lines.append(f"NOTE: {note}")
+    else:
+        lines.append("cuts: " + ", ".join(f"{k}={v}" for k, v in d["cuts"].items()))
     return "\n".join(lines)
 
 
@@ -109,9 +117,14 @@ def run(args) -> int:
     changes = {k: v for k, v in (("mag_max", args.mag_max), ("mag_min", args.mag_min),
                                  ("r2_min", args.r2_min)) if v is not None}
     cuts = cal.Cuts.from_dict({**base.to_dict(), **changes})
-    result = cal.fit_shear_bias(ds, noisy=args.noisy, cuts=cuts, n_bootstrap=args.bootstrap,
-                                seed=args.seed, quadratic=args.quadratic, weighted=not args.unweighted)
+    counts = cal.cut_counts(ds, cuts, noisy=args.noisy)
+    try:
+        result = cal.fit_shear_bias(ds, noisy=args.noisy, cuts=cuts, n_bootstrap=args.bootstrap,
+                                    seed=args.seed, quadratic=args.quadratic, weighted=not args.unweighted)
+    except DataError as exc:
+        raise DataError(f"{exc} [{cal.cut_counts_in_words(counts)}]") from None
     d = cal.shear_bias_dict(result)
+    d["cut_counts"] = [[words, n] for words, n in counts]
     if "partial" in ds.attrs:  # an unfinished run: recorded with the result and said first
         result.attrs["partial"] = d["partial"] = ds.attrs["partial"]
     group = f"calibration/{'noisy' if args.noisy else 'noiseless'}"

@@ -10,18 +10,21 @@ import argparse
 
 import numpy as np
 
-from ..catalog import BUNDLED_SAMPLES, open_catalog
+from ..catalog import BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES, open_catalog
 from ..errors import DataError
+from . import plain
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "info",
         help="summarise a galaxy catalogue (counts, stamp sizes, magnitudes, pixel scale)",
-        description=__doc__.split("\n\n")[0],
+        description=plain(__doc__),
     )
     p.add_argument("source", nargs="?", default="bundled",
-                   help=f"bundled sample ({', '.join(BUNDLED_SAMPLES)}) or catalogue path (default: bundled)")
+                   help=f"bundled sample ({', '.join(s for s in BUNDLED_SAMPLES if s not in METADATA_ONLY_SAMPLES)}; "
+                        f"{', '.join(METADATA_ONLY_SAMPLES)}: metadata only, no images) or catalogue path "
+                        "(default: bundled)")
     p.set_defaults(func=run)
     return p
 

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import pathlib
 
+from . import plain
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("plot", help="draw the run's figures (needs matplotlib)",
-                              description=__doc__.splitlines()[0])
+                              description=plain(__doc__, 2))
     p.add_argument("store", help="Zarr store written by `shera-dask run`")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="folder for the PNG files (default: STORE's folder / <store name>_plots)")

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import warnings
 
 import numpy as np
 
 from ..errors import InputError
+from . import DefaultsHelpFormatter
 
 #: the analytic --target-psf profiles (KIND:FWHM...)
 ANALYTIC_KINDS = ("gaussian", "kolmogorov", "moffat")
@@ -20,7 +22,7 @@ def add_parser(subparsers) -> None:
         description="Pseudo-deconvolve a high-resolution galaxy stamp of its PSF, rotate and shear it, "
                     "reconvolve it with a target PSF and sample it on the target pixel grid. Writes a "
                     "float FITS image whose header records every input.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--image", required=True, metavar="PATH[:HDU]", help="high-resolution galaxy stamp")
     p.add_argument("--psf", required=True, metavar="PATH[:HDU]", help="its PSF, on the same pixel scale")
@@ -37,7 +39,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--rotation", type=float, default=0.0, metavar="DEG",
                    help="counter-clockwise rotation of the intrinsic galaxy, degrees (before the shear)")
     p.add_argument("--flux", type=float, default=None, metavar="F",
-                   help="total counts of the output (default: the input stamp's sum)")
+                   help="total counts of the sheared galaxy on the kernel's internal grid, before the output "
+                        "stamp is cut from it (default: the input stamp's sum); the stamp itself holds a little "
+                        "less, the PSF wings beyond its edge; both totals are printed and stored (FLUX, FLUXGRID)")
     p.add_argument("--size", type=int, default=None, metavar="N",
                    help="output side in target pixels (default: the paper's section 4.1 rule)")
     p.add_argument("--no-pseudo-deconvolve", action="store_true",
@@ -76,7 +80,21 @@ def target_from_argument(spec: str, scale: float, bias: float):
         raise InputError(f"--target-psf {spec!r}: unknown profile {head!r} (and no such file); "
                          f"use {', '.join(k + ':FWHM' for k in ANALYTIC_KINDS)} or a FITS stamp PATH[:HDU]")
     path, hdu = parse_path_hdu(spec)
-    return StampPSF(read_stamp(path, hdu), scale, bias=bias, name=f"{path}:{hdu}")
+    stamp = read_stamp(path, hdu)
+    from ..stamps import stamp_pedestal
+
+    pedestal = stamp_pedestal(stamp - bias)
+    if pedestal is not None:
+        warnings.warn(f"--target-psf {spec}: the stamp sits on a constant pedestal of {pedestal:.6g} counts "
+                      f"(the median of its border{f' after --target-psf-bias {bias:g}' if bias else ''}); "
+                      "give it as --target-psf-bias (1000 for SDSS psField stamps)", UserWarning, stacklevel=2)
+    return StampPSF(stamp, scale, bias=bias, name=f"{path}:{hdu}")
+
+
+def measured_fwhm(target) -> float | None:
+    """The target PSF's FWHM in arcsec, or None when it cannot be measured (narrower than a pixel)."""
+    fwhm = float(target.fwhm)
+    return fwhm if np.isfinite(fwhm) and fwhm >= target.scale else None
 
 
 def check_output_path(out, inputs: dict) -> None:
@@ -140,6 +158,9 @@ def run(args) -> int:
     if not np.all(np.isfinite(out)):
         raise InputError(f"the simulated image is not finite (check --image {args.image} and --psf {args.psf})")
     size = out.shape[-1]
+    # what the kernel conserves: the flux on its internal grid (pure shears and rotations keep it)
+    grid_flux = float(args.flux) if args.flux is not None else float(np.sum(image))
+    fwhm = measured_fwhm(target)
     noise_info = {}
     noisy = _noisy_images(out, args, noise_info)
 
@@ -151,12 +172,16 @@ def run(args) -> int:
     header["PIXSCALE"] = (args.pixel_scale, "[arcsec/pixel] input pixel scale")
     header["TPSF"] = (args.target_psf, "target PSF")
     header["TPSFBIAS"] = (args.target_psf_bias, "soft bias subtracted from the target PSF")
-    header["TPSFFWHM"] = (float(target.fwhm), "[arcsec] target PSF FWHM")
+    if fwhm is not None:
+        header["TPSFFWHM"] = (fwhm, "[arcsec] target PSF FWHM (adaptive moments)")
+    else:
+        header.add_comment("target PSF FWHM not measured: the stamp is narrower than one pixel")
     header["TSCALE"] = (args.target_scale, "[arcsec/pixel] output pixel scale")
     header["G1"] = (args.g1, "reduced shear component 1")
     header["G2"] = (args.g2, "reduced shear component 2")
     header["ROTATION"] = (args.rotation, "[deg] counter-clockwise rotation before shear")
-    header["FLUX"] = (float(out.sum()), "total counts of the noiseless image")
+    header["FLUX"] = (float(out.sum()), "total counts of the noiseless stamp")
+    header["FLUXGRID"] = (grid_flux, "total counts before the stamp cut (conserved)")
     header["SIZE"] = (size, "[pixels] output side")
     header["PSEUDODC"] = (not args.no_pseudo_deconvolve, "HST PSF pseudo-deconvolved")
     header["EDGERAT"] = (float(stamps.edge_flux_ratio(out)), "max edge pixel / max pixel (flag > 0.01)")
@@ -171,7 +196,9 @@ def run(args) -> int:
         hdus += [fits.ImageHDU(data=n.astype(np.float64), name=f"NOISY{i}") for i, n in enumerate(noisy[1:], 1)]
         hdus.append(fits.ImageHDU(data=out.astype(np.float64), name="NOISELESS"))
     fits.HDUList(hdus).writeto(args.out, overwrite=True)
-    print(f"wrote {args.out}: {size}x{size} pixels at {args.target_scale}\"/pixel, flux {out.sum():.6g}"
+    print(f"wrote {args.out}: {size}x{size} pixels at {args.target_scale}\"/pixel, flux {out.sum():.6g} in the "
+          f"stamp ({grid_flux:.6g} before the stamp cut, the rest is in the PSF wings beyond its edge)"
+          + (f", target PSF FWHM {fwhm:.3g}\"" if fwhm is not None else ", target PSF FWHM not measured (< 1 pixel)")
           + (f", {len(noisy)} noisy realisation(s)" if noisy is not None else ""))
     return 0
 

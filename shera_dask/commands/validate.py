@@ -9,18 +9,23 @@ threshold is missed.
 
 from __future__ import annotations
 
+from . import plain
+
+#: the --tests names (shera_dask.validation.VALIDATION_TESTS; kept here so that --help imports nothing heavy)
+TESTS = ("fourier", "rotation", "orig_rot", "pd", "noise")
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("validate", help="run the paper's technical validation tests (section 8)",
-                              description=__doc__.splitlines()[0])
+                              description=plain(__doc__, 2))
     p.add_argument("--out", default="shera-validation", metavar="DIR", help="report folder (shera-validation)")
     p.add_argument("--catalog", default="bundled", help="catalogue (bundled sample name or FITS path)")
     p.add_argument("--galaxies", type=int, default=None, metavar="N", help="only the first N galaxies")
     p.add_argument("--tests", default=None,
-                   help="comma-separated subset of fourier,rotation,orig_rot,pd,noise (default all)")
+                   help=f"comma-separated subset of {','.join(TESTS)} (default: all)")
     p.add_argument("--noise-realizations", type=int, default=2, metavar="K",
                    help="noise fields per galaxy in the COSMOS-noise test (2)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the random rotations and noise fields (0)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(func=run)
 

@@ -447,7 +447,7 @@ def test_fit_command_json_and_stored_group(tmp_path, capsys, noisy_ds):
     # noisy table, and the measurements are still readable
     assert main(["fit", str(path), "--noisy", "--bootstrap", "50", "--mag-max", "21.5"]) == 0
     table = capsys.readouterr().out
-    assert "m1" in table and "c2" in table and "noisy" in table and "mag_max=21.5" in table
+    assert "m1" in table and "c2" in table and "noisy" in table and "mag < 21.5" in table  # the cuts in words
     assert "e1_corr" in store.open_results(path)
     assert xr.open_zarr(str(path), group="calibration/noisy").attrs["noisy"] == 1
 

@@ -58,7 +58,7 @@ def _extent(shape, scale):
 
 
 def plot_stamps(cosmos, ground, sheared, *, cosmos_scale=0.03, ground_scale=0.396, shear=(0.0, 0.0),
-                reference_shear=(0.0, 0.0), title=None, path=None):
+                reference_shear=(0.0, 0.0), title=None, path=None, input_label="COSMOS (HST)"):
     """The paper's Fig. 4: COSMOS stamp, simulated ground image, sheared image, difference.
 
     Parameters
@@ -69,11 +69,17 @@ def plot_stamps(cosmos, ground, sheared, *, cosmos_scale=0.03, ground_scale=0.39
         Simulated target images at ``reference_shear`` and ``shear``.
     cosmos_scale, ground_scale : float
         Pixel scales, arcsec/pixel (axes in arcsec).
+    input_label : str
+        Title of the input-stamp panel (the survey it came from).
     """
     plt = _pyplot()
-    panels = ([("COSMOS (HST)", cosmos, cosmos_scale)] if cosmos is not None else []) + [
-        (f"simulated, g=({reference_shear[0]:+.3f}, {reference_shear[1]:+.3f})", ground, ground_scale),
-        (f"sheared, g=({shear[0]:+.3f}, {shear[1]:+.3f})", sheared, ground_scale),
+
+    def shear_words(g):
+        return "unsheared" if g[0] == 0 and g[1] == 0 else f"g=({g[0]:+.3f}, {g[1]:+.3f})"
+
+    panels = ([(input_label, cosmos, cosmos_scale)] if cosmos is not None else []) + [
+        (f"simulated, {shear_words(reference_shear)}", ground, ground_scale),
+        (f"simulated, {shear_words(shear)}", sheared, ground_scale),
     ]
     fig, axes = plt.subplots(1, len(panels) + 1, figsize=(3.3 * (len(panels) + 1), 3.4))
     for ax, (name, img, scale) in zip(axes, panels):
@@ -88,7 +94,7 @@ def plot_stamps(cosmos, ground, sheared, *, cosmos_scale=0.03, ground_scale=0.39
     lim = np.max(np.abs(diff)) or 1.0
     im = axes[-1].imshow(diff, origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim,
                          extent=_extent(diff.shape, ground_scale))
-    axes[-1].set_title("sheared - simulated", fontsize=9)
+    axes[-1].set_title("difference (shear effect)" if reference_shear == (0.0, 0.0) else "difference", fontsize=9)
     axes[-1].set_xlabel("arcsec")
     fig.colorbar(im, ax=axes[-1], fraction=0.046, pad=0.03)
     if title:
@@ -164,13 +170,20 @@ def plot_trends(trends, path=None):
         good = np.asarray(t["count"].values) > 0
         ax.errorbar(x[good], t["median"].values[good], yerr=t["median_err"].values[good], fmt="o-",
                     color="k", ms=4, label="median")
-        ax.plot(x[good], (t["mean"] + t["mean_err"]).values[good], "--", color="C0", lw=0.8)
-        ax.plot(x[good], (t["mean"] - t["mean_err"]).values[good], "--", color="C0", lw=0.8,
-                label="mean ± 1σ")
+        # the mean is a statistic of each bin: one box per bin over its range, not a band joining bins
+        edges = np.asarray(t[f"{name}_edges"].values)
+        mean, err = t["mean"].values, t["mean_err"].values
+        for k in np.flatnonzero(good):
+            lo, hi = edges[k], edges[k + 1]
+            ax.fill_between([lo, hi], mean[k] - err[k], mean[k] + err[k], color="C0", alpha=0.25, lw=0,
+                            label="mean ± 1σ (per bin)" if k == np.flatnonzero(good)[0] else None)
+            ax.plot([lo, hi], [mean[k], mean[k]], "-", color="C0", lw=1.0)
         ax.axhline(0, color="0.6", lw=0.8)
         ax.set_xlabel(_TREND_LABELS[name])
         ax.set_ylabel(r"$(\hat\gamma - \gamma)/\gamma$  (per-galaxy $m$)")
-        ax.legend(fontsize=8, loc="lower right")
+        # above the axes: a legend inside would hide data points
+        ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False,
+                  borderaxespad=0.2)
         hist = ax.twinx()
         vals = np.asarray(table[name].values)[sel]
         hist.hist(vals[np.isfinite(vals)], bins=np.asarray(t[f"{name}_edges"].values), color="0.85",
@@ -250,8 +263,8 @@ def plot_erms_magnitude(erms, path=None):
     return _finish(fig, path)
 
 
-def _cosmos_stamp(ds, gi):
-    """The HST stamp of the run's galaxy number ``gi`` from its catalogue (None when not found).
+def _input_galaxy(ds, gi):
+    """The catalogue galaxy of the run's galaxy number ``gi`` and its survey label ((None, None) when not found).
 
     Uses the store's ``catalog_index`` coordinate when present (IDENTs can repeat
     across the bundled samples), else the first catalogue row with the IDENT.
@@ -268,9 +281,46 @@ def _cosmos_stamp(ds, gi):
         else:
             row = int(np.flatnonzero(np.asarray(cat.ids) == int(ds["galaxy"].values[gi]))[0])
         gal = cat.galaxy(row)
-        return gal.image, gal.pixel_scale
-    except Exception:  # noqa: BLE001 - the figure is drawn without the COSMOS panel
+        return gal, _survey_label(str(cat.table["source"][row]))
+    except Exception:  # noqa: BLE001 - the figure is drawn without the input panel
         return None, None
+
+
+def _survey_label(source: str) -> str:
+    """Title of the input-stamp panel from the catalogue's ``source`` (bundled piece or file stem)."""
+    low = source.lower()
+    if "aegis" in low:
+        return "AEGIS (HST F814W)"
+    if any(k in low for k in ("cosmos", "test100533", "shera")):
+        return "COSMOS (HST F814W)"
+    return f"input stamp ({source})"
+
+
+def _unsheared_and_sheared(ds, gi, gal, shear):
+    """Noiseless images of galaxy ``gi`` at g = 0 and at ``shear`` (rotation 0), scaled to its counts.
+
+    A run whose shears include (0, 0) has the unsheared image in the store; otherwise both
+    are simulated here from the input stamp with the run's target PSF and stamp size (None
+    when that is not possible, e.g. without the catalogue).
+    """
+    import json
+
+    from .config import RunConfig
+    from .simulation import simulate
+
+    if gal is None:
+        return None
+    try:
+        config = RunConfig.from_dict(json.loads(ds.attrs["config"]), check=False)
+        target = config.target_psf()
+        size = int(ds.sizes["y"])
+        counts = float(ds["counts"].values[gi]) if "counts" in ds.variables else None
+        images = simulate(gal.image, gal.psf, target, pixel_scale=gal.pixel_scale, target_scale=target.scale,
+                          shears=[(0.0, 0.0), shear], rotations=[0.0], size=size, band_limit="ignore",
+                          flux=counts if counts and np.isfinite(counts) else None)[:, 0]
+    except Exception:  # noqa: BLE001 - the figure falls back to the store's two shears
+        return None
+    return images[0], images[1]
 
 
 def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None):
@@ -350,12 +400,19 @@ def plot_run_stamps(ds, path, *, galaxy=None):
         gi = int(hits[0])
     gsq = np.asarray(ds["g1"].values) ** 2 + np.asarray(ds["g2"].values) ** 2
     s0, s1 = int(np.argmin(gsq)), int(np.argmax(gsq))
-    imgs = ds["noiseless"].isel(galaxy=gi, rotation=0, shear=[s0, s1]).values
-    cosmos, cscale = _cosmos_stamp(ds, gi)
-    scale = float(ds.attrs.get("pixel_scale", 0.396))
     g = lambda s: (float(ds["g1"][s]), float(ds["g2"][s]))  # noqa: E731
-    plot_stamps(cosmos, imgs[0], imgs[1], cosmos_scale=cscale or 0.03, ground_scale=scale, shear=g(s1),
-                reference_shear=g(s0), title=f"galaxy {int(ids[gi])}", path=path)
+    gal, label = _input_galaxy(ds, gi)
+    reference = g(s0)
+    imgs = ds["noiseless"].isel(galaxy=gi, rotation=0, shear=[s0, s1]).values
+    if gsq[s0] > 0:  # no unsheared image in the run: simulate it (and the sheared one alike)
+        pair = _unsheared_and_sheared(ds, gi, gal, g(s1))
+        if pair is not None:
+            imgs, reference = pair, (0.0, 0.0)
+    scale = float(ds.attrs.get("pixel_scale", 0.396))
+    plot_stamps(None if gal is None else gal.image, imgs[0], imgs[1],
+                cosmos_scale=0.03 if gal is None else gal.pixel_scale, ground_scale=scale, shear=g(s1),
+                reference_shear=reference, title=f"galaxy {int(ids[gi])}", path=path,
+                input_label=label or "input stamp")
     return pathlib.Path(path)
 
 

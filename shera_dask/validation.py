@@ -569,12 +569,17 @@ def _jsonable(obj):
     return obj
 
 
+#: what each test is, for the stage lines of ``shera-dask validate``
+STAGE_NAMES = {"fourier": "Fourier-space shear test (8.1)", "rotation": "random-rotation test (8.1)",
+               "rotation_pixel": "random-rotation test with the pixel in the PSF",
+               "orig_rot": "original vs rotated shapes (8.2.3)", "pd": "with / without pseudo-deconvolution (8.3)",
+               "noise": "sheared COSMOS noise (8.5)"}
 #: the tests ``run_validation(tests=...)`` and ``shera-dask validate --tests`` accept
 VALIDATION_TESTS = ("fourier", "rotation", "orig_rot", "pd", "noise")
 
 
 def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None, figures=True,
-                   noise_realizations=4, seed=0):
+                   noise_realizations=4, seed=0, stage=None):
     """Run the section 8 tests, write ``report.md``, ``results.json`` and the PNG figures.
 
     Parameters
@@ -585,6 +590,8 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
         Use only the first galaxies of the catalogue.
     tests : iterable of str, optional
         Subset of ``fourier, rotation, orig_rot, pd, noise`` (default all).
+    stage : callable, optional
+        Called with a one-line message as each test starts (the command line prints them).
 
     Returns
     -------
@@ -597,6 +604,8 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
         from .workflow import _refuse_metadata_only
 
         _refuse_metadata_only(catalog)
+    if stage is not None:
+        stage(f"opening the catalogue {str(catalog)!r}")
     cat = _catalog(catalog)  # inputs first: a bad catalogue leaves no report folder behind
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -620,6 +629,8 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
     for name in tests + (("rotation_pixel",) if "rotation" in tests else ()):
         if name not in runners:
             raise InputError(f"unknown validation test {name!r}; known: {sorted(runners)}")
+        if stage is not None:
+            stage(f"{STAGE_NAMES.get(name, name)} ({time.perf_counter() - t0:.0f} s so far)")
         try:
             results[name] = runners[name]()
         except InputError as exc:
@@ -628,6 +639,9 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
     figs = []
     if figures:
         from . import plots
+
+        if stage is not None:
+            stage("drawing the figures")
 
         makers = {"fourier": plots.plot_fourier_accuracy, "rotation": plots.plot_rotation_test,
                   "orig_rot": plots.plot_orig_vs_rot, "pd": plots.plot_pd_comparison}

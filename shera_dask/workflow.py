@@ -536,8 +536,22 @@ def _root_attrs(config: RunConfig, target, noise, psf_image) -> dict:
     }
 
 
-def _check_resume(path, config: RunConfig) -> None:
+def _with_stored_batch_size(path, config: RunConfig) -> RunConfig:
+    """A resumed run without a batch size of its own takes the store's (``--batch-size 8``, then
+    ``--resume`` without it): the batch size fixes the chunks, so it must be the store's anyway."""
     from .store import store_attrs
+
+    if config.batch_size is not None:
+        return config
+    try:
+        stored = json.loads(store_attrs(path)["config"]).get("batch_size")
+    except (KeyError, ValueError, SheraError):
+        return config  # _check_resume explains
+    return config.replace(batch_size=stored) if stored is not None else config
+
+
+def _check_resume(path, config: RunConfig, layout=None) -> None:
+    from .store import batch_variables, store_attrs
 
     attrs = store_attrs(path)
     try:
@@ -549,6 +563,12 @@ def _check_resume(path, config: RunConfig) -> None:
     if differ:
         detail = "; ".join(f"{k}: store {stored.get(k)!r}, now {current.get(k)!r}" for k in differ[:3])
         raise ConfigError(f"cannot resume {str(path)!r} with a different configuration ({detail})")
+    if layout is not None:  # a store of another shera-dask version may lack arrays this one writes
+        missing = sorted(n for n in batch_variables(layout) if not (Path(path) / n / "zarr.json").is_file())
+        if missing:
+            raise ConfigError(f"cannot resume {str(path)!r}: it was written by another shera-dask version "
+                              f"(no {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''} arrays); "
+                              "rerun it with --overwrite")
 
 
 def _refuse_metadata_only(catalog: str) -> None:
@@ -633,6 +653,8 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     # every input is checked before anything is written: a failure up to the cluster start
     # leaves the output path as it was (no skeleton store, an overwritten store intact)
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
+    if action == "resume":
+        config = _with_stored_batch_size(store_path, config)
     _refuse_metadata_only(config.catalog)
     _stage(progress, f"opening the catalogue {config.catalog!r}")
     catalog = open_catalog(config.catalog)
@@ -643,7 +665,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
     batches = layout.batches()
     if action == "resume":
-        _check_resume(store_path, config)
+        _check_resume(store_path, config, layout)
         done = completed_mask(store_path)
         todo = [b for b in batches if not done[b[0]:b[1]].all()]
     else:

@@ -3,6 +3,7 @@ overwritten store survives until the new run computes."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import yaml
 from distributed import Client
@@ -48,6 +49,14 @@ def test_overwrite_keeps_the_finished_store_when_the_cluster_cannot_start(tmp_pa
     assert rc == 2 and err.startswith("shera-dask run: error:") and "Traceback" not in err, err
     assert completion(out) == (4, 4)                                  # the old store is intact
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.zarr", "run.yaml"]  # nothing beside it
+
+
+def test_run_prints_its_stages_before_the_progress_bar(tmp_path, capsys):
+    rc = main(["run", _yaml(tmp_path, cluster=NO_CLUSTER[0]), "--out", str(tmp_path / "s.zarr")])
+    err = capsys.readouterr().err.splitlines()
+    assert rc == 2 and err[:3] == ["shera-dask: opening the catalogue 'bundled'",
+                                   "shera-dask: 4 galaxies in 2 batch(es) of 2",
+                                   "shera-dask: connecting to the scheduler at tcp://127.0.0.1:1"]
 
 
 @pytest.mark.parametrize("cluster", NO_CLUSTER, ids=["unreachable", "slurm-without-cores"])
@@ -120,3 +129,35 @@ def test_ctrl_c_is_one_line_with_the_resume_command(tmp_path):
     assert last == f"shera-dask run: interrupted; nothing computed is lost: finish it with `shera-dask run {config} " \
                    f"--out {out} --resume`"
     assert 0 < completion(out)[0] < 12
+
+
+def test_resume_of_a_store_from_another_version_is_refused(tmp_path, client):
+    import shutil
+
+    from shera_dask.errors import ConfigError
+    from shera_dask.store import write_region
+
+    out = tmp_path / "old.zarr"
+    config = RunConfig.from_dict({**SMALL, "out": str(out)})
+    workflow.run(config, client=client, progress=False)
+    write_region(out, 0, {"completed": np.zeros(2, bool)})
+    shutil.rmtree(out / "edge_ratio")  # an array the older version did not have
+    with pytest.raises(ConfigError, match="written by another shera-dask version .*edge_ratio.*--overwrite"):
+        workflow.run(config, resume=True, client=client, progress=False)
+
+
+def test_resume_takes_the_batch_size_the_run_started_with(tmp_path, client):
+    """The README's sequence: `--batch-size 8` (here 3), then `--resume` without the flag."""
+    from shera_dask.store import write_region
+
+    out = tmp_path / "b.zarr"
+    started = RunConfig.from_dict({**SMALL, "galaxies": 6, "batch_size": 3, "out": str(out)})
+    workflow.run(started, client=client, progress=False)
+    write_region(out, 3, {"completed": np.zeros(3, bool)})
+    again = RunConfig.from_dict({**SMALL, "galaxies": 6, "batch_size": None, "out": str(out)})
+    summary = workflow.run(again, resume=True, client=client, progress=False)
+    assert (summary.n_computed, summary.n_skipped) == (1, 1) and completion(out) == (6, 6)
+    other = RunConfig.from_dict({**SMALL, "galaxies": 6, "batch_size": 2, "out": str(out)})
+    write_region(out, 3, {"completed": np.zeros(3, bool)})
+    with pytest.raises(Exception, match="batch_size: store 3, now 2"):
+        workflow.run(other, resume=True, client=client, progress=False)

@@ -142,3 +142,17 @@ def test_simulate_warns_about_a_pedestal_and_reports_only_a_measured_fwhm(tmp_pa
     assert "target PSF FWHM not measured" in capsys.readouterr().out
     assert "TPSFFWHM" not in fits.getheader(tmp_path / "c.fits")
     assert 1.0 < fits.getheader(tmp_path / "b.fits")["TPSFFWHM"] < 1.6
+
+
+def test_simulate_records_long_paths_whole_and_quietly(tmp_path, capsys):
+    import shutil
+
+    image, psf, sdss = paths()
+    deep = tmp_path / ("a_rather_long_folder_name_" * 3)
+    deep.mkdir()
+    long_sdss = shutil.copy(sdss, deep / "target_psf_of_the_sdss_field.fits")
+    out = tmp_path / "l.fits"
+    assert main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf", str(long_sdss),
+                 "--target-psf-bias", "1000", "--target-scale", "0.396", "--size", "15", "--out", str(out)]) == 0
+    assert "Card is too long" not in capsys.readouterr().err
+    assert fits.getheader(out)["TPSF"] == str(long_sdss)

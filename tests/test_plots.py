@@ -100,3 +100,59 @@ def test_plot_command_on_a_store(tmp_path, capsys, noisy_ds):
                      "shear_fit_noisy.png", "stamps.png"]
     for p in printed:
         _check_png(tmp_path / "figs" / p.split("/")[-1])
+
+
+def test_trend_band_is_one_box_per_bin_and_the_legend_hides_nothing(noisy_ds):
+    from matplotlib.collections import PolyCollection
+
+    trends = cal.shear_bias_trends(noisy_ds)
+    fig = plots.plot_trends(trends)
+    fig.canvas.draw()
+    names = [n for n in ("R2", "e", "sersic_n") if n in trends]
+    main_axes = [ax for ax in fig.axes if ax.get_legend() is not None]
+    assert len(main_axes) == len(names)
+    for ax, name in zip(main_axes, names):
+        t = trends[name]
+        good = np.flatnonzero(np.asarray(t["count"].values) > 0)
+        edges = np.asarray(t[f"{name}_edges"].values)
+        boxes = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        assert len(boxes) == len(good)  # not one polygon joining the bins
+        for box, k in zip(boxes, good):
+            xs = box.get_paths()[0].vertices[:, 0]
+            assert xs.min() == pytest.approx(edges[k]) and xs.max() == pytest.approx(edges[k + 1])
+        legend = ax.get_legend().get_window_extent()
+        assert legend.y0 >= ax.get_window_extent().y1 - 1  # above the axes, over no data point
+
+
+def test_stamp_panels_say_what_they_show():
+    fig = plots.plot_stamps(_gaussian(101, 8.0, 0.3), _gaussian(25, 2.5), _gaussian(25, 2.5, 0.05),
+                            shear=(0.05, 0.0), reference_shear=(0.0, 0.0), input_label="AEGIS (HST F814W)")
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert titles == ["AEGIS (HST F814W)", "simulated, unsheared", "simulated, g=(+0.050, +0.000)",
+                      "difference (shear effect)"]
+    assert plots._survey_label("aegis") == "AEGIS (HST F814W)"
+    assert plots._survey_label("cosmos26") == plots._survey_label("shera147246") == "COSMOS (HST F814W)"
+
+
+def test_run_stamps_show_the_unsheared_galaxy(tmp_path):
+    """A run without g = 0: the reference panel is simulated unsheared, the sheared one equals the store's."""
+    from distributed import Client
+
+    from shera_dask import workflow
+    from shera_dask.config import RunConfig
+
+    config = RunConfig.from_dict({"galaxies": 2, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2},
+                                                            "stamp_size": 33},
+                                  "shears": [[0.02, 0.0], [0.0, 0.05]], "noise": {"kind": "none"},
+                                  "out": str(tmp_path / "s.zarr")})
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as client:
+        workflow.run(config, client=client, progress=False)
+    ds = store.open_results(config.out)
+    gal, label = plots._input_galaxy(ds, 0)
+    assert label == "COSMOS (HST F814W)"
+    unsheared, sheared = plots._unsheared_and_sheared(ds, 0, gal, (0.0, 0.05))
+    stored = ds.noiseless.isel(galaxy=0, rotation=0, shear=1).values
+    np.testing.assert_allclose(sheared, stored, rtol=0, atol=1e-6 * stored.max())
+    assert np.abs(unsheared - ds.noiseless.isel(galaxy=0, rotation=0, shear=0).values).max() > 1e-3 * stored.max()
+    path = plots.plot_run_stamps(ds, tmp_path / "stamps.png")
+    _check_png(path)

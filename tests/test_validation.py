@@ -127,6 +127,10 @@ def test_validate_with_too_few_galaxies_marks_tests_not_run(tmp_path, capsys):
     report = (out / "report.md").read_text()
     assert "not run (too few galaxies)" in report and "**NO**" not in report
     assert "FAIL" not in text.out and "not run (too few galaxies)" in text.out
+    # no long silent phase: a line as each test starts
+    assert "shera-dask validate: opening the catalogue 'bundled'" in text.err
+    assert "shera-dask validate: original vs rotated shapes (8.2.3)" in text.err
+    assert "shera-dask validate: with / without pseudo-deconvolution (8.3)" in text.err
 
 
 def test_validate_refuses_zero_galaxies(tmp_path, capsys):

@@ -167,10 +167,10 @@ def run(args) -> int:
     header = fits.Header()
     header["ORIGIN"] = ("shera-dask", "SHEar Reconvolution Analysis")
     header["SHERAVER"] = (__version__, "shera-dask version")
-    header["IMAGE"] = (f"{image_path}:{image_hdu}", "input galaxy stamp")
-    header["PSF"] = (f"{psf_path}:{psf_hdu}", "input PSF stamp")
+    _set_text(header, "IMAGE", f"{image_path}:{image_hdu}", "input galaxy stamp")
+    _set_text(header, "PSF", f"{psf_path}:{psf_hdu}", "input PSF stamp")
     header["PIXSCALE"] = (args.pixel_scale, "[arcsec/pixel] input pixel scale")
-    header["TPSF"] = (args.target_psf, "target PSF")
+    _set_text(header, "TPSF", args.target_psf, "target PSF")
     header["TPSFBIAS"] = (args.target_psf_bias, "soft bias subtracted from the target PSF")
     if fwhm is not None:
         header["TPSFFWHM"] = (fwhm, "[arcsec] target PSF FWHM (adaptive moments)")
@@ -201,6 +201,12 @@ def run(args) -> int:
           + (f", target PSF FWHM {fwhm:.3g}\"" if fwhm is not None else ", target PSF FWHM not measured (< 1 pixel)")
           + (f", {len(noisy)} noisy realisation(s)" if noisy is not None else ""))
     return 0
+
+
+def _set_text(header, key: str, value: str, comment: str) -> None:
+    """A string card; its comment is left out where value and comment would not fit one card
+    (astropy would truncate the comment with a warning; long values continue on CONTINUE cards)."""
+    header[key] = (value, comment) if len(value) + len(comment) <= 60 else value
 
 
 def _noisy_images(image, args, info):

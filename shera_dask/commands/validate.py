@@ -9,6 +9,8 @@ threshold is missed.
 
 from __future__ import annotations
 
+import sys
+
 from . import plain
 
 #: the --tests names (shera_dask.validation.VALIDATION_TESTS; kept here so that --help imports nothing heavy)
@@ -30,14 +32,18 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _stage(message: str) -> None:
+    print(f"shera-dask validate: {message}", file=sys.stderr, flush=True)
+
+
 def run(args) -> int:
     from ..validation import _fmt, run_validation
 
     tests = [t.strip() for t in args.tests.split(",")] if args.tests else None
     res = run_validation(args.out, catalog=args.catalog, max_galaxies=args.galaxies, tests=tests,
                          figures=not args.no_figures, noise_realizations=args.noise_realizations,
-                         seed=args.seed)
-    width = max(len(r["test"]) + len(r["quantity"]) for r in res["checks"]) + 3
+                         seed=args.seed, stage=_stage)
+    width = max((len(r["test"]) + len(r["quantity"]) for r in res["checks"]), default=0) + 3
     for r in res["checks"]:
         ok = r.get("not_run") or {True: "ok", False: "FAIL", None: ""}[r["passed"]]
         paper = "-" if r["paper"] is None else _fmt(r["paper"])

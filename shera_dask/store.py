@@ -22,14 +22,24 @@ measurements (``e1``, ``R2``...) galaxy, shear, rotation                     flo
 ``<name>_noisy``                 galaxy, shear, rotation, realization        float64
 ``band_limit_excess``,           galaxy, shear, rotation                     float64
 ``noise_gain``, ``edge_ratio``
+``target_psf``                   galaxy, psf_y, psf_x                        float64
+``psf_fwhm, psf_e1, psf_e2``,    galaxy                                      float64
+``psf_sigma, sky_variance``
 ``mag, weight, noise_variance``  galaxy (catalogue columns)                  float64
 ``r_half, counts, ideal_size``,  galaxy (written by the batch)
 ``galaxy_flag``, ``completed``
 ===============================  ==========================================  =========
 
-with coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
+(``noisy`` only with the run's ``store: {images: all}``, the default; ``noiseless`` also
+with ``images: noiseless``; with ``images: none`` neither: measurements only), with
+coordinates ``galaxy`` (catalogue IDENT), ``catalog_index(galaxy)``,
 ``shear`` with ``g1(shear)``, ``g2(shear)``, ``rotation`` (degrees),
-``realization``, ``y``, ``x``.  The measurement flag is uint32
+``realization``, ``y``, ``x``, ``psf_y``, ``psf_x``.  ``target_psf`` is the image of each
+galaxy's target PSF on the output grid (pixel included, sum 1), as used for the
+reconvolution and the measurement; ``psf_*`` are its adaptive moments (``psf_sigma``
+in pixels, ``psf_e1, psf_e2`` the distortion, ``psf_fwhm`` = 2.3548 psf_sigma x pixel
+scale in arcsec); ``sky_variance`` is the background variance per pixel the galaxy's
+noise had and its measurement assumed (0 without noise).  The measurement flag is uint32
 (:data:`shera_dask.moments.FLAGS`); ``galaxy_flag`` bits are listed in the
 root attribute ``galaxy_flag_bits``.
 """
@@ -53,6 +63,8 @@ MEASUREMENT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2"
                     "R2", "sigma_e", "snr", "flag")
 #: per-galaxy columns copied from the catalogue when the store is created
 CATALOG_COLUMNS = ("mag", "weight", "noise_variance")
+#: per-galaxy variables of the target PSF (its adaptive moments) and of the noise each galaxy was given
+PSF_VARIABLES = ("psf_fwhm", "psf_e1", "psf_e2", "psf_sigma", "sky_variance")
 #: root attribute marking a shera-dask store (and its layout version)
 STORE_MARKER = "shera_dask_store"
 LAYOUT_VERSION = 1
@@ -80,6 +92,9 @@ class StoreLayout:
         Per-galaxy catalogue columns (:data:`CATALOG_COLUMNS`).
     catalog_index : ndarray (G,) int64
         Row of each galaxy in its catalogue.
+    images : {"all", "noiseless", "none"}
+        Which image arrays the store has (``store.images`` of the run): ``noiseless`` and
+        ``noisy``, only ``noiseless``, or none (measurements and records only).
     """
 
     ids: np.ndarray
@@ -90,6 +105,7 @@ class StoreLayout:
     batch_size: int
     catalog: Mapping[str, np.ndarray] = field(default_factory=dict)
     catalog_index: np.ndarray | None = None
+    images: str = "all"
 
     @property
     def n_galaxies(self) -> int:
@@ -104,13 +120,14 @@ class StoreLayout:
 def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype]]:
     """name -> (dims, dtype) of every array a batch writes."""
     img = ("galaxy", "shear", "rotation")
-    out: dict[str, tuple[tuple[str, ...], np.dtype]] = {
-        "noiseless": (img + ("y", "x"), np.dtype("float32")),
-    }
+    out: dict[str, tuple[tuple[str, ...], np.dtype]] = {}
+    if layout.images in ("all", "noiseless"):
+        out["noiseless"] = (img + ("y", "x"), np.dtype("float32"))
     for key in MEASUREMENT_KEYS:
         out[key] = (img, np.dtype("uint32") if key == "flag" else np.dtype("float64"))
     if layout.realizations > 0:
-        out["noisy"] = (img + ("realization", "y", "x"), np.dtype("float32"))
+        if layout.images == "all":
+            out["noisy"] = (img + ("realization", "y", "x"), np.dtype("float32"))
         for key in MEASUREMENT_KEYS:
             out[f"{key}_noisy"] = (img + ("realization",),
                                    np.dtype("uint32") if key == "flag" else np.dtype("float64"))
@@ -120,6 +137,9 @@ def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype
     out["propagated_noise_variance"] = (img, np.dtype("float64"))
     out["propagated_noise_power_max"] = (img, np.dtype("float64"))
     out["symmetrized_noise_variance"] = (img, np.dtype("float64"))
+    out["target_psf"] = (("galaxy", "psf_y", "psf_x"), np.dtype("float64"))
+    for name in PSF_VARIABLES:
+        out[name] = (("galaxy",), np.dtype("float64"))
     out["r_half"] = (("galaxy",), np.dtype("float64"))
     out["counts"] = (("galaxy",), np.dtype("float64"))
     out["ideal_size"] = (("galaxy",), np.dtype("int32"))
@@ -134,7 +154,7 @@ def batch_variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.
 
 
 def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
-    """The store's contents as a lazy :class:`xarray.Dataset` (batch arrays are dask zeros).
+    """The store's contents as a lazy :class:`xarray.Dataset` (batch arrays are dask zeros, one chunk each).
 
     Writing it with ``to_zarr(compute=False)`` creates every array's metadata
     and writes only the coordinates and catalogue columns.
@@ -144,7 +164,7 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
 
     g, s, r = layout.n_galaxies, len(layout.shears), len(layout.rotations)
     n, nr = layout.stamp_size, layout.realizations
-    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n}
+    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n, "psf_y": n, "psf_x": n}
     coords = {
         "galaxy": ("galaxy", np.asarray(layout.ids, np.int64)),
         "catalog_index": ("galaxy", np.asarray(
@@ -155,14 +175,17 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
         "rotation": ("rotation", np.asarray(layout.rotations, float)),
         "y": ("y", np.arange(n, dtype=np.int64)),
         "x": ("x", np.arange(n, dtype=np.int64)),
+        "psf_y": ("psf_y", np.arange(n, dtype=np.int64)),
+        "psf_x": ("psf_x", np.arange(n, dtype=np.int64)),
     }
     if nr > 0:
         coords["realization"] = ("realization", np.arange(nr, dtype=np.int64))
     data_vars = {}
     for name, (dims, dtype) in _variables(layout).items():
         shape = tuple(sizes[d] for d in dims)
-        chunks = tuple(layout.batch_size if d == "galaxy" else sizes[d] for d in dims)
-        data_vars[name] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks))
+        # one dask chunk per array: the store's chunks come from the encoding (one batch long),
+        # and a graph of one task per array, not per batch, keeps planning ~O(1) in the run size
+        data_vars[name] = (dims, da.zeros(shape, dtype=dtype, chunks=shape))
     for name in CATALOG_COLUMNS:
         values = np.asarray(layout.catalog.get(name, np.full(g, np.nan)), float)
         data_vars[name] = ("galaxy", values)
@@ -181,7 +204,7 @@ def _compressors(name: str, batch_names) -> list | None:
     """
     from zarr.codecs import BloscCodec
 
-    if name == "noiseless":
+    if name in ("noiseless", "target_psf"):  # a shared target PSF repeats in every galaxy: compresses away
         return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
     if name in batch_names:
         return []

@@ -6,8 +6,6 @@ import argparse
 import os
 import warnings
 
-import numpy as np
-
 from ..errors import InputError
 from . import DefaultsHelpFormatter
 
@@ -130,6 +128,7 @@ def check_output_path(out, inputs: dict) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
     from astropy.io import fits
 
     from .. import __version__, stamps

@@ -1209,25 +1209,20 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
 MIN_CALIBRATION_GALAXIES = 100
 
 
+#: (Cuts field, words) of each cut, in the order they are applied
+_CUT_WORDS = (("galaxy_flags", "without a galaxy flag"), ("measurement_flags", "measured without a flag"),
+              ("edge_ratio_max", "edge/peak flux <= {:g}"), ("r2_min", "resolution R2 > {:.3g}"),
+              ("sigma_gamma_max", "sigma_gamma < {:g}"), ("e_tot_max", "|e| < {:g}"),
+              ("mag_min", "mag >= {:g}"), ("mag_max", "mag < {:g}"))
+
+
 def _cut_words(cuts: Cuts) -> list[tuple[str, dict]]:
-    """(words, the cut's field values) of every active cut, in the order they are applied."""
+    """(words, the cut's field value) of every active cut, in the order they are applied."""
     steps = []
-    if cuts.galaxy_flags:
-        steps.append(("without a galaxy flag", {"galaxy_flags": True}))
-    if cuts.measurement_flags:
-        steps.append(("measured without a flag", {"measurement_flags": True}))
-    if cuts.edge_ratio_max is not None:
-        steps.append((f"edge/peak flux <= {cuts.edge_ratio_max:g}", {"edge_ratio_max": cuts.edge_ratio_max}))
-    if cuts.r2_min is not None:
-        steps.append((f"resolution R2 > {cuts.r2_min:.3g}", {"r2_min": cuts.r2_min}))
-    if cuts.sigma_gamma_max is not None:
-        steps.append((f"sigma_gamma < {cuts.sigma_gamma_max:g}", {"sigma_gamma_max": cuts.sigma_gamma_max}))
-    if cuts.e_tot_max is not None:
-        steps.append((f"|e| < {cuts.e_tot_max:g}", {"e_tot_max": cuts.e_tot_max}))
-    if cuts.mag_min is not None:
-        steps.append((f"mag >= {cuts.mag_min:g}", {"mag_min": cuts.mag_min}))
-    if cuts.mag_max is not None:
-        steps.append((f"mag < {cuts.mag_max:g}", {"mag_max": cuts.mag_max}))
+    for name, words in _CUT_WORDS:
+        value = getattr(cuts, name)
+        if value is not None and value is not False:
+            steps.append((words.format(value), {name: value}))
     return steps
 
 

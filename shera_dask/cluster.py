@@ -462,29 +462,24 @@ def _local_cluster(config: ClusterConfig):
     # The workers' statistical profiler (a thread sampling every 10 ms) costs 3-7% of a worker's
     # CPU time here and is seen only on the dashboard: keep it only where a dashboard runs.
     # (The nanny hands this configuration to the worker processes it starts and restarts.)
-    with dask.config.set({"distributed.worker.profile.enabled": bool(config.dashboard and _bokeh_available())}), \
-            _workers_ignore_ctrl_c():
+    preload = [*(dask.config.get("distributed.worker.preload", default=None) or []), __name__]
+    with dask.config.set({"distributed.worker.profile.enabled": bool(config.dashboard and _bokeh_available()),
+                          "distributed.worker.preload": preload}):
         return LocalCluster(**kwargs)
 
 
-@contextlib.contextmanager
-def _workers_ignore_ctrl_c():
-    """Start worker processes with SIGINT ignored (inherited through exec), then restore our handler.
+def dask_setup(worker) -> None:  # noqa: ARG001 - the preload hook's signature
+    """Worker preload (``distributed.worker.preload: [shera_dask.cluster]``): ignore Ctrl-C.
 
-    Ctrl-C in a terminal signals the whole process group: the workers would each print a
-    KeyboardInterrupt traceback.  This process handles it and closes the cluster instead.
+    Ctrl-C in a terminal signals the whole process group: each local worker would print a
+    KeyboardInterrupt traceback.  The shera-dask process handles it and closes the cluster.
+    Runs in the worker process's main thread, as signal handlers must.
     """
     import signal
     import threading
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _bokeh_available() -> bool:

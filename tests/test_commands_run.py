@@ -54,9 +54,9 @@ def test_overwrite_keeps_the_finished_store_when_the_cluster_cannot_start(tmp_pa
 def test_run_prints_its_stages_before_the_progress_bar(tmp_path, capsys):
     rc = main(["run", _yaml(tmp_path, cluster=NO_CLUSTER[0]), "--out", str(tmp_path / "s.zarr")])
     err = capsys.readouterr().err.splitlines()
-    assert rc == 2 and err[:3] == ["shera-dask: opening the catalogue 'bundled'",
-                                   "shera-dask: 4 galaxies in 2 batch(es) of 2",
-                                   "shera-dask: connecting to the scheduler at tcp://127.0.0.1:1"]
+    stages = {"shera-dask: opening the catalogue 'bundled'", "shera-dask: 4 galaxies in 2 batch(es) of 2",
+              "shera-dask: connecting to the scheduler at tcp://127.0.0.1:1"}  # the cluster starts meanwhile
+    assert rc == 2 and set(err[:3]) == stages and err[3].startswith("shera-dask run: error:"), err
 
 
 @pytest.mark.parametrize("cluster", NO_CLUSTER, ids=["unreachable", "slurm-without-cores"])
@@ -73,8 +73,9 @@ def test_a_bad_catalogue_creates_nothing(tmp_path, capsys):
     assert "Traceback" not in capsys.readouterr().err and not out.exists()
     report = tmp_path / "report"
     assert main(["validate", "--catalog", "/nonexistent", "--out", str(report)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("shera-dask validate: error:") and len(err.strip().splitlines()) == 1, err
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("shera-dask validate: error: catalogue not found") and \
+        sum(": error:" in line for line in lines) == 1, lines
     assert not report.exists()
 
 

@@ -137,6 +137,6 @@ def test_validate_refuses_zero_galaxies(tmp_path, capsys):
     from shera_dask.cli import main
 
     assert main(["validate", "--galaxies", "0", "--out", str(tmp_path / "v")]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("shera-dask validate: error: --galaxies 0") and len(err.strip().splitlines()) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == ["shera-dask validate: error: --galaxies 0: give at least 1 galaxy (or leave it out for all)"]
     assert not (tmp_path / "v").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import warnings
 
@@ -92,7 +93,7 @@ def target_from_argument(spec: str, scale: float, bias: float):
 def measured_fwhm(target) -> float | None:
     """The target PSF's FWHM in arcsec, or None when it cannot be measured (narrower than a pixel)."""
     fwhm = float(target.fwhm)
-    return fwhm if np.isfinite(fwhm) and fwhm >= target.scale else None
+    return fwhm if math.isfinite(fwhm) and fwhm >= target.scale else None
 
 
 def check_output_path(out, inputs: dict) -> None:

@@ -18,7 +18,7 @@ from collections.abc import Collection
 from .errors import SheraError
 
 #: sub-command modules, in the order ``--help`` lists them
-COMMANDS = ("run", "simulate", "fit", "validate", "plot", "info", "cluster_script")
+COMMANDS = ("run", "simulate", "measure", "fit", "validate", "plot", "info", "cluster_script")
 
 
 class _Listed(Exception):

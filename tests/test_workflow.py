@@ -159,9 +159,28 @@ def test_images_flux_noise_and_measurements(reference):
     for key in ("e1", "e2", "e1_corr", "R2", "sigma_e", "flag"):
         np.testing.assert_array_equal(m[key][:, :, 0], ds[key].values[3])
         np.testing.assert_array_equal(m[key][:, :, 1:], ds[f"{key}_noisy"].values[3])
-    # shear response: sheared orig/rot pairs move e_corr the right way (g1 = +0.02 vs g1 = -0.01)
-    de1 = (ds.e1_corr.sel(shear=0) - ds.e1_corr.sel(shear=2)).mean("rotation").values[ok]
-    assert np.median(de1) > 0
+    # shear response: the orig/rot-averaged change of e1_corr between g1 = +0.02 and g1 = -0.01 equals
+    # the shear-composition law applied to the galaxy's own e_corr at zero shear (kernel images at
+    # g = 0, measured): within 3% for the well-resolved galaxies (R2 > 0.3; measured 0.986-1.019;
+    # REGAUSS's own bias grows below)
+    from shera_dask.measurement.corrections import shear_compose
+
+    de1 = (ds.e1_corr.sel(shear=0) - ds.e1_corr.sel(shear=2)).mean("rotation").values
+    resolved = np.flatnonzero(ok & (ds.R2.min(("shear", "rotation")).values > 0.3))
+    assert len(resolved) >= 2      # galaxies 0 and 9
+    ratios = []
+    for g in resolved:
+        gal = open_catalog("bundled").galaxy(int(g))
+        zero = reconvolve(gal.image, gal.psf, cfg.target_psf(), jacobians([(0.0, 0.0)], BASE["rotations"]),
+                          pixel_scale=gal.pixel_scale, size=33)
+        m0 = measure_arrays(zero.images[0], psf)
+        pred = []
+        for s in (0, 2):
+            gg = np.array(BASE["shears"][s])
+            dist = 2 * gg / (1 + gg @ gg)             # the distortion of a shear g
+            pred.append(shear_compose(m0["e1_corr"], m0["e2_corr"], dist[0], dist[1])[0])
+        ratios.append(de1[g] / np.mean(pred[0] - pred[1]))
+    np.testing.assert_allclose(ratios, 1.0, atol=0.03)
 
 
 def test_deterministic_for_1_worker_and_another_batch_size(reference, tmp_path):
@@ -183,7 +202,25 @@ def _completed(path):
         return None
 
 
+def _gate_env(gate, run_first):
+    """Environment under which a run computes its first ``run_first`` batches and holds the others
+    until ``gate / "open"`` exists (tests/batch_gate/sitecustomize.py)."""
+    gate.mkdir()
+    path = os.pathsep.join([str(REPO / "tests" / "batch_gate"), str(REPO), os.environ.get("PYTHONPATH", "")])
+    return {"PYTHONPATH": path, "SHERA_TEST_GATE": str(gate), "SHERA_TEST_GATE_RUN": str(run_first)}
+
+
+def _wait_for(predicate, what, timeout=300.0):
+    """Block until ``predicate()`` (an event in the store), polling; fail with ``what`` after timeout."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
 def test_resume_after_killing_the_process(reference, tmp_path):
+    """Kill a `shera-dask run` once two batches are complete (the others are held, so the kill lands
+    mid-run by construction), then resume it from the store alone."""
     cfg_ref, _ = reference
     out = tmp_path / "resume.zarr"
     d = json.loads(json.dumps(BASE))
@@ -191,41 +228,46 @@ def test_resume_after_killing_the_process(reference, tmp_path):
     conf = tmp_path / "run.yaml"
     conf.write_text(yaml.safe_dump(d))
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    held = {**os.environ, **_gate_env(tmp_path / "gate", run_first=2)}
     cmd = [sys.executable, "-m", "shera_dask", "run", str(conf), "--quiet"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, start_new_session=True,
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=held, start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        deadline = time.time() + 60
-        while proc.poll() is None and time.time() < deadline:
+        def two_done():
+            assert proc.poll() is None, "the run ended before its batches were held"
             done = _completed(out)
-            if done is not None and done.sum() >= 2:
-                os.killpg(proc.pid, signal.SIGKILL)  # the run and its worker processes
-                break
-            time.sleep(0.02)
+            return done is not None and done.sum() >= 2
+        _wait_for(two_done, "two completed batches")
+        os.killpg(proc.pid, signal.SIGKILL)  # the run and its worker processes
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
-    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be interrupted"
+    assert proc.returncode == -signal.SIGKILL
     done = completed_mask(out)
     k = int(done.sum())
-    assert 2 <= k < N_GALAXIES
+    assert k == 2   # the held batches never completed
     finished = [i for i in range(N_GALAXIES) if done[i]]
     chunk = {i: out / "noiseless" / "c" / str(i) / "0" / "0" / "0" / "0" for i in finished}
     mtimes = {i: p.stat().st_mtime_ns for i, p in chunk.items()}
 
     # no configuration file: the one recorded in the store is resumed
     again = subprocess.run([sys.executable, "-m", "shera_dask", "run", "--out", str(out), "--resume", "--quiet"],
-                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert f"({N_GALAXIES - k} batches computed, {k} already complete)" in again.stdout
     assert {i: p.stat().st_mtime_ns for i, p in chunk.items()} == mtimes  # finished batches untouched
     _assert_identical_values(cfg_ref.out, out)
 
 
-def test_worker_loss_mid_run(reference, tmp_path):
+def test_worker_loss_mid_run(reference, tmp_path, monkeypatch):
+    """Kill a worker once one batch is complete, while both workers hold later batches (so the loss
+    lands mid-run, on a running task, by construction); the run completes bit-identically."""
     cfg_ref, _ = reference
     cfg = _config(tmp_path, "loss.zarr", batch_size=1)
+    gate = tmp_path / "gate"
+    for key, value in _gate_env(gate, run_first=1).items():
+        monkeypatch.setenv(key, value)   # inherited by the worker processes started below
     result, killed = {}, {}
 
     with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
@@ -237,19 +279,23 @@ def test_worker_loss_mid_run(reference, tmp_path):
 
         thread = threading.Thread(target=target)
         thread.start()
-        deadline = time.time() + 60
-        while thread.is_alive() and time.time() < deadline:
-            done = _completed(cfg.out)
-            if done is not None and done.sum() >= 1:
-                pids = client.run(os.getpid)
-                victim = sorted(pids.values())[0]
-                killed["at"] = int(completed_mask(cfg.out).sum())
-                os.kill(victim, signal.SIGKILL)  # one worker process of our own LocalCluster
-                break
-            time.sleep(0.02)
-        thread.join(timeout=120)
+        try:
+            def one_done():
+                assert thread.is_alive(), f"the run ended before its batches were held: {result}"
+                done = _completed(cfg.out)
+                return done is not None and done.sum() >= 1
+            _wait_for(one_done, "a completed batch")
+            # both workers are now inside a held batch
+            _wait_for(lambda: sum(len(v) for v in client.processing().values()) >= 2, "two running batches")
+            pids = client.run(os.getpid)
+            victim = sorted(pids.values())[0]
+            killed["at"] = int(completed_mask(cfg.out).sum())
+            os.kill(victim, signal.SIGKILL)  # one worker process of our own LocalCluster
+        finally:
+            (gate / "open").touch()
+            thread.join(timeout=300)
     assert "error" not in result, result.get("error")
-    assert killed and killed["at"] < N_GALAXIES, "the run finished before a worker could be killed"
+    assert killed["at"] == 1
     assert result["summary"].n_galaxies == N_GALAXIES
     assert completed_mask(cfg.out).all()
     _assert_identical_values(cfg_ref.out, cfg.out)
@@ -467,7 +513,8 @@ def _warm_state():
     import sys as _sys
 
     from shera_dask import workflow as wf
-    return wf._setup.cache_info().misses, wf._catalog.cache_info().currsize, "shera_dask.moments" in _sys.modules
+    return (wf._setup.cache_info().misses, wf._catalog.cache_info().currsize,
+            "shera_dask.measurement.hsm" in _sys.modules)
 
 
 def test_warm_up_runs_a_galaxy_on_every_worker(client2, tmp_path):

@@ -33,6 +33,8 @@ collides.  ``table["source"]`` says which piece (survey) a galaxy came from.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import functools
 import importlib.resources
 import math
 import os
@@ -484,17 +486,25 @@ class Catalog:
         ``pixel_scale`` (arcsec/pixel), ``noise_mean``, ``noise_variance`` (counts^2 per pixel),
         ``stamp_flux`` (counts), ``r_half`` (pixels of the stamp: catalogue FLUX_RADIUS, NaN
         where unknown), ``source`` (str: bundled piece or catalogue file stem).  Unknown
-        values are NaN (weight: 1.0).
+        values are NaN (weight: 1.0).  Any other column of the catalogue's FITS table
+        is read on demand by :meth:`column`.
     """
 
     def __init__(self, table: dict[str, np.ndarray], files: Sequence[str], location: dict[str, np.ndarray],
-                 extra: dict[int, dict[str, Any]] | None = None):
+                 extra: dict[int, dict[str, Any]] | None = None, tables: Sequence[str] = ()):
         self.table = table
         self._files = tuple(files)
-        # gal_file/psf_file index self._files; gal_hdu/psf_hdu are HDU numbers
-        self._location = location
-        self._extra = dict(extra or {})  # IDENT -> extra Galaxy.meta entries
         n = len(table["ident"])
+        # gal_file/psf_file index self._files; gal_hdu/psf_hdu are HDU numbers; table_file
+        # indexes self._tables (the catalogue FITS file of the row, -1: none) and table_row is
+        # the row in it
+        location = dict(location)
+        location.setdefault("table_file", np.full(n, -1, np.int32))
+        location.setdefault("table_row", np.zeros(n, np.int64))
+        self._location = location
+        self._tables = tuple(tables)
+        self._extra = dict(extra or {})  # IDENT -> extra Galaxy.meta entries
+        self._columns: dict[str, np.ndarray] = {}  # column() cache, by the name asked for
         for key, column in (*table.items(), *location.items()):
             if len(column) != n:
                 raise DataError(f"catalogue column {key!r} has {len(column)} rows, expected {n}")
@@ -566,7 +576,65 @@ class Catalog:
         files = [self._files[k] for k in used]
         ids = set(table["ident"].tolist())
         extra = {k: v for k, v in self._extra.items() if k in ids}
-        return Catalog(table, files, loc, extra)
+        return Catalog(table, files, loc, extra, self._tables)
+
+    # -- catalogue columns
+    def column_names(self) -> list[str]:
+        """The names :meth:`column` accepts: the numeric :attr:`table` columns, then every
+        column of the catalogue FITS tables (header only; no values are read)."""
+        names = [k for k, v in self.table.items() if k != "ident" and np.asarray(v).dtype.kind in "fiu"]
+        for path in self._tables:
+            names += [c for c in _table_column_formats(path) if c not in names]
+        return names
+
+    def column(self, name: str) -> np.ndarray:
+        """One numeric per-galaxy column, float64 shape (n,), read on first use.
+
+        ``name`` is a :attr:`table` column (``mag``, ``noise_variance``, ...) or any
+        column of the RealGalaxyCatalog FITS table(s) the catalogue was read from,
+        matched case-insensitively as FITS column names are (an exact match wins).
+        Only that column is read (the table is memory-mapped), once per catalogue
+        object.  Rows from a catalogue file without the column (e.g. the SHERA piece
+        of ``bundled``) are NaN.
+
+        Raises
+        ------
+        DataError
+            No such column (the message suggests close names), or a column that is not
+            numeric with one value per galaxy.
+        """
+        if name in self._columns:
+            return self._columns[name]
+        if name in self.table:
+            values = np.asarray(self.table[name])
+            if values.dtype.kind not in "fiu":
+                raise DataError(f"catalogue column {name!r} is not numeric (dtype {values.dtype})")
+            out = values.astype(np.float64)
+        else:
+            out = np.full(len(self), np.nan)
+            found = False
+            for k, path in enumerate(self._tables):
+                mine = np.flatnonzero(self._location["table_file"] == k)
+                column = _match_column(name, _table_column_formats(path))
+                if column is None or mine.size == 0:
+                    found = found or column is not None
+                    continue
+                found = True
+                values = _read_column(path, column)
+                if values.dtype.kind not in "fiu" or values.ndim != 1:
+                    raise DataError(f"catalogue column {column!r} of {path} is not a numeric column with one "
+                                    f"value per galaxy (FITS format {_table_column_formats(path)[column]})")
+                out[mine] = values[self._location["table_row"][mine]]
+            if not found:
+                names = self.column_names()
+                lower = list(dict.fromkeys(n.lower() for n in names))  # FITS names: case-insensitive
+                close = difflib.get_close_matches(name.lower(), lower, n=3, cutoff=0.6)
+                close = [next(n for n in names if n.lower() == c) for c in close]
+                hint = (f"did you mean {' or '.join(repr(c) for c in close)}?" if close
+                        else f"its columns: {', '.join(names)}")
+                raise DataError(f"the catalogue has no column {name!r}; {hint}")
+        self._columns[name] = out
+        return out
 
     # -- locations
     def image_location(self, i) -> tuple[pathlib.Path, int]:
@@ -665,21 +733,28 @@ def _concat(catalogs: Sequence[Catalog]) -> Catalog:
         raise DataError(f"duplicate galaxy IDENTs when combining catalogues: {dup[:10].tolist()}"
                         f"{' ...' if dup.size > 10 else ''}")
     files: list[str] = []
-    loc: dict[str, list[np.ndarray]] = {k: [] for k in ("gal_file", "gal_hdu", "psf_file", "psf_hdu")}
+    tables: list[str] = []
+    loc: dict[str, list[np.ndarray]] = {k: [] for k in ("gal_file", "gal_hdu", "psf_file", "psf_hdu",
+                                                         "table_file", "table_row")}
     extra: dict[int, dict] = {}
     for c in catalogs:
-        offset = len(files)
+        offset, table_offset = len(files), len(tables)
         files.extend(c._files)
+        tables.extend(c._tables)
         for k in loc:
             v = c._location[k]
-            loc[k].append(v + offset if k.endswith("_file") else v)
+            if k == "table_file":
+                v = np.where(v >= 0, v + table_offset, -1)
+            elif k.endswith("_file"):
+                v = v + offset
+            loc[k].append(v)
         extra.update(c._extra)
     keys = list(catalogs[0].table)
     table = {}
     for k in keys:
         table[k] = np.concatenate([c.table[k] for c in catalogs])
     return Catalog(table, files, {k: np.concatenate(v).astype(np.int32 if k.endswith("_file") else np.int64)
-                                  for k, v in loc.items()}, extra)
+                                  for k, v in loc.items()}, extra, tables)
 
 
 # --------------------------------------------------------------------------------------
@@ -703,6 +778,38 @@ def _read_table(path: str | os.PathLike, what: str = "catalogue") -> dict[str, n
                 col = col.astype(col.dtype.newbyteorder("="))
             out[name] = col
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _table_column_formats_cached(path: str, mtime_ns: int) -> dict[str, str]:
+    with _open_fits(path, "catalogue") as hdul:
+        hdu = _hdu(hdul, 1, path)
+        if not hasattr(hdu, "columns"):
+            raise DataError(f"{path} HDU 1 is not a binary table")
+        return {c.name: str(c.format) for c in hdu.columns}
+
+
+def _table_column_formats(path: str) -> dict[str, str]:
+    """Column name -> FITS format (TFORM) of a catalogue's table, from its header only."""
+    try:
+        mtime = os.stat(path).st_mtime_ns
+    except OSError:
+        mtime = 0
+    return _table_column_formats_cached(os.fspath(path), mtime)
+
+
+def _match_column(name: str, columns) -> str | None:
+    """The column called ``name``: an exact match, else the first case-insensitive one; None if none."""
+    if name in columns:
+        return name
+    return next((c for c in columns if c.lower() == name.lower()), None)
+
+
+def _read_column(path: str, name: str) -> np.ndarray:
+    """One column of a catalogue's table (memory-mapped: only its bytes are read), native byte order."""
+    with _open_fits(path, "catalogue") as hdul:
+        values = np.array(hdul[1].data.field(name))
+    return values.astype(values.dtype.newbyteorder("=")) if values.dtype.kind in "iuf" else values
 
 
 def _flux_radius_by_ident(fits_path: str | os.PathLike) -> dict[int, float]:
@@ -772,8 +879,9 @@ def _read_real_galaxy_catalog(path: str | os.PathLike, *, source: str | None = N
         "gal_hdu": cols["GAL_HDU"][sel].astype(np.int64),
         "psf_file": np.array([file_index(f) for f in cols["PSF_FILENAME"][sel]], dtype=np.int32),
         "psf_hdu": cols["PSF_HDU"][sel].astype(np.int64),
+        "table_file": np.zeros(sel.size, np.int32), "table_row": sel.astype(np.int64),
     }
-    return Catalog(table, files, location)
+    return Catalog(table, files, location, tables=[os.fspath(path)])
 
 
 _SHERA_STEM = re.compile(r"(?P<ident>\d+)(?:\.\d*)?_(?P<ra>[-+\d.]+)_(?P<dec>[-+\d.]+)$")

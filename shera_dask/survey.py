@@ -13,7 +13,9 @@ configuration's ``target.psf`` may therefore name, besides one global PSF
   galaxy.
 
 and ``noise.variance`` / ``noise.sky`` may be a distribution or the name of a
-numeric catalogue column (:attr:`shera_dask.catalog.Catalog.table`).
+numeric catalogue column: a standard :attr:`shera_dask.catalog.Catalog.table`
+column or any column of the catalogue's FITS table, matched case-insensitively
+(:meth:`shera_dask.catalog.Catalog.column`).
 
 Every draw for galaxy ``IDENT`` comes from
 ``SeedSequence((seed, IDENT, stream, slot))`` (:func:`shera_dask.noise.rng_for`)
@@ -458,11 +460,12 @@ class Conditions:
         self.psf.check(catalog, rows)
         for key, dist in self.levels.items():
             if dist.kind == "column":
-                column = catalog.table.get(dist.params[0])
-                numeric = [k for k, v in catalog.table.items() if np.asarray(v).dtype.kind in "fiu" and k != "ident"]
-                if column is None or np.asarray(column).dtype.kind not in "fiu":
-                    raise ConfigError(f"config key 'noise.{key}': {dist.params[0]!r} is not a numeric catalogue "
-                                      f"column; the catalogue has {', '.join(numeric)}")
+                # reads the column (once per catalogue object): NaN / negative values are left
+                # to the per-galaxy NOISE_ERROR flag, a missing or non-numeric column stops here
+                try:
+                    catalog.column(dist.params[0])
+                except DataError as exc:
+                    raise ConfigError(f"config key 'noise.{key}': {exc}") from None
 
     def for_batch(self, catalog, rows, positions) -> list[GalaxyConditions]:
         """The conditions of each galaxy of a batch (catalogue ``rows``, run ``positions``)."""
@@ -484,7 +487,7 @@ class Conditions:
         ident = int(catalog.ids[row])
         values = {}
         for key, dist in self.levels.items():
-            column_value = float(catalog.table[dist.params[0]][row]) if dist.kind == "column" else math.nan
+            column_value = float(catalog.column(dist.params[0])[row]) if dist.kind == "column" else math.nan
             values[key] = dist.value(self.seed, ident, NOISE_LEVEL_STREAM, NOISE_LEVEL_KEYS.index(key), column_value)
         try:
             return dataclasses.replace(self.noise, **values), None

@@ -177,11 +177,14 @@ def psf_moments(psf_image: np.ndarray, scale: float) -> dict:
     dict of float
         ``psf_sigma`` = det(M)^(1/4) in pixels, ``psf_e1, psf_e2`` the distortion,
         ``psf_fwhm`` = 2 sqrt(2 ln 2) psf_sigma * scale in arcsec (the FWHM of the
-        Gaussian with those moments); NaN where the moments fail.
+        Gaussian with those moments); NaN where the moments fail.  The same numbers as
+        ``measure_arrays(psf_image[None], psf_image)`` (its first adaptive-moment pass),
+        without measuring a PSF correction nobody uses.
     """
-    from .moments import measure_arrays
+    from .measurement.hsm import adaptive_moment_arrays
 
-    m = measure_arrays(psf_image[None], psf_image, sky_variance=0.0)
+    ny, nx = psf_image.shape
+    m = adaptive_moment_arrays(psf_image[None], np.full(1, 0.5 * (nx - 1)), np.full(1, 0.5 * (ny - 1)))
     sigma = float(m["sigma"][0])
     return {"psf_sigma": sigma, "psf_e1": float(m["e1"][0]), "psf_e2": float(m["e2"][0]),
             "psf_fwhm": sigma * 2.0 * math.sqrt(2.0 * math.log(2.0)) * float(scale)}

@@ -29,6 +29,8 @@ from shera_dask.catalog import (
 )
 from shera_dask.errors import DataError, InputError, SheraError
 
+from catalogues import catalogue_with_columns
+
 COSMOS = "cosmos/real_galaxy_catalog_26_extension_example.fits"
 SHERA_STEM = "shera/147246.0_150.416558_1.998697"
 
@@ -504,3 +506,36 @@ def test_info_command(capsys):
     assert "100 galaxies" in out and "unknown (image file not found" in out and "real_galaxy_images.fits" in out
     assert main(["info", "/nonexistent/cat.fits"]) == 2
     assert "cat.fits" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ any column of the catalogue's FITS table
+
+def test_any_fits_column_is_read_case_insensitively_and_follows_subsets(tmp_path):
+    sky = np.array([0.3, 0.5, np.nan, 0.8, -0.1, 0.4])
+    path = catalogue_with_columns(tmp_path / "cat.fits", SKY_VAR=sky, my_depth=np.arange(6, dtype=np.int16),
+                                   LABEL=np.array(["a", "b", "c", "d", "e", "f"]),
+                                   VEC=np.zeros((6, 2)), FLAG=np.ones(6, bool))
+    cat = open_catalog(path)
+    assert "SKY_VAR" not in cat.table and "my_depth" in cat.column_names()
+    np.testing.assert_array_equal(cat.column("SKY_VAR"), sky)
+    np.testing.assert_array_equal(cat.column("sky_var"), sky)  # FITS column names are case-insensitive
+    depth = cat.column("MY_DEPTH")
+    assert depth.dtype == np.float64 and depth.tolist() == [0, 1, 2, 3, 4, 5]
+    np.testing.assert_array_equal(cat.column("mag"), cat.table["mag"])  # the standard table columns too
+    sub = pickle.loads(pickle.dumps(cat.subset([4, 1])))
+    np.testing.assert_array_equal(sub.column("Sky_Var"), sky[[4, 1]])
+    with pytest.raises(DataError, match=r"^the catalogue has no column 'SKY_VARR'; did you mean 'SKY_VAR'\?"):
+        cat.column("SKY_VARR")
+    with pytest.raises(DataError, match="no column 'zzz'; its columns: ra, dec, .*SKY_VAR"):
+        cat.column("zzz")
+    for name in ("LABEL", "VEC", "FLAG"):
+        with pytest.raises(DataError, match=f"column '{name}' of .* is not a numeric column with one value"):
+            cat.column(name)
+
+
+def test_a_column_missing_from_one_piece_of_a_combined_catalogue_is_nan_there(bundled):
+    np.testing.assert_array_equal(bundled.column("noise_mean"), bundled.table["noise_mean"])
+    psf_hdu = bundled.column("PSF_HDU")  # every RealGalaxyCatalog piece has it, the SHERA piece has no table
+    shera = bundled.table["source"] == "shera147246"
+    assert shera.sum() == 1 and np.isnan(psf_hdu[shera]).all()
+    np.testing.assert_array_equal(psf_hdu[~shera], [bundled.psf_location(int(j))[1] for j in np.flatnonzero(~shera)])

@@ -21,6 +21,8 @@ from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
 from shera_dask.psf import KolmogorovPSF, MoffatPSF, StampPSF
 
+from catalogues import catalogue_with_columns
+
 N = 6
 STAMP = 33
 POPULATION = {"kind": "population", "profile": "moffat", "scale": 0.2, "beta": 3.0,
@@ -128,7 +130,7 @@ def test_noise_levels_from_a_column_or_a_distribution():
     np.testing.assert_array_equal([c.noise.sky for c in given], cat.table["noise_variance"][:N])
     np.testing.assert_allclose([c.noise.pixel_variance for c in given], cat.table["noise_variance"][:N] / 2.0)
     assert cfg.noise_config().kind == "sky"  # the section validates with a representative level
-    with pytest.raises(ConfigError, match="'noise.sky': 'nope' is not a numeric catalogue column"):
+    with pytest.raises(ConfigError, match="^config key 'noise.sky': the catalogue has no column 'nope'"):
         survey.conditions_from_config(cfg.replace(noise={"kind": "sky", "sky": "nope"})).check(cat, np.arange(N))
     with pytest.raises(ConfigError, match="noise.variance"):
         RunConfig.from_dict({"noise": {"kind": "white", "variance": {"uniform": [1, 0]}}})
@@ -137,6 +139,31 @@ def test_noise_levels_from_a_column_or_a_distribution():
     given = neg.for_batch(cat, np.arange(20), np.arange(20))
     assert any(c.noise is None and "per-galaxy noise level" in c.error for c in given)
     assert any(c.noise is not None for c in given)
+
+
+@pytest.mark.parametrize("noise, message", [
+    ({"kind": "white", "variance": "SKY_VARR"}, r"'noise.variance': the catalogue has no column 'SKY_VARR'; "
+                                                r"did you mean 'SKY_VAR'\?"),
+    ({"kind": "sky", "sky": "label"}, "'noise.sky': catalogue column 'LABEL' of .* is not a numeric column"),
+])
+def test_a_bad_noise_column_is_refused_before_anything_is_written(tmp_path, noise, message):
+    path = catalogue_with_columns(tmp_path / "cat.fits", SKY_VAR=np.full(N, 0.4), LABEL=np.array(list("abcdef")))
+    cfg = _config(tmp_path, "run.zarr", catalog=path, noise={**noise, "realizations": 1})
+    with pytest.raises(ConfigError, match=f"^config key {message}"):
+        workflow.run(cfg, progress=False, client=object())  # never reaches the client
+    assert not (tmp_path / "run.zarr").exists()
+
+
+def test_sky_level_from_a_users_column(tmp_path):
+    depth = np.array([2.0, 0.5, 1.0, 3.0, 1.5, 4.0])
+    path = catalogue_with_columns(tmp_path / "cat.fits", my_depth=depth)
+    cfg = _config(tmp_path, "unused.zarr", catalog=path, noise={"kind": "sky", "sky": "MY_DEPTH", "gain": 2.0})
+    cond = survey.conditions_from_config(cfg)
+    cat = open_catalog(path)
+    cond.check(cat, np.arange(N))
+    given = cond.for_batch(cat, np.arange(N), np.arange(N))
+    np.testing.assert_array_equal([c.noise.sky for c in given], depth)
+    np.testing.assert_array_equal([c.noise.pixel_variance for c in given], depth / 2.0)
 
 
 # ------------------------------------------------------------------ per-galaxy PSF files
@@ -195,6 +222,32 @@ def population_run(tmp_path_factory, client2):
     cfg = _config(tmp, "pop.zarr")
     workflow.run(cfg, client=client2, progress=False)
     return cfg
+
+
+def test_noise_level_from_a_users_catalogue_column_reaches_each_galaxy(tmp_path, client2):
+    # one invalid level (NaN, negative) costs only its galaxy; the others get their column's level
+    sky_var = np.array([0.3, 0.9, np.nan, 2.0, -0.1, 0.6])
+    path = catalogue_with_columns(tmp_path / "cat.fits", SKY_VAR=sky_var)
+    cfg = _config(tmp_path, "col.zarr", catalog=path, psf={"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2},
+                  noise={"kind": "white", "variance": "sky_var", "realizations": 2})
+    summary = workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    flags = ds.galaxy_flag.values
+    bad = ~(sky_var >= 0)
+    assert ((flags[bad] & workflow.GALAXY_FLAGS["NOISE_ERROR"]) != 0).all()
+    assert {i for i, _ in summary.errors} >= set(ds.galaxy.values[bad].tolist())
+    assert all("per-galaxy noise level" in m for i, m in summary.errors if i in ds.galaxy.values[bad])
+    assert ds.attrs["per_galaxy_noise"] == ["variance"]
+    sv = ds.sky_variance.values
+    np.testing.assert_array_equal(sv[~bad], sky_var[~bad])
+    assert np.isnan(sv[bad]).all() and np.isfinite(ds.noiseless.values[bad]).all()
+    # the noise in the noisy images has each galaxy's level (n = shears x rotations x realizations x pixels)
+    diff = ds.noisy.values - ds.noiseless.values[..., None, :, :]
+    for k in np.flatnonzero(~bad):
+        d = diff[k].ravel()
+        var, err = d.var(), sky_var[k] * np.sqrt(2.0 / d.size)
+        assert abs(var - sky_var[k]) < 4 * err, (k, var, sky_var[k], err)
+        assert abs(d.mean()) < 4 * np.sqrt(sky_var[k] / d.size)
 
 
 def test_store_records_each_galaxys_psf_and_noise(population_run):
@@ -259,6 +312,25 @@ def test_each_galaxy_is_simulated_and_measured_with_its_own_psf(tmp_path, client
     assert np.all(raw * sign > 0.03)  # the PSF anisotropy shows in every raw shape
     # re-Gaussianization removes most of it (measured: 3-15% left, the most on the least resolved galaxy)
     assert np.all(np.abs(corrected) < 0.25 * np.abs(raw)) and np.abs(corrected).mean() < 0.15 * np.abs(raw).mean()
+
+
+def test_psf_moments_are_measure_arrays_moments_bit_for_bit():
+    # psf_moments skips the PSF correction measure_arrays would also compute; the moments must not change
+    from shera_dask.moments import measure_arrays
+
+    images = [KolmogorovPSF(f, 0.2, g1=g, g2=-g / 2).image(n) for f, g, n in
+              ((0.55, 0.03, 41), (0.9, -0.05, 33), (0.7, 0.0, 25), (1.6, 0.2, 15))]
+    images += [MoffatPSF(0.8, 0.2, beta=2.5, g1=0.1, g2=0.04).image(STAMP), np.pad(np.ones((3, 5)), ((7, 8), (3, 4)))]
+    for image in images:
+        m = measure_arrays(image[None], image, sky_variance=0.0)
+        got = workflow.psf_moments(image, 0.2)
+        want = {"psf_sigma": m["sigma"][0], "psf_e1": m["e1"][0], "psf_e2": m["e2"][0],
+                "psf_fwhm": m["sigma"][0] * 2.0 * np.sqrt(2.0 * np.log(2.0)) * 0.2}
+        assert np.array([got[k] for k in want]).tobytes() == np.array(list(want.values())).tobytes()
+    # failed moments are NaN in both: no flux, and moments that do not converge
+    for bad in (np.zeros((9, 9)), np.diag([1.0, -1.0] * 4 + [1.0])):
+        assert np.isnan(measure_arrays(bad[None], images[0])["sigma"][0])
+        assert all(np.isnan(v) for v in workflow.psf_moments(bad, 0.2).values())
 
 
 def test_a_global_psf_is_one_object_and_one_image_per_process():

@@ -133,14 +133,10 @@ def measure_hsm(stack, psfs, psf_index, sky, x_guess, y_guess, *, estimator="reg
 # native backend
 # --------------------------------------------------------------------------------------
 
-def _measure_native(stack, psfs, psf_index, sky, x_guess, y_guess, estimator):
-    n, ny, nx = stack.shape
-    out = _empty_results(n, estimator)
-    flag = out["flag"]
-    if n == 0:
-        return out
-
-    stack = np.ascontiguousarray(stack, dtype=np.float64)
+def _usable_images(stack, flag):
+    """``(work, bounds, ok)``: the stack with non-finite images zeroed, each image's non-zero
+    bounding box, and which images can be measured; sets NAN_INPUT / NO_FLUX in ``flag``."""
+    n = stack.shape[0]
     # A sum is finite exactly when all its terms are (barring overflow near 1e308).
     finite = np.isfinite(stack.sum(axis=(1, 2)))
     flag[~finite] |= FLAGS["NAN_INPUT"]
@@ -149,7 +145,68 @@ def _measure_native(stack, psfs, psf_index, sky, x_guess, y_guess, estimator):
     nonzero_bounds(work, bounds)
     empty = finite & (bounds[:, 1] < 0)
     flag[finite & empty] |= FLAGS["NO_FLUX"]
-    ok = finite & ~empty
+    return work, bounds, finite & ~empty
+
+
+def _moment_results(mom, ok, out):
+    """Fill ``out``'s ``flux, x0, y0, Mxx, Myy, Mxy, sigma, e1, e2`` (NaN where not ``ok``) from adaptive moments."""
+    with np.errstate(invalid="ignore"):
+        mxx, mxy, myy = mom["Mxx"], mom["Mxy"], mom["Myy"]
+        t = mxx + myy
+        sel = {"flux": 2.0 * mom["A"], "x0": mom["x0"], "y0": mom["y0"], "Mxx": mxx, "Myy": myy,
+               "Mxy": mxy, "sigma": (mxx * myy - mxy * mxy) ** 0.25, "e1": (mxx - myy) / t,
+               "e2": 2.0 * mxy / t}
+    for k, v in sel.items():
+        out[k] = np.where(ok, v, np.nan)
+
+
+def _galaxy_pass(work, x_guess, y_guess, ok, want_rho4):
+    """HSM's first adaptive-moment pass: a round weight of sigma ``GUESS_SIGMA`` px at the centroid guess."""
+    n = work.shape[0]
+    g2 = GUESS_SIGMA ** 2
+    return adaptive_moments(work, x_guess, y_guess, np.full(n, g2), np.zeros(n), np.full(n, g2),
+                            active=ok, want_rho4=want_rho4, accelerate=_ACCELERATE_GALAXY)
+
+
+def adaptive_moment_arrays(stack, x_guess, y_guess):
+    """Adaptive moments alone, without any PSF correction: exactly those of :func:`measure_hsm`.
+
+    Parameters
+    ----------
+    stack : ndarray (n, ny, nx)
+        Images in counts.
+    x_guess, y_guess : ndarray (n,)
+        Centroid guesses, 0-based array coordinates.
+
+    Returns
+    -------
+    dict of (n,) arrays
+        ``flux, x0, y0, Mxx, Myy, Mxy, sigma, e1, e2`` (float64, NaN where the moments
+        fail) and ``flag`` (uint32: NAN_INPUT, NO_FLUX or the moments' failure bits),
+        bit-identical to the same keys of :func:`measure_hsm` (whose first pass this is).
+    """
+    n = stack.shape[0]
+    out = {k: np.full(n, np.nan) for k in ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2")}
+    out["flag"] = flag = np.zeros(n, dtype=np.uint32)
+    if n == 0:
+        return out
+    work, _, ok = _usable_images(np.ascontiguousarray(stack, dtype=np.float64), flag)
+    mom = _galaxy_pass(work, x_guess, y_guess, ok, want_rho4=False)
+    st = np.where(ok, mom["status"], 0)
+    flag |= st.astype(np.uint32)
+    _moment_results(mom, ok & (st == 0), out)
+    return out
+
+
+def _measure_native(stack, psfs, psf_index, sky, x_guess, y_guess, estimator):
+    n, ny, nx = stack.shape
+    out = _empty_results(n, estimator)
+    flag = out["flag"]
+    if n == 0:
+        return out
+
+    stack = np.ascontiguousarray(stack, dtype=np.float64)
+    work, bounds, ok = _usable_images(stack, flag)
 
     # PSFs: check each distinct one.
     m, py, px = psfs.shape
@@ -165,8 +222,7 @@ def _measure_native(stack, psfs, psf_index, sky, x_guess, y_guess, estimator):
     # Adaptive moments of the galaxies from a round weight of sigma 5 px at the
     # centroid guess, and of the PSFs from sigma 3 px at their stamp centre (HSM's defaults).
     xc, yc = 0.5 * (nx - 1), 0.5 * (ny - 1)
-    g2, gp2 = GUESS_SIGMA ** 2, GUESS_SIGMA_PSF ** 2
-    gal_start = (x_guess, y_guess, np.full(n, g2), np.zeros(n), np.full(n, g2))
+    gp2 = GUESS_SIGMA_PSF ** 2
     psf_start = (np.full(m, 0.5 * (px - 1)), np.full(m, 0.5 * (py - 1)), np.full(m, gp2),
                  np.zeros(m), np.full(m, gp2))
     want_rho4 = estimator == "regauss" and not _REPEAT_GALAXY_PASS
@@ -174,20 +230,13 @@ def _measure_native(stack, psfs, psf_index, sky, x_guess, y_guess, estimator):
     # directly (LINEAR amplifies it): those passes follow HSM's path (e_corr within 1e-7
     # of GalSim's instead of 9e-5 for LINEAR when accelerated).
     kurtosis = estimator in ("bj", "linear")
-    mom = adaptive_moments(work, *gal_start, active=ok, want_rho4=want_rho4, accelerate=_ACCELERATE_GALAXY)
+    mom = _galaxy_pass(work, x_guess, y_guess, ok, want_rho4)
     pm = adaptive_moments(psf_work, *psf_start, active=psf_good & used, want_rho4=kurtosis,
                           accelerate=_ACCELERATE_PSF and not kurtosis)
     st = np.where(ok, mom["status"], 0)
     flag |= st.astype(np.uint32)
     ok &= st == 0
-    with np.errstate(invalid="ignore"):
-        mxx, mxy, myy = mom["Mxx"], mom["Mxy"], mom["Myy"]
-        t = mxx + myy
-        sel = {"flux": 2.0 * mom["A"], "x0": mom["x0"], "y0": mom["y0"], "Mxx": mxx, "Myy": myy,
-               "Mxy": mxy, "sigma": (mxx * myy - mxy * mxy) ** 0.25, "e1": (mxx - myy) / t,
-               "e2": 2.0 * mxy / t}
-    for k, v in sel.items():
-        out[k] = np.where(ok, v, np.nan)
+    _moment_results(mom, ok, out)
 
     psf_ok = pm["status"] == 0
     failed_psf = ~psf_ok[psf_index] & ~bad_psf

@@ -1,0 +1,25 @@
+"""Small RealGalaxyCatalog files for tests, written next to the test's other files."""
+
+from __future__ import annotations
+
+from shera_dask.catalog import bundled_path
+
+COSMOS26 = "cosmos/real_galaxy_catalog_26_extension_example.fits"
+
+
+def catalogue_with_columns(path, n=6, **columns) -> str:
+    """Write the first ``n`` rows of the bundled cosmos26 catalogue, plus ``columns``, to ``path``.
+
+    The image and PSF file names are made absolute (they point at the bundled stamps), so the
+    copy works from any folder.  ``columns``: name -> values (one per row, any FITS-storable type).
+    """
+    from astropy.table import Table
+
+    src = bundled_path(COSMOS26)
+    t = Table.read(src, hdu=1)[:n]
+    for key in ("GAL_FILENAME", "PSF_FILENAME"):
+        t[key] = [str(src.parent / str(name).strip()) for name in t[key]]
+    for name, values in columns.items():
+        t[name] = values
+    t.write(path, format="fits", overwrite=True)
+    return str(path)

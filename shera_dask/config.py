@@ -144,6 +144,19 @@ def _check_psf_values(section: str, spec: dict) -> None:
             _fail(f"{section}.{key}", "must be a string", spec[key])
 
 
+def _warn_on_pedestal(psf) -> None:
+    """Warn when a target PSF stamp still carries a soft bias (``target.psf.bias`` forgotten)."""
+    import warnings
+
+    from .stamps import stamp_pedestal
+
+    array = getattr(psf, "array", None)
+    if array is not None and stamp_pedestal(array) is not None:
+        warnings.warn(f"config key 'target.psf': the stamp {getattr(psf, 'name', '')} sits on a constant pedestal "
+                      f"({stamp_pedestal(array) / max(float(array.max()), 1e-300):.1%} of its peak at the border); "
+                      "give its soft bias as target.psf.bias (1000 for SDSS psField stamps)", UserWarning, stacklevel=3)
+
+
 def _keyed_error(section: str, exc: Exception) -> ConfigError:
     """``config key 'noise.X': ...`` from a section's own message (``noise.X: ...`` / ``cluster.X must ...``)."""
     import re
@@ -407,21 +420,25 @@ class RunConfig:
         One global PSF (``kind`` stamp / gaussian / moffat / kolmogorov), one
         stamp per galaxy (``per_galaxy``) or a drawn ``population``.
         """
-        from .survey import psf_source_from_config
+        from .survey import PER_GALAXY_KINDS, psf_source_from_config
 
         spec = dict(self.target.psf)
-        _check_psf_values("target.psf", spec)
+        if str(spec.get("kind", "")).lower() not in PER_GALAXY_KINDS:  # those have their own value forms
+            _check_psf_values("target.psf", spec)
         path = spec.get("path")
         if isinstance(path, str) and path.startswith(BUNDLED_PREFIX):
             from .catalog import bundled_path
 
             spec["path"] = str(bundled_path(path[len(BUNDLED_PREFIX):]))
         try:
-            return psf_source_from_config(spec)
+            source = psf_source_from_config(spec)
         except SheraError as exc:
             message = str(exc)
             prefix = "config key 'target.psf"
             raise ConfigError(message if message.startswith(prefix) else f"{prefix}': {message}") from None
+        if source.shared:
+            _warn_on_pedestal(source.target)
+        return source
 
     def target_psf(self):
         """The :class:`shera_dask.psf.TargetPSF` of a global ``target.psf`` (ConfigError for a per-galaxy kind)."""

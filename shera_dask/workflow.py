@@ -177,11 +177,14 @@ def psf_moments(psf_image: np.ndarray, scale: float) -> dict:
     dict of float
         ``psf_sigma`` = det(M)^(1/4) in pixels, ``psf_e1, psf_e2`` the distortion,
         ``psf_fwhm`` = 2 sqrt(2 ln 2) psf_sigma * scale in arcsec (the FWHM of the
-        Gaussian with those moments); NaN where the moments fail.
+        Gaussian with those moments); NaN where the moments fail.  The same numbers as
+        ``measure_arrays(psf_image[None], psf_image)`` (its first adaptive-moment pass),
+        without measuring a PSF correction nobody uses.
     """
-    from .moments import measure_arrays
+    from .measurement.hsm import adaptive_moment_arrays
 
-    m = measure_arrays(psf_image[None], psf_image, sky_variance=0.0)
+    ny, nx = psf_image.shape
+    m = adaptive_moment_arrays(psf_image[None], np.full(1, 0.5 * (nx - 1)), np.full(1, 0.5 * (ny - 1)))
     sigma = float(m["sigma"][0])
     return {"psf_sigma": sigma, "psf_e1": float(m["e1"][0]), "psf_e2": float(m["e2"][0]),
             "psf_fwhm": sigma * 2.0 * math.sqrt(2.0 * math.log(2.0)) * float(scale)}
@@ -675,6 +678,7 @@ class RunSummary:
     calibration_error: str | None = None
     timings: dict = field(default_factory=dict)
     store_bytes: int = 0
+    cut_counts: list | None = None
 
     def __str__(self) -> str:
         lines = [
@@ -696,6 +700,13 @@ class RunSummary:
             lines.extend("    " + line for line in _calibration_table(self.calibration).splitlines())
         elif self.calibration_error:
             lines.append(f"  shear calibration not computed: {self.calibration_error}")
+        if self.cut_counts and (self.calibration is not None or self.calibration_error):
+            from .calibration import cut_counts_in_words, sample_size_note
+
+            lines.append(f"  selection: {cut_counts_in_words(self.cut_counts)}")
+            note = sample_size_note(self.cut_counts[-1][1])
+            if note:
+                lines.append(f"  NOTE: {note}")
         return "\n".join(lines)
 
 
@@ -769,8 +780,22 @@ def _root_attrs(config: RunConfig, conditions, groups=()) -> dict:
     return attrs
 
 
-def _check_resume(path, config: RunConfig) -> None:
+def _with_stored_batch_size(path, config: RunConfig) -> RunConfig:
+    """A resumed run without a batch size of its own takes the store's (``--batch-size 8``, then
+    ``--resume`` without it): the batch size fixes the chunks, so it must be the store's anyway."""
     from .store import store_attrs
+
+    if config.batch_size is not None:
+        return config
+    try:
+        stored = json.loads(store_attrs(path)["config"]).get("batch_size")
+    except (KeyError, ValueError, SheraError):
+        return config  # _check_resume explains
+    return config.replace(batch_size=stored) if stored is not None else config
+
+
+def _check_resume(path, config: RunConfig, layout=None) -> None:
+    from .store import batch_variables, store_attrs
 
     attrs = store_attrs(path)
     try:
@@ -782,6 +807,21 @@ def _check_resume(path, config: RunConfig) -> None:
     if differ:
         detail = "; ".join(f"{k}: store {stored.get(k)!r}, now {current.get(k)!r}" for k in differ[:3])
         raise ConfigError(f"cannot resume {str(path)!r} with a different configuration ({detail})")
+    if layout is not None:  # a store of another shera-dask version may lack arrays this one writes
+        missing = sorted(n for n in batch_variables(layout) if not (Path(path) / n / "zarr.json").is_file())
+        if missing:
+            raise ConfigError(f"cannot resume {str(path)!r}: it was written by another shera-dask version "
+                              f"(no {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''} arrays); "
+                              "rerun it with --overwrite")
+
+
+def _refuse_metadata_only(catalog: str) -> None:
+    from .catalog import _ALIASES, BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES
+
+    if _ALIASES.get(catalog, catalog) in METADATA_ONLY_SAMPLES:
+        runnable = ", ".join(s for s in BUNDLED_SAMPLES if s not in METADATA_ONLY_SAMPLES)
+        raise ConfigError(f"config key 'catalog': {catalog!r} is metadata only (its galaxy images are not "
+                          f"bundled, so nothing can be simulated); use one of {runnable} or a catalogue FITS path")
 
 
 def _stage(progress: bool, message: str) -> None:
@@ -869,6 +909,9 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     # every input is checked before anything is written: a failure up to the cluster start
     # leaves the output path as it was (no skeleton store, an overwritten store intact)
     action = prepare_output(store_path, resume=resume, overwrite=overwrite)
+    if action == "resume":
+        config = _with_stored_batch_size(store_path, config)
+    _refuse_metadata_only(config.catalog)
     config_json = config.to_json()
     background = None
     if client is None and not (action == "resume" and _all_completed(store_path)):
@@ -886,7 +929,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         conditions.check(catalog, layout.catalog_index)
         batches = layout.batches()
         if action == "resume":
-            _check_resume(store_path, config)
+            _check_resume(store_path, config, layout)
             done = completed_mask(store_path)
             todo = [b for b in batches if not done[b[0]:b[1]].all()]
         else:
@@ -955,6 +998,8 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
         errors=[e for t in tables for e in t["errors"]],
     )
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
+    if summary.calibration is not None or summary.calibration_error:
+        summary.cut_counts = _cut_counts(ds)
     summary.seconds = time.perf_counter() - t0
     summary.store_bytes = _disk_usage(store_path)
     summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
@@ -973,6 +1018,16 @@ def _dashboard(client):
 
         return dashboard_link(client)
     except Exception:  # noqa: BLE001 - the dashboard is a convenience
+        return None
+
+
+def _cut_counts(ds):
+    """Galaxies left after each default cut (:func:`shera_dask.calibration.cut_counts`), or None."""
+    from .calibration import cut_counts
+
+    try:
+        return cut_counts(ds)
+    except SheraError:
         return None
 
 

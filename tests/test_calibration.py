@@ -498,6 +498,24 @@ def test_fit_command_json_and_stored_group(tmp_path, capsys, noisy_ds):
     assert xr.open_zarr(str(path), group="calibration/noisy").attrs["noisy"] == 1
 
 
+def test_fit_command_noiseless_flag_overrides_noisy(tmp_path, capsys, noisy_ds):
+    """`--noiseless` (the default) fits the noiseless measurements, `--noisy` the noisy ones (the two
+    are exclusive); the two fits differ on this store."""
+    ds = noisy_ds.isel(galaxy=slice(0, 400))
+    path = _write_store(ds, tmp_path / "run.zarr")
+    fits = {}
+    for flags in (["--noiseless"], ["--noisy"], []):
+        assert main(["fit", str(path), "--json", "--bootstrap", "20", "--no-save", *flags]) == 0
+        fits[" ".join(flags)] = json.loads(capsys.readouterr().out)
+    for flags, noisy in (("--noiseless", False), ("--noisy", True), ("", False)):
+        d = fits[flags]
+        assert d["noisy"] is noisy, flags
+        direct = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=noisy, n_bootstrap=20))
+        for key in ("m1", "m2", "c1", "c2", "e_rms", "n_galaxies"):
+            assert d[key] == pytest.approx(direct[key], rel=1e-12), (flags, key)
+    assert fits["--noisy"]["m1"] != fits["--noiseless"]["m1"]
+
+
 def test_fit_command_reports_psf_leakage(tmp_path, capsys):
     ds = _leaky(600, ALPHA_TRUE, 31)
     path = _write_store(ds, tmp_path / "leaky.zarr")

@@ -3,8 +3,11 @@ overwritten store survives until the new run computes."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+import xarray as xr
 import yaml
 from distributed import Client
 
@@ -162,3 +165,22 @@ def test_resume_takes_the_batch_size_the_run_started_with(tmp_path, client):
     write_region(out, 3, {"completed": np.zeros(3, bool)})
     with pytest.raises(Exception, match="batch_size: store 3, now 2"):
         workflow.run(other, resume=True, client=client, progress=False)
+
+
+def test_seed_and_batch_size_flags_reach_the_run(tmp_path, client):
+    """`run --seed 7 --batch-size 1` overrides the file's seed and batch size: stored in the config
+    and attributes, one galaxy per chunk, and the noise is that of seed 7's streams."""
+    from shera_dask.cli import main
+    from shera_dask.noise import rng_for
+
+    conf = _yaml(tmp_path, galaxies=2, seed=3, noise={"kind": "white", "variance": 0.5, "realizations": 1})
+    out = tmp_path / "flags.zarr"
+    assert main(["run", conf, "--seed", "7", "--batch-size", "1", "--cluster", client.scheduler.address,
+                 "--out", str(out), "--quiet"]) == 0
+    ds = xr.open_zarr(out)
+    assert ds.attrs["seed"] == 7 and json.loads(ds.attrs["config"])["batch_size"] == 1
+    assert ds.noisy.encoding["chunks"][0] == 1
+    g, s, r = 1, 1, 1
+    noise = np.sqrt(0.5) * rng_for(7, int(ds.galaxy[g]), s * 2 + r, 0).standard_normal((25, 25))
+    expect = (ds.noiseless.values[g, s, r].astype(np.float64) + noise).astype(np.float32)
+    np.testing.assert_array_equal(ds.noisy.values[g, s, r, 0], expect)

@@ -47,6 +47,9 @@ def _finish(fig, path):
         path = pathlib.Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=110)
+        # written: pyplot need not keep it (the returned Figure stays usable); a run's or the
+        # validation's many figures would otherwise pile up in pyplot ("more than 20 figures")
+        _pyplot().close(fig)
     return fig
 
 

@@ -462,8 +462,24 @@ def _local_cluster(config: ClusterConfig):
     # The workers' statistical profiler (a thread sampling every 10 ms) costs 3-7% of a worker's
     # CPU time here and is seen only on the dashboard: keep it only where a dashboard runs.
     # (The nanny hands this configuration to the worker processes it starts and restarts.)
-    with dask.config.set({"distributed.worker.profile.enabled": bool(config.dashboard and _bokeh_available())}):
+    preload = [*(dask.config.get("distributed.worker.preload", default=None) or []), __name__]
+    with dask.config.set({"distributed.worker.profile.enabled": bool(config.dashboard and _bokeh_available()),
+                          "distributed.worker.preload": preload}):
         return LocalCluster(**kwargs)
+
+
+def dask_setup(worker) -> None:  # noqa: ARG001 - the preload hook's signature
+    """Worker preload (``distributed.worker.preload: [shera_dask.cluster]``): ignore Ctrl-C.
+
+    Ctrl-C in a terminal signals the whole process group: each local worker would print a
+    KeyboardInterrupt traceback.  The shera-dask process handles it and closes the cluster.
+    Runs in the worker process's main thread, as signal handlers must.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _bokeh_available() -> bool:
@@ -477,6 +493,20 @@ def _wait_for_worker(client, config: ClusterConfig, where: str) -> None:
         raise ConfigError(
             f"no Dask worker joined {where} within {config.worker_timeout:g} s ({exc or 'timed out'})"
         ) from None
+
+
+def _check_submit_command(kind: str) -> None:
+    """Refuse a batch system whose submit command (sbatch, qsub, ...) is not on PATH, before anything starts."""
+    import shutil
+
+    job_cls = getattr(_cluster_class(kind), "job_cls", None)
+    command = str(getattr(job_cls, "submit_command", "") or "").split()
+    if command and shutil.which(command[0]) is None:
+        raise ConfigError(
+            f"cluster.kind {kind!r}: the batch system's submit command {command[0]!r} was not found on PATH; "
+            f"run shera-dask where {command[0]} works (the cluster's login node), or choose another cluster "
+            "(--cluster local, or a scheduler address tcp://HOST:PORT)"
+        )
 
 
 def _scale_and_submit(cluster, jobs: int, kind: str) -> None:
@@ -538,6 +568,7 @@ def open_client(config: ClusterConfig, *, quiet: bool = False) -> Iterator[Any]:
                 raise ConfigError(f"cannot reach scheduler at {config.kind}: {exc}") from None
             _wait_for_worker(client, config, f"the scheduler at {config.kind}")
         else:
+            _check_submit_command(config.kind)
             cluster = _jobqueue_cluster(config)
             if config.min_jobs is not None:
                 cluster.adapt(minimum_jobs=config.min_jobs, maximum_jobs=config.max_jobs)

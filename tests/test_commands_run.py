@@ -3,6 +3,7 @@ overwritten store survives until the new run computes."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import yaml
 from distributed import Client
@@ -50,6 +51,14 @@ def test_overwrite_keeps_the_finished_store_when_the_cluster_cannot_start(tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.zarr", "run.yaml"]  # nothing beside it
 
 
+def test_run_prints_its_stages_before_the_progress_bar(tmp_path, capsys):
+    rc = main(["run", _yaml(tmp_path, cluster=NO_CLUSTER[0]), "--out", str(tmp_path / "s.zarr")])
+    err = capsys.readouterr().err.splitlines()
+    stages = {"shera-dask: opening the catalogue 'bundled'", "shera-dask: 4 galaxies in 2 batch(es) of 2",
+              "shera-dask: connecting to the scheduler at tcp://127.0.0.1:1"}  # the cluster starts meanwhile
+    assert rc == 2 and set(err[:3]) == stages and err[3].startswith("shera-dask run: error:"), err
+
+
 @pytest.mark.parametrize("cluster", NO_CLUSTER, ids=["unreachable", "slurm-without-cores"])
 def test_a_run_that_cannot_start_creates_nothing(tmp_path, capsys, cluster):
     out = tmp_path / "new.zarr"
@@ -64,8 +73,9 @@ def test_a_bad_catalogue_creates_nothing(tmp_path, capsys):
     assert "Traceback" not in capsys.readouterr().err and not out.exists()
     report = tmp_path / "report"
     assert main(["validate", "--catalog", "/nonexistent", "--out", str(report)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("shera-dask validate: error:") and len(err.strip().splitlines()) == 1, err
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("shera-dask validate: error: catalogue not found") and \
+        sum(": error:" in line for line in lines) == 1, lines
     assert not report.exists()
 
 
@@ -76,3 +86,79 @@ def test_overwrite_replaces_the_store_when_the_run_computes(tmp_path, client):
                            client=client, progress=False)
     assert summary.n_galaxies == 2 and completion(out) == (2, 2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]
+
+
+def test_a_batch_system_without_its_submit_command_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch here
+    out = tmp_path / "new.zarr"
+    cluster = {"kind": "slurm", "jobs": 1, "options": {"cores": 1, "memory": "1GB"}}
+    rc = main(["run", _yaml(tmp_path, cluster=cluster), "--out", str(out)])
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if "error" in line.lower()]
+    assert rc == 2 and "Traceback" not in err and len(errors) == 1, err
+    assert "'sbatch' was not found on PATH" in errors[0] and not out.exists()
+
+
+def test_ctrl_c_is_one_line_with_the_resume_command(tmp_path):
+    """SIGINT to the whole process group, as Ctrl-C in a terminal: no worker tracebacks."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "c.zarr"
+    config = _yaml(tmp_path, galaxies=12, batch_size=1, cluster={"kind": "local", "workers": 1, "dashboard": False})
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-m", "shera_dask", "run", config, "--out", str(out)], env=env,
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.time() + 90
+        while proc.poll() is None and time.time() < deadline and not (out / "completed" / "c").exists():
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last == f"shera-dask run: interrupted; nothing computed is lost: finish it with `shera-dask run {config} " \
+                   f"--out {out} --resume`"
+    assert 0 < completion(out)[0] < 12
+
+
+def test_resume_of_a_store_from_another_version_is_refused(tmp_path, client):
+    import shutil
+
+    from shera_dask.errors import ConfigError
+    from shera_dask.store import write_region
+
+    out = tmp_path / "old.zarr"
+    config = RunConfig.from_dict({**SMALL, "out": str(out)})
+    workflow.run(config, client=client, progress=False)
+    write_region(out, 0, {"completed": np.zeros(2, bool)})
+    shutil.rmtree(out / "edge_ratio")  # an array the older version did not have
+    with pytest.raises(ConfigError, match="written by another shera-dask version .*edge_ratio.*--overwrite"):
+        workflow.run(config, resume=True, client=client, progress=False)
+
+
+def test_resume_takes_the_batch_size_the_run_started_with(tmp_path, client):
+    """The README's sequence: `--batch-size 8` (here 3), then `--resume` without the flag."""
+    from shera_dask.store import write_region
+
+    out = tmp_path / "b.zarr"
+    started = RunConfig.from_dict({**SMALL, "galaxies": 6, "batch_size": 3, "out": str(out)})
+    workflow.run(started, client=client, progress=False)
+    write_region(out, 3, {"completed": np.zeros(3, bool)})
+    again = RunConfig.from_dict({**SMALL, "galaxies": 6, "batch_size": None, "out": str(out)})
+    summary = workflow.run(again, resume=True, client=client, progress=False)
+    assert (summary.n_computed, summary.n_skipped) == (1, 1) and completion(out) == (6, 6)
+    other = RunConfig.from_dict({**SMALL, "galaxies": 6, "batch_size": 2, "out": str(out)})
+    write_region(out, 3, {"completed": np.zeros(3, bool)})
+    with pytest.raises(Exception, match="batch_size: store 3, now 2"):
+        workflow.run(other, resume=True, client=client, progress=False)

@@ -324,8 +324,8 @@ def test_worker_loss_mid_run(reference, tmp_path, monkeypatch):
     _assert_identical_values(cfg_ref.out, cfg.out)
 
 
-def _broken_catalog(tmp_path):
-    """A 3-galaxy RealGalaxyCatalog whose second stamp has a NaN pixel."""
+def _broken_catalog(tmp_path, spoil=None):
+    """A 3-galaxy RealGalaxyCatalog whose second stamp has a NaN pixel (or is ``spoil(stamp)``)."""
     from astropy.io import fits
 
     from shera_dask.catalog import bundled_path
@@ -334,7 +334,10 @@ def _broken_catalog(tmp_path):
     table = fits.getdata(src / "real_galaxy_catalog_26_extension_example.fits")[:3]
     with fits.open(src / "real_galaxy_images_extension.fits") as hdul:
         images = [np.array(hdul[i].data, dtype=np.float32) for i in range(3)]
-    images[1][images[1].shape[0] // 2, 3] = np.nan
+    if spoil is None:
+        images[1][images[1].shape[0] // 2, 3] = np.nan
+    else:
+        images[1] = spoil(images[1])
     fits.HDUList([fits.PrimaryHDU(images[0])] + [fits.ImageHDU(im) for im in images[1:]]).writeto(
         tmp_path / "real_galaxy_images_extension.fits")
     with fits.open(src / "real_galaxy_PSF_images_extension.fits") as hdul:
@@ -359,6 +362,28 @@ def test_bad_stamp_is_flagged_and_the_run_goes_on(client2, tmp_path):
     assert len(summary.errors) == 1
     ident, message = summary.errors[0]
     assert ident == int(ds.galaxy[1]) and "non-finite" in message
+
+
+def test_stamp_without_flux_and_band_limit_violations_are_flagged(client2, tmp_path):
+    """A stamp with negative total flux gets NO_FLUX (not simulated, the others are); a target PSF
+    sharper than the run allows gets BAND_LIMIT on every simulated galaxy, with the excess stored."""
+    cat = _broken_catalog(tmp_path, spoil=lambda im: -np.abs(im))
+    cfg = _config(tmp_path, "noflux.zarr", catalog=str(cat), galaxies=None)
+    workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    flags = ds.galaxy_flag.values
+    assert flags[1] & workflow.GALAXY_FLAGS["NO_FLUX"] and not (flags[[0, 2]] & workflow.GALAXY_FLAGS["NO_FLUX"]).any()
+    assert np.isnan(ds.noiseless[1]).all() and (ds.flag[1] == workflow.NOT_SIMULATED).all()
+    assert np.isfinite(ds.e1[[0, 2]]).all()
+    assert not (flags & workflow.GALAXY_FLAGS["BAND_LIMIT"]).any()
+    sharp = _config(tmp_path, "sharp.zarr", catalog=str(cat), galaxies=None,
+                    target={**BASE["target"], "psf": {"kind": "gaussian", "fwhm": 0.12, "scale": 0.2}})
+    workflow.run(sharp, client=client2, progress=False)
+    ds = xr.open_zarr(sharp.out)
+    flags = ds.galaxy_flag.values
+    bad = (flags & workflow.GALAXY_FLAGS["BAND_LIMIT"]) > 0
+    assert bad[[0, 2]].all(), flags
+    assert (ds.band_limit_excess.max(("shear", "rotation")).values[[0, 2]] > 0).all()
 
 
 def test_resume_with_another_configuration_is_refused(reference):

@@ -42,8 +42,17 @@ def test_simulate_with_an_analytic_target_and_no_pseudo_deconvolution(tmp_path):
     out = tmp_path / "k.fits"
     assert main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf",
                  "kolmogorov:0.8", "--target-scale", "0.2", "--no-pseudo-deconvolve", "--out", str(out)]) == 0
+    from shera_dask.psf import KolmogorovPSF
+
+    expected = shera_dask.simulate(read_stamp(image), read_stamp(psf), KolmogorovPSF(0.8, 0.2), pixel_scale=0.03,
+                                   target_scale=0.2, pseudo_deconvolve=False)[0, 0]
     with fits.open(out) as hdul:
         assert hdul[0].header["PSEUDODC"] is False and hdul[0].data.shape[0] % 2 == 1
+        np.testing.assert_array_equal(hdul[0].data, expected)   # the PSF sheared along, default size
+    # and it is not the pseudo-deconvolved image
+    deconvolved = shera_dask.simulate(read_stamp(image), read_stamp(psf), KolmogorovPSF(0.8, 0.2), pixel_scale=0.03,
+                                      target_scale=0.2, size=expected.shape[0])[0, 0]
+    assert np.abs(deconvolved - expected).max() > 1e-3 * np.abs(expected).max()
 
 
 def test_simulate_with_a_sheared_analytic_target(tmp_path):

@@ -386,6 +386,27 @@ def test_stamp_without_flux_and_band_limit_violations_are_flagged(client2, tmp_p
     assert (ds.band_limit_excess.max(("shear", "rotation")).values[[0, 2]] > 0).all()
 
 
+@pytest.mark.parametrize("noise", [{"kind": "poisson", "sky": 40.0, "gain": 2.0, "dark_variance": 1.5},
+                                   {"kind": "sky", "sky": 40.0, "gain": 2.0, "dark_variance": 1.5}])
+def test_poisson_and_sky_noise_in_a_run(client2, tmp_path, noise):
+    """The run's noisy images: Poisson (object + sky photons, gain, dark) or sky-only Gaussian noise,
+    with the per-pixel variance the model gives, (I + sky)/gain + dark or sky/gain + dark."""
+    cfg = _config(tmp_path, "n.zarr", galaxies=6, noise={**noise, "realizations": 2})
+    workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out).load()
+    ok = ds.galaxy_flag.values == 0
+    assert ok.sum() >= 3
+    clean = ds.noiseless.values[ok].astype(np.float64)[:, :, :, None]
+    resid = ds.noisy.values[ok].astype(np.float64) - clean
+    obj = np.clip(clean, 0, None) if noise["kind"] == "poisson" else 0.0
+    model = (obj + noise["sky"]) / noise["gain"] + noise["dark_variance"]
+    z = resid ** 2 / model                                   # mean 1, variance ~2 per pixel
+    assert abs(z.mean() - 1) < 4 * np.sqrt(2 / z.size), z.mean()
+    assert abs(resid.mean()) < 4 * np.sqrt(np.mean(model) / resid.size)
+    # the measurement used the run's noise level for sigma_e (sky-only level, as documented)
+    assert ds.attrs["measurement_sky_variance"] == pytest.approx(noise["sky"] / noise["gain"] + noise["dark_variance"])
+
+
 def test_resume_with_another_configuration_is_refused(reference):
     cfg, _ = reference
     from shera_dask.errors import ConfigError

@@ -183,6 +183,29 @@ def test_images_flux_noise_and_measurements(reference):
     np.testing.assert_allclose(ratios, 1.0, atol=0.03)
 
 
+def test_store_attributes_and_kernel_diagnostics(reference):
+    """Root attributes galaxy_flag_bits, measurement_sky_variance, target_psf and the per-image
+    band_limit_excess hold what they name."""
+    from shera_dask.catalog import open_catalog
+    from shera_dask.kernel import jacobians, reconvolve
+
+    cfg, _ = reference
+    ds = xr.open_zarr(cfg.out)
+    assert json.loads(ds.attrs["galaxy_flag_bits"]) == workflow.GALAXY_FLAGS
+    assert ds.attrs["measurement_sky_variance"] == pytest.approx(0.4, rel=1e-15)  # white noise, variance 0.4
+    assert json.loads(ds.attrs["target_psf"]) == json.loads(json.dumps(cfg.target_psf().describe(), default=str))
+    described = json.loads(ds.attrs["target_psf"])
+    assert "kolmogorov" in json.dumps(described).lower() and described.get("fwhm") == pytest.approx(0.8)
+    cat = open_catalog("bundled")
+    for g in (0, 4):
+        gal = cat.galaxy(g)
+        rec = reconvolve(gal.image, gal.psf, cfg.target_psf(), jacobians(BASE["shears"], BASE["rotations"]),
+                         pixel_scale=gal.pixel_scale, size=33)
+        np.testing.assert_allclose(ds.band_limit_excess.values[g], rec.band_limit_excess, rtol=1e-12, atol=0)
+    # sersic_n is optional (docs/interfaces.md): the bundled catalogue has no Sersic fits
+    assert "sersic_n" not in ds.data_vars
+
+
 def test_deterministic_for_1_worker_and_another_batch_size(reference, tmp_path):
     cfg_ref, _ = reference
     cfg = _config(tmp_path, "one.zarr", batch_size=4)
@@ -301,8 +324,8 @@ def test_worker_loss_mid_run(reference, tmp_path, monkeypatch):
     _assert_identical_values(cfg_ref.out, cfg.out)
 
 
-def _broken_catalog(tmp_path):
-    """A 3-galaxy RealGalaxyCatalog whose second stamp has a NaN pixel."""
+def _broken_catalog(tmp_path, spoil=None):
+    """A 3-galaxy RealGalaxyCatalog whose second stamp has a NaN pixel (or is ``spoil(stamp)``)."""
     from astropy.io import fits
 
     from shera_dask.catalog import bundled_path
@@ -311,7 +334,10 @@ def _broken_catalog(tmp_path):
     table = fits.getdata(src / "real_galaxy_catalog_26_extension_example.fits")[:3]
     with fits.open(src / "real_galaxy_images_extension.fits") as hdul:
         images = [np.array(hdul[i].data, dtype=np.float32) for i in range(3)]
-    images[1][images[1].shape[0] // 2, 3] = np.nan
+    if spoil is None:
+        images[1][images[1].shape[0] // 2, 3] = np.nan
+    else:
+        images[1] = spoil(images[1])
     fits.HDUList([fits.PrimaryHDU(images[0])] + [fits.ImageHDU(im) for im in images[1:]]).writeto(
         tmp_path / "real_galaxy_images_extension.fits")
     with fits.open(src / "real_galaxy_PSF_images_extension.fits") as hdul:
@@ -336,6 +362,49 @@ def test_bad_stamp_is_flagged_and_the_run_goes_on(client2, tmp_path):
     assert len(summary.errors) == 1
     ident, message = summary.errors[0]
     assert ident == int(ds.galaxy[1]) and "non-finite" in message
+
+
+def test_stamp_without_flux_and_band_limit_violations_are_flagged(client2, tmp_path):
+    """A stamp with negative total flux gets NO_FLUX (not simulated, the others are); a target PSF
+    sharper than the run allows gets BAND_LIMIT on every simulated galaxy, with the excess stored."""
+    cat = _broken_catalog(tmp_path, spoil=lambda im: -np.abs(im))
+    cfg = _config(tmp_path, "noflux.zarr", catalog=str(cat), galaxies=None)
+    workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    flags = ds.galaxy_flag.values
+    assert flags[1] & workflow.GALAXY_FLAGS["NO_FLUX"] and not (flags[[0, 2]] & workflow.GALAXY_FLAGS["NO_FLUX"]).any()
+    assert np.isnan(ds.noiseless[1]).all() and (ds.flag[1] == workflow.NOT_SIMULATED).all()
+    assert np.isfinite(ds.e1[[0, 2]]).all()
+    assert not (flags & workflow.GALAXY_FLAGS["BAND_LIMIT"]).any()
+    sharp = _config(tmp_path, "sharp.zarr", catalog=str(cat), galaxies=None,
+                    target={**BASE["target"], "psf": {"kind": "gaussian", "fwhm": 0.12, "scale": 0.2}})
+    workflow.run(sharp, client=client2, progress=False)
+    ds = xr.open_zarr(sharp.out)
+    flags = ds.galaxy_flag.values
+    bad = (flags & workflow.GALAXY_FLAGS["BAND_LIMIT"]) > 0
+    assert bad[[0, 2]].all(), flags
+    assert (ds.band_limit_excess.max(("shear", "rotation")).values[[0, 2]] > 0).all()
+
+
+@pytest.mark.parametrize("noise", [{"kind": "poisson", "sky": 40.0, "gain": 2.0, "dark_variance": 1.5},
+                                   {"kind": "sky", "sky": 40.0, "gain": 2.0, "dark_variance": 1.5}])
+def test_poisson_and_sky_noise_in_a_run(client2, tmp_path, noise):
+    """The run's noisy images: Poisson (object + sky photons, gain, dark) or sky-only Gaussian noise,
+    with the per-pixel variance the model gives, (I + sky)/gain + dark or sky/gain + dark."""
+    cfg = _config(tmp_path, "n.zarr", galaxies=6, noise={**noise, "realizations": 2})
+    workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out).load()
+    ok = ds.galaxy_flag.values == 0
+    assert ok.sum() >= 3
+    clean = ds.noiseless.values[ok].astype(np.float64)[:, :, :, None]
+    resid = ds.noisy.values[ok].astype(np.float64) - clean
+    obj = np.clip(clean, 0, None) if noise["kind"] == "poisson" else 0.0
+    model = (obj + noise["sky"]) / noise["gain"] + noise["dark_variance"]
+    z = resid ** 2 / model                                   # mean 1, variance ~2 per pixel
+    assert abs(z.mean() - 1) < 4 * np.sqrt(2 / z.size), z.mean()
+    assert abs(resid.mean()) < 4 * np.sqrt(np.mean(model) / resid.size)
+    # the measurement used the run's noise level for sigma_e (sky-only level, as documented)
+    assert ds.attrs["measurement_sky_variance"] == pytest.approx(noise["sky"] / noise["gain"] + noise["dark_variance"])
 
 
 def test_resume_with_another_configuration_is_refused(reference):

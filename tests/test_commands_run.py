@@ -4,6 +4,7 @@ overwritten store survives until the new run computes."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,9 @@ from shera_dask import workflow
 from shera_dask.cli import main
 from shera_dask.config import RunConfig
 from shera_dask.store import completed_mask
+
+#: the SDSS PSF stamp is 51x51; the 29x29 target stamp samples it with the tails aliased in
+PSF_ATOL = 4e-3            # measured 2.0e-3 of the peak
 
 SMALL = {"galaxies": 4, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "stamp_size": 25},
          "shears": [[0.02, 0.0], [0.0, -0.02]], "rotations": [0, 90], "noise": {"kind": "none"}, "batch_size": 2}
@@ -184,3 +188,36 @@ def test_seed_and_batch_size_flags_reach_the_run(tmp_path, client):
     noise = np.sqrt(0.5) * rng_for(7, int(ds.galaxy[g]), s * 2 + r, 0).standard_normal((25, 25))
     expect = (ds.noiseless.values[g, s, r].astype(np.float64) + noise).astype(np.float32)
     np.testing.assert_array_equal(ds.noisy.values[g, s, r, 0], expect)
+
+
+def test_sdss_workflow_end_to_end_on_three_galaxies(tmp_path, client):
+    """`shera-dask run workflows/sdss.yaml --galaxies 3`: the store holds the SDSS i-band PSF of the
+    bundled FITS stamp (bias 1000 subtracted, FWHM 1.20"), the 14 default shears x 2 rotations of
+    29x29 images at the config's flux, sky noise of variance sky/gain + dark, finite measurements."""
+    from astropy.io import fits
+
+    from shera_dask.catalog import bundled_path
+
+    out = tmp_path / "sdss.zarr"
+    conf = str(Path(__file__).resolve().parents[1] / "workflows" / "sdss.yaml")
+    assert main(["run", conf, "--galaxies", "3", "--cluster", client.scheduler.address,
+                 "--out", str(out), "--quiet"]) == 0
+    ds = xr.open_zarr(out).load()
+    assert dict(ds.sizes)["galaxy"] == 3 and ds.noiseless.shape == (3, 14, 2, 29, 29)
+    assert ds.attrs["seed"] == 20121 and bool(ds.completed.all()) and (ds.galaxy_flag.values == 0).all()
+    # the target PSF: the FITS stamp minus its soft bias, normalised, centred on the 29x29 stamp
+    raw = fits.getdata(bundled_path("shera") / "147246.0_150.416558_1.998697.sdsspsf.fits").astype(float) - 1000
+    c = raw.shape[0] // 2
+    crop = raw[c - 14:c + 15, c - 14:c + 15] / raw.sum()
+    for k in range(3):
+        np.testing.assert_allclose(ds.target_psf.values[k], crop, rtol=0, atol=PSF_ATOL * crop.max())
+    assert np.allclose(ds.psf_fwhm.values, 1.20, atol=0.01), ds.psf_fwhm.values
+    # sky noise: sigma^2 = 189 / 4.7 + 6 counts^2 per pixel
+    resid = ds.noisy.values[:, :, :, 0].astype(np.float64) - ds.noiseless.values
+    level = 189.0 / 4.7 + 6.0
+    assert abs(resid.var() / level - 1) < 4 * np.sqrt(2 / resid.size), resid.var()
+    assert ds.attrs["measurement_sky_variance"] == pytest.approx(level)
+    # every noiseless image carries the galaxy's flux in counts; finite noiseless measurements
+    flux = ds.noiseless.values.astype(np.float64).sum(axis=(-1, -2))
+    np.testing.assert_allclose(flux, np.broadcast_to(ds.counts.values[:, None, None], flux.shape), rtol=5e-3)  # measured 1.5e-3
+    assert np.isfinite(ds.e1.values[..., 0]).all() and np.isfinite(ds.e1_corr.values[..., 0]).all()

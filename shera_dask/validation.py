@@ -646,7 +646,7 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
         makers = {"fourier": plots.plot_fourier_accuracy, "rotation": plots.plot_rotation_test,
                   "orig_rot": plots.plot_orig_vs_rot, "pd": plots.plot_pd_comparison}
         for name, maker in makers.items():
-            if results.get(name):
+            if results.get(name) and results[name].get("n", 1) > 0:  # no figure of zero galaxies
                 p = out / f"validation_{name}.png"
                 maker(results[name], p)
                 figs.append(p)

@@ -121,7 +121,7 @@ def test_validate_with_too_few_galaxies_marks_tests_not_run(tmp_path, capsys):
     from shera_dask.cli import main
 
     out = tmp_path / "v"
-    rc = main(["validate", "--galaxies", "3", "--tests", "orig_rot,pd", "--no-figures", "--out", str(out)])
+    rc = main(["validate", "--galaxies", "3", "--tests", "orig_rot,pd", "--out", str(out)])
     text = capsys.readouterr()
     assert "Traceback" not in text.err and rc == 0, text
     report = (out / "report.md").read_text()

@@ -29,6 +29,8 @@ from shera_dask.store import completed_mask
 
 REPO = Path(__file__).resolve().parents[1]
 N_GALAXIES = 10
+#: relative tolerance of the variance of the noise padding (COSMOS-correlated, ~4e4 pixels)
+VAR_RTOL = 0.05
 
 BASE = {
     "catalog": "bundled",
@@ -609,3 +611,73 @@ def test_store_images_choice_drops_only_images(reference, client2, tmp_path, ima
     assert set(part.variables) <= set(full.variables)
     for name in part.variables:
         assert np.asarray(part[name].values).tobytes() == np.asarray(full[name].values).tobytes(), name
+
+
+@pytest.fixture(scope="module")
+def inproc():
+    """A 1-worker, 1-thread in-process cluster: tasks run in this process, so monkeypatches reach them."""
+    from distributed import Client
+
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
+        yield c
+
+
+def _kernel_inputs(monkeypatch):
+    """Record the input stamp of every kernel.reconvolve call (the workflow imports it at call time)."""
+    from shera_dask import kernel
+
+    seen, real = [], kernel.reconvolve
+
+    def recording(image, *args, **kwargs):
+        seen.append(np.array(image, dtype=np.float64))
+        return real(image, *args, **kwargs)
+
+    monkeypatch.setattr(kernel, "reconvolve", recording)
+    return seen
+
+
+def test_noise_padding_surrounds_the_stamp_with_its_own_noise(inproc, tmp_path, monkeypatch):
+    """noise.padding: "noise" hands the kernel the stamp inside a field of 0.2"*33/0.03" = 220 pixels
+    whose pixels outside it have mean 0 and the galaxy's NOISE_VARIANCE; "zero" hands it the bare
+    stamp (the kernel's zero padding), the same images as no padding key at all."""
+    from shera_dask.catalog import open_catalog
+
+    cat = open_catalog("bundled")
+    n_pad = int(np.ceil(33 * 0.2 / 0.03))
+    runs = {}
+    for padding in ("noise", "zero"):
+        seen = _kernel_inputs(monkeypatch)
+        cfg = _config(tmp_path, f"{padding}.zarr", galaxies=3, batch_size=3,
+                      noise={"kind": "white", "variance": 0.4, "realizations": 1, "padding": padding})
+        workflow.run(cfg, client=inproc, progress=False)
+        runs[padding] = (xr.open_zarr(cfg.out).load(), list(seen))
+    ds, seen = runs["noise"]
+    # the propagated padding noise reaches the stamp's edges: EDGE (edge/peak > 0.01) only
+    assert (ds.galaxy_flag.values & ~np.uint32(workflow.GALAXY_FLAGS["EDGE"]) == 0).all()
+    rings = []
+    for i in range(3):
+        gal = cat.galaxy(int(ds.catalog_index[i]))
+        ny, nx = gal.image.shape
+        assert max(ny, nx) < n_pad
+        (padded,) = [im for im in seen if im.shape == (n_pad, n_pad)
+                     and np.array_equal(im[n_pad // 2 - ny // 2:][:ny, n_pad // 2 - nx // 2:][:, :nx], gal.image)]
+        ring = padded.copy()
+        ring[n_pad // 2 - ny // 2:][:ny, n_pad // 2 - nx // 2:][:, :nx] = np.nan
+        ring = ring[np.isfinite(ring)]
+        rings.append(ring)
+        v = float(gal.noise_variance)
+        # COSMOS noise is correlated: the mean/variance of ~4.6e4 pixels scatter a few times more than
+        # uncorrelated ones would (0.7% / 0.005 sigma); measured max 1.5% and 0.015 sigma: bounds ~3x
+        assert abs(ring.var() / v - 1) < VAR_RTOL, (i, ring.var() / v)
+        assert abs(ring.mean()) < 0.05 * np.sqrt(v), (i, ring.mean() / np.sqrt(v))
+    assert not np.array_equal(rings[0][:1000], rings[1][:1000])     # each galaxy its own padding stream
+    zero, seen_zero = runs["zero"]
+    for i in range(3):
+        gal = cat.galaxy(int(zero.catalog_index[i]))
+        assert any(im.shape == gal.image.shape and np.array_equal(im, gal.image) for im in seen_zero)
+    assert not any(im.shape == (n_pad, n_pad) for im in seen_zero)
+    assert np.abs(ds.noiseless.values - zero.noiseless.values).max() > 0   # the padding noise is propagated
+    plain = _config(tmp_path, "plain.zarr", galaxies=3, batch_size=3,
+                    noise={"kind": "white", "variance": 0.4, "realizations": 1})
+    workflow.run(plain, client=inproc, progress=False)
+    np.testing.assert_array_equal(xr.open_zarr(plain.out).noiseless.values, zero.noiseless.values)

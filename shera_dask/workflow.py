@@ -313,15 +313,18 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, g
     out["noise_gain"] = np.asarray(rec.noise_gain, float)
     if not np.all(rec.band_limited):
         flag |= GALAXY_FLAGS["BAND_LIMIT"]
+    # the galaxy's flux is the stamp's: the sum of a noise-padded input adds the padding noise's sum
+    # (tens of percent for the bundled stamps), which must not rescale the galaxy
+    input_flux = rec.input_flux if image is galaxy.image else float(np.sum(galaxy.image, dtype=np.float64))
     mag = galaxy.mag
-    if not np.isfinite(mag) and rec.input_flux > 0:
+    if not np.isfinite(mag) and input_flux > 0:
         # no catalogue magnitude (SHERA per-galaxy files): the stamp's own F814W flux
-        mag = HST_F814W_ZEROPOINT - 2.5 * math.log10(rec.input_flux)
+        mag = HST_F814W_ZEROPOINT - 2.5 * math.log10(input_flux)
     counts = float(flux_from_magnitude(mag + config.target.mag_offset, config.target.zeropoint))
-    if not (np.isfinite(counts) and rec.input_flux > 0):
+    if not (np.isfinite(counts) and input_flux > 0):
         out["flag"] = flag | GALAXY_FLAGS["NO_FLUX"]
         return out
-    scale = counts / rec.input_flux
+    scale = counts / input_flux
     out["counts"] = counts
     noiseless = (rec.images * scale).astype(np.float32)
     out["noiseless"] = noiseless

@@ -31,6 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 N_GALAXIES = 10
 #: relative tolerance of the variance of the noise padding (COSMOS-correlated, ~4e4 pixels)
 VAR_RTOL = 0.05
+#: largest regression slope of (noise-padded - zero-padded) images on the zero-padded ones
+SLOPE_MAX = 0.06          # measured |slope| <= 0.031 (padding noise); the padded sum as flux gave 0.09-0.32
 
 BASE = {
     "catalog": "bundled",
@@ -677,7 +679,53 @@ def test_noise_padding_surrounds_the_stamp_with_its_own_noise(inproc, tmp_path, 
         assert any(im.shape == gal.image.shape and np.array_equal(im, gal.image) for im in seen_zero)
     assert not any(im.shape == (n_pad, n_pad) for im in seen_zero)
     assert np.abs(ds.noiseless.values - zero.noiseless.values).max() > 0   # the padding noise is propagated
+    # the galaxy keeps its flux: the padded run's images are the zero-padded ones plus propagated
+    # padding noise, no rescaled copy of the galaxy (the padding noise's sum must not enter the flux)
+    g = zero.noiseless.values.astype(np.float64).reshape(3, -1)
+    d = ds.noiseless.values.astype(np.float64).reshape(3, -1) - g
+    slope = (d * g).sum(axis=1) / (g * g).sum(axis=1)
+    assert np.abs(slope).max() < SLOPE_MAX, slope
     plain = _config(tmp_path, "plain.zarr", galaxies=3, batch_size=3,
                     noise={"kind": "white", "variance": 0.4, "realizations": 1})
     workflow.run(plain, client=inproc, progress=False)
     np.testing.assert_array_equal(xr.open_zarr(plain.out).noiseless.values, zero.noiseless.values)
+
+
+def test_whitening_in_a_run_makes_the_output_noise_white(inproc, tmp_path):
+    """noise.whiten at a level above the propagated COSMOS noise (with noise padding, so that noise
+    is stationary): the added noise (noisy - noiseless, 300 realisations) has the power
+    M^2 V - P(k) that tops the propagated power P up to white noise of variance V, mode by mode,
+    and plain white noise of the same level would fail the same comparison."""
+    from shera_dask import kernel
+    from shera_dask import noise as N
+    from shera_dask.catalog import open_catalog
+
+    level, n_real = 2.6, 300      # galaxy 0: propagated power peaks at 2.02 M^2 counts^2, whitenable
+    cfg = _config(tmp_path, "whiten.zarr", galaxies=1, batch_size=1,
+                  noise={"kind": "white", "variance": level, "whiten": True, "padding": "noise",
+                         "realizations": n_real})
+    workflow.run(cfg, client=inproc, progress=False)
+    ds = xr.open_zarr(cfg.out).load()
+    assert ds.galaxy_flag.values[0] & workflow.GALAXY_FLAGS["NOISE_ERROR"] == 0
+    gal = open_catalog("bundled").galaxy(int(ds.catalog_index[0]))
+    jac = kernel.jacobians(np.asarray(cfg.shears, float), np.asarray(cfg.rotations, float))
+    T, qx, qy, _ = kernel.transfer_function(gal.psf, cfg.target_psf(), jac, pixel_scale=gal.pixel_scale,
+                                            size=cfg.target.stamp_size)
+    P = N.propagated_noise_power(N.cosmos_correlation(float(gal.noise_variance)), T, qx, qy,
+                                 flux_scale=float(ds.counts[0]) / gal.image.sum())       # (S, R, M, M//2+1)
+    M = cfg.target.stamp_size
+    white = M ** 2 * level
+    assert P.max() > 0.5 * white                                   # the shaping matters at low k
+    added = ds.noisy.values[0].astype(np.float64) - ds.noiseless.values[0][:, :, None].astype(np.float64)
+    topup = (np.abs(np.fft.rfft2(added)) ** 2).mean(axis=2)       # (S, R, M, M//2+1)
+    # per mode the power of one draw is exponential (chi^2_1 on the real modes): std/mean 1 (sqrt 2)
+    real = np.zeros(P.shape[-2:], bool)
+    nyquist = [0, M // 2] if M % 2 == 0 else [0]
+    real[np.ix_(nyquist, nyquist)] = True
+    sigma = np.where(real, np.sqrt(2), 1.0) * (white - P) / np.sqrt(n_real)
+    z = (topup + P - white) / sigma
+    assert np.abs(z).max() < 5.5, np.abs(z).max()                 # 3366 modes, measured max 3.3
+    assert abs(z.mean()) < 4 / np.sqrt(z.size), z.mean()          # total variance = V (measured -0.9/sqrt(n))
+    # control: plain white noise of the same level (total power white + P) is far outside
+    z_plain = P / (np.where(real, np.sqrt(2), 1.0) * white / np.sqrt(n_real))
+    assert z_plain.max() > 8, z_plain.max()                        # measured 13.5

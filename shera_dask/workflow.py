@@ -535,10 +535,11 @@ def _warm(config_json: str) -> None:
     config, conditions, jac, shared = _setup(config_json)
     catalog = _catalog(config.catalog)
     rows = run_rows(config, len(catalog))[:1]
+    groups = run_groups(config)  # with the plugins' extra outputs, as the batches measure them
     for (galaxy, _), given in zip(_read_galaxies(catalog, rows), conditions.for_batch(catalog, rows, [0])):
         if galaxy is not None and given.target is not None and given.noise is not None:
             psf_image = shared[1] if shared else given.target.image(config.target.stamp_size)
-            _simulate_galaxy(galaxy, config, given.target, given.noise, jac, psf_image)
+            _simulate_galaxy(galaxy, config, given.target, given.noise, jac, psf_image, groups)
 
 
 def _warm_up_plugin(config_json: str):

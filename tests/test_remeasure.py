@@ -137,3 +137,19 @@ def test_fit_every_estimator(store, capsys):
     assert "shear estimates, averaged directly" in capsys.readouterr().out
     assert cli_main(["fit", store.out, "--estimator", "nope", "--no-save"]) != 0
     assert "no estimator group" in capsys.readouterr().err
+
+
+def test_plot_every_estimator(store, tmp_path, capsys):
+    """`plot --estimator`: the figures of that estimator's group; the bias trends (a distortion
+    solver) only for distortion estimators."""
+    drawn = {}
+    for name in ("regauss", "ksb"):
+        out = tmp_path / name
+        assert cli_main(["plot", store.out, "--estimator", name, "--out", str(out), "--bootstrap", "20"]) == 0
+        drawn[name] = {p.name for p in out.glob("*.png")}
+        assert all(p.stat().st_size > 2000 for p in out.glob("*.png"))
+    capsys.readouterr()
+    assert "stamps.png" in drawn["regauss"] and "stamps.png" in drawn["ksb"]
+    assert "shear_bias_trends.png" in drawn["regauss"] and "shear_bias_trends.png" not in drawn["ksb"]
+    assert cli_main(["plot", store.out, "--estimator", "nope", "--out", str(tmp_path / "x")]) != 0
+    assert "no estimator group" in capsys.readouterr().err

@@ -149,12 +149,11 @@ def load_function(path: str):
     return fn
 
 
-def _log_once(name, message):
+def _log_once(name, message, consequence="images flagged ESTIMATOR_ERROR"):
     key = (name, message)
     if key not in _logged:
         _logged.add(key)
-        log.warning("estimator %s: %s (images flagged ESTIMATOR_ERROR; further occurrences not logged)",
-                    name, message)
+        log.warning("estimator %s: %s (%s; further occurrences not logged)", name, message, consequence)
 
 
 def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None):
@@ -223,7 +222,7 @@ def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None
                 _log_once(name, f"returned {problem}; expected numbers of shape ({n},)")
                 out["flag"][:] = err
                 return out
-            _log_once(name, f"returned {problem}; expected shape ({n},): dropped")
+            _log_once(name, f"returned {problem}; expected shape ({n},)", "that output dropped")
             continue
         values[str(k)] = a
     flagged = np.zeros(n, dtype=bool)
@@ -238,7 +237,7 @@ def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None
         out["flag"][flagged] |= FLAGS["ESTIMATOR_FLAGGED"]
     for k, a in values.items():
         if extra_keys is not None and k not in out:
-            _log_once(name, f"returned {k!r}, which the store has no variable for: dropped")
+            _log_once(name, f"returned {k!r}, which the store has no variable for", "that output dropped")
             continue
         out[k] = a.astype(np.float64)
     bad = ~flagged & ~(np.isfinite(out["e1"]) & np.isfinite(out["e2"]))

@@ -729,3 +729,34 @@ def test_whitening_in_a_run_makes_the_output_noise_white(inproc, tmp_path):
     # control: plain white noise of the same level (total power white + P) is far outside
     z_plain = P / (np.where(real, np.sqrt(2), 1.0) * white / np.sqrt(n_real))
     assert z_plain.max() > 8, z_plain.max()                        # measured 13.5
+
+
+def test_unexpected_error_in_one_galaxy_is_flagged_failed(inproc, tmp_path, monkeypatch):
+    """An exception that is no SHERA input error (here a RuntimeError raised by the kernel for the
+    second galaxy only; the in-process worker sees the monkeypatch) gives that galaxy FAILED with
+    the exception and its source line in the summary's errors; the others are simulated."""
+    from shera_dask import kernel
+    from shera_dask.catalog import open_catalog
+
+    bad_shape = open_catalog("bundled").galaxy(1).image.shape
+    assert bad_shape not in {open_catalog("bundled").galaxy(i).image.shape for i in (0, 2)}
+    real = kernel.reconvolve
+
+    def broken(image, *args, **kwargs):
+        if np.shape(image) == bad_shape:
+            raise RuntimeError("kernel exploded")
+        return real(image, *args, **kwargs)
+
+    monkeypatch.setattr(kernel, "reconvolve", broken)
+    cfg = _config(tmp_path, "failed.zarr", galaxies=3, batch_size=3)
+    summary = workflow.run(cfg, client=inproc, progress=False)
+    ds = xr.open_zarr(cfg.out).load()
+    assert int(ds.catalog_index[1]) == 1
+    assert ds.galaxy_flag.values[1] == workflow.GALAXY_FLAGS["FAILED"]
+    assert not (ds.galaxy_flag.values[[0, 2]] & workflow.GALAXY_FLAGS["FAILED"]).any()
+    assert np.isnan(ds.noiseless.values[1]).all() and (ds.flag.values[1] == workflow.NOT_SIMULATED).all()
+    assert np.isfinite(ds.e1.values[[0, 2]]).all() and bool(ds.completed.all())
+    assert summary.flag_counts["FAILED"] == 1
+    (ident, message), = summary.errors
+    assert ident == int(ds.galaxy[1])
+    assert message.startswith("RuntimeError: kernel exploded (test_workflow.py:"), message

@@ -99,9 +99,23 @@ def test_noise_step_and_cli(tmp_path, bright, capsys):
     assert not res["errors"] and res["noise"]["unwhitened"]["n_used"] >= 2
     rows = [r for r in res["checks"] if r["test"].startswith("sheared COSMOS noise")]
     assert len(rows) == 4
+    # the step is section 8.5's function on these galaxies with the realisations and seed asked for
+    from shera_dask.noise import cosmos_noise_shear_validation
+
+    direct = cosmos_noise_shear_validation(bright, realizations=1, seed=0)
+    assert res["noise"]["idents"] == direct["idents"] == [int(i) for i in bright.ids]
     for kind in ("unwhitened", "whitened"):
-        d = res["noise"][kind]
-        assert np.isfinite(d["dgamma1_over_gamma"]) and d["dgamma1_over_gamma_err"] > 0
+        d, e = res["noise"][kind], direct[kind]
+        assert d["n_galaxies"] == 12 and d["n_used"] == e["n_used"] >= 2
+        for a in ("1", "2"):
+            value, err = d[f"dgamma{a}_over_gamma"], d[f"dgamma{a}_over_gamma_err"]
+            assert (value, err) == (e[f"dgamma{a}_over_gamma"], e[f"dgamma{a}_over_gamma_err"])
+            # the report row shows these numbers
+            (row,) = [r for r in rows if r["quantity"] == f"dgamma{a}/gamma ({kind}, {d['n_used']} galaxies)"]
+            assert row["value"] == f"{value:.2e} +- {err:.1e}"
+            # whitened sheared noise induces no shear (section 8.5); measured within 1.2 sigma
+            if kind == "whitened":
+                assert 0 < err and abs(value) < 4 * err, (a, value, err)
     assert main(["validate", "--out", str(tmp_path / "cli"), "--galaxies", "3", "--tests", "fourier,rotation",
                  "--no-figures"]) == 0
     out = capsys.readouterr().out

@@ -223,25 +223,41 @@ def _slurm_section(name, partition, **changes):
 
 
 def test_adaptive_slurm_cluster_submits_jobs_on_demand_and_releases_them(slurm):
+    """Held work makes the adaptive cluster ask for its second job; released, the jobs go away.
+
+    Event-driven, not timed: the 30 tasks wait on a distributed Event that the test sets only once
+    the second job is seen running (so the first worker cannot finish the work alone before the
+    second job starts), and the tasks' results are then checked.
+    """
+    from distributed import Event
+
     from shera_dask.cluster import ClusterConfig, open_client
 
-    def slow_square(x):  # local: pickled by value, the job's workers cannot import tests/
-        import time
+    name = f"shera-adapt-{os.getpid()}"
 
-        time.sleep(0.3)
+    def held_square(x):  # local: pickled by value, the job's workers cannot import tests/
+        from distributed import Event
+
+        if not Event(name).wait(timeout=120):
+            raise TimeoutError("the test never released the work")
         return x * x
 
-    name = f"shera-adapt-{os.getpid()}"
     cfg = ClusterConfig.from_dict(_slurm_section(name, slurm, min_jobs=1, max_jobs=2))
     watcher = JobWatcher(name)
     watcher.start()
     try:
         with open_client(cfg, quiet=True) as client:
-            assert sum(client.gather(client.map(slow_square, range(30)))) == sum(x * x for x in range(30))
+            futures = client.map(held_square, range(30))
+            # 30 held tasks are more than the 5 s adaptive target for one worker: a second job is asked for
+            deadline = time.monotonic() + 120
+            while watcher.most_running < 2 and time.monotonic() < deadline:
+                time.sleep(0.2)
+            seen_two = watcher.most_running
+            Event(name, client=client).set()
+            assert sum(client.gather(futures)) == sum(x * x for x in range(30))
     finally:
         watcher.stop()
-    # 30 x 0.3 s of work is more than the 5 s adaptive target for one worker: a second job is asked for
-    assert len(watcher.running) == 2, watcher.running
+    assert seen_two == 2 and len(watcher.running) == 2, watcher.running
     deadline = time.monotonic() + 30
     while _squeue(name) and time.monotonic() < deadline:
         time.sleep(0.25)

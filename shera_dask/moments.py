@@ -2,9 +2,10 @@
 
 ``from shera_dask.moments import measure, measure_arrays, FLAGS, ...`` keeps
 working, as do the module's former internal names (looked up in the
-sub-package's modules).  Setting an attribute here (e.g. a test's
-``monkeypatch.setattr(moments, "_SHORTEN_LINEAR_AXES", False)``) sets it in
-the module that defines it, so the switch still takes effect.
+sub-package's modules).  Setting an attribute here sets it in the module that
+defines it, so a switch such as ``_SHORTEN_LINEAR_AXES`` still takes effect;
+patch the defining module itself where the old value must be restored
+(pytest's monkeypatch restores from the target's own ``__dict__``).
 """
 
 from __future__ import annotations

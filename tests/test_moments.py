@@ -238,11 +238,13 @@ def test_zero_padded_stamps_match_galsim_hsm():
 
 def test_shortened_transforms_equal_hsm_length(monkeypatch):
     """Where HSM's circular convolution does not wrap, shorter transforms give the same I'."""
-    from shera_dask import moments
+    # (patched in the module that defines it: pytest >= 9.2 restores a module attribute from the
+    # module's own __dict__, which the shera_dask.moments compatibility forwarder does not hold)
+    from shera_dask.measurement import regauss
 
     groups = _sersic_sample(seed=14, n_per_size=10, sizes=(24, 48))
     short = [measure_arrays(i, p, sky_variance=s) for i, p, s in groups]
-    monkeypatch.setattr(moments, "_SHORTEN_LINEAR_AXES", False)
+    monkeypatch.setattr(regauss, "_SHORTEN_LINEAR_AXES", False)
     full = [measure_arrays(i, p, sky_variance=s) for i, p, s in groups]
     for a, b in zip(short, full):
         np.testing.assert_array_equal(a["flag"], b["flag"])

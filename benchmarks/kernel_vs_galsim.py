@@ -80,6 +80,23 @@ def time_galsim(gal, size, repeat):
     return best, images
 
 
+def benchmark_rows(cat, n_cosmos=None) -> list[int]:
+    """Catalogue rows to time: every bundled galaxy, or the first ``n_cosmos`` 26-extension
+    COSMOS galaxies plus all the others (the larger stamps)."""
+    indices = list(range(len(cat)))
+    if n_cosmos is None:
+        return indices
+    cosmos = [i for i in indices if cat.table["source"][i] == "cosmos26"][:n_cosmos]
+    return cosmos + [i for i in indices if cat.table["source"][i] != "cosmos26"]
+
+
+def size_classes(stamp_sides):
+    """``(label, mask)`` of the stamp-size classes the targets are stated for, and of all."""
+    n = np.asarray(stamp_sides)
+    return [("stamps <= 64 px", n <= 64), ("65-200 px", (n > 64) & (n <= 200)),
+            ("> 200 px (147246)", n > 200), ("all", np.ones(len(n), bool))]
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--galaxies", type=int, default=None, help="limit the number of 26-extension galaxies")
@@ -88,10 +105,7 @@ def main(argv=None):
 
     warnings.simplefilter("ignore")
     cat = open_catalog("bundled")
-    indices = list(range(len(cat)))
-    if args.galaxies is not None:
-        cosmos = [i for i in indices if cat.table["source"][i] == "cosmos26"][: args.galaxies]
-        indices = cosmos + [i for i in indices if cat.table["source"][i] != "cosmos26"]
+    indices = benchmark_rows(cat, args.galaxies)
     rows = []
     for i in indices:
         gal = cat.galaxy(i)
@@ -110,14 +124,13 @@ def main(argv=None):
         print(f"{int(ident):8d} {int(n_in):6d} {int(n_out):4d} {ts:9.2f} {tp:9.2f} {tg:10.1f} {tg / ts:7.1f} "
               f"{tg / tp:8.1f} {d:15.2e}")
     print()
-    for label, sel in [("stamps <= 64 px", rows[:, 1] <= 64), ("65-200 px", (rows[:, 1] > 64) & (rows[:, 1] <= 200)),
-                       ("> 200 px (147246)", rows[:, 1] > 200), ("all", np.ones(len(rows), bool))]:
+    for label, sel in size_classes(rows[:, 1]):
         if sel.any():
             ts, tp, tg = (np.median(rows[sel, c]) for c in (3, 4, 5))
             print(f"{label:>20}: {int(sel.sum()):4d} galaxies, median ms: shera {ts:7.2f}, periodic {tp:7.2f}, "
                   f"galsim {tg:8.1f}; ratio {tg / ts:6.1f}x exact (min {np.min(rows[sel, 5] / rows[sel, 3]):.1f}x), "
                   f"{tg / tp:6.1f}x periodic")
-    print("28 images per galaxy; target: >= 50x at every stamp size")
+    print("28 images per galaxy; targets (issue 13): >= 45x on stamps <= 64 px, >= 35x on 65-200 px, >= 20x on 147246")
 
 
 if __name__ == "__main__":

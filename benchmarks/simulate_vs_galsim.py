@@ -33,7 +33,7 @@ from shera_dask.catalog import open_catalog, read_stamp  # noqa: E402
 from shera_dask.psf import StampPSF  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from kernel_vs_galsim import ROTATIONS, SHEARS, galsim_images  # noqa: E402
+from kernel_vs_galsim import ROTATIONS, SHEARS, benchmark_rows, galsim_images, size_classes  # noqa: E402
 
 SCALE = 0.396
 
@@ -66,10 +66,7 @@ def main(argv=None):
     gs_target = galsim.InterpolatedImage(galsim.Image(target.array, scale=SCALE))
     jac = kernel.jacobians(SHEARS, ROTATIONS)
     cat = open_catalog("bundled")
-    indices = list(range(len(cat)))
-    if args.galaxies is not None:
-        cosmos = [i for i in indices if cat.table["source"][i] == "cosmos26"][: args.galaxies]
-        indices = cosmos + [i for i in indices if cat.table["source"][i] != "cosmos26"]
+    indices = benchmark_rows(cat, args.galaxies)
     rows = []
     for i in indices:
         gal = cat.galaxy(i)
@@ -104,8 +101,7 @@ def main(argv=None):
         print(f"{int(ident):8d} {int(n_in):6d} {int(n_out):4d} {ts:11.2f} {tk:9.2f} {tg:10.1f} {tg / ts:7.1f} "
               f"{ts / tk:10.3f} {d:15.2e}")
     print()
-    for label, sel in [("stamps <= 64 px", rows[:, 1] <= 64), ("65-200 px", (rows[:, 1] > 64) & (rows[:, 1] <= 200)),
-                       ("> 200 px (147246)", rows[:, 1] > 200), ("all", np.ones(len(rows), bool))]:
+    for label, sel in size_classes(rows[:, 1]):
         if sel.any():
             ts, tk, tg = (np.median(rows[sel, c]) for c in (3, 4, 5))
             print(f"{label:>20}: {int(sel.sum()):4d} galaxies, median ms: simulate {ts:7.2f}, kernel {tk:7.2f}, "

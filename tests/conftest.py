@@ -1,3 +1,14 @@
 """Shared test set-up.  Its presence puts tests/ on sys.path, so that test files in sub-folders
 (tests/measurement/) import the helpers here: ``from extras import require`` (a missing test extra
-fails in CI instead of skipping), ``analytic``, ``galsim_truth``."""
+fails in CI instead of skipping), ``analytic``, ``galsim_truth``, ``hsm_samples``."""
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def client2():
+    """A local cluster of 2 worker processes, one per test module that asks for it."""
+    from shera_dask.cluster import ClusterConfig, open_client
+
+    with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
+        yield client

@@ -12,6 +12,7 @@ from shera_dask.errors import InputError
 from shera_dask.moments import FLAGS, FLAG_DOC, KEYS, measure, measure_arrays
 
 from extras import require
+from hsm_samples import sersic_sample
 
 galsim = require("galsim")
 
@@ -21,35 +22,9 @@ def _draw(obj, size, method="auto"):
 
 
 def _sersic_sample(seed, n_per_size, sizes=(24, 32, 48)):
-    """Fixed-seed GalSim Sersic galaxies convolved with per-image elliptical Moffat PSFs.
-
-    Sizes relative to the PSF give R2 ~ 0.2-0.95, distortions up to 0.7, and
-    three quarters of the images get Gaussian noise with S/N 10-300.
-    Returns a list of (images, psfs, sky_variance) per stamp size.
-    """
-    rng = np.random.default_rng(seed)
-    groups = []
-    for size in sizes:
-        imgs, psfs, skys = [], [], []
-        for _ in range(n_per_size):
-            fwhm = rng.uniform(2.0, 4.0)
-            psf = galsim.Moffat(beta=rng.uniform(2.5, 4.5), fwhm=fwhm).shear(
-                e1=rng.uniform(-0.08, 0.08), e2=rng.uniform(-0.08, 0.08))
-            hlr = min(fwhm * np.exp(rng.uniform(np.log(0.25), np.log(2.5))), size / 9.0)
-            gal = galsim.Sersic(n=rng.uniform(0.5, 4.0), half_light_radius=hlr, flux=1e4).shear(
-                e=rng.uniform(0.0, 0.7), beta=rng.uniform(0, np.pi) * galsim.radians)
-            img = _draw(galsim.Convolve(gal, psf).shift(*rng.uniform(-1, 1, 2)), size)
-            sky = 0.0
-            if rng.uniform() > 0.25:
-                snr = np.exp(rng.uniform(np.log(10.0), np.log(300.0)))
-                sig_obs = np.hypot(fwhm / 2.355, hlr / 1.18)
-                sky = (1e4 / (snr * sig_obs * np.sqrt(4 * np.pi))) ** 2
-                img = img + rng.normal(0.0, np.sqrt(sky), img.shape)
-            imgs.append(img)
-            psfs.append(_draw(psf, size))
-            skys.append(sky)
-        groups.append((np.array(imgs), np.array(psfs), np.array(skys)))
-    return groups
+    """:func:`hsm_samples.sersic_sample` (centres within 1 px of the stamp centre) without the true
+    centres: a list of (images, psfs, sky_variance) per stamp size."""
+    return [group[:3] for group in sersic_sample(galsim, seed, n_per_size, sizes, offset=1.0)]
 
 
 def _gaussian_pair(sigma_gal=2.5, e=(0.3, -0.2), sigma_psf=1.8, e_psf=(0.05, 0.02), size=48, flux=1e3):

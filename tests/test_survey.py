@@ -16,7 +16,6 @@ from astropy.io import fits
 import shera_dask
 from shera_dask import survey, workflow
 from shera_dask.catalog import open_catalog
-from shera_dask.cluster import ClusterConfig, open_client
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
 from shera_dask.psf import KolmogorovPSF, MoffatPSF, StampPSF
@@ -209,12 +208,6 @@ def test_per_galaxy_file_errors_come_before_any_work(tmp_path, layout, message):
 
 
 # ------------------------------------------------------------------ the workflow
-
-@pytest.fixture(scope="module")
-def client2():
-    with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
-        yield client
-
 
 @pytest.fixture(scope="module")
 def population_run(tmp_path_factory, client2):

@@ -68,12 +68,6 @@ def _assert_identical_values(path_a, path_b):
 
 
 @pytest.fixture(scope="module")
-def client2():
-    with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
 def reference(tmp_path_factory, client2):
     """The uninterrupted run everything else is compared with: 2 workers, batches of 3."""
     tmp = tmp_path_factory.mktemp("ref")

@@ -116,7 +116,8 @@ def main(argv=None):
         diff = np.abs(ours - theirs).max() / np.abs(theirs).max()
         rows.append((gal.ident, max(gal.image.shape), size, t_shera * 1e3, t_periodic * 1e3, t_galsim * 1e3, diff))
     rows = np.array(rows)
-    print("shera: exact (internal grid with a 4-FWHM margin); periodic: wrap_margin=None, the output stamp is")
+    print(f"shera: exact (internal grid with a {kernel.WRAP_MARGIN_FWHM:g}-FWHM margin); periodic: wrap_margin=None, "
+          "the output stamp is")
     print("the FFT period, as in SHERA and GalSim.  max|diff|/peak: shera exact vs GalSim's images.")
     print(f"{'ident':>8} {'stamp':>6} {'out':>4} {'shera ms':>9} {'periodic':>9} {'galsim ms':>10} {'ratio':>7} "
           f"{'ratio p.':>8} {'max|diff|/peak':>15}")

@@ -36,8 +36,9 @@ share those frequencies (:func:`rotation_classes`).  One compiled pass
 aliases onto the output spectra.  The result is cut from a periodic grid
 that holds the sheared input plus a margin (:func:`internal_grid_size`), and
 what the wings of the grid's periodic copies still put into the stamp is
-subtracted to first order (the flux times the target PSF's own wrap-around,
-:func:`wrap_correction`).
+subtracted to second order in the galaxy's size over the grid period (the
+target PSF's own wrap-around and its derivatives, weighted by the sheared
+galaxy's flux, centroid and second moments: :func:`wrap_correction_terms`).
 
 The band limit (paper section 5.2), for this kernel.  ``T / Y = 1 / G_C`` is
 applied wherever ``Y >= Y_FLOOR`` (|G_C| >= 0.199): there the output is the
@@ -91,8 +92,12 @@ NOISE_GAIN_TOL = 1.0 + 1e-6  # the gain is 1 at k = 0 (to round-off and NUFFT_EP
 NUFFT_EPS = 1e-9
 #: stamps with more pixels than this use finufft's low oversampling (1.25; smaller FFT, wider kernel)
 NUFFT_LOW_UPSAMPLING_PIXELS = 200 * 200
-#: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side
-WRAP_MARGIN_FWHM = 4.0
+#: the internal output grid extends this many target-PSF FWHMs beyond the sheared input stamp on each side.
+#: With the second-order wrap correction, 3 FWHM leaves 0.2-7e-6 of the peak on the bundled galaxies
+#: (vs a 14-FWHM margin), the worst case per target below what the first-order correction left at 4 FWHM
+#: (Kolmogorov 0.8": 2.9e-6 vs 4.3e-6, 0.6": 3.9e-6 vs 9.2e-6, Moffat 0.7": 6.7e-6 vs 9.0e-6), on a grid
+#: ~20% smaller per side for small stamps (1.3-1.4x faster)
+WRAP_MARGIN_FWHM = 3.0
 #: the far wings of the target PSF that still wrap around the internal grid are subtracted (see
 #: :func:`wrap_correction`); the reference they are measured against is periodic on a grid this many
 #: times larger (its own wrap is 4^(-11/3) = 0.6% of the correction for Kolmogorov wings)
@@ -320,6 +325,10 @@ class Reconvolution:
         Bound on the largest output pixel error, as a fraction of the total flux,
         from the frequencies not evaluated at all (|G_T| < :data:`GT_NEGLIGIBLE`):
         ``(1 / N^2) sum |G_T|`` over them (they carry at most the flux each).
+    wrap_coefficients : ndarray (..., 6)
+        Weights of :func:`wrap_correction_terms` in what was subtracted from the periodic output
+        (:func:`wrap_coefficients`; zeros with ``wrap_margin=None``): ``images +
+        wrap_coefficients @ terms`` is the periodic grid's central stamp.
     """
 
     images: np.ndarray
@@ -331,6 +340,7 @@ class Reconvolution:
     grid_size: int
     noise_gain: np.ndarray | None = None
     truncation_bound: float = 0.0
+    wrap_coefficients: np.ndarray | None = None
 
 
 def _sheared_frequencies(jac: np.ndarray, size: int, target: TargetPSF, pixel_scale: float):
@@ -562,30 +572,31 @@ def _reference_period(grid: int) -> int:
 
 def _sampled_psf(target: TargetPSF, n: int, size: int, *, keep_cached: bool = True) -> np.ndarray:
     """The target PSF sampled on an ``n``-periodic grid (aliases folded), its central ``size`` x ``size``
-    pixels.  All frequencies are kept (not only |G_T| >= :data:`GT_NEGLIGIBLE`, as the kernel does):
-    the difference of two such grids is then the wrap-around alone, not a difference of truncations."""
+    pixels (``size`` may exceed ``n``: the period is repeated).  All frequencies are kept (not only
+    |G_T| >= :data:`GT_NEGLIGIBLE`, as the kernel does): the difference of two such grids is then the
+    wrap-around alone, not a difference of truncations."""
     cache = getattr(target, "_cache", None)
     cached = isinstance(cache, dict) and n in cache
     gt, _ = target.aliased_fourier_grid(n)
     if not keep_cached and not cached and isinstance(cache, dict):
         cache.pop(n, None)  # a one-off large grid: keep the target's cache for the kernel's own grids
     image = np.fft.fftshift(np.fft.irfft2(gt.sum(axis=0), s=(n, n)))
-    start = n // 2 - size // 2
+    if size > n:
+        image = np.pad(image, (size - n + 1) // 2 + 1, mode="wrap")
+    start = image.shape[0] // 2 - size // 2
     return image[start:start + size, start:start + size]
 
 
 def wrap_correction(target: TargetPSF, grid: int, size: int) -> np.ndarray:
-    """What the kernel subtracts, per unit of flux, from the central stamp of its ``grid``-periodic output.
+    """The far-field wrap-around of the kernel's ``grid``-periodic output, per unit flux of a point source.
 
     The periodic output holds, besides the image, the wings of every periodic copy of it.  At the
     grid's period (the sheared input plus :data:`WRAP_MARGIN_FWHM` target FWHMs on each side) those
     copies are far from the stamp, where the image is its total flux times the target PSF to first
-    order (the galaxy is small compared with the distance; the next terms fall as its size over the
-    distance squared).  The correction is that far field: the target PSF sampled on the
-    ``grid``-periodic grid minus the same PSF on a period at least :data:`WRAP_REFERENCE_FACTOR` times
-    larger (where its own wrap is negligible), at the stamp's pixels.  It removes ~99% of the
-    wrap-around of a Kolmogorov or Moffat target (measured on bundled galaxies at the 4-FWHM margin:
-    from ~8e-5 to ~1e-6 of the peak on small stamps); 0 for a target stamp smaller than the grid.
+    order.  This first-order term is the target PSF sampled on the ``grid``-periodic grid minus the
+    same PSF on a period at least :data:`WRAP_REFERENCE_FACTOR` times larger (where its own wrap is
+    negligible), at the stamp's pixels; it is term 0 of :func:`wrap_correction_terms`, whose
+    derivatives carry the galaxy's centroid and size.  0 for a target stamp smaller than the grid.
 
     Parameters
     ----------
@@ -598,13 +609,39 @@ def wrap_correction(target: TargetPSF, grid: int, size: int) -> np.ndarray:
     Returns
     -------
     ndarray (size, size)
-        Per unit of total flux (the kernel multiplies it by each variant's ``total_flux``); read-only.
+        Per unit of total flux; read-only.
     """
-    return _wrap_correction(canonical_target(target), int(grid), int(size))
+    return wrap_correction_terms(target, grid, size)[0]
 
 
-def _wrap_correction(target: TargetPSF, grid: int, size: int) -> np.ndarray:
-    """:func:`wrap_correction` for a target that is already the canonical one of its content."""
+def wrap_correction_terms(target: TargetPSF, grid: int, size: int) -> np.ndarray:
+    """The far-field wrap-around ``W`` of :func:`wrap_correction` and its derivatives, per unit flux.
+
+    A galaxy of light ``g(y)`` (positions from the stamp centre, target pixels) puts
+    ``integral g(y) W(x - y) dy`` into output pixel ``x`` through the wrap-around.  ``W`` is smooth
+    over the stamp (its peaks are the copies' centres, a grid period away), so to second order in
+    the galaxy's size over that distance this is
+
+        F W - m_x dW/dx - m_y dW/dy + (M_xx d2W/dx2 + 2 M_xy d2W/dxdy + M_yy d2W/dy2) / 2
+
+    with F, m and M the galaxy's flux and raw first and second moments (what :func:`reconvolve`
+    subtracts: :func:`wrap_coefficients` times these terms).  On bundled galaxies the second-order
+    terms take the wrap error at a 4-FWHM margin from 0.4-9e-6 of the peak to 0.02-1.7e-6, at the
+    default 3 FWHM from 0.6-68e-6 to 0.2-6.7e-6 (Kolmogorov 0.6-0.8", Moffat 0.7", vs 14 FWHM).
+    The derivatives are central differences on the pixel grid (W varies over a grid period, so their
+    error is ~1/(12 d^2) of the term at distance d pixels).
+
+    Returns
+    -------
+    ndarray (6, size, size)
+        ``W, dW/dx, dW/dy, d2W/dx2, d2W/dxdy, d2W/dy2`` (x along columns, y along rows, per pixel);
+        read-only.
+    """
+    return _wrap_terms(canonical_target(target), int(grid), int(size))
+
+
+def _wrap_terms(target: TargetPSF, grid: int, size: int) -> np.ndarray:
+    """:func:`wrap_correction_terms` for a target that is already the canonical one of its content."""
     cache = _WRAP_BY_TARGET.setdefault(target, {})
     found = cache.get((grid, size))
     if found is not None:
@@ -613,20 +650,86 @@ def _wrap_correction(target: TargetPSF, grid: int, size: int) -> np.ndarray:
     references = _REFERENCE_BY_TARGET.setdefault(target, {})
     reference = references.get(period)
     if reference is None:
-        # the central part that any grid mapped to this period can ask for (grid <= period / factor)
-        side = period // WRAP_REFERENCE_FACTOR
+        # the central part that any grid mapped to this period can ask for (grid <= period / factor),
+        # with one more pixel on each side for the derivatives
+        side = period // WRAP_REFERENCE_FACTOR + 2
         side += 1 - side % 2
         reference = _sampled_psf(target, period, side, keep_cached=False)
         if len(references) >= REFERENCE_CACHE_PER_TARGET:
             references.pop(next(iter(references)))
         references[period] = reference
-    start = reference.shape[0] // 2 - size // 2
-    correction = _sampled_psf(target, grid, size) - reference[start:start + size, start:start + size]
-    correction.flags.writeable = False
+    wide = size + 2
+    start = reference.shape[0] // 2 - wide // 2
+    w = _sampled_psf(target, grid, wide) - reference[start:start + wide, start:start + wide]
+    inner = w[1:-1, 1:-1]
+    terms = np.stack([
+        inner,
+        (w[1:-1, 2:] - w[1:-1, :-2]) / 2.0,
+        (w[2:, 1:-1] - w[:-2, 1:-1]) / 2.0,
+        w[1:-1, 2:] - 2.0 * inner + w[1:-1, :-2],
+        (w[2:, 2:] - w[2:, :-2] - w[:-2, 2:] + w[:-2, :-2]) / 4.0,
+        w[2:, 1:-1] - 2.0 * inner + w[:-2, 1:-1],
+    ])
+    terms.flags.writeable = False
     if len(cache) >= WRAP_CACHE_PER_TARGET:
         cache.pop(next(iter(cache)))
-    cache[(grid, size)] = correction
-    return correction
+    cache[(grid, size)] = terms
+    return terms
+
+
+def _raw_moments(stamp: np.ndarray):
+    """Sum, first and second raw moments of a stamp about its centre pixel (pixels; x = column).
+
+    Returns ``m0`` (float), ``m1`` (2,) = (sum x I, sum y I) and ``m2`` (2, 2)."""
+    ny, nx = stamp.shape
+    x = np.arange(nx, dtype=float) - nx // 2
+    y = np.arange(ny, dtype=float) - ny // 2
+    cols = stamp.sum(axis=0)
+    rows = stamp.sum(axis=1)
+    xy = y @ stamp @ x
+    return (float(cols.sum()), np.array([cols @ x, rows @ y]),
+            np.array([[cols @ (x * x), xy], [xy, rows @ (y * y)]]))
+
+
+def wrap_coefficients(image: np.ndarray, psf: np.ndarray | None, jac: np.ndarray, *, scale_ratio: float,
+                      total_flux: np.ndarray) -> np.ndarray:
+    """The weights of :func:`wrap_correction_terms` for each variant of a galaxy.
+
+    The galaxy is the input stamp deconvolved of its PSF (``psf=None``: not deconvolved), sheared:
+    its raw moments follow from the stamps' own (the moments of a convolution add up binomially, so
+    those of ``I / G`` are exact from the sums over the two stamps, whatever their noise), mapped
+    through ``A^-1`` onto the output grid.
+
+    Parameters
+    ----------
+    image : ndarray (ny, nx)
+    psf : ndarray (my, mx) or None
+    jac : ndarray (V, 2, 2)
+        Observed -> intrinsic Jacobians.
+    scale_ratio : float
+        Input pixel scale over output pixel scale.
+    total_flux : ndarray (V,)
+        Each variant's flux on the internal grid (the zero-frequency bin), the weight of ``W``.
+
+    Returns
+    -------
+    ndarray (V, 6)
+        ``F, -m_x, -m_y, M_xx / 2, M_xy, M_yy / 2`` (output pixels).
+    """
+    i0, i1, i2 = _raw_moments(image)
+    if psf is None:
+        r0, r1, r2 = i0, i1, i2
+    else:
+        g0, g1, g2 = _raw_moments(psf)
+        r0 = i0 / g0
+        r1 = (i1 - r0 * g1) / g0
+        r2 = (i2 - r0 * g2 - np.outer(r1, g1) - np.outer(g1, r1)) / g0
+    inv = np.linalg.inv(np.asarray(jac, float)) * scale_ratio  # intrinsic input pixels -> output pixels
+    per_det = 1.0 / np.abs(np.linalg.det(jac))                   # surface brightness is conserved
+    m1 = np.einsum("vij,j->vi", inv, r1) * per_det[:, None]
+    m2 = np.einsum("vij,jk,vlk->vil", inv, r2, inv) * per_det[:, None, None]
+    return np.stack([np.asarray(total_flux, float), -m1[:, 0], -m1[:, 1],
+                     0.5 * m2[:, 0, 0], m2[:, 0, 1], 0.5 * m2[:, 1, 1]], axis=-1)
 
 
 def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pixel_scale: float,
@@ -1013,7 +1116,7 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         Images (..., size, size): the central part of the simulated sky,
         computed on a periodic grid holding the sheared input and the target
         PSF's reach (:func:`internal_grid_size`), minus the far-field wrap-around
-        of that grid (``total_flux`` times :func:`wrap_correction`; with
+        of that grid (``wrap_coefficients`` times :func:`wrap_correction_terms`; with
         ``wrap_margin=None`` the stamp is periodic and nothing is subtracted);
         their total flux on that grid is ``sum(image) / |det A|`` exactly,
         whatever the stamp truncation.  Plus band-limit diagnostics.
@@ -1055,7 +1158,13 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     # the image's sum over the whole periodic grid is its zero-frequency bin
     total_flux = spectrum[..., 0, 0].real.copy()
     if wrap_margin is not None:
-        images = images - total_flux[..., None, None] * _wrap_correction(target, grid, int(size))
+        coefficients = wrap_coefficients(image, psf if pseudo_deconvolve else None, flat_jac,
+                                         scale_ratio=pixel_scale / target.scale, total_flux=total_flux.reshape(-1))
+        terms = _wrap_terms(target, grid, int(size))
+        images = images - (coefficients @ terms.reshape(6, -1)).reshape(images.shape)
+        coefficients = coefficients.reshape(lead + (6,))
+    else:
+        coefficients = np.zeros(lead + (6,))
 
     if not pseudo_deconvolve:
         excess = np.full(lead, np.nan)
@@ -1071,4 +1180,5 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
     return Reconvolution(images=images, band_limit_excess=excess,
                          band_limited=~((excess > band_limit_tol) | (gain > noise_gain_tol)),
                          worst_wavenumber=worst, noise_gain=gain, truncation_bound=plan.truncation_bound,
-                         input_flux=float(np.sum(image)), total_flux=total_flux, grid_size=grid)
+                         input_flux=float(np.sum(image)), total_flux=total_flux, grid_size=grid,
+                         wrap_coefficients=coefficients)

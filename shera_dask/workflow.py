@@ -754,7 +754,9 @@ def _layout(config: RunConfig, catalog, noise, groups=()):
 #: run must equal an uninterrupted one, so a store is resumed only by code of its own revision).
 #: 2: the kernel subtracts the far-field wrap-around of its internal grid (images change by ~1e-5 of the
 #: peak); the native HSM flags low-S/N images where galsim.hsm fails (more NOT_CONVERGED / REGAUSS_FAILED)
-RESULTS_REVISION = 2
+#: 3: the wrap-around is subtracted to second order in the galaxy's size, on a 3-FWHM margin (images
+#: change by ~1e-6 of the peak)
+RESULTS_REVISION = 3
 
 
 def _root_attrs(config: RunConfig, conditions, groups=()) -> dict:

@@ -3,8 +3,10 @@
 Per variant: the DTFTs of the image and the PSF at every sheared output frequency (aliases of an
 analytic target included, |G_T| >= GT_NEGLIGIBLE), ``I_C / G_C`` (``Y / G_C`` where Y < Y_FLOOR),
 times G_T / |det A|, folded onto the rfft bins of the internal grid and inverted, the far-field wrap-around
-(:func:`shera_dask.kernel.wrap_correction`) subtracted.  No grouping of
-variants by quarter turns or opposite shears, no compiled assembly.
+(:func:`shera_dask.kernel.wrap_correction_terms`, weighted by the sheared galaxy's flux, centroid and
+second moments) subtracted.  No grouping of variants by quarter turns or opposite shears, no compiled
+assembly; the galaxy's moments from its normalised cumulants (the image's minus the PSF's), not from the
+kernel's raw-moment ratio.
 """
 
 import numpy as np
@@ -33,5 +35,30 @@ def reference_reconvolve(image, psf, target, jac, *, pixel_scale, size, wrap_mar
     images = kernel._stamps_from_spectra(spectra, grid, size)
     if wrap_margin is None:
         return images
-    # the far-field wrap correction, per unit of each variant's total flux (the zero-frequency bin)
-    return images - spectra[..., 0, 0].real[..., None, None] * kernel.wrap_correction(target, grid, size)
+    # the far-field wrap correction: per unit of each variant's total flux (the zero-frequency bin), W
+    # expanded to second order about the stamp centre in the sheared galaxy's centroid and covariance
+    terms = kernel.wrap_correction_terms(target, grid, size)
+    (_, mu_i, c_i), (_, mu_g, c_g) = _cumulants(image), _cumulants(psf)
+    ratio = pixel_scale / target.scale
+    flux = spectra[..., 0, 0].real.reshape(-1)
+    wrapped = np.empty((len(flat), size, size))
+    for v, a in enumerate(flat):
+        inv = np.linalg.inv(a) * ratio
+        mu = inv @ (mu_i - mu_g)
+        second = inv @ (c_i - c_g) @ inv.T + np.outer(mu, mu)
+        wrapped[v] = flux[v] * (terms[0] - mu[0] * terms[1] - mu[1] * terms[2] + 0.5 * second[0, 0] * terms[3]
+                                + second[0, 1] * terms[4] + 0.5 * second[1, 1] * terms[5])
+    return images - wrapped.reshape(images.shape)
+
+
+def _cumulants(stamp):
+    """Flux, centroid (x, y) and covariance of a stamp, pixels from its centre pixel (x = column)."""
+    ny, nx = stamp.shape
+    y, x = np.mgrid[:ny, :nx]
+    x, y = x - nx // 2, y - ny // 2
+    flux = stamp.sum()
+    mu = np.array([(stamp * x).sum(), (stamp * y).sum()]) / flux
+    dx, dy = x - mu[0], y - mu[1]
+    cov = np.array([[(stamp * dx * dx).sum(), (stamp * dx * dy).sum()],
+                    [(stamp * dx * dy).sum(), (stamp * dy * dy).sum()]]) / flux
+    return flux, mu, cov

@@ -9,6 +9,12 @@ from shera_dask.psf import GaussianPSF, StampPSF
 from analytic import gaussian_stamp
 
 
+def wrapped_back(res, target, size):
+    """What ``reconvolve`` subtracted from the central ``size`` x ``size`` stamp of its periodic grid."""
+    terms = kernel.wrap_correction_terms(target, res.grid_size, size)
+    return np.einsum("...t,tyx->...yx", res.wrap_coefficients, terms)
+
+
 def direct_dtft(array, qx, qy):
     ny, nx = array.shape
     ys, xs = np.indices(array.shape)
@@ -65,7 +71,7 @@ def test_transfer_function_is_the_kernel():
     res = kernel.reconvolve(image, psf, target, jac, pixel_scale=0.03, size=grid)
     assert res.grid_size == grid  # the stamp is the whole internal grid here
     tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=grid)
-    periodic = res.images + res.total_flux[..., None, None] * kernel.wrap_correction(target, grid, grid)
+    periodic = res.images + wrapped_back(res, target, grid)
     rfft = np.fft.rfft2(np.fft.ifftshift(periodic, axes=(-2, -1)))
     predicted = (tf * kernel.dtft(image, qx, qy)).sum(axis=-3)
     # (the kernel skips frequencies where |G_T| < GT_NEGLIGIBLE, and so does the transfer function):
@@ -236,24 +242,27 @@ def test_big_input_does_not_wrap_into_a_small_stamp():
 
 
 def test_wrap_correction_removes_the_far_wings_that_fold_back():
-    """At the 4-FWHM margin the Kolmogorov wings of the periodic copies still reach the stamp (~1e-4 of
-    the peak); the far-field correction leaves ~1e-6 (measured vs a 14-FWHM margin: 1.2e-6 and 6.1e-7
-    corrected, 9.1e-5 and 7.8e-5 without; bounds 2.5x)."""
+    """At the 3-FWHM margin the Kolmogorov wings of the periodic copies still reach the stamp (~2e-4 of
+    the peak); the second-order far-field correction leaves <1e-6, the first-order one (W times the flux
+    alone) several times more (measured vs a 14-FWHM margin: 7.4e-7 and 6.2e-7 corrected, 5.4e-6 and
+    2.0e-6 to first order, 2.5e-4 and 2.1e-4 without; bounds 2x)."""
     from shera_dask.catalog import open_catalog
     from shera_dask.psf import KolmogorovPSF
 
     target = KolmogorovPSF(0.8, 0.2)
     jac = kernel.jacobians([(0.05, 0.0), (0.0, 0.05)], [0.0, 90.0])
     cat = open_catalog("cosmos26")
-    for i, bound in ((1, 3e-6), (3, 1.5e-6)):
+    for i, bound in ((1, 1.5e-6), (3, 1.25e-6)):
         gal = cat.galaxy(i)
         kw = dict(pixel_scale=0.03, size=23)
         res = kernel.reconvolve(gal.image, gal.psf, target, jac, **kw)
         far = kernel.reconvolve(gal.image, gal.psf, target, jac, wrap_margin=14.0, **kw).images
-        uncorrected = res.images + res.total_flux[..., None, None] * kernel.wrap_correction(target, res.grid_size, 23)
+        uncorrected = res.images + wrapped_back(res, target, 23)
+        first_order = uncorrected - res.total_flux[..., None, None] * kernel.wrap_correction(target, res.grid_size, 23)
         peak = far.max()
         assert np.abs(res.images - far).max() <= bound * peak
-        assert np.abs(uncorrected - far).max() > 5e-5 * peak
+        assert np.abs(first_order - far).max() > 1.5 * bound * peak
+        assert np.abs(uncorrected - far).max() > 1e-4 * peak
     # nothing wraps for a target stamp smaller than the grid, and the correction is then exactly 0
     stamp = StampPSF(gaussian_stamp(21, 0.2, 0.4**2 * np.eye(2)), 0.2)
     np.testing.assert_allclose(kernel.wrap_correction(stamp, 41, 23), 0.0, atol=1e-15)
@@ -265,6 +274,41 @@ def test_wrap_correction_removes_the_far_wings_that_fold_back():
             folded[(y - 30 + 20) % 41, (x - 30 + 20) % 41] += wide.array[y, x]
     np.testing.assert_allclose(kernel.wrap_correction(wide, 41, 23), (folded - wide.array[10:51, 10:51])[9:32, 9:32],
                                rtol=0, atol=1e-12)
+
+
+def test_wrap_correction_follows_the_galaxy_centroid_and_size():
+    """The wrapped light of an off-centre elliptical galaxy, rotated by quarter and non-quarter turns and
+    sheared: the centroid and second-moment terms take the error from ~4e-6 (first order) to ~2.5e-7 of
+    the peak, for Kolmogorov and Moffat wings (measured vs a 14-FWHM margin: 2.6e-7 / 3.8e-6 Kolmogorov,
+    2.3e-7 / 3.9e-6 Moffat; bound 2x)."""
+    from shera_dask.psf import KolmogorovPSF, MoffatPSF
+
+    image = gaussian_stamp(101, 0.03, np.array([[0.35, 0.1], [0.1, 0.2]]) ** 2, centre=(0.25, -0.15))
+    psf = gaussian_stamp(41, 0.03, 0.05**2 * np.eye(2))
+    psf /= psf.sum()
+    jac = kernel.jacobians([(0.05, 0.0), (-0.03, 0.04)], [0.0, 90.0, 30.0])
+    kw = dict(pixel_scale=0.03, size=25)
+    for target in (KolmogorovPSF(0.8, 0.2), MoffatPSF(0.7, 0.2, beta=2.5)):
+        res = kernel.reconvolve(image, psf, target, jac, **kw)
+        far = kernel.reconvolve(image, psf, target, jac, wrap_margin=14.0, **kw).images
+        terms = kernel.wrap_correction_terms(target, res.grid_size, 25)
+        first_order = res.images + np.einsum("...t,tyx->...yx", res.wrap_coefficients[..., 1:], terms[1:])
+        peak = far.max()
+        assert np.abs(res.images - far).max() <= 5e-7 * peak
+        assert np.abs(first_order - far).max() > 2e-6 * peak
+    # the weights are the sheared deconvolved galaxy's moments (flux, centroid, raw second moments, output
+    # pixels): analytic for a stamp wide enough that its truncation is negligible
+    wide = gaussian_stamp(241, 0.03, np.array([[0.35, 0.1], [0.1, 0.2]]) ** 2, centre=(0.25, -0.15))
+    res = kernel.reconvolve(wide, psf, target, jac, **kw)
+    flux = res.total_flux.reshape(-1)
+    coef = res.wrap_coefficients.reshape(-1, 6)
+    inv = np.linalg.inv(jac.reshape(-1, 2, 2))
+    centre = np.einsum("vij,j->vi", inv, [0.25, -0.15]) / 0.2
+    np.testing.assert_allclose(-coef[:, 1:3] / flux[:, None], centre, rtol=0, atol=1e-9)
+    cov = np.einsum("vij,jk,vlk->vil", inv, np.array([[0.35, 0.1], [0.1, 0.2]]) ** 2 - 0.05**2 * np.eye(2), inv) / 0.04
+    np.testing.assert_allclose(2 * coef[:, 3] / flux - centre[:, 0] ** 2, cov[:, 0, 0], rtol=1e-9)
+    np.testing.assert_allclose(coef[:, 4] / flux - centre[:, 0] * centre[:, 1], cov[:, 0, 1], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(2 * coef[:, 5] / flux - centre[:, 1] ** 2, cov[:, 1, 1], rtol=1e-9)
 
 
 # --------------------------------------------------------------------------------------------
@@ -422,7 +466,7 @@ def test_threshold_and_exponent_reach_the_filter_and_the_kernel(threshold, expon
     res = kernel.reconvolve(image, psf, target, jac, threshold=threshold, exponent=exponent, **kw)
     tf, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=0.03, size=grid, threshold=threshold,
                                              exponent=exponent)
-    periodic = res.images + res.total_flux[..., None, None] * kernel.wrap_correction(target, grid, grid)
+    periodic = res.images + wrapped_back(res, target, grid)
     rfft = np.fft.rfft2(np.fft.ifftshift(periodic, axes=(-2, -1)))
     predicted = (tf * kernel.dtft(image, qx, qy)).sum(axis=-3)
     assert np.abs(rfft - predicted).max() < 2e-9 * np.abs(predicted).max()

@@ -172,8 +172,10 @@ def _dtft_at(arrays, points: _FoldedPoints, *, eps: float | None = None) -> np.n
     shape = points.shape
     if points.fx.size == 0:
         return np.zeros((len(arrays),) + shape, complex)
-    ny = max(a.shape[0] for a in arrays)
-    nx = max(a.shape[1] for a in arrays)
+    # stamps are padded to a multiple of NUFFT_SHAPE_STEP pixels: the DTFT is unchanged, and a run's many
+    # stamp shapes share a few finufft plans, which then keep their points between galaxies
+    ny = -(-max(a.shape[0] for a in arrays) // NUFFT_SHAPE_STEP) * NUFFT_SHAPE_STEP
+    nx = -(-max(a.shape[1] for a in arrays) // NUFFT_SHAPE_STEP) * NUFFT_SHAPE_STEP
     coeffs = np.zeros((len(arrays), ny, nx), complex)
     for i, a in enumerate(arrays):
         y0, x0 = ny // 2 - a.shape[0] // 2, nx // 2 - a.shape[1] // 2
@@ -188,6 +190,8 @@ def _dtft_at(arrays, points: _FoldedPoints, *, eps: float | None = None) -> np.n
     return out.reshape((len(arrays),) + shape)
 
 
+#: the stamp sides of a NUFFT plan are rounded up to a multiple of this (see `_dtft_at`)
+NUFFT_SHAPE_STEP = 8
 _PLANS = threading.local()
 #: finufft plans kept per thread (one per stamp shape and transform count); planning costs ~1 ms a call
 PLAN_CACHE_SIZE = 32
@@ -677,18 +681,41 @@ def _wrap_terms(target: TargetPSF, grid: int, size: int) -> np.ndarray:
     return terms
 
 
+@functools.lru_cache(maxsize=64)
+def _moment_polynomials(n: int) -> np.ndarray:
+    """``(1, t, t^2)`` at the pixel offsets ``t`` of a side of ``n`` pixels from its centre pixel: (n, 3)."""
+    t = np.arange(n, dtype=float) - n // 2
+    out = np.stack([np.ones(n), t, t * t], axis=1)
+    out.flags.writeable = False
+    return out
+
+
 def _raw_moments(stamp: np.ndarray):
     """Sum, first and second raw moments of a stamp about its centre pixel (pixels; x = column).
 
     Returns ``m0`` (float), ``m1`` (2,) = (sum x I, sum y I) and ``m2`` (2, 2)."""
-    ny, nx = stamp.shape
-    x = np.arange(nx, dtype=float) - nx // 2
-    y = np.arange(ny, dtype=float) - ny // 2
-    cols = stamp.sum(axis=0)
-    rows = stamp.sum(axis=1)
-    xy = y @ stamp @ x
-    return (float(cols.sum()), np.array([cols @ x, rows @ y]),
-            np.array([[cols @ (x * x), xy], [xy, rows @ (y * y)]]))
+    m = _moment_polynomials(stamp.shape[0]).T @ stamp @ _moment_polynomials(stamp.shape[1])  # sum y^a x^b I
+    return float(m[0, 0]), np.array([m[0, 1], m[1, 0]]), np.array([[m[0, 2], m[1, 1]], [m[1, 1], m[2, 0]]])
+
+
+@functools.lru_cache(maxsize=64)
+def _moment_map(jac_bytes: bytes, scale_ratio: float) -> np.ndarray:
+    """The linear map from a galaxy's intrinsic raw moments ``(m_x, m_y, M_xx, M_xy, M_yy)`` (input pixels)
+    to the weights 1-5 of :func:`wrap_coefficients` of each variant: (V * 5, 5)."""
+    jac = np.frombuffer(jac_bytes, float).reshape(-1, 2, 2)
+    inv = np.linalg.inv(jac) * scale_ratio       # intrinsic input pixels -> observed output pixels
+    per_det = 1.0 / np.abs(np.linalg.det(jac))   # surface brightness is conserved
+    out = np.zeros((len(jac), 5, 5))
+    out[:, 0:2, 0:2] = -inv                      # -m = -A^-1 m_intrinsic
+    a, b, c, d = inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 0], inv[:, 1, 1]
+    # M = A^-1 M_intrinsic A^-T, written out for (M_xx / 2, M_xy, M_yy / 2)
+    out[:, 2, 2:] = np.stack([a * a, 2 * a * b, b * b], axis=1) / 2
+    out[:, 3, 2:] = np.stack([a * c, a * d + b * c, b * d], axis=1)
+    out[:, 4, 2:] = np.stack([c * c, 2 * c * d, d * d], axis=1) / 2
+    out *= per_det[:, None, None]
+    out = out.reshape(-1, 5)
+    out.flags.writeable = False
+    return out
 
 
 def wrap_coefficients(image: np.ndarray, psf: np.ndarray | None, jac: np.ndarray, *, scale_ratio: float,
@@ -724,12 +751,12 @@ def wrap_coefficients(image: np.ndarray, psf: np.ndarray | None, jac: np.ndarray
         r0 = i0 / g0
         r1 = (i1 - r0 * g1) / g0
         r2 = (i2 - r0 * g2 - np.outer(r1, g1) - np.outer(g1, r1)) / g0
-    inv = np.linalg.inv(np.asarray(jac, float)) * scale_ratio  # intrinsic input pixels -> output pixels
-    per_det = 1.0 / np.abs(np.linalg.det(jac))                   # surface brightness is conserved
-    m1 = np.einsum("vij,j->vi", inv, r1) * per_det[:, None]
-    m2 = np.einsum("vij,jk,vlk->vil", inv, r2, inv) * per_det[:, None, None]
-    return np.stack([np.asarray(total_flux, float), -m1[:, 0], -m1[:, 1],
-                     0.5 * m2[:, 0, 0], m2[:, 0, 1], 0.5 * m2[:, 1, 1]], axis=-1)
+    jac = np.ascontiguousarray(jac, float)
+    moments = np.array([r1[0], r1[1], r2[0, 0], r2[0, 1], r2[1, 1]])
+    out = np.empty((len(jac), 6))
+    out[:, 0] = total_flux
+    out[:, 1:] = (_moment_map(jac.tobytes(), float(scale_ratio)) @ moments).reshape(-1, 5)
+    return out
 
 
 def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pixel_scale: float,

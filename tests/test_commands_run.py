@@ -168,11 +168,12 @@ def test_resume_of_a_store_with_other_results_is_refused(tmp_path, client):
     write_region(out, 0, {"completed": np.zeros(2, bool)})
     meta = json.loads((out / "zarr.json").read_text())
     assert meta["attributes"]["results_revision"] == workflow.RESULTS_REVISION
-    for stale in ({"results_revision": workflow.RESULTS_REVISION - 1}, {}):
+    current = workflow.RESULTS_REVISION
+    for stale, old in (({"results_revision": current - 1}, current - 1), ({}, 1)):
         attrs = {k: v for k, v in meta["attributes"].items() if k != "results_revision"}
         (out / "zarr.json").write_text(json.dumps({**meta, "attributes": {**attrs, **stale}}))
-        with pytest.raises(ConfigError, match=r"another shera-dask version \(results revision 1, this one "
-                                              r"writes 2\).*--overwrite"):
+        with pytest.raises(ConfigError, match=rf"another shera-dask version \(results revision {old}, this one "
+                                              rf"writes {current}\).*--overwrite"):
             workflow.run(config, resume=True, client=client, progress=False)
     (out / "zarr.json").write_text(json.dumps(meta))
     workflow.run(config, resume=True, client=client, progress=False)  # its own revision: resumed

@@ -15,7 +15,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "Reconvolve every galaxy of a catalogue for every shear x rotation, add noise, measure "
             "all images and write them to a Zarr store that xarray.open_zarr opens. Without a "
             "configuration file: the bundled real COSMOS sample for a deep ground-based survey "
-            "(Kolmogorov 0.8\" seeing, 0.2\" pixels), 14 shears x 2 rotations x (noiseless + 1 noisy), "
+            "(Kolmogorov 0.7\" seeing, 0.2\" pixels), 14 shears x 2 rotations x (noiseless + 1 noisy), "
             "on a local cluster of 2 workers."
         ),
     )

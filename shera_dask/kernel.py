@@ -22,7 +22,8 @@ Here nothing is interpolated.  ``H`` is band-limited by ``G_T``, so only the
 with a type-2 non-uniform FFT (finufft) to ~1e-9 relative accuracy
 (:data:`NUFFT_EPS`).  The DTFT of a finite stamp is the transform of that
 stamp zero-padded to infinity, so no explicit padding is needed at all: the
-input FFT is only as large as the stamp (times finufft's oversampling).  The
+input FFT is only as large as the stamp (rounded up to a multiple of 8 pixels,
+so that similar stamps share finufft plans; times finufft's oversampling).  The
 output stamp then comes from one inverse real DFT: an FFT of the internal
 grid, or, where its side has a large prime factor, direct sums at the
 stamp's own pixels only.

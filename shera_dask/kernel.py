@@ -642,6 +642,10 @@ def wrap_correction_terms(target: TargetPSF, grid: int, size: int) -> np.ndarray
         ``W, dW/dx, dW/dy, d2W/dx2, d2W/dxdy, d2W/dy2`` (x along columns, y along rows, per pixel);
         read-only.
     """
+    if not 0 < int(size) <= int(grid):
+        from .errors import InputError
+
+        raise InputError(f"wrap_correction_terms: the stamp side must be in 1..grid ({grid}), got {size}")
     return _wrap_terms(canonical_target(target), int(grid), int(size))
 
 

@@ -296,6 +296,8 @@ def test_wrap_correction_follows_the_galaxy_centroid_and_size():
         peak = far.max()
         assert np.abs(res.images - far).max() <= 5e-7 * peak
         assert np.abs(first_order - far).max() > 2e-6 * peak
+    with pytest.raises(ValueError, match="stamp side must be in 1..grid"):
+        kernel.wrap_correction_terms(target, 41, 43)
     # the weights are the sheared deconvolved galaxy's moments (flux, centroid, raw second moments, output
     # pixels): analytic for a stamp wide enough that its truncation is negligible
     wide = gaussian_stamp(241, 0.03, np.array([[0.35, 0.1], [0.1, 0.2]]) ** 2, centre=(0.25, -0.15))

@@ -291,8 +291,8 @@ def test_wrap_correction_follows_the_galaxy_centroid_and_size():
     for target in (KolmogorovPSF(0.8, 0.2), MoffatPSF(0.7, 0.2, beta=2.5)):
         res = kernel.reconvolve(image, psf, target, jac, **kw)
         far = kernel.reconvolve(image, psf, target, jac, wrap_margin=14.0, **kw).images
-        terms = kernel.wrap_correction_terms(target, res.grid_size, 25)
-        first_order = res.images + np.einsum("...t,tyx->...yx", res.wrap_coefficients[..., 1:], terms[1:])
+        first_order = (res.images + wrapped_back(res, target, 25)
+                       - res.total_flux[..., None, None] * kernel.wrap_correction(target, res.grid_size, 25))
         peak = far.max()
         assert np.abs(res.images - far).max() <= 5e-7 * peak
         assert np.abs(first_order - far).max() > 2e-6 * peak

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from typing import Any
 
 import numpy as np
@@ -202,7 +203,25 @@ def _as_gsrn(da, noisy: bool) -> np.ndarray:
     return np.asarray(da.transpose("galaxy", "shear", "rotation").values)[..., None]
 
 
-def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False):
+def estimate_kind(ds, kind: str | None = None) -> str:
+    """What ``e1_corr, e2_corr`` estimate: ``kind``, else the Dataset's ``estimate_kind``, else distortion."""
+    kind = kind if kind is not None else ds.attrs.get("estimate_kind", "distortion")
+    if kind not in ("distortion", "shear"):
+        raise InputError(f"estimate kind must be 'shear' or 'distortion', got {kind!r}")
+    return kind
+
+
+def sigma_gamma(sigma_e, kind: str = "distortion"):
+    """The paper's shear error ``sigma_gamma`` (section 9.3) of an estimate's per-component error.
+
+    ``sigma_e`` is the error of the estimate itself: for a distortion (REGAUSS,
+    BJ, LINEAR) ``sigma_gamma = sigma_e / 2``; a shear estimate's (KSB) is its
+    shear error already.
+    """
+    return sigma_e / 2.0 if kind == "distortion" else sigma_e
+
+
+def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False, kind: str | None = None):
     """Which (galaxy, shear set[, realization]) pairs pass the selection.
 
     Parameters
@@ -214,6 +233,10 @@ def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False):
     noisy : bool
         Select on the ``*_noisy`` measurements (then the mask has a
         ``realization`` dimension).
+    kind : {"distortion", "shear"}, optional
+        What the estimate is (default :func:`estimate_kind`): the sigma_gamma cut
+        is ``sigma_e / 2 < sigma_gamma_max`` for distortions and ``sigma_e <
+        sigma_gamma_max`` for shears (:func:`sigma_gamma`).
 
     Returns
     -------
@@ -222,6 +245,7 @@ def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False):
     import xarray as xr
 
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
+    kind = estimate_kind(ds, kind)
     _check_dataset(ds, noisy)
     names = _names(noisy)
     small = _loaded(ds, [*names.values(), "mag", "galaxy_flag", "edge_ratio", "completed"])
@@ -231,7 +255,7 @@ def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False):
     if cuts.r2_min is not None:
         ok &= small[names["R2"]] > cuts.r2_min
     if cuts.sigma_gamma_max is not None:
-        ok &= small[names["sigma_e"]] / 2.0 < cuts.sigma_gamma_max
+        ok &= sigma_gamma(small[names["sigma_e"]], kind) < cuts.sigma_gamma_max
     if cuts.e_tot_max is not None:
         ok &= np.hypot(e1, e2) < cuts.e_tot_max
     if cuts.measurement_flags:
@@ -382,13 +406,32 @@ def linear_fit(gamma, gamma_hat, *, quadratic=False):
 
 
 # ---------------------------------------------------------------------------
-# the fit with bootstrap errors
+# the fit's inputs: arrays, weights, e_rms
 # ---------------------------------------------------------------------------
 
-def _calibration_arrays(ds, noisy: bool, cuts: Cuts):
+#: ``fit_shear_bias(weights=...)``: the weights of a noiseless fit.  "paper": ``E:weightfunc`` with
+#: sigma_e = 0 (``w_COSMOS / e_rms^2``, the paper's noiseless estimator); "noisy": the noisy fit's
+#: weights ``w_COSMOS / (sigma_e^2 + e_rms^2)`` (its sigma_e and e_rms), so that the noiseless and the
+#: noisy fit differ only by the noise.  A noisy fit always uses the noisy weights.
+WEIGHT_CHOICES = ("paper", "noisy")
+#: ``fit_shear_bias(erms_shear=...)``: "removed" (default) measures e_rms on the estimates with the
+#: applied shear taken out exactly (the intrinsic population's rms, whose responsivity ``S_sh``
+#: is); "kept" on the sheared estimates as they are (adds 2 <|g|^2> <1 - 5|e|^2/2 + 3|e|^4/2> to
+#: e_rms^2 for distortions, ~2e-3 with the 14 default shears: ~+0.2% in m)
+ERMS_SHEAR_CHOICES = ("removed", "kept")
+#: ``fit --selection``: "every-shear" (a galaxy must pass in every shear set: no shear-dependent
+#: selection, by construction) or "per-shear" (each shear set selects its own galaxies, as in the
+#: paper; then the difference to every-shear is reported as the selection bias)
+SELECTION_CHOICES = ("every-shear", "per-shear")
+#: galaxy quantities ``fit --by`` bins in: the median S/N of the fit's images, the mean resolution
+#: R2 of the fit's images, the catalogue magnitude
+BIN_VARIABLES = ("snr", "r2", "mag")
+
+
+def _calibration_arrays(ds, noisy: bool, cuts: Cuts, kind: str | None = None):
     """Numpy inputs of the estimator: e1, e2, sigma_e (G,S,R,N), w_cosmos (G,), mask (G,S,N), g (S,2)."""
     names = _names(noisy)
-    mask = selection_mask(ds, cuts, noisy=noisy)
+    mask = selection_mask(ds, cuts, noisy=noisy, kind=kind)
     small = _loaded(ds, [names["e1_corr"], names["e2_corr"], names["sigma_e"], "weight"])
     e1 = _as_gsrn(small[names["e1_corr"]], noisy).astype(float)
     e2 = _as_gsrn(small[names["e2_corr"]], noisy).astype(float)
@@ -400,6 +443,123 @@ def _calibration_arrays(ds, noisy: bool, cuts: Cuts):
     w_cosmos = np.asarray(small["weight"].values, float)
     g = np.stack([np.asarray(ds["g1"].values, float), np.asarray(ds["g2"].values, float)], -1)
     return e1, e2, sig, w_cosmos, m, g
+
+
+def unsheared_estimates(e1, e2, g, kind: str = "distortion"):
+    """The estimates with the applied shear taken out exactly.
+
+    A distortion ``e`` of an image sheared by ``g`` becomes the distortion of
+    the image sheared back by ``-g`` (:func:`sheared_distortion`; the inverse
+    of a reduced shear is its negative); a shear estimate ``g'`` becomes
+    ``(g' - g) / (1 - conj(g) g')`` (the inverse of the reduced-shear
+    addition).  Exact for a perfect estimator; an estimator's own bias m
+    leaves ``m g`` in it.
+
+    Parameters
+    ----------
+    e1, e2 : ndarray (G, S, R, N)
+    g : ndarray (S, 2)
+        The applied reduced shears.
+    kind : {"distortion", "shear"}
+
+    Returns
+    -------
+    (e1, e2) ndarrays (G, S, R, N)
+    """
+    e = np.asarray(e1, float) + 1j * np.asarray(e2, float)
+    gc = (np.asarray(g, float) @ np.array([1.0, 1j]))[None, :, None, None]
+    with np.errstate(all="ignore"):
+        if kind == "distortion":
+            u = sheared_distortion(e, -gc)
+        else:
+            u = (e - gc) / (1.0 - np.conj(gc) * e)
+    return u.real, u.imag
+
+
+def unsheared_noise_factor(e1, e2, g, kind: str = "distortion", h: float = 1e-6):
+    """How much taking the applied shear out scales an estimate's noise: ``sqrt(tr(J J^T) / 2)``.
+
+    ``J`` is the 2 x 2 Jacobian of :func:`unsheared_estimates` at the estimate
+    (central differences); white noise of per-component rms ``sigma`` on the
+    estimate has ``E |dT|^2 = sigma^2 tr(J J^T)`` after it, so ``E:erms-noisy``
+    on the unsheared estimates subtracts ``2 (factor sigma)^2``.  1 + O(|g|^2).
+
+    Returns
+    -------
+    ndarray, the shape of ``e1``
+    """
+    e1, e2 = np.asarray(e1, float), np.asarray(e2, float)
+    tr = np.zeros(np.broadcast(e1, e2).shape)
+    for d1, d2 in ((h, 0.0), (0.0, h)):
+        p1, p2 = unsheared_estimates(e1 + d1, e2 + d2, g, kind)
+        m1, m2 = unsheared_estimates(e1 - d1, e2 - d2, g, kind)
+        tr = tr + ((p1 - m1) ** 2 + (p2 - m2) ** 2) / (2 * h) ** 2
+    with np.errstate(all="ignore"):
+        return np.sqrt(0.5 * tr)
+
+
+@dataclasses.dataclass
+class _FitInputs:
+    """What the estimator needs, arrays over (G galaxies, S shear sets, R rotations, N realisations)."""
+
+    e1: np.ndarray          # (G, S, R, N) the estimates
+    e2: np.ndarray
+    r1: np.ndarray          # (G, S, R, N) the estimates e_rms is measured on
+    r2: np.ndarray
+    sig_sub: np.ndarray | None  # (G, S, R, N) noise subtracted in E:erms-noisy (None: noiseless)
+    weights: np.ndarray     # (G, S, N) pair weights
+    e_rms: float            # rms per component of the estimates (g_rms for shear estimates)
+    weights_e_rms: float    # the e_rms in the weights' denominator
+    mask: np.ndarray        # (G, S, N) selection
+    g: np.ndarray           # (S, 2)
+    kind: str
+    w_cosmos: np.ndarray    # (G,)
+
+
+def _fit_inputs(ds, *, noisy: bool, cuts: Cuts, kind: str, weighted: bool = True, weights: str = "paper",
+                erms_shear: str = "removed", arrays=None, mask_extra=None) -> _FitInputs:
+    """Selection, weights and e_rms (self-consistent) of one fit.
+
+    ``arrays``: :func:`_calibration_arrays` of ``ds`` if already read (its mask
+    is the selection).  ``mask_extra`` (G, S, N) bool further restricts the
+    selection (PSF leakage: galaxies without a PSF distortion).  Weights:
+    :data:`WEIGHT_CHOICES`; with ``weighted=False`` all weights are equal (the
+    noise is still subtracted from a noisy e_rms).
+    """
+    e1, e2, sig, w_cosmos, mask, g = arrays if arrays is not None else _calibration_arrays(ds, noisy, cuts, kind)
+    if mask_extra is not None:
+        mask = mask & mask_extra
+    r1, r2 = unsheared_estimates(e1, e2, g, kind) if erms_shear == "removed" else (e1, e2)
+    sig_sub = None
+    if noisy:  # E:erms-noisy: 2 sigma^2 of the estimates e_rms is measured on
+        sig_sub = sig * unsheared_noise_factor(e1, e2, g, kind) if erms_shear == "removed" else sig
+        sig_sub = np.where(np.isfinite(sig_sub), sig_sub, sig)
+    if not weighted:
+        w_cosmos = np.ones_like(w_cosmos)
+    if noisy or weights == "paper" or not weighted:
+        # E:weightfunc; the noiseless fit's sigma_e is 0 (its shapes have no measurement error)
+        sig_w = sig if (noisy and weighted) else np.zeros_like(sig)
+        w, e_rms = _weights_and_erms(r1, r2, sig_w, w_cosmos, mask, sig_sub, kind=kind)
+        w_e_rms = e_rms
+    else:  # the noisy fit's weights, averaged over its realisations
+        if "e1_corr_noisy" not in ds.variables or ds.sizes.get("realization", 0) == 0:
+            raise DataError("--weights noisy needs the noisy measurements, and this Dataset has none")
+        noisy_cuts = cuts if cuts.sigma_gamma_max is not None else dataclasses.replace(
+            cuts, sigma_gamma_max=Cuts.noisy().sigma_gamma_max)
+        n = _fit_inputs(ds, noisy=True, cuts=noisy_cuts, kind=kind, weighted=True, erms_shear=erms_shear)
+        w = n.weights.mean(axis=2, keepdims=True)
+        w_e_rms = n.e_rms
+        e_rms = _rms(r1, r2, w, mask, None, kind)
+    return _FitInputs(e1, e2, r1, r2, sig_sub, w, e_rms, w_e_rms, mask, g, kind, w_cosmos)
+
+
+def _rms(e1, e2, weights, mask, sig_sub, kind):
+    e_rms = rms_distortion(e1, e2, weights, mask, sig_sub)
+    if not np.isfinite(e_rms):
+        what = "g_rms^2" if kind == "shear" else "e_rms^2"
+        raise DataError(f"the noise-subtracted {what} is negative: the shape errors sigma_e "
+                        "exceed the scatter of the measured shapes")
+    return e_rms
 
 
 def _psf_distortions(ds, mask):
@@ -465,21 +625,26 @@ def _leakage_fit(A, Y, X, XX, XY, scale):
     """
     scale = np.asarray(scale, float)[..., None]
     Ac = A[..., None]
-    sxx = np.sum(XX - X ** 2 / Ac, axis=-2)
-    sxy = np.sum(XY - X * Y / Ac, axis=-2) / scale
     with np.errstate(all="ignore"):
+        sxx = np.sum(XX - X ** 2 / Ac, axis=-2)
+        sxy = np.sum(XY - X * Y / Ac, axis=-2) / scale
         return sxy / sxx, X / Ac
 
 
-def _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy, n_iter=20, tol=1e-12):
-    """Fixed point of ``w(e_rms)`` and ``e_rms(w)``; returns (weights (G,S,N), e_rms)."""
+def _weights_and_erms(e1, e2, sig, w_cosmos, mask, sig_sub=None, n_iter=20, tol=1e-12, kind="distortion"):
+    """Fixed point of ``w(e_rms)`` (``E:weightfunc`` with ``sig``) and ``e_rms(w)``.
+
+    ``sig_sub`` (or ``True``: ``sig``) is the noise subtracted in ``E:erms-noisy``;
+    None or False: ``E:erms-nonoise``.  Returns (weights (G,S,N), e_rms).
+    """
+    if sig_sub is True:
+        sig_sub = sig
+    elif sig_sub is False:
+        sig_sub = None
     e_rms = 0.3
     for _ in range(n_iter):
         w = pair_weights(w_cosmos, sig, e_rms)
-        new = rms_distortion(e1, e2, w, mask, sig if noisy else None)
-        if not np.isfinite(new):
-            raise DataError("the noise-subtracted e_rms^2 is negative: the shape errors sigma_e "
-                            "exceed the scatter of the measured shapes")
+        new = _rms(e1, e2, w, mask, sig_sub, kind)
         if abs(new - e_rms) < tol:
             e_rms = new
             break
@@ -497,17 +662,297 @@ def _pair_factor(kind: str, e_rms):
     return responsivity(e_rms)
 
 
+# ---------------------------------------------------------------------------
+# the estimator on per-galaxy sums (point estimate and bootstrap alike)
+# ---------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class _Sums:
+    """Per-galaxy partial sums of one estimator: everything it needs, summed over shear sets' images.
+
+    ``num_g (G, S, 2)``, ``den_g (G, S)``: the pair estimator (:func:`_pair_terms`);
+    ``num_e, den_e (G,)``: e_rms^2 (:func:`_erms_terms`); ``leak``: the leakage
+    fit's (X, XX, XY), each (G, S, 2), or None.
+    """
+
+    num_g: np.ndarray
+    den_g: np.ndarray
+    num_e: np.ndarray
+    den_e: np.ndarray
+    leak: tuple | None = None
+
+    def take(self, idx) -> "_Sums":
+        return _Sums(self.num_g[idx], self.den_g[idx], self.num_e[idx], self.den_e[idx],
+                     None if self.leak is None else tuple(t[idx] for t in self.leak))
+
+
+def _sums(inp: _FitInputs, mask=None, e=None, r=None, x=None) -> _Sums:
+    """The per-galaxy sums of ``inp`` (optionally with another mask, estimates ``e = (e1, e2)``,
+    e_rms estimates ``r``), with the leakage terms of the shifted PSF distortions ``x`` (G, 2)."""
+    mask = inp.mask if mask is None else mask
+    e1, e2 = (inp.e1, inp.e2) if e is None else e
+    r1, r2 = (inp.r1, inp.r2) if r is None else r
+    sig_sub = inp.sig_sub if e is None else None
+    num_g, den_g = _pair_terms(e1, e2, inp.weights, mask)
+    num_e, den_e = _erms_terms(r1, r2, inp.weights, mask, sig_sub)
+    leak = None if x is None else _leakage_terms(num_g, den_g, x)
+    return _Sums(num_g, den_g, num_e, den_e, leak)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Model:
+    """What turns sums into m, c: the estimate's kind, shears, rotations, the fit's terms."""
+
+    kind: str
+    g: np.ndarray               # (S, 2)
+    n_rotations: int
+    quadratic: bool = False
+    varies: np.ndarray | None = None   # (2,) bool: leakage components fitted (None: no leakage)
+    x0: np.ndarray | None = None       # (2,) shift of the PSF distortions
+
+
+def _evaluate(sums: _Sums, counts, model: _Model, s=None) -> dict:
+    """The estimator for each row of galaxy multiplicities ``counts`` (B, G).
+
+    Parameters
+    ----------
+    sums : _Sums
+    counts : ndarray (B, G)
+        Galaxy multiplicities (ones: the point estimate; multinomial: bootstrap
+        resamples; zeros outside a bin: that bin).
+    model : _Model
+    s : ndarray (B,), optional
+        Pair factor (responsivity) to use instead of the one from the sums' e_rms.
+
+    Returns
+    -------
+    dict of arrays over B
+        ``e_rms2 (B,)``, ``s (B,)``, ``gamma_hat (B, S, 2)``, ``coef (B, 2, P)``
+        (m, c[, q] per component), ``alpha (B, 2)`` (NaN where not fitted),
+        ``valid (B,)``: the resample constrains the fit (every shear set has
+        weight, a non-negative e_rms^2 for distortions, finite coefficients).
+    """
+    counts = np.asarray(counts, float)
+    with np.errstate(all="ignore"):
+        e2ms = 0.5 * (counts @ sums.num_e) / (counts @ sums.den_e)
+        if s is None:
+            s = _pair_factor(model.kind, np.sqrt(np.clip(e2ms, 0.0, None)))
+        s = np.asarray(s, float)
+        num = np.einsum("bg,gsc->bsc", counts, sums.num_g)
+        den = counts @ sums.den_g
+        scale = 2.0 * model.n_rotations
+        gh = num / (scale * s[:, None, None] * den[:, :, None])
+        alpha = np.full((len(counts), 2), np.nan)
+        inter = gh
+        spread_ok = True
+        if model.varies is not None:
+            lt = [np.einsum("bg,gsc->bsc", counts, t) for t in sums.leak]
+            a_b, xbar = _leakage_fit(den, num, *lt, scale * s)
+            a_b = np.where(model.varies, a_b, 0.0)
+            # a resample whose PSF distortions do not vary within the shear sets (one galaxy drawn
+            # again and again) leaves alpha to rounding errors: it does not constrain the fit
+            sxx = np.sum(lt[1] - lt[0] ** 2 / den[..., None], axis=1)
+            spread_ok = (sxx > 1e-9 * np.sum(lt[1], axis=1))[:, model.varies].all(axis=1)
+            inter = gh - a_b[:, None, :] * (xbar + model.x0)
+            alpha = np.where(model.varies, a_b, np.nan)
+        coef = np.stack([linear_fit(model.g[:, a], inter[..., a], quadratic=model.quadratic) for a in (0, 1)], 1)
+    valid = np.isfinite(coef).all(axis=(1, 2)) & (den > 0).all(axis=1) & np.isfinite(s)
+    if model.kind == "distortion":
+        valid &= e2ms >= 0
+    if model.varies is not None:
+        valid &= np.isfinite(alpha[:, model.varies]).all(axis=1) & spread_ok
+    return {"e_rms2": e2ms, "s": s, "gamma_hat": gh, "coef": coef, "alpha": alpha, "valid": valid}
+
+
+def _bootstrap(evaluate, n_gal: int, n_bootstrap: int, seed: int) -> dict:
+    """Resample the galaxies with replacement ``n_bootstrap`` times and collect ``evaluate(counts)``.
+
+    ``evaluate`` maps counts (B, G) to ``{name: (values (B, ...), valid (B,))}``;
+    the same resamples serve every name (paired bootstrap).  Returns
+    ``{name: (values (n_bootstrap, ...), valid (n_bootstrap,))}``.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 5]))
+    out: dict = {}
+    block = max(1, int(2_000_000 // max(1, n_gal)))
+    for start in range(0, n_bootstrap, block):
+        nb = min(block, n_bootstrap - start)
+        counts = rng.multinomial(n_gal, np.full(n_gal, 1.0 / n_gal), size=nb).astype(float)
+        for name, (values, valid) in evaluate(counts).items():
+            out.setdefault(name, ([], []))
+            out[name][0].append(values)
+            out[name][1].append(valid)
+    return {k: (np.concatenate(v), np.concatenate(ok)) for k, (v, ok) in out.items()}
+
+
+def _spread(values, valid):
+    """Standard deviation (ddof 1) over the valid resamples, NaN with fewer than 2."""
+    v = np.asarray(values)[np.asarray(valid, bool)]
+    if len(v) < 2:
+        return np.full(np.shape(values)[1:], np.nan)
+    with np.errstate(all="ignore"):
+        return v.std(axis=0, ddof=1)
+
+
+# ---------------------------------------------------------------------------
+# the bias budget: noise bias, its responsivity part; selection bias; bins
+# ---------------------------------------------------------------------------
+
+def _noiseless_counterpart(ds, inp: _FitInputs, erms_shear: str):
+    """The noiseless estimates of a noisy fit's images and where both exist.
+
+    Returns
+    -------
+    e : (e1, e2) (G, S, R, N), the noiseless estimates repeated over realisations
+    r : (e1, e2) for e_rms (applied shear removed or kept as ``erms_shear``)
+    mask : (G, S, N) bool: the noisy selection where the noiseless pair is measured without a flag
+    """
+    clean = Cuts(r2_min=None, sigma_gamma_max=None, e_tot_max=None, edge_ratio_max=None,
+                 measurement_flags=True, galaxy_flags=False, all_shears=False)
+    e1, e2, _, _, ok, g = _calibration_arrays(ds, False, clean, inp.kind)
+    N = inp.e1.shape[3]
+    e1, e2 = np.repeat(e1, N, axis=3), np.repeat(e2, N, axis=3)
+    r = unsheared_estimates(e1, e2, g, inp.kind) if erms_shear == "removed" else (e1, e2)
+    return (e1, e2), r, inp.mask & ok
+
+
+def sigma_e_scatter_ratio(e1, e2, sigma_e, mask):
+    """Empirical scatter of the estimates over noise realisations against their sigma_e.
+
+    ``sqrt(mean_i (var_n(e1_i) + var_n(e2_i)) / (2 median_n(sigma_e_i)^2))`` over
+    the images ``i`` (galaxy, shear set, rotation) selected in every
+    realisation ``n`` (``var_n`` with ddof 1): 1 where sigma_e is right, ~1.3 for
+    HSM's formula on real galaxies (paper Fig. 8).
+
+    Parameters
+    ----------
+    e1, e2, sigma_e : ndarray (G, S, R, N), N >= 2
+    mask : ndarray of bool (G, S, N)
+
+    Returns
+    -------
+    (ratio, n_images) : (float, int); ratio NaN when no image qualifies.
+    """
+    sel = np.asarray(mask, bool).all(axis=2)                   # (G, S)
+    with np.errstate(all="ignore"):
+        var = 0.5 * (np.var(e1, axis=3, ddof=1) + np.var(e2, axis=3, ddof=1))   # (G, S, R)
+        med = np.median(sigma_e, axis=3)
+        ratio = var / med ** 2
+    use = sel[:, :, None] & np.isfinite(ratio) & (med > 0)
+    n = int(use.sum())
+    return (float(np.sqrt(ratio[use].mean())) if n else float("nan")), n
+
+
+def parse_bins(spec):
+    """``"snr:5"`` (5 bins of equal galaxy numbers) or ``"mag:20,22,24"`` (edges) -> (variable, bins).
+
+    Raises
+    ------
+    InputError
+        Unknown variable, fewer than 1 bin, non-increasing edges.
+    """
+    if isinstance(spec, (tuple, list)):
+        variable, bins = spec
+    else:
+        variable, _, bins = str(spec).partition(":")
+    variable = str(variable).strip().lower()
+    if variable not in BIN_VARIABLES:
+        raise InputError(f"--by {spec!r}: bin variable must be one of {', '.join(BIN_VARIABLES)} "
+                         "(e.g. snr:5, r2:4, mag:20,22,24)")
+    if isinstance(bins, str):
+        try:
+            values = [float(v) for v in bins.split(",")] if bins.strip() else [5]
+        except ValueError:
+            raise InputError(f"--by {spec!r}: after the ':' give a number of bins or comma-separated edges") \
+                from None
+        bins = int(values[0]) if len(values) == 1 and float(values[0]).is_integer() else values
+    if np.ndim(bins) == 0:
+        if int(bins) < 1:
+            raise InputError(f"--by {spec!r}: need at least one bin")
+        return variable, int(bins)
+    edges = np.asarray(bins, float)
+    if len(edges) < 2 or not np.all(np.diff(edges) > 0) or not np.isfinite(edges).all():
+        raise InputError(f"--by {spec!r}: bin edges must be at least two increasing finite numbers")
+    return variable, edges
+
+
+def galaxy_bin_values(ds, variable: str, *, noisy: bool, mask) -> np.ndarray:
+    """Per-galaxy value (G,) of a :data:`BIN_VARIABLES` quantity over the fit's selected images.
+
+    ``snr``: median S/N (``snr`` or ``snr_noisy``) of the galaxy's selected
+    images; ``r2``: their mean ``R2``; ``mag``: the catalogue magnitude.
+    NaN for galaxies without selected images.
+    """
+    sel = np.asarray(mask, bool)                               # (G, S, N)
+    if variable == "mag":
+        if "mag" not in ds.variables:
+            raise DataError("--by mag needs the per-galaxy 'mag' variable, which this Dataset lacks")
+        return np.where(sel.any(axis=(1, 2)), np.asarray(ds["mag"].values, float), np.nan)
+    name = {"snr": "snr", "r2": "R2"}[variable] + ("_noisy" if noisy else "")
+    if name not in ds.variables:
+        raise DataError(f"--by {variable} needs the variable {name!r}, which this Dataset lacks")
+    v = _as_gsrn(_loaded(ds, [name])[name], noisy).astype(float)            # (G, S, R, N)
+    v = np.where(sel[:, :, None, :] & np.isfinite(v), v, np.nan)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)       # galaxies without images: NaN
+        flat = v.reshape(v.shape[0], -1)
+        out = np.nanmedian(flat, axis=1) if variable == "snr" else np.nanmean(flat, axis=1)
+    return out
+
+
+def _bin_edges(values, bins) -> np.ndarray:
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        raise DataError("no selected galaxy has a finite value of the bin variable")
+    if np.ndim(bins) == 0:  # equal numbers of galaxies per bin
+        edges = np.quantile(finite, np.linspace(0.0, 1.0, int(bins) + 1))
+        edges[-1] = np.nextafter(edges[-1], np.inf)
+        return edges
+    return np.asarray(bins, float)
+
+
+# ---------------------------------------------------------------------------
+# the fit with bootstrap errors
+# ---------------------------------------------------------------------------
+
 def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_bootstrap: int = 500,
-                   seed: int = 0, quadratic: bool = False, weighted: bool = True, kind: str | None = None):
-    """Multiplicative and additive shear bias of the run (``E:calibbias``).
+                   seed: int = 0, quadratic: bool = False, weighted: bool = True, kind: str | None = None,
+                   weights: str = "paper", erms_shear: str = "removed", by=None):
+    """Multiplicative and additive shear bias of the run (``E:calibbias``), with the bias budget.
 
     Selects galaxies (``cuts``), computes weights and e_rms self-consistently
-    (``E:weightfunc``, ``E:erms-nonoise`` / ``E:erms-noisy``), estimates the
-    ensemble shear of every shear set from the original + rotated pairs
-    (``E:shearest``; noisy runs use every realisation as an independent pair)
-    and fits ``gamma_hat - gamma = m gamma + c`` per component.  Errors are the
-    standard deviations over ``n_bootstrap`` resamplings of the galaxies (with
-    replacement; the responsivity is recomputed in each, the weights are kept).
+    (``E:weightfunc`` with sigma_e = 0 for the noiseless fit, ``E:erms-nonoise``
+    / ``E:erms-noisy``), estimates the ensemble shear of every shear set from
+    the original + rotated pairs (``E:shearest``; noisy runs use every
+    realisation as an independent pair) and fits ``gamma_hat - gamma = m gamma
+    + c`` per component.  Errors are the standard deviations over
+    ``n_bootstrap`` resamplings of the galaxies (with replacement; the
+    responsivity is recomputed in each, the weights are kept); resamples that
+    cannot constrain the fit (a shear set without weight, a negative noisy
+    e_rms^2, ...) are dropped and counted (``n_bootstrap_dropped``).
+
+    Estimates: distortions (REGAUSS, BJ, LINEAR) go through the responsivity
+    ``S_sh = 1 - e_rms^2``: ``gamma_hat = sum w (e_orig + e_rot) / (4 S_sh sum
+    w)``; shear estimates (KSB) are averaged directly, ``g_hat = sum w (g_orig +
+    g_rot) / (2 sum w)`` (``responsivity`` 1), and their ``g_rms^2 = 1/2 sum w
+    (g1^2 + g2^2 [- 2 sigma_g^2]) / sum w`` enters the weights only (reported as
+    ``e_rms``).  ``sigma_e`` is the per-component error of the estimate; the
+    sigma_gamma cut is ``sigma_e / 2`` for distortions, ``sigma_e`` for shears.
+
+    A noisy fit also reports the paper's bias budget (section 9.3): the noise
+    bias ``dm<a>_noise`` = noisy m minus the noiseless m of the same selected
+    images with the same weights (paired bootstrap: the same resampled
+    galaxies in both), and its responsivity part ``m<a>_responsivity`` = noisy
+    m minus the noisy m through the noiseless e_rms's responsivity (the noisy
+    e_rms against the noiseless e_rms of those galaxies); ``m<a>_rest`` =
+    ``dm<a>_noise - m<a>_responsivity`` (insufficient dilution correction and
+    noise rectification).  With ``realization`` >= 2, ``sigma_e_scatter_ratio``
+    (:func:`sigma_e_scatter_ratio`).
+
+    Selection: ``cuts.all_shears`` (default) keeps a galaxy only if it passes in
+    every shear set, so the selection cannot depend on the applied shear; with
+    ``all_shears=False`` (each shear set selects its own galaxies, the paper's
+    way) the difference ``m<a>_selection`` = this m minus the every-shear m (same
+    resamples) is the selection bias.
 
     PSF leakage: when the Dataset has per-galaxy target-PSF distortions
     ``psf_e1, psf_e2`` (dim galaxy) that vary over the selected galaxies, the
@@ -520,9 +965,10 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     in ``gamma`` as without leakage, so ``c`` is the additive bias at zero PSF
     ellipticity.  Galaxies without a finite PSF distortion are then left out.
     Where a component does not vary (range <= :data:`PSF_E_CONSTANT`), or the
-    variables are absent, its ``alpha`` is NaN and ``m, c`` are exactly the
-    plain fit's.  ``alpha`` multiplies the PSF *distortion* (adaptive moments,
-    ``(Mxx - Myy, 2 Mxy) / (Mxx + Myy)``) and is dimensionless.
+    variables are absent, its ``alpha`` is NaN (the attribute ``alpha_reason``
+    says why) and ``m, c`` are exactly the plain fit's.  ``alpha`` multiplies
+    the PSF *distortion* (adaptive moments, ``(Mxx - Myy, 2 Mxy) / (Mxx +
+    Myy)``) and is dimensionless.
 
     Parameters
     ----------
@@ -542,108 +988,183 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
         Use the weights of ``E:weightfunc`` (``False``: all weights 1).
     kind : {"distortion", "shear"}, optional
         What ``e1_corr, e2_corr`` estimate (default: the Dataset's attribute
-        ``estimate_kind``, else distortion): distortions (REGAUSS, BJ, LINEAR) go
-        through the responsivity ``S_sh`` as in the paper; shear estimates (KSB)
-        are averaged directly (``responsivity`` is then reported as 1).
+        ``estimate_kind``, else distortion).
+    weights : {"paper", "noisy"}
+        Weights of a noiseless fit (:data:`WEIGHT_CHOICES`); ignored by a noisy fit.
+    erms_shear : {"removed", "kept"}
+        Whether e_rms is measured with the applied shear taken out
+        (:func:`unsheared_estimates`; default) or on the sheared estimates
+        (:data:`ERMS_SHEAR_CHOICES`).
+    by : str or (variable, bins), optional
+        Also fit m, c per bin of a galaxy quantity (:func:`parse_bins`,
+        :func:`galaxy_bin_values`): ``"snr:5"``, ``"r2:4"``, ``"mag:20,22,24"``.
+        The bins use the whole fit's weights and responsivity (per resample),
+        no leakage term, and the same bootstrap resamples.
 
     Returns
     -------
     xarray.Dataset
         Scalars ``m1, m2, c1, c2, m1_err, m2_err, c1_err, c2_err`` (and ``q1, q2,
         q1_err, q2_err``), ``alpha1, alpha2, alpha1_err, alpha2_err`` (NaN without
-        varying PSF distortions), ``n_galaxies``, ``e_rms``, ``responsivity``; per
+        varying PSF distortions), ``n_galaxies``, ``e_rms``, ``responsivity``,
+        ``n_bootstrap_used``, ``n_bootstrap_dropped``; noisy: ``dm1_noise, dm2_noise,
+        m1_responsivity, m2_responsivity, m1_rest, m2_rest`` with ``_err``,
+        ``e_rms_noiseless``, ``responsivity_noiseless``, ``n_galaxies_noise_bias``,
+        ``sigma_e_scatter_ratio``; per-shear selection: ``m1_selection,
+        m2_selection`` with ``_err`` and ``n_galaxies_every_shear``; with ``by``:
+        ``bin_lo, bin_hi, bin_n_galaxies, bin_m1, ...`` over dim ``bin``; per
         shear set ``gamma_hat (shear, component)`` (the ensemble estimate, not
-        corrected for leakage), ``gamma_hat_err``, ``gamma (shear, component)`` and,
-        with leakage, ``psf_e_mean (shear, component)``; attrs ``cuts`` (JSON),
-        ``noisy``, ``n_bootstrap``, ``seed``.
+        corrected for leakage), ``gamma_hat_err``, ``gamma (shear, component)``
+        and, with leakage, ``psf_e_mean (shear, component)``; attrs ``cuts``
+        (JSON), ``noisy``, ``n_bootstrap``, ``seed``, ``weights``, ``erms_shear``,
+        ``selection``, ``alpha_reason``, ``noise_bias_reason``,
+        ``scatter_reason``, ``by``.
         :func:`shear_bias_dict` turns it into the JSON dict of ``shera-dask fit --json``.
     """
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # no numpy warning reaches the user
+        return _fit_shear_bias(ds, noisy=noisy, cuts=cuts, n_bootstrap=n_bootstrap, seed=seed,
+                               quadratic=quadratic, weighted=weighted, kind=kind, weights=weights,
+                               erms_shear=erms_shear, by=by)
+
+
+def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, kind, weights, erms_shear, by):
     import xarray as xr
 
     if n_bootstrap < 2:
         raise InputError(f"n_bootstrap must be at least 2, got {n_bootstrap}")
+    if weights not in WEIGHT_CHOICES:
+        raise InputError(f"weights must be one of {', '.join(WEIGHT_CHOICES)}, got {weights!r}")
+    if erms_shear not in ERMS_SHEAR_CHOICES:
+        raise InputError(f"erms_shear must be one of {', '.join(ERMS_SHEAR_CHOICES)}, got {erms_shear!r}")
     if noisy and ds.sizes.get("realization", 0) == 0:
         raise DataError("noisy calibration asked for but the Dataset has no 'realization' dimension")
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
-    if kind is None:
-        kind = ds.attrs.get("estimate_kind", "distortion")
-    _pair_factor(kind, 0.0)  # checks the kind before any work
-    e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, noisy, cuts)
+    kind = estimate_kind(ds, kind)
+    by = parse_bins(by) if by is not None else None
+    arrays = _calibration_arrays(ds, noisy, cuts, kind)
+    mask = arrays[4]
     leak = _psf_distortions(ds, mask)
+    extra = None
+    alpha_reason = ""
     if leak is not None:
         psf_e, varies = leak
-        mask = mask & np.isfinite(psf_e[:, varies]).all(axis=1)[:, None, None]
-        # only varying components are regressed on (zero keeps the others out of the fit)
-        x0 = np.array([np.mean(psf_e[mask.any(axis=(1, 2)), a]) if varies[a] else 0.0 for a in (0, 1)])
-        x = np.where(varies, np.nan_to_num(psf_e - x0), 0.0)   # shifted for the sums' precision
-    if not weighted:
-        w_cosmos = np.ones_like(w_cosmos)
-        sig = np.zeros_like(sig)
-    used = mask.any(axis=(1, 2))
+        extra = np.broadcast_to(np.isfinite(psf_e[:, varies]).all(axis=1)[:, None, None], mask.shape)
+        if not varies.all():
+            alpha_reason = (f"alpha{int(np.flatnonzero(~varies)[0]) + 1}: the target-PSF distortion component "
+                            "does not vary over the selected galaxies")
+    elif all(v in ds.variables and ds[v].dims == ("galaxy",) for v in PSF_E_VARS):
+        alpha_reason = "the target-PSF ellipticity does not vary over the selected galaxies"
+    else:
+        alpha_reason = "the galaxies share one target PSF (no per-galaxy psf_e1, psf_e2): no PSF leakage to fit"
+    used = (mask & extra if extra is not None else mask).any(axis=(1, 2))
     n_gal = int(used.sum())
     if n_gal < 2:
-        raise DataError(f"only {n_gal} galaxies pass the selection ({describe_cuts(cuts)}); cannot fit shear bias")
-    weights, e_rms = _weights_and_erms(e1, e2, sig, w_cosmos, mask, noisy and weighted)
-    s_sh = float(_pair_factor(kind, e_rms))
-    gamma_hat = ensemble_shear(e1, e2, weights, mask, s_sh)               # (S, 2)
-    num_g, den_g = _pair_terms(e1, e2, weights, mask)
-    scale = 2.0 * e1.shape[2]
+        raise DataError(f"only {n_gal} galaxies pass the selection ({describe_cuts(cuts, kind)}); "
+                        "cannot fit shear bias")
+    inp = _fit_inputs(ds, noisy=noisy, cuts=cuts, kind=kind, weighted=weighted, weights=weights,
+                      erms_shear=erms_shear, arrays=arrays, mask_extra=extra)
+    x = None
+    model = _Model(kind, inp.g, inp.e1.shape[2], quadratic)
     if leak is not None:
-        lt = _leakage_terms(num_g, den_g, x)
-        alpha, xbar = _leakage_fit(den_g.sum(0), num_g.sum(0), *(t.sum(0) for t in lt), scale * s_sh)
-        alpha = np.where(varies, alpha, 0.0)
-        intercepts = gamma_hat - alpha * (xbar + x0)
-    else:
-        intercepts = gamma_hat
-    coef = np.stack([linear_fit(g[:, a], intercepts[:, a], quadratic=quadratic) for a in (0, 1)])
-
-    # bootstrap over galaxies, on per-galaxy partial sums
-    num_e, den_e = _erms_terms(e1, e2, weights, mask, sig if (noisy and weighted) else None)
+        # only varying components are regressed on (zero keeps the others out of the fit)
+        x0 = np.array([np.mean(psf_e[used, a]) if varies[a] else 0.0 for a in (0, 1)])
+        x = np.where(varies, np.nan_to_num(psf_e - x0), 0.0)   # shifted for the sums' precision
+        model = dataclasses.replace(model, varies=varies, x0=x0)
     idx = np.flatnonzero(used)
-    num_e, den_e, num_g, den_g = num_e[idx], den_e[idx], num_g[idx], den_g[idx]
-    if leak is not None:
-        lt = tuple(t[idx] for t in lt)
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 5]))
-    boot_coef, boot_gh, boot_alpha = [], [], []
-    block = max(1, int(2_000_000 // max(1, n_gal)))
-    for start in range(0, n_bootstrap, block):
-        nb = min(block, n_bootstrap - start)
-        counts = rng.multinomial(n_gal, np.full(n_gal, 1.0 / n_gal), size=nb).astype(float)
-        s_b = _pair_factor(kind, np.sqrt(np.clip(0.5 * (counts @ num_e) / (counts @ den_e), 0, None)))
-        num_b, den_b = np.einsum("bg,gsc->bsc", counts, num_g), counts @ den_g
-        gh = num_b / (scale * s_b[:, None, None] * den_b[:, :, None])
-        boot_gh.append(gh)
-        if leak is not None:
-            a_b, xbar_b = _leakage_fit(den_b, num_b, *(np.einsum("bg,gsc->bsc", counts, t) for t in lt),
-                                       scale * s_b)
-            a_b = np.where(varies, a_b, 0.0)
-            boot_alpha.append(a_b)
-            gh = gh - a_b[:, None, :] * (xbar_b + x0)
-        boot_coef.append(np.stack([linear_fit(g[:, a], gh[..., a], quadratic=quadratic)
-                                   for a in (0, 1)], 1))
-    boot_coef = np.concatenate(boot_coef)                                   # (B, 2, P)
-    boot_gh = np.concatenate(boot_gh)                                       # (B, S, 2)
-    err = boot_coef.std(axis=0, ddof=1)
-    if leak is not None:
-        alpha_err = np.where(varies, np.concatenate(boot_alpha).std(axis=0, ddof=1), np.nan)
-        alpha = np.where(varies, alpha, np.nan)
-    else:
-        alpha = alpha_err = np.full(2, np.nan)
+    main = _sums(inp, x=x).take(idx)
+    ones = np.ones((1, n_gal))
+    point = _evaluate(main, ones, model)
+    if not point["valid"][0]:
+        empty = np.flatnonzero(~(point["gamma_hat"][0] == point["gamma_hat"][0]).all(axis=1))
+        raise DataError("the selected galaxies do not constrain the fit"
+                        + (f" (shear set(s) {empty.tolist()} have no selected galaxy)" if empty.size else ""))
+    plain = dataclasses.replace(model, varies=None, x0=None)
+
+    # the bias budget and the extra fits: sums over the same galaxies, so one bootstrap serves all
+    parts: dict = {}
+    reasons = {"noise_bias_reason": "", "scatter_reason": ""}
+    if noisy:
+        try:
+            e0, r0, mask_b = _noiseless_counterpart(ds, inp, erms_shear)
+        except DataError as exc:
+            reasons["noise_bias_reason"] = f"no noiseless counterpart: {exc}"
+        else:
+            parts["noisy_b"] = _sums(inp, mask=mask_b, x=x).take(idx)
+            parts["clean_b"] = _sums(inp, mask=mask_b, e=e0, r=r0, x=x).take(idx)
+            n_budget = int(mask_b.any(axis=(1, 2)).sum())
+        if inp.e1.shape[3] >= 2:
+            ratio, n_ratio = sigma_e_scatter_ratio(inp.e1, inp.e2, arrays[2], inp.mask)
+        else:
+            ratio, n_ratio = float("nan"), 0
+            reasons["scatter_reason"] = "needs at least 2 noise realisations"
+    every = None
+    if not cuts.all_shears:
+        # the every-shear selection is the per-shear one passed in all shear sets
+        every_mask = np.broadcast_to(mask.all(axis=1, keepdims=True), mask.shape)
+        every = _fit_inputs(ds, noisy=noisy, cuts=dataclasses.replace(cuts, all_shears=True), kind=kind,
+                            weighted=weighted, weights=weights, erms_shear=erms_shear,
+                            arrays=(*arrays[:4], every_mask, arrays[5]), mask_extra=extra) \
+            if (every_mask & (extra if extra is not None else True)).any() else None
+        if every is not None:
+            parts["every"] = _sums(every, x=x).take(idx)
+    in_bins = None
+    if by is not None:
+        values = galaxy_bin_values(ds, by[0], noisy=noisy, mask=inp.mask)[idx]
+        edges = _bin_edges(values, by[1])
+        which = np.digitize(values, edges) - 1
+        in_bins = [(which == b).astype(float) for b in range(len(edges) - 1)]
+
+    def evaluate(counts):
+        res = _evaluate(main, counts, model)
+        out = {"coef": (res["coef"], res["valid"]), "gamma_hat": (res["gamma_hat"], res["valid"]),
+               "alpha": (res["alpha"], res["valid"])}
+        if "noisy_b" in parts:
+            n_, c_ = _evaluate(parts["noisy_b"], counts, model), _evaluate(parts["clean_b"], counts, model)
+            n_s0 = _evaluate(parts["noisy_b"], counts, model, s=c_["s"])
+            ok = n_["valid"] & c_["valid"] & n_s0["valid"]
+            dm = n_["coef"][:, :, 0] - c_["coef"][:, :, 0]
+            resp = n_["coef"][:, :, 0] - n_s0["coef"][:, :, 0]
+            out["budget"] = (np.stack([dm, resp, dm - resp, c_["coef"][:, :, 0]], 1), ok)
+            out["budget_erms"] = (np.stack([np.sqrt(c_["e_rms2"]), c_["s"]], 1), ok)
+        if "every" in parts:
+            ev = _evaluate(parts["every"], counts, model)
+            out["selection"] = (res["coef"][:, :, 0] - ev["coef"][:, :, 0], res["valid"] & ev["valid"])
+        for b, inb in enumerate(in_bins or ()):
+            rb = _evaluate(main, counts * inb, plain, s=res["s"])
+            out[f"bin{b}"] = (rb["coef"], rb["valid"] & res["valid"])
+        return out
+
+    pt = {k: (v[0][0], v[1][0]) for k, v in evaluate(ones).items()}
+    boot = _bootstrap(evaluate, n_gal, n_bootstrap, seed)
+    coef_valid = boot["coef"][1]
+    n_used = int(coef_valid.sum())
+    coef, err = pt["coef"][0], _spread(*boot["coef"])                        # (2, P)
+    gamma_hat = point["gamma_hat"][0]
+    s_sh = float(point["s"][0])
+    e_rms = float(np.sqrt(point["e_rms2"][0]))
+    alpha = pt["alpha"][0]
+    alpha_err = np.where(np.isfinite(alpha), _spread(*boot["alpha"]), np.nan)
 
     out = xr.Dataset(
         {
             "gamma_hat": (("shear", "component"), gamma_hat),
-            "gamma_hat_err": (("shear", "component"), boot_gh.std(axis=0, ddof=1)),
-            "gamma": (("shear", "component"), g),
+            "gamma_hat_err": (("shear", "component"), _spread(*boot["gamma_hat"])),
+            "gamma": (("shear", "component"), inp.g),
             "n_galaxies": ((), n_gal),
             "e_rms": ((), e_rms),
             "responsivity": ((), s_sh if kind == "distortion" else 1.0),
+            "weights_e_rms": ((), float(inp.weights_e_rms)),
+            "n_bootstrap_used": ((), n_used),
+            "n_bootstrap_dropped": ((), int(n_bootstrap - n_used)),
         },
         coords={"shear": np.asarray(ds["shear"].values), "component": [1, 2]},
         attrs={"cuts": json.dumps(cuts.to_dict()), "noisy": int(noisy),
                "n_bootstrap": int(n_bootstrap), "seed": int(seed), "weighted": int(weighted),
-               "estimate_kind": kind,
-               "estimator": "E:shearest pairs; fit gamma_hat - gamma = m gamma + c (E:calibbias)"},
+               "estimate_kind": kind, "weights": weights if weighted else "unweighted",
+               "erms_shear": erms_shear, "selection": "every-shear" if cuts.all_shears else "per-shear",
+               "alpha_reason": alpha_reason if not np.isfinite(alpha).all() else "",
+               "estimator": "E:shearest pairs; fit gamma_hat - gamma = m gamma + c (E:calibbias)", **reasons},
     )
     for p, name in enumerate(("m", "c", "q")[: coef.shape[1]]):
         for a in (0, 1):
@@ -653,17 +1174,96 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
         out[f"alpha{a + 1}"] = ((), float(alpha[a]))
         out[f"alpha{a + 1}_err"] = ((), float(alpha_err[a]))
     if leak is not None:
-        out["psf_e_mean"] = (("shear", "component"), np.where(varies, xbar + x0, np.nan))
+        xbar = main.leak[0].sum(0) / main.den_g.sum(0)[:, None]
+        out["psf_e_mean"] = (("shear", "component"), np.where(varies, xbar + model.x0, np.nan))
         out.attrs["estimator"] += ("; with per-galaxy PSFs: joint weighted fit of per-galaxy pair "
                                    "estimates = shear-set intercept + alpha e_PSF")
+    if "budget" in pt:
+        vals, errs = pt["budget"][0], _spread(*boot["budget"])              # (4, 2)
+        for i, name in enumerate(("dm{}_noise", "m{}_responsivity", "m{}_rest", "m{}_noiseless")):
+            for a in (0, 1):
+                out[name.format(a + 1)] = ((), float(vals[i, a]))
+                out[name.format(a + 1) + "_err"] = ((), float(errs[i, a]))
+        out["e_rms_noiseless"] = ((), float(pt["budget_erms"][0][0]))
+        out["responsivity_noiseless"] = ((), float(pt["budget_erms"][0][1]) if kind == "distortion" else 1.0)
+        out["n_galaxies_noise_bias"] = ((), n_budget)
+    if noisy:
+        out["sigma_e_scatter_ratio"] = ((), ratio)
+        out["n_images_scatter"] = ((), n_ratio)
+    if not cuts.all_shears:
+        if "selection" in pt:
+            sel, sel_err = pt["selection"][0], _spread(*boot["selection"])
+            out["n_galaxies_every_shear"] = ((), int(every.mask.any(axis=(1, 2)).sum()))
+        else:
+            sel = sel_err = np.full(2, np.nan)
+            out.attrs["selection_reason"] = "no galaxy passes in every shear set"
+        for a in (0, 1):
+            out[f"m{a + 1}_selection"] = ((), float(sel[a]))
+            out[f"m{a + 1}_selection_err"] = ((), float(sel_err[a]))
+    if in_bins is not None:
+        rows = {k: [] for k in ("bin_lo", "bin_hi", "bin_n_galaxies", "bin_n_bootstrap_dropped",
+                                "bin_m1", "bin_m2", "bin_c1", "bin_c2",
+                                "bin_m1_err", "bin_m2_err", "bin_c1_err", "bin_c2_err")}
+        for b, inb in enumerate(in_bins):
+            cb, vb = pt[f"bin{b}"]
+            eb = _spread(*boot[f"bin{b}"])
+            rows["bin_lo"].append(edges[b])
+            rows["bin_hi"].append(edges[b + 1])
+            rows["bin_n_galaxies"].append(int(inb.sum()))
+            rows["bin_n_bootstrap_dropped"].append(int(n_bootstrap - boot[f"bin{b}"][1].sum()))
+            for a in (0, 1):
+                rows[f"bin_m{a + 1}"].append(cb[a, 0] if vb else np.nan)
+                rows[f"bin_c{a + 1}"].append(cb[a, 1] if vb else np.nan)
+                rows[f"bin_m{a + 1}_err"].append(eb[a, 0])
+                rows[f"bin_c{a + 1}_err"].append(eb[a, 1])
+        for k, v in rows.items():
+            out[k] = ("bin", np.asarray(v))
+        out.attrs["by"] = by[0]
     return out
+
+
+def _finite_or_none(value):
+    """A JSON-ready value: non-finite floats (NaN, inf) become None, recursively."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def result_json(d: dict) -> str:
+    """Strict JSON of a :func:`shear_bias_dict` (``null`` where a number is not finite, never bare NaN)."""
+    return json.dumps(_finite_or_none(d), allow_nan=False)
+
+
+#: scalar keys of :func:`shear_bias_dict` beyond RESULT_KEYS and LEAKAGE_KEYS, in order, where present
+EXTRA_KEYS = ("q1", "q2", "q1_err", "q2_err", "e_rms", "responsivity", "weights_e_rms",
+              "n_bootstrap_used", "n_bootstrap_dropped",
+              "dm1_noise", "dm2_noise", "dm1_noise_err", "dm2_noise_err",
+              "m1_responsivity", "m2_responsivity", "m1_responsivity_err", "m2_responsivity_err",
+              "m1_rest", "m2_rest", "m1_rest_err", "m2_rest_err",
+              "m1_noiseless", "m2_noiseless", "m1_noiseless_err", "m2_noiseless_err",
+              "e_rms_noiseless", "responsivity_noiseless", "n_galaxies_noise_bias",
+              "sigma_e_scatter_ratio", "n_images_scatter",
+              "m1_selection", "m2_selection", "m1_selection_err", "m2_selection_err", "n_galaxies_every_shear")
+_INT_KEYS = {"n_galaxies", "n_bootstrap_used", "n_bootstrap_dropped", "n_galaxies_noise_bias", "n_images_scatter",
+             "n_galaxies_every_shear"}
 
 
 def shear_bias_dict(result) -> dict[str, Any]:
     """The JSON-ready dict of a :func:`fit_shear_bias` result.
 
     Keys :data:`RESULT_KEYS`, then :data:`LEAKAGE_KEYS` (NaN where the PSF
-    ellipticity does not vary), then extras.
+    ellipticity does not vary, with ``alpha_reason``), then the present
+    :data:`EXTRA_KEYS`, ``noisy``, ``estimate_kind``, ``weights``,
+    ``erms_shear``, ``selection``, ``cuts`` and, with bins, ``by`` and ``bins``
+    (a list of rows ``{lo, hi, n_galaxies, m1, m2, c1, c2, *_err,
+    n_bootstrap_dropped}``).  Non-finite numbers stay NaN here;
+    :func:`result_json` writes them as ``null``.
     """
     d: dict[str, Any] = {}
     for k in RESULT_KEYS:
@@ -671,12 +1271,35 @@ def shear_bias_dict(result) -> dict[str, Any]:
         d[k] = int(v) if k == "n_galaxies" else float(v)
     for k in LEAKAGE_KEYS:
         d[k] = float(result[k].item()) if k in result else float("nan")
-    for k in ("q1", "q2", "q1_err", "q2_err", "e_rms", "responsivity"):
+    if result.attrs.get("alpha_reason"):
+        d["alpha_reason"] = result.attrs["alpha_reason"]
+    for k in EXTRA_KEYS:
         if k in result:
-            d[k] = float(result[k].item())
+            v = result[k].item()
+            d[k] = int(v) if k in _INT_KEYS else float(v)
+    for k in ("noise_bias_reason", "scatter_reason", "selection_reason"):
+        if result.attrs.get(k):
+            d[k] = result.attrs[k]
     d["noisy"] = bool(result.attrs.get("noisy", 0))
     d["estimate_kind"] = result.attrs.get("estimate_kind", "distortion")
+    d["weights"] = result.attrs.get("weights", "paper")
+    d["erms_shear"] = result.attrs.get("erms_shear", "kept")
+    d["selection"] = result.attrs.get("selection", "every-shear")
     d["cuts"] = json.loads(result.attrs["cuts"])
+    if "bin_lo" in result:
+        d["by"] = result.attrs.get("by")
+        names = {"bin_lo": "lo", "bin_hi": "hi", "bin_n_galaxies": "n_galaxies",
+                 "bin_n_bootstrap_dropped": "n_bootstrap_dropped"}
+        rows = []
+        for b in range(result.sizes["bin"]):
+            row = {}
+            for var in ("bin_lo", "bin_hi", "bin_n_galaxies", "bin_m1", "bin_m2", "bin_c1", "bin_c2",
+                        "bin_m1_err", "bin_m2_err", "bin_c1_err", "bin_c2_err", "bin_n_bootstrap_dropped"):
+                v = result[var].values[b]
+                key = names.get(var, var[4:])
+                row[key] = int(v) if key in ("n_galaxies", "n_bootstrap_dropped") else float(v)
+            rows.append(row)
+        d["bins"] = rows
     return d
 
 
@@ -1011,17 +1634,21 @@ def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
 
     noisy = bool(result.attrs.get("noisy", 0))
     cuts = Cuts.from_dict(json.loads(result.attrs["cuts"]))
-    e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, noisy, cuts)
-    leak = _psf_distortions(ds, mask)
+    kind = result.attrs.get("estimate_kind", "distortion")
+    arrays = _calibration_arrays(ds, noisy, cuts, kind)
+    leak = _psf_distortions(ds, arrays[4])
     if leak is None:
         raise DataError("the target-PSF distortions psf_e1, psf_e2 (galaxy) are absent or do not vary "
                         "over the selected galaxies: no PSF leakage to show")
     psf_e, varies = leak
-    mask = mask & np.isfinite(psf_e[:, varies]).all(axis=1)[:, None, None]
-    if not int(result.attrs.get("weighted", 1)):
-        w_cosmos, sig = np.ones_like(w_cosmos), np.zeros_like(sig)
-    weights = pair_weights(w_cosmos, sig, float(result["e_rms"]))
-    num_g, den_g = _pair_terms(e1, e2, weights, mask)
+    extra = np.broadcast_to(np.isfinite(psf_e[:, varies]).all(axis=1)[:, None, None], arrays[4].shape)
+    mode = result.attrs.get("weights", "paper")
+    # the fit's own weights (recomputed: the same fixed point of weights and e_rms)
+    inp = _fit_inputs(ds, noisy=noisy, cuts=cuts, kind=kind, weighted=bool(int(result.attrs.get("weighted", 1))),
+                      weights="paper" if mode == "unweighted" else mode,
+                      erms_shear=result.attrs.get("erms_shear", "kept"), arrays=arrays, mask_extra=extra)
+    e1, e2, mask, g = inp.e1, inp.e2, inp.mask, inp.g
+    num_g, den_g = _pair_terms(e1, e2, inp.weights, mask)
     used = mask.any(axis=(1, 2))
     W = den_g.sum(1)
     out = {}
@@ -1031,7 +1658,7 @@ def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
         if f"q{a + 1}" in result:
             model = model + float(result[f"q{a + 1}"]) * g[:, a] ** 2
         with np.errstate(all="ignore"):
-            s = 0.5 if result.attrs.get("estimate_kind") == "shear" else float(result["responsivity"])
+            s = 0.5 if kind == "shear" else float(result["responsivity"])
             bias = (num_g[:, :, a].sum(1) / (2.0 * e1.shape[2] * s)
                     - den_g @ model) / W
         name = PSF_E_VARS[a]
@@ -1048,21 +1675,27 @@ def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
     return out
 
 
-def erms_vs_magnitude(ds, *, cuts: Cuts | None = None, edges=None):
+def erms_vs_magnitude(ds, *, cuts: Cuts | None = None, edges=None, erms_shear: str = "removed"):
     """rms distortion per component in bins of catalogue magnitude (Fig. 8 of the paper).
+
+    The galaxies are those selected on the noisy images (all galaxies selected
+    by ``cuts`` without the sigma_gamma cut when there are none); the applied
+    shear is taken out of the estimates (:func:`unsheared_estimates`) unless
+    ``erms_shear="kept"``.
 
     Returns
     -------
     xarray.Dataset over ``mag_bin``
-        ``e_rms_noiseless`` (``E:erms-nonoise`` on the noiseless shapes of the
-        galaxies selected on the noisy images), and when noisy measurements exist
+        ``e_rms_noiseless`` (``E:erms-nonoise`` on the noiseless shapes, weights
+        ``w_COSMOS / e_rms^2``), and when noisy measurements exist
         ``e_rms_noisy_raw`` (no noise subtraction) and ``e_rms_noisy``
-        (``E:erms-noisy``), plus ``count``.
+        (``E:erms-noisy``, weights ``w_COSMOS / (sigma_e^2 + e_rms^2)``), plus ``count``.
     """
     import xarray as xr
 
     has_noisy = "e1_corr_noisy" in ds.variables
     cuts = cuts or (Cuts.noisy() if has_noisy else Cuts.noiseless())
+    kind = estimate_kind(ds)
     if "mag" not in ds.variables:
         raise DataError("e_rms versus magnitude needs the per-galaxy 'mag' variable")
     mag = np.asarray(ds["mag"].values, float)
@@ -1074,27 +1707,35 @@ def erms_vs_magnitude(ds, *, cuts: Cuts | None = None, edges=None):
     which = np.digitize(mag, edges) - 1
     res = {k: np.full(nb, np.nan) for k in ("e_rms_noiseless", "e_rms_noisy_raw", "e_rms_noisy")}
     count = np.zeros(nb, int)
-    e1, e2, sig, w_cosmos, mask, _ = _calibration_arrays(ds, False, Cuts.noiseless(
-        **{k: v for k, v in cuts.to_dict().items() if k != "sigma_gamma_max"}))
-    if has_noisy:
-        n1, n2, nsig, _, nmask, _ = _calibration_arrays(ds, True, cuts)
-        # the same galaxies for all three curves: those passing on the noisy images
-        mask = mask & nmask.any(axis=2, keepdims=True)
-        _, e_rms_all = _weights_and_erms(n1, n2, nsig, w_cosmos, nmask, True)
-        nw = pair_weights(w_cosmos, nsig, e_rms_all)
-    _, e_rms0 = _weights_and_erms(e1, e2, sig, w_cosmos, mask, False)
-    w0 = pair_weights(w_cosmos, np.zeros_like(sig), e_rms0)
-    for b in range(nb):
-        gal = which == b
-        m0 = mask & gal[:, None, None]
-        count[b] = int(m0.any(axis=(1, 2)).sum())
-        if m0.any():
-            res["e_rms_noiseless"][b] = rms_distortion(e1, e2, w0, m0)
+
+    def shapes(e1, e2, g):
+        return unsheared_estimates(e1, e2, g, kind) if erms_shear == "removed" else (e1, e2)
+
+    e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, False, Cuts.noiseless(
+        **{k: v for k, v in cuts.to_dict().items() if k != "sigma_gamma_max"}), kind)
+    e1, e2 = shapes(e1, e2, g)
+    zero = np.zeros_like(sig)
+    with np.errstate(all="ignore"):
         if has_noisy:
-            mn = nmask & gal[:, None, None]
-            if mn.any():
-                res["e_rms_noisy_raw"][b] = rms_distortion(n1, n2, nw, mn)
-                res["e_rms_noisy"][b] = rms_distortion(n1, n2, nw, mn, nsig)
+            n1, n2, nsig, _, nmask, _ = _calibration_arrays(ds, True, cuts, kind)
+            if erms_shear == "removed":  # the noise of the unsheared estimates
+                nsig = np.nan_to_num(nsig * unsheared_noise_factor(n1, n2, g, kind))
+            n1, n2 = shapes(n1, n2, g)
+            # the same galaxies for all three curves: those passing on the noisy images
+            mask = mask & nmask.any(axis=2, keepdims=True)
+            nw, _ = _weights_and_erms(n1, n2, nsig, w_cosmos, nmask, nsig, kind=kind)
+        w0, _ = _weights_and_erms(e1, e2, zero, w_cosmos, mask, None, kind=kind)
+        for b in range(nb):
+            gal = which == b
+            m0 = mask & gal[:, None, None]
+            count[b] = int(m0.any(axis=(1, 2)).sum())
+            if m0.any():
+                res["e_rms_noiseless"][b] = rms_distortion(e1, e2, w0, m0)
+            if has_noisy:
+                mn = nmask & gal[:, None, None]
+                if mn.any():
+                    res["e_rms_noisy_raw"][b] = rms_distortion(n1, n2, nw, mn)
+                    res["e_rms_noisy"][b] = rms_distortion(n1, n2, nw, mn, nsig)
     out = xr.Dataset({k: ("mag_bin", v) for k, v in res.items() if has_noisy or k == "e_rms_noiseless"},
                      coords={"mag_bin": 0.5 * (edges[1:] + edges[:-1])})
     out["count"] = ("mag_bin", count)
@@ -1120,7 +1761,7 @@ def ring_shears(n=14, g_max=0.05):
 def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0, 0.0),
                            m_of_r2=None, e_rms=0.3, sigma_e=None, n_realizations=0,
                            rotations=(0.0, 90.0), seed=0, alpha=(0.0, 0.0), psf_e=None,
-                           psf_e_mean=(0.0, 0.0)):
+                           psf_e_mean=(0.0, 0.0), kind="distortion", paired_noise=False, noise_scale=1.0):
     """A measurement Dataset (store layout) of exactly sheared elliptical galaxies.
 
     Intrinsic distortions are drawn per galaxy (Gaussian components of rms
@@ -1130,7 +1771,15 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
     that a perfect estimator finds the given ``m`` and ``c``.  ``m_of_r2`` (a
     function of R2) gives each galaxy its own multiplicative bias instead.  With
     ``n_realizations`` > 0 noisy versions add Gaussian noise of per-component rms
-    ``sigma_e`` (drawn uniformly in [0.05, 0.3] per galaxy unless given).
+    ``noise_scale * sigma_e`` (``sigma_e`` drawn uniformly in [0.05, 0.3] per
+    galaxy unless given; ``sigma_e_noisy`` holds ``sigma_e``), independent per
+    image, or with ``paired_noise`` the same for every shear set of a
+    (galaxy, rotation, realisation).
+
+    ``kind="shear"``: the estimates are those of a perfect shear estimator
+    instead: reduced-shear ellipticities ``eps`` (intrinsic ones drawn as the
+    distortions above), sheared by ``(eps + g) / (1 + conj(g) eps)``; the
+    attribute ``estimate_kind`` says so.
 
     PSF leakage: ``psf_e`` (a per-component rms, drawn Gaussian around
     ``psf_e_mean`` from a stream of its own, or an array (G, 2)) gives every
@@ -1178,7 +1827,13 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
         raise InputError("a PSF leakage alpha needs per-galaxy PSF distortions psf_e")
     gc = g_true[..., 0] + 1j * g_true[..., 1]
     phases = np.exp(2j * np.deg2rad(np.asarray(rotations, float)))
-    e = sheared_distortion(e_int[:, None, None] * phases[None, None, :], gc[:, :, None])  # (G,S,R)
+    if kind == "shear":
+        ei = e_int[:, None, None] * phases[None, None, :]
+        e = (ei + gc[:, :, None]) / (1.0 + np.conj(gc[:, :, None]) * ei)
+    elif kind == "distortion":
+        e = sheared_distortion(e_int[:, None, None] * phases[None, None, :], gc[:, :, None])  # (G,S,R)
+    else:
+        raise InputError(f"kind must be 'distortion' or 'shear', got {kind!r}")
     dims3 = ("galaxy", "shear", "rotation")
     ds = xr.Dataset(
         coords={"galaxy": np.arange(100000, 100000 + G, dtype=np.int64),
@@ -1207,7 +1862,11 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
         sg = (rng.uniform(0.05, 0.3, G) if sigma_e is None
               else np.broadcast_to(np.asarray(sigma_e, float), (G,)))
         sg4 = np.broadcast_to(sg[:, None, None, None], (G, S, R, N))
-        noise = rng.normal(0, 1, (2, G, S, R, N)) * sg4
+        if paired_noise:
+            noise = np.broadcast_to(rng.normal(0, 1, (2, G, 1, R, N)), (2, G, S, R, N)) * sg4
+        else:
+            noise = rng.normal(0, 1, (2, G, S, R, N)) * sg4
+        noise = noise * float(noise_scale)
         dims4 = ("galaxy", "shear", "rotation", "realization")
         ds = ds.assign_coords(realization=np.arange(N))
         for k, v in (("e1", e.real[..., None] + noise[0]), ("e2", e.imag[..., None] + noise[1])):
@@ -1218,6 +1877,8 @@ def synthetic_measurements(n_galaxies=2000, *, shears=None, m=(0.0, 0.0), c=(0.0
         ds["flag_noisy"] = (dims4, np.zeros((G, S, R, N), np.uint32))
     ds["e_int1"] = ("galaxy", e_int.real)
     ds["e_int2"] = ("galaxy", e_int.imag)
+    if kind == "shear":
+        ds.attrs["estimate_kind"] = "shear"
     return ds
 
 
@@ -1236,27 +1897,41 @@ _CUT_WORDS = (("galaxy_flags", "without a galaxy flag"), ("measurement_flags", "
               ("edge_ratio_max", "edge/peak flux <= {:g}"), ("r2_min", "resolution R2 > {:.3g}"),
               ("sigma_gamma_max", "sigma_gamma < {:g}"), ("e_tot_max", "|e| < {:g}"),
               ("mag_min", "mag >= {:g}"), ("mag_max", "mag < {:g}"))
+#: the sigma_gamma cut in words, per estimate kind (section 9.3: sigma_gamma = sigma_e / 2 for distortions)
+_SIGMA_GAMMA_WORDS = {"distortion": "sigma_gamma = sigma_e/2 < {:g}", "shear": "sigma_g = sigma_e < {:g}"}
 
 
-def _cut_words(cuts: Cuts) -> list[tuple[str, dict]]:
+def _cut_words(cuts: Cuts, kind: str = "distortion") -> list[tuple[str, dict]]:
     """(words, the cut's field value) of every active cut, in the order they are applied."""
     steps = []
     for name, words in _CUT_WORDS:
         value = getattr(cuts, name)
+        if name == "sigma_gamma_max":
+            words = _SIGMA_GAMMA_WORDS[kind]
         if value is not None and value is not False:
             steps.append((words.format(value), {name: value}))
     return steps
 
 
-def describe_cuts(cuts: Cuts) -> str:
-    """The selection in words, e.g. ``resolution R2 > 0.333, |e| < 2, ...``."""
-    words = [w for w, _ in _cut_words(cuts)]
+def describe_cuts(cuts: Cuts, kind: str = "distortion") -> str:
+    """The selection in words, e.g. ``resolution R2 > 0.333, |e| < 2, ..., in every shear set``."""
+    words = [w for w, _ in _cut_words(cuts, kind)]
+    words.append("in every shear set" if cuts.all_shears else "per shear set")
+    return ", ".join(words)
+
+
+def selection_in_words(cuts: Cuts) -> str:
+    """What the shear-set rule of the selection does to selection bias, in words."""
     if cuts.all_shears:
-        words.append("in every shear")
-    return ", ".join(words) or "no cuts"
+        return ("every shear set must pass (a galaxy is kept or dropped in all of them): the selection "
+                "cannot depend on the applied shear, so there is no selection bias by construction; "
+                "--selection per-shear measures it")
+    return ("each shear set selects its own galaxies (the paper's way): m includes the selection bias, "
+            "reported as m_selection = this m minus the every-shear-set m")
 
 
-def cut_counts(ds, cuts: Cuts | None = None, *, noisy: bool = False) -> list[tuple[str, int]]:
+def cut_counts(ds, cuts: Cuts | None = None, *, noisy: bool = False, kind: str | None = None
+               ) -> list[tuple[str, int]]:
     """Galaxies left after each cut, applied one after the other.
 
     Returns
@@ -1266,6 +1941,7 @@ def cut_counts(ds, cuts: Cuts | None = None, *, noisy: bool = False) -> list[tup
     :func:`_cut_words`; the last count is the number of galaxies fitted.
     """
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
+    kind = estimate_kind(ds, kind)
     none = Cuts(r2_min=None, sigma_gamma_max=None, e_tot_max=None, edge_ratio_max=None,
                 measurement_flags=False, galaxy_flags=False, all_shears=cuts.all_shears)
     dims = ("shear", "realization") if noisy else ("shear",)
@@ -1274,11 +1950,11 @@ def cut_counts(ds, cuts: Cuts | None = None, *, noisy: bool = False) -> list[tup
                       "completed"])  # read once, not once per cut
 
     def count(c):
-        return int(selection_mask(ds, c, noisy=noisy).any(dims).sum())
+        return int(selection_mask(ds, c, noisy=noisy, kind=kind).any(dims).sum())
 
     out = [("with shapes", count(none))]
     active: dict = {}
-    for words, fields_ in _cut_words(cuts):
+    for words, fields_ in _cut_words(cuts, kind):
         active.update(fields_)
         out.append((words, count(dataclasses.replace(none, **active))))
     return out

@@ -556,7 +556,8 @@ def load_config(path: str | Path | None = None, *, base: dict | None = None, **o
         Top-level keys to replace (``out``, ``seed``, ``batch_size``,
         ``galaxies``, ...); ``None`` values are ignored.  ``cluster.X`` keys
         replace one field of the cluster section (write them as
-        ``**{"cluster.workers": 2}``).
+        ``**{"cluster.workers": 2}``), ``noise.X`` keys one field of the noise
+        section (``**{"noise.paired": True}``).
 
     Raises
     ------
@@ -590,6 +591,11 @@ def load_config(path: str | Path | None = None, *, base: dict | None = None, **o
             # a fixed job count and adaptive bounds exclude each other: overriding one drops the other
             drop = {"jobs": ("min_jobs", "max_jobs"), "min_jobs": ("jobs",), "max_jobs": ("jobs",)}.get(name, ())
             data["cluster"] = {**{k: v for k, v in cluster.items() if k not in drop}, name: value}
+        elif key.startswith("noise."):
+            noise = data.get("noise", DEEP_NOISE)
+            noise = {"kind": "none"} if noise is None or noise == "none" else noise
+            if isinstance(noise, dict):  # anything else: RunConfig.from_dict says what is wrong
+                data["noise"] = {**noise, key.split(".", 1)[1]: value}
         else:
             data[key] = value
     return RunConfig.from_dict(data)

@@ -159,6 +159,16 @@ class NoiseConfig:
         summary per galaxy and variant (``propagated_noise_variance``,
         ``propagated_noise_power_max`` in the store) even without whitening,
         which always propagates it.  Costs one extra NUFFT of the PSF per galaxy.
+    paired : bool
+        Give every shear set of a (galaxy, rotation, realisation) the same
+        noise field (the stream of shear set 0, ``rng_for(seed, galaxy,
+        variant_index(0, rotation), realisation)``), instead of an independent
+        field per shear set.  The noise is then common to the shear sets and
+        largely cancels in the fitted slope ``m``, whose expectation is
+        unchanged: the noise bias of a few galaxies is measured far more
+        precisely.  White and sky noise are then identical across shear sets;
+        Poisson noise and whitening/symmetrizing fields, which depend on each
+        image, come from the same random numbers.
     """
 
     kind: str = "none"
@@ -173,6 +183,7 @@ class NoiseConfig:
     padding: str = "zero"
     correlation: str = "cosmos"
     propagate: bool = False
+    paired: bool = False
 
     def __post_init__(self):
         self.validate()
@@ -198,7 +209,7 @@ class NoiseConfig:
             bad("realizations", "must be an integer")
         if self.realizations < (0 if self.kind == "none" else 1):
             bad("realizations", "must be >= 1 when noise is added")
-        for key in ("whiten", "propagate"):
+        for key in ("whiten", "propagate", "paired"):
             if not isinstance(getattr(self, key), (bool, np.bool_)):
                 bad(key, "must be true or false")
         if self.on_shortfall not in _SHORTFALL:
@@ -364,8 +375,10 @@ def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int
     config : NoiseConfig
     seed, galaxy_id : int
         Run seed and catalogue IDENT; realisation ``n`` of variant ``(s, r)``
-        uses ``rng_for(seed, galaxy_id, s*R + r, n)``, so the result does not
-        depend on how galaxies are batched or on which worker runs them.
+        uses ``rng_for(seed, galaxy_id, s*R + r, n)`` (with ``config.paired``
+        ``rng_for(seed, galaxy_id, r, n)`` for every shear set ``s``), so the
+        result does not depend on how galaxies are batched or on which worker
+        runs them.
     propagated_power : ndarray (S, R, ny, nx//2+1), optional
         Expected output power of the input's own (COSMOS) noise, from
         :func:`propagated_noise_power` (needed, and only used, when
@@ -415,7 +428,8 @@ def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int
     for s in range(S):
         for r in range(R):
             for n in range(N):
-                rng = rng_for(seed, galaxy_id, s * R + r, n)
+                # paired noise: every shear set draws the same numbers as shear set 0
+                rng = rng_for(seed, galaxy_id, variant_index(0 if config.paired else s, r, R), n)
                 img = images[s, r]
                 if shaped:
                     if config.whiten:

@@ -228,12 +228,20 @@ def run_groups(config: RunConfig) -> list:
     return groups
 
 
+#: group attribute value marking sigma_e as the per-component error of the estimate beside it (revision 4)
+SIGMA_E_CONVENTION = "error of the estimate"
+
+
 def _group_attrs(est, extra, method: str) -> dict:
     from .measurement.flags import FLAG_DOC, FLAGS
 
     return {"estimator": json.dumps(est.to_dict()), "name": est.name, "kind": est.kind,
             "method": method if est.builtin else "plugin", "extra_keys": json.dumps(list(extra)),
             "e1_e2": ("the PSF-corrected estimate: " + ("shear g" if est.kind == "shear" else "distortion e")),
+            # what sigma_e is (groups written before results revision 4 lack this attribute; fit doubles
+            # their built-in distortion estimators' sigma_e, which was GalSim's shear error)
+            "sigma_e": "per-component error of e1, e2 (the estimate itself, not sigma_gamma)",
+            "sigma_e_convention": SIGMA_E_CONVENTION,
             "flag_meanings": "; ".join(f"{k}={b}: {FLAG_DOC[k]}" for k, b in FLAGS.items())}
 
 
@@ -655,9 +663,14 @@ class RunSummary:
     errors : list of (ident, message)
         Galaxies that failed in this invocation.
     calibration : object or None
-        Result of :func:`shera_dask.calibration.fit_shear_bias` when available.
+        Result of :func:`shera_dask.calibration.fit_shear_bias` of the noiseless
+        measurements (default cuts, the paper's weights) when available.
     calibration_error : str or None
         Why the calibration could not be computed.
+    calibration_noisy : object or None
+        The noisy fit (default noisy cuts) with its bias budget, for runs with noise.
+    calibration_noisy_error : str or None
+        Why the noisy fit could not be computed.
     store_bytes : int
         Size of the store's files on disk.
     timings : dict
@@ -683,6 +696,8 @@ class RunSummary:
     timings: dict = field(default_factory=dict)
     store_bytes: int = 0
     cut_counts: list | None = None
+    calibration_noisy: object = None
+    calibration_noisy_error: str | None = None
 
     def __str__(self) -> str:
         lines = [
@@ -700,10 +715,15 @@ class RunSummary:
         if len(self.errors) > 5:
             lines.append(f"  ... and {len(self.errors) - 5} more galaxy errors")
         if self.calibration is not None:
-            lines.append("  shear calibration (noiseless, default cuts):")
+            lines.append(f"  shear calibration (noiseless; {_fit_words(self.calibration)}):")
             lines.extend("    " + line for line in _calibration_table(self.calibration).splitlines())
         elif self.calibration_error:
             lines.append(f"  shear calibration not computed: {self.calibration_error}")
+        if self.calibration_noisy is not None:
+            lines.append(f"  shear calibration (noisy; {_fit_words(self.calibration_noisy)}):")
+            lines.extend("    " + line for line in _calibration_table(self.calibration_noisy).splitlines())
+        elif self.calibration_noisy_error:
+            lines.append(f"  noisy shear calibration not computed: {self.calibration_noisy_error}")
         if self.cut_counts and (self.calibration is not None or self.calibration_error):
             from .calibration import cut_counts_in_words, sample_size_note
 
@@ -712,6 +732,21 @@ class RunSummary:
             if note:
                 lines.append(f"  NOTE: {note}")
         return "\n".join(lines)
+
+
+def _fit_words(result) -> str:
+    """The cuts and weights of a fit, in words (as applied)."""
+    from .calibration import Cuts, describe_cuts
+
+    try:
+        kind = result.attrs.get("estimate_kind", "distortion")
+        cuts = describe_cuts(Cuts.from_dict(json.loads(result.attrs["cuts"])), kind)
+    except Exception:  # noqa: BLE001 - a result without attributes is shown without them
+        return "default cuts"
+    rms = "g_rms" if kind == "shear" else "e_rms"
+    weights = (f"w_COSMOS/(sigma_e^2 + {rms}^2)" if int(result.attrs.get("noisy", 0))
+               else f"w_COSMOS/{rms}^2")
+    return f"cuts {cuts}; weights {weights}"
 
 
 def _calibration_table(result) -> str:
@@ -726,6 +761,12 @@ def _calibration_table(result) -> str:
     if len(alpha) == 4 and np.isfinite([alpha["alpha1"], alpha["alpha2"]]).any():  # per-galaxy PSFs
         text += (f"alpha1 = {alpha['alpha1']:+.3e} +- {alpha['alpha1_err']:.1e}   "
                  f"alpha2 = {alpha['alpha2']:+.3e} +- {alpha['alpha2_err']:.1e}   (PSF leakage)\n")
+    if "dm1_noise" in result:  # the noisy fit's bias budget
+        b = {k: float(result[k]) for k in ("dm1_noise", "dm2_noise", "dm1_noise_err", "dm2_noise_err",
+                                           "m1_responsivity", "m2_responsivity")}
+        text += (f"noise bias (noisy m minus noiseless m, same galaxies): dm1 = {b['dm1_noise']:+.2e} +- "
+                 f"{b['dm1_noise_err']:.1e}, dm2 = {b['dm2_noise']:+.2e} +- {b['dm2_noise_err']:.1e}; from the "
+                 f"responsivity {b['m1_responsivity']:+.2e}, {b['m2_responsivity']:+.2e}\n")
     return text + f"({n} galaxies)"
 
 
@@ -756,7 +797,17 @@ def _layout(config: RunConfig, catalog, noise, groups=()):
 #: peak); the native HSM flags low-S/N images where galsim.hsm fails (more NOT_CONVERGED / REGAUSS_FAILED)
 #: 3: the wrap-around is subtracted to second order in the galaxy's size, on a 3-FWHM margin (images
 #: change by ~1e-6 of the peak)
-RESULTS_REVISION = 3
+#: 4: sigma_e of the distortion estimators (REGAUSS, BJ, LINEAR) is the distortion's error, twice GalSim's
+#: corrected_shape_err (before: the shear error, half as large)
+RESULTS_REVISION = 4
+#: what each revision changed, said when a store of an older one is refused
+RESULTS_REVISION_CHANGES = {
+    2: "the kernel subtracts the wrap-around of its internal grid and the native HSM flags low-S/N images "
+       "as galsim.hsm does",
+    3: "the wrap-around is subtracted to second order, on a 3-FWHM margin",
+    4: "sigma_e of the distortion estimators (REGAUSS, BJ, LINEAR) is now the distortion's error, twice "
+       "GalSim's corrected_shape_err (it was the shear error)",
+}
 
 
 def _root_attrs(config: RunConfig, conditions, groups=()) -> dict:
@@ -770,7 +821,9 @@ def _root_attrs(config: RunConfig, conditions, groups=()) -> dict:
         "pixel_scale": conditions.psf.scale,
         "galaxy_flag_bits": json.dumps(GALAXY_FLAGS),
         "image_flag_not_simulated": NOT_SIMULATED,
-        "noise_seeding": "numpy.random.SeedSequence((seed, galaxy, shear * n_rotation + rotation, realization))",
+        "noise_seeding": ("numpy.random.SeedSequence((seed, galaxy, rotation, realization)) for every shear "
+                          "(noise.paired)" if conditions.noise.paired else
+                          "numpy.random.SeedSequence((seed, galaxy, shear * n_rotation + rotation, realization))"),
         "per_galaxy_psf": not conditions.psf.shared,
         "per_galaxy_noise": sorted(conditions.levels),
         # the run's estimators (first: the top-level variables and `fit`'s default), plugin extra keys
@@ -836,8 +889,11 @@ def _check_results_revision(path) -> None:
 
     revision = store_attrs(path).get("results_revision", 1)  # stores written before the attribute: 1
     if revision != RESULTS_REVISION:
+        changed = "; ".join(RESULTS_REVISION_CHANGES[r] for r in range(int(revision) + 1, RESULTS_REVISION + 1)
+                            if r in RESULTS_REVISION_CHANGES)
         raise ConfigError(f"cannot resume {str(path)!r}: it was written by another shera-dask version (results "
-                          f"revision {revision}, this one writes {RESULTS_REVISION}), whose finished galaxies "
+                          f"revision {revision}, this one writes {RESULTS_REVISION}"
+                          + (f": {changed}" if changed else "") + "), whose finished galaxies "
                           "would not match the ones computed now; rerun it with --overwrite")
 
 
@@ -1026,6 +1082,8 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
         errors=[e for t in tables for e in t["errors"]],
     )
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
+    if nr and summary.calibration is not None:
+        summary.calibration_noisy, summary.calibration_noisy_error = _calibrate(ds, config, noisy=True)
     if summary.calibration is not None or summary.calibration_error:
         summary.cut_counts = _cut_counts(ds)
     summary.seconds = time.perf_counter() - t0
@@ -1049,18 +1107,18 @@ def _dashboard(client):
         return None
 
 
-def _cut_counts(ds):
+def _cut_counts(ds, kind: str = "distortion"):
     """Galaxies left after each default cut (:func:`shera_dask.calibration.cut_counts`), or None."""
     from .calibration import cut_counts
 
     try:
-        return cut_counts(ds)
+        return cut_counts(ds, kind=kind)
     except SheraError:
         return None
 
 
-def _calibrate(ds, config: RunConfig):
-    """m/c fit of the noiseless measurements when the calibration module is there."""
+def _calibrate(ds, config: RunConfig, noisy: bool = False):
+    """m/c fit of the noiseless (or noisy) measurements of the run's first estimator, default cuts."""
     try:
         from . import calibration
     except ImportError:
@@ -1068,6 +1126,10 @@ def _calibrate(ds, config: RunConfig):
     if not hasattr(calibration, "fit_shear_bias") or len(config.rotations) != 2:
         return None, None
     try:
-        return calibration.fit_shear_bias(ds), None
+        kind = config.estimators()[0].kind
+    except SheraError:
+        kind = "distortion"
+    try:
+        return calibration.fit_shear_bias(ds, noisy=noisy, kind=kind), None
     except SheraError as exc:
         return None, str(exc)

@@ -105,16 +105,19 @@ def test_fit_recovers_m_and_c_within_bootstrap_errors(exact_ds):
     assert float(cal.fit_shear_bias(exact_ds, n_bootstrap=400, seed=1)["m1_err"]) != float(res["m1_err"])
 
 
-def _direct_fit(ds, weights, quadratic):
+def _direct_fit(ds, weights, quadratic, erms_shear="removed"):
     """The paper's estimator written out from the formulas (E:erms-nonoise, S_sh = 1 - e_rms^2,
-    E:shearest, least squares), for noiseless data with sigma_e = 0 (pair weights ~ w_COSMOS)."""
+    E:shearest, least squares), for noiseless data with sigma_e = 0 (pair weights ~ w_COSMOS).
+    e_rms is measured on the images sheared back by -g (the moment matrix sheared back) unless
+    ``erms_shear="kept"``."""
     e = ds["e1_corr"].values + 1j * ds["e2_corr"].values               # (G, S, R)
     keep = (ds["R2"].isel(shear=0, rotation=0).values > 1 / 3)        # the default noiseless cut
     e, w = e[keep], weights[keep]
-    e_rms2 = 0.5 * np.sum(w[:, None, None] * np.abs(e) ** 2) / (w.sum() * e.shape[1] * e.shape[2])
+    g = ds["g1"].values + 1j * ds["g2"].values
+    r = e if erms_shear == "kept" else _moment_distortion(e, -g[None, :, None])
+    e_rms2 = 0.5 * np.sum(w[:, None, None] * np.abs(r) ** 2) / (w.sum() * e.shape[1] * e.shape[2])
     s_sh = 1 - e_rms2
     g_hat = np.einsum("g,gsr->s", w, e) / (2 * e.shape[2] * s_sh * w.sum())
-    g = ds["g1"].values + 1j * ds["g2"].values
     out = {"e_rms": np.sqrt(e_rms2), "responsivity": s_sh, "gamma_hat": np.stack([g_hat.real, g_hat.imag], -1)}
     for a, (gt, gh) in enumerate(((g.real, g_hat.real), (g.imag, g_hat.imag)), start=1):
         coef = np.polyfit(gt, gh - gt, 2 if quadratic else 1)
@@ -124,11 +127,13 @@ def _direct_fit(ds, weights, quadratic):
     return out
 
 
+@pytest.mark.parametrize("erms_shear", ["removed", "kept"])
 @pytest.mark.parametrize("quadratic", [False, True])
 @pytest.mark.parametrize("weighted", [True, False])
-def test_fit_outputs_equal_the_formulas(quadratic, weighted):
-    """m, c (and q), e_rms, responsivity and gamma_hat of fit_shear_bias, weighted or not, against
-    the estimator written out directly; a quadratic shear response is recovered by quadratic=True."""
+def test_fit_outputs_equal_the_formulas(quadratic, weighted, erms_shear):
+    """m, c (and q), e_rms, responsivity and gamma_hat of fit_shear_bias, weighted or not, e_rms with
+    the applied shear removed or kept, against the estimator written out directly; a quadratic shear
+    response is recovered by quadratic=True."""
     ds = cal.synthetic_measurements(400, m=(0.03, -0.02), c=(2e-4, -1e-4), seed=5)
     rng = np.random.default_rng(6)
     w_cosmos = rng.uniform(0.2, 3.0, ds.sizes["galaxy"])
@@ -138,8 +143,8 @@ def test_fit_outputs_equal_the_formulas(quadratic, weighted):
         g = ds["g1"].values, ds["g2"].values
         for a in (0, 1):
             ds[f"e{a + 1}_corr"] = ds[f"e{a + 1}_corr"] + xr.DataArray(2 * 0.9 * q[a] * g[a] ** 2, dims="shear")
-    res = cal.fit_shear_bias(ds, n_bootstrap=4, quadratic=quadratic, weighted=weighted)
-    direct = _direct_fit(ds, w_cosmos if weighted else np.ones_like(w_cosmos), quadratic)
+    res = cal.fit_shear_bias(ds, n_bootstrap=4, quadratic=quadratic, weighted=weighted, erms_shear=erms_shear)
+    direct = _direct_fit(ds, w_cosmos if weighted else np.ones_like(w_cosmos), quadratic, erms_shear)
     np.testing.assert_allclose(res["gamma_hat"].values, direct["gamma_hat"], rtol=1e-10, atol=1e-14)
     for key in ("e_rms", "responsivity", "m1", "m2", "c1", "c2") + (("q1", "q2") if quadratic else ()):
         np.testing.assert_allclose(float(res[key]), direct[key], rtol=1e-9, atol=1e-12, err_msg=key)
@@ -147,28 +152,39 @@ def test_fit_outputs_equal_the_formulas(quadratic, weighted):
         assert abs(float(res["q1"]) - 4.0 * 0.9 / direct["responsivity"]) < 0.5
         assert abs(float(res["q2"]) + 3.0 * 0.9 / direct["responsivity"]) < 0.5
     # the weights matter on this sample: the other choice gives another gamma_hat
-    other = _direct_fit(ds, np.ones_like(w_cosmos) if weighted else w_cosmos, quadratic)
+    other = _direct_fit(ds, np.ones_like(w_cosmos) if weighted else w_cosmos, quadratic, erms_shear)
     assert np.abs(other["gamma_hat"] - direct["gamma_hat"]).max() > 1e-6
+    # so does the applied shear in e_rms (~2e-3 more e_rms^2 when kept)
+    flip = _direct_fit(ds, w_cosmos if weighted else np.ones_like(w_cosmos), quadratic,
+                       "kept" if erms_shear == "removed" else "removed")
+    shift = (flip["e_rms"] ** 2 - direct["e_rms"] ** 2) * (1 if erms_shear == "removed" else -1)
+    assert shift > 1e-3, shift
 
 
-def test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term():
+@pytest.mark.parametrize("erms_shear", ["removed", "kept"])
+def test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term(erms_shear):
     # Every galaxy in 4 orientations (x 2 rotations): <e1^2> = <e2^2> exactly, so only the
     # estimator's own second-order error is left.  Expanding E:shearest with the exact
     # response for |e_int| = E: the pair sum gives g (1 + a_num |g|^2) with
     # a_num = -1 + 4 <E^2 (1/2 - 3 E^2/8)> / s, s = 1 - <E^2>/2, and e_rms^2 measured on the
-    # sheared images is larger by 2 <|g|^2> <1 - 5 E^2/2 + 3 E^4/2>, which lowers S_sh.
+    # sheared images is larger by 2 <|g|^2> <1 - 5 E^2/2 + 3 E^4/2>, which lowers S_sh
+    # (erms_shear="kept"); with the shear removed (the default) e_rms^2 is the intrinsic one.
     parts = [cal.synthetic_measurements(500, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=4,
                                         rotations=(th, th + 90.0)).assign_coords(rotation=[0.0, 90.0])
              for th in (0.0, 45.0)]
     ring = xr.concat(parts, "galaxy").assign_coords(galaxy=np.arange(1000))
-    res = cal.fit_shear_bias(ring, n_bootstrap=50)
+    res = cal.fit_shear_bias(ring, n_bootstrap=50, erms_shear=erms_shear)
     sel = ring["R2"].isel(shear=0, rotation=0).values > 1 / 3
     e2 = (ring["e_int1"] ** 2 + ring["e_int2"] ** 2).values[sel]
     s = 1 - e2.mean() / 2
     g = cal.ring_shears() * (1 + M_TRUE)
     g_sq = (g ** 2).sum(1)
     a_num = -1 + 4 * np.mean(e2 * (0.5 - 3 * e2 / 8)) / s
-    shift = 2 * g_sq.mean() * np.mean(1 - 2.5 * e2 + 1.5 * e2 ** 2) / s
+    shift = 2 * g_sq.mean() * np.mean(1 - 2.5 * e2 + 1.5 * e2 ** 2) / s if erms_shear == "kept" else 0.0
+    if erms_shear == "removed":   # the intrinsic rms, but for the estimate's own (m g + c) left in it
+        assert float(res["e_rms"]) ** 2 == pytest.approx(e2.mean() / 2, rel=3e-5)
+    else:                         # larger by the predicted amount
+        assert float(res["e_rms"]) ** 2 - e2.mean() / 2 == pytest.approx(shift * s, rel=0.05)
     for a, comp in (("1", 0), ("2", 1)):
         cubic = a_num * np.sum(g[:, comp] ** 2 * g_sq) / np.sum(g[:, comp] ** 2)
         predicted = M_TRUE + (1 + M_TRUE) * (cubic + shift)
@@ -458,11 +474,15 @@ def test_erms_vs_magnitude_matches_direct_computation(noisy_ds):
     em = cal.erms_vs_magnitude(noisy_ds, edges=[18, 19, 20, 21, 22])
     mag = noisy_ds["mag"].values
     mask = cal.selection_mask(noisy_ds, cal.Cuts.noisy(), noisy=True).values  # (G, S, N)
+    kept = cal.erms_vs_magnitude(noisy_ds, edges=[18, 19, 20, 21, 22], erms_shear="kept")
     for b, (lo, hi) in enumerate([(18, 19), (19, 20), (20, 21), (21, 22)]):
         gal = (mag >= lo) & (mag < hi) & mask.any(axis=(1, 2))
         e = noisy_ds["e1_corr"].values[gal] ** 2 + noisy_ds["e2_corr"].values[gal] ** 2
         # noiseless: unit catalogue weights, sigma_e = 0 -> equal weights
-        assert float(em["e_rms_noiseless"][b]) == pytest.approx(np.sqrt(0.5 * e.mean()), rel=1e-12)
+        assert float(kept["e_rms_noiseless"][b]) == pytest.approx(np.sqrt(0.5 * e.mean()), rel=1e-12)
+        # the applied shear removed: the intrinsic shapes' rms (but for the estimate's m g + c)
+        intrinsic = noisy_ds["e_int1"].values[gal] ** 2 + noisy_ds["e_int2"].values[gal] ** 2
+        assert float(em["e_rms_noiseless"][b]) == pytest.approx(np.sqrt(0.5 * intrinsic.mean()), rel=3e-5)
         assert int(em["count"][b]) == gal.sum()
     diff = em["e_rms_noisy"] - em["e_rms_noiseless"]
     assert (em["e_rms_noisy_raw"] > em["e_rms_noisy"]).all()
@@ -471,9 +491,13 @@ def test_erms_vs_magnitude_matches_direct_computation(noisy_ds):
 
 # --- command line ------------------------------------------------------------------------
 
-def _write_store(ds, path):
+def _write_store(ds, path, results_revision=None):
+    from shera_dask.workflow import RESULTS_REVISION
+
     ds = ds.copy()
     ds.attrs[store.STORE_MARKER] = store.LAYOUT_VERSION
+    # sigma_e is the estimate's own error (a store of revision < 4 would have it doubled by `fit`)
+    ds.attrs["results_revision"] = RESULTS_REVISION if results_revision is None else results_revision
     ds.to_zarr(str(path), mode="w", consolidated=False)
     store.finalize(path)
     return path
@@ -527,13 +551,13 @@ def test_fit_command_reports_psf_leakage(tmp_path, capsys):
     assert main(["fit", str(path), "--bootstrap", "50", "--no-save"]) == 0
     table = capsys.readouterr().out
     assert "alpha1" in table and "alpha2" in table
-    # a store without per-galaxy PSFs: the keys are there, NaN
+    # a store without per-galaxy PSFs: the keys are there, null, and the JSON says why
     plain = _write_store(ds.drop_vars(["psf_e1", "psf_e2"]), tmp_path / "plain.zarr")
     assert main(["fit", str(plain), "--json", "--bootstrap", "50", "--no-save"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert all(np.isnan(d[k]) for k in cal.LEAKAGE_KEYS)
+    assert all(d[k] is None for k in cal.LEAKAGE_KEYS) and "one target PSF" in d["alpha_reason"]
     assert main(["fit", str(plain), "--bootstrap", "50", "--no-save"]) == 0
-    assert "does not vary" in capsys.readouterr().out
+    assert "alpha (PSF leakage): null, the galaxies share one target PSF" in capsys.readouterr().out
 
 
 def test_fit_command_errors(tmp_path, capsys):
@@ -602,3 +626,291 @@ def test_real_run_errors_shrink_with_galaxy_number(real_runs):
     expected = np.sqrt(np.median(sizes))
     median = np.median(ratios, axis=0)
     assert np.all(np.abs(median / expected - 1) < 0.25), (median, expected)
+
+
+# --- the paper's estimator, written out from section 9 (not from the package) ----------------
+
+def _unsheared(e, g, kind):
+    """Each estimate with the applied shear taken out: a distortion's moment matrix sheared back by -g
+    (independent of the package's BJ02 formula), a shear estimate by the inverse of (eps + g)/(1 + g* eps)."""
+    if kind == "distortion":
+        return _moment_distortion(e, -g)
+    return (e - g) / (1 - np.conj(g) * e)
+
+
+def _paper_selection(ds, noisy, kind, r2_min=1 / 3, sigma_gamma_max=0.21):
+    """Section 9.1/9.3 cuts, on both rotations and every shear set: R2 > 1/3, sigma_gamma < 0.21 (noisy;
+    sigma_gamma = sigma_e/2 for distortions, sigma_e for shears), |e| < 2, flags.  Returns (G, S, N)."""
+    sfx = "_noisy" if noisy else ""
+    dims = ("galaxy", "shear", "rotation", "realization") if noisy else ("galaxy", "shear", "rotation")
+
+    def get(name):
+        v = ds[name + sfx].transpose(*dims).values
+        return v if noisy else v[..., None]
+
+    e = get("e1_corr") + 1j * get("e2_corr")
+    ok = np.isfinite(e) & (get("R2") > r2_min) & (np.abs(e) < 2) & (get("flag") == 0)
+    if noisy:
+        sg = get("sigma_e") / 2 if kind == "distortion" else get("sigma_e")
+        ok &= sg < sigma_gamma_max
+    if "edge_ratio" in ds:
+        ok &= ~(ds["edge_ratio"].transpose("galaxy", "shear", "rotation").values[..., None] > 0.01)
+    ok = ok.all(axis=2)                                   # both rotations
+    ok = ok.all(axis=1, keepdims=True) & ok               # every shear set
+    if "galaxy_flag" in ds:
+        ok &= (ds["galaxy_flag"].values == 0)[:, None, None]
+    return ok
+
+
+def _paper_fit(ds, noisy, kind, *, erms_shear="removed", responsivity=None, **cuts):
+    """E:weightfunc (sigma_e = 0 without noise), E:erms-nonoise / E:erms-noisy (2 sigma_e^2), S_sh = 1 - e_rms^2,
+    E:shearest (shears: g_hat = sum w (g_orig + g_rot) / (2 sum w)), E:calibbias by least squares.
+    ``responsivity`` replaces the S_sh found here (to compare m, c at the fit's own)."""
+    sfx = "_noisy" if noisy else ""
+    dims = ("galaxy", "shear", "rotation", "realization") if noisy else ("galaxy", "shear", "rotation")
+
+    def get(name):
+        v = ds[name + sfx].transpose(*dims).values
+        return v if noisy else v[..., None]
+
+    sel = _paper_selection(ds, noisy, kind, **cuts)       # (G, S, N)
+    e = get("e1_corr") + 1j * get("e2_corr")                # (G, S, R, N)
+    sig = np.nan_to_num(get("sigma_e")) if noisy else np.zeros(e.shape)
+    g = ds["g1"].values + 1j * ds["g2"].values
+    r = e if erms_shear == "kept" else _unsheared(e, g[None, :, None, None], kind)
+    sig_r = sig   # the error of what e_rms is measured on: unshearing scales the noise by its Jacobian J
+    if erms_shear == "removed":
+        h = 1e-5
+        tr = sum(np.abs(_unsheared(e + d, g[None, :, None, None], kind)
+                        - _unsheared(e - d, g[None, :, None, None], kind)) ** 2 / (2 * h) ** 2 for d in (h, 1j * h))
+        sig_r = sig * np.sqrt(np.nan_to_num(tr, nan=2.0) / 2)   # E|J n|^2 = sigma^2 tr(J J^T)
+    w_cosmos = ds["weight"].values[:, None, None]
+    e = np.where(sel[:, :, None, :], e, 0)
+    r = np.where(sel[:, :, None, :], r, 0)
+    rms2 = 0.09
+    for _ in range(100):   # the weights depend on e_rms and e_rms on the weights: iterate
+        w = np.where(sel, w_cosmos / ((sig ** 2).mean(axis=2) + rms2), 0.0)   # (G, S, N)
+        new = 0.5 * np.sum(w[:, :, None, :] * (np.abs(r) ** 2 - 2 * sig_r ** 2)) / (2 * w.sum())
+        if abs(new - rms2) < 1e-15:
+            break
+        rms2 = new
+    s_sh = 1 - rms2 if responsivity is None else responsivity
+    num = np.einsum("gsn,gsrn->s", w, e)
+    den = w.sum(axis=(0, 2))
+    g_hat = num / (4 * s_sh * den) if kind == "distortion" else num / (2 * den)
+    out = {"e_rms2": rms2, "responsivity": s_sh if kind == "distortion" else 1.0,
+           "n_galaxies": int(sel.any(axis=(1, 2)).sum())}
+    for a, (gt, gh) in enumerate(((g.real, g_hat.real), (g.imag, g_hat.imag)), start=1):
+        out[f"m{a}"], out[f"c{a}"] = np.polyfit(gt, gh - gt, 1)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["distortion", "shear"])
+@pytest.mark.parametrize("noisy", [False, True])
+@pytest.mark.parametrize("erms_shear", ["removed", "kept"])
+def test_fit_equals_the_paper_formulas_for_distortions_and_shears(kind, noisy, erms_shear):
+    """fit_shear_bias against the formulas of section 9 written out above, for a distortion and a shear
+    estimator, noiseless (weights w_COSMOS / e_rms^2) and noisy (w_COSMOS / (sigma_e^2 + e_rms^2), 2 sigma_e^2
+    subtracted, sigma_gamma cut in the estimate's units): m, c, e_rms, responsivity and counts to 1e-9."""
+    ds = cal.synthetic_measurements(500, m=(0.01, -0.02), c=(2e-4, -1e-4), n_realizations=2, seed=41, kind=kind)
+    ds["weight"] = ("galaxy", np.random.default_rng(2).uniform(0.3, 3.0, ds.sizes["galaxy"]))
+    res = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=noisy, n_bootstrap=4, erms_shear=erms_shear))
+    ref = _paper_fit(ds, noisy, kind, erms_shear=erms_shear)
+    assert res["estimate_kind"] == kind and res["n_galaxies"] == ref["n_galaxies"]
+    for key in ("m1", "m2", "c1", "c2", "responsivity"):
+        assert res[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-13), key
+    assert res["e_rms"] ** 2 == pytest.approx(ref["e_rms2"], rel=1e-9)
+    # the sigma_gamma cut acts in the estimate's units: sigma_e in [0.05, 0.3] all pass as distortions
+    # (sigma_gamma = sigma_e/2 < 0.21) but not as shears (sigma_g = sigma_e < 0.21)
+    if noisy:
+        everyone = _paper_fit(ds, False, kind)["n_galaxies"]
+        assert (ref["n_galaxies"] == everyone) == (kind == "distortion")
+    # the estimator recovers the truth (m within 3 sigma; a shear estimate needs no responsivity)
+    for a, m in (("1", 0.01), ("2", -0.02)):
+        assert abs(res[f"m{a}"] - m) < 3 * res[f"m{a}_err"] + (3e-3 if erms_shear == "kept" else 0), res
+
+
+def test_noiseless_fit_weights_paper_and_noisy():
+    """--weights paper: w_COSMOS / e_rms^2 whatever sigma_e the noiseless images were measured with; --weights
+    noisy: the noisy fit's weights, the same as the noisy fit (its e_rms and sigma_e), averaged over realisations."""
+    ds = cal.synthetic_measurements(400, m=(0.01, 0.01), n_realizations=2, seed=43)
+    ds["weight"] = ("galaxy", np.random.default_rng(3).uniform(0.3, 3.0, ds.sizes["galaxy"]))
+    ds["sigma_e"] = ds["sigma_e_noisy"].isel(realization=0)   # as a run stores them: measured with the sky noise
+    paper = cal.fit_shear_bias(ds, n_bootstrap=4)
+    ref = _paper_fit(ds, False, "distortion")
+    assert float(paper["m1"]) == pytest.approx(ref["m1"], rel=1e-9) and paper.attrs["weights"] == "paper"
+    noisy_w = cal.fit_shear_bias(ds, n_bootstrap=4, weights="noisy")
+    assert noisy_w.attrs["weights"] == "noisy"
+    noisy_fit = cal.fit_shear_bias(ds, noisy=True, n_bootstrap=4)
+    assert float(noisy_w["weights_e_rms"]) == pytest.approx(float(noisy_fit["e_rms"]), rel=1e-12)
+    # written out: pair weights w_COSMOS / (mean_r sigma_e_noisy^2 + e_rms_noisy^2), averaged over realisations
+    sig = ds["sigma_e_noisy"].transpose("galaxy", "shear", "rotation", "realization").values
+    w = (ds["weight"].values[:, None, None] / ((sig ** 2).mean(axis=2) + float(noisy_fit["e_rms"]) ** 2)).mean(axis=2)
+    sel = ds["R2"].isel(shear=0, rotation=0).values > 1 / 3
+    e = (ds["e1_corr"] + 1j * ds["e2_corr"]).transpose("galaxy", "shear", "rotation").values[sel]
+    w = w[sel]
+    g = ds["g1"].values + 1j * ds["g2"].values
+    r = _moment_distortion(e, -g[None, :, None])
+    rms2 = 0.5 * np.sum(w[:, :, None] * np.abs(r) ** 2) / (2 * w.sum())
+    g_hat = np.einsum("gs,gsr->s", w, e) / (4 * (1 - rms2) * w.sum(axis=0))
+    m1 = np.polyfit(g.real, g_hat.real - g.real, 1)[0]
+    assert float(noisy_w["e_rms"]) ** 2 == pytest.approx(rms2, rel=1e-10)
+    assert float(noisy_w["m1"]) == pytest.approx(m1, rel=1e-9)
+    assert abs(float(noisy_w["m1"]) - float(paper["m1"])) > 1e-6    # the choice matters here
+
+
+def test_erms_of_a_sheared_noisy_population_is_its_intrinsic_rms():
+    """A population of known intrinsic rms, sheared by the run's 14 default shears and noised: the noisy e_rms
+    (E:erms-noisy, the applied shear removed) is the intrinsic sample rms within its error; kept, the shear adds
+    ~2 <|g|^2> S_sh^2 to e_rms^2.  On the noiseless shapes that bias shows in m (it is there, and it is gone)."""
+    from shera_dask.config import default_shears
+
+    shears = np.asarray(default_shears())
+    ds = cal.synthetic_measurements(3000, shears=shears, m=(0.0, 0.0), n_realizations=2, seed=45)
+    sel = ds["R2"].isel(shear=0, rotation=0).values > 1 / 3
+    truth2 = 0.5 * np.mean((ds["e_int1"] ** 2 + ds["e_int2"] ** 2).values[sel])
+    noisy = cal.fit_shear_bias(ds, noisy=True, n_bootstrap=50)
+    noisy_kept = cal.fit_shear_bias(ds, noisy=True, n_bootstrap=50, erms_shear="kept")
+    # error of the noise-subtracted e_rms^2: per image (e+n)^2 - 2 s^2 has variance ~ 4|e|^2 s^2 + 4 s^4, over
+    # 14 x 2 x 2 images per galaxy; the sample's own e_rms is the truth, so only the noise counts
+    s2 = (ds["sigma_e_noisy"].isel(shear=0, rotation=0, realization=0).values[sel]) ** 2
+    sd = 0.5 * np.sqrt(np.sum(4 * 2 * truth2 * s2 + 4 * s2 ** 2) / 56) / sel.sum()
+    assert abs(float(noisy["e_rms"]) ** 2 - truth2) < 4 * sd, (float(noisy["e_rms"]) ** 2, truth2, sd)
+    # kept: larger by 2 <|g|^2> <1 - 5 E^2/2 + 3 E^4/2> (E = |e_int|; the expansion of
+    # test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term)
+    g2 = np.mean((shears ** 2).sum(1))
+    e2 = (ds["e_int1"] ** 2 + ds["e_int2"] ** 2).values[sel]
+    excess = float(noisy_kept["e_rms"]) ** 2 - float(noisy["e_rms"]) ** 2
+    assert excess == pytest.approx(2 * g2 * np.mean(1 - 2.5 * e2 + 1.5 * e2 ** 2), rel=0.1)
+    assert excess > 5 * sd   # resolved by these 3000 noisy galaxies
+    # noiseless m: kept, the shear's part of e_rms lowers S_sh and raises m by ~excess / S_sh, more than the
+    # statistical error of these 3000 galaxies; removed, m is the truth (0) within it
+    clean = cal.fit_shear_bias(ds, n_bootstrap=100)
+    clean_kept = cal.fit_shear_bias(ds, n_bootstrap=100, erms_shear="kept")
+    for a in ("1", "2"):
+        assert abs(float(clean[f"m{a}"])) < 2 * float(clean[f"m{a}_err"])
+        shift = float(clean_kept[f"m{a}"]) - float(clean[f"m{a}"])
+        assert shift == pytest.approx(excess / (1 - truth2), rel=0.15)
+        assert shift > float(clean[f"m{a}_err"])
+
+
+def test_noise_bias_and_its_responsivity_part():
+    """dm_noise = noisy m - noiseless m of the same galaxies; m_responsivity = the part from the noisy e_rms.
+    With the noise 1.3x the stated sigma_e (as HSM on real galaxies, paper Fig. 8) e_rms^2 is overestimated by
+    (1.3^2 - 1) <sigma_e^2> (weighted), the shear by S_0/S_noisy, and that is all the noise bias there is
+    (additive Gaussian noise rectifies nothing); with sigma_e right there is none."""
+    for scale in (1.0, 1.3):
+        ds = cal.synthetic_measurements(3000, m=(0.0, 0.0), n_realizations=2, seed=47, noise_scale=scale,
+                                        sigma_e=0.15)
+        d = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=True, n_bootstrap=200))
+        s0, sn = d["responsivity_noiseless"], d["responsivity"]
+        # the budget adds up, and its noiseless side is the noiseless fit of those galaxies and weights
+        for a in ("1", "2"):
+            assert d[f"dm{a}_noise"] == pytest.approx(d[f"m{a}"] - d[f"m{a}_noiseless"], abs=1e-12)
+            assert d[f"m{a}_rest"] == pytest.approx(d[f"dm{a}_noise"] - d[f"m{a}_responsivity"], abs=1e-12)
+            # the responsivity part, from its definition: the shear scales as 1/S_sh
+            assert d[f"m{a}_responsivity"] == pytest.approx((1 + d[f"m{a}"]) * (1 - sn / s0), rel=1e-9)
+            assert abs(d[f"m{a}_rest"]) < 3 * d[f"m{a}_rest_err"] + 1e-3
+        predicted = (scale ** 2 - 1) * 0.15 ** 2     # excess of the noisy e_rms^2
+        assert d["e_rms"] ** 2 - d["e_rms_noiseless"] ** 2 == pytest.approx(predicted, abs=2e-3)
+        if scale > 1:
+            assert d["m1_responsivity"] > 5 * d["m1_responsivity_err"]
+            assert d["sigma_e_scatter_ratio"] == pytest.approx(1.3, rel=0.02)
+        else:
+            assert d["sigma_e_scatter_ratio"] == pytest.approx(1.0, rel=0.02)
+
+
+def test_paired_noise_shrinks_the_error_of_the_noise_bias_and_keeps_m():
+    """The same noise in every shear set cancels in the slope: dm_noise is measured far more precisely (its
+    paired-bootstrap error at least 3x smaller; what is left is the responsivity's error, which paired noise
+    makes larger), and m is consistent with the truth either way; the paired-bootstrap errors match the
+    scatter between independent samples (16 samples per case)."""
+    out = {}
+    for paired in (False, True):
+        ms, dms, errs = [], [], []
+        for seed in range(16):
+            ds = cal.synthetic_measurements(250, m=(-0.02, -0.02), n_realizations=2, seed=60 + seed,
+                                            paired_noise=paired)
+            d = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=True, n_bootstrap=150, seed=seed))
+            ms.append(d["m1"])
+            dms.append(d["dm1_noise"])
+            errs.append(d["dm1_noise_err"])
+            if paired:  # the noise cancels in the slope: only the responsivity's part is left
+                assert d["dm1_noise"] == pytest.approx(d["m1_responsivity"], abs=1e-3 * abs(d["dm1_noise"]) + 1e-9)
+        out[paired] = np.array(ms), np.array(dms), np.array(errs)
+        scatter = np.std(dms, ddof=1)
+        assert 0.6 < scatter / np.mean(errs) < 1.5, (paired, scatter, np.mean(errs))
+        assert abs(np.mean(ms) + 0.02) < 3 * np.std(ms, ddof=1) / 4
+    assert np.mean(out[False][2]) > 3 * np.mean(out[True][2]), (np.mean(out[False][2]), np.mean(out[True][2]))
+
+
+def test_selection_bias_per_shear_set():
+    """A cut that depends on the applied shear (|e| < 0.5 on the sheared shapes): selected per shear set it
+    biases m, every-shear selection does not; m_selection is the difference, measured with its error."""
+    ds = cal.synthetic_measurements(3000, m=(0.0, 0.0), seed=49)
+    cuts = dict(e_tot_max=0.5)
+    every = cal.shear_bias_dict(cal.fit_shear_bias(ds, cuts=cal.Cuts.noiseless(**cuts), n_bootstrap=200))
+    per = cal.shear_bias_dict(cal.fit_shear_bias(ds, cuts=cal.Cuts.noiseless(all_shears=False, **cuts),
+                                                 n_bootstrap=200))
+    assert every["selection"] == "every-shear" and "m1_selection" not in every
+    assert per["selection"] == "per-shear" and per["n_galaxies_every_shear"] == every["n_galaxies"]
+    for a in ("1", "2"):
+        assert per[f"m{a}_selection"] == pytest.approx(per[f"m{a}"] - every[f"m{a}"], abs=1e-12)
+        assert abs(per[f"m{a}_selection"]) > 5 * per[f"m{a}_selection_err"]
+        assert abs(every[f"m{a}"]) < 3 * every[f"m{a}_err"] + 3e-3
+    # a cut that cannot depend on the shear selects the same galaxies either way: no selection bias
+    flat = cal.shear_bias_dict(cal.fit_shear_bias(ds, cuts=cal.Cuts.noiseless(all_shears=False), n_bootstrap=50))
+    assert flat["m1_selection"] == 0.0 and flat["m2_selection_err"] == 0.0
+
+
+def test_fit_in_bins_of_resolution():
+    """m, c per bin of R2 (equal galaxy numbers) recover a multiplicative bias that depends on R2: each bin's m is
+    the mean m of its galaxies, corrected for the bin's own intrinsic e_rms against the whole fit's (the
+    responsivity is the whole sample's)."""
+    def m_of_r2(r2):
+        return -0.08 * (r2 - 0.3)
+
+    ds = cal.synthetic_measurements(2000, m_of_r2=m_of_r2, seed=51)
+    r2 = ds["R2"].isel(shear=0, rotation=0).values
+    e2 = (ds["e_int1"] ** 2 + ds["e_int2"] ** 2).values
+    sel = r2 > 1 / 3
+    quartiles = cal.shear_bias_dict(cal.fit_shear_bias(ds, n_bootstrap=4, by="r2:4"))
+    assert quartiles["by"] == "r2" and len(quartiles["bins"]) == 4
+    assert sum(row["n_galaxies"] for row in quartiles["bins"]) == quartiles["n_galaxies"] == sel.sum()
+    assert all(abs(row["n_galaxies"] - sel.sum() / 4) <= 1 for row in quartiles["bins"])   # equal numbers
+    # edges half-way between galaxies (no galaxy on an edge), for the comparison with the truth
+    values = np.sort(r2[sel])
+    edges = [0.3] + [0.5 * (values[k] + values[k + 1]) for k in (400, 800, 1200)] + [1.0]
+    d = cal.shear_bias_dict(cal.fit_shear_bias(ds, n_bootstrap=100, by=("r2", edges)))
+    s_all = 1 - 0.5 * e2[sel].mean()
+    for row in d["bins"]:
+        inb = sel & (r2 >= row["lo"]) & (r2 < row["hi"])
+        assert row["n_galaxies"] == inb.sum()
+        expected = (1 + m_of_r2(r2[inb]).mean()) * (1 - 0.5 * e2[inb].mean()) / s_all - 1
+        for a in ("1", "2"):
+            assert 0 < row[f"m{a}_err"] < 0.01 and abs(row[f"m{a}"] - expected) < 3 * row[f"m{a}_err"], row
+        assert row["n_bootstrap_dropped"] == 0
+    assert d["bins"][0]["m1"] - d["bins"][-1]["m1"] > 0.02    # the trend is resolved
+    with pytest.raises(InputError, match="snr, r2, mag"):
+        cal.fit_shear_bias(ds, n_bootstrap=4, by="size:3")
+    explicit = cal.shear_bias_dict(cal.fit_shear_bias(ds, n_bootstrap=4, by="r2:0.4,0.6,0.9"))
+    assert [(r["lo"], r["hi"]) for r in explicit["bins"]] == [(0.4, 0.6), (0.6, 0.9)]
+
+
+def test_small_samples_give_finite_errors_without_warnings():
+    """Four galaxies with per-galaxy PSFs: resamples that draw one galaxy only cannot constrain alpha; they are
+    dropped and counted instead of making every error NaN (as before), and no numpy warning escapes."""
+    import warnings
+
+    ds = cal.synthetic_measurements(4, alpha=(0.05, 0.05), psf_e=0.03, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = cal.fit_shear_bias(ds, n_bootstrap=500, cuts=cal.Cuts.noiseless(r2_min=0))
+    d = cal.shear_bias_dict(res)
+    assert all(np.isfinite(d[k]) for k in ("m1_err", "m2_err", "c1_err", "c2_err", "alpha1_err", "alpha2_err"))
+    assert 0 < d["n_bootstrap_dropped"] < 50 and d["n_bootstrap_used"] + d["n_bootstrap_dropped"] == 500
+    # alpha without PSF variation: null with the reason, in strict JSON
+    flat = cal.shear_bias_dict(cal.fit_shear_bias(ds.drop_vars(["psf_e1", "psf_e2"]), n_bootstrap=20,
+                                                  cuts=cal.Cuts.noiseless(r2_min=0)))
+    parsed = json.loads(cal.result_json(flat), parse_constant=lambda c: pytest.fail(f"bare {c} in the JSON"))
+    assert parsed["alpha1"] is None and parsed["alpha2_err"] is None and "one target PSF" in parsed["alpha_reason"]

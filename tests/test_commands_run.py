@@ -4,6 +4,7 @@ overwritten store survives until the new run computes."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -172,8 +173,10 @@ def test_resume_of_a_store_with_other_results_is_refused(tmp_path, client):
     for stale, old in (({"results_revision": current - 1}, current - 1), ({}, 1)):
         attrs = {k: v for k, v in meta["attributes"].items() if k != "results_revision"}
         (out / "zarr.json").write_text(json.dumps({**meta, "attributes": {**attrs, **stale}}))
+        # the refusal says what changed since the store's revision (the last change, at least)
+        why = workflow.RESULTS_REVISION_CHANGES[current][:40]
         with pytest.raises(ConfigError, match=rf"another shera-dask version \(results revision {old}, this one "
-                                              rf"writes {current}\).*--overwrite"):
+                                              rf"writes {current}: .*{re.escape(why)}.*\).*--overwrite"):
             workflow.run(config, resume=True, client=client, progress=False)
     (out / "zarr.json").write_text(json.dumps(meta))
     workflow.run(config, resume=True, client=client, progress=False)  # its own revision: resumed

@@ -45,6 +45,20 @@ def add_parser(subparsers) -> None:
                    help="fit an unfinished run's completed galaxies (otherwise refused; the result says so)")
     p.add_argument("--estimator", default=None, metavar="NAME",
                    help="calibrate the estimator of group measurements/NAME (default: the run's first)")
+    p.add_argument("--weights", choices=("paper", "noisy"), default="paper",
+                   help="weights of a noiseless fit: paper = w_COSMOS/e_rms^2 (E:weightfunc with sigma_e = 0, the "
+                        "paper's); noisy = the noisy fit's w_COSMOS/(sigma_e^2 + e_rms^2), so that noiseless and "
+                        "noisy differ only by the noise (default: paper)")
+    p.add_argument("--erms-shear", choices=("removed", "kept"), default="removed",
+                   help="measure e_rms with the applied shear taken out of each estimate (removed, the default: "
+                        "the intrinsic population's rms, whose responsivity S_sh is) or on the sheared estimates")
+    p.add_argument("--selection", choices=("every-shear", "per-shear"), default="every-shear",
+                   help="every-shear: a galaxy must pass in every shear set (no shear-dependent selection by "
+                        "construction, the default); per-shear: each shear set selects its own galaxies, and "
+                        "the difference is reported as the selection bias m_selection")
+    p.add_argument("--by", default=None, metavar="VAR:N",
+                   help="also fit m, c per bin of snr, r2 or mag: VAR:N for N bins of equal galaxy numbers "
+                        "(e.g. snr:5) or VAR:EDGE,EDGE,... (e.g. mag:20,22,24)")
     p.set_defaults(func=run, noisy=False)
 
 
@@ -78,6 +92,7 @@ def open_measurements(path, *, partial: bool = False, estimator: str | None = No
     else:
         first = default_estimator(path)
         ds.attrs["estimator"], ds.attrs["estimate_kind"] = first["name"], first["kind"]
+    ds = with_sigma_e_of_the_estimate(ds, path, estimator)
     if "completed" not in ds:  # a store written without completion records counts as finished
         return ds
     done = np.asarray(ds["completed"].values, bool)
@@ -90,6 +105,48 @@ def open_measurements(path, *, partial: bool = False, estimator: str | None = No
                         "to use the completed galaxies only")
     ds = ds.isel(galaxy=np.flatnonzero(done))
     ds.attrs["partial"] = fraction
+    return ds
+
+
+#: built-in estimators whose sigma_e was GalSim's shear error before results revision 4
+_DISTORTION_BUILTINS = ("regauss", "bj", "linear")
+#: the results revision from which sigma_e is the error of the estimate beside it
+SIGMA_E_REVISION = 4
+
+
+def with_sigma_e_of_the_estimate(ds, path, estimator: str | None = None):
+    """``ds`` with ``sigma_e`` (and ``sigma_e_noisy``) the per-component error of the estimate.
+
+    Stores of results revision < 4 (and estimator groups written by them: no
+    ``sigma_e_convention`` attribute) hold, for the built-in distortion
+    estimators REGAUSS, BJ and LINEAR, GalSim's ``corrected_shape_err``, a
+    shear error (sigma_gamma = sigma_e / 2, paper section 9.3): it is doubled
+    here, with a note (a warning, which the command line prints as one
+    ``note:`` line).  Shear estimators (KSB) and plugins are left as they are.
+    """
+    import warnings
+
+    from ..store import open_measurement_group, store_attrs
+
+    if estimator is not None:
+        grp = open_measurement_group(path, estimator)
+        old = "sigma_e_convention" not in grp.attrs and grp.attrs.get("method") != "plugin"
+        name = grp.attrs.get("name", estimator)
+    else:
+        old = int(store_attrs(path).get("results_revision", 1)) < SIGMA_E_REVISION
+        name = default_estimator(path)["name"]
+        if "estimators" in store_attrs(path):
+            first = json.loads(store_attrs(path)["estimators"])[0]
+            old = old and "function" not in first
+    if not old or str(name).lower() not in _DISTORTION_BUILTINS:
+        return ds
+    ds = ds.copy()
+    for var in ("sigma_e", "sigma_e_noisy"):
+        if var in ds.variables:
+            ds[var] = ds[var] * 2.0
+    warnings.warn(f"{str(path)!r} was written before results revision {SIGMA_E_REVISION}: its {name} sigma_e is "
+                  "GalSim's shear error (sigma_gamma); doubled here to the distortion's error, as this version "
+                  "stores it", stacklevel=2)
     return ds
 
 
@@ -157,31 +214,96 @@ def save_result(result, path, group: str) -> None:
             zarr.consolidate_metadata(str(path))
 
 
+def _value(v, fmt=".3e"):
+    return "null" if v is None or not math.isfinite(v) else format(v, fmt)
+
+
 def format_table(d: dict) -> str:
-    if d.get("estimate_kind") == "shear":
-        how = "shear estimates, averaged directly (no responsivity)"
-        size = f"g_rms = {d['e_rms']:.4f}"
+    """The table ``shera-dask fit`` prints for a :func:`~shera_dask.calibration.shear_bias_dict`."""
+    from ..calibration import Cuts, describe_cuts, selection_in_words
+
+    kind = d.get("estimate_kind", "distortion")
+    rms = "g_rms" if kind == "shear" else "e_rms"
+    shear_word = "applied shear removed" if d.get("erms_shear") == "removed" else "applied shear kept"
+    if kind == "shear":
+        how = "shear estimates, averaged directly: g_hat = sum w (g_orig + g_rot) / (2 sum w) (no responsivity)"
     else:
-        how = f"distortions, through the responsivity S_sh = {d['responsivity']:.4f}"
-        size = f"e_rms = {d['e_rms']:.4f}"
+        how = (f"distortions, through the responsivity S_sh = 1 - e_rms^2 = {_value(d['responsivity'], '.4f')}: "
+               "gamma_hat = sum w (e_orig + e_rot) / (4 S_sh sum w) (E:shearest)")
+    noise_words = "(E:erms-noisy: 2 sigma_e^2 subtracted)" if d["noisy"] else "(E:erms-nonoise)"
     lines = [f"shear calibration ({'noisy' if d['noisy'] else 'noiseless'}), "
-             f"{d['n_galaxies']} galaxies, {size}",
-             f"estimator {d.get('estimator', 'regauss')}: {how}",
-             f"{'':6s}{'value':>12s}{'error':>14s}"]
+             f"{d['n_galaxies']} galaxies, {rms} = {_value(d['e_rms'], '.4f')} {noise_words}, {shear_word}",
+             f"estimator {d.get('estimator', 'regauss')}: {how}"]
+    weights = d.get("weights", "paper")
+    if weights == "unweighted":
+        lines.append("weights: all 1 (--unweighted)")
+    elif d["noisy"]:
+        lines.append(f"weights: w_COSMOS / (sigma_e^2 + {rms}^2) (E:weightfunc)")
+    elif weights == "noisy":
+        lines.append(f"weights: the noisy fit's, w_COSMOS / (sigma_e^2 + {rms}^2) with its sigma_e and "
+                     f"{rms} = {_value(d.get('weights_e_rms'), '.4f')} (--weights noisy)")
+    else:
+        lines.append(f"weights: w_COSMOS / {rms}^2 (E:weightfunc with sigma_e = 0: no measurement noise)")
+    lines.append(f"{'':6s}{'value':>12s}{'error':>14s}")
     for k in ("m1", "m2", "c1", "c2", "q1", "q2", "alpha1", "alpha2"):
         if k in d:
-            lines.append(f"{k:6s}{d[k]:>12.3e}{d[k + '_err']:>14.3e}")
-    if "alpha1" in d and not (math.isfinite(d["alpha1"]) or math.isfinite(d["alpha2"])):
-        lines.append("alpha (PSF leakage): NaN, the target-PSF ellipticity does not vary over the galaxies")
+            lines.append(f"{k:6s}{_value(d[k]):>12s}{_value(d[k + '_err']):>14s}")
+    if "alpha1" in d and not any(v is not None and math.isfinite(v) for v in (d["alpha1"], d["alpha2"])):
+        lines.append(f"alpha (PSF leakage): null, {d.get('alpha_reason') or 'the target-PSF ellipticity does not vary'}")
+    if "dm1_noise" in d:
+        n = d.get("n_galaxies_noise_bias", d["n_galaxies"])
+        lines.append(f"noise bias (noisy m minus the noiseless m of the same {n} galaxies and weights; paired "
+                     "bootstrap): " + ", ".join(f"dm{a} = {_value(d[f'dm{a}_noise'])} +- {_value(d[f'dm{a}_noise_err'])}"
+                                                for a in (1, 2)))
+        if kind == "distortion":
+            lines.append(f"  from the responsivity (noisy e_rms {_value(d['e_rms'], '.4f')} against the noiseless "
+                         f"{_value(d['e_rms_noiseless'], '.4f')}: S_sh {_value(d['responsivity'], '.4f')} vs "
+                         f"{_value(d['responsivity_noiseless'], '.4f')}): "
+                         + ", ".join(f"m{a} {_value(d[f'm{a}_responsivity'])} +- "
+                                     f"{_value(d[f'm{a}_responsivity_err'])}" for a in (1, 2)))
+            lines.append("  the rest (dilution correction, noise rectification): "
+                         + ", ".join(f"m{a} {_value(d[f'm{a}_rest'])} +- {_value(d[f'm{a}_rest_err'])}"
+                                     for a in (1, 2)))
+        else:
+            lines.append("  none of it from a responsivity (shear estimates have none)")
+    elif d.get("noise_bias_reason"):
+        lines.append(f"noise bias: not computed, {d['noise_bias_reason']}")
+    if d["noisy"]:
+        if d.get("sigma_e_scatter_ratio") is not None and math.isfinite(d["sigma_e_scatter_ratio"]):
+            lines.append(f"sigma_e: scatter of the estimates over noise realisations / median sigma_e = "
+                         f"{d['sigma_e_scatter_ratio']:.3f} ({d.get('n_images_scatter', 0)} images)")
+        elif d.get("scatter_reason"):
+            lines.append(f"sigma_e scatter ratio: not computed, {d['scatter_reason']}")
     if "cut_counts" in d:
         from ..calibration import cut_counts_in_words, sample_size_note
 
+        lines.append(f"cuts applied: {describe_cuts(Cuts.from_dict(d['cuts']), kind)}")
         lines.append(f"selection: {cut_counts_in_words(d['cut_counts'])}")
         note = sample_size_note(d["n_galaxies"])
         if note:
             lines.append(f"NOTE: {note}")
     else:
-        lines.append("cuts: " + ", ".join(f"{k}={v}" for k, v in d["cuts"].items()))
+        lines.append(f"cuts applied: {describe_cuts(Cuts.from_dict(d['cuts']), kind)}")
+    cuts = Cuts.from_dict(d["cuts"])
+    lines.append(f"shear sets: {selection_in_words(cuts)}")
+    if "m1_selection" in d:
+        lines.append("selection bias (per-shear m minus every-shear m, same resamples): "
+                     + ", ".join(f"m{a}_selection = {_value(d[f'm{a}_selection'])} +- "
+                                 f"{_value(d[f'm{a}_selection_err'])}" for a in (1, 2))
+                     + (f" ({d['n_galaxies_every_shear']} galaxies pass in every shear set)"
+                        if "n_galaxies_every_shear" in d else f" ({d.get('selection_reason', '')})"))
+    if d.get("bins"):
+        lines.append(f"per bin of {d['by']} (the whole fit's weights and responsivity; no leakage term):")
+        lines.append(f"  {'from':>9s}{'to':>9s}{'n':>6s}{'m1':>11s}{'+-':>10s}{'m2':>11s}{'+-':>10s}"
+                     f"{'c1':>11s}{'+-':>10s}{'c2':>11s}{'+-':>10s}")
+        for row in d["bins"]:
+            lines.append(f"  {_value(row['lo'], '.4g'):>9s}{_value(row['hi'], '.4g'):>9s}{row['n_galaxies']:>6d}"
+                         + "".join(f"{_value(row[k], '.2e'):>11s}{_value(row[k + '_err'], '.1e'):>10s}"
+                                   for k in ("m1", "m2", "c1", "c2")))
+    if d.get("n_bootstrap_dropped"):
+        lines.append(f"bootstrap: {d['n_bootstrap_dropped']} of {d['n_bootstrap_used'] + d['n_bootstrap_dropped']} "
+                     "resamples could not constrain the fit (a shear set without weight, a negative e_rms^2) "
+                     "and were dropped")
     if d.get("cuts_off"):
         lines.append(f"cuts switched off: {d['cuts_off']} (the estimator reports no such quantity)")
     return "\n".join(lines)
@@ -194,10 +316,13 @@ def run(args) -> int:
     base = cal.Cuts.noisy() if args.noisy else cal.Cuts.noiseless()
     changes = {k: v for k, v in (("mag_max", args.mag_max), ("mag_min", args.mag_min),
                                  ("r2_min", args.r2_min)) if v is not None}
+    changes["all_shears"] = args.selection == "every-shear"
     cuts_off = [c for c, var in (("r2_min", "R2"), ("sigma_gamma_max", "sigma_e"))
                 if var in ds.attrs.get("missing", "").split(",") and getattr(base, c) is not None]
     changes.update({c: None for c in cuts_off})
     cuts = cal.Cuts.from_dict({**base.to_dict(), **changes})
+    if args.by is not None:
+        cal.parse_bins(args.by)  # a bad --by is said before any work
     try:
         counts = cal.cut_counts(ds, cuts, noisy=args.noisy)
     except (DataError, KeyError):  # an estimator without some per-image quantity: no per-cut counts
@@ -205,7 +330,8 @@ def run(args) -> int:
     try:
         result = cal.fit_shear_bias(ds, noisy=args.noisy, cuts=cuts, n_bootstrap=args.bootstrap,
                                     seed=args.seed, quadratic=args.quadratic, weighted=not args.unweighted,
-                                    kind=ds.attrs["estimate_kind"])
+                                    kind=ds.attrs["estimate_kind"], weights=args.weights,
+                                    erms_shear=args.erms_shear, by=args.by)
     except DataError as exc:
         raise DataError(f"{exc} [{cal.cut_counts_in_words(counts)}]" if counts else str(exc)) from None
     d = cal.shear_bias_dict(result)
@@ -222,7 +348,7 @@ def run(args) -> int:
     if not args.no_save:
         save_result(result, args.store, group)
     if args.json:
-        print(json.dumps(d))
+        print(cal.result_json(d))
     else:
         if "partial" in d:
             print(f"PARTIAL: an unfinished run, fitted on the {d['partial']} completed so far")

@@ -27,6 +27,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--batch-size", type=int, default=None, metavar="K", help="galaxies per task and chunk")
     parser.add_argument("--seed", type=int, default=None, metavar="S", help="run seed of the noise")
     parser.add_argument("--galaxies", type=int, default=None, metavar="N", help="only the first N galaxies")
+    parser.add_argument("--paired-noise", action="store_true", default=None,
+                        help="the same noise field for every shear set of a (galaxy, rotation, realisation): "
+                             "noise bias measured precisely from few galaxies (noise: {paired: true})")
     parser.add_argument("--cluster", default=None, metavar="local|ADDRESS|slurm|...",
                         help="where to run: a local cluster, a scheduler address (tcp://HOST:PORT) "
                              "or a batch system (dask-jobqueue)")
@@ -77,6 +80,7 @@ def config_from_args(args: argparse.Namespace):
         seed=args.seed,
         batch_size=args.batch_size,
         galaxies=args.galaxies,
-        **{"cluster.kind": args.cluster, "cluster.workers": args.workers, "cluster.jobs": args.jobs,
+        **{"noise.paired": getattr(args, "paired_noise", None),
+           "cluster.kind": args.cluster, "cluster.workers": args.workers, "cluster.jobs": args.jobs,
            "cluster.min_jobs": args.min_jobs, "cluster.max_jobs": args.max_jobs},
     )

@@ -63,8 +63,9 @@ VARIABLES = {
     "g1_corr": ("1", "KSB PSF-corrected shear estimate g1 (GalSim corrected_g1)"),
     "g2_corr": ("1", "KSB PSF-corrected shear estimate g2 (GalSim corrected_g2)"),
     "R2": ("1", "resolution factor (GalSim resolution_factor)"),
-    "sigma_e": ("1", "per-component error of the corrected estimate for white sky noise "
-                     "(GalSim corrected_shape_err)"),
+    "sigma_e": ("1", "per-component error of the corrected estimate beside it for white sky noise: "
+                     "for distortions (REGAUSS, BJ, LINEAR) 2 x GalSim corrected_shape_err, for KSB's "
+                     "shear GalSim corrected_shape_err itself"),
     "snr": ("1", "S/N of the adaptive amplitude, flux/(sigma sqrt(4 pi sky_variance)); inf if no noise"),
     "flag": ("bit field", "0 = all valid; bits in attrs flag_<name>"),
 }

@@ -23,11 +23,14 @@ centre) and the PSF's from sigma 3 px at the PSF stamp's centre.  Then
 ``e1_corr, e2_corr`` are distortions (``regauss``, ``bj``, ``linear``);
 KSB reports shears ``g1_corr, g2_corr``.  ``R2`` is HSM's resolution factor
 (``1 - T_PSF / T_gal`` of the adaptive moments, for KSB ``1 - sigma_PSF^2 /
-sigma_gal^2`` of the circular weights), ``sigma_e = sqrt(4 pi sky_variance)
-sigma / (R2 F)`` GalSim's ``corrected_shape_err`` (``sigma, F`` of the last
-galaxy measurement: the re-Gaussianized image's size and Gaussian-quartic
-flux for REGAUSS, the second adaptive pass's for BJ/LINEAR, the circular
-weight's for KSB).
+sigma_gal^2`` of the circular weights).  ``sigma_e`` is the per-component
+error of the estimate beside it for white sky noise: with ``s = sqrt(4 pi
+sky_variance) sigma / (R2 F)`` (``sigma, F`` of the last galaxy measurement:
+the re-Gaussianized image's size and Gaussian-quartic flux for REGAUSS, the
+second adaptive pass's for BJ/LINEAR, the circular weight's for KSB), which is
+GalSim's ``corrected_shape_err``, a shear error (paper section 9.3: sigma_gamma
+= sigma_e / 2 = sqrt(4 pi n) sigma_sky / f_w), ``sigma_e = 2 s`` for the
+distortion estimators REGAUSS, BJ and LINEAR and ``sigma_e = s`` for KSB's shear.
 
 Failures never raise: each image gets a bit field ``flag`` (:data:`FLAGS`)
 and NaN in the quantities it could not measure.  Adaptive-moment failures set
@@ -278,7 +281,8 @@ def _measure_native(stack, psfs, psf_index, sky, x_guess, y_guess, estimator):
                                   (gxx - gyy) / tg, 2.0 * gxy / tg, 0.5 * gal["rho4"][idx] - 1.0)
             r2 = 1.0 - tp / tg
             sig = (gxx * gyy - gxy * gxy) ** 0.25
-            sig_e = np.sqrt(4.0 * np.pi * sky[idx]) * sig / (r2 * 2.0 * gal["A"][idx])
+            # a distortion's error: twice GalSim's corrected_shape_err (a shear's, section 9.3)
+            sig_e = 2.0 * np.sqrt(4.0 * np.pi * sky[idx]) * sig / (r2 * 2.0 * gal["A"][idx])
         good = np.ones(idx.size, dtype=bool)
     good &= np.isfinite(e1c) & np.isfinite(e2c)
     small = good & ~(r2 > 0)
@@ -317,7 +321,8 @@ def _regauss(work, bounds, psf_work, psf_flux, psf_index, sky, gal, pm, idx):
                                  (gxx - gyy) / tg, 2.0 * gxy / tg, 0.5 * rg["rho4"] - 1.0)
         r2 = 1.0 - tp / tg
         sig_prime = (gxx * gyy - gxy * gxy) ** 0.25
-        sig_e = np.sqrt(4.0 * np.pi * sky[idx]) * sig_prime / (r2 * galsub[:, 5])
+        # a distortion's error: twice GalSim's corrected_shape_err (a shear's, section 9.3)
+        sig_e = 2.0 * np.sqrt(4.0 * np.pi * sky[idx]) * sig_prime / (r2 * galsub[:, 5])
     return e1c, e2c, r2, sig_e, good
 
 
@@ -441,5 +446,6 @@ def _measure_galsim(stack, psfs, psf_index, sky, x_guess, y_guess, estimator):
         else:
             out[k1][i], out[k2][i] = sh.corrected_e1, sh.corrected_e2
         out["R2"][i] = sh.resolution_factor
-        out["sigma_e"][i] = sh.corrected_shape_err
+        # corrected_shape_err is a shear's error (sigma_gamma); a distortion's is twice it
+        out["sigma_e"][i] = sh.corrected_shape_err * (1.0 if estimator == "ksb" else 2.0)
     return _finish(out, sky)

@@ -177,6 +177,33 @@ def test_independent_of_batching_and_order():
     np.testing.assert_array_equal(one_batch[7][s, r, k], expect)
 
 
+@pytest.mark.parametrize("kind", ["white", "poisson"])
+def test_paired_noise_is_one_field_per_rotation_and_realisation(kind):
+    """noise.paired: every shear set of a (galaxy, rotation, realisation) draws the stream of shear set 0,
+    rng_for(seed, galaxy, rotation, realisation): white noise is the same field in every shear set (and the
+    independent run's field of shear set 0); rotations and realisations stay independent.  Poisson noise depends
+    on each image, so only its random numbers are shared: the same image gives the same noise."""
+    extra = {"variance": 1.0} if kind == "white" else {"sky": 30.0, "gain": 2.0}
+    paired = N.NoiseConfig(kind=kind, realizations=2, paired=True, **extra)
+    indep = N.NoiseConfig(kind=kind, realizations=2, **extra)
+    images = np.broadcast_to(np.random.default_rng(1).uniform(0, 20, (1, 2, 16, 16)), (4, 2, 16, 16))
+    a = N.noise_realizations(images, paired, seed=9, galaxy_id=147246)
+    b = N.noise_realizations(images, indep, seed=9, galaxy_id=147246)
+    for s in range(4):
+        np.testing.assert_array_equal(a[s], a[0])                   # one field for all shear sets
+    np.testing.assert_array_equal(a[0], b[0])                       # shear set 0's stream
+    assert not np.array_equal(b[1], b[0])                           # independent noise differs
+    assert not np.array_equal(a[0, 0, 0], a[0, 1, 0]) and not np.array_equal(a[0, 0, 0], a[0, 0, 1])
+    g = N.rng_for(9, 147246, N.variant_index(0, 1, 2), 1)
+    if kind == "white":
+        np.testing.assert_array_equal(a[3, 1, 1], images[3, 1] + 1.0 * g.standard_normal((16, 16)))
+    # deterministic: another call (another worker) gives the same bits
+    np.testing.assert_array_equal(N.noise_realizations(images, paired, seed=9, galaxy_id=147246), a)
+    assert N.NoiseConfig.from_dict(paired.to_dict()) == paired
+    with pytest.raises(ConfigError, match=r"noise\.paired"):
+        N.NoiseConfig.from_dict({"kind": "white", "variance": 1.0, "paired": "yes"})
+
+
 # ----------------------------------------------------------------------------- correlated input noise
 
 

@@ -218,6 +218,29 @@ def test_deterministic_for_1_worker_and_another_batch_size(reference, tmp_path):
     _assert_identical_values(cfg_ref.out, cfg.out)
 
 
+def test_paired_noise_is_deterministic_whatever_the_batches_and_shared_by_the_shear_sets(tmp_path, client2):
+    """noise.paired (run --paired-noise): bit-identical for batches of 3 on 2 workers and of 4 on 1 worker; the
+    noise added to each (galaxy, rotation, realisation) is the same in every shear set; the store says how the
+    noise was seeded."""
+    from shera_dask.cli import build_parser
+    from shera_dask.commands.run import config_from_args
+
+    args = build_parser().parse_args(["run", "--paired-noise", "--out", str(tmp_path / "x.zarr")])
+    assert config_from_args(args).noise_config().paired is True
+    assert config_from_args(build_parser().parse_args(["run"])).noise_config().paired is False
+    noise = {**BASE["noise"], "paired": True}
+    a = _config(tmp_path, "pa.zarr", galaxies=4, noise=noise)
+    workflow.run(a, client=client2, progress=False)
+    b = _config(tmp_path, "pb.zarr", galaxies=4, noise=noise, batch_size=4)
+    with open_client(ClusterConfig(workers=1, dashboard=False), quiet=True) as client:
+        workflow.run(b, client=client, progress=False)
+    _assert_identical_values(a.out, b.out)
+    ds = xr.open_zarr(a.out)
+    assert "for every shear (noise.paired)" in ds.attrs["noise_seeding"]
+    field = (ds.noisy.astype(np.float64) - ds.noiseless.astype(np.float64)).values
+    np.testing.assert_allclose(field, np.broadcast_to(field[:, :1], field.shape), rtol=0, atol=2e-6)
+
+
 def _completed(path):
     try:
         return completed_mask(path)

@@ -107,7 +107,8 @@ def main():
         ind = results[("independent", r2, "noisy", "every-shear")]
         par = results[("paired", r2, "noisy", "every-shear")]
         for a in ("1", "2"):
-            print(f"R2 > {r2:.3g}: dm{a}_noise independent {ind[f'dm{a}_noise']:+.4f} +- {ind[f'dm{a}_noise_err']:.4f}, "
+            print(f"R2 > {r2:.3g}: dm{a}_noise independent {ind[f'dm{a}_noise']:+.4f} +- "
+                  f"{ind[f'dm{a}_noise_err']:.4f}, "
                   f"paired {par[f'dm{a}_noise']:+.4f} +- {par[f'dm{a}_noise_err']:.4f}: error ratio "
                   f"{ind[f'dm{a}_noise_err'] / par[f'dm{a}_noise_err']:.1f}; its responsivity part's error "
                   f"{ind[f'm{a}_responsivity_err']:.4f} -> {par[f'm{a}_responsivity_err']:.4f}, the rest's "

@@ -22,7 +22,8 @@ def moment_distortion(e, g):
     a = np.stack([np.stack([1 + g1, g2], -1), np.stack([g2, 1 - g1], -1)], -2)  # x_obs = A x_int
     mo = a @ m @ np.swapaxes(a, -1, -2)
     tr = mo[..., 0, 0] + mo[..., 1, 1]
-    return (mo[..., 0, 0] - mo[..., 1, 1] + 2j * mo[..., 0, 1]) / tr
+    with np.errstate(invalid="ignore"):   # NaN estimates (flagged images) stay NaN
+        return (mo[..., 0, 0] - mo[..., 1, 1] + 2j * mo[..., 0, 1]) / tr
 
 
 def unsheared(e, g, kind):
@@ -30,7 +31,8 @@ def unsheared(e, g, kind):
     (independent of the package's BJ02 formula), a shear estimate by the inverse of (eps + g)/(1 + g* eps)."""
     if kind == "distortion":
         return moment_distortion(e, -g)
-    return (e - g) / (1 - np.conj(g) * e)
+    with np.errstate(invalid="ignore"):
+        return (e - g) / (1 - np.conj(g) * e)
 
 
 def paper_selection(ds, noisy, kind, r2_min=1 / 3, sigma_gamma_max=0.21):

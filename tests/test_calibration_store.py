@@ -124,13 +124,14 @@ def test_fit_json_equals_the_paper_formulas_on_a_store(store, capsys, estimator,
 
 
 def test_fit_table_says_the_cut_and_the_estimator_in_words(store, capsys):
-    for estimator, words, how in (("regauss", "sigma_gamma = sigma_e/2 < 0.21", "gamma_hat = sum w (e_orig + e_rot) / (4 S_sh sum w)"),
-                                  ("ksb", "sigma_g = sigma_e < 0.21", "g_hat = sum w (g_orig + g_rot) / (2 sum w)")):
+    for estimator, words, how in (
+            ("regauss", "sigma_gamma = sigma_e/2 < 0.21", "gamma_hat = sum w (e_orig + e_rot) / (4 S_sh sum w)"),
+            ("ksb", "sigma_g = sigma_e < 0.21", "g_hat = sum w (g_orig + g_rot) / (2 sum w)")):
         capsys.readouterr()
         assert main(["fit", str(store), "--noisy", "--no-save", "--bootstrap", "20", "--r2-min", "0.2",
                      "--estimator", estimator]) == 0
         text = capsys.readouterr().out
-        assert f"cuts applied: " in text and words in text and how in text
+        assert "cuts applied: " in text and words in text and how in text
         assert "noise bias (noisy m minus the noiseless m of the same" in text
         assert "no selection bias by construction" in text
 

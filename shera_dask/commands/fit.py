@@ -249,12 +249,13 @@ def format_table(d: dict) -> str:
         if k in d:
             lines.append(f"{k:6s}{_value(d[k]):>12s}{_value(d[k + '_err']):>14s}")
     if "alpha1" in d and not any(v is not None and math.isfinite(v) for v in (d["alpha1"], d["alpha2"])):
-        lines.append(f"alpha (PSF leakage): null, {d.get('alpha_reason') or 'the target-PSF ellipticity does not vary'}")
+        why = d.get("alpha_reason") or "the target-PSF ellipticity does not vary"
+        lines.append(f"alpha (PSF leakage): null, {why}")
     if "dm1_noise" in d:
         n = d.get("n_galaxies_noise_bias", d["n_galaxies"])
         lines.append(f"noise bias (noisy m minus the noiseless m of the same {n} galaxies and weights; paired "
-                     "bootstrap): " + ", ".join(f"dm{a} = {_value(d[f'dm{a}_noise'])} +- {_value(d[f'dm{a}_noise_err'])}"
-                                                for a in (1, 2)))
+                     "bootstrap): " + ", ".join(f"dm{a} = {_value(d[f'dm{a}_noise'])} +- "
+                                                f"{_value(d[f'dm{a}_noise_err'])}" for a in (1, 2)))
         if kind == "distortion":
             lines.append(f"  from the responsivity (noisy e_rms {_value(d['e_rms'], '.4f')} against the noiseless "
                          f"{_value(d['e_rms_noiseless'], '.4f')}: S_sh {_value(d['responsivity'], '.4f')} vs "

@@ -2,8 +2,9 @@
 
 The two entry points most users need are :func:`simulate` (one galaxy, all
 shear x rotation variants, noiseless) and :func:`measure` (batched adaptive
-moments and a PSF-corrected shape: REGAUSS, KSB, BJ, LINEAR or a plugin;
-:mod:`shera_dask.measurement`).  The parallel job lives in
+moments and a PSF-corrected shape: REGAUSS, KSB, BJ, LINEAR, metacal or a
+plugin; :mod:`shera_dask.measurement`); :func:`metacal_images` gives the
+metacalibration images of one observed image on the exact kernel.  The parallel job lives in
 :mod:`shera_dask.workflow` and the ``shera-dask`` command.
 """
 
@@ -14,6 +15,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "simulate": "shera_dask.simulation",
     "measure": "shera_dask.measurement",
+    "metacal_images": "shera_dask.metacal",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -1106,6 +1106,37 @@ def _stamps_from_spectra(spectrum: np.ndarray, grid: int, size: int) -> np.ndarr
     return rows.real @ cx - rows.imag @ sx
 
 
+#: deconvolution factors kept for the last few PSFs (keyed by content and frequencies): a stack of
+#: images sharing one PSF (metacal's images, their noise fields) transforms it once; a new PSF per call
+#: (the workflow's galaxies) costs a digest of its pixels (~10 us)
+PSF_FACTOR_CACHE_SIZE = 4
+_PSF_FACTORS: dict = {}
+_PSF_FACTORS_LOCK = threading.Lock()
+
+
+def _psf_factors(psf: np.ndarray, used_turns, points: _FoldedPoints, threshold: float, exponent: float):
+    """:func:`_deconvolution_factor` of the PSF's DTFTs (with its quarter turns) at ``points``, cached."""
+    import hashlib
+
+    arr = np.ascontiguousarray(psf)
+    key = (id(points), tuple(used_turns), arr.shape, arr.dtype.str, float(threshold), float(exponent),
+           hashlib.sha1(arr.view(np.uint8)).digest())
+    with _PSF_FACTORS_LOCK:
+        found = _PSF_FACTORS.pop(key, None)
+        if found is not None and found[0] is points:  # (the points object itself: ids can be reused)
+            _PSF_FACTORS[key] = found  # most recently used last
+            return found[1], found[2]
+    factor, filt = _deconvolution_factor(_dtft_at([quarter_turned(arr, t) for t in used_turns], points),
+                                         threshold, exponent)
+    factor.flags.writeable = False
+    filt.flags.writeable = False
+    with _PSF_FACTORS_LOCK:
+        while len(_PSF_FACTORS) >= PSF_FACTOR_CACHE_SIZE:
+            _PSF_FACTORS.pop(next(iter(_PSF_FACTORS)))
+        _PSF_FACTORS[key] = (points, factor, filt)
+    return factor, filt
+
+
 def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *,
                pixel_scale: float, size: int, pseudo_deconvolve: bool = True,
                threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT,
@@ -1167,21 +1198,17 @@ def reconvolve(image: np.ndarray, psf: np.ndarray, target: TargetPSF, jac: np.nd
         qy = (plan.inv_t[:, 1, 0, None] * k[:, 0] + plan.inv_t[:, 1, 1, None] * k[:, 1]) * pixel_scale
         points = plan.folded.setdefault(float(pixel_scale), _FoldedPoints.of(qx, qy))
     images_turned = [quarter_turned(image, t) for t in plan.used_turns]
-    psfs_turned = [quarter_turned(psf, t) for t in plan.used_turns] if pseudo_deconvolve else []
     # one NUFFT per stamp (with its turn): padding the image to the PSF's size (or the reverse) for a
     # single call costs more in the larger FFT than the second call does (5-15% of the kernel on
     # COSMOS stamps, whose 65 x 51 PSFs are larger than most galaxy stamps)
-    transforms = np.concatenate([_dtft_at(images_turned, points)]
-                                + ([_dtft_at(psfs_turned, points)] if psfs_turned else []))  # (n_stamps, U, P)
-
-    n_slots = len(plan.used_turns)
+    transforms = _dtft_at(images_turned, points)  # (n_slots, U, P)
     if pseudo_deconvolve:
         # per (stamp turn, class, frequency): the variants that read a frequency conjugated share it,
         # since the factor depends on G_C only through conj(G_C) / |G_C|^2
-        factor, filt = _deconvolution_factor(transforms[n_slots:], threshold, exponent)
-        values = transforms[:n_slots] * factor
+        factor, filt = _psf_factors(psf, plan.used_turns, points, threshold, exponent)
+        values = transforms * factor
     else:
-        values, filt, factor = transforms[:n_slots], np.ones((1, 1, 1)), np.ones((1, 1, 1), complex)
+        values, filt, factor = transforms, np.ones((1, 1, 1)), np.ones((1, 1, 1), complex)
     spectrum, excess, worst_index, gain = _assembled_spectrum(
         values, filt, factor, bool(pseudo_deconvolve), plan.slot, plan.rep_of, plan.points, plan.conjugate,
         plan.gt_over_det, plan.abs_gt, plan.plane_weight, plan.bins, plan.n_freq, Y_FLOOR)

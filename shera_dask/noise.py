@@ -70,6 +70,7 @@ from .errors import ConfigError, InputError
 __all__ = [
     "NOISE_KINDS",
     "PADDING_VARIANT",
+    "METACAL_NOISE_VARIANT",
     "NoiseConfig",
     "add_noise_arguments",
     "noise_config_from_args",
@@ -106,6 +107,11 @@ _CORRELATION = ("cosmos", "estimate")
 PADDING_VARIANT = 2 ** 31
 #: the ``variant`` key of the pure-noise input stamps of the section 8.5 test
 NOISE_STAMP_VARIANT = 2 ** 31 + 1
+#: the ``variant`` key of the metacal estimator's fixnoise fields: image ``i`` of a stack measured with
+#: ``seed`` and ``galaxy_id`` (a run's seed and IDENT) gets ``rng_for(seed, galaxy_id, METACAL_NOISE_VARIANT, i)``,
+#: ``i`` its flat index in the stack (a run measures one galaxy's (shear, rotation, 1 + realizations) stack,
+#: noiseless first) (:mod:`shera_dask.measurement.metacal`)
+METACAL_NOISE_VARIANT = 2 ** 31 + 18
 
 #: the measured COSMOS F814W noise correlation function (81 x 81, 0.03"/pixel,
 #: relative units: scale it so that its centre is the galaxy's NOISE_VARIANCE)
@@ -335,7 +341,8 @@ def rng_for(seed: int, galaxy_id: int, variant: int, realization: int) -> np.ran
         Flat shear x rotation index ``shear * n_rotations + rotation``
         (see :func:`variant_index`).  Other streams of the same galaxy that
         are not tied to a variant use sentinels above any variant index:
-        :data:`PADDING_VARIANT` for the noise padding of the input stamp.
+        :data:`PADDING_VARIANT` for the noise padding of the input stamp,
+        :data:`METACAL_NOISE_VARIANT` for metacal's fixnoise fields (``realization``: the image).
     realization : int
         Noise realisation index (>= 0).
     """

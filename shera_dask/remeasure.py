@@ -32,7 +32,7 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
 
     from .measurement.estimators import resolve_estimator
     from .measurement.results import group_keys, measure_for_store
-    from .store import measurement_group, write_region
+    from .store import measurement_group, store_attrs, write_region
     from .workflow import _empty_group
 
     t0 = time.perf_counter()
@@ -40,6 +40,8 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
     est = resolve_estimator(json.loads(estimator_json))
     root = zarr.open_group(store_path, mode="r")
     psfs, skys = galaxy_conditions(store_path, start, stop)
+    idents = np.asarray(root["galaxy"][start:stop], np.int64)
+    seed = int(store_attrs(store_path).get("seed", 0))
     noiseless = np.asarray(root["noiseless"][start:stop])
     noisy = np.asarray(root["noisy"][start:stop]) if "noisy" in root else None
     n, S, R = noiseless.shape[:3]
@@ -54,7 +56,8 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
         stack = noiseless[k].astype(np.float64)[:, :, None]
         if nr:
             stack = np.concatenate([stack, noisy[k].astype(np.float64)], axis=2)
-        values = measure_for_store(est, stack, psfs[k], skys[k], method=method, extra=extra)
+        values = measure_for_store(est, stack, psfs[k], skys[k], method=method, extra=extra, seed=seed,
+                                   galaxy_id=int(idents[k]), noiseless=np.arange(stack.shape[2]) == 0)
         for key in keys:
             arrays[key][k] = values[key][:, :, 0]
             if nr:

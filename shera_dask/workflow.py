@@ -233,7 +233,8 @@ def _group_attrs(est, extra, method: str) -> dict:
 
     return {"estimator": json.dumps(est.to_dict()), "name": est.name, "kind": est.kind,
             "method": method if est.builtin else "plugin", "extra_keys": json.dumps(list(extra)),
-            "e1_e2": ("the PSF-corrected estimate: " + ("shear g" if est.kind == "shear" else "distortion e")),
+            "e1_e2": ("the PSF-corrected estimate: " + {"shear": "shear g", "metacal": "metacal distortion e of "
+                      "the noshear image (R11..R22 its response)"}.get(est.kind, "distortion e")),
             "flag_meanings": "; ".join(f"{k}={b}: {FLAG_DOC[k]}" for k, b in FLAGS.items())}
 
 
@@ -378,8 +379,10 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, g
         stack = np.concatenate([stack, noisy.astype(np.float64)], axis=2)
     # one call per galaxy: the numbers cannot depend on which galaxies share a batch
     method = config.measurement["method"]
+    noiseless = np.arange(stack.shape[2]) == 0   # the noiseless column (metacal measures it without noise)
     out["groups"] = {est.name: measure_for_store(est, stack, psf_image, noise.pixel_variance, method=method,
-                                                 extra=extra) for est, extra in groups}
+                                                 extra=extra, seed=config.seed, galaxy_id=galaxy.ident,
+                                                 noiseless=noiseless) for est, extra in groups}
     out["m"] = top_level_values(groups[0][0], out["groups"][groups[0][0].name])
     out["flag"] = flag
     return out

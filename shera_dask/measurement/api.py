@@ -12,6 +12,7 @@ from ..errors import InputError
 from .estimators import Estimator, resolve_estimator, run_plugin
 from .flags import FLAG_DOC, FLAGS, VARIABLES
 from .hsm import measure_hsm, result_keys
+from .metacal import METACAL_KEYS, measure_metacal
 
 __all__ = ["measure", "measure_arrays"]
 
@@ -20,6 +21,8 @@ _PSF_CORRECTION = {
     "ksb": "KSB (Kaiser, Squires & Broadhurst 1995; Luppino & Kaiser 1997), GalSim hsm defaults",
     "bj": "Bernstein & Jarvis (2002) kurtosis correction, GalSim hsm defaults",
     "linear": "Hirata & Seljak (2003) linear kurtosis correction, GalSim hsm defaults",
+    "metacal": ("metacalibration (Huff & Mandelbaum 2017; Sheldon & Huff 2017) on the exact kernel: adaptive "
+                "moments of the noshear image, response R from the images sheared by +-step"),
 }
 
 
@@ -116,8 +119,10 @@ def measure_arrays(images, psf, *, sky_variance=0.0, method="native", estimator=
         same ``shear_est`` image by image (reference; needs GalSim).  Plugins
         ignore it.
     estimator : str, Mapping or Estimator
-        ``"regauss"`` (default), ``"ksb"``, ``"bj"``, ``"linear"``, or a plugin
-        ``"package.module:function"`` (see ``docs/estimators.md``).
+        ``"regauss"`` (default), ``"ksb"``, ``"bj"``, ``"linear"``, ``"metacal"``, or a
+        plugin ``"package.module:function"`` (see ``docs/estimators.md``); with options,
+        ``{"name": "metacal", "options": {"step": 0.01, "psf_kind": "dilate", "fixnoise": True,
+        "seed": 0}}`` (:mod:`shera_dask.measurement.metacal`).
     centroid : (x, y), optional
         Initial centroid guess in 0-based array coordinates (pixel centres at
         integers), each broadcastable to ``images.shape[:-2]``; default the
@@ -129,7 +134,9 @@ def measure_arrays(images, psf, *, sky_variance=0.0, method="native", estimator=
         Built-ins: ``flux, x0, y0, Mxx, Myy, Mxy, sigma, e1, e2``, the corrected
         estimate (``e1_corr, e2_corr``, or ``g1_corr, g2_corr`` for KSB), ``R2,
         sigma_e, snr`` (float64; see :mod:`shera_dask.measurement.hsm`) and
-        ``flag`` (uint32 bit field, :data:`FLAGS`).  Plugins: what
+        ``flag`` (uint32 bit field, :data:`FLAGS`).  metacal:
+        :data:`~shera_dask.measurement.metacal.METACAL_KEYS` (its images, the stack's PSF
+        and ``centroid``: the stamp centre; ``method`` is ignored).  Plugins: what
         :func:`shera_dask.measurement.estimators.run_plugin` returns.
 
     Raises
@@ -145,7 +152,10 @@ def measure_arrays(images, psf, *, sky_variance=0.0, method="native", estimator=
     if method not in ("native", "galsim"):
         raise InputError(f"method must be 'native' or 'galsim'; got {method!r}")
     stack, lead, psfs, psf_index, sky, xg, yg = _prepare(images, psf, sky_variance, centroid)
-    if est.builtin:
+    if est.name == "metacal" and est.builtin:
+        out = measure_metacal(stack, psfs, psf_index, sky, **est.options)
+        keys = METACAL_KEYS
+    elif est.builtin:
         out = measure_hsm(stack, psfs, psf_index, sky, xg, yg, estimator=est.name, method=method)
         keys = result_keys(est.name)
     else:
@@ -195,12 +205,13 @@ def measure(images, psf, *, sky_variance=0.0, method="native", estimator="regaus
         variables[k] = xr.Variable(dims, np.asarray(v), attrs={"units": units, "description": desc},
                                    fastpath=True)
     attrs = {
-        "method": method if est.builtin else "plugin",
+        "method": ("native" if est.name == "metacal" else method) if est.builtin else "plugin",
         "estimator": est.name,
         "estimator_kind": est.kind,
         "centroid_convention": "0-based numpy pixel coordinates, x = column, y = row; "
                                "GalSim moments_centroid = (x0 + 1, y0 + 1) for bounds starting at 1",
-        "ellipticity": "distortion (Mxx - Myy, 2 Mxy) / (Mxx + Myy)",
+        "ellipticity": "distortion (Mxx - Myy, 2 Mxy) / (Mxx + Myy)"
+                       + (" of the noshear metacal image; R_ij = d e_i / d g_j" if est.kind == "metacal" else ""),
         "psf_correction": _PSF_CORRECTION.get(est.name, f"plugin {est.function}") if est.builtin
         else f"plugin {est.function}",
         "flag_meanings": "; ".join(f"{name}={bit}: {FLAG_DOC[name]}" for name, bit in FLAGS.items()),

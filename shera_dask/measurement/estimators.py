@@ -2,7 +2,8 @@
 
 An estimator is a function of ``(images, psfs, sky variances)`` returning
 per-image arrays; calibration only needs to know whether its estimate is a
-*shear* (its mean estimates g) or a *distortion* (responsivity applies).
+*shear* (its mean estimates g), a *distortion* (responsivity applies) or a
+*metacal* estimate (a distortion with its own response matrix R per image).
 :func:`resolve_estimator` turns a name, a ``"module:function"`` path or a
 configuration mapping into an :class:`Estimator`; :func:`run_plugin` calls a
 plugin under the contract of ``docs/estimators.md`` and turns everything
@@ -23,12 +24,16 @@ from ..errors import InputError
 from .flags import FLAGS
 from .hsm import HSM_KINDS
 
-__all__ = ["Estimator", "KINDS", "resolve_estimator", "load_function", "run_plugin", "PLUGIN_STANDARD_KEYS"]
+__all__ = ["Estimator", "KINDS", "PLUGIN_KINDS", "BUILTIN_KINDS", "resolve_estimator", "load_function", "run_plugin", "PLUGIN_STANDARD_KEYS"]
 
 log = logging.getLogger("shera_dask.measurement")
 
-#: What an estimate can be.
-KINDS = ("shear", "distortion")
+#: What an estimate can be ("metacal": the built-in metacal estimator's, e with R11..R22 beside it).
+KINDS = ("shear", "distortion", "metacal")
+#: What a plugin's estimate can be.
+PLUGIN_KINDS = ("shear", "distortion")
+#: The built-in estimators and their kinds.
+BUILTIN_KINDS = {**HSM_KINDS, "metacal": "metacal"}
 #: Keys every plugin result has in the store (NaN where the plugin does not return them).
 PLUGIN_STANDARD_KEYS = ("e1", "e2", "weight", "sigma_e", "R2")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
@@ -43,12 +48,13 @@ class Estimator:
     ----------
     name : str
         Store group ``measurements/<name>`` and the name ``fit --estimator`` takes.
-    kind : {"shear", "distortion"}
+    kind : {"shear", "distortion", "metacal"}
         What ``e1, e2`` estimate.
     function : str or None
-        ``"package.module:function"`` of a plugin; None for a built-in HSM estimator.
+        ``"package.module:function"`` of a plugin; None for a built-in estimator.
     options : dict
-        Keyword arguments passed to a plugin.
+        Keyword arguments passed to a plugin, or the metacal estimator's options
+        (``step``, ``psf_kind``, ``fixnoise``, ``seed``).
     """
 
     name: str
@@ -65,6 +71,8 @@ class Estimator:
         if self.function is not None:
             d["function"] = self.function
             d["options"] = dict(self.options)
+        elif self.options:
+            d["options"] = dict(self.options)
         return d
 
 
@@ -74,19 +82,20 @@ def resolve_estimator(spec, *, name=None, kind=None, options=None) -> Estimator:
     Parameters
     ----------
     spec : str, Mapping or Estimator
-        ``"regauss"``, ``"ksb"``, ``"bj"``, ``"linear"`` (any case); a plugin path
+        ``"regauss"``, ``"ksb"``, ``"bj"``, ``"linear"``, ``"metacal"`` (any case); a plugin path
         ``"package.module:function"``; or ``{name, function, kind, options}`` as in
         the run configuration (``{name: ksb}`` alone names a built-in).
     name, kind, options
         Override the name (default: the built-in's, or the plugin function's),
         the kind (default: the built-in's; ``"distortion"`` for a plugin) and
-        the plugin options.
+        the options (a plugin's, or metacal's: see
+        :data:`shera_dask.measurement.metacal.METACAL_OPTIONS`).
 
     Raises
     ------
     InputError
         Unknown built-in, malformed path, invalid name or kind, a kind that
-        contradicts a built-in, options given to a built-in.
+        contradicts a built-in, options given to an HSM built-in, a bad metacal option.
     """
     if isinstance(spec, Estimator):
         d = spec.to_dict()
@@ -108,11 +117,15 @@ def resolve_estimator(spec, *, name=None, kind=None, options=None) -> Estimator:
         if given_name is None:
             raise InputError("estimator entry needs a name (a built-in) or a function ('module:function')")
         builtin = str(given_name).lower()
-        if builtin not in HSM_KINDS:
-            raise InputError(f"unknown estimator {given_name!r}: built-ins are {', '.join(HSM_KINDS)}; "
+        if builtin not in BUILTIN_KINDS:
+            raise InputError(f"unknown estimator {given_name!r}: built-ins are {', '.join(BUILTIN_KINDS)}; "
                              "a plugin is given as 'package.module:function'")
-        if kind is not None and kind != HSM_KINDS[builtin]:
-            raise InputError(f"estimator {builtin!r} is a {HSM_KINDS[builtin]} estimator, not {kind!r}")
+        if kind is not None and kind != BUILTIN_KINDS[builtin]:
+            raise InputError(f"estimator {builtin!r} is a {BUILTIN_KINDS[builtin]} estimator, not {kind!r}")
+        if builtin == "metacal":
+            from .metacal import metacal_options
+
+            return Estimator(builtin, "metacal", options=metacal_options(opts))
         if opts:
             raise InputError(f"built-in estimator {builtin!r} takes no options; got {sorted(opts)}")
         return Estimator(builtin, HSM_KINDS[builtin])
@@ -122,8 +135,9 @@ def resolve_estimator(spec, *, name=None, kind=None, options=None) -> Estimator:
         given_name = function.rsplit(":", 1)[1]
     if kind is None:
         kind = "distortion"
-    if kind not in KINDS:
-        raise InputError(f"estimator kind must be 'shear' or 'distortion'; got {kind!r}")
+    if kind not in PLUGIN_KINDS:
+        raise InputError(f"a plugin estimator's kind must be 'shear' or 'distortion'; got {kind!r}"
+                         + (" (kind 'metacal' is the built-in metacal estimator's)" if kind == "metacal" else ""))
     if not isinstance(opts, dict) or not all(isinstance(k, str) for k in opts):
         raise InputError(f"plugin options must be a mapping of names to values; got {opts!r}")
     return Estimator(_check_name(given_name), kind, function, opts)

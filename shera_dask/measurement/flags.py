@@ -24,6 +24,7 @@ FLAGS = {
     "CORRECTION_FAILED": 1024,
     "ESTIMATOR_ERROR": 2048,
     "ESTIMATOR_FLAGGED": 4096,
+    "METACAL_REFUSED": 8192,
 }
 
 #: What each flag bit means.
@@ -45,6 +46,8 @@ FLAG_DOC = {
     "ESTIMATOR_ERROR": ("plugin estimator: it raised, returned a wrong shape or lacked e1/e2, or "
                         "returned NaN without flagging the image (message logged once)"),
     "ESTIMATOR_FLAGGED": "plugin estimator: the plugin's own flag is non-zero (its value: plugin_flag)",
+    "METACAL_REFUSED": ("metacal: the reconvolution PSF would amplify the noise (noise gain above 1 at every "
+                        "pseudo-deconvolution threshold tried) or has power where the PSF has none; numbers kept"),
 }
 
 #: Output variables of the HSM estimators and their units.
@@ -65,6 +68,10 @@ VARIABLES = {
     "R2": ("1", "resolution factor (GalSim resolution_factor)"),
     "sigma_e": ("1", "per-component error of the corrected estimate for white sky noise "
                      "(GalSim corrected_shape_err)"),
+    "R11": ("1", "metacal response d e1 / d g1 (finite difference of the 1p and 1m images)"),
+    "R12": ("1", "metacal response d e1 / d g2 (finite difference of the 2p and 2m images)"),
+    "R21": ("1", "metacal response d e2 / d g1 (finite difference of the 1p and 1m images)"),
+    "R22": ("1", "metacal response d e2 / d g2 (finite difference of the 2p and 2m images)"),
     "snr": ("1", "S/N of the adaptive amplitude, flux/(sigma sqrt(4 pi sky_variance)); inf if no noise"),
     "flag": ("bit field", "0 = all valid; bits in attrs flag_<name>"),
 }

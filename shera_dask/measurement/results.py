@@ -4,7 +4,8 @@ In a group ``e1, e2`` are always the estimator's PSF-corrected estimate
 (distortions, or KSB's shears) and ``flag`` its per-image bit field
 (:data:`~shera_dask.measurement.flags.FLAGS`).  Built-ins add their adaptive
 moments (the observed distortions as ``e1_observed, e2_observed``), ``R2,
-sigma_e, snr``; plugins add ``weight, sigma_e, R2, plugin_flag`` and whatever
+sigma_e, snr``; metacal adds ``R2, sigma_e, snr`` and its response ``R11, R12,
+R21, R22``; plugins add ``weight, sigma_e, R2, plugin_flag`` and whatever
 else they return.  The top-level variables of a store
 (:data:`TOP_LEVEL_KEYS`, today's layout) hold the first estimator's results.
 Pure functions of arrays: no I/O.
@@ -16,6 +17,7 @@ import numpy as np
 
 from .estimators import PLUGIN_STANDARD_KEYS, Estimator, run_plugin
 from .hsm import MOMENT_KEYS, corrected_keys
+from .metacal import METACAL_KEYS
 
 __all__ = ["TOP_LEVEL_KEYS", "group_keys", "measure_for_store", "top_level_values"]
 
@@ -30,6 +32,8 @@ def group_keys(estimator: Estimator, extra=()) -> tuple:
 
     ``extra``: a plugin's non-standard outputs (:func:`~.estimators.plugin_keys`).
     """
+    if estimator.builtin and estimator.name == "metacal":
+        return ("e1", "e2", "flag", "R2", "sigma_e", "snr") + METACAL_KEYS[2:6]
     if estimator.builtin:
         moments = tuple(_OBSERVED.get(k, k) for k in MOMENT_KEYS)
         return ("e1", "e2", "flag", "R2", "sigma_e", "snr") + moments
@@ -48,7 +52,8 @@ def _as_group(estimator: Estimator, res: dict) -> dict:
     return out
 
 
-def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method="native", extra=()):
+def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method="native", extra=(), seed=0,
+                      galaxy_id=0, noiseless=None):
     """One estimator on a stack, as the store group's variables.
 
     Parameters
@@ -65,6 +70,13 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
         Backend of the built-ins.
     extra : tuple of str
         A plugin's extra keys that the group stores.
+    seed, galaxy_id : int
+        The run's seed and the galaxy's IDENT: the key of metacal's fixnoise fields (its
+        ``seed`` option, where given, replaces the run's); the other estimators draw nothing.
+    noiseless : bool array_like broadcastable to ``images.shape[:-2]``, optional
+        The images without noise (a run's noiseless column), which metacal measures with
+        zero sky variance (no fixnoise, ``sigma_e`` 0); the other estimators use
+        ``sky_variance`` as given.
 
     Returns
     -------
@@ -73,6 +85,16 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
     """
     from .api import _prepare, measure_arrays
 
+    if estimator.builtin and estimator.name == "metacal":
+        from .metacal import measure_metacal
+
+        stack, lead, psfs, psf_index, sky, _, _ = _prepare(images, psf, sky_variance)
+        options = dict(estimator.options)
+        if options.get("seed") is None:
+            options["seed"] = int(seed)
+        mask = None if noiseless is None else np.broadcast_to(np.asarray(noiseless, bool), lead).reshape(-1)
+        res = measure_metacal(stack, psfs, psf_index, sky, galaxy_id=int(galaxy_id), noiseless=mask, **options)
+        return {k: v.reshape(lead) for k, v in _as_group(estimator, res).items()}
     if estimator.builtin:
         res = measure_arrays(images, psf, sky_variance=sky_variance, method=method, estimator=estimator)
         return _as_group(estimator, res)

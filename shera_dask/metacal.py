@@ -57,24 +57,26 @@ Its transform is ``G_T(k) = G_0(k) B(k) W(k)``:
   the input's Nyquist square for ``|g| <= step``, so the input is never read
   where it carries no information (its DTFT there repeats lower frequencies).
 
-* ``W(k) = min_j Y(S_j^-1 k)``, the kernel's pseudo-deconvolution filter of the
-  input PSF, ``Y = 1 / (1 + |c / G|^20)`` (paper eq. ``E:f``), at the sheared
-  frequencies of all five images.  Where the input PSF's transform is below
-  ~c the galaxy cannot be recovered; instead of leaving that to the kernel's
-  filter (which would give each sheared image a slightly different, sheared
-  effective PSF there), the reconvolution PSF itself is cut there, so all five
-  images have exactly the effective PSF ``G_T`` (the kernel divides by G exactly
-  wherever G_T is not negligible).
+* ``W(k) = Y(G_0(k))``, the pseudo-deconvolution filter ``Y = 1 / (1 + |c / G|^20)``
+  (paper eq. ``E:f``) applied to the reconvolution PSF's own transform: ``G_T`` is
+  cut where ``G_0`` is below ~c.  The kernel deconvolves the input PSF with the same
+  filter and threshold, and undoes it (divides by G exactly) wherever its filter at
+  the sheared frequency is above 1e-8; a reconvolution PSF no broader than the input
+  PSF is below c wherever the input PSF is, so G_T is negligible wherever the kernel
+  could not divide, and all five images have exactly the effective PSF ``G_T``
+  (verified per PSF by the kernel's band-limit bound, which must be below 1e-7, and
+  its noise gain, which must not exceed 1 + 1e-6).  Left to the kernel's filter
+  alone, each sheared image would have a slightly different, sheared effective PSF
+  where the input PSF is below c.
 
 The threshold c is a property of the PSF stamp: the smallest of
-:data:`THRESHOLD_LADDER` at which the dilated PSF (``G(s k) B W``) does not
-amplify the noise (kernel noise gain <= 1 + 1e-6).  For a clean, well-sampled
-PSF it is 1e-6 and ``W = 1`` wherever ``G_0`` is above 1e-7; a PSF stamp whose
-transform is dominated by its truncation ringing at high frequencies (41 x 41
-stamps of a Kolmogorov PSF: |G_stamp - G| up to 2.5e-3) needs 1e-3 to 3e-3,
-and the images then lack the frequencies where the stamp is not a PSF any more.
-SHERA's 0.5 would cut the dilated PSF where it still has 20% of its power
-(images wrong by 1e-2 of their peak).  The measurements are in
+:data:`THRESHOLD_LADDER` at which the dilated PSF (``G(s k) B W``) passes those two
+tests.  For a clean, well-sampled PSF it is 1e-8 (``W = 1`` to 1e-8 wherever ``G_0``
+is above 1e-8); a PSF stamp whose transform is dominated by its truncation ringing
+at high frequencies (41 x 41 stamps of a Kolmogorov PSF: |G_stamp - G| up to 2.5e-3
+of G(0)) needs 1e-3 to 3e-3, and the images then lack the frequencies where the stamp
+is no longer a PSF's transform.  SHERA's 0.5 cuts the dilated PSF where it still has
+20% of its power (images wrong by 1e-2 of their peak).  The measurements are in
 ``docs/estimators.md``.
 
 The ``psf`` output is ``G_T`` sampled at the pixels of the input PSF's grid,
@@ -106,11 +108,8 @@ METACAL_TYPES = ("noshear", "1p", "1m", "2p", "2m")
 PSF_KINDS = ("dilate", "gauss")
 #: the default shear step (Sheldon & Huff 2017)
 DEFAULT_STEP = 0.01
-#: pseudo-deconvolution thresholds c tried, smallest first, for a PSF stamp (see the module docstring).
-#: Largest pixel error against the closed form / peak on a 41 x 41 stamp (Gaussian galaxy, Gaussian
-#: PSF of sigma 2 px, step 0.01, dilate, without the cut W): 4.4e-2 at SHERA's 0.5, 3.9e-5 at 1e-2,
-#: 8.6e-7 at 1e-3, 2.4e-8 at 1e-4, 6.4e-9 at 1e-6 (the NUFFT's level); the kernel's band-limit bound
-#: is below its 1e-7 tolerance only from 1e-6 on (docs/estimators.md)
+#: pseudo-deconvolution thresholds c tried, smallest first, for a PSF stamp (see the module docstring;
+#: the measurements behind it: benchmarks/metacal_accuracy.py and docs/estimators.md)
 THRESHOLD_LADDER = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 3e-3, 1e-2)
 #: target FWHMs of margin on the kernel's internal grid (the kernel's default is 3).  Against a margin
 #: of 10: |de| <= 2.4e-8 and |dR| <= 1.0e-5 for exponential galaxies of half-light radius 1-4 px on
@@ -152,14 +151,10 @@ def _jacobians(step: float) -> np.ndarray:
     return kernel.jacobians(metacal_shears(step))[:, 0]
 
 
-def _sheared_filter(psf: np.ndarray, step: float, threshold: float, kx, ky) -> np.ndarray:
-    """``W(k) = min_j Y(S_j^-1 k)`` over the five images at frequencies ``kx, ky`` (rad/pixel, broadcast)."""
-    kx, ky = np.broadcast_arrays(np.asarray(kx, float), np.asarray(ky, float))
-    inv_t = np.linalg.inv(_jacobians(step)).swapaxes(-1, -2)   # q = A^(-T) k
-    qx = inv_t[:, 0, 0, None] * kx.ravel() + inv_t[:, 0, 1, None] * ky.ravel()
-    qy = inv_t[:, 1, 0, None] * kx.ravel() + inv_t[:, 1, 1, None] * ky.ravel()
-    y = kernel.pseudo_deconvolution_filter(kernel.dtft(psf, qx, qy), threshold, _EXPONENT)
-    return y.min(axis=0).reshape(kx.shape)
+def _taper(g0: np.ndarray, threshold: float) -> np.ndarray:
+    """``W = Y(G_0) = 1 / (1 + |threshold / G_0|^20)``: the pseudo-deconvolution filter (paper eq. ``E:f``)
+    of the reconvolution PSF's own transform (0 where G_0 = 0)."""
+    return kernel.pseudo_deconvolution_filter(g0, threshold, _EXPONENT)
 
 
 @dataclass(eq=False)
@@ -168,8 +163,9 @@ class ReconvolutionPSF(TargetPSF):
 
     ``G_T(k) = G_0(k) B(k) W(k)`` (module docstring): ``G_0`` the DTFT of ``array`` at ``stretch * k``
     (a stamp, dilated by ``stretch``) or, with ``array`` None, ``exp(-sigma^2 |k|^2 / 2)``; ``B`` the box
-    ``|k_x|, |k_y| <= band``; ``W`` the input PSF's filter at the five sheared frequencies of ``step``,
-    threshold ``threshold``.  Build one with :func:`metacal_operation`.
+    ``|k_x|, |k_y| <= band``; ``W = Y(G_0)`` the filter of ``G_0`` itself at ``threshold``.  ``psf`` (the
+    input PSF) and ``step`` are recorded with it (its content, for the kernel's caches).  Build one with
+    :func:`metacal_operation`.
     """
 
     array: np.ndarray | None
@@ -196,7 +192,8 @@ class ReconvolutionPSF(TargetPSF):
         out = np.zeros(kx.shape, complex)
         if inside.any():
             x, y = kx[inside], ky[inside]
-            out[inside] = self._base(x, y, False) * _sheared_filter(self.psf, self.step, self.threshold, x, y)
+            g0 = self._base(x, y, False)
+            out[inside] = g0 * _taper(g0, self.threshold)
         return out
 
     def fourier_grid(self, size: int) -> np.ndarray:
@@ -206,8 +203,8 @@ class ReconvolutionPSF(TargetPSF):
             inside = (np.abs(ky) <= self.band) & (np.abs(kx) <= self.band)
             kxx, kyy = np.broadcast_arrays(kx, ky)
             found = np.zeros(inside.shape, complex)
-            w = _sheared_filter(self.psf, self.step, self.threshold, kxx[inside], kyy[inside])
-            found[inside] = self._base(kx, ky, True)[inside] * w
+            g0 = self._base(kx, ky, True)[inside]
+            found[inside] = g0 * _taper(g0, self.threshold)
             found.flags.writeable = False
             if len(self._cache) >= 16:
                 self._cache.pop(next(iter(self._cache)))
@@ -264,6 +261,7 @@ class MetacalOperation:
     noise_gain: float
     band_limit_excess: float
     passed: bool
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def images(self, image: np.ndarray) -> np.ndarray:
         """The five metacal images (5, ny, nx) of one finite image (ny, nx) with this PSF."""
@@ -276,11 +274,28 @@ class MetacalOperation:
 
     def noise_transfer(self, size: int) -> np.ndarray:
         """``|H(k)|^2`` of the noshear image on the ``(size, size//2+1)`` real-FFT grid: the factor by which
-        the operation multiplies the power of the input noise (``G_T / G`` where the kernel divides)."""
-        kx, ky = output_frequencies(size, 1.0)
-        g = stamp_dtft(self.psf, kx, ky, 1.0)
-        factor, _ = kernel._deconvolution_factor(g, self.threshold, _EXPONENT)
-        return np.abs(self.target.fourier_grid(size) * factor) ** 2
+        the operation multiplies the power of the input noise (``G_T / G`` where the kernel divides);
+        read-only, computed once per size."""
+        found = self._cache.get(("transfer", size))
+        if found is None:
+            kx, ky = output_frequencies(size, 1.0)
+            g = stamp_dtft(self.psf, kx, ky, 1.0)
+            factor, _ = kernel._deconvolution_factor(g, self.threshold, _EXPONENT)
+            found = np.abs(self.target.fourier_grid(size) * factor) ** 2
+            found.flags.writeable = False
+            self._cache[("transfer", size)] = found
+        return found
+
+    def psf_moments(self) -> dict:
+        """Adaptive moments of :attr:`psf_out` (HSM's first pass from the stamp centre), computed once."""
+        found = self._cache.get("psf_moments")
+        if found is None:
+            from .measurement.hsm import adaptive_moment_arrays
+
+            ny, nx = self.psf_out.shape
+            found = adaptive_moment_arrays(self.psf_out[None], np.full(1, 0.5 * (nx - 1)), np.full(1, 0.5 * (ny - 1)))
+            self._cache["psf_moments"] = found
+        return found
 
 
 def _check(target: ReconvolutionPSF, psf: np.ndarray, step: float):
@@ -290,6 +305,44 @@ def _check(target: ReconvolutionPSF, psf: np.ndarray, step: float):
     gain = float(np.max(rec.noise_gain))
     excess = float(np.max(rec.band_limit_excess))
     return gain, excess, gain <= kernel.NOISE_GAIN_TOL and excess <= kernel.BAND_LIMIT_TOL
+
+
+def _ladder_threshold(psf: np.ndarray, step: float) -> float:
+    """The smallest threshold of :data:`THRESHOLD_LADDER` at which the dilated PSF passes the kernel's
+    noise-gain and band-limit tests (the last one if none does).
+
+    The tests are those of :class:`shera_dask.kernel.Reconvolution` (``noise_gain``,
+    ``band_limit_excess``), evaluated here as the kernel does on the internal grid of a PSF-sized image,
+    from one transform of the PSF at the five sheared frequency sets for all thresholds;
+    :func:`metacal_operation` then checks the chosen one with the kernel itself.
+    """
+    s = 1.0 + 2.0 * abs(step)
+    band = band_edge(step)
+    probe = ReconvolutionPSF(psf, s, 0.0, band, psf, step, THRESHOLD_LADDER[0], "dilate")   # (its FWHM)
+    grid = kernel.internal_grid_size(psf.shape, _jacobians(step), pixel_scale=1.0, target=probe,
+                                     size=max(psf.shape), wrap_margin=METACAL_WRAP_MARGIN)
+    kx, ky = output_frequencies(grid, 1.0)
+    kxx, kyy = np.broadcast_arrays(kx, ky)
+    inside = (np.abs(kxx) <= band) & (np.abs(kyy) <= band)
+    g0 = np.abs(stamp_dtft(psf, kx * s, ky * s, 1.0)[inside])
+    column = np.broadcast_to(np.arange(grid // 2 + 1), kxx.shape)[inside]
+    plane = np.where((column == 0) | (2 * column == grid), 1.0, 2.0) / float(grid) ** 2
+    inv_t = np.linalg.inv(_jacobians(step)).swapaxes(-1, -2)
+    x, y = kxx[inside], kyy[inside]
+    gc = kernel.dtft(psf, inv_t[:, 0, 0, None] * x + inv_t[:, 0, 1, None] * y,
+                     inv_t[:, 1, 0, None] * x + inv_t[:, 1, 1, None] * y)            # (5, P)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = np.where(np.abs(gc) > 0, 1.0 / np.abs(gc), 0.0)
+    for threshold in THRESHOLD_LADDER:
+        filt = kernel.pseudo_deconvolution_filter(gc, threshold, _EXPONENT)
+        gt = g0 * _taper(g0, threshold)
+        keep = gt >= kernel.GT_NEGLIGIBLE
+        below = filt < kernel.Y_FLOOR
+        gain = np.max(gt * np.where(below, filt, 1.0) * inverse, where=keep, initial=0.0)
+        excess = np.max(np.sum(np.where(below & keep, plane * gt * (1.0 - filt), 0.0), axis=1))
+        if gain <= kernel.NOISE_GAIN_TOL and excess <= kernel.BAND_LIMIT_TOL:
+            return threshold
+    return THRESHOLD_LADDER[-1]
 
 
 def _gauss_sigma(psf: np.ndarray, step: float, threshold: float) -> float:
@@ -361,32 +414,25 @@ def metacal_operation(psf: np.ndarray, step: float = DEFAULT_STEP, psf_kind="dil
     psf.flags.writeable = False
     s = 1.0 + 2.0 * abs(step)
     band = band_edge(step)
-    # the threshold: the smallest at which the dilated PSF does not amplify the noise
-    for threshold in THRESHOLD_LADDER:
-        dilated = kernel.canonical_target(ReconvolutionPSF(psf, s, 0.0, band, psf, step, threshold, "dilate"))
-        gain, excess, passed = _check(dilated, psf, step)
-        if passed:
-            break
+    threshold = _ladder_threshold(psf, step)
     if kind == "dilate":
-        target = dilated
+        target = ReconvolutionPSF(psf, s, 0.0, band, psf, step, threshold, "dilate")
+    elif kind == "gauss":
+        target = ReconvolutionPSF(None, 1.0, _gauss_sigma(psf, step, threshold), band, psf, step, threshold, "gauss")
     else:
-        if kind == "gauss":
-            target = ReconvolutionPSF(None, 1.0, _gauss_sigma(psf, step, threshold), band, psf, step, threshold,
-                                      "gauss")
-        else:
-            user.flags.writeable = False
-            target = ReconvolutionPSF(user, 1.0, 0.0, band, psf, step, threshold, "array")
-        target = kernel.canonical_target(target)
-        if passed:
-            gain, excess, passed = _check(target, psf, step)
-    size = max(psf.shape)
-    delta = np.zeros((1, 1))
-    delta[0, 0] = 1.0
-    point = kernel.reconvolve(delta, delta, target, np.eye(2)[None], pixel_scale=1.0, size=size,
+        user.flags.writeable = False
+        target = ReconvolutionPSF(user, 1.0, 0.0, band, psf, step, threshold, "array")
+    target = kernel.canonical_target(target)
+    gain, excess, passed = _check(target, psf, step)
+    # the PSF of the images: a point source through the kernel, on the grid of a PSF-sized image's
+    grid = kernel.internal_grid_size(psf.shape, _jacobians(step), pixel_scale=1.0, target=target,
+                                     size=max(psf.shape), wrap_margin=METACAL_WRAP_MARGIN)
+    delta = np.ones((1, 1))
+    point = kernel.reconvolve(delta, delta, target, np.eye(2)[None], pixel_scale=1.0, size=grid,
                               pseudo_deconvolve=False, wrap_margin=METACAL_WRAP_MARGIN).images[0]
     my, mx = psf.shape
-    psf_out = np.ascontiguousarray(point[size // 2 - my // 2:size // 2 - my // 2 + my,
-                                         size // 2 - mx // 2:size // 2 - mx // 2 + mx])
+    psf_out = np.ascontiguousarray(point[grid // 2 - my // 2:grid // 2 - my // 2 + my,
+                                         grid // 2 - mx // 2:grid // 2 - mx // 2 + mx])
     psf_out.flags.writeable = False
     op = MetacalOperation(target, psf, step, threshold, psf_out, gain, excess, passed)
     with _OPERATIONS_LOCK:

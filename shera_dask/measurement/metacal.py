@@ -208,8 +208,7 @@ def _measure_group(op, stack, members, sky, fixnoise, seed, galaxy_id, out):
     for a in range(2):
         out[f"R{a + 1}1"][members] = (e[:, 1, a] - e[:, 2, a]) / (2.0 * op.step)
         out[f"R{a + 1}2"][members] = (e[:, 3, a] - e[:, 4, a]) / (2.0 * op.step)
-    pny, pnx = op.psf_out.shape
-    pm = adaptive_moment_arrays(op.psf_out[None], np.full(1, 0.5 * (pnx - 1)), np.full(1, 0.5 * (pny - 1)))
+    pm = op.psf_moments()
     t = (mom["Mxx"] + mom["Myy"]).reshape(n_img, 5)[:, 0]
     if pm["flag"][0] != 0:
         flag[members] |= FLAGS["PSF_MOMENTS_FAILED"]
@@ -217,8 +216,9 @@ def _measure_group(op, stack, members, sky, fixnoise, seed, galaxy_id, out):
         out["R2"][members] = 1.0 - (pm["Mxx"][0] + pm["Myy"][0]) / t
     sigma = mom["sigma"].reshape(n_img, 5)[:, 0]
     amp = mom["flux"].reshape(n_img, 5)[:, 0]
-    var = sky[members] * _effective_variance(op, (ny, nx), np.where(np.isfinite(sigma), sigma, 1.0),
-                                            fixnoise)
+    var = sky[members]
+    if noisy.any():
+        var = var * _effective_variance(op, (ny, nx), np.where(np.isfinite(sigma), sigma, 1.0), fixnoise)
     with np.errstate(invalid="ignore", divide="ignore"):
         noise = np.sqrt(4.0 * np.pi * var) * sigma
         out["snr"][members] = amp / noise

@@ -43,9 +43,8 @@ Its transform is ``G_T(k) = G_0(k) B(k) W(k)``:
     the lowest frequencies (the wings).  This is not ngmix's criterion (the
     Gaussian whose transform is 3e-3 where the PSF's first drops below 1e-2):
     that one ignores the PSF's ellipticity and the shear, and is above a
-    Kolmogorov PSF's transform at low and middle frequencies (noise gain
-    1.07-1.14 measured on the default 0.7" target), i.e. it amplifies the
-    noise there.
+    Kolmogorov PSF's transform at low and middle frequencies (by up to 9% on
+    the default 0.7"/0.2" target), i.e. it amplifies the noise there.
   - a 2-D array: the user's reconvolution PSF (same pixel scale, any shape,
     normalised to unit sum), refused (:class:`~shera_dask.errors.BandLimitError`)
     where its noise gain ``max |G_T(k) / G(S_j^-1 k)|`` over the five images

@@ -69,7 +69,7 @@ def test_images_equal_the_closed_form(shape, kind):
     out = metacal_images(image, psf, step=STEP, psf_kind="dilate" if kind == "dilate" else truth["psf"])
     assert set(out) == set(METACAL_TYPES) | {"psf"}
     assert all(out[k].shape == shape for k in METACAL_TYPES) and out["psf"].shape == psf.shape
-    assert worst(out, truth) < 1e-6                       # measured: 7e-9 to 1.2e-8
+    assert worst(out, truth) < 1e-6                       # measured: 1.1e-8 to 1.3e-8
     # the psf output is the dilated PSF (for an array: the array, normalised)
     assert np.abs(out["psf"] - truth["psf"] / truth["psf"].sum()).max() / truth["psf"].max() < 1e-6
 

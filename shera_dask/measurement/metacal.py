@@ -25,11 +25,12 @@ moments (HSM's ``FindAdaptiveMom``, :func:`.hsm.adaptive_moment_arrays`), and
   reconvolution PSF fails the noise-gain check; the numbers are kept).  ``e1_corr, e2_corr``
   and R are NaN where any of the five images' moments failed.
 
-Adaptive moments rather than a fixed weight: the estimator's weight must be the same
-function of every image for R to calibrate it, which both are; adaptive moments match
-the weight to each galaxy (the largest S/N of a Gaussian-weighted shape, no size
-parameter to tune per run) and are the moments the package measures everything else
-with.  The measured comparison is in ``docs/estimators.md``.
+Adaptive moments rather than a fixed weight: the estimator must be the same function of
+every image for R to calibrate it, which both are; measured at S/N 20 (``docs/estimators.md``,
+``benchmarks/metacal_accuracy.py``), adaptive moments give the shear noise sigma(e)/R of the
+best fixed round weight for each galaxy size, while any one fixed weight is 1.1-3x noisier
+away from its size (and a wide one has a noise-dominated normalisation); they need no weight
+size per run, and are the moments the package measures everything else with.
 
 fixnoise (Sheldon & Huff 2017): the operation shears the image's noise along with the
 galaxy, which correlates the noise with the shear and biases R.  A noise field of the

@@ -499,3 +499,25 @@ def test_wrap_margin_none_is_the_periodic_stamp(size):
         got = periodic.reshape(-1, size, size)[v]
         assert np.abs(got - truth).max() <= 3e-9 * truth.max()
         assert np.abs(sky.reshape(-1, size, size)[v] - truth).max() > 1e-3 * truth.max()
+
+
+def test_psf_factor_cache_follows_the_psf_content():
+    # the deconvolution factors of a PSF are kept between calls (images sharing a PSF): a PSF changed in
+    # place, or another PSF, must not reuse them; the cached result is the uncached one
+    image = gaussian_stamp(31, 0.03, np.diag([0.05, 0.03]), 100.0)
+    psf = gaussian_stamp(31, 0.03, 0.003 * np.eye(2))
+    psf /= psf.sum()
+    target = GaussianPSF(0.8, 0.2)
+    jac = kernel.jacobians([(0.02, 0.0), (0.0, -0.02)], (0.0, 90.0))
+    args = dict(pixel_scale=0.03, size=15)
+    kernel._PSF_FACTORS.clear()
+    first = kernel.reconvolve(image, psf, target, jac, **args).images
+    again = kernel.reconvolve(image, psf, target, jac, **args).images
+    np.testing.assert_array_equal(again, first)
+    wider = gaussian_stamp(31, 0.03, 0.004 * np.eye(2))
+    psf[:] = wider / wider.sum()                       # same array object, new content
+    changed = kernel.reconvolve(image, psf, target, jac, **args).images
+    kernel._PSF_FACTORS.clear()
+    fresh = kernel.reconvolve(image, psf, target, jac, **args).images
+    np.testing.assert_array_equal(changed, fresh)
+    assert np.abs(changed - first).max() > 1e-4 * first.max()

@@ -1,4 +1,4 @@
-"""Shape measurement: the HSM estimators (REGAUSS, KSB, BJ, LINEAR) and estimator plugins.
+"""Shape measurement: the HSM estimators (REGAUSS, KSB, BJ, LINEAR), metacal and estimator plugins.
 
 Modules
 -------
@@ -12,6 +12,9 @@ corrections
     Moment-based PSF corrections (BJ, LINEAR, KSB).
 hsm
     The four HSM estimators on stacks (native and GalSim reference backends).
+metacal
+    The metacal estimator: adaptive moments of :func:`shera_dask.metacal_images`' five images,
+    the response R, fixnoise.
 estimators
     Estimators as data: built-in names, ``"module:function"`` plugins, the plugin contract.
 api

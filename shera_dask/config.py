@@ -219,12 +219,18 @@ class TargetConfig:
         Output stamp side in target pixels, one size for the whole run (the
         Zarr arrays need it); galaxies whose ideal size (DESIGN section 4) is
         larger are flagged.
+    wcs : dict or None
+        A local WCS per galaxy, ``{dudx, dudy, dvdx, dvdy}`` in arcsec per pixel, each a
+        number, a distribution or a catalogue column (:func:`shera_dask.wcs.wcs_source_from_config`):
+        the pixel geometry instead of ``psf.scale``.  None: square pixels of ``psf.scale``
+        (or a Piff model's own WCS).
     """
 
     psf: dict = field(default_factory=lambda: copy.deepcopy(DEEP_TARGET["psf"]))
     zeropoint: float = DEEP_TARGET["zeropoint"]
     mag_offset: float = DEEP_TARGET["mag_offset"]
     stamp_size: int = DEEP_TARGET["stamp_size"]
+    wcs: dict | None = None
 
     @classmethod
     def from_dict(cls, d: Any) -> "TargetConfig":
@@ -235,6 +241,12 @@ class TargetConfig:
             if not isinstance(psf, dict):
                 _fail("target.psf", "expected a mapping such as {kind: kolmogorov, fwhm: 0.8, scale: 0.2}", psf)
             kwargs["psf"] = copy.deepcopy(psf)
+        if d.get("wcs") is not None:
+            if not isinstance(d["wcs"], dict):
+                _fail("target.wcs", "expected a mapping {dudx, dudy, dvdx, dvdy} (arcsec per pixel)", d["wcs"])
+            kwargs["wcs"] = copy.deepcopy(d["wcs"])
+            if "psf" not in d:  # the default PSF's pixel scale is the WCS's to give
+                kwargs["psf"] = {k: v for k, v in DEEP_TARGET["psf"].items() if k != "scale"}
         if "zeropoint" in d:
             kwargs["zeropoint"] = _number("target.zeropoint", d["zeropoint"])
         if "mag_offset" in d:
@@ -245,8 +257,16 @@ class TargetConfig:
 
     @property
     def scale(self) -> float:
-        """Target pixel scale, arcsec/pixel."""
-        return float(self.psf["scale"])
+        """Target pixel scale, arcsec/pixel: ``psf.scale``, or sqrt(|det W|) of a fixed ``target.wcs``
+        (NaN where the pixel geometry varies from galaxy to galaxy or is a PSF model's own)."""
+        if self.wcs is None:
+            return float(self.psf.get("scale", math.nan))
+        import numpy as np
+
+        from .wcs import wcs_source_from_config
+
+        w = wcs_source_from_config(self.wcs).typical()
+        return math.sqrt(abs(float(np.linalg.det(w)))) if np.all(np.isfinite(w)) else math.nan
 
 
 @dataclass(frozen=True)
@@ -397,6 +417,7 @@ class RunConfig:
 
     def validate(self) -> None:
         """Run the checks owned by other modules; raise ConfigError on failure."""
+        self.wcs_source()
         self.psf_source()
         self.noise_config()
         self.cluster_config()
@@ -430,8 +451,12 @@ class RunConfig:
             from .catalog import bundled_path
 
             spec["path"] = str(bundled_path(path[len(BUNDLED_PREFIX):]))
+        pixel_scale = None
+        if self.target.wcs is not None:
+            # a stand-in for the pixel scale: each galaxy's PSF is put on its own grid (wcs.in_pixel_frame)
+            pixel_scale = self.target.scale if math.isfinite(self.target.scale) and self.target.scale > 0 else 1.0
         try:
-            source = psf_source_from_config(spec)
+            source = psf_source_from_config(spec, pixel_scale=pixel_scale, stamp_size=self.target.stamp_size)
         except SheraError as exc:
             message = str(exc)
             prefix = "config key 'target.psf"
@@ -440,9 +465,20 @@ class RunConfig:
             _warn_on_pedestal(source.target)
         return source
 
+    def wcs_source(self):
+        """The :class:`shera_dask.wcs.WCSSource` of ``target.wcs``, or None (square pixels of ``target.psf.scale``)."""
+        if self.target.wcs is None:
+            return None
+        from .wcs import wcs_source_from_config
+
+        return wcs_source_from_config(self.target.wcs)
+
     def target_psf(self):
         """The :class:`shera_dask.psf.TargetPSF` of a global ``target.psf`` (ConfigError for a per-galaxy kind)."""
         source = self.psf_source()
+        if self.target.wcs is not None:
+            raise ConfigError("config key 'target.wcs': each galaxy has its own pixel grid; there is no single "
+                              "target PSF")
         if not source.shared:
             raise ConfigError(f"config key 'target.psf': kind {self.target.psf.get('kind')!r} gives each galaxy "
                               "its own PSF; there is no single target PSF")

@@ -155,25 +155,38 @@ class TargetPSF:
 
 @dataclass(eq=False)
 class StampPSF(TargetPSF):
-    """A target PSF given as an image on the target pixel grid (already pixel-convolved).
+    """A target PSF given as an image of the effective PSF (already pixel-convolved), in pixel coordinates.
 
     Parameters
     ----------
     array : ndarray (ny, nx)
-        PSF image; need not be square or normalised.  Its centre is pixel
+        PSF samples; need not be square or normalised.  Its centre is pixel
         ``(ny // 2, nx // 2)``.
     scale : float
-        Pixel scale of the stamp, which is the target pixel scale (arcsec/pixel).
+        The target pixel scale (arcsec/pixel): the side of the square target
+        pixel in the kernel's frame.
     bias : float
         Soft bias to subtract first (e.g. 1000 for SDSS ``psField`` stamps).
     name : str
         Where the stamp came from (recorded in outputs).
+    sampling : float
+        Spacing of the samples in target pixels (PSFEx's ``PSF_SAMP``): 1 for a
+        stamp on the target grid, 0.5 for a model super-sampled twice.  With
+        ``sampling != 1`` the samples are taken as those of the band-limited
+        effective PSF whose transform is their DTFT (sample spacing
+        ``h = sampling * scale``) on one period ``|kx|, |ky| <= pi / h`` (half
+        weight on the band's edges, a quarter on its corners, so that the PSF
+        is real) and zero outside it; the image on the target grid is then
+        the sum of that transform's aliases ``k + 2 pi m / scale``.  For
+        ``sampling = 1 / K`` (K an integer) that image is exactly every K-th
+        sample through the centre.
     """
 
     array: np.ndarray
     scale: float
     bias: float = 0.0
     name: str = "stamp"
+    sampling: float = 1.0
     _cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
@@ -186,23 +199,74 @@ class StampPSF(TargetPSF):
         arr = raw.astype(np.float64) - float(self.bias)
         if not (self.scale > 0):
             raise InputError(f"target PSF {self.name!r}: pixel scale must be > 0, got {self.scale}")
+        self.sampling = float(self.sampling)
+        if not (self.sampling > 0 and math.isfinite(self.sampling)):
+            raise InputError(f"target PSF {self.name!r}: the sample spacing must be a positive number of target "
+                             f"pixels, got {self.sampling}")
         self.array, self.original_sum = normalised_psf(arr, f"target PSF {self.name!r}")
+
+    @property
+    def super_sampled(self) -> bool:
+        """Whether the samples are not on the target grid (``sampling != 1``)."""
+        return self.sampling != 1.0
 
     def fourier(self, kx, ky) -> np.ndarray:
         kx, ky = np.broadcast_arrays(np.asarray(kx, float), np.asarray(ky, float))
         from .kernel import dtft
 
-        return dtft(self.array, kx * self.scale, ky * self.scale)
+        h = self.sampling * self.scale
+        out = dtft(self.array, kx * h, ky * h)
+        if self.super_sampled:
+            out = out * band_weight(kx * h) * band_weight(ky * h)
+        return out
 
     def fourier_grid(self, size: int) -> np.ndarray:
+        if self.super_sampled:
+            return self.aliased_fourier_grid(size)[0][0]
         if size not in self._cache:
             kx, ky = output_frequencies(size, self.scale)
             _remember(self._cache, size, stamp_dtft(self.array, kx, ky, self.scale))
         return self._cache[size]
 
+    def aliased_fourier_grid(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        if not self.super_sampled:
+            return super().aliased_fourier_grid(size)
+        if size not in self._cache:
+            _remember(self._cache, size, self._band_limited_aliases(size))
+        return self._cache[size]
+
+    def _band_limited_aliases(self, size: int):
+        """The aliases ``k + 2 pi m / scale`` that meet the band ``|k h| <= pi``, with the transform there.
+
+        Frequencies are handled as integers ``j + m size`` (units of ``2 pi / (size scale)``), so that
+        the band's edge ``|j + m size| = size / (2 sampling)`` is found exactly.
+        """
+        jx = np.arange(size // 2 + 1)
+        jy = np.fft.fftfreq(size) * size
+        edge = size / (2.0 * self.sampling)
+        reach = int(math.floor(0.5 + 1.0 / (2.0 * self.sampling))) + 1
+        h = self.sampling * self.scale
+        unit = 2.0 * np.pi / (size * self.scale)
+        grids, offsets = [], []
+        for my in range(-reach, reach + 1):
+            wy = _integer_band_weight(jy + my * size, edge)
+            if not wy.any():
+                continue
+            for mx in range(-reach, reach + 1):
+                wx = _integer_band_weight(jx + mx * size, edge)
+                if not wx.any():
+                    continue
+                kx = ((jx + mx * size) * unit)[np.newaxis, :]
+                ky = ((jy + my * size) * unit)[:, np.newaxis]
+                grids.append(stamp_dtft(self.array, kx, ky, h) * wy[:, None] * wx[None, :])
+                offsets.append((mx * 2.0 * np.pi / self.scale, my * 2.0 * np.pi / self.scale))
+        # alias 0 first, as the kernel's callers expect
+        order = sorted(range(len(offsets)), key=lambda i: (offsets[i] != (0.0, 0.0),))
+        return np.array([grids[i] for i in order]), np.array([offsets[i] for i in order], float)
+
     def image(self, size: int) -> np.ndarray:
         ny, nx = self.array.shape
-        if ny == nx == size:
+        if ny == nx == size and not self.super_sampled:
             return self.array.copy()
         return super().image(size)
 
@@ -210,11 +274,32 @@ class StampPSF(TargetPSF):
     def fwhm(self) -> float:
         from .stamps import fwhm_from_moments
 
-        return fwhm_from_moments(self.array) * self.scale
+        return fwhm_from_moments(self.array) * self.scale * self.sampling
 
     def describe(self) -> dict:
-        return {"kind": "stamp", "name": self.name, "scale": self.scale, "bias": self.bias,
-                "shape": list(self.array.shape), "original_sum": float(self.original_sum)}
+        out = {"kind": "stamp", "name": self.name, "scale": self.scale, "bias": self.bias,
+               "shape": list(self.array.shape), "original_sum": float(self.original_sum)}
+        if self.super_sampled:
+            out["sampling"] = self.sampling
+        return out
+
+
+#: frequencies within this fraction of the band edge of a super-sampled stamp are on the edge
+BAND_EDGE_RTOL = 1e-9
+
+
+def band_weight(q) -> np.ndarray:
+    """Weight of the band ``|q| <= pi`` (q in radians per sample): 1 inside, 1/2 on the edge, 0 outside."""
+    a = np.abs(np.asarray(q, float))
+    edge = np.abs(a - np.pi) <= BAND_EDGE_RTOL * np.pi
+    return np.where(edge, 0.5, (a < np.pi).astype(float))
+
+
+def _integer_band_weight(index, edge: float) -> np.ndarray:
+    """:func:`band_weight` of integer frequencies ``index`` for a band edge at ``edge`` (same units)."""
+    a = np.abs(np.asarray(index, float))
+    on_edge = np.abs(a - edge) <= BAND_EDGE_RTOL * max(edge, 1.0)
+    return np.where(on_edge, 0.5, (a < edge).astype(float))
 
 
 def shear_matrix(g1: float, g2: float) -> np.ndarray:
@@ -238,12 +323,18 @@ class _AnalyticPSF(TargetPSF):
     by the reduced shear ``(g1, g2)`` (area-preserving, so ``fwhm`` stays the
     geometric mean of the major- and minor-axis FWHMs), seen through square
     pixels of ``scale`` arcsec.
+
+    ``frame`` (2, 2), optional: the profile is on the sky and the pixels are those of a
+    local WCS whose Jacobian (sky arcsec per pixel) is ``scale * frame`` (see
+    :func:`shera_dask.wcs.pixel_frame`): the kernel's frame is then the pixel grid with
+    pixel side ``scale``, and the profile's transform is read at ``frame^(-T) k``.
     """
 
     profile_fwhm: float
     scale: float
     g1: float = 0.0
     g2: float = 0.0
+    frame: np.ndarray | None = None
 
     def __post_init__(self):
         name = type(self).__name__
@@ -254,6 +345,13 @@ class _AnalyticPSF(TargetPSF):
         self.g1, self.g2 = float(self.g1), float(self.g2)
         if not (np.isfinite(self.g1) and np.isfinite(self.g2) and self.g1 ** 2 + self.g2 ** 2 < 1.0):
             raise InputError(f"{name}: the PSF shear needs |g| < 1, got g1={self.g1}, g2={self.g2}")
+        if self.frame is not None:
+            frame = np.array(self.frame, dtype=float).reshape(2, 2)
+            if not (np.all(np.isfinite(frame)) and abs(np.linalg.det(frame)) > 0):
+                raise InputError(f"{name}: the pixel frame must be a finite, invertible 2 x 2 matrix, got "
+                                 f"{frame.tolist()}")
+            frame.flags.writeable = False
+            self.frame = frame
         self._cache = {}
 
     @property
@@ -268,7 +366,12 @@ class _AnalyticPSF(TargetPSF):
     def fourier(self, kx, ky) -> np.ndarray:
         kx = np.asarray(kx, float)
         ky = np.asarray(ky, float)
-        if self.sheared:
+        if self.frame is not None:
+            # the sky profile P(S q) at q = frame^(-T) k (k: the pixel frame's frequency)
+            shear = shear_matrix(self.g1, self.g2) if self.sheared else np.eye(2)
+            (a, b), (c, d) = shear @ np.linalg.inv(self.frame).T
+            k = np.hypot(a * kx + b * ky, c * kx + d * ky)
+        elif self.sheared:
             (a, b), (_, d) = shear_matrix(self.g1, self.g2)
             k = np.hypot(a * kx + b * ky, b * kx + d * ky)
         else:
@@ -302,6 +405,8 @@ class _AnalyticPSF(TargetPSF):
         out = {"kind": self.kind, "fwhm": self.profile_fwhm, "scale": self.scale}
         if self.sheared:
             out.update(g1=self.g1, g2=self.g2)
+        if self.frame is not None:
+            out["frame"] = self.frame.tolist()
         return out
 
 
@@ -310,8 +415,8 @@ class GaussianPSF(_AnalyticPSF):
 
     kind = "gaussian"
 
-    def __init__(self, fwhm: float, scale: float, g1: float = 0.0, g2: float = 0.0):
-        super().__init__(fwhm, scale, g1, g2)
+    def __init__(self, fwhm: float, scale: float, g1: float = 0.0, g2: float = 0.0, frame=None):
+        super().__init__(fwhm, scale, g1, g2, frame)
 
     @property
     def sigma(self) -> float:
@@ -331,8 +436,8 @@ class KolmogorovPSF(_AnalyticPSF):
 
     kind = "kolmogorov"
 
-    def __init__(self, fwhm: float, scale: float, g1: float = 0.0, g2: float = 0.0):
-        super().__init__(fwhm, scale, g1, g2)
+    def __init__(self, fwhm: float, scale: float, g1: float = 0.0, g2: float = 0.0, frame=None):
+        super().__init__(fwhm, scale, g1, g2, frame)
 
     def profile_fourier(self, k):
         lam_over_r0 = self.profile_fwhm / KOLMOGOROV_FWHM_PER_LAMBDA_OVER_R0
@@ -349,11 +454,12 @@ class MoffatPSF(_AnalyticPSF):
 
     kind = "moffat"
 
-    def __init__(self, fwhm: float, scale: float, beta: float = 3.5, g1: float = 0.0, g2: float = 0.0):
+    def __init__(self, fwhm: float, scale: float, beta: float = 3.5, g1: float = 0.0, g2: float = 0.0,
+                 frame=None):
         if not beta > 1:
             raise InputError(f"MoffatPSF: beta must be > 1 for a finite flux, got {beta}")
         self.beta = float(beta)
-        super().__init__(fwhm, scale, g1, g2)
+        super().__init__(fwhm, scale, g1, g2, frame)
 
     @property
     def scale_radius(self) -> float:

@@ -33,6 +33,7 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
     from .measurement.estimators import resolve_estimator
     from .measurement.results import group_keys, measure_for_store
     from .store import measurement_group, write_region
+    from .wcs import pixel_frame, sky_group
     from .workflow import _empty_group
 
     t0 = time.perf_counter()
@@ -42,6 +43,8 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
     psfs, skys = galaxy_conditions(store_path, start, stop)
     noiseless = np.asarray(root["noiseless"][start:stop])
     noisy = np.asarray(root["noisy"][start:stop]) if "noisy" in root else None
+    # the run's shapes are on the sky of each galaxy's local WCS: so are these (stores without one: square pixels)
+    jacobians = np.asarray(root["wcs_jacobian"][start:stop], float) if "wcs_jacobian" in root else None
     n, S, R = noiseless.shape[:3]
     nr = 0 if noisy is None else noisy.shape[3]
     keys = group_keys(est, extra)
@@ -55,6 +58,8 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
         if nr:
             stack = np.concatenate([stack, noisy[k].astype(np.float64)], axis=2)
         values = measure_for_store(est, stack, psfs[k], skys[k], method=method, extra=extra)
+        if jacobians is not None and np.all(np.isfinite(jacobians[k])):
+            values = sky_group(values, pixel_frame(jacobians[k])[1], est.kind)
         for key in keys:
             arrays[key][k] = values[key][:, :, 0]
             if nr:

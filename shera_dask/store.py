@@ -25,6 +25,8 @@ measurements (``e1``, ``R2``...) galaxy, shear, rotation                     flo
 ``target_psf``                   galaxy, psf_y, psf_x                        float64
 ``psf_fwhm, psf_e1, psf_e2``,    galaxy                                      float64
 ``psf_sigma, sky_variance``
+``wcs_jacobian``                 galaxy, wcs_i, wcs_j                        float64
+``position_x, position_y``       galaxy (PSF models with positions only)     float64
 ``mag, weight, noise_variance``  galaxy (catalogue columns)                  float64
 ``sersic_n`` (optional)          galaxy (catalogue column, see below)        float64
 ``r_half, counts, ideal_size``,  galaxy (written by the batch)
@@ -40,7 +42,9 @@ galaxy's target PSF on the output grid (pixel included, sum 1), as used for the
 reconvolution and the measurement; ``psf_*`` are its adaptive moments (``psf_sigma``
 in pixels, ``psf_e1, psf_e2`` the distortion, ``psf_fwhm`` = 2.3548 psf_sigma x pixel
 scale in arcsec); ``sky_variance`` is the background variance per pixel the galaxy's
-noise had and its measurement assumed (0 without noise).  The measurement flag is uint32
+noise had and its measurement assumed (0 without noise).  ``wcs_jacobian`` is each galaxy's
+local WCS ``[[dudx, dudy], [dvdx, dvdy]]`` (arcsec per pixel; ``s I`` for square pixels of
+``s``) and ``position_x, position_y`` its position on a PSF model's chip (PSFEx, Piff).  The measurement flag is uint32
 (:data:`shera_dask.moments.FLAGS`); ``galaxy_flag`` bits are listed in the
 root attribute ``galaxy_flag_bits``.  ``sersic_n`` is stored when the catalogue has
 parametric Sérsic fits (``Catalog.table["sersic_n"]``: its ``*_fits.fits`` companion's
@@ -70,6 +74,8 @@ CATALOG_COLUMNS = ("mag", "weight", "noise_variance")
 OPTIONAL_CATALOG_COLUMNS = ("sersic_n",)
 #: per-galaxy variables of the target PSF (its adaptive moments) and of the noise each galaxy was given
 PSF_VARIABLES = ("psf_fwhm", "psf_e1", "psf_e2", "psf_sigma", "sky_variance")
+#: per-galaxy position on a PSF model's chip (pixels), stored where the PSF source uses positions
+POSITION_VARIABLES = ("position_x", "position_y")
 #: root attribute marking a shera-dask store (and its layout version)
 STORE_MARKER = "shera_dask_store"
 LAYOUT_VERSION = 1
@@ -104,6 +110,8 @@ class StoreLayout:
     images : {"all", "noiseless", "none"}
         Which image arrays the store has (``store.images`` of the run): ``noiseless`` and
         ``noisy``, only ``noiseless``, or none (measurements and records only).
+    positions : bool
+        The store records each galaxy's position on a PSF model's chip (:data:`POSITION_VARIABLES`).
     """
 
     ids: np.ndarray
@@ -116,6 +124,7 @@ class StoreLayout:
     catalog_index: np.ndarray | None = None
     groups: tuple = ()
     images: str = "all"
+    positions: bool = False
 
     @property
     def n_galaxies(self) -> int:
@@ -150,6 +159,10 @@ def _variables(layout: StoreLayout) -> dict[str, tuple[tuple[str, ...], np.dtype
     out["target_psf"] = (("galaxy", "psf_y", "psf_x"), np.dtype("float64"))
     for name in PSF_VARIABLES:
         out[name] = (("galaxy",), np.dtype("float64"))
+    out["wcs_jacobian"] = (("galaxy", "wcs_i", "wcs_j"), np.dtype("float64"))
+    if layout.positions:
+        for name in POSITION_VARIABLES:
+            out[name] = (("galaxy",), np.dtype("float64"))
     out["r_half"] = (("galaxy",), np.dtype("float64"))
     out["counts"] = (("galaxy",), np.dtype("float64"))
     out["ideal_size"] = (("galaxy",), np.dtype("int32"))
@@ -174,7 +187,8 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
 
     g, s, r = layout.n_galaxies, len(layout.shears), len(layout.rotations)
     n, nr = layout.stamp_size, layout.realizations
-    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n, "psf_y": n, "psf_x": n}
+    sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n, "psf_y": n, "psf_x": n,
+             "wcs_i": 2, "wcs_j": 2}
     coords = {
         "galaxy": ("galaxy", np.asarray(layout.ids, np.int64)),
         "catalog_index": ("galaxy", np.asarray(

@@ -10,7 +10,12 @@ configuration's ``target.psf`` may therefore name, besides one global PSF
 * ``{kind: population, profile: kolmogorov|moffat|gaussian, scale: S, fwhm: ...,
   g1: ..., g2: ..., beta: ...}`` -- an analytic PSF whose parameters are numbers
   or distributions (``{uniform: [a, b]}``, ``{normal: [mu, sigma]}``) drawn per
-  galaxy.
+  galaxy;
+* ``{kind: psfex | piff, path: FILE, x: X, y: Y, ...}`` -- the survey's own PSF model
+  evaluated at each galaxy's position (:mod:`shera_dask.psf_models`);
+
+and ``target.wcs`` a local WCS per galaxy (:mod:`shera_dask.wcs`): each galaxy's pixel grid
+and the frame its target PSF is put in (:func:`shera_dask.wcs.in_pixel_frame`);
 
 and ``noise.variance`` / ``noise.sky`` may be a distribution or the name of a
 numeric catalogue column: a standard :attr:`shera_dask.catalog.Catalog.table`
@@ -39,14 +44,16 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, DataError, InputError
+from .errors import ConfigError, DataError, InputError, SheraError
 
 #: the ``variant`` sentinel of :func:`shera_dask.noise.rng_for` for per-galaxy PSF parameters
 PSF_STREAM = 2 ** 31 + 16
 #: the ``variant`` sentinel for per-galaxy noise levels
 NOISE_LEVEL_STREAM = 2 ** 31 + 17
 #: PSF kinds with one PSF per galaxy
-PER_GALAXY_KINDS = ("per_galaxy", "population")
+PER_GALAXY_KINDS = ("per_galaxy", "population", "psfex", "piff")
+#: PSF kinds that are a survey's PSF model evaluated at each galaxy's position
+MODEL_KINDS = ("psfex", "piff")
 #: population parameters, in their fixed draw slots (adding one never changes another's draws)
 POPULATION_PARAMETERS = ("fwhm", "g1", "g2", "beta")
 #: noise keys that may vary per galaxy, in their draw slots
@@ -155,19 +162,36 @@ class PSFSource:
     Attributes
     ----------
     scale : float
-        Target pixel scale, arcsec/pixel (the same for every galaxy).
+        Target pixel scale, arcsec/pixel (the same for every galaxy; NaN where the
+        pixel geometry comes from a WCS).
     shared : bool
         One PSF object for every galaxy (the kernel's frequency plans are then reused).
+    uses_positions : bool
+        The PSFs depend on each galaxy's position on the chip (:meth:`galaxy_positions`).
     """
 
     scale: float
     shared: bool = False
+    uses_positions: bool = False
 
-    def check(self, catalog, rows) -> None:
+    def check(self, catalog, rows, seed: int = 0) -> None:
         """Raise ConfigError before any work when the source cannot serve these catalogue rows."""
 
-    def psfs(self, catalog, rows, positions, seed: int) -> list:
-        """The target PSF of each galaxy: a list of TargetPSF, or of InputError for a galaxy without one."""
+    def galaxy_positions(self, catalog, rows, seed: int):
+        """Each galaxy's position (G, 2) on the chip (pixels), or None for a source without positions."""
+        return None
+
+    def own_jacobians(self, catalog, rows, seed: int):
+        """The local WCS Jacobian (G, 2, 2) the source itself knows (a Piff model's), or None."""
+        return None
+
+    def psfs(self, catalog, rows, positions, seed: int, wcs=None) -> list:
+        """The target PSF of each galaxy: a list of TargetPSF, or of InputError for a galaxy without one.
+
+        ``wcs`` (G, 2, 2): each galaxy's local WCS Jacobian, for a source that draws its PSFs
+        on the pixel grid; the others return their PSFs as they are (the caller puts them in the
+        pixel frame, :func:`shera_dask.wcs.in_pixel_frame`).
+        """
         raise NotImplementedError
 
     def describe(self) -> dict:
@@ -186,7 +210,7 @@ class SharedPSF(PSFSource):
     def scale(self) -> float:
         return self.target.scale
 
-    def psfs(self, catalog, rows, positions, seed):
+    def psfs(self, catalog, rows, positions, seed, wcs=None):
         return [self.target] * len(rows)
 
     def describe(self) -> dict:
@@ -209,7 +233,7 @@ class PopulationPSF(PSFSource):
                   for name, dist in self.params.items()}
         return _ANALYTIC[self.profile](scale=self.scale, **values)
 
-    def psfs(self, catalog, rows, positions, seed):
+    def psfs(self, catalog, rows, positions, seed, wcs=None):
         out = []
         for row in rows:
             try:
@@ -234,7 +258,7 @@ class PerGalaxyPSF(PSFSource):
     def _index(self):
         return _psf_file_index(self.path, Path(self.path).stat().st_mtime_ns)
 
-    def check(self, catalog, rows) -> None:
+    def check(self, catalog, rows, seed: int = 0) -> None:
         self._lookup(catalog, rows, np.arange(len(rows)), whole_run=True)
 
     def _lookup(self, catalog, rows, positions, *, whole_run=False):
@@ -273,7 +297,7 @@ class PerGalaxyPSF(PSFSource):
                               f"{stray[0]}, which is not in the catalogue")
         return [(by_ident[int(i)], None) for i in ids]
 
-    def psfs(self, catalog, rows, positions, seed):
+    def psfs(self, catalog, rows, positions, seed, wcs=None):
         from astropy.io import fits
 
         from .psf import StampPSF
@@ -329,8 +353,19 @@ def _psf_file_index(path: str, mtime_ns: int) -> dict:
         return {"kind": "ident", "idents": idents}
 
 
-def psf_source_from_config(spec: dict) -> PSFSource:
-    """Build the PSF source of a ``target.psf`` mapping (global, per_galaxy or population).
+def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stamp_size: int = 41) -> PSFSource:
+    """Build the PSF source of a ``target.psf`` mapping (global, per_galaxy, population, psfex or piff).
+
+    Parameters
+    ----------
+    spec : dict
+        The ``target.psf`` mapping.
+    pixel_scale : float, optional
+        Given when ``target.wcs`` sets the pixel geometry: then ``spec`` must not have a
+        ``scale`` and this representative pixel scale (arcsec) stands in for it (each galaxy's
+        PSF is put in its own pixel frame, :func:`shera_dask.wcs.in_pixel_frame`).
+    stamp_size : int
+        Output stamp side (the stamp a Piff model is drawn on).
 
     Raises
     ------
@@ -341,6 +376,23 @@ def psf_source_from_config(spec: dict) -> PSFSource:
 
     spec = dict(spec)
     kind = str(spec.get("kind", "")).lower()
+    if pixel_scale is not None:
+        if "scale" in spec:
+            raise ConfigError("config key 'target.psf.scale': target.wcs gives the pixel geometry (a local Jacobian "
+                              "per galaxy); drop target.psf.scale")
+        if kind not in MODEL_KINDS:
+            spec["scale"] = float(pixel_scale)
+    if kind == "psfex":
+        from .psf_models import psfex_source_from_config
+
+        return psfex_source_from_config(spec, scale_given=pixel_scale is None)
+    if kind == "piff":
+        from .psf_models import piff_source_from_config
+
+        if "scale" in spec:
+            raise ConfigError("config key 'target.psf.scale': a Piff model has its own WCS (or give target.wcs); "
+                              "drop target.psf.scale")
+        return piff_source_from_config(spec, stamp_size=stamp_size)
     if kind not in PER_GALAXY_KINDS:
         return SharedPSF(target_psf_from_config(spec))
     spec.pop("kind")
@@ -430,34 +482,74 @@ class GalaxyConditions:
     Attributes
     ----------
     target : TargetPSF or None
-        Its target PSF (None when it has none: ``error`` says why).
+        Its target PSF, in the kernel's frame of its pixel grid (None when it has none:
+        ``error`` says why).
     noise : NoiseConfig or None
         Its noise model (None when its level is invalid: ``error`` says why).
     error : str or None
+    wcs : ndarray (2, 2) or None
+        Its local WCS Jacobian ``[[dudx, dudy], [dvdx, dvdy]]`` (arcsec per pixel).
+    position : ndarray (2,) or None
+        Its position (x, y) on the PSF model's chip, for a source with positions.
     """
 
     target: Any
     noise: Any
     error: str | None = None
+    wcs: Any = None
+    position: Any = None
 
 
 @dataclass(eq=False)
 class Conditions:
-    """The observing conditions of a run: the PSF source and the noise model with its per-galaxy levels."""
+    """The observing conditions of a run: the PSF source, the pixel grid (local WCS) and the noise
+    model with its per-galaxy levels."""
 
     psf: PSFSource
     noise: Any              # NoiseConfig of the representative levels
     levels: dict            # key -> Distribution
     seed: int
+    wcs: Any = None         # shera_dask.wcs.WCSSource of target.wcs, or None (square pixels of psf.scale)
+
+    @property
+    def fixed_jacobian(self):
+        """The local WCS Jacobian (2, 2) of every galaxy, or None where it varies from galaxy to galaxy."""
+        from .wcs import square_jacobian
+
+        if self.wcs is not None:
+            return self.wcs.typical() if self.wcs.fixed else None
+        if math.isfinite(self.psf.scale):
+            return square_jacobian(self.psf.scale)
+        return None  # the PSF model's own WCS, at each galaxy's position
+
+    @property
+    def pixel_scale(self) -> float:
+        """A representative pixel scale (arcsec): sqrt(|det W|) of the typical Jacobian (NaN for columns)."""
+        if self.wcs is None:
+            return float(self.psf.scale)
+        w = self.wcs.typical()
+        return math.sqrt(abs(float(np.linalg.det(w)))) if np.all(np.isfinite(w)) else math.nan
 
     @property
     def shared(self) -> bool:
-        """One PSF and one noise model for every galaxy."""
-        return self.psf.shared and not self.levels
+        """One PSF, one pixel grid and one noise model for every galaxy."""
+        return self.psf.shared and self.fixed_jacobian is not None and not self.levels
+
+    @functools.cached_property
+    def shared_target(self):
+        """The one target PSF of every galaxy in its pixel frame, or None (per-galaxy PSFs or grids)."""
+        from .wcs import in_pixel_frame
+
+        jacobian = self.fixed_jacobian
+        if not self.psf.shared or jacobian is None:
+            return None
+        return in_pixel_frame(self.psf.target, jacobian)
 
     def check(self, catalog, rows) -> None:
         """Every check that needs the catalogue (ConfigError before any work starts)."""
-        self.psf.check(catalog, rows)
+        self.psf.check(catalog, rows, seed=self.seed)
+        if self.wcs is not None:
+            self.wcs.check(catalog, rows)
         for key, dist in self.levels.items():
             if dist.kind == "column":
                 # reads the column (once per catalogue object): NaN / negative values are left
@@ -467,19 +559,43 @@ class Conditions:
                 except DataError as exc:
                     raise ConfigError(f"config key 'noise.{key}': {exc}") from None
 
+    def jacobians(self, catalog, rows) -> np.ndarray:
+        """The local WCS Jacobian (G, 2, 2) of each galaxy of catalogue ``rows``."""
+        if self.wcs is not None:
+            return self.wcs.jacobians(catalog, rows, self.seed)
+        own = self.psf.own_jacobians(catalog, rows, self.seed)
+        if own is not None:
+            return np.asarray(own, float)
+        return np.broadcast_to(self.fixed_jacobian, (len(rows), 2, 2)).copy()
+
     def for_batch(self, catalog, rows, positions) -> list[GalaxyConditions]:
         """The conditions of each galaxy of a batch (catalogue ``rows``, run ``positions``)."""
-        psfs = self.psf.psfs(catalog, rows, positions, self.seed)
+        from .wcs import in_pixel_frame, jacobian_error
+
+        jacobians = self.jacobians(catalog, rows)
+        shared = self.shared_target
+        psfs = [shared] * len(rows) if shared is not None else \
+            self.psf.psfs(catalog, rows, positions, self.seed, wcs=jacobians)
+        xy = self.psf.galaxy_positions(catalog, rows, self.seed) if self.psf.uses_positions else None
         out = []
-        for row, target in zip(rows, psfs):
+        for k, (row, target) in enumerate(zip(rows, psfs)):
             error = None
             if isinstance(target, Exception):
                 error, target = str(target), None
+            why = jacobian_error(jacobians[k])
+            if why is not None:
+                error, target = error or why, None
+            elif target is not None and shared is None:
+                try:
+                    target = in_pixel_frame(target, jacobians[k])
+                except SheraError as exc:
+                    error, target = str(exc), None
             noise = self.noise
             if self.levels:
                 noise, noise_error = self.noise_for(catalog, int(row))
                 error = error or noise_error
-            out.append(GalaxyConditions(target, noise, error))
+            out.append(GalaxyConditions(target, noise, error, jacobians[k].copy(),
+                                        None if xy is None else xy[k].copy()))
         return out
 
     def noise_for(self, catalog, row: int):
@@ -500,4 +616,5 @@ def conditions_from_config(config) -> Conditions:
     from .noise import NoiseConfig
 
     base, levels = split_noise(config.noise)
-    return Conditions(config.psf_source(), NoiseConfig.from_dict(base), levels, int(config.seed))
+    return Conditions(config.psf_source(), NoiseConfig.from_dict(base), levels, int(config.seed),
+                      config.wcs_source())

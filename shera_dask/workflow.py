@@ -154,23 +154,29 @@ def _setup(config_json: str):
     conditions = conditions_from_config(config)
     jac = jacobians(np.asarray(config.shears, float), np.asarray(config.rotations, float))
     shared = None
-    if conditions.psf.shared:
-        # one PSF for the run: its image and moments once per process, its kernel plans reused
-        target = conditions.psf.target
+    target = conditions.shared_target
+    if target is not None:
+        # one PSF on one pixel grid for the run: its image and moments once per process, its kernel plans reused
+        from .wcs import pixel_frame
+
+        frame = pixel_frame(conditions.fixed_jacobian)[1]
         psf_image = target.image(config.target.stamp_size)
-        shared = (target, psf_image, psf_moments(psf_image, target.scale))
+        shared = (target, psf_image, psf_moments(psf_image, target.scale, frame=frame))
     return config, conditions, jac, shared
 
 
-def psf_moments(psf_image: np.ndarray, scale: float) -> dict:
+def psf_moments(psf_image: np.ndarray, scale: float, *, frame=None) -> dict:
     """Adaptive moments of a target PSF image: the store's ``psf_fwhm, psf_e1, psf_e2, psf_sigma``.
 
     Parameters
     ----------
     psf_image : ndarray (N, N)
-        The PSF as used for the measurement (pixel included).
+        The PSF as used for the measurement (pixel included), on the galaxy's pixel grid.
     scale : float
-        Its pixel scale, arcsec/pixel.
+        Its pixel scale, arcsec/pixel (of a local WCS: sqrt(|det W|), :func:`shera_dask.wcs.pixel_frame`).
+    frame : ndarray (2, 2), optional
+        The pixel frame of a local WCS: ``psf_e1, psf_e2`` are then on the sky
+        (:func:`shera_dask.wcs.sky_psf_moments`); ``psf_sigma`` does not change.
 
     Returns
     -------
@@ -182,12 +188,28 @@ def psf_moments(psf_image: np.ndarray, scale: float) -> dict:
         without measuring a PSF correction nobody uses.
     """
     from .measurement.hsm import adaptive_moment_arrays
+    from .wcs import sky_psf_moments
 
     ny, nx = psf_image.shape
     m = adaptive_moment_arrays(psf_image[None], np.full(1, 0.5 * (nx - 1)), np.full(1, 0.5 * (ny - 1)))
     sigma = float(m["sigma"][0])
-    return {"psf_sigma": sigma, "psf_e1": float(m["e1"][0]), "psf_e2": float(m["e2"][0]),
-            "psf_fwhm": sigma * 2.0 * math.sqrt(2.0 * math.log(2.0)) * float(scale)}
+    out = {"psf_sigma": sigma, "psf_e1": float(m["e1"][0]), "psf_e2": float(m["e2"][0]),
+           "psf_fwhm": sigma * 2.0 * math.sqrt(2.0 * math.log(2.0)) * float(scale)}
+    return sky_psf_moments(out, frame)
+
+
+def galaxy_frame(given, jac: np.ndarray):
+    """A galaxy's kernel Jacobians and pixel frame from its conditions (:class:`shera_dask.survey.GalaxyConditions`).
+
+    Returns ``(jac, frame)``: the run's sky-frame Jacobians composed with the galaxy's pixel frame
+    (:func:`shera_dask.wcs.kernel_jacobians`), and the frame, None for a square pixel (nothing changes).
+    """
+    from .wcs import is_square, kernel_jacobians, pixel_frame
+
+    frame = pixel_frame(given.wcs)[1] if given.wcs is not None else None
+    if is_square(frame):
+        return jac, None
+    return kernel_jacobians(jac, frame), frame
 
 
 @functools.lru_cache(maxsize=8)
@@ -265,8 +287,12 @@ def _read_galaxies(catalog, rows):
             return out
 
 
-def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, groups=None):
+def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, groups=None, frame=None):
     """Everything about one galaxy except the store write; pure computation.
+
+    ``jac`` are the kernel's Jacobians (the run's composed with the galaxy's pixel frame), ``frame``
+    the pixel frame of a non-square local WCS (None: square pixels): the measured shapes are then
+    converted to the sky (:func:`shera_dask.wcs.sky_group`).
 
     Returns
     -------
@@ -302,7 +328,9 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, g
     if noise.padding == "noise":
         from .noise import pad_with_noise, rng_for
 
-        n_pad = int(math.ceil(size * target.scale / galaxy.pixel_scale))
+        from .wcs import frame_extent
+
+        n_pad = int(math.ceil(size * target.scale * frame_extent(frame) / galaxy.pixel_scale))
         if max(image.shape) < n_pad:
             image = pad_with_noise(image, n_pad, correlation, None,
                                    rng_for(config.seed, galaxy.ident, PADDING_STREAM, 0))
@@ -378,8 +406,10 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, g
         stack = np.concatenate([stack, noisy.astype(np.float64)], axis=2)
     # one call per galaxy: the numbers cannot depend on which galaxies share a batch
     method = config.measurement["method"]
-    out["groups"] = {est.name: measure_for_store(est, stack, psf_image, noise.pixel_variance, method=method,
-                                                 extra=extra) for est, extra in groups}
+    from .wcs import sky_group
+
+    out["groups"] = {est.name: sky_group(measure_for_store(est, stack, psf_image, noise.pixel_variance, method=method,
+                                                           extra=extra), frame, est.kind) for est, extra in groups}
     out["m"] = top_level_values(groups[0][0], out["groups"][groups[0][0].name])
     out["flag"] = flag
     return out
@@ -397,9 +427,9 @@ def _empty_group(keys, n: int, S: int, R: int, realizations: int) -> dict:
     return arrays
 
 
-def _empty_batch(config: RunConfig, n: int, realizations: int, groups=()) -> dict:
+def _empty_batch(config: RunConfig, n: int, realizations: int, groups=(), positions: bool = False) -> dict:
     from .measurement.results import group_keys
-    from .store import MEASUREMENT_KEYS, PSF_VARIABLES, measurement_group
+    from .store import MEASUREMENT_KEYS, POSITION_VARIABLES, PSF_VARIABLES, measurement_group
 
     S, R, N = len(config.shears), len(config.rotations), config.target.stamp_size
     arrays = {"noiseless": np.full((n, S, R, N, N), np.nan, np.float32)}
@@ -420,6 +450,10 @@ def _empty_batch(config: RunConfig, n: int, realizations: int, groups=()) -> dic
     arrays["target_psf"] = np.full((n, N, N), np.nan)
     for key in PSF_VARIABLES:
         arrays[key] = np.full(n, np.nan)
+    arrays["wcs_jacobian"] = np.full((n, 2, 2), np.nan)
+    if positions:
+        for key in POSITION_VARIABLES:
+            arrays[key] = np.full(n, np.nan)
     arrays["r_half"] = np.full(n, np.nan)
     arrays["counts"] = np.full(n, np.nan)
     arrays["ideal_size"] = np.zeros(n, np.int32)
@@ -451,10 +485,14 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
     rows = run_rows(config, len(catalog))[start:stop]
     n = stop - start
     nr = conditions.noise.realizations if conditions.noise.kind != "none" else 0
-    arrays = _empty_batch(config, n, nr, groups if stored else ())
+    positions = conditions.psf.uses_positions
+    arrays = _empty_batch(config, n, nr, groups if stored else (), positions)
     errors = []
     given = conditions.for_batch(catalog, rows, np.arange(start, stop))
     for k, (galaxy, message) in enumerate(_read_galaxies(catalog, rows)):
+        arrays["wcs_jacobian"][k] = given[k].wcs
+        if positions:
+            arrays["position_x"][k], arrays["position_y"][k] = given[k].position
         if galaxy is None:
             arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
             errors.append((int(catalog.ids[rows[k]]), message))
@@ -464,11 +502,12 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
             arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
             errors.append((galaxy.ident, given[k].error))
             continue
+        jac_k, frame = galaxy_frame(given[k], jac)
         if shared is not None:
             psf_image, psf_m = shared[1], shared[2]
         else:
             psf_image = target.image(config.target.stamp_size)
-            psf_m = psf_moments(psf_image, target.scale)
+            psf_m = psf_moments(psf_image, target.scale, frame=frame)
         arrays["target_psf"][k] = psf_image
         for key, value in psf_m.items():
             arrays[key][k] = value
@@ -479,7 +518,7 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         else:
             arrays["sky_variance"][k] = noise.pixel_variance
         try:
-            res = _simulate_galaxy(galaxy, config, target, noise, jac, psf_image, groups)
+            res = _simulate_galaxy(galaxy, config, target, noise, jac_k, psf_image, groups, frame)
         except (InputError, BandLimitError, DataError) as exc:
             arrays["galaxy_flag"][k] = GALAXY_FLAGS["INPUT_ERROR"]
             errors.append((galaxy.ident, str(exc)))
@@ -542,7 +581,8 @@ def _warm(config_json: str) -> None:
     for (galaxy, _), given in zip(_read_galaxies(catalog, rows), conditions.for_batch(catalog, rows, [0])):
         if galaxy is not None and given.target is not None and given.noise is not None:
             psf_image = shared[1] if shared else given.target.image(config.target.stamp_size)
-            _simulate_galaxy(galaxy, config, given.target, given.noise, jac, psf_image, groups)
+            jac_k, frame = galaxy_frame(given, jac)
+            _simulate_galaxy(galaxy, config, given.target, given.noise, jac_k, psf_image, groups, frame)
 
 
 def _warm_up_plugin(config_json: str):
@@ -732,6 +772,7 @@ def _calibration_table(result) -> str:
 def _layout(config: RunConfig, catalog, noise, groups=()):
     from .measurement.results import group_keys
     from .store import CATALOG_COLUMNS, OPTIONAL_CATALOG_COLUMNS, StoreLayout
+    from .survey import MODEL_KINDS
 
     rows = run_rows(config, len(catalog))
     return StoreLayout(
@@ -747,6 +788,7 @@ def _layout(config: RunConfig, catalog, noise, groups=()):
         images=config.store["images"],
         groups=tuple((est.name, group_keys(est, extra), _group_attrs(est, extra, config.measurement["method"]))
                      for est, extra in groups),
+        positions=str(config.target.psf.get("kind", "")).lower() in MODEL_KINDS,
     )
 
 
@@ -760,26 +802,47 @@ RESULTS_REVISION = 3
 
 
 def _root_attrs(config: RunConfig, conditions, groups=()) -> dict:
+    psf_description = conditions.psf.describe()
+    if conditions.wcs is not None:
+        psf_description.pop("scale", None)  # a stand-in: each galaxy's pixel grid is its target.wcs
+    pixel_scale = conditions.pixel_scale
     attrs = {
         "config": config.to_json(),
         "versions": package_versions(),
         "results_revision": RESULTS_REVISION,
         "seed": config.seed,
         "title": "shera-dask reconvolved COSMOS galaxies and their shape measurements",
-        "target_psf": json.dumps(conditions.psf.describe(), default=str),
-        "pixel_scale": conditions.psf.scale,
+        "target_psf": json.dumps(psf_description, default=str),
+        "pixel_scale": pixel_scale if math.isfinite(pixel_scale) else None,
         "galaxy_flag_bits": json.dumps(GALAXY_FLAGS),
         "image_flag_not_simulated": NOT_SIMULATED,
         "noise_seeding": "numpy.random.SeedSequence((seed, galaxy, shear * n_rotation + rotation, realization))",
-        "per_galaxy_psf": not conditions.psf.shared,
+        "per_galaxy_psf": conditions.shared_target is None,
         "per_galaxy_noise": sorted(conditions.levels),
         # the run's estimators (first: the top-level variables and `fit`'s default), plugin extra keys
         "estimators": json.dumps([{**est.to_dict(), "extra": list(extra)} for est, extra in groups]),
+        "shapes_frame": ("sky: shapes, moments and PSF distortions on the sky (u, v) of each galaxy's local WCS "
+                         "wcs_jacobian (docs/interfaces.md)"),
     }
-    if conditions.psf.shared:  # one PSF: its moments also as attributes (the variables hold them per galaxy)
-        target = conditions.psf.target
-        attrs.update({k: v for k, v in psf_moments(target.image(config.target.stamp_size), target.scale).items()
-                      if k != "psf_fwhm"})
+    if conditions.wcs is not None:
+        from .wcs import WCS_STREAM
+
+        attrs["target_wcs"] = json.dumps(conditions.wcs.describe())
+        if not conditions.wcs.fixed:
+            attrs["wcs_seeding"] = (f"entry p of a local WCS: numpy.random.SeedSequence((seed, galaxy, {WCS_STREAM}, p)), "
+                                    "p = index in (dudx, dudy, dvdx, dvdy)")
+    if conditions.psf.uses_positions:
+        from .psf_models import POSITION_STREAM
+
+        attrs["position_seeding"] = (f"coordinate p of a galaxy's position: numpy.random.SeedSequence((seed, galaxy, "
+                                     f"{POSITION_STREAM}, p)), p = 0 for x, 1 for y")
+    target = conditions.shared_target
+    if target is not None:  # one PSF: its moments also as attributes (the variables hold them per galaxy)
+        from .wcs import pixel_frame
+
+        frame = pixel_frame(conditions.fixed_jacobian)[1]
+        attrs.update({k: v for k, v in psf_moments(target.image(config.target.stamp_size), target.scale,
+                                                   frame=frame).items() if k != "psf_fwhm"})
     else:
         from .survey import PSF_STREAM
 

@@ -25,8 +25,10 @@ def test_layout_dims_coords_and_chunks(tmp_path):
     create_store(path, layout, {"seed": 3, "config": "{}"})
     ds = xr.open_zarr(path, consolidated=False)
     assert dict(ds.sizes) == {"galaxy": 7, "shear": 3, "rotation": 2, "realization": 2, "y": 9, "x": 9,
-                              "psf_y": 9, "psf_x": 9}
+                              "psf_y": 9, "psf_x": 9, "wcs_i": 2, "wcs_j": 2}
     assert ds.target_psf.dims == ("galaxy", "psf_y", "psf_x") and ds.target_psf.dtype == np.float64
+    assert ds.wcs_jacobian.dims == ("galaxy", "wcs_i", "wcs_j") and ds.wcs_jacobian.dtype == np.float64
+    assert "position_x" not in ds  # only where a PSF model is evaluated at positions
     assert all(ds[name].dims == ("galaxy",) for name in ("psf_fwhm", "psf_e1", "psf_e2", "psf_sigma", "sky_variance"))
     assert ds.noiseless.dims == ("galaxy", "shear", "rotation", "y", "x")
     assert ds.noisy.dims == ("galaxy", "shear", "rotation", "realization", "y", "x")
@@ -206,5 +208,5 @@ def test_direct_chunk_writes_equal_zarr_writes(tmp_path, monkeypatch):
 def _shape_of(layout, dims):
     sizes = {"galaxy": layout.n_galaxies, "shear": len(layout.shears), "rotation": len(layout.rotations),
              "realization": layout.realizations, "y": layout.stamp_size, "x": layout.stamp_size,
-             "psf_y": layout.stamp_size, "psf_x": layout.stamp_size}
+             "psf_y": layout.stamp_size, "psf_x": layout.stamp_size, "wcs_i": 2, "wcs_j": 2}
     return tuple(sizes[d] for d in dims)

@@ -86,8 +86,13 @@ def test_summary_and_store_query_like_a_user(reference):
 
     ds = xr.open_zarr(cfg.out)  # consolidated metadata: nothing but xarray needed
     assert dict(ds.sizes) == {"galaxy": 10, "shear": 3, "rotation": 2, "realization": 2, "y": 33, "x": 33,
-                              "psf_y": 33, "psf_x": 33}
+                              "psf_y": 33, "psf_x": 33, "wcs_i": 2, "wcs_j": 2}
     assert bool(ds.completed.all())
+    # square pixels: each galaxy's local WCS is s I, and no position is recorded (no PSF model)
+    scale = cfg.target.psf["scale"]
+    assert ds.wcs_jacobian.dims == ("galaxy", "wcs_i", "wcs_j")
+    np.testing.assert_array_equal(ds.wcs_jacobian.values, np.broadcast_to([[scale, 0.0], [0.0, scale]], (10, 2, 2)))
+    assert "position_x" not in ds
     from shera_dask.catalog import open_catalog
 
     cat = open_catalog("bundled")

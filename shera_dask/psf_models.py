@@ -267,7 +267,7 @@ class PiffPSF(PSFSource):
 
     def _chip(self, value):
         """The model's chip for a configured value, or InputError."""
-        chips = list(self.psf.wcs.keys())
+        chips = [int(c) if isinstance(c, (int, np.integer)) else c for c in self.psf.wcs.keys()]
         if value is None:
             if len(chips) != 1:
                 raise InputError(f"Piff model {self.path!r} covers chips {chips}: give target.psf.chipnum")
@@ -361,6 +361,7 @@ def piff_source_from_config(spec: dict, *, stamp_size: int) -> PiffPSF:
         except InputError as exc:
             raise ConfigError(f"config key 'target.psf.chipnum': {exc}") from None
     elif chipnum is None and len(psf.wcs) != 1:
-        raise ConfigError(f"config key 'target.psf.chipnum': Piff model {path!r} covers chips {list(psf.wcs)}; "
+        chips = [int(c) if isinstance(c, (int, np.integer)) else c for c in psf.wcs]
+        raise ConfigError(f"config key 'target.psf.chipnum': Piff model {path!r} covers chips {chips}; "
                           "give the chip (a number or a catalogue column)")
     return source

@@ -19,6 +19,7 @@ to ``path`` when given and returns the :class:`matplotlib.figure.Figure`.
 
 from __future__ import annotations
 
+import math
 import pathlib
 
 import numpy as np
@@ -417,7 +418,12 @@ def plot_run_stamps(ds, path, *, galaxy=None):
         pair = _unsheared_and_sheared(ds, gi, gal, g(s1))
         if pair is not None:
             imgs, reference = pair, (0.0, 0.0)
-    scale = float(ds.attrs.get("pixel_scale", 0.396))
+    scale = ds.attrs.get("pixel_scale") or 0.396
+    if "wcs_jacobian" in ds.variables:  # the galaxy's own pixel (the square pixel of its local WCS's area)
+        jacobian = np.asarray(ds["wcs_jacobian"].values[gi], float)
+        if np.all(np.isfinite(jacobian)) and np.linalg.det(jacobian) != 0:
+            scale = math.sqrt(abs(float(np.linalg.det(jacobian))))
+    scale = float(scale)
     plot_stamps(None if gal is None else gal.image, imgs[0], imgs[1],
                 cosmos_scale=0.03 if gal is None else gal.pixel_scale, ground_scale=scale, shear=g(s1),
                 reference_shear=reference, title=f"galaxy {int(ids[gi])}", path=path,

@@ -279,3 +279,38 @@ def test_without_piff_the_error_names_the_extra(piff_models, monkeypatch):
     with pytest.raises(ConfigError, match=r"^config key 'target.psf': a Piff model needs the piff package .*"
                                           r"install the optional extra: pip install \"shera-dask\[piff\]\"$"):
         RunConfig.from_dict({"target": {"psf": _piff(piff_models["gaussian"])}})
+
+
+# ------------------------------------------------------------------ workflows/psfex.yaml
+
+WORKFLOWS = __import__("pathlib").Path(__file__).resolve().parents[1] / "workflows"
+
+
+def test_the_workflow_model_is_what_its_script_writes(tmp_path):
+    import runpy
+
+    script = runpy.run_path(str(WORKFLOWS / "make_psfex_model.py"))
+    written = read_psfex(script["main"](str(tmp_path / "again.psf")))
+    committed = read_psfex(WORKFLOWS / "psfex_model.psf")
+    np.testing.assert_array_equal(written.basis, committed.basis)
+    assert (written.sampling, written.zero.tolist(), written.scale.tolist()) == \
+        (committed.sampling, committed.zero.tolist(), committed.scale.tolist()) == (0.5, [1024.5, 2048.5], [2047.0, 4095.0])
+
+
+def test_psfex_workflow_runs_and_fit_reports_m_c_and_alpha(tmp_path, client2, capsys):
+    from shera_dask.cli import main
+    from shera_dask.config import load_config
+
+    cfg = load_config(WORKFLOWS / "psfex.yaml", out=str(tmp_path / "psfex.zarr"), galaxies=12, batch_size=6,
+                      noise={"kind": "none"}, shears=[[0.02, 0.0], [-0.02, 0.0], [0.0, 0.02], [0.0, -0.02]])
+    assert cfg.target.psf["kind"] == "psfex" and cfg.target.wcs is not None
+    workflow.run(cfg, client=client2, progress=False)
+    ds = xr.open_zarr(cfg.out)
+    assert not (ds.galaxy_flag.values & workflow.GALAXY_FLAGS["BAND_LIMIT"]).any()  # measured <= 3.7e-8 of the flux
+    np.testing.assert_array_equal(ds.wcs_jacobian.values[0], [[0.2, 0.002], [0.002, 0.2]])
+    assert np.ptp(ds.psf_e1.values) > 0.03 and np.isfinite(ds.position_y.values).all()
+    capsys.readouterr()
+    assert main(["fit", cfg.out, "--json", "--r2-min", "0.1", "--bootstrap", "50"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("m1", "m2", "c1", "c2", "alpha1", "alpha2"):
+        assert np.isfinite(result[key]), key

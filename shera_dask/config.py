@@ -10,6 +10,7 @@ maps one to one onto it::
       zeropoint: 30.0           # magnitude of one output count
       mag_offset: -0.03         # catalogue (F814W) -> target band magnitude
       stamp_size: 41            # output stamps, target pixels, one size per run
+      wcs: null                 # or {dudx, dudy, dvdx, dvdy}: a local WCS per galaxy (arcsec/pixel)
     shears: [[0.05, 0.0], ...]  # (g1, g2) pairs; default: the 14 of default_shears()
     rotations: [0, 90]          # degrees, counter-clockwise
     noise: {kind: white, variance: 0.52, realizations: 1}
@@ -26,7 +27,8 @@ key and value.
 
 Sections owned by other modules are validated by them: ``target.psf`` by
 :func:`shera_dask.survey.psf_source_from_config` (a global PSF by
-:func:`shera_dask.psf.target_psf_from_config`), per-galaxy noise levels by
+:func:`shera_dask.psf.target_psf_from_config`, a PSF model by :mod:`shera_dask.psf_models`),
+``target.wcs`` by :func:`shera_dask.wcs.wcs_source_from_config`, per-galaxy noise levels by
 :func:`shera_dask.survey.split_noise`, ``noise`` by
 :class:`shera_dask.noise.NoiseConfig`, ``cluster`` by
 :class:`shera_dask.cluster.ClusterConfig`.

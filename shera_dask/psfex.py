@@ -120,8 +120,17 @@ class PSFExModel:
         return sx[:, None] ** self.exponents[None, :, 0] * sy[:, None] ** self.exponents[None, :, 1]
 
     def arrays_at(self, x, y) -> np.ndarray:
-        """The PSF samples at positions ``x, y`` (G,) in the model's pixel coordinates: (G, ny, nx), not normalised."""
-        return np.tensordot(self.terms(x, y), self.basis, axes=(1, 0))
+        """The PSF samples at positions ``x, y`` (G,) in the model's pixel coordinates: (G, ny, nx), not normalised.
+
+        The terms are added in their order, element by element, so that a galaxy's PSF is the same to
+        the last bit whichever other positions share the call (a matrix product's rounding depends on
+        the shapes it is given).
+        """
+        terms = self.terms(x, y)
+        out = np.zeros((terms.shape[0],) + self.shape)
+        for t in range(terms.shape[1]):
+            out += terms[:, t, None, None] * self.basis[t]
+        return out
 
     def fitted_range(self) -> np.ndarray:
         """The range of the fitted stars, ``[[x_lo, x_hi], [y_lo, y_hi]]`` in pixels (POLZERO -+ POLSCAL / 2)."""

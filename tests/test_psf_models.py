@@ -123,7 +123,8 @@ def test_positions_numbers_distributions_and_columns(tmp_path, model_path):
     model = read_psfex(model_path)
     for c in given:
         want = model.arrays_at([c.position[0]], [c.position[1]])[0]
-        np.testing.assert_allclose(c.target.array, want / want.sum(), rtol=1e-13, atol=0)
+        # the same bits whatever the other galaxies of the call (batches must not change a galaxy's PSF)
+        np.testing.assert_array_equal(c.target.array, want / want.sum())
         assert c.target.scale == 0.2 and c.target.sampling == 1.0
 
 
@@ -176,6 +177,22 @@ def test_stored_psf_is_galsim_des_psfex_at_the_stored_position(tmp_path, model_p
     attrs = ds.attrs
     assert json.loads(attrs["target_psf"])["kind"] == "psfex" and attrs["per_galaxy_psf"]
     assert str(POSITION_STREAM) in attrs["position_seeding"]
+
+
+def test_model_and_wcs_runs_do_not_depend_on_workers_or_batches(tmp_path, model_path, client2):
+    from distributed import Client
+
+    wcs = {"dudx": 0.2, "dudy": {"normal": [0.0, 0.003]}, "dvdx": 0.001, "dvdy": {"uniform": [0.198, 0.202]}}
+    a = _config(tmp_path / "a", _psfex(model_path, scale=None), wcs=wcs, noise={"kind": "white", "variance": 0.5})
+    workflow.run(a, client=client2, progress=False)
+    b = a.replace(batch_size=5, out=str(tmp_path / "b.zarr"))
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as one:
+        workflow.run(b, client=one, progress=False)
+    da, db = xr.open_zarr(a.out), xr.open_zarr(b.out)
+    for name in ("target_psf", "position_x", "position_y", "wcs_jacobian", "psf_e1", "noiseless", "noisy", "e1_corr",
+                 "e1_noisy", "sigma_e"):
+        assert np.asarray(da[name].values).tobytes() == np.asarray(db[name].values).tobytes(), name
+    assert len(set(da.wcs_jacobian.values[:, 0, 1])) == N
 
 
 def test_super_sampled_model_psf_on_the_pixel_grid(tmp_path):

@@ -291,6 +291,7 @@ def test_a_singular_drawn_jacobian_costs_only_its_galaxy(tmp_path, client2):
     good = [0, 2, 3, 5]
     assert np.isfinite(ds.noiseless.values[good]).all()
     np.testing.assert_array_equal(ds.wcs_jacobian.values[1], [[0.0, 0.0], [0.0, 0.2]])
+    assert ds.attrs["pixel_scale"] is None and json.loads(ds.attrs["target_wcs"])["dudx"] == "dudx"
 
 
 def test_workflow_on_a_sheared_grid_gives_the_square_pixels_m_and_c_and_psf_on_the_sky(tmp_path, client2):

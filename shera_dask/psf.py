@@ -242,11 +242,12 @@ class StampPSF(TargetPSF):
         the band's edge ``|j + m size| = size / (2 sampling)`` is found exactly.
         """
         jx = np.arange(size // 2 + 1)
-        jy = np.fft.fftfreq(size) * size
+        jy = np.concatenate([np.arange((size + 1) // 2), np.arange(-(size // 2), 0)])  # fftfreq order, integers
         edge = size / (2.0 * self.sampling)
         reach = int(math.floor(0.5 + 1.0 / (2.0 * self.sampling))) + 1
         h = self.sampling * self.scale
         unit = 2.0 * np.pi / (size * self.scale)
+        spectrum = self._alias_spectrum(size)
         grids, offsets = [], []
         for my in range(-reach, reach + 1):
             wy = _integer_band_weight(jy + my * size, edge)
@@ -256,13 +257,37 @@ class StampPSF(TargetPSF):
                 wx = _integer_band_weight(jx + mx * size, edge)
                 if not wx.any():
                     continue
-                kx = ((jx + mx * size) * unit)[np.newaxis, :]
-                ky = ((jy + my * size) * unit)[:, np.newaxis]
-                grids.append(stamp_dtft(self.array, kx, ky, h) * wy[:, None] * wx[None, :])
+                if spectrum is not None:  # every alias is a bin of one larger DFT
+                    n = spectrum.shape[0]
+                    values = spectrum[np.ix_((jy + my * size) % n, (jx + mx * size) % n)]
+                else:
+                    kx = ((jx + mx * size) * unit)[np.newaxis, :]
+                    ky = ((jy + my * size) * unit)[:, np.newaxis]
+                    values = stamp_dtft(self.array, kx, ky, h)
+                grids.append(values * wy[:, None] * wx[None, :])
                 offsets.append((mx * 2.0 * np.pi / self.scale, my * 2.0 * np.pi / self.scale))
         # alias 0 first, as the kernel's callers expect
         order = sorted(range(len(offsets)), key=lambda i: (offsets[i] != (0.0, 0.0),))
         return np.array([grids[i] for i in order]), np.array([offsets[i] for i in order], float)
+
+    def _alias_spectrum(self, size: int):
+        """The samples' DTFT at every frequency ``2 pi J / (K size)`` (J integer), as one FFT, or None.
+
+        For ``sampling = 1 / K`` (K an integer) the frequencies of the target grid and of all its aliases
+        are, in radians per sample, ``2 pi (j + m size) / (K size)``: the bins of the DFT of the samples
+        zero-padded to ``K size`` (exact, since the stamp then fits the padded period).  None where
+        1 / sampling is not an integer or the stamp is larger than that period (then each alias is a
+        direct DTFT).
+        """
+        k = round(1.0 / self.sampling)
+        n = k * size
+        if abs(k * self.sampling - 1.0) > 1e-12 or max(self.array.shape) > n:
+            return None
+        ny, nx = self.array.shape
+        padded = np.zeros((n, n))
+        y0, x0 = n // 2 - ny // 2, n // 2 - nx // 2
+        padded[y0:y0 + ny, x0:x0 + nx] = self.array
+        return np.fft.fft2(np.fft.ifftshift(padded))
 
     def image(self, size: int) -> np.ndarray:
         ny, nx = self.array.shape

@@ -190,3 +190,48 @@ def test_command_line_form_errors(text, message):
     with pytest.raises(InputError, match=message):
         P.analytic_psf_from_string(text, 0.2)
     assert P.analytic_psf_from_string("psf.fits:1", 0.2) is None
+
+
+@pytest.mark.parametrize("sampling", [0.5, 1.0 / 3.0, 0.7, 1.25])
+@pytest.mark.parametrize("size", [40, 41, 61])
+def test_super_sampled_stamp_transform_is_the_band_limited_dtft(sampling, size):
+    """StampPSF(sampling != 1): at each target-grid frequency and alias k + 2 pi m / scale, the samples' DTFT
+    at spacing h = sampling * scale, weighted 1 inside |kx h|, |ky h| < pi, 1/2 on the edge, 0 outside --
+    written out from the definition here (the FFT shortcut for 1/sampling integer must give the same)."""
+    rng = np.random.default_rng(int(size * 7 + 100 * sampling))
+    arr = rng.uniform(0.0, 1.0, (23, 19)) + 2.0
+    psf = P.StampPSF(arr, 0.2, sampling=sampling)
+    gt, offsets = psf.aliased_fourier_grid(size)
+    assert np.array_equal(offsets[0], [0.0, 0.0]) and gt.shape[1:] == (size, size // 2 + 1)
+    h = sampling * 0.2
+    ys, xs = np.indices(arr.shape)
+    xs, ys = xs - arr.shape[1] // 2, ys - arr.shape[0] // 2
+    a = arr / arr.sum()
+    jy = np.fft.fftfreq(size) * size
+    rng_points = rng.integers(0, [len(offsets), size, size // 2 + 1], (40, 3))
+    for alias, r, c in rng_points:
+        kx = 2 * np.pi * c / (size * 0.2) + offsets[alias, 0]
+        ky = 2 * np.pi * jy[r] / (size * 0.2) + offsets[alias, 1]
+        weight = 1.0
+        for q in (abs(kx * h), abs(ky * h)):
+            weight *= 0.5 if abs(q - np.pi) < 1e-9 else float(q < np.pi)
+        want = weight * (a * np.exp(-1j * (kx * xs + ky * ys) * h)).sum()
+        assert abs(gt[alias, r, c] - want) < 1e-12, (alias, r, c, gt[alias, r, c], want)
+    # every frequency of the band is counted once: the aliases' weights add up to one period of the DTFT
+    kx_all = (2 * np.pi * np.arange(size // 2 + 1) / (size * 0.2))[None, None, :] + offsets[:, 0, None, None]
+    ky_all = (2 * np.pi * jy / (size * 0.2))[None, :, None] + offsets[:, 1, None, None]
+    inside = (np.abs(kx_all * h) <= np.pi + 1e-9) & (np.abs(ky_all * h) <= np.pi + 1e-9)
+    assert np.all(gt[~np.broadcast_to(inside, gt.shape)] == 0)
+
+
+def test_super_sampled_image_is_every_kth_sample():
+    rng = np.random.default_rng(9)
+    arr = rng.uniform(0.0, 1.0, (31, 31)) + 1.0
+    psf = P.StampPSF(arr, 0.2, sampling=1.0 / 3.0)
+    want = np.zeros((21, 21))
+    want[5:16, 5:16] = arr[::3, ::3][:, :]  # samples 0, 3, ..., 30 through the centre (15)
+    np.testing.assert_allclose(psf.image(21), want / want.sum(), rtol=0, atol=1e-14)
+    assert psf.fwhm == pytest.approx(P.StampPSF(arr, 0.2 / 3.0).fwhm)
+    with pytest.raises(InputError, match="sample spacing must be a positive number"):
+        P.StampPSF(arr, 0.2, sampling=0.0)
+    assert P.StampPSF(arr, 0.2, sampling=0.5).describe()["sampling"] == 0.5

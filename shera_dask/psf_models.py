@@ -49,7 +49,6 @@ class Positions:
 
     x: Distribution
     y: Distribution
-    kind: str  # the source's kind, for messages
 
     def check(self, catalog) -> None:
         for name, dist in (("x", self.x), ("y", self.y)):
@@ -81,7 +80,7 @@ def _positions_from_spec(spec: dict, kind: str) -> Positions:
                           f"{' and '.join(missing)} (a number, {{uniform: [lo, hi]}}, {{normal: [mu, sigma]}} or a "
                           "catalogue column, in the model's pixel coordinates)")
     return Positions(distribution_from_config("target.psf.x", spec["x"], columns=True),
-                     distribution_from_config("target.psf.y", spec["y"], columns=True), kind)
+                     distribution_from_config("target.psf.y", spec["y"], columns=True))
 
 
 def _path_from_spec(spec: dict, kind: str) -> str:

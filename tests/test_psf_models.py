@@ -331,3 +331,18 @@ def test_psfex_workflow_runs_and_fit_reports_m_c_and_alpha(tmp_path, client2, ca
     result = json.loads(capsys.readouterr().out)
     for key in ("m1", "m2", "c1", "c2", "alpha1", "alpha2"):
         assert np.isfinite(result[key]), key
+
+
+def test_piff_chip_from_a_column_and_a_bad_chip_costs_its_galaxy(tmp_path, piff_models):
+    require("piff")
+    path = catalogue_with_columns(tmp_path / "cat.fits", n=N, CCD=[3, 3, 4, 3, 3, 3])
+    cat = open_catalog(path)
+    cond = survey.conditions_from_config(_config(tmp_path, _piff(piff_models["gaussian"], chipnum="ccd"), catalog=path))
+    cond.check(cat, np.arange(N))
+    given = cond.for_batch(cat, np.arange(N), np.arange(N))
+    assert given[2].target is None and "has no chip 4" in given[2].error
+    assert all(c.target is not None and c.error is None for k, c in enumerate(given) if k != 2)
+    bad = survey.conditions_from_config(_config(tmp_path, _piff(piff_models["gaussian"], chipnum="CDD"), catalog=path))
+    with pytest.raises(ConfigError, match=r"^config key 'target.psf.chipnum': the catalogue has no column 'CDD'; "
+                                          r"did you mean 'CCD'\?"):
+        bad.check(cat, np.arange(N))

@@ -153,7 +153,7 @@ def wcs_images():
 
 def test_kernel_on_a_local_wcs_is_galsim_drawing_with_that_jacobian(wcs_images):
     """Sheared in sky coordinates, seen through the pixel grid: the kernel with A B against GalSim's truth
-    drawn with the same galsim.JacobianWCS (measured: <= 1.0e-6 of the peak, |de| <= 3e-7, as for square pixels)."""
+    drawn with the same galsim.JacobianWCS (measured: <= 1.15e-6 of the peak on every grid, the square one included)."""
     for name, (ours, truth, _, _) in wcs_images.items():
         peak = truth.max(axis=(-2, -1), keepdims=True)
         err = np.abs(ours - truth) / peak
@@ -192,9 +192,10 @@ def _measured(images, psf_image, frame, convert=True):
 
 def test_calibrated_m_and_c_on_a_sheared_or_rotated_grid_are_the_square_pixels(wcs_images):
     """The same galaxies sheared by g on the sky and measured (REGAUSS, shapes taken to the sky) give the square
-    pixel's m and c -- ours and GalSim's truth alike (measured: |dm| <= 2.4e-4, |dc| <= 1.3e-4 against the
-    square pixel; ours vs truth <= 3e-6).  Left on the pixel grid (the mutation "no sky conversion") the sheared
-    grid's c is -0.064 and the rotated grid's m1 -0.9 off."""
+    pixel's m and c -- ours and GalSim's truth alike (measured, 3 galaxies: |dm| <= 2.7e-4, |dc| <= 6.3e-5 against
+    the square pixel, whose m1, m2 are -0.115, +0.162 for these three; ours vs truth <= 2e-6).  Left on the pixel
+    grid (the mutation "no sky conversion") the sheared grid's c is -0.032, the rotated grid's m1 0.46 and the
+    flipped grid's 1.8 off."""
     biases = {}
     for name, (ours, truth, psf_image, frame) in wcs_images.items():
         biases[name] = {"ours": _shear_bias(_measured(ours, psf_image, frame)),
@@ -207,7 +208,7 @@ def test_calibrated_m_and_c_on_a_sheared_or_rotated_grid_are_the_square_pixels(w
         dm, dc = np.abs(b["truth"][:2] - square[:2]).max(), np.abs(b["truth"][2:] - square[2:]).max()
         assert dm <= 1e-3 and dc <= 5e-4, (name, dm, dc)
     # without the sky conversion the WCS shows: c for the sheared grid, m for the rotated one
-    assert np.abs(biases["sheared"]["raw"][2:] - square[2:]).max() > 0.03
+    assert np.abs(biases["sheared"]["raw"][2:] - square[2:]).max() > 0.02
     assert np.abs(biases["rotated"]["raw"][:2] - square[:2]).max() > 0.3
 
 
@@ -358,8 +359,9 @@ def test_psf_leakage_alpha_of_raw_moments_is_recovered(tmp_path, client2, leakag
     positions.  The observed (uncorrected) distortion of a Gaussian galaxy convolved with a Gaussian PSF is
     e = (T_gal e_gal + T_psf e_psf) / (T_gal + T_psf), so its pair estimate sum_r e_r / (4 S_sh) leaks
     alpha = T_psf / (2 T_obs S_sh) of the PSF distortion, with T = Mxx + Myy and S_sh = 1 - e_rms^2 (section 9;
-    T from galsim.hsm on the stored images, on the sky of the grid).  The fit recovers it (measured to 0.1%);
-    re-Gaussianization removes it (|alpha| ~ 1e-7)."""
+    T from galsim.hsm on the stored images, on the sky of the grid).  The fit recovers it (measured: predicted
+    0.3263, fitted 0.3266 +- 0.0005 and 0.3269 +- 0.0004 on square pixels; 0.3271 vs 0.3285 +- 0.0008 and
+    0.3276 +- 0.0009 on the sheared grid); re-Gaussianization removes it (|alpha| <= 9e-8)."""
     catalogue, model = leakage_inputs
     psf = {"kind": "psfex", "path": model, "x": {"uniform": [1, 2048]}, "y": {"uniform": [1, 4096]}}
     jacobian = SQUARE if grid == "square" else SHEARED

@@ -496,9 +496,11 @@ class Catalog:
     """
 
     def __init__(self, table: dict[str, np.ndarray], files: Sequence[str], location: dict[str, np.ndarray],
-                 extra: dict[int, dict[str, Any]] | None = None, tables: Sequence[str] = ()):
+                 extra: dict[int, dict[str, Any]] | None = None, tables: Sequence[str] = (),
+                 companions: Sequence[str] = ()):
         self.table = table
         self._files = tuple(files)
+        self._companions = tuple(companions)  # other files the table was read from (parametric fits)
         n = len(table["ident"])
         # gal_file/psf_file index self._files; gal_hdu/psf_hdu are HDU numbers; table_file
         # indexes self._tables (the catalogue FITS file of the row, -1: none) and table_row is
@@ -581,7 +583,7 @@ class Catalog:
         files = [self._files[k] for k in used]
         ids = set(table["ident"].tolist())
         extra = {k: v for k, v in self._extra.items() if k in ids}
-        return Catalog(table, files, loc, extra, self._tables)
+        return Catalog(table, files, loc, extra, self._tables, self._companions)
 
     # -- catalogue columns
     def column_names(self) -> list[str]:
@@ -646,6 +648,18 @@ class Catalog:
         """(file, HDU) of galaxy ``i``'s image."""
         j = self._index(i)
         return pathlib.Path(self._files[self._location["gal_file"][j]]), int(self._location["gal_hdu"][j])
+
+    def input_files(self, rows=None) -> list[pathlib.Path]:
+        """Every file the galaxies ``rows`` (default: all) are read from, each once, in a fixed order.
+
+        The catalogue FITS table(s) and their parametric-fits companions, then the
+        image and PSF files of those rows in order of first use.
+        """
+        rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
+        used = np.stack([self._location["gal_file"][rows], self._location["psf_file"][rows]], -1).ravel()
+        _, first = np.unique(used, return_index=True)
+        names = [*self._tables, *self._companions, *(self._files[k] for k in used[np.sort(first)])]
+        return [pathlib.Path(n) for n in dict.fromkeys(names)]
 
     def psf_location(self, i) -> tuple[pathlib.Path, int]:
         """(file, HDU) of galaxy ``i``'s PSF."""
@@ -739,6 +753,7 @@ def _concat(catalogs: Sequence[Catalog]) -> Catalog:
                         f"{' ...' if dup.size > 10 else ''}")
     files: list[str] = []
     tables: list[str] = []
+    companions: list[str] = []
     loc: dict[str, list[np.ndarray]] = {k: [] for k in ("gal_file", "gal_hdu", "psf_file", "psf_hdu",
                                                          "table_file", "table_row")}
     extra: dict[int, dict] = {}
@@ -746,6 +761,7 @@ def _concat(catalogs: Sequence[Catalog]) -> Catalog:
         offset, table_offset = len(files), len(tables)
         files.extend(c._files)
         tables.extend(c._tables)
+        companions.extend(c._companions)
         for k in loc:
             v = c._location[k]
             if k == "table_file":
@@ -760,7 +776,7 @@ def _concat(catalogs: Sequence[Catalog]) -> Catalog:
     for k in keys:
         table[k] = np.concatenate([c.table[k] if k in c.table else np.full(len(c), np.nan) for c in catalogs])
     return Catalog(table, files, {k: np.concatenate(v).astype(np.int32 if k.endswith("_file") else np.int64)
-                                  for k, v in loc.items()}, extra, tables)
+                                  for k, v in loc.items()}, extra, tables, companions)
 
 
 # --------------------------------------------------------------------------------------
@@ -876,8 +892,10 @@ def _read_real_galaxy_catalog(path: str | os.PathLike, *, source: str | None = N
         return cols[name][sel].astype(dtype) if name in cols else np.full(sel.size, fill, dtype=dtype)
 
     by_ident: dict[str, dict[int, float]] = {"r_half": {}}
+    companions = []
     for candidate in (_fits_companion(path), fits_file):
         if candidate is not None and pathlib.Path(candidate).is_file():
+            companions.append(os.fspath(pathlib.Path(candidate).resolve()))
             for key, values in _companion_by_ident(candidate).items():
                 known = by_ident.setdefault(key, {})
                 for k, v in values.items():
@@ -912,7 +930,7 @@ def _read_real_galaxy_catalog(path: str | os.PathLike, *, source: str | None = N
         "psf_hdu": cols["PSF_HDU"][sel].astype(np.int64),
         "table_file": np.zeros(sel.size, np.int32), "table_row": sel.astype(np.int64),
     }
-    return Catalog(table, files, location, tables=[os.fspath(path)])
+    return Catalog(table, files, location, tables=[os.fspath(path)], companions=companions)
 
 
 _SHERA_STEM = re.compile(r"(?P<ident>\d+)(?:\.\d*)?_(?P<ra>[-+\d.]+)_(?P<dec>[-+\d.]+)$")

@@ -18,7 +18,7 @@ from collections.abc import Collection
 from .errors import SheraError
 
 #: sub-command modules, in the order ``--help`` lists them
-COMMANDS = ("run", "simulate", "measure", "fit", "validate", "plot", "info", "cluster_script")
+COMMANDS = ("run", "simulate", "measure", "fit", "check", "validate", "plot", "info", "cluster_script")
 
 
 class _Listed(Exception):
@@ -90,29 +90,43 @@ def main(argv: list[str] | None = None) -> int:
     prefix = f"shera-dask {args.command}"
     with warnings.catch_warnings():
         _show_warnings_as_notices(prefix)
+        # the command as typed, for the commands a message suggests (run: without --overwrite / --resume)
+        again = ["shera-dask", *(a for a in argv if a not in ("--overwrite", "--resume"))]
         try:
             return int(args.func(args) or 0)
         except SheraError as exc:
-            return _error(prefix, _one_line(exc))
+            return _error(prefix, _one_line(exc) + _plan_note(exc, again))
         except OSError as exc:  # files and folders: "No such file or directory: 'x'"
             where = f": {exc.filename!r}" if getattr(exc, "filename", None) else ""
-            return _error(prefix, f"{exc.strerror or exc}{where}")
-        except KeyboardInterrupt:
+            return _error(prefix, f"{exc.strerror or exc}{where}" + _plan_note(exc, again))
+        except KeyboardInterrupt as exc:
             hint = ""
             if args.command == "run":
-                again = [a for a in argv if a not in ("--overwrite", "--resume")]
-                hint = f"; nothing computed is lost: finish it with `shera-dask {' '.join(again)} --resume`"
+                from .replacement import interruption_message
+
+                hint = "; " + interruption_message(getattr(exc, "output_plan", None), again)
             print(f"\n{prefix}: interrupted{hint}", file=sys.stderr)
             return 130
         except Exception as exc:  # noqa: BLE001 - a bug: still one line, the traceback on request
             if os.environ.get(TRACEBACK_VARIABLE):
                 raise
             return _error(prefix, f"unexpected {type(exc).__name__}: {_one_line(exc)} (a shera-dask bug; "
-                                  f"set {TRACEBACK_VARIABLE}=1 for the traceback and report it)")
+                                  f"set {TRACEBACK_VARIABLE}=1 for the traceback and report it)" + _plan_note(exc, again))
 
 
 #: environment variable that lets unexpected errors end in their traceback
 TRACEBACK_VARIABLE = "SHERA_DASK_TRACEBACK"
+
+
+def _plan_note(exc: BaseException, again) -> str:
+    """``; the old store ... is untouched; ...`` for an error that left a replacement unfinished, else ``""``."""
+    plan = getattr(exc, "output_plan", None)
+    if plan is None:
+        return ""
+    from .replacement import failure_note
+
+    note = failure_note(plan, again)
+    return f"; {note}" if note else ""
 
 
 def _one_line(exc: BaseException) -> str:

@@ -63,7 +63,7 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
     group = measurement_group(name)
     out = {f"{group}/{key}": value for key, value in arrays.items()}
     out[f"{group}/completed"] = np.ones(n, bool)
-    write_region(store_path, start, out)
+    write_region(store_path, start, out, record=True)
     return {"start": start, "stop": stop, "n_measured": measured, "seconds": time.perf_counter() - t0}
 
 
@@ -136,25 +136,43 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     ConfigError
         Bad estimator; the group exists (see ``overwrite``).
     """
-    from .config import RunConfig
-    from .measurement.estimators import plugin_keys, resolve_estimator
-    from .measurement.results import group_keys
-    from .store import (completed_mask, create_measurement_group, finalize, is_store, layout_of_store,
-                        measurement_group, store_attrs)
-    from .workflow import _group_attrs
+    from .lock import store_lock
+    from .store import is_store
 
     t0 = time.perf_counter()
     path = Path(store).expanduser().resolve()
     if not is_store(path):
         raise DataError(f"{str(store)!r} is not a shera-dask Zarr store")
-    done = completed_mask(path)
-    if not done.all():
-        raise DataError(f"{str(store)!r} is an unfinished run ({int(done.sum())} of {done.size} galaxies): "
-                        f"complete it with `shera-dask run --out {store} --resume` first")
+    # one writer at a time, from before the group is created until its last chunk is written
+    with store_lock(path, "measure", shown=str(store)):
+        return _measure_locked(path, str(store), estimator, name=name, kind=kind, options=options,
+                               overwrite=overwrite, cluster=cluster, client=client, progress=progress, t0=t0)
+
+
+def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, overwrite, cluster, client,
+                    progress, t0) -> dict:
+    from .config import RunConfig
+    from .integrity import StoreDamaged, damage_line, verify_store
+    from .measurement.estimators import plugin_keys, resolve_estimator
+    from .measurement.results import group_keys
+    from .store import create_measurement_group, finalize, layout_of_store, measurement_group, store_attrs, \
+        write_region
+    from .workflow import _group_attrs
+
     try:
         est = resolve_estimator(estimator, name=name, kind=kind, options=options)
     except InputError as exc:
         raise ConfigError(str(exc)) from None
+    group = measurement_group(est.name)
+    # the images it reads and everything else must be what the run wrote; the group itself it recomputes
+    report = verify_store(path, deep=True, shown=store)
+    own = [d for d in report.damage if d.group == group]
+    if len(own) < len(report.damage):
+        report.damage = [d for d in report.damage if d.group != group]
+        raise StoreDamaged(damage_line(report), report)
+    if report.completed < report.batches:
+        raise DataError(f"{store!r} is an unfinished run ({report.completed} of {report.batches} batches): "
+                        f"complete it with `shera-dask run --out {store} --resume` first")
     import zarr
 
     if "noiseless" not in zarr.open_group(str(path), mode="r"):
@@ -170,25 +188,33 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     except InputError as exc:
         raise ConfigError(str(exc)) from None
     layout = layout_of_store(path)
-    group = measurement_group(est.name)
+    batches = layout.batches()
     group_dir = path / group
     resume = False
+    damaged = set()
     if (group_dir / "zarr.json").is_file() and not overwrite:
         g = zarr.open_group(str(path), path=group, mode="r")
         same = g.attrs.get("estimator") == json.dumps(est.to_dict()) and \
             g.attrs.get("extra_keys") == json.dumps(list(extra)) and "completed" in g
-        finished = same and bool(np.asarray(g["completed"][:]).all())
+        damaged = {d.batch for d in own if d.batch is not None}
+        finished = same and report.groups.get(group, (0, -1))[0] == len(batches) and not own
         if not same or finished:
             what = "a complete measurement" if finished else "another estimator's results"
             raise ConfigError(f"store group {group!r} exists ({what}); pass --overwrite to replace it, "
                               "or --name to write another group")
-        resume = True
+        if any(d.batch is None for d in own):  # its coordinates: a new group is the repair
+            resume, damaged = False, set()
+        else:
+            resume = True
     if not resume:
         group_attrs = {**_group_attrs(est, extra, method), "source": "shera-dask measure"}
         create_measurement_group(path, layout, est.name, group_keys(est, extra), group_attrs)
-    gdone = np.asarray(zarr.open_group(str(path), path=group, mode="r")["completed"][:], bool)
-    batches = layout.batches()
-    todo = [b for b in batches if not gdone[b[0]:b[1]].all()]
+    from .integrity import completed_batches
+
+    for k in sorted(damaged):  # recomputed: an interruption meanwhile leaves them simply unfinished
+        write_region(path, batches[k][0], {f"{group}/completed": np.zeros(batches[k][1] - batches[k][0], bool)})
+    gdone = set(completed_batches(path, group))
+    todo = [b for k, b in enumerate(batches) if k not in gdone]
     if progress:
         print(f"shera-dask measure: {est.name} ({est.kind}) on {layout.n_galaxies} galaxies, "
               f"{len(todo)} of {len(batches)} batch(es) to compute" + (" (resuming)" if resume else ""),

@@ -52,6 +52,7 @@ from __future__ import annotations
 import asyncio
 import json
 import shutil
+import struct
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,7 +73,11 @@ OPTIONAL_CATALOG_COLUMNS = ("sersic_n",)
 PSF_VARIABLES = ("psf_fwhm", "psf_e1", "psf_e2", "psf_sigma", "sky_variance")
 #: root attribute marking a shera-dask store (and its layout version)
 STORE_MARKER = "shera_dask_store"
-LAYOUT_VERSION = 1
+#: 2: every chunk ends in its CRC-32C (zarr's ``crc32c`` codec), every group with batch arrays has
+#: ``chunk_records``, and the root attribute ``input_digests`` records the inputs' content digests.
+#: Layout-1 stores stay readable (their codecs are in their metadata) but are verified only as far
+#: as their chunks decode, and are not resumed (:mod:`shera_dask.integrity`).
+LAYOUT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -203,22 +208,25 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
     return ds
 
 
-def _compressors(name: str, batch_names) -> list | None:
-    """Codecs of an array (None: zarr's default, zstd).
+def _compressors(name: str, batch_names) -> list:
+    """Codecs of an array after its ``bytes`` serializer: a compressor (or none), then ``crc32c``.
 
     Measured on the bundled run: zstd stores noiseless float32 stamps at 91% of
     their size for 4.5 ms/MB; Blosc-LZ4 with byte shuffling at 73% for 2.2 ms/MB.
     Noisy stamps do not compress (93% at best).  The other arrays a batch writes
     are small (a 64-galaxy chunk of a measurement is 14 kB).  Both are stored
-    raw, so that :func:`write_region` can write their chunks directly.
+    raw, so that :func:`write_region` can write their chunks directly.  The
+    coordinates and catalogue columns get zarr's default, zstd.  Every chunk
+    ends in the CRC-32C of its encoded bytes (zarr's ``crc32c`` codec), so a
+    damaged chunk is an error on reading, never data (:mod:`shera_dask.integrity`).
     """
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec, ZstdCodec
 
     if name in ("noiseless", "target_psf"):  # a shared target PSF repeats in every galaxy: compresses away
-        return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+        return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
     if name in batch_names:
-        return []
-    return None
+        return [Crc32cCodec()]
+    return [ZstdCodec(), Crc32cCodec()]
 
 
 def _encoding(ds, layout: StoreLayout) -> dict:
@@ -226,10 +234,7 @@ def _encoding(ds, layout: StoreLayout) -> dict:
     batch_names = set(_variables(layout))
     for name, var in ds.variables.items():
         chunks = tuple(layout.batch_size if d == "galaxy" else ds.sizes[d] for d in var.dims)
-        e: dict = {"chunks": chunks}
-        compressors = _compressors(name, batch_names)
-        if compressors is not None:
-            e["compressors"] = compressors
+        e: dict = {"chunks": chunks, "compressors": _compressors(name, batch_names)}
         if var.dtype.kind == "f":
             e["_FillValue"] = np.nan
         elif var.dtype.kind in "iub" and name not in ds.coords:
@@ -248,46 +253,6 @@ def is_store(path: str | Path) -> bool:
     except (OSError, ValueError):
         return False
     return STORE_MARKER in attrs
-
-
-def prepare_output(path: str | Path, *, resume: bool = False, overwrite: bool = False) -> str:
-    """Decide what to do with the output path before a run.
-
-    Nothing is deleted or created here: an existing store to overwrite is
-    only replaced once the run has its workers (:func:`replace_store`).
-
-    Returns
-    -------
-    str
-        ``"create"`` (absent or empty: a new store is needed), ``"overwrite"``
-        (an existing shera-dask store is to be replaced) or ``"resume"``.
-
-    Raises
-    ------
-    ConfigError
-        The path exists, is not empty and neither ``resume`` nor ``overwrite``
-        was asked for; ``resume`` of something that is not a shera-dask store;
-        ``overwrite`` of a non-empty folder that is not a shera-dask store
-        (never deleted); ``resume`` together with ``overwrite``.
-    """
-    path = Path(path)
-    if resume and overwrite:
-        raise ConfigError("give either --resume or --overwrite, not both")
-    if not path.exists():
-        return "create"
-    if path.is_dir() and not any(path.iterdir()):
-        return "create"
-    if resume:
-        if not is_store(path):
-            raise ConfigError(f"cannot resume: {str(path)!r} is not a shera-dask Zarr store")
-        return "resume"
-    if overwrite:
-        if not is_store(path):
-            raise ConfigError(f"refusing to overwrite {str(path)!r}: it exists and is not a shera-dask "
-                              "Zarr store; remove it yourself or choose another --out")
-        return "overwrite"
-    raise ConfigError(f"output path {str(path)!r} exists and is not empty; pass --resume to complete "
-                      "that run or --overwrite to replace it")
 
 
 def create_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = None) -> None:
@@ -311,33 +276,10 @@ def create_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = 
         warnings.simplefilter("ignore")
         ds.to_zarr(str(path), mode="w", compute=False, consolidated=False, zarr_format=3,
                    encoding=_encoding(ds, layout))
+    create_chunk_records(path, "", sorted(_variables(layout)), len(layout.batches()))
     for name, keys, group_attrs in layout.groups:
-        create_measurement_group(path, layout, name, keys, group_attrs)
+        create_measurement_group(path, layout, name, keys, group_attrs, consolidate=False)
     finalize(path)
-
-
-def replace_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = None) -> None:
-    """Replace the store at ``path`` by a new, empty one of ``layout`` (``--overwrite``).
-
-    The new store is built beside the old one and swapped in by renames, so a
-    failure while building it leaves the old store untouched.  Call it only
-    when the run is about to compute (workers up, inputs checked).
-    """
-    path = Path(path)
-    fresh = path.with_name(f".{path.name}.new")
-    stale = path.with_name(f".{path.name}.old")
-    for leftover in (fresh, stale):  # from an earlier replacement cut short
-        if leftover.exists():
-            shutil.rmtree(leftover)
-    try:
-        create_store(fresh, layout, attrs)
-    except BaseException:
-        shutil.rmtree(fresh, ignore_errors=True)
-        raise
-    if path.exists():
-        path.rename(stale)
-    fresh.rename(path)
-    shutil.rmtree(stale, ignore_errors=True)
 
 
 #: parent group of the per-estimator results ``measurements/<name>``
@@ -363,21 +305,52 @@ def _group_variables(layout: StoreLayout, keys) -> dict:
     return out
 
 
-def create_measurement_group(path: str | Path, layout: StoreLayout, name: str, keys, attrs=None) -> None:
+def create_measurement_group(path: str | Path, layout: StoreLayout, name: str, keys, attrs=None, *,
+                             consolidate: bool = True) -> None:
     """Create (empty) the estimator group ``measurements/<name>`` of a store.
 
     Its per-image variables ``keys`` (and ``<key>_noisy`` with noise) are
-    chunked one batch long along ``galaxy`` like the root's, stored raw so that
-    batches write whole chunks directly; ``completed (galaxy)`` records which
-    galaxies a batch has measured.  Coordinates: ``galaxy``, ``shear`` with
-    ``g1, g2``, ``rotation``, ``realization``.  An existing group of that name
-    is replaced.  Metadata are reconsolidated.
+    chunked one batch long along ``galaxy`` like the root's, stored raw (with
+    their checksum) so that batches write whole chunks directly; ``completed
+    (galaxy)`` records which galaxies a batch has measured, and the group's
+    ``chunk_records`` what each batch wrote (:func:`create_chunk_records`).
+    Coordinates: ``galaxy``, ``shear`` with ``g1, g2``, ``rotation``,
+    ``realization``.  An existing group of that name is replaced.  Metadata
+    are reconsolidated unless ``consolidate`` is False.
     """
     import dask.array as da
     import xarray as xr
 
     g, s, r, nr = layout.n_galaxies, len(layout.shears), len(layout.rotations), layout.realizations
     sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr}
+    coords = _group_coords(layout)
+    data_vars, enc = {}, {}
+    variables = _group_variables(layout, keys)
+    for key, (dims, dtype) in variables.items():
+        shape = tuple(sizes[d] for d in dims)
+        chunks = tuple(layout.batch_size if d == "galaxy" else sizes[d] for d in dims)
+        data_vars[key] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks))
+        enc[key] = {"chunks": chunks, "compressors": _compressors(key, variables),
+                    "_FillValue": np.nan if dtype.kind == "f" else None}
+    for key, (dim, _) in coords.items():
+        enc[key] = {"chunks": (layout.batch_size if dim == "galaxy" else sizes[dim],),
+                    "compressors": _compressors(key, variables)}
+    ds = xr.Dataset(data_vars, coords=coords, attrs=dict(attrs or {}))
+    group_path = Path(path) / measurement_group(name)
+    if group_path.exists():
+        shutil.rmtree(group_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds.to_zarr(str(path), group=measurement_group(name), mode="w", compute=False, consolidated=False,
+                   zarr_format=3, encoding=enc)
+    create_chunk_records(path, measurement_group(name), sorted(variables), len(layout.batches()))
+    if consolidate:
+        finalize(path)
+
+
+def _group_coords(layout: StoreLayout) -> dict:
+    """Coordinates of a ``measurements/<name>`` group: name -> (dim, values)."""
+    s, nr = len(layout.shears), layout.realizations
     coords = {
         "galaxy": ("galaxy", np.asarray(layout.ids, np.int64)),
         "shear": ("shear", np.arange(s, dtype=np.int64)),
@@ -387,22 +360,97 @@ def create_measurement_group(path: str | Path, layout: StoreLayout, name: str, k
     }
     if nr > 0:
         coords["realization"] = ("realization", np.arange(nr, dtype=np.int64))
-    data_vars, enc = {}, {}
-    for key, (dims, dtype) in _group_variables(layout, keys).items():
-        shape = tuple(sizes[d] for d in dims)
-        chunks = tuple(layout.batch_size if d == "galaxy" else sizes[d] for d in dims)
-        data_vars[key] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks))
-        enc[key] = {"chunks": chunks, "compressors": [],
-                    "_FillValue": np.nan if dtype.kind == "f" else None}
-    ds = xr.Dataset(data_vars, coords=coords, attrs=dict(attrs or {}))
-    group_path = Path(path) / measurement_group(name)
-    if group_path.exists():
-        shutil.rmtree(group_path)
+    return coords
+
+
+def creation_values(layout: StoreLayout, group: str = "") -> dict:
+    """The arrays of ``group`` (``""``: the root) written when it is created: name -> values."""
+    if group:
+        return {name: values for name, (_, values) in _group_coords(layout).items()}
+    ds = layout_dataset(layout)
+    batch = _variables(layout)
+    return {name: np.asarray(ds[name].values) for name in ds.variables if name not in batch}
+
+
+def rewrite_creation_arrays(path: str | Path, layout: StoreLayout, group: str, names) -> None:
+    """Write arrays of ``group`` that its creation wrote (coordinates, catalogue columns) again, as then
+    (the repair of a damaged one: the same values through the same codecs give the same chunks)."""
+    import zarr
+
+    values = creation_values(layout, group)
+    for name in names:
+        if name not in values:
+            raise DataError(f"store {str(path)!r}: {name!r} of group {group or '/'!r} is not written at creation")
+        arr = zarr.open_array(str(Path(path) / group / name), mode="r+")
+        arr[...] = values[name]
+
+
+#: subgroup of every group holding batch arrays (the root, ``measurements/<name>``): what each batch wrote
+CHUNK_RECORDS = "chunk_records"
+#: its array ``chunks (batch, array, field)`` int64: per batch and array, the chunk file's size and checksum
+CHUNK_RECORD_FIELDS = ("bytes", "crc32c")
+
+
+def create_chunk_records(path: str | Path, group: str, names, n_batches: int) -> None:
+    """Create the chunk records of ``group`` (``""``: the root) and record its other arrays' chunks.
+
+    ``<group>/chunk_records/chunks`` is an int64 array ``(batch, array, field)``,
+    one chunk per batch (its batch is its only writer, :func:`write_region` with
+    ``record=True``): for each of the group's batch arrays ``names`` (the
+    ``arrays`` attribute, in that order; the ``completed`` flags are written after
+    it and checked by their own checksum) the size in bytes of the chunk file the
+    batch wrote and the CRC-32C that file ends with; ``bytes`` 0 where zarr wrote
+    no chunk (all fill value), -1 (the fill value) where nothing is recorded.  The
+    attribute ``creation`` holds the same for the chunks written now, once, of the
+    group's other arrays (coordinates, catalogue columns): ``{array: {chunk key:
+    [bytes, crc32c]}}``.  A deleted chunk reads as the fill value, so this is what
+    tells a missing chunk from an empty one (:mod:`shera_dask.integrity`).
+    """
+    import zarr
+    from zarr.codecs import Crc32cCodec
+
+    root = Path(path)
+    names = [n for n in names if n != "completed"]
+    node = root / group if group else root
+    others = sorted(p.name for p in node.iterdir()
+                    if (p / "zarr.json").is_file() and p.name not in names and p.name not in ("completed", CHUNK_RECORDS)
+                    and json.loads((p / "zarr.json").read_text()).get("node_type") == "array")
+    creation = {name: chunk_files(node / name) for name in others}
+    where = f"{group}/{CHUNK_RECORDS}" if group else CHUNK_RECORDS
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ds.to_zarr(str(path), group=measurement_group(name), mode="w", compute=False, consolidated=False,
-                   zarr_format=3, encoding=enc)
-    finalize(path)
+        records = zarr.create_group(store=str(root), path=where, overwrite=True, attributes={
+            "arrays": names, "fields": list(CHUNK_RECORD_FIELDS), "creation": creation,
+            "description": "per batch and array: bytes and crc32c of the chunk file the batch wrote "
+                           "(bytes 0: no chunk, all fill value; -1: not recorded)"})
+        records.create_array("chunks", shape=(n_batches, len(names), len(CHUNK_RECORD_FIELDS)),
+                             chunks=(1, len(names), len(CHUNK_RECORD_FIELDS)), dtype="int64", fill_value=-1,
+                             compressors=[Crc32cCodec()], dimension_names=("batch", "array", "field"))
+
+
+def chunk_files(array_dir: Path) -> dict:
+    """``{chunk key: [bytes, crc32c]}`` of the chunk files of an array folder (keys relative to it)."""
+    out = {}
+    base = Path(array_dir) / "c"
+    if base.is_dir():
+        for file in sorted(base.rglob("*")):
+            if file.is_file():
+                out[file.relative_to(array_dir).as_posix()] = list(_file_record(file))
+    return out
+
+
+def _file_record(file: Path) -> tuple[int, int]:
+    """(bytes, crc32c) of a chunk file: its size and the checksum it ends with ((0, 0) if absent)."""
+    try:
+        with open(file, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            if size < 4:
+                return size, 0
+            f.seek(size - 4)
+            return size, struct.unpack("<I", f.read(4))[0]
+    except FileNotFoundError:
+        return 0, 0
 
 
 def measurement_groups(path: str | Path) -> list[str]:
@@ -490,12 +538,18 @@ _RAW_LAYOUTS: dict = {}
 
 @dataclass(frozen=True)
 class _RawChunks:
-    """An uncompressed, regularly chunked zarr v3 array: its chunks are plain files."""
+    """A regularly chunked zarr v3 array whose chunks are plain little-endian bytes (+ their CRC-32C)."""
 
     shape: tuple
     chunks: tuple
     dtype: str
     fill: object
+    checksum: bool = False
+
+    @property
+    def chunk_bytes(self) -> int:
+        """Size of a chunk file, checksum included."""
+        return int(np.prod(self.chunks)) * np.dtype(self.dtype).itemsize + (4 if self.checksum else 0)
 
 
 def _raw_chunks(path: Path, name: str) -> _RawChunks | None:
@@ -509,9 +563,10 @@ def _raw_chunks(path: Path, name: str) -> _RawChunks | None:
         layout = None
         try:
             meta = json.loads(meta_path.read_text())
-            codecs = meta.get("codecs", [])
-            raw = (len(codecs) == 1 and codecs[0].get("name") == "bytes"
-                   and codecs[0].get("configuration", {}).get("endian", "little") == "little")
+            codecs = [c.get("name") for c in meta.get("codecs", [])]
+            checksum = codecs[1:] == ["crc32c"]
+            raw = (codecs[:1] == ["bytes"] and (len(codecs) == 1 or checksum)
+                   and meta["codecs"][0].get("configuration", {}).get("endian", "little") == "little")
             encoding = meta.get("chunk_key_encoding", {})
             if (raw and meta.get("data_type") in _RAW_DTYPES and not meta.get("storage_transformers")
                     and meta["chunk_grid"]["name"] == "regular" and encoding.get("name") == "default"
@@ -521,7 +576,7 @@ def _raw_chunks(path: Path, name: str) -> _RawChunks | None:
                 fill = meta.get("fill_value")
                 fill = np.nan if fill == "NaN" else fill
                 if chunks[1:] == shape[1:] and not isinstance(fill, str):  # other encoded fills: zarr's path
-                    layout = _RawChunks(shape, chunks, _RAW_DTYPES[meta["data_type"]], fill)
+                    layout = _RawChunks(shape, chunks, _RAW_DTYPES[meta["data_type"]], fill, checksum)
         except (OSError, ValueError, KeyError, TypeError):
             layout = None
         if len(_RAW_LAYOUTS) > 256:
@@ -530,36 +585,72 @@ def _raw_chunks(path: Path, name: str) -> _RawChunks | None:
     return _RAW_LAYOUTS[key]
 
 
-def _write_raw_chunk(path: Path, name: str, layout: _RawChunks, start: int, value: np.ndarray) -> bool:
-    """Write ``value`` as the whole chunk starting at galaxy ``start``; False if it is not one whole chunk."""
+def chunk_key(name: str, index: int, ndim: int) -> str:
+    """Key (path in the store) of chunk ``index`` along the first axis of an array chunked whole along the others."""
+    return "/".join([name, "c", str(int(index))] + ["0"] * (ndim - 1))
+
+
+def encode_raw_chunk(layout: _RawChunks, value: np.ndarray) -> bytes:
+    """The chunk file of ``value`` (the first ``len(value)`` rows of a chunk; an edge chunk is stored padded).
+
+    zarr's ``bytes`` codec (little-endian) and, for a checksummed array, its
+    ``crc32c`` codec: the CRC-32C (Castagnoli) of those bytes, 4 bytes little-endian, appended.
+    """
+    chunk = np.full(layout.chunks, layout.fill, dtype=layout.dtype)
+    chunk[:value.shape[0]] = value
+    data = chunk.tobytes()
+    if layout.checksum:
+        import google_crc32c
+
+        data += struct.pack("<I", google_crc32c.value(data))
+    return data
+
+
+def _write_raw_chunk(path: Path, name: str, layout: _RawChunks, start: int,
+                     value: np.ndarray) -> tuple[int, int] | None:
+    """Write ``value`` as the whole chunk starting at galaxy ``start``.
+
+    Returns the chunk file's ``(bytes, crc32c)`` (crc 0 without a checksum), or
+    None if ``value`` is not one whole chunk (then nothing is written).
+    """
     n = value.shape[0]
     if start % layout.chunks[0] or not (n == layout.chunks[0] or start + n == layout.shape[0]):
-        return False
-    chunk = np.full(layout.chunks, layout.fill, dtype=layout.dtype)  # an edge chunk is stored padded
-    chunk[:n] = value
-    target = path / name / "c" / str(start // layout.chunks[0])
-    for _ in layout.shape[1:]:
-        target = target / "0"
+        return None
+    data = encode_raw_chunk(layout, value)
+    target = path / chunk_key(name, start // layout.chunks[0], len(layout.shape))
     target.parent.mkdir(parents=True, exist_ok=True)
     # a batch cut short before its `completed` record is written is recomputed, so no atomic rename
-    target.write_bytes(chunk.tobytes())
-    return True
+    target.write_bytes(data)
+    return len(data), (struct.unpack("<I", data[-4:])[0] if layout.checksum else 0)
 
 
-def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray]) -> None:
+def _record_names(path: Path, group: str) -> list | None:
+    """The ``arrays`` a group's chunk records list, or None if the group has no records (a layout-1 store)."""
+    meta = path / group / CHUNK_RECORDS / "zarr.json" if group else path / CHUNK_RECORDS / "zarr.json"
+    try:
+        return list(json.loads(meta.read_text())["attributes"]["arrays"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray], *, record: bool = False) -> None:
     """Write arrays whose first axis is ``galaxy`` at galaxies ``start:start+len``.
 
     The caller owns that region's chunks (one batch), so writes never overlap.
     Raw (uncompressed) arrays whose region is one whole chunk are written as
-    chunk files directly: zarr-python costs ~1 ms per array write, ~45 ms per
-    batch, where the files take ~3 ms.  The others go concurrently through
-    zarr's asynchronous API.  ``completed`` (if given) is written last, after
-    everything else is on disk.
+    chunk files directly, checksum included: zarr-python costs ~1 ms per array
+    write, ~45 ms per batch, where the files take ~3 ms.  The others go
+    concurrently through zarr's asynchronous API.  With ``record`` (a whole
+    batch), each group's chunk records (:func:`create_chunk_records`) get the
+    batch's row next.  The ``completed`` flags (``completed`` and
+    ``<group>/completed``, if given) are written last, after everything else is
+    on disk, the groups' before the root's.
     """
     from zarr.api import asynchronous as azarr
     from zarr.core.sync import sync
 
     root = Path(path)
+    written: dict[str, tuple[int, int]] = {}
 
     def check(name, value, shape):
         if value.shape[1:] != tuple(shape[1:]) or start + value.shape[0] > shape[0]:
@@ -571,7 +662,10 @@ def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray])
             return False
         value = np.asarray(arrays[name])
         check(name, value, layout.shape)
-        return _write_raw_chunk(root, name, layout, start, value)
+        done = _write_raw_chunk(root, name, layout, start, value)
+        if done is not None:
+            written[name] = done
+        return done is not None
 
     async def write_all(names):
         group = await azarr.open_group(store=str(path), mode="r+")
@@ -582,14 +676,42 @@ def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray])
             check(name, value, target.shape)
             selection = (slice(start, start + value.shape[0]),) + (slice(None),) * (value.ndim - 1)
             await target.setitem(selection, value.astype(target.dtype, copy=False))
+            return name, target.chunks
 
-        await asyncio.gather(*(write(name) for name in names))
+        return await asyncio.gather(*(write(name) for name in names))
 
-    rest = [name for name in arrays if name != "completed" and not written_directly(name)]
+    flags = [n for n in arrays if n.rsplit("/", 1)[-1] == "completed"]
+    rest = [name for name in arrays if name not in flags and not written_directly(name)]
     if rest:
-        sync(write_all(rest))
-    if "completed" in arrays and not written_directly("completed"):
-        sync(write_all(["completed"]))
+        for name, chunks in sync(write_all(rest)):
+            if start % chunks[0] == 0:
+                written[name] = _file_record(root / chunk_key(name, start // chunks[0], len(chunks)))
+    if record:
+        for group in sorted({n.rpartition("/")[0] for n in arrays if n not in flags}):
+            _write_record(root, group, start, written)
+    for name in sorted(flags, key=lambda n: n == "completed"):   # the root's last
+        if not written_directly(name):
+            sync(write_all([name]))
+
+
+def _write_record(root: Path, group: str, start: int, written: Mapping[str, tuple[int, int]]) -> None:
+    """Write batch ``start // batch_size``'s row of ``group``'s chunk records (no records: nothing)."""
+    names = _record_names(root, group)
+    if names is None:
+        return
+    prefix = f"{group}/" if group else ""
+    where = f"{prefix}{CHUNK_RECORDS}/chunks"
+    layout = _raw_chunks(root, where)
+    sample = next((_raw_chunks(root, prefix + n) for n in names if _raw_chunks(root, prefix + n)), None)
+    batch_size = sample.chunks[0] if sample is not None else _array_chunks(root, prefix + names[0])[0]
+    if layout is None or start % batch_size:
+        raise DataError(f"store {str(root)!r}: cannot record batch at galaxy {start} of group {group or '/'!r}")
+    row = np.array([written.get(prefix + n, (-1, 0)) for n in names], np.int64)
+    _write_raw_chunk(root, where, layout, start // batch_size, row[None])
+
+
+def _array_chunks(root: Path, name: str) -> tuple:
+    return tuple(json.loads((root / name / "zarr.json").read_text())["chunk_grid"]["configuration"]["chunk_shape"])
 
 
 def completed_mask(path: str | Path) -> np.ndarray:
@@ -597,6 +719,14 @@ def completed_mask(path: str | Path) -> np.ndarray:
     import zarr
 
     return np.asarray(zarr.open_group(str(path), mode="r")["completed"][:], bool)
+
+
+def checksummed_encoding(ds) -> dict:
+    """``to_zarr`` encoding giving every variable of ``ds`` zarr's default compressor (zstd) and a ``crc32c``
+    checksum (the ``calibration/*`` groups ``shera-dask fit`` writes)."""
+    from zarr.codecs import Crc32cCodec, ZstdCodec
+
+    return {name: {"compressors": [ZstdCodec(), Crc32cCodec()]} for name in ds.variables}
 
 
 def finalize(path: str | Path) -> None:

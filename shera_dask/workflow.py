@@ -518,7 +518,11 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
         arrays.pop("noisy", None)
         if config.store["images"] == "none":
             arrays.pop("noiseless")
-    write_region(store_path, start, arrays)
+    for est, _ in groups if stored else ():
+        group = measurement_group(est.name)
+        if _measured_elsewhere(store_path, group):  # `shera-dask measure` wrote it since: that is its own
+            arrays = {k: v for k, v in arrays.items() if not k.startswith(group + "/")}
+    write_region(store_path, start, arrays, record=True)
     return {
         "start": start,
         "stop": stop,
@@ -903,9 +907,11 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         The run (``load_config`` reads one from YAML).
     resume : bool
         Complete an existing store of the same configuration, skipping its
-        finished batches.
+        finished batches and recomputing its damaged ones (:mod:`shera_dask.integrity`).
     overwrite : bool
-        Replace an existing shera-dask store at ``config.out``.
+        Replace an existing shera-dask store at ``config.out``: the new store is built
+        beside it and swapped in once complete (:mod:`shera_dask.replacement`); the old
+        one stays untouched until then.  With ``resume``: complete such a replacement.
     progress : bool
         Print the dashboard address and a progress bar to the terminal.
     client : distributed.Client, optional
@@ -922,25 +928,56 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     ------
     ConfigError
         Bad configuration, an existing output without ``resume``/``overwrite``,
-        a resume with a different configuration, an unreachable scheduler.
+        a resume with a different configuration or changed input files, an
+        unreachable scheduler.
+    StoreLocked
+        Another shera-dask process writes the store (:mod:`shera_dask.lock`).
+
+    An exception leaving a replacement unfinished carries its
+    :class:`~shera_dask.replacement.OutputPlan` as ``exc.output_plan`` (the command
+    line says where each store is and how to finish or discard the replacement).
     """
-    from .catalog import open_catalog
-    from .store import clear_calibration, completed_mask, create_store, finalize, prepare_output, replace_store
+    from .lock import store_lock
+    from .replacement import failure_note, plan_output
 
     t0 = time.perf_counter()
     if not isinstance(config, RunConfig):
         config = RunConfig.from_dict(config)
     config.validate()
-    store_path = str(Path(config.out).expanduser().resolve())
+    store_path = Path(config.out).expanduser().resolve()
+    plan = None
+    try:
+        # the lock comes first: nothing is created or deleted without it, and it is held through the swap
+        with store_lock(store_path, "run", shown=config.out):
+            plan = plan_output(store_path, resume=resume, overwrite=overwrite, shown=config.out)
+            return _run_planned(config, plan, progress, client, t0)
+    except BaseException as exc:
+        if plan is not None:
+            exc.output_plan = plan
+            note = failure_note(plan, ["shera-dask", "run", "--out", config.out])
+            if note and not isinstance(exc, KeyboardInterrupt):
+                exc.add_note(note)
+        raise
+
+
+def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float) -> RunSummary:
+    from .catalog import open_catalog
+    from .inputs import check_unchanged, input_digests
+    from .replacement import discard_replacement, dropped_groups, swap_in
+    from .store import clear_calibration, create_store, finalize, measurement_group, store_attrs
+
+    build = str(plan.build)
     # every input is checked before anything is written: a failure up to the cluster start
     # leaves the output path as it was (no skeleton store, an overwritten store intact)
-    action = prepare_output(store_path, resume=resume, overwrite=overwrite)
-    if action == "resume":
-        config = _with_stored_batch_size(store_path, config)
+    if plan.resumes:
+        config = _with_stored_batch_size(build, config)
     _refuse_metadata_only(config.catalog)
     config_json = config.to_json()
+    report = None
+    if plan.resumes and _all_completed(build):
+        report = _verified(build, plan, config)  # nothing to do unless damaged: then no cluster is started
     background = None
-    if client is None and not (action == "resume" and _all_completed(store_path)):
+    if client is None and not (report is not None and not report.damage):
         # the cluster starts (and its workers warm up) in a thread while this one plans the run
         _stage(progress, _cluster_stage(config.cluster_config()))
         background = _ClusterInBackground(config, not progress, config_json)
@@ -954,26 +991,54 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
             raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
         conditions.check(catalog, layout.catalog_index)
         batches = layout.batches()
-        if action == "resume":
-            _check_resume(store_path, config, layout)
-            done = completed_mask(store_path)
-            todo = [b for b in batches if not done[b[0]:b[1]].all()]
-            if todo:
-                _check_results_revision(store_path)
+        dropped = dropped_groups(plan, [est.name for est, _ in groups])
+        if dropped:
+            import warnings
+
+            warnings.warn(f"the replacement of {plan.shown} will not have the old store's {', '.join(dropped)} "
+                          "(the old store stays untouched until the new one is complete)", UserWarning, stacklevel=3)
+        def announce(n_files, n_bytes):
+            if n_bytes > HASH_STAGE_BYTES:  # a long phase is never silent
+                _stage(progress, f"hashing {n_files} input files ({n_bytes / 1e9:.1f} GB)")
+
+        damaged, unfinished, creation = set(), [], []
+        if plan.resumes:
+            _check_resume(build, config, layout)
+            if report is None:
+                report = _verified(build, plan, config)
+            done = _completed_batches(build, batches)
+            unfinished = [k for k, b in enumerate(batches) if not done[k]]
+            run_groups_ = {""} | {measurement_group(est.name) for est, _ in groups}
+            damaged = report.damaged_batches(run_groups_)
+            todo = [b for k, b in enumerate(batches) if k in damaged or k in unfinished]
+            creation = [d for d in report.damage if d.batch is None and d.group in run_groups_]
+            if todo or creation:
+                _check_results_revision(build)
+                _check_layout_version(build)
+                check_unchanged(plan.shown_build, store_attrs(build),
+                                input_digests(config, catalog, layout.catalog_index, announce=announce))
         else:
             todo = list(batches)
         _stage(progress, f"{layout.n_galaxies} galaxies in {len(batches)} batch(es) of {layout.batch_size}"
-               + (f", {len(todo)} to compute" if action == "resume" else ""))
-        attrs = None if action == "resume" else _root_attrs(config, conditions, groups)
+               + (f", {len(todo)} to compute" if plan.resumes else "")
+               + (f" ({len(damaged)} damaged, recomputed)" if damaged else ""))
+        attrs = None
+        if not plan.resumes:
+            attrs = {**_root_attrs(config, conditions, groups), "input_digests": json.dumps(
+                input_digests(config, catalog, layout.catalog_index, announce=announce))}
 
         def start_store():
-            """Create / replace / clean the store: only once the run is about to compute."""
-            if action == "resume":
-                cleared = clear_calibration(store_path) if todo else []
+            """Create / clean the store: only once the run is about to compute."""
+            if plan.resumes:
+                if damaged or creation:
+                    _prepare_repair(build, layout, groups, batches, damaged, creation)
+                cleared = clear_calibration(build) if unfinished else []
                 if cleared:
                     _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
                 return
-            (replace_store if action == "overwrite" else create_store)(store_path, layout, attrs)
+            if discard_replacement(plan):
+                _stage(progress, f"discarded the unfinished replacement {plan.shown_build}")
+            create_store(build, layout, attrs)
 
         t_plan = time.perf_counter()
         tables: list = []
@@ -984,26 +1049,95 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
             own = background.client()
             dashboard = _dashboard(own)
             start_store()
-            tables = _compute(own, todo, config_json, store_path, progress)
+            tables = _compute(own, todo, config_json, build, progress)
         else:
             dashboard = _dashboard(client)
             if progress:
                 print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
             start_store()
-            tables = _compute(client, todo, config_json, store_path, progress)
+            tables = _compute(client, todo, config_json, build, progress)
     finally:
         if background is not None:
             background.close()
     t_compute = time.perf_counter()
-    finalize(store_path)
+    finalize(build)
+    swap_in(plan)
     t_finalize = time.perf_counter()
 
     # the summary reads the store here, not through the workers (their memory stays that of one batch)
     import dask
 
     with dask.config.set(scheduler="threads"):
-        return _summarise(config, store_path, layout, batches, todo, tables, dashboard,
+        return _summarise(config, str(plan.target), layout, batches, todo, tables, dashboard,
                           t0, t_plan, t_compute, t_finalize)
+
+
+#: input files larger than this in all get a stage line while they are hashed
+HASH_STAGE_BYTES = 200e6
+
+
+def _verified(build: str, plan, config: RunConfig):
+    """The integrity report of a store to resume: every chunk of the root and of the run's own groups."""
+    from .integrity import verify_store
+    from .store import measurement_group
+
+    own = {measurement_group(est.name) for est in config.estimators()}
+    others = {g for g in _group_dirs(build) if g not in own or _measured_elsewhere(build, g)}
+    return verify_store(build, deep=lambda group, array: not group.startswith("calibration"),
+                        shown=plan.shown_build, skip_groups=others)
+
+
+def _measured_elsewhere(store_path, group: str) -> bool:
+    """Whether a run estimator's group was written again by ``shera-dask measure`` (then a resumed run
+    leaves it to that command)."""
+    try:
+        meta = json.loads((Path(store_path) / group / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("attributes", {}).get("source") == "shera-dask measure"
+
+
+def _group_dirs(build: str) -> list[str]:
+    from .store import measurement_group, measurement_groups
+
+    return [measurement_group(n) for n in measurement_groups(build)]
+
+
+def _completed_batches(build: str, batches) -> list[bool]:
+    """Per batch: all its galaxies completed (a damaged ``completed`` chunk counts as not completed)."""
+    from .integrity import completed_batches
+
+    done = set(completed_batches(build))
+    return [k in done for k in range(len(batches))]
+
+
+def _check_layout_version(path) -> None:
+    """Refuse to add batches to a store of another layout (written before checksums and chunk records)."""
+    from .store import LAYOUT_VERSION, STORE_MARKER, store_attrs
+
+    version = int(store_attrs(path).get(STORE_MARKER, 1))
+    if version != LAYOUT_VERSION:
+        raise ConfigError(f"cannot resume {str(path)!r}: it was written by another shera-dask version (store "
+                          f"layout {version}, this one writes {LAYOUT_VERSION}: checksummed chunks and chunk "
+                          "records); rerun it with --overwrite")
+
+
+def _prepare_repair(build: str, layout, groups, batches, damaged, creation) -> None:
+    """Before damaged batches are recomputed: clear their completion flags (an interrupted repair is then
+    simply unfinished), and write the damaged arrays of the store's creation again."""
+    from .store import measurement_group, rewrite_creation_arrays, write_region
+
+    for k in sorted(damaged):
+        start, stop = batches[k]
+        flags = {f"{measurement_group(est.name)}/completed": np.zeros(stop - start, bool) for est, _ in groups
+                 if (Path(build) / measurement_group(est.name) / "completed").is_dir()}
+        flags["completed"] = np.zeros(stop - start, bool)
+        write_region(build, start, flags)
+    by_group: dict = {}
+    for d in creation:
+        by_group.setdefault(d.group, set()).add(d.array)
+    for group, names in by_group.items():
+        rewrite_creation_arrays(build, layout, group, sorted(names))
 
 
 def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0, t_plan, t_compute, t_finalize):

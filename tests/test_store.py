@@ -8,7 +8,7 @@ import xarray as xr
 
 from shera_dask.errors import ConfigError, DataError
 from shera_dask.store import (MEASUREMENT_KEYS, StoreLayout, completed_mask, create_store, finalize,
-                              is_store, open_results, prepare_output, write_region)
+                              is_store, open_results, write_region)
 
 
 def _layout(n=7, batch=3, nr=2):
@@ -46,13 +46,15 @@ def test_layout_dims_coords_and_chunks(tmp_path):
     assert np.isnan(ds.noise_variance).all()                          # absent column -> NaN
     assert np.isnan(ds.e1).all() and not ds.completed.any()          # nothing written yet
     assert ds.attrs["seed"] == 3 and is_store(path)
-    # noiseless stamps: Blosc-LZ4 with byte shuffle; noisy stamps (incompressible) raw
+    # noiseless stamps: Blosc-LZ4 with byte shuffle; noisy stamps (incompressible) raw; each chunk checksummed
     import zarr
 
     group = zarr.open_group(str(path), mode="r")
-    assert [type(c).__name__ for c in group["noiseless"].compressors] == ["BloscCodec"]
+    assert [type(c).__name__ for c in group["noiseless"].compressors] == ["BloscCodec", "Crc32cCodec"]
     assert group["noiseless"].compressors[0].shuffle.value == "shuffle"
-    assert group["noisy"].compressors == ()
+    assert [type(c).__name__ for c in group["noisy"].compressors] == ["Crc32cCodec"]
+    arrays = [name for name in ds.variables] + ["chunk_records/chunks"]
+    assert all(type(group[name].compressors[-1]).__name__ == "Crc32cCodec" for name in arrays)
 
 
 def test_region_writes_touch_only_their_chunk(tmp_path):
@@ -81,52 +83,6 @@ def test_no_noise_no_noisy_arrays(tmp_path):
     create_store(tmp_path / "s.zarr", _layout(nr=0))
     ds = xr.open_zarr(tmp_path / "s.zarr", consolidated=False)
     assert "noisy" not in ds and "e1_noisy" not in ds and "realization" not in ds.dims
-
-
-def test_prepare_output_rules(tmp_path):
-    assert prepare_output(tmp_path / "new.zarr") == "create"
-    (tmp_path / "empty").mkdir()
-    assert prepare_output(tmp_path / "empty") == "create"
-    other = tmp_path / "other"
-    other.mkdir()
-    (other / "precious.txt").write_text("keep me")
-    with pytest.raises(ConfigError, match="--resume .* --overwrite"):
-        prepare_output(other)
-    with pytest.raises(ConfigError, match="refusing to overwrite"):
-        prepare_output(other, overwrite=True)
-    assert (other / "precious.txt").exists()
-    with pytest.raises(ConfigError, match="not a shera-dask"):
-        prepare_output(other, resume=True)
-    store = tmp_path / "s.zarr"
-    create_store(store, _layout())
-    with pytest.raises(ConfigError, match="exists and is not empty"):
-        prepare_output(store)
-    assert prepare_output(store, resume=True) == "resume"
-    with pytest.raises(ConfigError, match="not both"):
-        prepare_output(store, resume=True, overwrite=True)
-    # nothing is deleted before the run computes: replace_store swaps the new store in then
-    assert prepare_output(store, overwrite=True) == "overwrite" and is_store(store)
-
-
-def test_replace_store_builds_beside_and_swaps(tmp_path, monkeypatch):
-    from shera_dask import store as store_module
-
-    path = tmp_path / "s.zarr"
-    create_store(path, _layout(n=7))
-    write_region(path, 0, {"completed": np.ones(3, bool)})
-    # a failure while building the new store leaves the old one as it was, and nothing beside it
-    def broken(*args, **kwargs):
-        raise OSError("disk full")
-
-    monkeypatch.setattr(store_module, "layout_dataset", broken)
-    with pytest.raises(OSError, match="disk full"):
-        store_module.replace_store(path, _layout(n=4))
-    np.testing.assert_array_equal(completed_mask(path), [1, 1, 1, 0, 0, 0, 0])
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]
-    monkeypatch.undo()
-    store_module.replace_store(path, _layout(n=4))
-    assert completed_mask(path).tolist() == [False] * 4
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.zarr"]
 
 
 def test_store_opens_quietly_at_every_stage(tmp_path):

@@ -20,7 +20,7 @@ import json
 import math
 import pathlib
 
-from ..errors import DataError
+from ..errors import DataError, SheraError
 from . import plain
 
 
@@ -70,8 +70,11 @@ def open_measurements(path, *, partial: bool = False, estimator: str | None = No
     path = pathlib.Path(path)
     if not path.exists():
         raise DataError(f"no such store: {path}")
+    from ..integrity import except_images, require_intact
     from ..store import open_results
 
+    # every chunk present with its recorded size, and every array read here (not the images) checksummed
+    require_intact(path, deep=except_images, shown=str(path))
     ds = open_results(path)
     if estimator is not None:
         ds = estimator_view(ds, path, estimator)
@@ -149,9 +152,11 @@ def save_result(result, path, group: str) -> None:
 
     import zarr
 
+    from ..store import checksummed_encoding
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result.to_zarr(str(path), group=group, mode="w", consolidated=False)
+        result.to_zarr(str(path), group=group, mode="w", consolidated=False, encoding=checksummed_encoding(result))
         # the root's consolidated metadata must list the new group, or opening it fails
         if (pathlib.Path(path) / "zarr.json").is_file():
             zarr.consolidate_metadata(str(path))
@@ -188,6 +193,23 @@ def format_table(d: dict) -> str:
 
 
 def run(args) -> int:
+    from ..lock import StoreLocked, StoreNotWritable, store_lock
+
+    # a fit that saves is a writer: it holds the store's lock from before it reads until it has written
+    lock, not_saved = None, None
+    if not args.no_save:
+        try:
+            lock = store_lock(pathlib.Path(args.store).expanduser().resolve(), "fit", shown=args.store).acquire()
+        except (StoreLocked, StoreNotWritable) as exc:
+            not_saved = exc
+    try:
+        return _fit(args, not_saved)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _fit(args, not_saved) -> int:
     from .. import calibration as cal
 
     ds = open_measurements(args.store, partial=args.partial, estimator=args.estimator)
@@ -219,14 +241,26 @@ def run(args) -> int:
     group = f"calibration/{'noisy' if args.noisy else 'noiseless'}"
     if args.estimator is not None:
         group = f"calibration/{args.estimator}/{'noisy' if args.noisy else 'noiseless'}"
-    if not args.no_save:
-        save_result(result, args.store, group)
+    if not args.no_save and not_saved is None:
+        try:
+            save_result(result, args.store, group)
+        except OSError as exc:  # a read-only store (its folder was writable for the lock)
+            not_saved = exc
+    saved = not args.no_save and not_saved is None
     if args.json:
         print(json.dumps(d))
     else:
         if "partial" in d:
             print(f"PARTIAL: an unfinished run, fitted on the {d['partial']} completed so far")
         print(format_table(d))
-        if not args.no_save:
+        if saved:
             print(f"stored as group {group!r} of {args.store}")
+    if not_saved is not None:
+        why = str(not_saved) if isinstance(not_saved, SheraError) else \
+            f"{getattr(not_saved, 'strerror', None) or not_saved}: {getattr(not_saved, 'filename', None) or args.store!r}"
+        raise NotSaved(f"the result above was not saved in {args.store}: {why}")
     return 0
+
+
+class NotSaved(SheraError):
+    """``fit`` computed and printed its result but could not store it."""

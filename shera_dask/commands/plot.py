@@ -36,7 +36,15 @@ def run(args) -> int:
         print(f"PARTIAL: an unfinished run, plotted from the {ds.attrs['partial']} completed so far")
     store = pathlib.Path(args.store)
     out = pathlib.Path(args.out) if args.out else store.parent / f"{store.name.split('.')[0]}_plots"
-    paths = plot_run(ds, out, n_bootstrap=args.bootstrap, galaxy=args.galaxy)
+    try:
+        paths = plot_run(ds, out, n_bootstrap=args.bootstrap, galaxy=args.galaxy)
+    except ValueError as exc:  # a stamp whose chunk does not match its checksum (zarr checks on reading)
+        if "checksum" not in str(exc):
+            raise
+        from ..integrity import require_intact
+
+        require_intact(args.store, deep=True, shown=args.store)  # names it
+        raise
     for p in paths:
         print(p)
     return 0

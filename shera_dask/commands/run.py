@@ -37,11 +37,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                       help="adaptive scaling: at least N batch jobs (with --max-jobs)")
     parser.add_argument("--max-jobs", type=int, default=None, metavar="N",
                         help="adaptive scaling: at most N batch jobs (with --min-jobs)")
-    mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--resume", action="store_true",
-                      help="complete an interrupted run's store (without CONFIG.yaml: the configuration "
-                           "recorded in the store)")
-    mode.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    parser.add_argument("--resume", action="store_true",
+                        help="complete an interrupted run's store, recomputing damaged batches too (without "
+                             "CONFIG.yaml: the configuration recorded in the store)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing store: the new one is built beside it (.STORE.new) and swapped "
+                             "in when complete, the old one untouched until then; with --resume: complete such "
+                             "an interrupted replacement")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=main)
     return parser
@@ -65,11 +67,14 @@ def config_from_args(args: argparse.Namespace):
         # `run --out STORE --resume` alone: finish the run recorded in the store
         import json
 
+        from ..replacement import replacement_path
         from ..store import is_store, store_attrs
 
         out = args.out or DEFAULT_OUT
-        if is_store(out):
-            base = json.loads(store_attrs(out)["config"])
+        # --overwrite --resume completes the replacement: the configuration is the one it was started with
+        recorded = replacement_path(out) if args.overwrite else out
+        if is_store(recorded):
+            base = json.loads(store_attrs(recorded)["config"])
     return load_config(
         args.config,
         base=base,

@@ -1,11 +1,14 @@
 """The run's Zarr store: layout, region writes, completion records, opening as xarray.
 
-One Zarr v3 store per run (DESIGN.md section 5, docs/interfaces.md).  The
-whole layout is created up front by :func:`create_store` (metadata,
-coordinates and the per-galaxy catalogue columns), with every array chunked
-one galaxy batch long along ``galaxy`` and whole along the other axes.  Each
-batch task then writes exactly its own chunks with :func:`write_region`, so no
-two tasks ever touch the same chunk and no locking is needed.  The last thing
+One Zarr v3 store per run (docs/interfaces.md).  The whole layout is created
+up front by :func:`create_store` (metadata, coordinates and the per-galaxy
+catalogue columns), with every array chunked one galaxy batch long along
+``galaxy`` and whole along the other axes.  Each batch task then writes exactly
+its own chunks with :func:`write_region`, so no two tasks ever touch the same
+chunk (one *process* writes a store at a time: :mod:`shera_dask.lock`).  Every
+chunk ends in its CRC-32C checksum, and after its chunks a batch writes its row
+of the group's ``chunk_records`` (:func:`create_chunk_records`), so that a
+missing or damaged chunk is found (:mod:`shera_dask.integrity`).  The last thing
 a batch writes is its ``completed`` flags: a rerun (``resume``) skips batches
 whose galaxies are all completed (:func:`completed_mask`).  Metadata are
 consolidated when the store is created (batch writes never change them) and
@@ -265,21 +268,36 @@ def create_store(path: str | Path, layout: StoreLayout, attrs: Mapping | None = 
     Parameters
     ----------
     path : str or Path
-        New store (must not exist, or be an empty folder; see :func:`prepare_output`).
+        New store (must not exist, or be an empty folder; see
+        :func:`shera_dask.replacement.prepare_output`).  It is built in the hidden
+        folder ``.<name>.creating`` beside it and renamed into place, so that an
+        interruption never leaves half a layout.
     layout : StoreLayout
     attrs : mapping
         Root attributes (JSON-serialisable); :data:`STORE_MARKER` is added.
     """
-    attrs = {**dict(attrs or {}), STORE_MARKER: LAYOUT_VERSION}
-    ds = layout_dataset(layout, attrs)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ds.to_zarr(str(path), mode="w", compute=False, consolidated=False, zarr_format=3,
-                   encoding=_encoding(ds, layout))
-    create_chunk_records(path, "", sorted(_variables(layout)), len(layout.batches()))
-    for name, keys, group_attrs in layout.groups:
-        create_measurement_group(path, layout, name, keys, group_attrs, consolidate=False)
-    finalize(path)
+    path = Path(path)
+    # built in a folder of its own and renamed into place: a store is there whole or not at all
+    staging = path.with_name(f".{path.name}.creating")
+    if staging.exists():  # left by a process killed while creating
+        shutil.rmtree(staging)
+    try:
+        attrs = {**dict(attrs or {}), STORE_MARKER: LAYOUT_VERSION}
+        ds = layout_dataset(layout, attrs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds.to_zarr(str(staging), mode="w", compute=False, consolidated=False, zarr_format=3,
+                       encoding=_encoding(ds, layout))
+        create_chunk_records(staging, "", sorted(_variables(layout)), len(layout.batches()))
+        for name, keys, group_attrs in layout.groups:
+            create_measurement_group(staging, layout, name, keys, group_attrs, consolidate=False)
+        finalize(staging)
+        if path.is_dir() and not any(path.iterdir()):
+            path.rmdir()
+        staging.rename(path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
 
 
 #: parent group of the per-estimator results ``measurements/<name>``

@@ -111,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
             if os.environ.get(TRACEBACK_VARIABLE):
                 raise
             return _error(prefix, f"unexpected {type(exc).__name__}: {_one_line(exc)} (a shera-dask bug; "
-                                  f"set {TRACEBACK_VARIABLE}=1 for the traceback and report it)" + _plan_note(exc, again))
+                                  f"set {TRACEBACK_VARIABLE}=1 for the traceback and report it)"
+                          + _plan_note(exc, again))
 
 
 #: environment variable that lets unexpected errors end in their traceback

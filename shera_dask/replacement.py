@@ -267,7 +267,11 @@ def interruption_message(plan: OutputPlan | None, words) -> str:
     ``words`` is the command as typed, without ``--overwrite`` and ``--resume``
     (``["shera-dask", "run", "cfg.yaml", "--out", "x.zarr"]``).
     """
+    from .store import is_store
+
     words = list(words)
+    if plan is not None and plan.action == "create" and not is_store(plan.build):
+        return f"nothing was written yet: start it again with `{_command(words)}`"
     if plan is None or not plan.replacing:
         return f"nothing computed is lost: finish it with `{_command(words + ['--resume'])}`"
     if plan.swapped:

@@ -63,7 +63,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .errors import ConfigError, DataError
+from .errors import DataError
 
 #: per-image measurement names (docs/interfaces.md, shera_dask.moments.measure_arrays)
 MEASUREMENT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2", "e1_corr", "e2_corr",
@@ -431,7 +431,7 @@ def create_chunk_records(path: str | Path, group: str, names, n_batches: int) ->
     names = [n for n in names if n != "completed"]
     node = root / group if group else root
     others = sorted(p.name for p in node.iterdir()
-                    if (p / "zarr.json").is_file() and p.name not in names and p.name not in ("completed", CHUNK_RECORDS)
+                    if (p / "zarr.json").is_file() and p.name not in (*names, "completed", CHUNK_RECORDS)
                     and json.loads((p / "zarr.json").read_text()).get("node_type") == "array")
     creation = {name: chunk_files(node / name) for name in others}
     where = f"{group}/{CHUNK_RECORDS}" if group else CHUNK_RECORDS

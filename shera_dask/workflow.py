@@ -937,6 +937,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     :class:`~shera_dask.replacement.OutputPlan` as ``exc.output_plan`` (the command
     line says where each store is and how to finish or discard the replacement).
     """
+    from .interrupts import DeferredInterrupts
     from .lock import store_lock
     from .replacement import failure_note, plan_output
 
@@ -947,10 +948,14 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     store_path = Path(config.out).expanduser().resolve()
     plan = None
     try:
-        # the lock comes first: nothing is created or deleted without it, and it is held through the swap
-        with store_lock(store_path, "run", shown=config.out):
-            plan = plan_output(store_path, resume=resume, overwrite=overwrite, shown=config.out)
-            return _run_planned(config, plan, progress, client, t0)
+        # Ctrl-C is taken at checkpoints and in the waits only (never inside an import, for one)
+        with DeferredInterrupts() as interrupts:
+            # the lock comes first: nothing is created or deleted without it, and it is held through the swap
+            with store_lock(store_path, "run", shown=config.out):
+                plan = plan_output(store_path, resume=resume, overwrite=overwrite, shown=config.out)
+                summary = _run_planned(config, plan, progress, client, t0, interrupts)
+            interrupts.check()
+            return summary
     except BaseException as exc:
         if plan is not None:
             exc.output_plan = plan
@@ -960,7 +965,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         raise
 
 
-def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float) -> RunSummary:
+def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, interrupts) -> RunSummary:
     from .catalog import open_catalog
     from .inputs import check_unchanged, input_digests
     from .replacement import discard_replacement, dropped_groups, swap_in
@@ -982,10 +987,12 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float) -> 
         _stage(progress, _cluster_stage(config.cluster_config()))
         background = _ClusterInBackground(config, not progress, config_json)
     try:
+        interrupts.check()
         _stage(progress, f"opening the catalogue {config.catalog!r}")
         catalog = open_catalog(config.catalog)
         conditions = conditions_from_config(config)
         groups = run_groups(config)
+        interrupts.check()
         layout = _layout(config, catalog, conditions.noise, groups)
         if layout.n_galaxies == 0:
             raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
@@ -997,6 +1004,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float) -> 
 
             warnings.warn(f"the replacement of {plan.shown} will not have the old store's {', '.join(dropped)} "
                           "(the old store stays untouched until the new one is complete)", UserWarning, stacklevel=3)
+
         def announce(n_files, n_bytes):
             if n_bytes > HASH_STAGE_BYTES:  # a long phase is never silent
                 _stage(progress, f"hashing {n_files} input files ({n_bytes / 1e9:.1f} GB)")
@@ -1019,6 +1027,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float) -> 
                                 input_digests(config, catalog, layout.catalog_index, announce=announce))
         else:
             todo = list(batches)
+        interrupts.check()
         _stage(progress, f"{layout.n_galaxies} galaxies in {len(batches)} batch(es) of {layout.batch_size}"
                + (f", {len(todo)} to compute" if plan.resumes else "")
                + (f" ({len(damaged)} damaged, recomputed)" if damaged else ""))
@@ -1037,29 +1046,38 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float) -> 
                     _stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
                 return
             if discard_replacement(plan):
-                _stage(progress, f"discarded the unfinished replacement {plan.shown_build}")
+                import warnings
+
+                warnings.warn(f"discarded the unfinished replacement {plan.shown_build} of an earlier --overwrite",
+                              UserWarning, stacklevel=2)
             create_store(build, layout, attrs)
 
+        interrupts.check()
         t_plan = time.perf_counter()
         tables: list = []
         dashboard = None
         if not todo:
             start_store()
         elif background is not None:
-            own = background.client()
+            with interrupts.waiting():
+                own = background.client()
             dashboard = _dashboard(own)
+            interrupts.check()
             start_store()
-            tables = _compute(own, todo, config_json, build, progress)
+            with interrupts.waiting():
+                tables = _compute(own, todo, config_json, build, progress)
         else:
             dashboard = _dashboard(client)
             if progress:
                 print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
             start_store()
-            tables = _compute(client, todo, config_json, build, progress)
+            with interrupts.waiting():
+                tables = _compute(client, todo, config_json, build, progress)
     finally:
         if background is not None:
             background.close()
     t_compute = time.perf_counter()
+    interrupts.check()
     finalize(build)
     swap_in(plan)
     t_finalize = time.perf_counter()
@@ -1130,7 +1148,8 @@ def _prepare_repair(build: str, layout, groups, batches, damaged, creation) -> N
     for k in sorted(damaged):
         start, stop = batches[k]
         flags = {f"{measurement_group(est.name)}/completed": np.zeros(stop - start, bool) for est, _ in groups
-                 if (Path(build) / measurement_group(est.name) / "completed").is_dir()}
+                 if (Path(build) / measurement_group(est.name) / "completed").is_dir()
+                 and not _measured_elsewhere(build, measurement_group(est.name))}
         flags["completed"] = np.zeros(stop - start, bool)
         write_region(build, start, flags)
     by_group: dict = {}

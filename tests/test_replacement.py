@@ -68,7 +68,8 @@ def test_prepare_output_rules(tmp_path):
     assert prepare_output(store, resume=True) == "resume"
     assert prepare_output(store, overwrite=True) == "overwrite" and is_store(store)
     # --overwrite --resume continues a replacement, and only that
-    with pytest.raises(ConfigError, match=r"no replacement of .*s\.zarr.* is under way \(no \.s\.zarr\.new beside it\)"):
+    with pytest.raises(ConfigError, match=r"no replacement of .*s\.zarr.* is under way "
+                                          r"\(no \.s\.zarr\.new beside it\)"):
         prepare_output(store, resume=True, overwrite=True)
     create_store(replacement_path(store), _layout())
     assert prepare_output(store, resume=True, overwrite=True) == "continue"
@@ -241,13 +242,14 @@ def test_ctrl_c_at_ten_moments_never_touches_the_old_store(tmp_path, client):
         assert err.text.count("Traceback") == err.text.count("in spawn_main"), (moment, err.text)
         assert tree(out) == old, moment                                      # the old store: untouched
         last = err.text.strip().splitlines()[-1]
-        assert last.startswith(f"shera-dask run: interrupted; ") and last.count("`") in (2, 4), (moment, last)
+        assert last.startswith("shera-dask run: interrupted; ") and last.count("`") in (2, 4), (moment, last)
         command = shlex.split(last.split("`")[1])
         words = ["shera-dask", "run", str(config), "--out", str(out)]
         if fresh.exists():
+            finish = shlex.join(words + ["--overwrite", "--resume"])
             assert last == (f"shera-dask run: interrupted; the old store {out} is untouched; the unfinished "
-                            f"replacement is {fresh}: finish it with `{shlex.join(words + ['--overwrite', '--resume'])}`"
-                            f", or discard it with `rm -r {fresh}`"), moment
+                            f"replacement is {fresh}: finish it with `{finish}`, or discard it with "
+                            f"`rm -r {fresh}`"), moment
         else:
             assert command == words + ["--overwrite"], (moment, last)
         # the command it gives (run here on this test's cluster) finishes the replacement

@@ -256,8 +256,9 @@ def _fit(args, not_saved) -> int:
         if saved:
             print(f"stored as group {group!r} of {args.store}")
     if not_saved is not None:
-        why = str(not_saved) if isinstance(not_saved, SheraError) else \
-            f"{getattr(not_saved, 'strerror', None) or not_saved}: {getattr(not_saved, 'filename', None) or args.store!r}"
+        why = str(not_saved) if isinstance(not_saved, SheraError) else (
+            f"{getattr(not_saved, 'strerror', None) or not_saved}: "
+            f"{getattr(not_saved, 'filename', None) or args.store!r}")
         raise NotSaved(f"the result above was not saved in {args.store}: {why}")
     return 0
 

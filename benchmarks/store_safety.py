@@ -97,6 +97,7 @@ def _make(path, layout, variant):
 def write_costs(workdir: Path, n_batches: int) -> dict:
     import zarr
 
+    from shera_dask import store
     from shera_dask.store import write_region
 
     layout = _layout(n_batches)
@@ -108,16 +109,29 @@ def write_costs(workdir: Path, n_batches: int) -> dict:
     for variant in variants:
         _make(workdir / variant.replace(" ", "_"), layout, variant)
     times = {v: [] for v in variants}
-    for b in range(n_batches):  # interleaved, so that the machine's load affects all alike
-        for variant in variants:
-            path = workdir / variant.replace(" ", "_")
-            t0 = time.perf_counter()
-            if variant == "crc32c + empty chunks":
-                with zarr.config.set({"array.write_empty_chunks": True}):
-                    write_region(path, b * 64, batches[b % 2])
-            else:
-                write_region(path, b * 64, batches[b % 2], record=(variant == "crc32c + records"))
-            times[variant].append(time.perf_counter() - t0)
+    spent = {"records": 0.0}
+    real_record = store._write_record
+
+    def timed_record(*args):
+        t0 = time.perf_counter()
+        real_record(*args)
+        spent["records"] += time.perf_counter() - t0
+
+    store._write_record = timed_record
+    try:
+        for b in range(n_batches):  # interleaved, in a rotating order, so that load and order affect all alike
+            for k in range(len(variants)):
+                variant = variants[(b + k) % len(variants)]
+                path = workdir / variant.replace(" ", "_")
+                t0 = time.perf_counter()
+                if variant == "crc32c + empty chunks":
+                    with zarr.config.set({"array.write_empty_chunks": True}):
+                        write_region(path, b * 64, batches[b % 2])
+                else:
+                    write_region(path, b * 64, batches[b % 2], record=(variant == "crc32c + records"))
+                times[variant].append(time.perf_counter() - t0)
+    finally:
+        store._write_record = real_record
     base = statistics.median(times["plain"])
     print(f"batch writes: {n_batches} batches of {mb:.1f} MB (64 galaxies x 56 images of 41x41 + measurements)")
     for variant in variants:
@@ -125,6 +139,7 @@ def write_costs(workdir: Path, n_batches: int) -> dict:
         out[variant] = med
         print(f"  {variant:24s} median {1e3 * med:7.1f} ms  fastest {1e3 * best:7.1f} ms  "
               f"({med / base - 1:+.1%} against plain)")
+    print(f"  of which writing the chunk records (2 groups): {1e3 * spent['records'] / n_batches:.2f} ms per batch")
     return out
 
 

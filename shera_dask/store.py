@@ -608,25 +608,30 @@ def chunk_key(name: str, index: int, ndim: int) -> str:
     return "/".join([name, "c", str(int(index))] + ["0"] * (ndim - 1))
 
 
+def _raw_parts(layout: _RawChunks, value: np.ndarray) -> tuple[np.ndarray, bytes]:
+    """(the chunk's array, its 4 checksum bytes or b"") of ``value``: see :func:`encode_raw_chunk`."""
+    chunk = np.full(layout.chunks, layout.fill, dtype=layout.dtype)  # an edge chunk is stored padded
+    chunk[:value.shape[0]] = value
+    if not layout.checksum:
+        return chunk, b""
+    import google_crc32c
+
+    return chunk, struct.pack("<I", google_crc32c.value(memoryview(chunk).cast("B")))
+
+
 def encode_raw_chunk(layout: _RawChunks, value: np.ndarray) -> bytes:
     """The chunk file of ``value`` (the first ``len(value)`` rows of a chunk; an edge chunk is stored padded).
 
     zarr's ``bytes`` codec (little-endian) and, for a checksummed array, its
     ``crc32c`` codec: the CRC-32C (Castagnoli) of those bytes, 4 bytes little-endian, appended.
     """
-    chunk = np.full(layout.chunks, layout.fill, dtype=layout.dtype)
-    chunk[:value.shape[0]] = value
-    data = chunk.tobytes()
-    if layout.checksum:
-        import google_crc32c
-
-        data += struct.pack("<I", google_crc32c.value(data))
-    return data
+    chunk, crc = _raw_parts(layout, value)
+    return chunk.tobytes() + crc
 
 
 def _write_raw_chunk(path: Path, name: str, layout: _RawChunks, start: int,
                      value: np.ndarray) -> tuple[int, int] | None:
-    """Write ``value`` as the whole chunk starting at galaxy ``start``.
+    """Write ``value`` as the whole chunk starting at galaxy ``start`` (as :func:`encode_raw_chunk`).
 
     Returns the chunk file's ``(bytes, crc32c)`` (crc 0 without a checksum), or
     None if ``value`` is not one whole chunk (then nothing is written).
@@ -634,12 +639,14 @@ def _write_raw_chunk(path: Path, name: str, layout: _RawChunks, start: int,
     n = value.shape[0]
     if start % layout.chunks[0] or not (n == layout.chunks[0] or start + n == layout.shape[0]):
         return None
-    data = encode_raw_chunk(layout, value)
+    chunk, crc = _raw_parts(layout, value)
     target = path / chunk_key(name, start // layout.chunks[0], len(layout.shape))
     target.parent.mkdir(parents=True, exist_ok=True)
     # a batch cut short before its `completed` record is written is recomputed, so no atomic rename
-    target.write_bytes(data)
-    return len(data), (struct.unpack("<I", data[-4:])[0] if layout.checksum else 0)
+    with open(target, "wb") as f:  # the array's buffer and the checksum: no copy of the chunk
+        f.write(memoryview(chunk).cast("B"))
+        f.write(crc)
+    return chunk.nbytes + len(crc), (struct.unpack("<I", crc)[0] if crc else 0)
 
 
 def _record_names(path: Path, group: str) -> list | None:

@@ -118,6 +118,34 @@ def test_measure_command_adds_a_group_equal_to_measure(store, tmp_path, capsys):
     np.testing.assert_array_equal(xr.open_zarr(path, group="measurements/linear").e1.values, ref.e1_corr.values)
 
 
+def test_a_builtin_measured_under_another_group_name_is_that_builtin(store, tmp_path, capsys):
+    """`measure --estimator regauss --name rg2` writes measurements/rg2 with REGAUSS's numbers (the group
+    name is not taken for the built-in's), records which built-in it is, resumes as itself and
+    calibrates as REGAUSS does; a configuration entry {name, builtin} is the same estimator."""
+    path = str(tmp_path / "copy.zarr")
+    shutil.copytree(store.out, path)
+    assert cli_main(["measure", path, "--estimator", "regauss", "--name", "rg2", "--workers", "1", "--quiet"]) == 0
+    capsys.readouterr()
+    run_group = xr.open_zarr(path, group="measurements/regauss")
+    alias = xr.open_zarr(path, group="measurements/rg2")
+    for key in ("e1", "e2_noisy", "R2", "sigma_e_noisy", "flag", "e1_observed"):
+        np.testing.assert_array_equal(alias[key].values, run_group[key].values)
+    assert json.loads(alias.attrs["estimator"]) == {"name": "rg2", "kind": "distortion", "builtin": "regauss"}
+    fits = {}
+    for name in ("regauss", "rg2"):
+        assert cli_main(["fit", path, "--json", "--bootstrap", "20", "--r2-min", "0.1", "--no-save",
+                         "--estimator", name]) == 0
+        fits[name] = json.loads(capsys.readouterr().out)
+    assert fits["rg2"].pop("estimator") == "rg2" and fits["regauss"].pop("estimator") == "regauss"
+    assert fits["rg2"] == fits["regauss"]
+    cfg = RunConfig.from_dict({"measurement": {"estimators": ["regauss", {"name": "mc2", "builtin": "metacal",
+                                                                          "options": {"step": 0.02}}]}})
+    mc2 = cfg.estimators()[1]
+    assert (mc2.name, mc2.builtin_name, mc2.kind, mc2.options) == ("mc2", "metacal", "metacal", {"step": 0.02})
+    with pytest.raises(ConfigError, match="not both"):
+        RunConfig.from_dict({"measurement": {"estimators": [{"name": "x", "builtin": "ksb", "function": "a.b:c"}]}})
+
+
 def test_fit_every_estimator(store, capsys):
     out = {}
     for name in ("regauss", "ksb", "example", None):

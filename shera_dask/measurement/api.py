@@ -152,12 +152,12 @@ def measure_arrays(images, psf, *, sky_variance=0.0, method="native", estimator=
     if method not in ("native", "galsim"):
         raise InputError(f"method must be 'native' or 'galsim'; got {method!r}")
     stack, lead, psfs, psf_index, sky, xg, yg = _prepare(images, psf, sky_variance, centroid)
-    if est.name == "metacal" and est.builtin:
+    if est.builtin_name == "metacal":
         out = measure_metacal(stack, psfs, psf_index, sky, **est.options)
         keys = METACAL_KEYS
     elif est.builtin:
-        out = measure_hsm(stack, psfs, psf_index, sky, xg, yg, estimator=est.name, method=method)
-        keys = result_keys(est.name)
+        out = measure_hsm(stack, psfs, psf_index, sky, xg, yg, estimator=est.builtin_name, method=method)
+        keys = result_keys(est.builtin_name)
     else:
         out = run_plugin(est, stack, psfs[psf_index], sky)
         keys = tuple(out)
@@ -205,14 +205,14 @@ def measure(images, psf, *, sky_variance=0.0, method="native", estimator="regaus
         variables[k] = xr.Variable(dims, np.asarray(v), attrs={"units": units, "description": desc},
                                    fastpath=True)
     attrs = {
-        "method": ("native" if est.name == "metacal" else method) if est.builtin else "plugin",
+        "method": ("native" if est.builtin_name == "metacal" else method) if est.builtin else "plugin",
         "estimator": est.name,
         "estimator_kind": est.kind,
         "centroid_convention": "0-based numpy pixel coordinates, x = column, y = row; "
                                "GalSim moments_centroid = (x0 + 1, y0 + 1) for bounds starting at 1",
         "ellipticity": "distortion (Mxx - Myy, 2 Mxy) / (Mxx + Myy)"
                        + (" of the noshear metacal image; R_ij = d e_i / d g_j" if est.kind == "metacal" else ""),
-        "psf_correction": _PSF_CORRECTION.get(est.name, f"plugin {est.function}") if est.builtin
+        "psf_correction": _PSF_CORRECTION.get(est.builtin_name, f"plugin {est.function}") if est.builtin
         else f"plugin {est.function}",
         "flag_meanings": "; ".join(f"{name}={bit}: {FLAG_DOC[name]}" for name, bit in FLAGS.items()),
         **{f"flag_{name}": bit for name, bit in FLAGS.items()},

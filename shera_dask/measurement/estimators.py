@@ -55,12 +55,21 @@ class Estimator:
     options : dict
         Keyword arguments passed to a plugin, or the metacal estimator's options
         (``step``, ``psf_kind``, ``fixnoise``, ``seed``).
+    builtin_name : str or None
+        Which built-in a built-in estimator is (``regauss``, ``ksb``, ``bj``, ``linear``,
+        ``metacal``); its ``name`` (the group) may differ, e.g. two metacal estimators
+        with other steps.  Defaults to ``name``; None for a plugin.
     """
 
     name: str
     kind: str
     function: str | None = None
     options: dict = field(default_factory=dict)
+    builtin_name: str | None = None
+
+    def __post_init__(self):
+        if self.function is None and self.builtin_name is None:
+            object.__setattr__(self, "builtin_name", self.name)
 
     @property
     def builtin(self) -> bool:
@@ -71,8 +80,11 @@ class Estimator:
         if self.function is not None:
             d["function"] = self.function
             d["options"] = dict(self.options)
-        elif self.options:
-            d["options"] = dict(self.options)
+        else:
+            if self.builtin_name != self.name:
+                d["builtin"] = self.builtin_name
+            if self.options:
+                d["options"] = dict(self.options)
         return d
 
 
@@ -84,9 +96,11 @@ def resolve_estimator(spec, *, name=None, kind=None, options=None) -> Estimator:
     spec : str, Mapping or Estimator
         ``"regauss"``, ``"ksb"``, ``"bj"``, ``"linear"``, ``"metacal"`` (any case); a plugin path
         ``"package.module:function"``; or ``{name, function, kind, options}`` as in
-        the run configuration (``{name: ksb}`` alone names a built-in).
+        the run configuration (``{name: ksb}`` alone names a built-in;
+        ``{name: mc2, builtin: metacal}`` is the built-in metacal under the group name ``mc2``).
     name, kind, options
-        Override the name (default: the built-in's, or the plugin function's),
+        Override the name (the store group; default: the built-in's, or the plugin
+        function's; a built-in named by ``spec`` keeps being that built-in),
         the kind (default: the built-in's; ``"distortion"`` for a plugin) and
         the options (a plugin's, or metacal's: see
         :data:`shera_dask.measurement.metacal.METACAL_OPTIONS`).
@@ -100,13 +114,16 @@ def resolve_estimator(spec, *, name=None, kind=None, options=None) -> Estimator:
     if isinstance(spec, Estimator):
         d = spec.to_dict()
     elif isinstance(spec, Mapping):
-        unknown = set(spec) - {"name", "function", "kind", "options"}
+        unknown = set(spec) - {"name", "builtin", "function", "kind", "options"}
         if unknown:
             raise InputError(f"estimator entry has unknown keys {sorted(unknown)}; "
-                             "allowed: name, function, kind, options")
+                             "allowed: name, builtin, function, kind, options")
         d = dict(spec)
+        if d.get("builtin") is not None and d.get("function") is not None:
+            raise InputError("an estimator entry names either a built-in ('builtin') or a plugin ('function'), "
+                             "not both")
     elif isinstance(spec, str):
-        d = {"function": spec} if ":" in spec else {"name": spec}
+        d = {"function": spec} if ":" in spec else {"builtin": spec}
     else:
         raise InputError(f"an estimator is a name, a 'module:function' string or a mapping; got {spec!r}")
     function = d.get("function")
@@ -114,21 +131,24 @@ def resolve_estimator(spec, *, name=None, kind=None, options=None) -> Estimator:
     kind = kind if kind is not None else d.get("kind")
     opts = dict(options if options is not None else (d.get("options") or {}))
     if function is None:
-        if given_name is None:
+        which = d.get("builtin") if d.get("builtin") is not None else given_name
+        if which is None:
             raise InputError("estimator entry needs a name (a built-in) or a function ('module:function')")
-        builtin = str(given_name).lower()
+        builtin = str(which).lower()
         if builtin not in BUILTIN_KINDS:
-            raise InputError(f"unknown estimator {given_name!r}: built-ins are {', '.join(BUILTIN_KINDS)}; "
+            raise InputError(f"unknown estimator {which!r}: built-ins are {', '.join(BUILTIN_KINDS)}; "
                              "a plugin is given as 'package.module:function'")
+        # the group name: the built-in's own unless another one is given
+        group = builtin if given_name is None or str(given_name).lower() == builtin else _check_name(given_name)
         if kind is not None and kind != BUILTIN_KINDS[builtin]:
             raise InputError(f"estimator {builtin!r} is a {BUILTIN_KINDS[builtin]} estimator, not {kind!r}")
         if builtin == "metacal":
             from .metacal import metacal_options
 
-            return Estimator(builtin, "metacal", options=metacal_options(opts))
+            return Estimator(group, "metacal", options=metacal_options(opts), builtin_name=builtin)
         if opts:
             raise InputError(f"built-in estimator {builtin!r} takes no options; got {sorted(opts)}")
-        return Estimator(builtin, HSM_KINDS[builtin])
+        return Estimator(group, HSM_KINDS[builtin], builtin_name=builtin)
     if not isinstance(function, str) or not re.match(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$", function):
         raise InputError(f"plugin function must be 'package.module:function'; got {function!r}")
     if given_name is None:

@@ -32,7 +32,7 @@ def group_keys(estimator: Estimator, extra=()) -> tuple:
 
     ``extra``: a plugin's non-standard outputs (:func:`~.estimators.plugin_keys`).
     """
-    if estimator.builtin and estimator.name == "metacal":
+    if estimator.builtin_name == "metacal":
         return ("e1", "e2", "flag", "R2", "sigma_e", "snr") + METACAL_KEYS[2:6]
     if estimator.builtin:
         moments = tuple(_OBSERVED.get(k, k) for k in MOMENT_KEYS)
@@ -44,7 +44,7 @@ def group_keys(estimator: Estimator, extra=()) -> tuple:
 def _as_group(estimator: Estimator, res: dict) -> dict:
     if not estimator.builtin:
         return res
-    c1, c2 = corrected_keys(estimator.name)
+    c1, c2 = corrected_keys(estimator.builtin_name)
     out = {"e1": res[c1], "e2": res[c2]}
     for k, v in res.items():
         if k not in (c1, c2):
@@ -85,7 +85,7 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
     """
     from .api import _prepare, measure_arrays
 
-    if estimator.builtin and estimator.name == "metacal":
+    if estimator.builtin_name == "metacal":
         from .metacal import measure_metacal
 
         stack, lead, psfs, psf_index, sky, _, _ = _prepare(images, psf, sky_variance)

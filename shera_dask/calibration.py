@@ -13,6 +13,10 @@ it into what the paper reports:
 * the ensemble estimator over original + rotated pairs (``E:shearest``) and
   per-component fits ``gamma_hat - gamma = m gamma + c`` (``E:calibbias``) with
   bootstrap errors over galaxies (:func:`fit_shear_bias`);
+* for the metacal estimator (estimate kind ``metacal``: a distortion ``e`` with its
+  own 2 x 2 response ``R`` per image), the response-calibrated ensemble estimate
+  ``g_hat = <R>^-1 <e>`` per shear set (Sheldon & Huff 2017;
+  :func:`metacal_ensemble_shear`) in place of ``E:shearest``;
 * per-galaxy shears from the four original/rotated measurements, solving the
   exact shear transformation of distortions (Bernstein & Jarvis 2002,
   eq. 2-13) for intrinsic shape and shear (:func:`per_galaxy_shears`);
@@ -43,6 +47,11 @@ from .errors import DataError, InputError
 
 #: PSF-corrected shape variables (and their diagnostics) used by the estimator
 _SHAPE_VARS = ("e1_corr", "e2_corr", "R2", "sigma_e", "flag")
+#: what an estimate can be: a distortion (responsivity ``S_sh``), a shear, or metacal's distortion
+#: with its own response matrix per image
+ESTIMATE_KINDS = ("distortion", "shear", "metacal")
+#: the metacal estimator's per-image response ``R_ij = d e_i / d g_j`` (beside ``e1_corr, e2_corr``)
+RESPONSE_VARS = ("R11", "R12", "R21", "R22")
 #: the JSON keys of :func:`shear_bias_dict`, in print order
 RESULT_KEYS = ("m1", "m2", "c1", "c2", "m1_err", "m2_err", "c1_err", "c2_err", "n_galaxies")
 #: the PSF-leakage keys of :func:`shear_bias_dict` (NaN where the PSF ellipticity does not vary)
@@ -173,8 +182,10 @@ def _names(noisy: bool) -> dict[str, str]:
     return {v: v + suffix for v in _SHAPE_VARS}
 
 
-def _check_dataset(ds, noisy: bool) -> None:
+def _check_dataset(ds, noisy: bool, kind: str = "distortion") -> None:
     need = list(_names(noisy).values()) + ["weight"]
+    if kind == "metacal":
+        need += [v + ("_noisy" if noisy else "") for v in RESPONSE_VARS]
     missing = [v for v in need if v not in ds.variables]
     if missing:
         kind = "noisy" if noisy else "noiseless"
@@ -206,18 +217,31 @@ def _as_gsrn(da, noisy: bool) -> np.ndarray:
 def estimate_kind(ds, kind: str | None = None) -> str:
     """What ``e1_corr, e2_corr`` estimate: ``kind``, else the Dataset's ``estimate_kind``, else distortion."""
     kind = kind if kind is not None else ds.attrs.get("estimate_kind", "distortion")
-    if kind not in ("distortion", "shear"):
-        raise InputError(f"estimate kind must be 'shear' or 'distortion', got {kind!r}")
+    if kind not in ESTIMATE_KINDS:
+        raise InputError(f"estimate kind must be one of {', '.join(ESTIMATE_KINDS)}, got {kind!r}")
     return kind
 
 
-def sigma_gamma(sigma_e, kind: str = "distortion"):
+def sigma_gamma(sigma_e, kind: str = "distortion", response=None):
     """The paper's shear error ``sigma_gamma`` (section 9.3) of an estimate's per-component error.
 
     ``sigma_e`` is the error of the estimate itself: for a distortion (REGAUSS,
     BJ, LINEAR) ``sigma_gamma = sigma_e / 2``; a shear estimate's (KSB) is its
-    shear error already.
+    shear error already.  For metacal the galaxy's shear estimate is ``g = R^-1 e``
+    with its own response: the noise ``de`` of ``e`` gives ``dg = R^-1 de``, for
+    the nearly diagonal R of a galaxy ``sigma_gamma = sigma_e / r`` with
+    ``r = (R11 + R22) / 2`` (``response``, the image's own; infinite where
+    ``r <= 0``).  The paper's ``sigma_e / 2`` is the same rule with the distortion's
+    response ``de/dg = 2`` of a round galaxy.
     """
+    if kind == "metacal":
+        if response is None:
+            raise InputError("the metacal sigma_gamma needs the response (R11 + R22) / 2")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = sigma_e / response
+        if hasattr(out, "where"):           # xarray: keep the dims
+            return out.where(response > 0, np.inf)
+        return np.where(np.asarray(response) > 0, out, np.inf)
     return sigma_e / 2.0 if kind == "distortion" else sigma_e
 
 
@@ -233,10 +257,11 @@ def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False, kind: s
     noisy : bool
         Select on the ``*_noisy`` measurements (then the mask has a
         ``realization`` dimension).
-    kind : {"distortion", "shear"}, optional
+    kind : {"distortion", "shear", "metacal"}, optional
         What the estimate is (default :func:`estimate_kind`): the sigma_gamma cut
-        is ``sigma_e / 2 < sigma_gamma_max`` for distortions and ``sigma_e <
-        sigma_gamma_max`` for shears (:func:`sigma_gamma`).
+        is ``sigma_e / 2 < sigma_gamma_max`` for distortions, ``sigma_e <
+        sigma_gamma_max`` for shears and ``sigma_e / ((R11 + R22) / 2)`` for
+        metacal (:func:`sigma_gamma`), whose images must also have a finite response.
 
     Returns
     -------
@@ -246,16 +271,20 @@ def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False, kind: s
 
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
     kind = estimate_kind(ds, kind)
-    _check_dataset(ds, noisy)
+    _check_dataset(ds, noisy, kind)
     names = _names(noisy)
-    small = _loaded(ds, [*names.values(), "mag", "galaxy_flag", "edge_ratio", "completed"])
+    response = [v + ("_noisy" if noisy else "") for v in RESPONSE_VARS] if kind == "metacal" else []
+    small = _loaded(ds, [*names.values(), *response, "mag", "galaxy_flag", "edge_ratio", "completed"])
     e1 = small[names["e1_corr"]]
     e2 = small[names["e2_corr"]]
     ok = np.isfinite(e1) & np.isfinite(e2)
+    for v in response:
+        ok &= np.isfinite(small[v])
     if cuts.r2_min is not None:
         ok &= small[names["R2"]] > cuts.r2_min
     if cuts.sigma_gamma_max is not None:
-        ok &= sigma_gamma(small[names["sigma_e"]], kind) < cuts.sigma_gamma_max
+        trace = 0.5 * (small[response[0]] + small[response[3]]) if response else None
+        ok &= sigma_gamma(small[names["sigma_e"]], kind, trace) < cuts.sigma_gamma_max
     if cuts.e_tot_max is not None:
         ok &= np.hypot(e1, e2) < cuts.e_tot_max
     if cuts.measurement_flags:
@@ -379,6 +408,87 @@ def ensemble_shear(e1, e2, weights, mask, s_sh):
     return num.sum(0) / (2.0 * e1.shape[2] * s_sh * den.sum(0)[:, None])
 
 
+# ---------------------------------------------------------------------------
+# metacal: the response-calibrated ensemble estimate (Sheldon & Huff 2017)
+# ---------------------------------------------------------------------------
+
+def inverse_2x2(r):
+    """Inverse of 2 x 2 matrices ``r (..., 2, 2)`` in closed form (NaN or inf where singular, no exception)."""
+    r = np.asarray(r, float)
+    a, b, c, d = r[..., 0, 0], r[..., 0, 1], r[..., 1, 0], r[..., 1, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / (a * d - b * c)[..., None, None]
+
+
+def _response_terms(response, weights, mask):
+    """Per-galaxy sums of the pair response: ``sum_n w sum_r R`` (G, S, 2, 2) over the selected pairs."""
+    w = np.where(mask, weights, 0.0)
+    rsum = np.sum(np.where(mask[:, :, None, :, None, None], np.nan_to_num(response), 0.0), axis=2)
+    return np.einsum("gsn,gsnij->gsij", w, rsum)
+
+
+def metacal_ensemble_shear(e1, e2, response, weights, mask):
+    """Response-calibrated ensemble shear per shear set, ``g_hat = <R>^-1 <e>`` (Sheldon & Huff 2017).
+
+    ``<e>_s = sum_i w_i sum_r e_i,r / (n_r sum_i w_i)`` and ``<R>_s`` the same
+    weighted mean of the 2 x 2 responses over both members of each rotation pair,
+    over the pairs selected in shear set ``s``: the pair cancels the intrinsic
+    shape in ``<e>`` (a 90-degree rotation turns ``e`` into ``-e`` and leaves ``R``
+    unchanged), and ``<R>`` is the response of that mean.
+
+    Parameters
+    ----------
+    e1, e2 : ndarray (G, S, R, N)
+        Metacal estimates (the noshear image's distortion).
+    response : ndarray (G, S, R, N, 2, 2)
+        Each image's ``R_ij = d e_i / d g_j``.
+    weights : ndarray (G, S, N)
+    mask : ndarray of bool (G, S, N)
+
+    Returns
+    -------
+    g_hat : ndarray (S, 2)
+    r_mean : ndarray (S, 2, 2)
+        ``<R>_s``.
+    """
+    num, den = _pair_terms(e1, e2, weights, mask)
+    num_r = _response_terms(response, weights, mask)
+    return _metacal_shear(num.sum(0), num_r.sum(0), den.sum(0), e1.shape[2])
+
+
+def _metacal_shear(num, num_r, den, n_rotations, r_mean=None):
+    """``g_hat = <R>^-1 <e>`` (..., S, 2) and ``<R>`` (..., S, 2, 2) from the summed pair terms
+    ``num (..., S, 2)``, ``num_r (..., S, 2, 2)``, ``den (..., S)``; ``r_mean`` replaces ``<R>``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if r_mean is None:
+            r_mean = num_r / (n_rotations * den[..., None, None])
+        e_mean = num / (n_rotations * den[..., None])
+    return np.einsum("...ij,...j->...i", inverse_2x2(r_mean), e_mean), r_mean
+
+
+def unsheared_metacal(e1, e2, response, g):
+    """The metacal estimates with the applied shear taken out to first order, ``e - R g``.
+
+    ``R`` is each image's own response (measured on the sheared image), so what
+    remains of the shear is ``O(|g|^2)`` per image: e.g. ``-2 g^3`` for a round
+    galaxy, whose ``e = 2 g / (1 + g^2)``.  The noise this adds (that of ``R``
+    times ``|g|``) is not subtracted by ``E:erms-noisy``; e_rms enters the metacal
+    weights only.
+
+    Parameters
+    ----------
+    e1, e2 : ndarray (G, S, R, N)
+    response : ndarray (G, S, R, N, 2, 2)
+    g : ndarray (S, 2)
+
+    Returns
+    -------
+    (e1, e2) ndarrays (G, S, R, N)
+    """
+    rg = np.einsum("gsrnij,sj->gsrni", np.asarray(response, float), np.asarray(g, float))
+    return np.asarray(e1, float) - rg[..., 0], np.asarray(e2, float) - rg[..., 1]
+
+
 def linear_fit(gamma, gamma_hat, *, quadratic=False):
     """Least-squares fit of ``gamma_hat - gamma = m gamma + c [+ q gamma^2]``, vectorised.
 
@@ -443,6 +553,15 @@ def _calibration_arrays(ds, noisy: bool, cuts: Cuts, kind: str | None = None):
     w_cosmos = np.asarray(small["weight"].values, float)
     g = np.stack([np.asarray(ds["g1"].values, float), np.asarray(ds["g2"].values, float)], -1)
     return e1, e2, sig, w_cosmos, m, g
+
+
+def _response_arrays(ds, noisy: bool) -> np.ndarray:
+    """The metacal responses ``R_ij`` of every image as numpy (G, S, R, N, 2, 2)."""
+    sfx = "_noisy" if noisy else ""
+    names = [v + sfx for v in RESPONSE_VARS]
+    small = _loaded(ds, names)
+    r = np.stack([_as_gsrn(small[n], noisy).astype(float) for n in names], -1)
+    return r.reshape(r.shape[:-1] + (2, 2))
 
 
 def unsheared_estimates(e1, e2, g, kind: str = "distortion"):
@@ -514,6 +633,7 @@ class _FitInputs:
     g: np.ndarray           # (S, 2)
     kind: str
     w_cosmos: np.ndarray    # (G,)
+    response: np.ndarray | None = None   # (G, S, R, N, 2, 2) metacal's R per image (None: other kinds)
 
 
 def _fit_inputs(ds, *, noisy: bool, cuts: Cuts, kind: str, weighted: bool = True, weights: str = "paper",
@@ -529,10 +649,12 @@ def _fit_inputs(ds, *, noisy: bool, cuts: Cuts, kind: str, weighted: bool = True
     e1, e2, sig, w_cosmos, mask, g = arrays if arrays is not None else _calibration_arrays(ds, noisy, cuts, kind)
     if mask_extra is not None:
         mask = mask & mask_extra
-    r1, r2 = unsheared_estimates(e1, e2, g, kind) if erms_shear == "removed" else (e1, e2)
+    response = _response_arrays(ds, noisy) if kind == "metacal" else None
+    r1, r2 = _unsheared(e1, e2, g, kind, response) if erms_shear == "removed" else (e1, e2)
     sig_sub = None
     if noisy:  # E:erms-noisy: 2 sigma^2 of the estimates e_rms is measured on
-        sig_sub = sig * unsheared_noise_factor(e1, e2, g, kind) if erms_shear == "removed" else sig
+        sig_sub = sig * unsheared_noise_factor(e1, e2, g, kind) \
+            if erms_shear == "removed" and kind != "metacal" else sig
         sig_sub = np.where(np.isfinite(sig_sub), sig_sub, sig)
     if not weighted:
         w_cosmos = np.ones_like(w_cosmos)
@@ -550,7 +672,15 @@ def _fit_inputs(ds, *, noisy: bool, cuts: Cuts, kind: str, weighted: bool = True
         w = n.weights.mean(axis=2, keepdims=True)
         w_e_rms = n.e_rms
         e_rms = _rms(r1, r2, w, mask, None, kind)
-    return _FitInputs(e1, e2, r1, r2, sig_sub, w, e_rms, w_e_rms, mask, g, kind, w_cosmos)
+    return _FitInputs(e1, e2, r1, r2, sig_sub, w, e_rms, w_e_rms, mask, g, kind, w_cosmos, response)
+
+
+def _unsheared(e1, e2, g, kind, response=None):
+    """The estimates with the applied shear taken out: :func:`unsheared_metacal` (with ``response``)
+    for metacal, else :func:`unsheared_estimates`."""
+    if kind == "metacal":
+        return unsheared_metacal(e1, e2, response, g)
+    return unsheared_estimates(e1, e2, g, kind)
 
 
 def _rms(e1, e2, weights, mask, sig_sub, kind):
@@ -591,14 +721,17 @@ def _psf_distortions(ds, mask):
     return (psf_e, varies) if varies.any() else None
 
 
-def _leakage_terms(num_g, den_g, x):
+def _leakage_terms(num_g, den_g, x, full: bool = False):
     """Per-galaxy sums of the leakage fit: X (G, S, 2), XX (G, S, 2), XY (G, S, 2).
 
     ``x`` (G, 2) is the (shifted) PSF distortion, ``num_g, den_g`` as from
     :func:`_pair_terms`; the shear-set sums of these and of ``den_g, num_g``
-    are all the within-shear-set regression needs.
+    are all the within-shear-set regression needs.  ``full``: XY (G, S, 2, 2)
+    with ``XY[..., a, b] = x_a num_b`` (metacal, whose shear estimate ``<R>^-1 num``
+    mixes the components of ``num``).
     """
-    return den_g[..., None] * x[:, None, :], den_g[..., None] * x[:, None, :] ** 2, num_g * x[:, None, :]
+    xy = x[:, None, :, None] * num_g[:, :, None, :] if full else num_g * x[:, None, :]
+    return den_g[..., None] * x[:, None, :], den_g[..., None] * x[:, None, :] ** 2, xy
 
 
 def _leakage_fit(A, Y, X, XX, XY, scale):
@@ -658,7 +791,7 @@ def _pair_factor(kind: str, e_rms):
     if kind == "shear":
         return np.full(np.shape(e_rms), 0.5)
     if kind != "distortion":
-        raise InputError(f"estimate kind must be 'shear' or 'distortion', got {kind!r}")
+        raise InputError(f"no pair factor for estimate kind {kind!r} (metacal has its response R)")
     return responsivity(e_rms)
 
 
@@ -672,7 +805,9 @@ class _Sums:
 
     ``num_g (G, S, 2)``, ``den_g (G, S)``: the pair estimator (:func:`_pair_terms`);
     ``num_e, den_e (G,)``: e_rms^2 (:func:`_erms_terms`); ``leak``: the leakage
-    fit's (X, XX, XY), each (G, S, 2), or None.
+    fit's (X, XX, XY), each (G, S, 2) (metacal: XY (G, S, 2, 2), every component
+    of the estimate against every component of the PSF distortion), or None;
+    ``num_r (G, S, 2, 2)``: metacal's pair response sums (:func:`_response_terms`), or None.
     """
 
     num_g: np.ndarray
@@ -680,23 +815,28 @@ class _Sums:
     num_e: np.ndarray
     den_e: np.ndarray
     leak: tuple | None = None
+    num_r: np.ndarray | None = None
 
     def take(self, idx) -> "_Sums":
         return _Sums(self.num_g[idx], self.den_g[idx], self.num_e[idx], self.den_e[idx],
-                     None if self.leak is None else tuple(t[idx] for t in self.leak))
+                     None if self.leak is None else tuple(t[idx] for t in self.leak),
+                     None if self.num_r is None else self.num_r[idx])
 
 
-def _sums(inp: _FitInputs, mask=None, e=None, r=None, x=None) -> _Sums:
+def _sums(inp: _FitInputs, mask=None, e=None, r=None, x=None, response=None) -> _Sums:
     """The per-galaxy sums of ``inp`` (optionally with another mask, estimates ``e = (e1, e2)``,
-    e_rms estimates ``r``), with the leakage terms of the shifted PSF distortions ``x`` (G, 2)."""
+    e_rms estimates ``r``, metacal responses ``response``), with the leakage terms of the shifted
+    PSF distortions ``x`` (G, 2)."""
     mask = inp.mask if mask is None else mask
     e1, e2 = (inp.e1, inp.e2) if e is None else e
     r1, r2 = (inp.r1, inp.r2) if r is None else r
+    response = inp.response if response is None else response
     sig_sub = inp.sig_sub if e is None else None
     num_g, den_g = _pair_terms(e1, e2, inp.weights, mask)
     num_e, den_e = _erms_terms(r1, r2, inp.weights, mask, sig_sub)
-    leak = None if x is None else _leakage_terms(num_g, den_g, x)
-    return _Sums(num_g, den_g, num_e, den_e, leak)
+    leak = None if x is None else _leakage_terms(num_g, den_g, x, full=inp.kind == "metacal")
+    num_r = _response_terms(response, inp.weights, mask) if inp.kind == "metacal" else None
+    return _Sums(num_g, den_g, num_e, den_e, leak, num_r)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -722,32 +862,49 @@ def _evaluate(sums: _Sums, counts, model: _Model, s=None) -> dict:
         resamples; zeros outside a bin: that bin).
     model : _Model
     s : ndarray (B,), optional
-        Pair factor (responsivity) to use instead of the one from the sums' e_rms.
+        Pair factor (responsivity) to use instead of the one from the sums' e_rms;
+        metacal: the response ``<R>`` (B, S, 2, 2) to use instead of the sums' own.
 
     Returns
     -------
     dict of arrays over B
-        ``e_rms2 (B,)``, ``s (B,)``, ``gamma_hat (B, S, 2)``, ``coef (B, 2, P)``
+        ``e_rms2 (B,)``, ``s (B,)`` (metacal: ``<R>`` (B, S, 2, 2)), ``responsivity
+        (B,)`` (``S_sh``; 1 for shears; metacal: ``(R11 + R22) / 2`` of ``<R>``
+        averaged over the shear sets), ``gamma_hat (B, S, 2)``, ``coef (B, 2, P)``
         (m, c[, q] per component), ``alpha (B, 2)`` (NaN where not fitted),
         ``valid (B,)``: the resample constrains the fit (every shear set has
-        weight, a non-negative e_rms^2 for distortions, finite coefficients).
+        weight, a non-negative e_rms^2 for distortions, a response of positive
+        determinant for metacal, finite coefficients).
     """
     counts = np.asarray(counts, float)
+    metacal = model.kind == "metacal"
     with np.errstate(all="ignore"):
         e2ms = 0.5 * (counts @ sums.num_e) / (counts @ sums.den_e)
-        if s is None:
-            s = _pair_factor(model.kind, np.sqrt(np.clip(e2ms, 0.0, None)))
-        s = np.asarray(s, float)
         num = np.einsum("bg,gsc->bsc", counts, sums.num_g)
         den = counts @ sums.den_g
         scale = 2.0 * model.n_rotations
-        gh = num / (scale * s[:, None, None] * den[:, :, None])
+        if metacal:   # g_hat = <R>^-1 <e> per shear set
+            num_r = np.einsum("bg,gsij->bsij", counts, sums.num_r)
+            gh, s = _metacal_shear(num, num_r, den, model.n_rotations, None if s is None else np.asarray(s, float))
+            resp = 0.5 * (s[..., 0, 0] + s[..., 1, 1]).mean(axis=1)
+            r_inv = inverse_2x2(s)
+        else:
+            if s is None:
+                s = _pair_factor(model.kind, np.sqrt(np.clip(e2ms, 0.0, None)))
+            s = np.asarray(s, float)
+            gh = num / (scale * s[:, None, None] * den[:, :, None])
+            resp = s if model.kind == "distortion" else np.ones_like(s)
         alpha = np.full((len(counts), 2), np.nan)
         inter = gh
         spread_ok = True
         if model.varies is not None:
-            lt = [np.einsum("bg,gsc->bsc", counts, t) for t in sums.leak]
-            a_b, xbar = _leakage_fit(den, num, *lt, scale * s)
+            lt = [np.einsum("bg,gs...->bs...", counts, t) for t in sums.leak]
+            if metacal:   # the regression of the calibrated estimates <R>^-1 num (pair factor 1/2)
+                y = np.einsum("bsij,bsj->bsi", r_inv, num)
+                lt[2] = np.einsum("bsij,bsij->bsi", r_inv, lt[2])
+                a_b, xbar = _leakage_fit(den, y, *lt, np.full(len(counts), 0.5 * scale))
+            else:
+                a_b, xbar = _leakage_fit(den, num, *lt, scale * s)
             a_b = np.where(model.varies, a_b, 0.0)
             # a resample whose PSF distortions do not vary within the shear sets (one galaxy drawn
             # again and again) leaves alpha to rounding errors: it does not constrain the fit
@@ -756,12 +913,19 @@ def _evaluate(sums: _Sums, counts, model: _Model, s=None) -> dict:
             inter = gh - a_b[:, None, :] * (xbar + model.x0)
             alpha = np.where(model.varies, a_b, np.nan)
         coef = np.stack([linear_fit(model.g[:, a], inter[..., a], quadratic=model.quadratic) for a in (0, 1)], 1)
-    valid = np.isfinite(coef).all(axis=(1, 2)) & (den > 0).all(axis=1) & np.isfinite(s)
+    valid = np.isfinite(coef).all(axis=(1, 2)) & (den > 0).all(axis=1)
+    if metacal:
+        with np.errstate(invalid="ignore"):
+            valid &= np.isfinite(s).all(axis=(1, 2, 3)) & \
+                (s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0] > 0).all(axis=1)
+    else:
+        valid &= np.isfinite(s)
     if model.kind == "distortion":
         valid &= e2ms >= 0
     if model.varies is not None:
         valid &= np.isfinite(alpha[:, model.varies]).all(axis=1) & spread_ok
-    return {"e_rms2": e2ms, "s": s, "gamma_hat": gh, "coef": coef, "alpha": alpha, "valid": valid}
+    return {"e_rms2": e2ms, "s": s, "responsivity": resp, "gamma_hat": gh, "coef": coef, "alpha": alpha,
+            "valid": valid}
 
 
 def _bootstrap(evaluate, n_gal: int, n_bootstrap: int, seed: int) -> dict:
@@ -805,14 +969,16 @@ def _noiseless_counterpart(ds, inp: _FitInputs, erms_shear: str):
     e : (e1, e2) (G, S, R, N), the noiseless estimates repeated over realisations
     r : (e1, e2) for e_rms (applied shear removed or kept as ``erms_shear``)
     mask : (G, S, N) bool: the noisy selection where the noiseless pair is measured without a flag
+    response : (G, S, R, N, 2, 2) the noiseless metacal responses (None for other kinds)
     """
     clean = Cuts(r2_min=None, sigma_gamma_max=None, e_tot_max=None, edge_ratio_max=None,
                  measurement_flags=True, galaxy_flags=False, all_shears=False)
     e1, e2, _, _, ok, g = _calibration_arrays(ds, False, clean, inp.kind)
     N = inp.e1.shape[3]
     e1, e2 = np.repeat(e1, N, axis=3), np.repeat(e2, N, axis=3)
-    r = unsheared_estimates(e1, e2, g, inp.kind) if erms_shear == "removed" else (e1, e2)
-    return (e1, e2), r, inp.mask & ok
+    response = np.repeat(_response_arrays(ds, False), N, axis=3) if inp.kind == "metacal" else None
+    r = _unsheared(e1, e2, g, inp.kind, response) if erms_shear == "removed" else (e1, e2)
+    return (e1, e2), r, inp.mask & ok, response
 
 
 def sigma_e_scatter_ratio(e1, e2, sigma_e, mask):
@@ -1086,12 +1252,12 @@ def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, 
     reasons = {"noise_bias_reason": "", "scatter_reason": ""}
     if noisy:
         try:
-            e0, r0, mask_b = _noiseless_counterpart(ds, inp, erms_shear)
+            e0, r0, mask_b, resp0 = _noiseless_counterpart(ds, inp, erms_shear)
         except DataError as exc:
             reasons["noise_bias_reason"] = f"no noiseless counterpart: {exc}"
         else:
             parts["noisy_b"] = _sums(inp, mask=mask_b, x=x).take(idx)
-            parts["clean_b"] = _sums(inp, mask=mask_b, e=e0, r=r0, x=x).take(idx)
+            parts["clean_b"] = _sums(inp, mask=mask_b, e=e0, r=r0, x=x, response=resp0).take(idx)
             n_budget = int(mask_b.any(axis=(1, 2)).sum())
         if inp.e1.shape[3] >= 2:
             ratio, n_ratio = sigma_e_scatter_ratio(inp.e1, inp.e2, arrays[2], inp.mask)
@@ -1126,12 +1292,13 @@ def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, 
             dm = n_["coef"][:, :, 0] - c_["coef"][:, :, 0]
             resp = n_["coef"][:, :, 0] - n_s0["coef"][:, :, 0]
             out["budget"] = (np.stack([dm, resp, dm - resp, c_["coef"][:, :, 0]], 1), ok)
-            out["budget_erms"] = (np.stack([np.sqrt(c_["e_rms2"]), c_["s"]], 1), ok)
+            out["budget_erms"] = (np.stack([np.sqrt(c_["e_rms2"]), c_["responsivity"]], 1), ok)
         if "every" in parts:
             ev = _evaluate(parts["every"], counts, model)
             out["selection"] = (res["coef"][:, :, 0] - ev["coef"][:, :, 0], res["valid"] & ev["valid"])
         for b, inb in enumerate(in_bins or ()):
-            rb = _evaluate(main, counts * inb, plain, s=res["s"])
+            # metacal: each bin is calibrated by its own response, as a survey calibrates its bins
+            rb = _evaluate(main, counts * inb, plain, s=None if kind == "metacal" else res["s"])
             out[f"bin{b}"] = (rb["coef"], rb["valid"] & res["valid"])
         return out
 
@@ -1141,7 +1308,7 @@ def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, 
     n_used = int(coef_valid.sum())
     coef, err = pt["coef"][0], _spread(*boot["coef"])                        # (2, P)
     gamma_hat = point["gamma_hat"][0]
-    s_sh = float(point["s"][0])
+    s_sh = float(point["responsivity"][0])
     e_rms = float(np.sqrt(point["e_rms2"][0]))
     alpha = pt["alpha"][0]
     alpha_err = np.where(np.isfinite(alpha), _spread(*boot["alpha"]), np.nan)
@@ -1153,7 +1320,7 @@ def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, 
             "gamma": (("shear", "component"), inp.g),
             "n_galaxies": ((), n_gal),
             "e_rms": ((), e_rms),
-            "responsivity": ((), s_sh if kind == "distortion" else 1.0),
+            "responsivity": ((), s_sh),
             "weights_e_rms": ((), float(inp.weights_e_rms)),
             "n_bootstrap_used": ((), n_used),
             "n_bootstrap_dropped": ((), int(n_bootstrap - n_used)),
@@ -1164,8 +1331,17 @@ def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, 
                "estimate_kind": kind, "weights": weights if weighted else "unweighted",
                "erms_shear": erms_shear, "selection": "every-shear" if cuts.all_shears else "per-shear",
                "alpha_reason": alpha_reason if not np.isfinite(alpha).all() else "",
-               "estimator": "E:shearest pairs; fit gamma_hat - gamma = m gamma + c (E:calibbias)", **reasons},
+               "estimator": ("metacal g_hat = <R>^-1 <e> per shear set over the pairs" if kind == "metacal"
+                             else "E:shearest pairs") + "; fit gamma_hat - gamma = m gamma + c (E:calibbias)",
+               **reasons},
     )
+    if kind == "metacal":   # the response used: per shear set, and its mean over the shear sets
+        r_used = point["s"][0]
+        out["response"] = (("shear", "component", "shear_component"), r_used)
+        out = out.assign_coords(shear_component=[1, 2])
+        for i in (0, 1):
+            for j in (0, 1):
+                out[f"R{i + 1}{j + 1}"] = ((), float(r_used[:, i, j].mean()))
     for p, name in enumerate(("m", "c", "q")[: coef.shape[1]]):
         for a in (0, 1):
             out[f"{name}{a + 1}"] = ((), float(coef[a, p]))
@@ -1185,7 +1361,7 @@ def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, 
                 out[name.format(a + 1)] = ((), float(vals[i, a]))
                 out[name.format(a + 1) + "_err"] = ((), float(errs[i, a]))
         out["e_rms_noiseless"] = ((), float(pt["budget_erms"][0][0]))
-        out["responsivity_noiseless"] = ((), float(pt["budget_erms"][0][1]) if kind == "distortion" else 1.0)
+        out["responsivity_noiseless"] = ((), float(pt["budget_erms"][0][1]))
         out["n_galaxies_noise_bias"] = ((), n_budget)
     if noisy:
         out["sigma_e_scatter_ratio"] = ((), ratio)
@@ -1241,7 +1417,7 @@ def result_json(d: dict) -> str:
 
 
 #: scalar keys of :func:`shear_bias_dict` beyond RESULT_KEYS and LEAKAGE_KEYS, in order, where present
-EXTRA_KEYS = ("q1", "q2", "q1_err", "q2_err", "e_rms", "responsivity", "weights_e_rms",
+EXTRA_KEYS = ("q1", "q2", "q1_err", "q2_err", "e_rms", "responsivity", "R11", "R12", "R21", "R22", "weights_e_rms",
               "n_bootstrap_used", "n_bootstrap_dropped",
               "dm1_noise", "dm2_noise", "dm1_noise_err", "dm2_noise_err",
               "m1_responsivity", "m2_responsivity", "m1_responsivity_err", "m2_responsivity_err",
@@ -1604,7 +1780,8 @@ def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
 
     For every selected galaxy (pairs, and realisations for a noisy fit) the
     weighted mean over shear sets of ``e_hat - (1 + m) g [- q g^2]``, with ``m``
-    (``q``) and the responsivity of ``result``; binned in ``psf_e1`` (component
+    (``q``) and the responsivity of ``result`` (metacal: ``e_hat = <R>_s^-1`` times
+    the pair mean, with the fit's response of each shear set); binned in ``psf_e1`` (component
     1) and ``psf_e2`` (component 2) with the galaxies' summed pair weights.
     With leakage the bins follow ``c + alpha e_PSF`` of the fit.
 
@@ -1653,12 +1830,14 @@ def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
     W = den_g.sum(1)
     out = {}
     table = {"weight": W[used]}
+    if kind == "metacal":   # per galaxy and shear set: <R>_s^-1 times the pair sum, pair factor 1/2
+        num_g = np.einsum("sij,gsj->gsi", inverse_2x2(np.asarray(result["response"].values, float)), num_g)
     for a in (0, 1):
         model = (1.0 + float(result[f"m{a + 1}"])) * g[:, a]
         if f"q{a + 1}" in result:
             model = model + float(result[f"q{a + 1}"]) * g[:, a] ** 2
         with np.errstate(all="ignore"):
-            s = 0.5 if kind == "shear" else float(result["responsivity"])
+            s = 0.5 if kind in ("shear", "metacal") else float(result["responsivity"])
             bias = (num_g[:, :, a].sum(1) / (2.0 * e1.shape[2] * s)
                     - den_g @ model) / W
         name = PSF_E_VARS[a]
@@ -1708,19 +1887,21 @@ def erms_vs_magnitude(ds, *, cuts: Cuts | None = None, edges=None, erms_shear: s
     res = {k: np.full(nb, np.nan) for k in ("e_rms_noiseless", "e_rms_noisy_raw", "e_rms_noisy")}
     count = np.zeros(nb, int)
 
-    def shapes(e1, e2, g):
-        return unsheared_estimates(e1, e2, g, kind) if erms_shear == "removed" else (e1, e2)
+    def shapes(e1, e2, g, noisy):
+        if erms_shear != "removed":
+            return e1, e2
+        return _unsheared(e1, e2, g, kind, _response_arrays(ds, noisy) if kind == "metacal" else None)
 
     e1, e2, sig, w_cosmos, mask, g = _calibration_arrays(ds, False, Cuts.noiseless(
         **{k: v for k, v in cuts.to_dict().items() if k != "sigma_gamma_max"}), kind)
-    e1, e2 = shapes(e1, e2, g)
+    e1, e2 = shapes(e1, e2, g, False)
     zero = np.zeros_like(sig)
     with np.errstate(all="ignore"):
         if has_noisy:
             n1, n2, nsig, _, nmask, _ = _calibration_arrays(ds, True, cuts, kind)
-            if erms_shear == "removed":  # the noise of the unsheared estimates
+            if erms_shear == "removed" and kind != "metacal":  # the noise of the unsheared estimates
                 nsig = np.nan_to_num(nsig * unsheared_noise_factor(n1, n2, g, kind))
-            n1, n2 = shapes(n1, n2, g)
+            n1, n2 = shapes(n1, n2, g, True)
             # the same galaxies for all three curves: those passing on the noisy images
             mask = mask & nmask.any(axis=2, keepdims=True)
             nw, _ = _weights_and_erms(n1, n2, nsig, w_cosmos, nmask, nsig, kind=kind)
@@ -1898,7 +2079,8 @@ _CUT_WORDS = (("galaxy_flags", "without a galaxy flag"), ("measurement_flags", "
               ("sigma_gamma_max", "sigma_gamma < {:g}"), ("e_tot_max", "|e| < {:g}"),
               ("mag_min", "mag >= {:g}"), ("mag_max", "mag < {:g}"))
 #: the sigma_gamma cut in words, per estimate kind (section 9.3: sigma_gamma = sigma_e / 2 for distortions)
-_SIGMA_GAMMA_WORDS = {"distortion": "sigma_gamma = sigma_e/2 < {:g}", "shear": "sigma_g = sigma_e < {:g}"}
+_SIGMA_GAMMA_WORDS = {"distortion": "sigma_gamma = sigma_e/2 < {:g}", "shear": "sigma_g = sigma_e < {:g}",
+                      "metacal": "sigma_gamma = sigma_e/R < {:g} (R = (R11 + R22)/2 of the image)"}
 
 
 def _cut_words(cuts: Cuts, kind: str = "distortion") -> list[tuple[str, dict]]:
@@ -1945,9 +2127,10 @@ def cut_counts(ds, cuts: Cuts | None = None, *, noisy: bool = False, kind: str |
     none = Cuts(r2_min=None, sigma_gamma_max=None, e_tot_max=None, edge_ratio_max=None,
                 measurement_flags=False, galaxy_flags=False, all_shears=cuts.all_shears)
     dims = ("shear", "realization") if noisy else ("shear",)
-    _check_dataset(ds, noisy)
-    ds = _loaded(ds, [*_names(noisy).values(), "weight", "g1", "g2", "mag", "galaxy_flag", "edge_ratio",
-                      "completed"])  # read once, not once per cut
+    _check_dataset(ds, noisy, kind)
+    response = [v + ("_noisy" if noisy else "") for v in RESPONSE_VARS] if kind == "metacal" else []
+    ds = _loaded(ds, [*_names(noisy).values(), *response, "weight", "g1", "g2", "mag", "galaxy_flag",
+                      "edge_ratio", "completed"])  # read once, not once per cut
 
     def count(c):
         return int(selection_mask(ds, c, noisy=noisy, kind=kind).any(dims).sum())

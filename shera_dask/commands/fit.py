@@ -10,7 +10,9 @@ of the run's Zarr store.
 ``measurements/NAME`` (a run's ``measurement.estimators`` or ``shera-dask
 measure``; default: the run's first estimator, i.e. the top-level variables):
 shear estimates are averaged directly, distortions go through the
-responsivity, and the table says which.  Its result is stored as
+responsivity, metacal estimates through their own response (``g_hat =
+<R>^-1 <e>`` per shear set, R the weighted mean 2 x 2 response of the pairs),
+and the table says which.  Its result is stored as
 ``calibration/NAME/noiseless`` (or ``noisy``).
 """
 
@@ -87,10 +89,12 @@ def open_measurements(path, *, partial: bool = False, estimator: str | None = No
     from ..store import open_results
 
     ds = open_results(path)
+    first = default_estimator(path) if estimator is None else None
     if estimator is not None:
         ds = estimator_view(ds, path, estimator)
+    elif first["kind"] == "metacal":   # the top level lacks metacal's response: read its group
+        ds = estimator_view(ds, path, first["name"])
     else:
-        first = default_estimator(path)
         ds.attrs["estimator"], ds.attrs["estimate_kind"] = first["name"], first["kind"]
     ds = with_sigma_e_of_the_estimate(ds, path, estimator)
     if "completed" not in ds:  # a store written without completion records counts as finished
@@ -161,15 +165,17 @@ def default_estimator(path) -> dict:
     return {"name": "regauss", "kind": "distortion"}
 
 
-#: top-level calibration variables <- the group's
+#: top-level calibration variables <- the group's (metacal's response R11..R22 as they are)
 _ESTIMATE_VARS = {"e1_corr": "e1", "e2_corr": "e2", "R2": "R2", "sigma_e": "sigma_e", "flag": "flag"}
+_RESPONSE_VARS = ("R11", "R12", "R21", "R22")
 
 
 def estimator_view(ds, path, name: str):
     """The store Dataset ``ds`` with estimator ``name``'s estimate in the calibration variables.
 
     ``e1_corr, e2_corr, R2, sigma_e, flag`` (and ``*_noisy``) become the group's
-    ``e1, e2, R2, sigma_e, flag``; ``completed`` also requires the group's.  A
+    ``e1, e2, R2, sigma_e, flag`` (a metacal group adds ``R11, R12, R21, R22``);
+    ``completed`` also requires the group's.  A
     group without a usable ``R2`` or ``sigma_e`` (all NaN: a plugin that does not
     return them) gets the attribute ``missing`` listing them, so that the
     caller can switch the cuts on them off.
@@ -189,6 +195,11 @@ def estimator_view(ds, path, name: str):
                 ds[dst + suffix] = grp[src + suffix].assign_coords(galaxy=ds["galaxy"])
             elif suffix == "":
                 raise DataError(f"group measurements/{name} lacks {src!r}")
+    if grp.attrs.get("kind") == "metacal":
+        for var in _RESPONSE_VARS:
+            for suffix in ("", "_noisy"):
+                if var + suffix in grp.variables:
+                    ds[var + suffix] = grp[var + suffix].assign_coords(galaxy=ds["galaxy"])
     for src in ("R2", "sigma_e"):
         if not np.isfinite(np.asarray(grp[src].values, float)).any():
             missing.append(src)
@@ -225,8 +236,16 @@ def format_table(d: dict) -> str:
     kind = d.get("estimate_kind", "distortion")
     rms = "g_rms" if kind == "shear" else "e_rms"
     shear_word = "applied shear removed" if d.get("erms_shear") == "removed" else "applied shear kept"
+    if kind == "metacal":
+        shear_word += (" (e - R g), in the weights only" if d.get("erms_shear") == "removed"
+                       else ", in the weights only")
     if kind == "shear":
         how = "shear estimates, averaged directly: g_hat = sum w (g_orig + g_rot) / (2 sum w) (no responsivity)"
+    elif kind == "metacal":
+        r = "; ".join(", ".join(_value(d.get(f"R{i}{j}"), ".4f") for j in (1, 2)) for i in (1, 2))
+        how = ("metacal, through its own response: g_hat = <R>^-1 <e> per shear set, <R> the weighted mean "
+               f"2x2 response over both members of each pair (mean over the shear sets [{r}], "
+               f"(R11 + R22)/2 = {_value(d['responsivity'], '.4f')})")
     else:
         how = (f"distortions, through the responsivity S_sh = 1 - e_rms^2 = {_value(d['responsivity'], '.4f')}: "
                "gamma_hat = sum w (e_orig + e_rot) / (4 S_sh sum w) (E:shearest)")
@@ -263,6 +282,15 @@ def format_table(d: dict) -> str:
                          + ", ".join(f"m{a} {_value(d[f'm{a}_responsivity'])} +- "
                                      f"{_value(d[f'm{a}_responsivity_err'])}" for a in (1, 2)))
             lines.append("  the rest (dilution correction, noise rectification): "
+                         + ", ".join(f"m{a} {_value(d[f'm{a}_rest'])} +- {_value(d[f'm{a}_rest_err'])}"
+                                     for a in (1, 2)))
+        elif kind == "metacal":
+            lines.append(f"  from the response (noisy <R> against the noiseless <R> of those galaxies: "
+                         f"(R11 + R22)/2 = {_value(d['responsivity'], '.4f')} vs "
+                         f"{_value(d['responsivity_noiseless'], '.4f')}): "
+                         + ", ".join(f"m{a} {_value(d[f'm{a}_responsivity'])} +- "
+                                     f"{_value(d[f'm{a}_responsivity_err'])}" for a in (1, 2)))
+            lines.append("  the rest (the noise bias of <e> itself, which the noisy <R> calibrates): "
                          + ", ".join(f"m{a} {_value(d[f'm{a}_rest'])} +- {_value(d[f'm{a}_rest_err'])}"
                                      for a in (1, 2)))
         else:

@@ -674,6 +674,11 @@ class RunSummary:
         The noisy fit (default noisy cuts) with its bias budget, for runs with noise.
     calibration_noisy_error : str or None
         Why the noisy fit could not be computed.
+    calibration_metacal : object or None
+        The noiseless fit of the run's metacal estimator (``g_hat = <R>^-1 <e>``), when it has
+        one besides its first estimator.
+    calibration_metacal_error : str or None
+        Why that fit could not be computed.
     store_bytes : int
         Size of the store's files on disk.
     timings : dict
@@ -701,6 +706,8 @@ class RunSummary:
     cut_counts: list | None = None
     calibration_noisy: object = None
     calibration_noisy_error: str | None = None
+    calibration_metacal: object = None
+    calibration_metacal_error: str | None = None
 
     def __str__(self) -> str:
         lines = [
@@ -727,6 +734,12 @@ class RunSummary:
             lines.extend("    " + line for line in _calibration_table(self.calibration_noisy).splitlines())
         elif self.calibration_noisy_error:
             lines.append(f"  noisy shear calibration not computed: {self.calibration_noisy_error}")
+        if self.calibration_metacal is not None:
+            lines.append(f"  shear calibration of metacal (noiseless, g_hat = <R>^-1 <e>; "
+                         f"{_fit_words(self.calibration_metacal)}):")
+            lines.extend("    " + line for line in _calibration_table(self.calibration_metacal).splitlines())
+        elif self.calibration_metacal_error:
+            lines.append(f"  metacal shear calibration not computed: {self.calibration_metacal_error}")
         if self.cut_counts and (self.calibration is not None or self.calibration_error):
             from .calibration import cut_counts_in_words, sample_size_note
 
@@ -1087,6 +1100,7 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
     if nr and summary.calibration is not None:
         summary.calibration_noisy, summary.calibration_noisy_error = _calibrate(ds, config, noisy=True)
+    summary.calibration_metacal, summary.calibration_metacal_error = _calibrate_metacal(ds, config)
     if summary.calibration is not None or summary.calibration_error:
         summary.cut_counts = _cut_counts(ds)
     summary.seconds = time.perf_counter() - t0
@@ -1120,8 +1134,9 @@ def _cut_counts(ds, kind: str = "distortion"):
         return None
 
 
-def _calibrate(ds, config: RunConfig, noisy: bool = False):
-    """m/c fit of the noiseless (or noisy) measurements of the run's first estimator, default cuts."""
+def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
+    """m/c fit of the noiseless (or noisy) measurements of the run's first estimator (or ``estimator``),
+    default cuts; a metacal estimator's from its store group, which holds its response."""
     try:
         from . import calibration
     except ImportError:
@@ -1129,10 +1144,24 @@ def _calibrate(ds, config: RunConfig, noisy: bool = False):
     if not hasattr(calibration, "fit_shear_bias") or len(config.rotations) != 2:
         return None, None
     try:
-        kind = config.estimators()[0].kind
+        est = estimator if estimator is not None else config.estimators()[0]
+        kind = est.kind
     except SheraError:
         kind = "distortion"
     try:
+        if kind == "metacal":
+            from .commands.fit import estimator_view
+
+            ds = estimator_view(ds, Path(config.out).expanduser().resolve(), est.name)
         return calibration.fit_shear_bias(ds, noisy=noisy, kind=kind), None
     except SheraError as exc:
         return None, str(exc)
+
+
+def _calibrate_metacal(ds, config: RunConfig):
+    """The noiseless fit of the run's first metacal estimator when it is not the run's first (else none)."""
+    try:
+        others = [e for e in config.estimators()[1:] if e.kind == "metacal"]
+    except SheraError:
+        return None, None
+    return _calibrate(ds, config, estimator=others[0]) if others else (None, None)

@@ -2,8 +2,9 @@
 results revision; strict JSON; paired noise through the workflow.
 
 One small noisy run of the bundled galaxies (2 noise realisations) measured with REGAUSS, then re-measured with
-`shera-dask measure --estimator ksb`.  The paper's estimator (tests/paper_calibration.py, written from section
-9) is applied to what the store holds, read with xarray, and compared with `fit --json`.
+`shera-dask measure --estimator ksb` and `--estimator metacal`.  The paper's estimator
+(tests/paper_calibration.py, written from section 9) and metacal's (tests/metacal_formula.py, Sheldon & Huff
+2017) are applied to what the store holds, read with xarray, and compared with `fit --json`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from shera_dask import workflow
 from shera_dask.cli import main
 from shera_dask.config import RunConfig, default_shears
 
+from metacal_formula import metacal_fit
 from paper_calibration import paper_fit
 
 CONFIG = {
@@ -47,6 +49,7 @@ def run(tmp_path_factory, client):
     path = tmp_path_factory.mktemp("calstore") / "run.zarr"
     summary = workflow.run(RunConfig.from_dict({**CONFIG, "out": str(path)}), client=client, progress=False)
     assert main(["measure", str(path), "--estimator", "ksb", "--workers", "1", "--quiet"]) == 0
+    assert main(["measure", str(path), "--estimator", "metacal", "--workers", "1", "--quiet"]) == 0
     return path, summary
 
 
@@ -121,6 +124,25 @@ def test_fit_json_equals_the_paper_formulas_on_a_store(store, capsys, estimator,
         assert 0.7 < d["sigma_e_scatter_ratio"] < 2.0
         if kind == "shear":
             assert d["m1_responsivity"] == 0.0 and d["m2_responsivity"] == 0.0
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_fit_metacal_json_equals_the_metacal_formula_on_a_store(store, capsys, noisy):
+    """`fit --estimator metacal --json` on the group that `shera-dask measure --estimator metacal` wrote: the
+    formula g_hat = <R>^-1 <e> applied with xarray to the group gives the same galaxies, e_rms, <R> and m, c."""
+    d = _fit(capsys, store, "--estimator", "metacal", *(["--noisy"] if noisy else []))
+    ds = xr.open_zarr(str(store)).load()
+    grp = xr.open_zarr(str(store), group="measurements/metacal").load()
+    for key in ("e1", "e2", "R2", "sigma_e", "flag", "R11", "R12", "R21", "R22"):
+        for sfx in ("", "_noisy"):
+            ds[{"e1": "e1_corr", "e2": "e2_corr"}.get(key, key) + sfx] = grp[key + sfx].assign_coords(galaxy=ds.galaxy)
+    ref = metacal_fit(ds, noisy, r2_min=0.2)
+    assert d["estimate_kind"] == "metacal" and d["n_galaxies"] == ref["n_galaxies"] >= 8
+    assert d["e_rms"] ** 2 == pytest.approx(ref["e_rms2"], rel=1e-9)
+    for key in ("m1", "m2", "c1", "c2", "responsivity", "R11", "R12", "R21", "R22"):
+        assert d[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-12), key
+    if noisy:   # the bias budget comes with the noisy fit (its noiseless side: the same images' noiseless R)
+        assert d["n_galaxies_noise_bias"] == d["n_galaxies"] and d["responsivity_noiseless"] > 0.3
 
 
 def test_fit_table_says_the_cut_and_the_estimator_in_words(store, capsys):

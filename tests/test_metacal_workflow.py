@@ -108,3 +108,24 @@ def test_python_measure_equals_the_noiseless_group(store):
     res = measure_arrays(img, ds.target_psf.values[0], estimator=METACAL)
     np.testing.assert_array_equal(res["e1_corr"], g.e1.values[0])
     np.testing.assert_array_equal(res["R21"], g.R21.values[0])
+
+
+def test_run_summary_includes_the_metacal_fit(store, capsys, monkeypatch):
+    """A run with a metacal estimator besides its first shows metacal's own fit (g_hat = <R>^-1 <e>) in its
+    summary, equal to `fit --estimator metacal`.  None of these 4 small galaxies passes R2 > 1/3 at this
+    seeing: first the summary says so in metacal's own line, then with the default R2 cut dropped (for the
+    summary and `fit` alike) it has the fit."""
+    summary = workflow.run(store, resume=True, progress=False)     # finished: only the summary is made again
+    assert "metacal shear calibration not computed: only 0 galaxies pass" in str(summary)
+    from shera_dask import calibration
+
+    monkeypatch.setattr(calibration.Cuts, "noiseless",
+                        classmethod(lambda cls, **k: cls(sigma_gamma_max=None, r2_min=None, **k)))
+    summary = workflow.run(store, resume=True, progress=False)
+    text = str(summary)
+    assert "shear calibration of metacal (noiseless, g_hat = <R>^-1 <e>;" in text, text
+    capsys.readouterr()
+    assert cli_main(["fit", store.out, "--estimator", "metacal", "--json", "--no-save"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["n_galaxies"] == int(summary.calibration_metacal["n_galaxies"]) == 4
+    assert float(summary.calibration_metacal["m1"]) == d["m1"] and summary.calibration_metacal.attrs["estimate_kind"] == "metacal"

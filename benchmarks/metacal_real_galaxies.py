@@ -1,87 +1,134 @@
-"""Calibrate the metacal estimator with real galaxies: m, c of g_hat = <R>^-1 <e> per shear set.
+"""Calibrate the metacal estimator with real galaxies through `shera-dask fit --estimator metacal`.
 
-Usage (a noiseless run of the bundled galaxies, default 0.7" target, then the estimator):
+Usage:
 
-    printf 'noise: {kind: none}\\n' > noiseless.yaml
-    shera-dask run noiseless.yaml --out nl.zarr
-    shera-dask measure nl.zarr --estimator metacal
-    python benchmarks/metacal_real_galaxies.py nl.zarr [--group metacal] [--r2-min 0.333]
+    python benchmarks/metacal_real_galaxies.py OUT_DIR [--shear-scale 0.2] [--realizations 40] [--paired]
 
-Per shear set s, over the galaxies selected in it (galaxy_flag 0, measurement flag 0,
-R2 > r2_min and edge/peak <= 0.01 on both members of the 0/90 pair; with
-``--every-shear-set`` only galaxies selected in all shear sets), the response-calibrated
-estimate is ``g_hat_s = <R>^-1 <e>`` with ``<e>``, ``<R>`` (2 x 2) the means over both
-members of each pair, weighted by the catalogue weight (noiseless images: sigma_e = 0, so
-the weights of E:weightfunc are w_COSMOS / e_rms^2, proportional to w_COSMOS).  Then
-``g_hat - g = m g + c`` is fitted per component over the shear sets, with errors from 200
-bootstrap resamplings of the galaxies.  Not a test: prints the numbers.
+1. ``shera-dask run`` of the bundled galaxies without noise (the default 0.7"/0.2" Kolmogorov target,
+   41 x 41 stamps, the 14 default shears |g| <= 0.05), then ``shera-dask measure STORE --estimator
+   metacal``; ``fit --estimator metacal --json`` and ``fit --json`` (REGAUSS, the run's first estimator)
+   at R2 > 1/3 (the default) and R2 > 0.
+2. ``--shear-scale S``: the same with the shears times S (what the estimator's own O(g^2) response does).
+3. ``--realizations N``: a run with the default noise (white, variance 0.52: median S/N ~ 50 of the galaxies
+   the metacal R2 > 1/3 cut keeps) and N realisations, metacal measured in the run (fixnoise on, images not
+   kept), ``fit --noisy --estimator metacal --json``: the noisy m beside the noiseless m of the same
+   galaxies (the noise bias ``dm_noise``, paired bootstrap).  ``--paired``: ``noise: {paired: true}``.
+
+Existing stores in OUT_DIR are reused (a run is resumed, a measurement group kept).  Not a test: prints
+the numbers (the docs quote them, with the machine and date).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import json
+import pathlib
+import time
 
 import numpy as np
-import xarray as xr
+
+from shera_dask.cli import main as cli
+from shera_dask.config import default_shears
 
 
-def estimates(e, R, w, sel):
-    """g_hat (S, 2) from e (G, S, 2 rot, 2), R (G, S, 2 rot, 2, 2), weights (G,), selection (G, S)."""
-    ww = np.where(sel, w[:, None], 0.0)                         # (G, S)
-    den = 2.0 * ww.sum(axis=0)
-    e_mean = np.einsum("gs,gsrc->sc", ww, np.nan_to_num(e)) / den[:, None]
-    r_mean = np.einsum("gs,gsrij->sij", ww, np.nan_to_num(R)) / den[:, None, None]
-    return np.linalg.solve(r_mean, e_mean[..., None])[..., 0], r_mean
+def _cli_json(*argv) -> dict:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = cli(list(argv))
+    if code != 0:
+        raise SystemExit(f"shera-dask {' '.join(argv)} exited {code}")
+    return json.loads(buf.getvalue())
 
 
-def fit(g, g_hat):
-    """m, c per component of g_hat - g = m g + c (least squares over the shear sets)."""
-    out = []
-    for a in range(2):
-        A = np.stack([g[:, a], np.ones(len(g))], axis=1)
-        (m, c), *_ = np.linalg.lstsq(A, g_hat[:, a] - g[:, a], rcond=None)
-        out.append((m, c))
-    return np.array(out)   # (2, 2): [component, (m, c)]
+def _run(path: pathlib.Path, config: dict, workers: int) -> None:
+    import yaml
+
+    cfg = path.with_suffix(".yaml")
+    cfg.write_text(yaml.safe_dump({**config, "cluster": {"kind": "local", "workers": workers, "dashboard": False}}))
+    argv = ["run", str(cfg), "--out", str(path)] + (["--resume"] if path.exists() else [])
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = cli(argv)
+    if code != 0:
+        raise SystemExit(f"shera-dask {' '.join(argv)} exited {code}")
+    print(f"  {path.name}: run in {time.perf_counter() - t0:.0f} s")
+
+
+def _measure_metacal(path: pathlib.Path, workers: int) -> None:
+    if (path / "measurements" / "metacal" / "zarr.json").is_file():
+        return
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = cli(["measure", str(path), "--estimator", "metacal", "--workers", str(workers), "--quiet"])
+    if code != 0:
+        raise SystemExit(f"shera-dask measure {path} exited {code}")
+    print(f"  {path.name}: measure --estimator metacal in {time.perf_counter() - t0:.0f} s")
+
+
+def _row(label: str, d: dict) -> str:
+    def pm(k):
+        return f"{d[k]:+.2e} +- {d[k + '_err']:.1e}" if d.get(k) is not None else "null"
+
+    c = max(abs(d["c1"]), abs(d["c2"]))
+    extra = f"  R = [[{d['R11']:.4f}, {d['R12']:+.4f}], [{d['R21']:+.4f}, {d['R22']:.4f}]]" if "R11" in d else \
+        f"  S_sh = {d['responsivity']:.4f}"
+    return f"  {label:34s} {d['n_galaxies']:4d}  m1 {pm('m1')}  m2 {pm('m2')}  max|c| {c:.1e}{extra}"
+
+
+def noiseless(out: pathlib.Path, scale: float, workers: int) -> None:
+    name = "noiseless.zarr" if scale == 1 else f"noiseless_shears_x{scale:g}.zarr"
+    path = out / name
+    config = {"noise": {"kind": "none"}}
+    if scale != 1:
+        config["shears"] = (np.asarray(default_shears()) * scale).tolist()
+    _run(path, config, workers)
+    _measure_metacal(path, workers)
+    print(f"{path}: bundled galaxies, no noise, shears x {scale:g} (fit --json, 500 bootstrap resamples)")
+    for r2 in (None, 0.0):
+        cut = [] if r2 is None else ["--r2-min", str(r2)]
+        label = "R2 > 1/3" if r2 is None else f"R2 > {r2:g}"
+        print(_row(f"metacal, {label}", _cli_json("fit", str(path), "--estimator", "metacal", "--json", "--no-save", *cut)))
+        print(_row(f"REGAUSS, {label}", _cli_json("fit", str(path), "--json", "--no-save", *cut)))
+
+
+def noisy(out: pathlib.Path, realizations: int, paired: bool, workers: int) -> None:
+    path = out / f"noisy_{realizations}{'_paired' if paired else ''}.zarr"
+    noise = {"kind": "white", "variance": 0.52, "realizations": realizations, **({"paired": True} if paired else {})}
+    _run(path, {"noise": noise, "measurement": {"estimators": ["metacal"]}, "store": {"images": "none"}}, workers)
+    print(f"{path}: default noise (variance 0.52), {realizations} realisations{', paired' if paired else ''}, "
+          "fixnoise (fit --noisy --estimator metacal --json)")
+    for r2 in (None, 0.0):
+        cut = [] if r2 is None else ["--r2-min", str(r2)]
+        d = _cli_json("fit", str(path), "--estimator", "metacal", "--noisy", "--json", "--no-save", *cut)
+        label = "R2 > 1/3" if r2 is None else f"R2 > {r2:g}"
+        print(_row(f"metacal noisy, {label}", d))
+        print("  " + " " * 34 + "  noiseless m of the same images: " + ", ".join(
+            f"m{a} {d[f'm{a}_noiseless']:+.2e} +- {d[f'm{a}_noiseless_err']:.1e}" for a in (1, 2)))
+        print("  " + " " * 34 + "  dm_noise: " + ", ".join(
+            f"dm{a} {d[f'dm{a}_noise']:+.2e} +- {d[f'dm{a}_noise_err']:.1e}" for a in (1, 2))
+              + f"; from <R>: {d['m1_responsivity']:+.1e} +- {d['m1_responsivity_err']:.1e}, "
+              f"{d['m2_responsivity']:+.1e} +- {d['m2_responsivity_err']:.1e}; "
+              f"(R11 + R22)/2 noisy {d['responsivity']:.4f}, noiseless {d['responsivity_noiseless']:.4f}; "
+              f"sigma_e scatter ratio {d['sigma_e_scatter_ratio']:.3f}")
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("store")
-    p.add_argument("--group", default="metacal")
-    p.add_argument("--r2-min", type=float, default=1.0 / 3.0)
-    p.add_argument("--every-shear-set", action="store_true")
-    p.add_argument("--bootstrap", type=int, default=200)
+    p.add_argument("out", help="folder for the stores (reused when present)")
+    p.add_argument("--shear-scale", type=float, default=None, help="also a run with the shears times this")
+    p.add_argument("--realizations", type=int, default=0, help="also a noisy run with this many realisations")
+    p.add_argument("--paired", action="store_true", help="the noisy run with noise: {paired: true}")
+    p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
-
-    top = xr.open_zarr(args.store)
-    grp = xr.open_zarr(args.store, group=f"measurements/{args.group}")
-    g = np.stack([top.g1.values, top.g2.values], axis=1)
-    e = np.stack([grp.e1.values, grp.e2.values], axis=-1)                       # (G, S, R, 2)
-    R = np.stack([np.stack([grp.R11.values, grp.R12.values], -1),
-                  np.stack([grp.R21.values, grp.R22.values], -1)], -2)          # (G, S, R, 2, 2)
-    ok = (grp.flag.values == 0) & (grp.R2.values > args.r2_min) & np.isfinite(e).all(-1)
-    ok &= ~(top.edge_ratio.values > 0.01)
-    sel = ok.all(axis=2) & (top.galaxy_flag.values == 0)[:, None]
-    if args.every_shear_set:
-        sel = sel.all(axis=1, keepdims=True) & np.ones_like(sel)
-    w = np.asarray(top.weight.values, float)
-    g_hat, r_mean = estimates(e, R, w, sel)
-    mc = fit(g, g_hat)
-    rng = np.random.default_rng(1)
-    boot = []
-    for _ in range(args.bootstrap):
-        idx = rng.integers(0, len(w), len(w))
-        boot.append(fit(g, estimates(e[idx], R[idx], w[idx], sel[idx])[0]))
-    err = np.std(boot, axis=0)
-    print(f"{args.store} group {args.group}: {int(sel.any(axis=1).sum())} galaxies selected "
-          f"({int(sel.sum())} galaxy x shear-set pairs), R2 > {args.r2_min:.3g}"
-          + (", every-shear-set selection" if args.every_shear_set else ", per-shear-set selection"))
-    print(f"  mean R = [[{r_mean[:, 0, 0].mean():.4f}, {r_mean[:, 0, 1].mean():.2e}], "
-          f"[{r_mean[:, 1, 0].mean():.2e}, {r_mean[:, 1, 1].mean():.4f}]]")
-    for a in range(2):
-        print(f"  m{a + 1} = {mc[a, 0]:+.2e} +- {err[a, 0]:.1e}   c{a + 1} = {mc[a, 1]:+.2e} +- {err[a, 1]:.1e}")
-    resid = g_hat - g - (mc[:, 0] * g + mc[:, 1])
-    print(f"  largest residual of the linear fit: {np.abs(resid).max():.2e}")
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    noiseless(out, 1.0, args.workers)
+    if args.shear_scale:
+        noiseless(out, args.shear_scale, args.workers)
+    if args.realizations:
+        noisy(out, args.realizations, args.paired, args.workers)
 
 
 if __name__ == "__main__":

@@ -129,3 +129,24 @@ def test_run_summary_includes_the_metacal_fit(store, capsys, monkeypatch):
     d = json.loads(capsys.readouterr().out)
     assert d["n_galaxies"] == int(summary.calibration_metacal["n_galaxies"]) == 4
     assert float(summary.calibration_metacal["m1"]) == d["m1"] and summary.calibration_metacal.attrs["estimate_kind"] == "metacal"
+
+
+@pytest.mark.slow
+def test_real_galaxies_calibrate_metacal_to_2e3(tmp_path, capsys):
+    """Acceptance: the bundled galaxies simulated without noise by `shera-dask run` (the default 0.7"
+    target and 14 shears), re-measured with `shera-dask measure --estimator metacal` and calibrated with
+    `fit --estimator metacal --json`: |m1|, |m2| <= 2e-3 and |c| <= 2e-4 (measured +1.94e-3, +1.66e-3 and
+    c < 1e-12 with 23 galaxies at R2 > 1/3; what is left of m is the estimator's own e / R(g) = g (1 + O(g^2))
+    at |g| <= 0.05, docs/estimators.md)."""
+    cfg = tmp_path / "noiseless.yaml"
+    cfg.write_text("noise: {kind: none}\ncluster: {kind: local, workers: 2, dashboard: false}\n")
+    store = str(tmp_path / "nl.zarr")
+    assert cli_main(["run", str(cfg), "--out", store]) == 0
+    assert cli_main(["measure", store, "--estimator", "metacal", "--workers", "2", "--quiet"]) == 0
+    capsys.readouterr()
+    assert cli_main(["fit", store, "--estimator", "metacal", "--json", "--no-save"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["estimate_kind"] == "metacal" and d["n_galaxies"] >= 20
+    assert abs(d["m1"]) <= 2e-3 and abs(d["m2"]) <= 2e-3, (d["m1"], d["m2"])
+    assert abs(d["c1"]) <= 2e-4 and abs(d["c2"]) <= 2e-4
+    assert d["m1_err"] < 5e-4 and d["m2_err"] < 5e-4

@@ -7,7 +7,9 @@ Usage:
 1. ``shera-dask run`` of the bundled galaxies without noise (the default 0.7"/0.2" Kolmogorov target,
    41 x 41 stamps, the 14 default shears |g| <= 0.05), then ``shera-dask measure STORE --estimator
    metacal``; ``fit --estimator metacal --json`` and ``fit --json`` (REGAUSS, the run's first estimator)
-   at R2 > 1/3 (the default) and R2 > 0.
+   at R2 > 1/3 (the default) and R2 > 0; from the stored per-shear-set estimates (group
+   ``calibration/metacal/noiseless``), the fit ``g_hat - g = m0 g + c + k |g|^2 g`` per component: m at
+   g -> 0 and the cubic response k of ``e / R(g)``.
 2. ``--shear-scale S``: the same with the shears times S (what the estimator's own O(g^2) response does).
 3. ``--realizations N``: a run with the default noise (white, variance 0.52: median S/N ~ 50 of the galaxies
    the metacal R2 > 1/3 cut keeps) and N realisations, metacal measured in the run (fixnoise on, images not
@@ -77,6 +79,21 @@ def _row(label: str, d: dict) -> str:
     return f"  {label:34s} {d['n_galaxies']:4d}  m1 {pm('m1')}  m2 {pm('m2')}  max|c| {c:.1e}{extra}"
 
 
+def cubic_fit(path: pathlib.Path) -> str:
+    """m0, k of ``g_hat - g = m0 g + c + k |g|^2 g`` per component from the stored metacal fit."""
+    import xarray as xr
+
+    r = xr.open_zarr(str(path), group="calibration/metacal/noiseless")
+    gh, g = r["gamma_hat"].values, r["gamma"].values
+    g2 = (g ** 2).sum(axis=1)
+    out = []
+    for a in (0, 1):
+        design = np.stack([g[:, a], np.ones(len(g)), g[:, a] * g2], 1)
+        m0, _, k = np.linalg.lstsq(design, gh[:, a] - g[:, a], rcond=None)[0]
+        out.append(f"m{a + 1}(g->0) {m0:+.2e}, k{a + 1} {k:+.3f}")
+    return "; ".join(out)
+
+
 def noiseless(out: pathlib.Path, scale: float, workers: int) -> None:
     name = "noiseless.zarr" if scale == 1 else f"noiseless_shears_x{scale:g}.zarr"
     path = out / name
@@ -89,7 +106,8 @@ def noiseless(out: pathlib.Path, scale: float, workers: int) -> None:
     for r2 in (None, 0.0):
         cut = [] if r2 is None else ["--r2-min", str(r2)]
         label = "R2 > 1/3" if r2 is None else f"R2 > {r2:g}"
-        print(_row(f"metacal, {label}", _cli_json("fit", str(path), "--estimator", "metacal", "--json", "--no-save", *cut)))
+        print(_row(f"metacal, {label}", _cli_json("fit", str(path), "--estimator", "metacal", "--json", *cut)))
+        print("  " + " " * 34 + "  with a k |g|^2 g term: " + cubic_fit(path))
         print(_row(f"REGAUSS, {label}", _cli_json("fit", str(path), "--json", "--no-save", *cut)))
 
 

@@ -1101,8 +1101,15 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     w)``; shear estimates (KSB) are averaged directly, ``g_hat = sum w (g_orig +
     g_rot) / (2 sum w)`` (``responsivity`` 1), and their ``g_rms^2 = 1/2 sum w
     (g1^2 + g2^2 [- 2 sigma_g^2]) / sum w`` enters the weights only (reported as
-    ``e_rms``).  ``sigma_e`` is the per-component error of the estimate; the
-    sigma_gamma cut is ``sigma_e / 2`` for distortions, ``sigma_e`` for shears.
+    ``e_rms``).  Metacal estimates (kind ``metacal``: ``e1_corr, e2_corr`` with
+    ``R11, R12, R21, R22`` per image) go through their own response, ``g_hat =
+    <R>^-1 <e>`` per shear set (:func:`metacal_ensemble_shear`; ``<R>``
+    recomputed in every bootstrap resample; ``responsivity`` is ``(R11 + R22) / 2``
+    of ``<R>``, ``R11 .. R22`` its components, both averaged over the shear sets);
+    their e_rms (on ``e - R g``, :func:`unsheared_metacal`) enters the weights
+    only.  ``sigma_e`` is the per-component error of the estimate; the
+    sigma_gamma cut is ``sigma_e / 2`` for distortions, ``sigma_e`` for shears and
+    ``sigma_e / ((R11 + R22) / 2)`` for metacal (:func:`sigma_gamma`).
 
     A noisy fit also reports the paper's bias budget (section 9.3): the noise
     bias ``dm<a>_noise`` = noisy m minus the noiseless m of the same selected
@@ -1111,7 +1118,9 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     m minus the noisy m through the noiseless e_rms's responsivity (the noisy
     e_rms against the noiseless e_rms of those galaxies); ``m<a>_rest`` =
     ``dm<a>_noise - m<a>_responsivity`` (insufficient dilution correction and
-    noise rectification).  With ``realization`` >= 2, ``sigma_e_scatter_ratio``
+    noise rectification; for metacal the responsivity part is the noisy ``<e>``
+    through the noisy ``<R>`` against through the noiseless ``<R>``, the rest the
+    noise bias of ``<e>`` that the noisy ``<R>`` calibrates).  With ``realization`` >= 2, ``sigma_e_scatter_ratio``
     (:func:`sigma_e_scatter_ratio`).
 
     Selection: ``cuts.all_shears`` (default) keeps a galaxy only if it passes in
@@ -1152,7 +1161,7 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
         Also fit a ``q gamma^2`` term (then ``q1, q2`` are in the result).
     weighted : bool
         Use the weights of ``E:weightfunc`` (``False``: all weights 1).
-    kind : {"distortion", "shear"}, optional
+    kind : {"distortion", "shear", "metacal"}, optional
         What ``e1_corr, e2_corr`` estimate (default: the Dataset's attribute
         ``estimate_kind``, else distortion).
     weights : {"paper", "noisy"}
@@ -1164,8 +1173,9 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
     by : str or (variable, bins), optional
         Also fit m, c per bin of a galaxy quantity (:func:`parse_bins`,
         :func:`galaxy_bin_values`): ``"snr:5"``, ``"r2:4"``, ``"mag:20,22,24"``.
-        The bins use the whole fit's weights and responsivity (per resample),
-        no leakage term, and the same bootstrap resamples.
+        The bins use the whole fit's weights and responsivity (per resample;
+        metacal: each bin's own ``<R>``), no leakage term, and the same
+        bootstrap resamples.
 
     Returns
     -------
@@ -1173,7 +1183,8 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
         Scalars ``m1, m2, c1, c2, m1_err, m2_err, c1_err, c2_err`` (and ``q1, q2,
         q1_err, q2_err``), ``alpha1, alpha2, alpha1_err, alpha2_err`` (NaN without
         varying PSF distortions), ``n_galaxies``, ``e_rms``, ``responsivity``,
-        ``n_bootstrap_used``, ``n_bootstrap_dropped``; noisy: ``dm1_noise, dm2_noise,
+        ``n_bootstrap_used``, ``n_bootstrap_dropped``; metacal: ``R11, R12, R21, R22`` and
+        ``response (shear, component, shear_component)``; noisy: ``dm1_noise, dm2_noise,
         m1_responsivity, m2_responsivity, m1_rest, m2_rest`` with ``_err``,
         ``e_rms_noiseless``, ``responsivity_noiseless``, ``n_galaxies_noise_bias``,
         ``sigma_e_scatter_ratio``; per-shear selection: ``m1_selection,

@@ -364,8 +364,8 @@ def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None):
             plot_psf_leakage(cal.additive_bias_vs_psf(ds, fits[kind]), fits[kind], p)
             paths.append(p)
     try:
-        if ds.attrs.get("estimate_kind") == "shear":  # the per-galaxy solution assumes distortions
-            raise SheraError("no trends for shear estimates")
+        if ds.attrs.get("estimate_kind") in ("shear", "metacal"):  # the per-galaxy solution assumes
+            raise SheraError("no trends for shear or metacal estimates")  # PSF-corrected distortions
         trends = cal.shear_bias_trends(ds)
         p = out / "shear_bias_trends.png"
         plot_trends(trends, p)

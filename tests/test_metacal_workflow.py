@@ -128,7 +128,8 @@ def test_run_summary_includes_the_metacal_fit(store, capsys, monkeypatch):
     assert cli_main(["fit", store.out, "--estimator", "metacal", "--json", "--no-save"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["n_galaxies"] == int(summary.calibration_metacal["n_galaxies"]) == 4
-    assert float(summary.calibration_metacal["m1"]) == d["m1"] and summary.calibration_metacal.attrs["estimate_kind"] == "metacal"
+    assert float(summary.calibration_metacal["m1"]) == d["m1"]
+    assert summary.calibration_metacal.attrs["estimate_kind"] == "metacal"
 
 
 @pytest.mark.slow

@@ -178,6 +178,9 @@ def test_a_store_of_revision_3_has_its_distortion_sigma_e_doubled_with_a_note(st
     shutil.copytree(store, old)
     meta = json.loads((old / "zarr.json").read_text())
     meta["attributes"]["results_revision"] = 3
+    meta["attributes"]["shera_dask_store"] = 1   # stores of revision 3 had layout 1: no chunk records
+    for records in old.glob("**/chunk_records"):
+        shutil.rmtree(records)
     (old / "zarr.json").write_text(json.dumps(meta))
     root = zarr.open_group(str(old), mode="r+")
     for var in ("sigma_e", "sigma_e_noisy"):

@@ -15,7 +15,7 @@ import sys
 import warnings
 from collections.abc import Collection
 
-from .errors import SheraError
+from .errors import SheraError, command_line
 
 #: sub-command modules, in the order ``--help`` lists them
 COMMANDS = ("run", "simulate", "measure", "fit", "check", "validate", "plot", "info", "cluster_script")
@@ -93,9 +93,15 @@ def main(argv: list[str] | None = None) -> int:
         # the command as typed, for the commands a message suggests (run: without --overwrite / --resume)
         again = ["shera-dask", *(a for a in argv if a not in ("--overwrite", "--resume"))]
         try:
-            return int(args.func(args) or 0)
+            rc = int(args.func(args) or 0)
+            sys.stdout.flush()  # here, so that a closed pipe is seen here and not at exit
+            return rc
+        except BrokenPipeError:
+            return _pipe_closed()
         except SheraError as exc:
-            return _error(prefix, _one_line(exc) + _plan_note(exc, again))
+            # a refusal that a corrected command avoids says that command (e.g. without --resume)
+            suggestion = f": `{command_line(again)}`" if getattr(exc, "suggest_again", False) else ""
+            return _error(prefix, _one_line(exc) + suggestion + _plan_note(exc, again))
         except OSError as exc:  # files and folders: "No such file or directory: 'x'"
             where = f": {exc.filename!r}" if getattr(exc, "filename", None) else ""
             return _error(prefix, f"{exc.strerror or exc}{where}" + _plan_note(exc, again))
@@ -113,6 +119,25 @@ def main(argv: list[str] | None = None) -> int:
             return _error(prefix, f"unexpected {type(exc).__name__}: {_one_line(exc)} (a shera-dask bug; "
                                   f"set {TRACEBACK_VARIABLE}=1 for the traceback and report it)"
                           + _plan_note(exc, again))
+
+
+#: exit status when the reader of standard output went away (``shera-dask fit ... | head``):
+#: 128 + SIGPIPE, what a shell reports for a program that the signal ended
+PIPE_CLOSED_STATUS = 141
+
+
+def _pipe_closed() -> int:
+    """Stop quietly once standard output's reader has closed the pipe (no ``error: Broken pipe``).
+
+    What is still buffered cannot be written: standard output is pointed at
+    ``/dev/null`` so that Python's own flush at exit does not fail again.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # no file descriptor (a test's captured stdout)
+        pass
+    return PIPE_CLOSED_STATUS
 
 
 #: environment variable that lets unexpected errors end in their traceback

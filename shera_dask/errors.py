@@ -23,3 +23,18 @@ class ConfigError(SheraError, ValueError):
 
 class DataError(SheraError, OSError):
     """A catalogue, FITS file or HDU is missing or malformed."""
+
+
+def command_line(*words) -> str:
+    """A command a message suggests, as one string that works when pasted into a POSIX shell.
+
+    Each word is quoted with :func:`shlex.quote` where it needs it (a path with a
+    space or a quote), so ``command_line("shera-dask", "fit", "my dir/run.zarr")``
+    is ``shera-dask fit 'my dir/run.zarr'``.  A single list or tuple argument is
+    taken as the words.
+    """
+    import shlex
+
+    if len(words) == 1 and isinstance(words[0], (list, tuple)):
+        words = tuple(words[0])
+    return shlex.join(str(w) for w in words)

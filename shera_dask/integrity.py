@@ -30,14 +30,13 @@ recomputed by ``shera-dask fit`` in seconds).
 from __future__ import annotations
 
 import json
-import shlex
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
+from .errors import DataError, command_line
 
 #: arrays that only ``check``, ``measure`` and ``run --resume`` read through (the images)
 IMAGE_ARRAYS = ("noiseless", "noisy")
@@ -175,7 +174,7 @@ def intact_line(report: StoreReport) -> str:
     unfinished = []
     if report.completed < report.batches:
         unfinished.append(f"the run has {report.completed} of {report.batches} batches "
-                          f"(finish it with `{shlex.join(['shera-dask', 'run', '--out', report.shown, '--resume'])}`)")
+                          f"(finish it with `{command_line(['shera-dask', 'run', '--out', report.shown, '--resume'])}`)")
     for group, (done, total) in report.groups.items():
         if done < total:
             unfinished.append(f"{group} has {done} of {total} batches")
@@ -247,7 +246,7 @@ def _repair_commands(root: Path, shown: str, attrs: dict, groups: list) -> dict:
         run_estimators = {e["name"] for e in json.loads(attrs.get("estimators", "[]"))}
     except (TypeError, ValueError, KeyError):
         run_estimators = set()
-    run = shlex.join(["shera-dask", "run", "--out", shown, "--resume"])
+    run = command_line(["shera-dask", "run", "--out", shown, "--resume"])
     out = {"": run}
     for group in groups:
         meta = _meta(root / group) or {}
@@ -273,7 +272,7 @@ def measure_command(shown: str, group_attrs: dict, name: str) -> str:
             words += ["--option", f"{key}={json.dumps(value)}"]
     elif est.get("name", name) != name:
         words += ["--name", name]
-    return shlex.join(words)
+    return command_line(words)
 
 
 def verify_store(path: str | Path, *, deep=True, shown: str | None = None, skip_groups=()) -> StoreReport:
@@ -487,7 +486,7 @@ def fit_command(shown: str, group: str) -> str:
         words += ["--estimator", parts[0]]
     if parts and parts[-1] == "noisy":
         words.append("--noisy")
-    return shlex.join(words)
+    return command_line(words)
 
 
 def require_intact(path: str | Path, *, deep=True, shown: str | None = None, skip_groups=()) -> StoreReport:

@@ -331,7 +331,7 @@ def _unsheared_and_sheared(ds, gi, gal, shear):
     return images[0], images[1]
 
 
-def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None):
+def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None, skipped=None):
     """All figures of a run into ``out_dir``; returns the list of PNG paths.
 
     Parameters
@@ -343,9 +343,19 @@ def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None):
         Fit the noisy measurements (default: when the Dataset has them).
     galaxy : int, optional
         IDENT of the galaxy of the stamp figure (default: the first unflagged one).
+    skipped : list, optional
+        Receives ``(file name, reason)`` for each figure that is not drawn.
+
+    Raises
+    ------
+    SheraError
+        ``galaxy`` is not in the run (before anything is drawn or created).
     """
     from . import calibration as cal
 
+    if galaxy is not None:
+        _galaxy_index(ds, galaxy)
+    skipped = [] if skipped is None else skipped
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -355,7 +365,8 @@ def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None):
     for kind in kinds:
         try:
             fits[kind] = cal.fit_shear_bias(ds, noisy=kind, n_bootstrap=n_bootstrap)
-        except SheraError:
+        except SheraError as exc:
+            skipped.append((f"shear_fit_{'noisy' if kind else 'noiseless'}.png", " ".join(str(exc).split())))
             continue
         p = out / f"shear_fit_{'noisy' if kind else 'noiseless'}.png"
         plot_shear_fit(fits[kind], p)
@@ -371,20 +382,37 @@ def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None):
         p = out / "shear_bias_trends.png"
         plot_trends(trends, p)
         paths.append(p)
-    except SheraError:
-        pass
+    except SheraError as exc:
+        skipped.append(("shear_bias_trends.png", " ".join(str(exc).split())))
     if "mag" in ds.variables:
         try:
             p = out / "erms_magnitude.png"
             plot_erms_magnitude(cal.erms_vs_magnitude(ds), p)
             paths.append(p)
-        except SheraError:
-            pass
+        except SheraError as exc:
+            skipped.append(("erms_magnitude.png", " ".join(str(exc).split())))
+    else:
+        skipped.append(("erms_magnitude.png", "the store has no catalogue magnitudes (mag)"))
     if "noiseless" in ds.variables:
         p = plot_run_stamps(ds, out / "stamps.png", galaxy=galaxy)
         if p is not None:
             paths.append(p)
+        else:
+            skipped.append(("stamps.png", "every galaxy is flagged (pass --galaxy IDENT to draw one anyway)"))
+    else:
+        skipped.append(("stamps.png", "the store keeps no images (store.images: none)"))
     return paths
+
+
+def _galaxy_index(ds, galaxy) -> int:
+    """Index of the galaxy of IDENT ``galaxy`` in ``ds`` (SheraError naming the run's IDENTs if absent)."""
+    ids = np.asarray(ds["galaxy"].values)
+    hits = np.flatnonzero(ids == int(galaxy))
+    if len(hits) == 0:
+        shown = ", ".join(str(int(i)) for i in ids[:5]) + (", ..." if len(ids) > 5 else "")
+        raise SheraError(f"galaxy {galaxy} is not in the run ({len(ids)} galaxies, IDENTs {shown}); "
+                         "nothing drawn")
+    return int(hits[0])
 
 
 def plot_run_stamps(ds, path, *, galaxy=None):
@@ -404,10 +432,7 @@ def plot_run_stamps(ds, path, *, galaxy=None):
             if np.isfinite(r2).any():
                 gi = int(good[np.nanargmax(r2)])
     else:
-        hits = np.flatnonzero(ids == int(galaxy))
-        if len(hits) == 0:
-            raise SheraError(f"galaxy {galaxy} is not in the run (IDENTs {ids[:5].tolist()}...)")
-        gi = int(hits[0])
+        gi = _galaxy_index(ds, galaxy)
     gsq = np.asarray(ds["g1"].values) ** 2 + np.asarray(ds["g2"].values) ** 2
     s0, s1 = int(np.argmin(gsq)), int(np.argmax(gsq))
     g = lambda s: (float(ds["g1"][s]), float(ds["g2"][s]))  # noqa: E731

@@ -19,6 +19,8 @@ DESIGN.md section 3 (the origin of an N-pixel axis is index ``N // 2``).
 
 from __future__ import annotations
 
+import difflib
+
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -530,6 +532,7 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
     """
     spec = dict(spec)
     kind = str(spec.pop("kind", "")).lower()
+    _check_psf_keys(kind, spec)  # first: a misspelt 'fhwm' is what to fix, not the 'fwhm' it leaves missing
     try:
         scale = float(spec.pop("scale"))
     except KeyError:
@@ -561,13 +564,25 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
                 if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
                     raise ConfigError(f"target PSF ({kind}): '{key}' must be a number, got {value!r}")
                 kwargs[key] = float(value)
-        if spec:
-            raise ConfigError(f"target PSF ({kind}): unknown keys {sorted(spec)}")
         try:
             return _ANALYTIC[kind](**kwargs)
         except InputError as exc:
             raise ConfigError(str(exc)) from None
     raise ConfigError(f"target PSF: unknown kind {kind!r}; use one of stamp, {', '.join(_ANALYTIC)}")
+
+
+def _check_psf_keys(kind: str, spec) -> None:
+    """ConfigError naming the first keys of ``spec`` (``kind`` popped) that a target PSF of ``kind``
+    does not know, with the closest known key; any kind's keys where the kind is not one of these."""
+    keys = {"stamp": ["scale", "path", "bias"], "gaussian": ["scale", "fwhm", "g1", "g2"],
+            "kolmogorov": ["scale", "fwhm", "g1", "g2"], "moffat": ["scale", "fwhm", "beta", "g1", "g2"]}
+    allowed = keys.get(kind) or list(dict.fromkeys(k for v in keys.values() for k in v))
+    unknown = [str(key) for key in spec if key not in allowed]
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], allowed, n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        raise ConfigError(f"target PSF{f' ({kind})' if kind in keys else ''}: unknown key "
+                          f"{', '.join(map(repr, unknown))}{hint}; allowed: kind, {', '.join(allowed)}")
 
 
 def analytic_psf_from_string(spec: str, scale: float) -> TargetPSF | None:

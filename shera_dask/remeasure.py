@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, DataError, InputError
+from .errors import ConfigError, DataError, InputError, command_line
 
 
 def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra: tuple, method: str) -> dict:
@@ -180,7 +180,7 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
         raise StoreDamaged(damage_line(report), report)
     if report.completed < report.batches:
         raise DataError(f"{store!r} is an unfinished run ({report.completed} of {report.batches} batches): "
-                        f"complete it with `shera-dask run --out {store} --resume` first")
+                        f"complete it with `{command_line('shera-dask', 'run', '--out', store, '--resume')}` first")
     import zarr
 
     if "noiseless" not in zarr.open_group(str(path), mode="r"):

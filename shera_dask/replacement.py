@@ -24,7 +24,6 @@ each store is and how to finish or discard the replacement (:func:`interruption_
 from __future__ import annotations
 
 import contextlib
-import shlex
 import shutil
 import signal
 import threading
@@ -32,7 +31,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import ConfigError
+from .errors import ConfigError, command_line
 
 ACTIONS = ("create", "resume", "overwrite", "continue")
 
@@ -60,9 +59,11 @@ def prepare_output(path: str | Path, *, resume: bool = False, overwrite: bool = 
     ------
     ConfigError
         The path exists, is not empty and neither ``resume`` nor ``overwrite``
-        was asked for; ``resume`` of something that is not a shera-dask store;
-        ``overwrite`` of a non-empty folder that is not a shera-dask store
-        (never deleted); ``resume`` with ``overwrite`` when no replacement is under way.
+        was asked for; it exists and is not a shera-dask store (the same line
+        whatever was asked for: it is never resumed nor deleted); ``resume``
+        with ``overwrite`` when no replacement is under way.
+    NothingToResume
+        ``resume`` (alone) of a path that does not exist or is an empty folder.
     """
     from .store import is_store
 
@@ -77,18 +78,28 @@ def prepare_output(path: str | Path, *, resume: bool = False, overwrite: bool = 
         raise ConfigError(f"no replacement of {str(path)!r} is under way (no {fresh.name} beside it) to resume: "
                           "pass --overwrite alone to start one, or --resume alone to complete the store itself")
     if _empty_or_absent(path):
+        if resume:
+            what = "does not exist" if not path.exists() else "is an empty folder"
+            raise NothingToResume(f"nothing to resume: {str(path)!r} {what}; start the run without --resume")
         return "create"
+    if not is_store(path):
+        # whatever was asked for: a folder or file that is not a store is never resumed or replaced
+        raise ConfigError(f"output path {str(path)!r} exists and is not a shera-dask Zarr store (it is never "
+                          "resumed or replaced): choose another --out, or move it away yourself")
     if resume:
-        if not is_store(path):
-            raise ConfigError(f"cannot resume: {str(path)!r} is not a shera-dask Zarr store")
         return "resume"
     if overwrite:
-        if not is_store(path):
-            raise ConfigError(f"refusing to overwrite {str(path)!r}: it exists and is not a shera-dask "
-                              "Zarr store; remove it yourself or choose another --out")
         return "overwrite"
     raise ConfigError(f"output path {str(path)!r} exists and is not empty; pass --resume to complete "
                       "that run or --overwrite to replace it")
+
+
+class NothingToResume(ConfigError):
+    """``--resume`` of an output path that does not exist (or is empty); the command line
+    appends the command without ``--resume`` (:attr:`suggest_again`)."""
+
+    #: the command line ends the message with ``: `COMMAND``` (the command as typed, without --resume)
+    suggest_again = True
 
 
 @dataclass
@@ -258,7 +269,7 @@ def swap_in(plan: OutputPlan) -> None:
 
 
 def _command(words) -> str:
-    return shlex.join(str(w) for w in words)
+    return command_line(list(words))
 
 
 def interruption_message(plan: OutputPlan | None, words) -> str:

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import RunConfig
-from .errors import BandLimitError, ConfigError, DataError, InputError, SheraError
+from .errors import BandLimitError, ConfigError, DataError, InputError, SheraError, command_line
 from .survey import conditions_from_config
 
 #: bits of the per-galaxy ``galaxy_flag``
@@ -97,11 +97,33 @@ def run_rows(config: RunConfig, n_catalog: int) -> np.ndarray:
 
     The catalogue repeated ``config.repeat`` times, cut to the first
     ``config.galaxies`` entries.
+
+    Raises
+    ------
+    TooManyGalaxies
+        ``config.galaxies`` asks for more galaxies than the (repeated) catalogue has.
     """
     total = n_catalog * config.repeat
     if config.galaxies is not None:
-        total = min(total, config.galaxies)
+        if config.galaxies > total:
+            raise TooManyGalaxies(config.galaxies, n_catalog, config.repeat, config.catalog)
+        total = config.galaxies
     return np.arange(total, dtype=np.int64) % max(n_catalog, 1)
+
+
+class TooManyGalaxies(ConfigError):
+    """``galaxies: N`` (or ``--galaxies N``) beyond the catalogue's size: a run never quietly runs fewer."""
+
+    def __init__(self, asked: int, n_catalog: int, repeat: int, catalog):
+        self.asked, self.n_catalog, self.repeat, self.catalog = asked, n_catalog, repeat, catalog
+        super().__init__(self.line("the configuration's galaxies:"))
+
+    def line(self, source: str) -> str:
+        """The message, ``source`` naming where the number came from (``--galaxies`` or the configuration)."""
+        size = f"{self.n_catalog} galaxies" + (f" x repeat {self.repeat}" if self.repeat > 1 else "")
+        where = "the bundled catalogue" if self.catalog in (None, "bundled") else f"the catalogue {self.catalog!r}"
+        return (f"{source} {self.asked} asks for more galaxies than {where} has ({size}): "
+                f"ask for at most {self.n_catalog * self.repeat}, or leave it out to run them all")
 
 
 # ------------------------------------------------------------------ worker side
@@ -763,7 +785,8 @@ class RunSummary:
                if self.n_flagged else ""),
             f"  store: {self.store} ({self.store_bytes / 1e6:.1f} MB on disk, "
             f"{self.store_bytes / max(self.n_galaxies, 1) / 1e3:.1f} kB per galaxy)",
-            f"  open it: python -c \"import xarray as xr; ds = xr.open_zarr('{self.store}'); print(ds)\"",
+            "  open it: " + command_line("python", "-c",
+                                         f"import xarray as xr; ds = xr.open_zarr({str(self.store)!r}); print(ds)"),
         ]
         for ident, message in self.errors[:5]:
             lines.append(f"  galaxy {ident}: {message}")

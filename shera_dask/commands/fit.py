@@ -107,12 +107,38 @@ def open_measurements(path, *, partial: bool = False, estimator: str | None = No
         return ds
     fraction = f"{int(done.sum())} of {done.size} galaxies"
     if not partial:
-        raise DataError(f"{str(path)!r} is an unfinished run ({fraction} completed, {done.mean():.0%}): "
-                        f"complete it with `shera-dask run --out {path} --resume`, or pass --partial "
-                        "to use the completed galaxies only")
+        what, command = unfinished_repair(path, estimator)
+        raise DataError(f"{what} ({fraction} completed, {done.mean():.0%}): complete it with `{command}`, "
+                        "or pass --partial to use the completed galaxies only")
     ds = ds.isel(galaxy=np.flatnonzero(done))
     ds.attrs["partial"] = fraction
     return ds
+
+
+def unfinished_repair(path, estimator: str | None) -> tuple[str, str]:
+    """What is unfinished in a store whose ``completed`` is not all true, and the command that completes it.
+
+    The run itself unfinished: ``("'X' is an unfinished run", "shera-dask run --out X
+    --resume")``.  The run complete but group ``measurements/<estimator>`` not (an
+    interrupted or failed ``shera-dask measure``, or a group the run does not
+    write): the ``shera-dask measure`` command that completes that group, which
+    ``run --resume`` does not touch.  Both commands shell-quoted.
+    """
+    from ..errors import command_line
+    from ..integrity import measure_command
+    from ..store import completed_mask, open_measurement_group, store_attrs
+
+    shown = str(path)
+    if estimator is not None and completed_mask(path).all():
+        try:
+            run_names = {e["name"] for e in json.loads(store_attrs(path).get("estimators", "[]"))}
+        except (TypeError, ValueError, KeyError):
+            run_names = set()
+        attrs = dict(open_measurement_group(path, estimator).attrs)
+        if attrs.get("source") == "shera-dask measure" or estimator not in run_names:
+            return (f"group measurements/{estimator} of {shown!r} is an unfinished measurement",
+                    measure_command(shown, attrs, estimator))
+    return f"{shown!r} is an unfinished run", command_line("shera-dask", "run", "--out", shown, "--resume")
 
 
 #: built-in estimators whose sigma_e was GalSim's shear error before results revision 4
@@ -414,8 +440,20 @@ def _fit(args, not_saved) -> int:
         why = str(not_saved) if isinstance(not_saved, SheraError) else (
             f"{getattr(not_saved, 'strerror', None) or not_saved}: "
             f"{getattr(not_saved, 'filename', None) or args.store!r}")
-        raise NotSaved(f"the result above was not saved in {args.store}: {why}")
+        raise NotSaved(f"the result above was not saved in {args.store}: {why}; {_how_to_save(args, not_saved)}")
     return 0
+
+
+def _how_to_save(args, not_saved) -> str:
+    """The clause after a fit that could not be saved: how to save it, or not to try."""
+    from ..errors import command_line
+    from ..lock import StoreLocked
+
+    if isinstance(not_saved, StoreLocked):
+        return "fit again once that process is done to save it, or pass --no-save not to"
+    copy = f"{pathlib.Path(args.store).name.split('.')[0]}-copy.zarr"
+    return (f"to save it, fit a copy you can write (`{command_line('cp', '-r', args.store, copy)}`, then the same "
+            f"fit of {copy}), or pass --no-save not to")
 
 
 class NotSaved(SheraError):

@@ -52,6 +52,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     import json
 
+    from ..errors import command_line
     from ..remeasure import measure_store
     from ..store import store_attrs
 
@@ -75,5 +76,5 @@ def run(args) -> int:
     print(f"shera-dask measure: wrote group {result['group']!r} of {args.store} ({est['kind']} estimator "
           f"{est.get('function', est['name'])}; {result['n_measured']} galaxies measured in "
           f"{result['computed']} batch(es), {result['seconds']:.1f} s)")
-    print(f"  calibrate it: shera-dask fit {args.store} --estimator {est['name']}")
+    print(f"  calibrate it: {command_line('shera-dask', 'fit', args.store, '--estimator', est['name'])}")
     return 0

@@ -8,6 +8,7 @@ the stamp triptych of one galaxy (Fig. 4).
 from __future__ import annotations
 
 import pathlib
+import sys
 
 from . import plain
 
@@ -36,8 +37,9 @@ def run(args) -> int:
         print(f"PARTIAL: an unfinished run, plotted from the {ds.attrs['partial']} completed so far")
     store = pathlib.Path(args.store)
     out = pathlib.Path(args.out) if args.out else store.parent / f"{store.name.split('.')[0]}_plots"
+    skipped = []
     try:
-        paths = plot_run(ds, out, n_bootstrap=args.bootstrap, galaxy=args.galaxy)
+        paths = plot_run(ds, out, n_bootstrap=args.bootstrap, galaxy=args.galaxy, skipped=skipped)
     except ValueError as exc:  # a stamp whose chunk does not match its checksum (zarr checks on reading)
         if "checksum" not in str(exc):
             raise
@@ -47,4 +49,6 @@ def run(args) -> int:
         raise
     for p in paths:
         print(p)
+    for name, why in skipped:  # one line each, beside the notes: standard output lists the files only
+        print(f"shera-dask plot: note: {name} not drawn: {why}", file=sys.stderr)
     return 0

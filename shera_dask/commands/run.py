@@ -53,9 +53,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..workflow import run
+    from ..errors import ConfigError
+    from ..workflow import TooManyGalaxies, run
 
-    summary = run(config_from_args(args), resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
+    try:
+        summary = run(config_from_args(args), resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
+    except TooManyGalaxies as exc:
+        if args.galaxies is None:
+            raise
+        raise ConfigError(exc.line("--galaxies")) from None
     print(summary)
     return 0
 

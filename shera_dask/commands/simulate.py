@@ -39,8 +39,9 @@ def add_parser(subparsers) -> None:
                    help="counter-clockwise rotation of the intrinsic galaxy, degrees (before the shear)")
     p.add_argument("--flux", type=float, default=None, metavar="F",
                    help="total counts of the sheared galaxy on the kernel's internal grid, before the output "
-                        "stamp is cut from it (default: the input stamp's sum); the stamp itself holds a little "
-                        "less, the PSF wings beyond its edge; both totals are printed and stored (FLUX, FLUXGRID)")
+                        "stamp is cut from it (default: the input stamp's sum); the stamp holds that less the net "
+                        "flux beyond its edge (usually a little less: the PSF wings; a little more where negative "
+                        "PSF pixels lie beyond it); both totals are printed and stored (FLUX, FLUXGRID)")
     p.add_argument("--size", type=int, default=None, metavar="N",
                    help="output side in target pixels (default: the paper's section 4.1 rule)")
     p.add_argument("--no-pseudo-deconvolve", action="store_true",
@@ -196,11 +197,31 @@ def run(args) -> int:
         hdus += [fits.ImageHDU(data=n.astype(np.float64), name=f"NOISY{i}") for i, n in enumerate(noisy[1:], 1)]
         hdus.append(fits.ImageHDU(data=out.astype(np.float64), name="NOISELESS"))
     fits.HDUList(hdus).writeto(args.out, overwrite=True)
-    print(f"wrote {args.out}: {size}x{size} pixels at {args.target_scale}\"/pixel, flux {out.sum():.6g} in the "
-          f"stamp ({grid_flux:.6g} before the stamp cut, the rest is in the PSF wings beyond its edge)"
+    print(f"wrote {args.out}: {size}x{size} pixels at {args.target_scale}\"/pixel, {flux_in_words(out.sum(), grid_flux)}"
           + (f", target PSF FWHM {fwhm:.3g}\"" if fwhm is not None else ", target PSF FWHM not measured (< 1 pixel)")
           + (f", {len(noisy)} noisy realisation(s)" if noisy is not None else ""))
     return 0
+
+
+def flux_in_words(stamp_flux: float, grid_flux: float) -> str:
+    """What ``simulate`` says of the flux: the stamp's, the conserved total, and why they differ.
+
+    The kernel conserves the total on its internal (periodic) grid; the stamp is
+    cut from its centre, so it lacks the net flux beyond its edge: the target
+    PSF's wings spread light there (the stamp holds less), and a PSF or input
+    stamp with negative pixels (an SDSS psField stamp after its soft bias) can
+    make that net negative (the stamp holds a little more).
+    """
+    diff = grid_flux - stamp_flux
+    head = (f"flux {stamp_flux:.6g} in the stamp, of {grid_flux:.6g} on the kernel's grid before the stamp is cut "
+            "from it (the conserved total)")
+    if abs(diff) <= 1e-6 * abs(grid_flux):
+        return f"{head}: all of it in the stamp"
+    if diff > 0:
+        return (f"{head}: {diff:.3g} ({100 * diff / grid_flux:.2g}%) lies beyond the stamp's edge (the galaxy's "
+                "outskirts and the target PSF's wings)")
+    return (f"{head}: the stamp holds {-diff:.3g} ({-diff / grid_flux:.2%}) more, because what lies beyond its edge "
+            "sums negative (negative pixels of the target PSF or input stamp, spread there)")
 
 
 def _set_text(header, key: str, value: str, comment: str) -> None:

@@ -131,7 +131,52 @@ def test_simulate_reports_the_stamp_flux_and_the_conserved_flux(tmp_path, capsys
         data, hdr = hdul[0].data, hdul[0].header
     assert hdr["FLUXGRID"] == 1000.0 and hdr["FLUX"] == pytest.approx(data.sum(), rel=1e-12)
     assert data.sum() < 1000.0  # the wings beyond the 25-pixel stamp
-    assert f"flux {data.sum():.6g} in the stamp (1000 before the stamp cut" in text
+    lost = 1000.0 - data.sum()
+    assert (f"flux {data.sum():.6g} in the stamp, of 1000 on the kernel's grid before the stamp is cut from it "
+            f"(the conserved total): {lost:.3g} ({lost / 10:.2g}%) lies beyond the stamp's edge (the galaxy's "
+            "outskirts and the target PSF's wings)") in text
+
+
+def test_simulate_says_why_a_stamp_holds_more_than_the_conserved_total(tmp_path, capsys):
+    """Issue 24: 60 pixels of the SDSS target hold 1000.02 of 1000 (the psField stamp's negative wings beyond
+    the edge); the line said "the rest is in the PSF wings beyond its edge", contradicting itself."""
+    image, psf, sdss = paths()
+    out = tmp_path / "f.fits"
+    assert main(["simulate", "--image", image, "--psf", psf, "--pixel-scale", "0.03", "--target-psf", sdss,
+                 "--target-psf-bias", "1000", "--target-scale", "0.396", "--g1", "0.02", "--flux", "1000",
+                 "--size", "60", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    data = fits.getdata(out)
+    gained = data.sum() - 1000.0
+    assert gained > 0
+    assert (f"flux {data.sum():.6g} in the stamp, of 1000 on the kernel's grid before the stamp is cut from it "
+            f"(the conserved total): the stamp holds {gained:.3g} ({gained / 10:.2g}%) more, because what lies "
+            "beyond its edge sums negative") in text
+    assert "the rest is in the PSF wings" not in text
+
+
+@pytest.mark.parametrize("size", [24, 25])
+def test_simulate_centres_the_input_centre_pixel_on_pixel_size_over_2(tmp_path, size):
+    """The documented convention (docs/interfaces.md, simulate): input pixel (N//2, N//2) lands on output
+    pixel (size//2, size//2), for odd and even sizes, with a centred (symmetric) target PSF."""
+    _, psf, _ = paths()
+    y, x = np.indices((201, 201))
+    blob = np.exp(-((y - 100) ** 2 + (x - 100) ** 2) / (2 * 12.0 ** 2))
+    image = tmp_path / "blob.fits"
+    fits.writeto(image, blob)
+    out = tmp_path / "c.fits"
+    assert main(["simulate", "--image", str(image), "--psf", psf, "--pixel-scale", "0.03", "--target-psf",
+                 "gaussian:0.8", "--target-scale", "0.2", "--no-pseudo-deconvolve", "--size", str(size),
+                 "--out", str(out)]) == 0
+    with fits.open(out) as hdul:
+        data, hdr = hdul[0].data, hdul[0].header
+    c = size // 2
+    window = data[c - 9:c + 10, c - 9:c + 10]   # symmetric about the claimed centre (an even stamp is not)
+    yy, xx = np.indices(window.shape) + (c - 9)
+    centroid = ((window * yy).sum() / window.sum(), (window * xx).sum() / window.sum())
+    assert hdr["CENTER"] == f"{c},{c}"
+    np.testing.assert_allclose(centroid, (c, c), atol=1e-6)
+    assert np.unravel_index(np.argmax(data), data.shape) == (c, c)
 
 
 def test_simulate_warns_about_a_pedestal_and_reports_only_a_measured_fwhm(tmp_path, capsys):

@@ -78,7 +78,10 @@ def test_aliases_of_an_undersampled_analytic_psf():
     ({"kind": "airy", "fwhm": 1.0, "scale": 0.2}, "unknown kind"),
     ({"kind": "kolmogorov", "scale": 0.2}, "fwhm"),
     ({"kind": "gaussian", "fwhm": -1.0, "scale": 0.2}, "positive"),
-    ({"kind": "gaussian", "fwhm": 1.0, "scale": 0.2, "beta": 3}, "unknown keys"),
+    ({"kind": "gaussian", "fwhm": 1.0, "scale": 0.2, "beta": 3}, "unknown key 'beta'"),
+    ({"kind": "kolmogorov", "fhwm": 1.0, "scale": 0.2}, r"unknown key 'fhwm' \(did you mean 'fwhm'\?\)"),
+    ({"fhwm": 1.0}, r"unknown key 'fhwm' \(did you mean 'fwhm'\?\)"),   # before the missing kind and scale
+    ({"kind": "stamp", "scale": 0.2, "pth": "x.fits"}, r"unknown key 'pth' \(did you mean 'path'\?\)"),
     ({"kind": "stamp", "scale": 0.2}, "path"),
 ])
 def test_config_errors_are_specific(spec, message):

@@ -27,7 +27,7 @@ from shera_dask.cli import build_parser, main
 from shera_dask.commands.run import config_from_args
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError, DataError
-from shera_dask.replacement import plan_output, prepare_output, replacement_path, trash_path
+from shera_dask.replacement import NothingToResume, plan_output, prepare_output, replacement_path, trash_path
 from shera_dask.store import StoreLayout, create_store, is_store, write_region
 
 from test_lock import tree
@@ -54,13 +54,19 @@ def test_prepare_output_rules(tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     (other / "precious.txt").write_text("keep me")
-    with pytest.raises(ConfigError, match="--resume .* --overwrite"):
-        prepare_output(other)
-    with pytest.raises(ConfigError, match="refusing to overwrite"):
-        prepare_output(other, overwrite=True)
+    # a folder that is not a store: one line whatever was asked for, suggesting no flag that is refused
+    lines = set()
+    for flags in ({}, {"overwrite": True}, {"resume": True}):
+        with pytest.raises(ConfigError) as info:
+            prepare_output(other, **flags)
+        lines.add(str(info.value))
+    assert lines == {f"output path {str(other)!r} exists and is not a shera-dask Zarr store (it is never resumed "
+                     "or replaced): choose another --out, or move it away yourself"}
     assert (other / "precious.txt").exists()
-    with pytest.raises(ConfigError, match="not a shera-dask"):
-        prepare_output(other, resume=True)
+    with pytest.raises(NothingToResume, match=r"nothing to resume: .*new\.zarr' does not exist"):
+        prepare_output(tmp_path / "new.zarr", resume=True)
+    with pytest.raises(NothingToResume, match="is an empty folder"):
+        prepare_output(tmp_path / "empty", resume=True)
     store = tmp_path / "s.zarr"
     create_store(store, _layout())
     with pytest.raises(ConfigError, match="exists and is not empty"):

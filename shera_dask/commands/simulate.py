@@ -220,7 +220,7 @@ def flux_in_words(stamp_flux: float, grid_flux: float) -> str:
     if diff > 0:
         return (f"{head}: {diff:.3g} ({100 * diff / grid_flux:.2g}%) lies beyond the stamp's edge (the galaxy's "
                 "outskirts and the target PSF's wings)")
-    return (f"{head}: the stamp holds {-diff:.3g} ({-diff / grid_flux:.2%}) more, because what lies beyond its edge "
+    return (f"{head}: the stamp holds {-diff:.3g} ({-100 * diff / grid_flux:.2g}%) more, because what lies beyond its edge "
             "sums negative (negative pixels of the target PSF or input stamp, spread there)")
 
 

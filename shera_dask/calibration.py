@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import warnings
 from typing import Any
 
@@ -182,7 +183,7 @@ def _names(noisy: bool) -> dict[str, str]:
     return {v: v + suffix for v in _SHAPE_VARS}
 
 
-def _check_dataset(ds, noisy: bool, kind: str = "distortion") -> None:
+def _check_dataset(ds, noisy: bool, kind: str = "distortion", pairs_only: bool = True) -> None:
     need = list(_names(noisy).values()) + ["weight"]
     if kind == "metacal":
         need += [v + ("_noisy" if noisy else "") for v in RESPONSE_VARS]
@@ -196,9 +197,24 @@ def _check_dataset(ds, noisy: bool, kind: str = "distortion") -> None:
             raise DataError(f"measurement Dataset has no {dim!r} dimension (dims: {dict(ds.sizes)})")
     if "g1" not in ds.variables or "g2" not in ds.variables:
         raise DataError("measurement Dataset lacks the shear coordinates g1, g2 (shear)")
-    if ds.sizes["rotation"] != 2:
-        raise DataError(f"the pair estimator needs exactly two rotations (original and rotated); "
-                        f"the Dataset has rotation = {list(np.asarray(ds['rotation']))}")
+    problem = rotation_pair_problem(np.asarray(ds["rotation"].values, float))
+    if problem is not None and (pairs_only or ds.sizes["rotation"] != 2):
+        raise DataError(problem)
+
+
+def rotation_pair_problem(rotations) -> str | None:
+    """Why ``rotations`` (degrees) are not the pair the paper's estimator needs, or None if they are.
+
+    The estimator (section 9) averages each galaxy at a rotation r and r + 90 degrees, where the
+    intrinsic distortion changes sign and cancels: two rotations 90 degrees apart (mod 180).  Any
+    other pair leaves the intrinsic shapes in the mean (a [0, 45] run gave c1 = 4e-2).
+    """
+    rot = [float(r) for r in np.asarray(rotations, float).ravel()]
+    if len(rot) == 2 and math.isclose(abs(rot[1] - rot[0]) % 180.0, 90.0, abs_tol=1e-9):
+        return None
+    shown = "[" + ", ".join(f"{r:g}" for r in rot) + "]"
+    return ("the shear calibration needs each galaxy at two rotations 90 degrees apart (paper section 9: only "
+            f"then do the intrinsic shapes cancel), e.g. rotations: [0, 90]; the rotations are {shown}")
 
 
 def _loaded(ds, names):
@@ -1620,7 +1636,7 @@ def per_galaxy_shears(ds, *, noisy: bool = False, realization: int = 0, tol=1e-1
     """
     import xarray as xr
 
-    _check_dataset(ds, noisy)
+    _check_dataset(ds, noisy, pairs_only=False)  # any two distinct rotations: solved per galaxy
     names = _names(noisy)
     small = _loaded(ds, [names["e1_corr"], names["e2_corr"]])
     e = small[names["e1_corr"]] + 1j * small[names["e2_corr"]]

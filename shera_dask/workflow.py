@@ -1081,6 +1081,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     if not isinstance(config, RunConfig):
         config = RunConfig.from_dict(config)
     config.validate()
+    _warn_uncalibrated(config)
     store_path = Path(config.out).expanduser().resolve()
     plan = None
     try:
@@ -1099,6 +1100,18 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
             if note and not isinstance(exc, KeyboardInterrupt):
                 exc.add_note(note)
         raise
+
+
+def _warn_uncalibrated(config: RunConfig) -> None:
+    """One warning when the run's rotations leave it without a shear calibration (images only)."""
+    from .calibration import rotation_pair_problem
+
+    problem = rotation_pair_problem(config.rotations)
+    if problem is not None:
+        import warnings
+
+        warnings.warn(f"this run makes and measures the images but computes no shear calibration: {problem}",
+                      UserWarning, stacklevel=3)
 
 
 def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, interrupts) -> RunSummary:
@@ -1358,8 +1371,9 @@ def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
         from . import calibration
     except ImportError:
         return None, None
-    if not hasattr(calibration, "fit_shear_bias") or len(config.rotations) != 2:
-        return None, None
+    problem = calibration.rotation_pair_problem(config.rotations)
+    if problem is not None:
+        return None, problem
     try:
         est = estimator if estimator is not None else config.estimators()[0]
         kind = est.kind

@@ -254,3 +254,34 @@ def test_sdss_workflow_end_to_end_on_three_galaxies(tmp_path, client):
     flux = ds.noiseless.values.astype(np.float64).sum(axis=(-1, -2))
     np.testing.assert_allclose(flux, np.broadcast_to(ds.counts.values[:, None, None], flux.shape), rtol=5e-3)  # measured 1.5e-3
     assert np.isfinite(ds.e1.values[..., 0]).all() and np.isfinite(ds.e1_corr.values[..., 0]).all()
+
+
+@pytest.mark.parametrize("rotations", [[0, 45], [0]], ids=["0-45", "one"])
+def test_rotations_that_are_no_90_degree_pair_warn_the_run_and_are_refused_by_fit(tmp_path, client, capsys,
+                                                                                rotations):
+    """Paper section 9: the intrinsic shapes cancel only between rotations r and r + 90.  The run
+    (images only) warns once and its summary says why the calibration is absent; fit refuses."""
+    out = tmp_path / "r.zarr"
+    with pytest.warns(UserWarning) as caught:
+        summary = workflow.run(RunConfig.from_dict({**SMALL, "rotations": rotations, "out": str(out)}),
+                               client=client, progress=False)
+    shown = "[" + ", ".join(map(str, rotations)) + "]"
+    said = [str(w.message) for w in caught if "90 degrees" in str(w.message)]
+    assert len(said) == 1 and "no shear calibration" in said[0] and shown in said[0], said
+    assert summary.calibration is None and completion(out) == (4, 4)
+    lines = [line for line in str(summary).splitlines() if "calibration" in line]
+    assert len(lines) == 1 and "not computed" in lines[0] and "90 degrees apart" in lines[0] \
+        and shown in lines[0], str(summary)
+    capsys.readouterr()
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    rc = main(["fit", str(out)])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and captured.out == "", captured
+    assert err[0].startswith("shera-dask fit: error: the shear calibration needs each galaxy at two rotations "
+                             "90 degrees apart") and err[0].endswith(f"the rotations are {shown}"), err
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # nothing saved
+    from shera_dask.calibration import rotation_pair_problem
+
+    assert rotation_pair_problem([0, 90]) is None and rotation_pair_problem([45, 135]) is None
+    assert rotation_pair_problem([0, 270]) is None and rotation_pair_problem([0, 45]) is not None

@@ -13,6 +13,10 @@ class InputError(SheraError, ValueError):
     """An input image, PSF or parameter is unusable (NaN pixels, bad sizes, ...)."""
 
 
+class TooFewGalaxies(InputError):
+    """A statistic needs more usable galaxies than it was given (a test that could not run, not a failure)."""
+
+
 class BandLimitError(SheraError, ValueError):
     """The target PSF has power where the HST PSF has erased the information (paper section 5.2)."""
 

@@ -1408,7 +1408,10 @@ def cosmos_noise_shear_test(noiseless, noise_fields, psf_images, *, gamma_input:
     n_used = len(de_all)
     result = {"n_galaxies": G, "n_used": n_used, "gamma_input": float(gamma_input)}
     if n_used < 2:
-        raise InputError(f"cosmos_noise_shear_test: only {n_used} of {G} galaxies measured without flags")
+        from .errors import TooFewGalaxies
+
+        raise TooFewGalaxies(f"cosmos_noise_shear_test: only {n_used} of {G} galaxies measured without flags "
+                             "(it needs 2)")
     e0 = np.stack(e0_all)                                          # (G', 2, 2)
     e_rms2 = 0.5 * np.mean(np.sum(e0 ** 2, axis=1))
     per_gal = np.stack(de_all) / (2.0 * (1.0 - e_rms2)) / gamma_input  # (G', 2)

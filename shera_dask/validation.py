@@ -41,7 +41,7 @@ import numpy as np
 
 from . import kernel, moments, stamps
 from .calibration import sheared_distortion
-from .errors import InputError
+from .errors import InputError, TooFewGalaxies
 from .psf import KolmogorovPSF, StampPSF, TargetPSF
 
 #: the paper's numbers (section 8) for the report
@@ -519,6 +519,9 @@ def checks(results) -> list[dict]:
                     add("sheared COSMOS noise (8.5)", f"dgamma{a}/gamma ({kind}, {d['n_used']} galaxies)",
                         f"{d[f'dgamma{a}_over_gamma']:.2e} +- {d[f'dgamma{a}_over_gamma_err']:.1e}",
                         PAPER["noise_dgamma_over_gamma"])
+    for name, message in results.get("skipped", {}).items():  # a whole test that could not run
+        rows.append({"test": STAGE_NAMES.get(name, name), "quantity": message.removeprefix(f"{NOT_RUN}: "),
+                     "value": "-", "paper": None, "threshold": None, "passed": None, "not_run": NOT_RUN})
     return rows
 
 
@@ -546,9 +549,10 @@ def report_markdown(results, figures=()) -> str:
             r = results[key]
             lines.append("- " + text.format(**{k: (_fmt(v, '.3f') if isinstance(v, complex) else v)
                                               for k, v in r.items() if not isinstance(v, np.ndarray)}))
-    for key in ("skipped", "errors"):
-        for name, msg in results.get(key, {}).items():
-            lines.append(f"- {name}: {key[:-1]}: {msg}")
+    for name, msg in results.get("skipped", {}).items():
+        lines.append(f"- {name}: {msg}")
+    for name, msg in results.get("errors", {}).items():
+        lines.append(f"- {name}: error: {msg}")
     lines.append("")
     for fig in figures:
         lines.append(f"![{pathlib.Path(fig).stem}]({pathlib.Path(fig).name})")
@@ -615,7 +619,7 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
         raise InputError(f"unknown validation test(s) {', '.join(map(repr, unknown))}; "
                          f"known: {', '.join(VALIDATION_TESTS)}")
     t0 = time.perf_counter()
-    results = {"catalog": str(catalog), "errors": {}}
+    results = {"catalog": str(catalog), "errors": {}, "skipped": {}}
     runners = {
         "fourier": lambda: fourier_shear_accuracy(cat, max_galaxies=max_galaxies),
         "rotation": lambda: rotation_test(cat, max_galaxies=max_galaxies, seed=seed),
@@ -633,6 +637,8 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
             stage(f"{STAGE_NAMES.get(name, name)} ({time.perf_counter() - t0:.0f} s so far)")
         try:
             results[name] = runners[name]()
+        except TooFewGalaxies as exc:  # a test that cannot run on these galaxies: not a failure
+            results["skipped"][name] = f"{NOT_RUN}: {exc}"
         except InputError as exc:
             results["errors"][name] = str(exc)
     results["elapsed_s"] = time.perf_counter() - t0

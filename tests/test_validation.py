@@ -1,6 +1,7 @@
 """Tests of shera_dask.validation (paper section 8) and `shera-dask validate`."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -130,11 +131,12 @@ def test_noise_step_and_cli(tmp_path, bright, capsys):
     out = capsys.readouterr().out
     assert "median dg1/g1" in out and "paper" in out and (tmp_path / "cli" / "report.md").is_file()
     assert "sheared COSMOS noise" in (tmp_path / "noise" / "report.md").read_text()
-    # a failing step is reported, not hidden: too few galaxies for the noise statistic
-    few = V.run_validation(tmp_path / "few", catalog=bright.subset(np.arange(2)), tests=("noise",),
+    # too few galaxies for the noise statistic: the test is marked not run (not an error, not hidden)
+    few = V.run_validation(tmp_path / "few", catalog=bright.subset(np.arange(1)), tests=("noise",),
                            noise_realizations=1, figures=False)
-    assert "noise" in few["errors"] and few["passed"] is False
-    assert "noise: error:" in (tmp_path / "few" / "report.md").read_text()
+    assert not few["errors"] and few["passed"] is True
+    assert few["skipped"]["noise"].startswith("not run (too few galaxies): cosmos_noise_shear_test: only")
+    assert "- noise: not run (too few galaxies): cosmos_noise_shear_test" in (tmp_path / "few" / "report.md").read_text()
     assert main(["validate", "--out", str(tmp_path / "bad"), "--tests", "nonsense"]) == 2
     with pytest.raises(InputError):
         V.run_validation(tmp_path / "bad2", tests=("nonsense",))
@@ -154,6 +156,20 @@ def test_validate_with_too_few_galaxies_marks_tests_not_run(tmp_path, capsys):
     assert "shera-dask validate: opening the catalogue 'bundled'" in text.err
     assert "shera-dask validate: original vs rotated shapes (8.2.3)" in text.err
     assert "shera-dask validate: with / without pseudo-deconvolution (8.3)" in text.err
+
+
+def test_validate_with_too_few_galaxies_for_the_noise_test_marks_it_not_run(tmp_path, capsys):
+    """`validate --galaxies 1`: section 8.5's statistic needs 2 unflagged galaxies; exit 0, not an error."""
+    from shera_dask.cli import main
+
+    out = tmp_path / "v"
+    rc = main(["validate", "--galaxies", "1", "--tests", "noise", "--noise-realizations", "1", "--no-figures",
+               "--out", str(out)])
+    text = capsys.readouterr()
+    assert rc == 0 and "error" not in text.out and "Traceback" not in text.err, text
+    (row,) = [line for line in text.out.splitlines() if line.startswith("sheared COSMOS noise (8.5)")]
+    assert row.endswith("not run (too few galaxies)") and re.search(r"only [01] of 1 galaxies", row), row
+    assert "not run (too few galaxies)" in (out / "report.md").read_text()
 
 
 def test_validate_refuses_zero_galaxies(tmp_path, capsys):

@@ -26,8 +26,17 @@ from .errors import ConfigError, DataError, InputError
 def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra: tuple, method: str) -> dict:
     """Measure galaxies ``bounds = (start, stop)`` of a store into ``measurements/<name>``; on a worker.
 
-    Returns ``{"start", "stop", "n_measured", "seconds"}``.
+    Returns ``{"start", "stop", "n_measured", "seconds", "problems"}`` (the plugin's breaches of the
+    contract, one line each: :func:`~shera_dask.measurement.estimators.plugin_problems`).
     """
+    from .measurement.estimators import plugin_problems
+
+    with plugin_problems() as problems:
+        out = _measure_chunk(bounds, store_path, name, estimator_json, extra, method)
+    return {**out, "problems": list(problems)}
+
+
+def _measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra: tuple, method: str) -> dict:
     import zarr
 
     from .measurement.estimators import resolve_estimator
@@ -135,7 +144,9 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     -------
     dict
         ``group``, ``estimator`` (its dict), ``batches``, ``computed``,
-        ``n_measured``, ``seconds``.
+        ``n_measured``, ``seconds``, ``problems`` (what a plugin did against the contract, each
+        line once) and ``failed_everywhere`` (:func:`failed_everywhere`: the group is written, every
+        image flagged ``ESTIMATOR_ERROR``; the command line then exits 1).
 
     Raises
     ------
@@ -240,7 +251,25 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
                 tables = _compute(own, todo, args, progress)
     finalize(path)
     return {"group": group, "estimator": est.to_dict(), "batches": len(batches), "computed": len(todo),
-            "n_measured": int(sum(t["n_measured"] for t in tables)), "seconds": time.perf_counter() - t0}
+            "n_measured": int(sum(t["n_measured"] for t in tables)), "seconds": time.perf_counter() - t0,
+            "problems": list(dict.fromkeys(p for t in tables for p in t.get("problems", ()))),
+            "failed_everywhere": failed_everywhere(path, est.name)}
+
+
+def failed_everywhere(store_path, name: str) -> bool:
+    """Whether the estimator ``name`` failed on every image it was given (flag ``ESTIMATOR_ERROR``,
+    noiseless and noisy) in the store's group ``measurements/<name>``; False if it measured none."""
+    import zarr
+
+    from .measurement.flags import FLAGS
+    from .store import measurement_group
+    from .workflow import NOT_SIMULATED
+
+    group = zarr.open_group(str(store_path), path=measurement_group(name), mode="r")
+    flags = [np.asarray(group[key][...]).ravel() for key in ("flag", "flag_noisy") if key in group]
+    flags = np.concatenate(flags) if flags else np.zeros(0, np.uint32)
+    measured = flags[(flags & NOT_SIMULATED) == 0]
+    return bool(measured.size) and bool(np.all(measured & FLAGS["ESTIMATOR_ERROR"]))
 
 
 def _compute(client, todo, args, progress):

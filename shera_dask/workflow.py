@@ -485,8 +485,17 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
     dict
         ``start, stop``; ``ident`` (n,), ``galaxy_flag`` (n,), ``n_image_flags``
         (n,: noiseless images with a non-zero measurement flag), ``errors``
-        (list of (ident, message)), ``seconds``, ``pid``.
+        (list of (ident, message)), ``seconds``, ``pid``, ``problems`` (what the plugins did against
+        their contract, one line each: :func:`~shera_dask.measurement.estimators.plugin_problems`).
     """
+    from .measurement.estimators import plugin_problems
+
+    with plugin_problems() as problems:
+        table = _process_batch(bounds, config_json, store_path)
+    return {**table, "problems": list(problems)}
+
+
+def _process_batch(bounds, config_json: str, store_path: str) -> dict:
     from .store import MEASUREMENT_KEYS, measurement_group, write_region
 
     t0 = time.perf_counter()
@@ -594,11 +603,14 @@ def _warm(config_json: str) -> None:
     catalog = _catalog(config.catalog)
     rows = run_rows(config, len(catalog))[:1]
     groups = run_groups(config)  # with the plugins' extra outputs, as the batches measure them
-    for (galaxy, _), given in zip(_read_galaxies(catalog, rows), conditions.for_batch(catalog, rows, [0])):
-        if galaxy is not None and given.target is not None and given.noise is not None:
-            psf_image = shared[1] if shared else given.target.image(config.target.stamp_size)
-            jac_k, frame = galaxy_frame(given, jac)
-            _simulate_galaxy(galaxy, config, given.target, given.noise, jac_k, psf_image, groups, frame)
+    from .measurement.estimators import plugin_problems
+
+    with plugin_problems():  # the batches report what a plugin does; the discarded galaxy says nothing
+        for (galaxy, _), given in zip(_read_galaxies(catalog, rows), conditions.for_batch(catalog, rows, [0])):
+            if galaxy is not None and given.target is not None and given.noise is not None:
+                psf_image = shared[1] if shared else given.target.image(config.target.stamp_size)
+                jac_k, frame = galaxy_frame(given, jac)
+                _simulate_galaxy(galaxy, config, given.target, given.noise, jac_k, psf_image, groups, frame)
 
 
 def _warm_up_plugin(config_json: str):
@@ -724,6 +736,11 @@ class RunSummary:
         one besides its first estimator.
     calibration_metacal_error : str or None
         Why that fit could not be computed.
+    estimator_notes : list of str
+        What the run's plugins did against their contract (docs/estimators.md), each line once.
+    failed_estimators : list of str
+        The run's estimators that failed on every image (all flagged ``ESTIMATOR_ERROR``):
+        ``shera-dask run`` exits 1 after writing the store.
     store_bytes : int
         Size of the store's files on disk.
     timings : dict
@@ -753,6 +770,8 @@ class RunSummary:
     calibration_noisy_error: str | None = None
     calibration_metacal: object = None
     calibration_metacal_error: str | None = None
+    estimator_notes: list = field(default_factory=list)
+    failed_estimators: list = field(default_factory=list)
 
     def __str__(self) -> str:
         lines = [
@@ -769,6 +788,11 @@ class RunSummary:
             lines.append(f"  galaxy {ident}: {message}")
         if len(self.errors) > 5:
             lines.append(f"  ... and {len(self.errors) - 5} more galaxy errors")
+        for note in self.estimator_notes:  # each once, however many workers met it
+            lines.append(f"  {note}")
+        for name in self.failed_estimators:
+            lines.append(f"  FAILED: estimator {name!r} failed on every image (all flagged ESTIMATOR_ERROR; "
+                         "the store is written, the command exits 1)")
         if self.calibration is not None:
             lines.append(f"  shear calibration (noiseless; {_fit_words(self.calibration)}):")
             lines.extend("    " + line for line in _calibration_table(self.calibration).splitlines())
@@ -1326,6 +1350,8 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
         seconds=0.0,
         dashboard=dashboard,
         errors=[e for t in tables for e in t["errors"]],
+        estimator_notes=list(dict.fromkeys(p for t in tables for p in t.get("problems", ()))),
+        failed_estimators=_failed_estimators(store_path, config),
     )
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
     if nr and summary.calibration is not None:
@@ -1338,6 +1364,16 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
     summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
                        "calibration": t0 + summary.seconds - t_finalize}
     return summary
+
+
+def _failed_estimators(store_path, config: RunConfig) -> list:
+    """The run's estimators that failed on every image (:func:`shera_dask.remeasure.failed_everywhere`)."""
+    from .remeasure import failed_everywhere
+    from .store import measurement_group
+
+    return [est.name for est in config.estimators()
+            if (Path(store_path) / measurement_group(est.name) / "flag").is_dir()
+            and failed_everywhere(store_path, est.name)]
 
 
 def _disk_usage(path) -> int:

@@ -181,3 +181,99 @@ def test_plot_every_estimator(store, tmp_path, capsys):
     assert "shear_bias_trends.png" in drawn["regauss"] and "shear_bias_trends.png" not in drawn["ksb"]
     assert cli_main(["plot", store.out, "--estimator", "nope", "--out", str(tmp_path / "x")]) != 0
     assert "no estimator group" in capsys.readouterr().err
+
+
+def picky(images, psf, sky_variance, sigma=3.0):
+    """A plugin that passes its start-up call (2 test images) and raises on every real call."""
+    if len(images) != 2:
+        raise ValueError("picky fails on real images")
+    return {"e1": np.zeros(len(images)), "e2": np.zeros(len(images))}
+
+
+def returns_a_list(images, psf, sky_variance):
+    return [0.0] * len(images)
+
+
+@pytest.fixture(scope="module")
+def inproc():
+    """An in-process cluster: its tasks import the plugins of this module."""
+    from distributed import Client
+
+    with Client(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=None) as c:
+        yield c
+
+
+def _tree(path):
+    from pathlib import Path
+
+    return sorted((str(p.relative_to(path)), p.stat().st_size) for p in Path(path).rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("plugin, options, said", [
+    ("shera_dask.measurement.example_plugin:measure", ["--option", "sigmaa=2"],
+     "raised TypeError: measure() got an unexpected keyword argument 'sigmaa'"),
+    ("test_remeasure:returns_a_list", [],
+     "must return a mapping with at least 'e1' and 'e2'; returned list")], ids=["option-typo", "list"])
+def test_a_plugin_failing_its_start_up_call_is_refused_before_anything_is_written(store, tmp_path, capsys,
+                                                                                  plugin, options, said):
+    path = str(tmp_path / "copy.zarr")
+    shutil.copytree(store.out, path)
+    before = _tree(path)
+    capsys.readouterr()
+    rc = cli_main(["measure", path, "--estimator", plugin, *options, "--workers", "1"])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and captured.out == "", captured
+    assert err[0].startswith(f"shera-dask measure: error: plugin estimator '{plugin.split(':')[1]}' ({plugin}) "
+                             "failed on its start-up test images: ") and err[0].endswith(said), err
+    assert _tree(path) == before                                    # no group, nothing written
+    # a run with it is refused the same way, before its store exists
+    out = tmp_path / "run.zarr"
+    entry = {"name": "p", "function": plugin, "options": {"sigmaa": 2} if options else {}}
+    with pytest.raises(ConfigError, match=r"measurement.estimators.*failed on its start-up test images"):
+        workflow.run(RunConfig.from_dict({**BASE, "galaxies": 2, "out": str(out),
+                                          "measurement": {"estimators": [entry]}}), progress=False)
+    assert not out.exists()
+
+
+def test_a_plugin_failing_on_every_image_exits_1_with_its_message_once(store, tmp_path, capsys, inproc,
+                                                                        monkeypatch):
+    """`measure`: the group is written (nothing computed is lost), every image flagged, the plugin's
+    message said once (two batches on two threads met it), exit 1 with one error line."""
+    import contextlib
+
+    from shera_dask import cluster
+    from shera_dask.measurement import FLAGS
+
+    monkeypatch.setattr(cluster, "open_client", lambda *a, **k: contextlib.nullcontext(inproc))
+    path = str(tmp_path / "copy.zarr")
+    shutil.copytree(store.out, path)
+    capsys.readouterr()
+    rc = cli_main(["measure", path, "--estimator", "test_remeasure:picky", "--workers", "1", "--quiet"])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert rc == 1 and captured.out == "", captured
+    assert err == ["shera-dask measure: note: estimator picky: raised ValueError: picky fails on real images "
+                   "(images flagged ESTIMATOR_ERROR)",
+                   f"shera-dask measure: error: estimator 'picky' failed on every image: wrote group "
+                   f"'measurements/picky' of {path} with all of them flagged ESTIMATOR_ERROR"], err
+    g = xr.open_zarr(path, group="measurements/picky")
+    assert g.completed.values.all()
+    assert (g.flag.values & FLAGS["ESTIMATOR_ERROR"]).all() and (g.flag_noisy.values & FLAGS["ESTIMATOR_ERROR"]).all()
+    # a run whose first estimator is that plugin writes its store and exits 1; the message once
+    out = tmp_path / "run.zarr"
+    conf = tmp_path / "run.yaml"
+    import yaml
+
+    conf.write_text(yaml.safe_dump({**BASE, "galaxies": 4, "batch_size": 2, "measurement": {
+        "estimators": [{"name": "picky", "function": "test_remeasure:picky"}, "regauss"]}}))
+    rc = cli_main(["run", str(conf), "--out", str(out), "--cluster", inproc.scheduler.address, "--quiet"])
+    captured = capsys.readouterr()
+    assert rc == 1, captured
+    lines = captured.out.splitlines()
+    assert sum("picky fails on real images" in line for line in lines + captured.err.splitlines()) == 1, captured
+    assert "  FAILED: estimator 'picky' failed on every image (all flagged ESTIMATOR_ERROR; the store is written, " \
+           "the command exits 1)" in lines, lines
+    from shera_dask.store import completed_mask
+
+    assert completed_mask(out).all()

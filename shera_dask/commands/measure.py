@@ -72,6 +72,14 @@ def run(args) -> int:
                            options=dict(args.option) or None, overwrite=args.overwrite, cluster=cluster,
                            progress=not args.quiet)
     est = result["estimator"]
+    import sys
+
+    for line in result["problems"]:  # each once, whichever workers met it
+        print(f"shera-dask measure: note: {line}", file=sys.stderr)
+    if result["failed_everywhere"]:
+        print(f"shera-dask measure: error: estimator {est['name']!r} failed on every image: wrote group "
+              f"{result['group']!r} of {args.store} with all of them flagged ESTIMATOR_ERROR", file=sys.stderr)
+        return 1
     print(f"shera-dask measure: wrote group {result['group']!r} of {args.store} ({est['kind']} estimator "
           f"{est.get('function', est['name'])}; {result['n_measured']} galaxies measured in "
           f"{result['computed']} batch(es), {result['seconds']:.1f} s)")

@@ -57,7 +57,7 @@ def main(args: argparse.Namespace) -> int:
 
     summary = run(config_from_args(args), resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
     print(summary)
-    return 0
+    return 1 if summary.failed_estimators else 0  # an estimator that failed on every image: written, not fine
 
 
 def config_from_args(args: argparse.Namespace):

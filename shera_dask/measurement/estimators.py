@@ -15,7 +15,9 @@ from __future__ import annotations
 import importlib
 import logging
 import re
+import threading
 from collections.abc import Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,7 +26,8 @@ from ..errors import InputError
 from .flags import FLAGS
 from .hsm import HSM_KINDS
 
-__all__ = ["Estimator", "KINDS", "PLUGIN_KINDS", "BUILTIN_KINDS", "resolve_estimator", "load_function", "run_plugin", "PLUGIN_STANDARD_KEYS"]
+__all__ = ["Estimator", "KINDS", "PLUGIN_KINDS", "BUILTIN_KINDS", "resolve_estimator", "load_function", "run_plugin", "PLUGIN_STANDARD_KEYS",
+           "plugin_problems"]
 
 log = logging.getLogger("shera_dask.measurement")
 
@@ -183,14 +186,51 @@ def load_function(path: str):
     return fn
 
 
+class _Collector(threading.local):
+    messages: dict | None = None
+
+
+_collector = _Collector()
+
+
+@contextmanager
+def plugin_problems():
+    """Collect what the plugins called inside do against the contract, instead of logging it.
+
+    Yields a dict whose keys become the one-line messages (``estimator NAME: what (consequence)``),
+    in order of first occurrence, each once.  The workflow's and ``measure``'s tasks collect them
+    and return them to the client, which says each once however many workers saw it.  Per thread:
+    the tasks of one worker do not mix.
+    """
+    previous = _collector.messages
+    _collector.messages = messages = {}
+    try:
+        yield messages
+    finally:
+        _collector.messages = previous
+
+
 def _log_once(name, message, consequence="images flagged ESTIMATOR_ERROR"):
+    if _collector.messages is not None:
+        _collector.messages.setdefault(f"estimator {name}: {message} ({consequence})", None)
+        return
     key = (name, message)
     if key not in _logged:
         _logged.add(key)
         log.warning("estimator %s: %s (%s; further occurrences not logged)", name, message, consequence)
 
 
-def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None):
+class _Broken(Exception):
+    """A start-up call broke the contract (``run_plugin(strict=True)``)."""
+
+
+def _broken(strict: bool, name, message, consequence="images flagged ESTIMATOR_ERROR"):
+    if strict:
+        raise _Broken(message)
+    _log_once(name, message, consequence)
+
+
+def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None, *, strict=False):
     """Call a plugin on a stack under the contract; never raises for what the plugin does.
 
     Parameters
@@ -206,6 +246,10 @@ def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None
     extra_keys : sequence of str, optional
         If given, the result has exactly ``PLUGIN_STANDARD_KEYS + extra_keys``
         (NaN where missing; other returned keys are dropped, logged once).
+    strict : bool
+        Raise :class:`InputError` instead of flagging when the plugin raises, returns no
+        mapping with ``e1`` and ``e2``, or returns them (or ``flag``) in the wrong shape: the
+        start-up call (:func:`plugin_keys`), where that is an error of the run, not of an image.
 
     Returns
     -------
@@ -235,12 +279,12 @@ def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None
         fn = load_function(estimator.function)
         res = fn(imgs, p, sky, **estimator.options)
     except Exception as exc:  # a plugin's failure is the images' flag, not the run's
-        _log_once(name, f"raised {type(exc).__name__}: {exc}")
+        _broken(strict, name, f"raised {type(exc).__name__}: {' '.join(str(exc).split())}")
         out["flag"][:] = err
         return out
     if not isinstance(res, Mapping) or "e1" not in res or "e2" not in res:
         what = type(res).__name__ if not isinstance(res, Mapping) else f"keys {sorted(map(str, res))}"
-        _log_once(name, f"must return a mapping with at least 'e1' and 'e2'; returned {what}")
+        _broken(strict, name, f"must return a mapping with at least 'e1' and 'e2'; returned {what}")
         out["flag"][:] = err
         return out
     values = {}
@@ -253,7 +297,7 @@ def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None
         if not ok_dtype or a.shape != (n,):
             problem = f"{k!r} has shape {getattr(a, 'shape', '?')} dtype {getattr(a, 'dtype', '?')}"
             if k in ("e1", "e2", "flag"):
-                _log_once(name, f"returned {problem}; expected numbers of shape ({n},)")
+                _broken(strict, name, f"returned {problem}; expected numbers of shape ({n},)")
                 out["flag"][:] = err
                 return out
             _log_once(name, f"returned {problem}; expected shape ({n},)", "that output dropped")
@@ -287,7 +331,9 @@ def run_plugin(estimator: Estimator, images, psfs, sky_variance, extra_keys=None
 def plugin_keys(estimator: Estimator, psf_image) -> tuple:
     """The extra (non-standard) keys a plugin returns, found by calling it on two round
     Gaussian test images convolved with nothing but drawn on the PSF's grid; raises
-    :class:`InputError` if the plugin cannot be imported."""
+    :class:`InputError` if the plugin cannot be imported, raises on them (a misspelt option's
+    TypeError, say) or returns no ``e1``, ``e2`` of their shape: such a plugin would fail on
+    every image, so the run or ``measure`` refuses it before anything is written."""
     load_function(estimator.function)
     psf_image = np.asarray(psf_image, dtype=float)
     py, px = psf_image.shape[-2:]
@@ -295,6 +341,11 @@ def plugin_keys(estimator: Estimator, psf_image) -> tuple:
     r2 = (x - 0.5 * (px - 1)) ** 2 + (y - 0.5 * (py - 1)) ** 2
     img = 1e4 * np.exp(-0.5 * r2 / max(4.0, 0.01 * px * py)) + np.zeros((2, py, px))
     psfs = np.broadcast_to(psf_image.reshape((-1, py, px))[0], (2, py, px))
-    res = run_plugin(estimator, img, psfs, np.ones(2))
+    try:
+        with plugin_problems():  # said by the run or measure once, not logged here
+            res = run_plugin(estimator, img, psfs, np.ones(2), strict=True)
+    except _Broken as exc:
+        raise InputError(f"plugin estimator {estimator.name!r} ({estimator.function}) failed on its start-up "
+                         f"test images: {exc}") from None
     std = set(PLUGIN_STANDARD_KEYS) | {"flag", "plugin_flag"}
     return tuple(k for k in res if k not in std)

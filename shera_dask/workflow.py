@@ -1155,10 +1155,15 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
     if plan.resumes and _all_completed(build):
         report = _verified(build, plan, config)  # nothing to do unless damaged: then no cluster is started
     background = None
-    if client is None and not (report is not None and not report.damage):
-        # the cluster starts (and its workers warm up) in a thread while this one plans the run
-        _stage(progress, _cluster_stage(config.cluster_config()))
-        background = _ClusterInBackground(config, not progress, config_json)
+
+    def start_cluster():
+        """Start the run's own cluster: after every cheap check, so that a bad input never waits for it."""
+        nonlocal background
+        if client is None and background is None and not (report is not None and not report.damage):
+            # the cluster starts (and its workers warm up) in a thread while this one plans the run
+            _stage(progress, _cluster_stage(config.cluster_config()))
+            background = _ClusterInBackground(config, not progress, config_json)
+
     try:
         interrupts.check()
         _stage(progress, f"opening the catalogue {config.catalog!r}")
@@ -1171,6 +1176,10 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
         conditions.check(catalog, layout.catalog_index)
         batches = layout.batches()
+        if plan.resumes:
+            _check_resume(build, config, layout)
+            _check_writable(build, plan.shown_build)
+        start_cluster()
         dropped = dropped_groups(plan, [est.name for est, _ in groups])
         if dropped:
             import warnings
@@ -1184,7 +1193,6 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
 
         damaged, unfinished, creation = set(), [], []
         if plan.resumes:
-            _check_resume(build, config, layout)
             if report is None:
                 report = _verified(build, plan, config)
             done = _completed_batches(build, batches)
@@ -1261,6 +1269,17 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
     with dask.config.set(scheduler="threads"):
         return _summarise(config, str(plan.target), layout, batches, todo, tables, dashboard,
                           t0, t_plan, t_compute, t_finalize)
+
+
+def _check_writable(build: str, shown: str) -> None:
+    """Refuse a store to resume whose folders this process cannot write (a read-only store or mount),
+    before the cluster starts: the store itself, its arrays and their chunk folders."""
+    root = Path(build)
+    folders = [root] + [d for d in root.iterdir() if d.is_dir()]
+    folders += [c for d in folders[1:] for c in d.iterdir() if c.is_dir()]
+    for folder in folders:
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ConfigError(f"cannot resume {shown!r}: {str(folder)!r} is not writable (a read-only store?)")
 
 
 #: input files larger than this in all get a stage line while they are hashed

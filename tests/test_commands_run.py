@@ -285,3 +285,53 @@ def test_rotations_that_are_no_90_degree_pair_warn_the_run_and_are_refused_by_fi
 
     assert rotation_pair_problem([0, 90]) is None and rotation_pair_problem([45, 135]) is None
     assert rotation_pair_problem([0, 270]) is None and rotation_pair_problem([0, 45]) is not None
+
+
+@pytest.mark.parametrize("case, said", [
+    ("psf_planes", "per-galaxy PSF cube .* has 1 planes, but the catalogue has"),
+    ("noise_column", "'noise.variance': the catalogue has no column 'NO_SUCH_COLUMN'"),
+    ("not_a_catalogue", "is not a RealGalaxyCatalog"),
+    ("changed_config", "with a different configuration .*seed: store 0, now 9"),
+    ("read_only", "cannot resume .* is not writable"),
+])
+def test_input_errors_are_refused_before_the_cluster_starts(tmp_path, capsys, client, monkeypatch, case, said):
+    """Each is one line, exit 2, and no cluster is ever started (its start raises here)."""
+    import os
+
+    from astropy.io import fits
+
+    from shera_dask.store import write_region
+
+    out = tmp_path / "s.zarr"
+    changes, extra = {}, []
+    if case == "psf_planes":
+        fits.PrimaryHDU(np.ones((1, 25, 25))).writeto(tmp_path / "psfs.fits")
+        changes["target"] = {"psf": {"kind": "per_galaxy", "path": str(tmp_path / "psfs.fits"), "scale": 0.2},
+                             "stamp_size": 25}
+    elif case == "noise_column":
+        changes["noise"] = {"kind": "white", "variance": "NO_SUCH_COLUMN", "realizations": 1}
+    elif case == "not_a_catalogue":
+        fits.BinTableHDU.from_columns([fits.Column(name="A", format="D", array=np.ones(3))]).writeto(
+            tmp_path / "cat.fits")
+        changes["catalog"] = str(tmp_path / "cat.fits")
+    else:  # an interrupted store to resume
+        workflow.run(RunConfig.from_dict({**SMALL, "seed": 0, "out": str(out)}), client=client, progress=False)
+        write_region(out, 2, {"completed": np.zeros(2, bool)})
+        changes["seed"] = 9 if case == "changed_config" else 0
+        extra = ["--resume"]
+        if case == "read_only":  # what a read-only mount answers, also to root
+            real = os.access
+            monkeypatch.setattr(os, "access", lambda p, mode, **k: False if str(p).startswith(str(out)) and
+                                mode & os.W_OK else real(p, mode, **k))
+    before = sorted((str(p), p.stat().st_size) for p in tmp_path.rglob("*") if p.is_file())
+
+    def no_cluster(*args, **kwargs):
+        raise AssertionError("the cluster was started")
+
+    monkeypatch.setattr(workflow, "_ClusterInBackground", no_cluster)
+    rc = main(["run", _yaml(tmp_path, **changes), "--out", str(out), "--quiet", *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("shera-dask run: error:"), err
+    assert re.search(said, err[0]) and "cluster was started" not in err[0], err
+    after = sorted((str(p), p.stat().st_size) for p in tmp_path.rglob("*") if p.is_file())
+    assert [f for f in after if not f[0].endswith("run.yaml")] == [f for f in before if not f[0].endswith("run.yaml")]

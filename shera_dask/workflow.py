@@ -652,6 +652,32 @@ def warm_up(client, config_json: str) -> None:
     client.register_plugin(_warm_up_plugin(config_json))
 
 
+#: modules whose compiled (numba, ``cache=True``) functions a batch runs
+COMPILED_MODULES = ("shera_dask.kernel", "shera_dask.stamps", "shera_dask.measurement.adaptive")
+
+
+def compiled_code_cached() -> bool | None:
+    """Whether numba's on-disk cache holds every compiled function of :data:`COMPILED_MODULES` for
+    their current source (then a worker loads them in ~2 s instead of compiling them for ~30 s);
+    None where that cannot be told (numba's cache internals changed).  Workers on this machine
+    share this cache; remote workers have their own."""
+    import importlib
+
+    try:
+        from numba.core.registry import CPUDispatcher
+
+        for name in COMPILED_MODULES:
+            module = importlib.import_module(name)
+            for value in vars(module).values():
+                cache = getattr(value, "_cache", None)
+                if isinstance(value, CPUDispatcher) and value.__module__ == name and hasattr(cache, "_cache_file") \
+                        and not cache._cache_file._load_index():   # missing, or of another source
+                    return False
+    except Exception:  # noqa: BLE001 - private numba API: unknown, not an error
+        return None
+    return True
+
+
 class _ClusterInBackground:
     """The run's own cluster, started and warmed up (:func:`warm_up`) in a thread while the client plans."""
 
@@ -659,12 +685,16 @@ class _ClusterInBackground:
         from concurrent.futures import ThreadPoolExecutor
 
         self._context = _open_client(config, quiet)
+        self._quiet = quiet
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="shera-dask-cluster")
         self._started = self._pool.submit(self._start, config_json)
 
     def _start(self, config_json: str):
         client = self._context.__enter__()
         try:
+            if compiled_code_cached() is not True:  # the workers compile it in their warm-up: a long silence
+                _stage(not self._quiet, "compiling the measurement kernels on the workers (first run after an "
+                                        "install or update only, ~30 s)...")
             warm_up(client, config_json)
         except Exception:  # noqa: BLE001 - warming up is an optimisation
             pass
@@ -744,10 +774,11 @@ class RunSummary:
     store_bytes : int
         Size of the store's files on disk.
     timings : dict
-        Seconds spent in ``plan`` (inputs, layout and the store's attributes), ``compute``
-        (store creation and the batches, including whatever the start of :func:`run`'s own
-        cluster and the workers' warm-up take beyond the planning they overlap with),
-        ``finalize`` and ``calibration``.
+        Seconds spent in ``plan`` (inputs, layout and the store's attributes), ``start``
+        (whatever the start of :func:`run`'s own cluster and the workers' warm-up, their
+        first-run compilation included, take beyond the planning they overlap with, and the
+        store's creation), ``compute`` (the batches: the time the progress bar shows),
+        ``finalize`` and ``calibration``; they add up to ``seconds``.
     """
 
     store: str
@@ -784,6 +815,11 @@ class RunSummary:
             f"{self.store_bytes / max(self.n_galaxies, 1) / 1e3:.1f} kB per galaxy)",
             f"  open it: python -c \"import xarray as xr; ds = xr.open_zarr('{self.store}'); print(ds)\"",
         ]
+        if self.timings:  # the progress bar times the batches alone; the total above is all of these
+            t = self.timings
+            lines.append(f"  time: {t['plan']:.1f} s planning, {t['start']:.1f} s starting the cluster and warming "
+                         f"up its workers (beyond the planning), {t['compute']:.1f} s computing the batches (the "
+                         f"progress bar's time), {t['finalize'] + t['calibration']:.1f} s finalizing and calibrating")
         for ident, message in self.errors[:5]:
             lines.append(f"  galaxy {ident}: {message}")
         if len(self.errors) > 5:
@@ -1239,12 +1275,14 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
         dashboard = None
         if not todo:
             start_store()
+            t_ready = time.perf_counter()
         elif background is not None:
             with interrupts.waiting():
                 own = background.client()
             dashboard = _dashboard(own)
             interrupts.check()
             start_store()
+            t_ready = time.perf_counter()
             with interrupts.waiting():
                 tables = _compute(own, todo, config_json, build, progress)
         else:
@@ -1252,6 +1290,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             if progress:
                 print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
             start_store()
+            t_ready = time.perf_counter()
             with interrupts.waiting():
                 tables = _compute(client, todo, config_json, build, progress)
     finally:
@@ -1268,7 +1307,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
 
     with dask.config.set(scheduler="threads"):
         return _summarise(config, str(plan.target), layout, batches, todo, tables, dashboard,
-                          t0, t_plan, t_compute, t_finalize)
+                          t0, t_plan, t_ready, t_compute, t_finalize)
 
 
 def _check_writable(build: str, shown: str) -> None:
@@ -1351,7 +1390,8 @@ def _prepare_repair(build: str, layout, groups, batches, damaged, creation) -> N
         rewrite_creation_arrays(build, layout, group, sorted(names))
 
 
-def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0, t_plan, t_compute, t_finalize):
+def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0, t_plan, t_ready, t_compute,
+               t_finalize):
     from .store import open_results
 
     ds = open_results(store_path)
@@ -1380,7 +1420,8 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
         summary.cut_counts = _cut_counts(ds)
     summary.seconds = time.perf_counter() - t0
     summary.store_bytes = _disk_usage(store_path)
-    summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
+    summary.timings = {"plan": t_plan - t0, "start": t_ready - t_plan, "compute": t_compute - t_ready,
+                       "finalize": t_finalize - t_compute,
                        "calibration": t0 + summary.seconds - t_finalize}
     return summary
 

@@ -625,6 +625,48 @@ def test_warm_up_runs_a_galaxy_on_every_worker(client2, tmp_path):
         assert n_setup == before[worker][0] + 1 and n_catalogs >= 1 and moments_loaded
 
 
+def test_summary_time_is_the_sum_of_its_phases_and_names_the_progress_bars(reference):
+    """The progress bar times the batches alone; the summary's total adds planning, the cluster's start
+    and warm-up, finalizing and calibrating, and says each."""
+    _, summary = reference
+    t = summary.timings
+    assert set(t) == {"plan", "start", "compute", "finalize", "calibration"} and min(t.values()) >= 0
+    assert sum(t.values()) == pytest.approx(summary.seconds, rel=1e-9)
+    (line,) = [line for line in str(summary).splitlines() if line.startswith("  time: ")]
+    assert f"{t['compute']:.1f} s computing the batches (the progress bar's time)" in line
+    assert f"{t['start']:.1f} s starting the cluster and warming up its workers" in line
+
+
+def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_path, monkeypatch, capsys, inproc):
+    """A module with a cache=True numba function: not cached until it has run once; while the
+    compiled code is not cached the cluster's start says that the workers compile it."""
+    import contextlib
+    import importlib
+
+    (tmp_path / "cold_kernel_mod.py").write_text(
+        "from numba import njit\n\n@njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    module = importlib.import_module("cold_kernel_mod")
+    monkeypatch.setattr(workflow, "COMPILED_MODULES", ("cold_kernel_mod",))
+    assert workflow.compiled_code_cached() is False
+    # the warm-up that would compile it: the line comes first
+    monkeypatch.setattr(workflow, "_open_client", lambda config, quiet: contextlib.nullcontext(inproc))
+    monkeypatch.setattr(workflow, "warm_up", lambda client, config_json: None)
+    cfg = _config(tmp_path, "unused.zarr")
+    started = workflow._ClusterInBackground(cfg, False, cfg.to_json())
+    started.client()
+    started.close()
+    assert capsys.readouterr().err.splitlines() == [
+        "shera-dask: compiling the measurement kernels on the workers (first run after an install or update "
+        "only, ~30 s)..."]
+    assert module.twice(2) == 4                      # compiled and written to the cache
+    assert workflow.compiled_code_cached() is True
+    started = workflow._ClusterInBackground(cfg, False, cfg.to_json())
+    started.client()
+    started.close()
+    assert capsys.readouterr().err == ""             # cached: nothing to say
+
+
 @pytest.mark.parametrize("images", ["noiseless", "none"])
 def test_store_images_choice_drops_only_images(reference, client2, tmp_path, images):
     """store.images: the chosen image arrays are left out; every other variable equals the full run's."""

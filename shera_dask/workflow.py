@@ -507,8 +507,17 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
     dict
         ``start, stop``; ``ident`` (n,), ``galaxy_flag`` (n,), ``n_image_flags``
         (n,: noiseless images with a non-zero measurement flag), ``errors``
-        (list of (ident, message)), ``seconds``, ``pid``.
+        (list of (ident, message)), ``seconds``, ``pid``, ``problems`` (what the plugins did against
+        their contract, one line each: :func:`~shera_dask.measurement.estimators.plugin_problems`).
     """
+    from .measurement.estimators import plugin_problems
+
+    with plugin_problems() as problems:
+        table = _process_batch(bounds, config_json, store_path)
+    return {**table, "problems": list(problems)}
+
+
+def _process_batch(bounds, config_json: str, store_path: str) -> dict:
     from .store import MEASUREMENT_KEYS, measurement_group, write_region
 
     t0 = time.perf_counter()
@@ -616,11 +625,14 @@ def _warm(config_json: str) -> None:
     catalog = _catalog(config.catalog)
     rows = run_rows(config, len(catalog))[:1]
     groups = run_groups(config)  # with the plugins' extra outputs, as the batches measure them
-    for (galaxy, _), given in zip(_read_galaxies(catalog, rows), conditions.for_batch(catalog, rows, [0])):
-        if galaxy is not None and given.target is not None and given.noise is not None:
-            psf_image = shared[1] if shared else given.target.image(config.target.stamp_size)
-            jac_k, frame = galaxy_frame(given, jac)
-            _simulate_galaxy(galaxy, config, given.target, given.noise, jac_k, psf_image, groups, frame)
+    from .measurement.estimators import plugin_problems
+
+    with plugin_problems():  # the batches report what a plugin does; the discarded galaxy says nothing
+        for (galaxy, _), given in zip(_read_galaxies(catalog, rows), conditions.for_batch(catalog, rows, [0])):
+            if galaxy is not None and given.target is not None and given.noise is not None:
+                psf_image = shared[1] if shared else given.target.image(config.target.stamp_size)
+                jac_k, frame = galaxy_frame(given, jac)
+                _simulate_galaxy(galaxy, config, given.target, given.noise, jac_k, psf_image, groups, frame)
 
 
 def _warm_up_plugin(config_json: str):
@@ -662,6 +674,32 @@ def warm_up(client, config_json: str) -> None:
     client.register_plugin(_warm_up_plugin(config_json))
 
 
+#: modules whose compiled (numba, ``cache=True``) functions a batch runs
+COMPILED_MODULES = ("shera_dask.kernel", "shera_dask.stamps", "shera_dask.measurement.adaptive")
+
+
+def compiled_code_cached() -> bool | None:
+    """Whether numba's on-disk cache holds every compiled function of :data:`COMPILED_MODULES` for
+    their current source (then a worker loads them in ~2 s instead of compiling them for ~30 s);
+    None where that cannot be told (numba's cache internals changed).  Workers on this machine
+    share this cache; remote workers have their own."""
+    import importlib
+
+    try:
+        from numba.core.registry import CPUDispatcher
+
+        for name in COMPILED_MODULES:
+            module = importlib.import_module(name)
+            for value in vars(module).values():
+                cache = getattr(value, "_cache", None)
+                if isinstance(value, CPUDispatcher) and value.__module__ == name and hasattr(cache, "_cache_file") \
+                        and not cache._cache_file._load_index():   # missing, or of another source
+                    return False
+    except Exception:  # noqa: BLE001 - private numba API: unknown, not an error
+        return None
+    return True
+
+
 class _ClusterInBackground:
     """The run's own cluster, started and warmed up (:func:`warm_up`) in a thread while the client plans."""
 
@@ -669,12 +707,16 @@ class _ClusterInBackground:
         from concurrent.futures import ThreadPoolExecutor
 
         self._context = _open_client(config, quiet)
+        self._quiet = quiet
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="shera-dask-cluster")
         self._started = self._pool.submit(self._start, config_json)
 
     def _start(self, config_json: str):
         client = self._context.__enter__()
         try:
+            if compiled_code_cached() is not True:  # the workers compile it in their warm-up: a long silence
+                _stage(not self._quiet, "compiling the measurement kernels on the workers (first run after an "
+                                        "install or update only, ~30 s)...")
             warm_up(client, config_json)
         except Exception:  # noqa: BLE001 - warming up is an optimisation
             pass
@@ -746,13 +788,19 @@ class RunSummary:
         one besides its first estimator.
     calibration_metacal_error : str or None
         Why that fit could not be computed.
+    estimator_notes : list of str
+        What the run's plugins did against their contract (docs/estimators.md), each line once.
+    failed_estimators : list of str
+        The run's estimators that failed on every image (all flagged ``ESTIMATOR_ERROR``):
+        ``shera-dask run`` exits 1 after writing the store.
     store_bytes : int
         Size of the store's files on disk.
     timings : dict
-        Seconds spent in ``plan`` (inputs, layout and the store's attributes), ``compute``
-        (store creation and the batches, including whatever the start of :func:`run`'s own
-        cluster and the workers' warm-up take beyond the planning they overlap with),
-        ``finalize`` and ``calibration``.
+        Seconds spent in ``plan`` (inputs, layout and the store's attributes), ``start``
+        (whatever the start of :func:`run`'s own cluster and the workers' warm-up, their
+        first-run compilation included, take beyond the planning they overlap with, and the
+        store's creation), ``compute`` (the batches: the time the progress bar shows),
+        ``finalize`` and ``calibration``; they add up to ``seconds``.
     """
 
     store: str
@@ -775,6 +823,8 @@ class RunSummary:
     calibration_noisy_error: str | None = None
     calibration_metacal: object = None
     calibration_metacal_error: str | None = None
+    estimator_notes: list = field(default_factory=list)
+    failed_estimators: list = field(default_factory=list)
 
     def __str__(self) -> str:
         lines = [
@@ -788,10 +838,20 @@ class RunSummary:
             "  open it: " + command_line("python", "-c",
                                          f"import xarray as xr; ds = xr.open_zarr({str(self.store)!r}); print(ds)"),
         ]
+        if self.timings:  # the progress bar times the batches alone; the total above is all of these
+            t = self.timings
+            lines.append(f"  time: {t['plan']:.1f} s planning, {t['start']:.1f} s starting the cluster and warming "
+                         f"up its workers (beyond the planning), {t['compute']:.1f} s computing the batches (the "
+                         f"progress bar's time), {t['finalize'] + t['calibration']:.1f} s finalizing and calibrating")
         for ident, message in self.errors[:5]:
             lines.append(f"  galaxy {ident}: {message}")
         if len(self.errors) > 5:
             lines.append(f"  ... and {len(self.errors) - 5} more galaxy errors")
+        for note in self.estimator_notes:  # each once, however many workers met it
+            lines.append(f"  {note}")
+        for name in self.failed_estimators:
+            lines.append(f"  FAILED: estimator {name!r} failed on every image (all flagged ESTIMATOR_ERROR; "
+                         "the store is written, the command exits 1)")
         if self.calibration is not None:
             lines.append(f"  shear calibration (noiseless; {_fit_words(self.calibration)}):")
             lines.extend("    " + line for line in _calibration_table(self.calibration).splitlines())
@@ -1104,6 +1164,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     if not isinstance(config, RunConfig):
         config = RunConfig.from_dict(config)
     config.validate()
+    _warn_uncalibrated(config)
     store_path = Path(config.out).expanduser().resolve()
     plan = None
     try:
@@ -1124,6 +1185,18 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
         raise
 
 
+def _warn_uncalibrated(config: RunConfig) -> None:
+    """One warning when the run's rotations leave it without a shear calibration (images only)."""
+    from .calibration import rotation_pair_problem
+
+    problem = rotation_pair_problem(config.rotations)
+    if problem is not None:
+        import warnings
+
+        warnings.warn(f"this run makes and measures the images but computes no shear calibration: {problem}",
+                      UserWarning, stacklevel=3)
+
+
 def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, interrupts) -> RunSummary:
     from .catalog import open_catalog
     from .inputs import check_unchanged, input_digests
@@ -1141,10 +1214,15 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
     if plan.resumes and _all_completed(build):
         report = _verified(build, plan, config)  # nothing to do unless damaged: then no cluster is started
     background = None
-    if client is None and not (report is not None and not report.damage):
-        # the cluster starts (and its workers warm up) in a thread while this one plans the run
-        _stage(progress, _cluster_stage(config.cluster_config()))
-        background = _ClusterInBackground(config, not progress, config_json)
+
+    def start_cluster():
+        """Start the run's own cluster: after every cheap check, so that a bad input never waits for it."""
+        nonlocal background
+        if client is None and background is None and not (report is not None and not report.damage):
+            # the cluster starts (and its workers warm up) in a thread while this one plans the run
+            _stage(progress, _cluster_stage(config.cluster_config()))
+            background = _ClusterInBackground(config, not progress, config_json)
+
     try:
         interrupts.check()
         _stage(progress, f"opening the catalogue {config.catalog!r}")
@@ -1157,6 +1235,10 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
         conditions.check(catalog, layout.catalog_index)
         batches = layout.batches()
+        if plan.resumes:
+            _check_resume(build, config, layout)
+            _check_writable(build, plan.shown_build)
+        start_cluster()
         dropped = dropped_groups(plan, [est.name for est, _ in groups])
         if dropped:
             import warnings
@@ -1170,7 +1252,6 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
 
         damaged, unfinished, creation = set(), [], []
         if plan.resumes:
-            _check_resume(build, config, layout)
             if report is None:
                 report = _verified(build, plan, config)
             done = _completed_batches(build, batches)
@@ -1217,12 +1298,14 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
         dashboard = None
         if not todo:
             start_store()
+            t_ready = time.perf_counter()
         elif background is not None:
             with interrupts.waiting():
                 own = background.client()
             dashboard = _dashboard(own)
             interrupts.check()
             start_store()
+            t_ready = time.perf_counter()
             with interrupts.waiting():
                 tables = _compute(own, todo, config_json, build, progress)
         else:
@@ -1230,6 +1313,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             if progress:
                 print(f"shera-dask: dashboard {dashboard or 'off'}", file=sys.stderr)
             start_store()
+            t_ready = time.perf_counter()
             with interrupts.waiting():
                 tables = _compute(client, todo, config_json, build, progress)
     finally:
@@ -1246,7 +1330,18 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
 
     with dask.config.set(scheduler="threads"):
         return _summarise(config, str(plan.target), layout, batches, todo, tables, dashboard,
-                          t0, t_plan, t_compute, t_finalize)
+                          t0, t_plan, t_ready, t_compute, t_finalize)
+
+
+def _check_writable(build: str, shown: str) -> None:
+    """Refuse a store to resume whose folders this process cannot write (a read-only store or mount),
+    before the cluster starts: the store itself, its arrays and their chunk folders."""
+    root = Path(build)
+    folders = [root] + [d for d in root.iterdir() if d.is_dir()]
+    folders += [c for d in folders[1:] for c in d.iterdir() if c.is_dir()]
+    for folder in folders:
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ConfigError(f"cannot resume {shown!r}: {str(folder)!r} is not writable (a read-only store?)")
 
 
 #: input files larger than this in all get a stage line while they are hashed
@@ -1318,7 +1413,8 @@ def _prepare_repair(build: str, layout, groups, batches, damaged, creation) -> N
         rewrite_creation_arrays(build, layout, group, sorted(names))
 
 
-def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0, t_plan, t_compute, t_finalize):
+def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0, t_plan, t_ready, t_compute,
+               t_finalize):
     from .store import open_results
 
     ds = open_results(store_path)
@@ -1336,6 +1432,8 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
         seconds=0.0,
         dashboard=dashboard,
         errors=[e for t in tables for e in t["errors"]],
+        estimator_notes=list(dict.fromkeys(p for t in tables for p in t.get("problems", ()))),
+        failed_estimators=_failed_estimators(store_path, config),
     )
     summary.calibration, summary.calibration_error = _calibrate(ds, config)
     if nr and summary.calibration is not None:
@@ -1345,9 +1443,20 @@ def _summarise(config, store_path, layout, batches, todo, tables, dashboard, t0,
         summary.cut_counts = _cut_counts(ds)
     summary.seconds = time.perf_counter() - t0
     summary.store_bytes = _disk_usage(store_path)
-    summary.timings = {"plan": t_plan - t0, "compute": t_compute - t_plan, "finalize": t_finalize - t_compute,
+    summary.timings = {"plan": t_plan - t0, "start": t_ready - t_plan, "compute": t_compute - t_ready,
+                       "finalize": t_finalize - t_compute,
                        "calibration": t0 + summary.seconds - t_finalize}
     return summary
+
+
+def _failed_estimators(store_path, config: RunConfig) -> list:
+    """The run's estimators that failed on every image (:func:`shera_dask.remeasure.failed_everywhere`)."""
+    from .remeasure import failed_everywhere
+    from .store import measurement_group
+
+    return [est.name for est in config.estimators()
+            if (Path(store_path) / measurement_group(est.name) / "flag").is_dir()
+            and failed_everywhere(store_path, est.name)]
 
 
 def _disk_usage(path) -> int:
@@ -1381,8 +1490,9 @@ def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
         from . import calibration
     except ImportError:
         return None, None
-    if not hasattr(calibration, "fit_shear_bias") or len(config.rotations) != 2:
-        return None, None
+    problem = calibration.rotation_pair_problem(config.rotations)
+    if problem is not None:
+        return None, problem
     try:
         est = estimator if estimator is not None else config.estimators()[0]
         kind = est.kind

@@ -254,3 +254,84 @@ def test_sdss_workflow_end_to_end_on_three_galaxies(tmp_path, client):
     flux = ds.noiseless.values.astype(np.float64).sum(axis=(-1, -2))
     np.testing.assert_allclose(flux, np.broadcast_to(ds.counts.values[:, None, None], flux.shape), rtol=5e-3)  # measured 1.5e-3
     assert np.isfinite(ds.e1.values[..., 0]).all() and np.isfinite(ds.e1_corr.values[..., 0]).all()
+
+
+@pytest.mark.parametrize("rotations", [[0, 45], [0]], ids=["0-45", "one"])
+def test_rotations_that_are_no_90_degree_pair_warn_the_run_and_are_refused_by_fit(tmp_path, client, capsys,
+                                                                                rotations):
+    """Paper section 9: the intrinsic shapes cancel only between rotations r and r + 90.  The run
+    (images only) warns once and its summary says why the calibration is absent; fit refuses."""
+    out = tmp_path / "r.zarr"
+    with pytest.warns(UserWarning) as caught:
+        summary = workflow.run(RunConfig.from_dict({**SMALL, "rotations": rotations, "out": str(out)}),
+                               client=client, progress=False)
+    shown = "[" + ", ".join(map(str, rotations)) + "]"
+    said = [str(w.message) for w in caught if "90 degrees" in str(w.message)]
+    assert len(said) == 1 and "no shear calibration" in said[0] and shown in said[0], said
+    assert summary.calibration is None and completion(out) == (4, 4)
+    lines = [line for line in str(summary).splitlines() if "calibration" in line]
+    assert len(lines) == 1 and "not computed" in lines[0] and "90 degrees apart" in lines[0] \
+        and shown in lines[0], str(summary)
+    capsys.readouterr()
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    rc = main(["fit", str(out)])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and captured.out == "", captured
+    assert err[0].startswith("shera-dask fit: error: the shear calibration needs each galaxy at two rotations "
+                             "90 degrees apart") and err[0].endswith(f"the rotations are {shown}"), err
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # nothing saved
+    from shera_dask.calibration import rotation_pair_problem
+
+    assert rotation_pair_problem([0, 90]) is None and rotation_pair_problem([45, 135]) is None
+    assert rotation_pair_problem([0, 270]) is None and rotation_pair_problem([0, 45]) is not None
+
+
+@pytest.mark.parametrize("case, said", [
+    ("psf_planes", "per-galaxy PSF cube .* has 1 planes, but the catalogue has"),
+    ("noise_column", "'noise.variance': the catalogue has no column 'NO_SUCH_COLUMN'"),
+    ("not_a_catalogue", "is not a RealGalaxyCatalog"),
+    ("changed_config", "with a different configuration .*seed: store 0, now 9"),
+    ("read_only", "cannot resume .* is not writable"),
+])
+def test_input_errors_are_refused_before_the_cluster_starts(tmp_path, capsys, client, monkeypatch, case, said):
+    """Each is one line, exit 2, and no cluster is ever started (its start raises here)."""
+    import os
+
+    from astropy.io import fits
+
+    from shera_dask.store import write_region
+
+    out = tmp_path / "s.zarr"
+    changes, extra = {}, []
+    if case == "psf_planes":
+        fits.PrimaryHDU(np.ones((1, 25, 25))).writeto(tmp_path / "psfs.fits")
+        changes["target"] = {"psf": {"kind": "per_galaxy", "path": str(tmp_path / "psfs.fits"), "scale": 0.2},
+                             "stamp_size": 25}
+    elif case == "noise_column":
+        changes["noise"] = {"kind": "white", "variance": "NO_SUCH_COLUMN", "realizations": 1}
+    elif case == "not_a_catalogue":
+        fits.BinTableHDU.from_columns([fits.Column(name="A", format="D", array=np.ones(3))]).writeto(
+            tmp_path / "cat.fits")
+        changes["catalog"] = str(tmp_path / "cat.fits")
+    else:  # an interrupted store to resume
+        workflow.run(RunConfig.from_dict({**SMALL, "seed": 0, "out": str(out)}), client=client, progress=False)
+        write_region(out, 2, {"completed": np.zeros(2, bool)})
+        changes["seed"] = 9 if case == "changed_config" else 0
+        extra = ["--resume"]
+        if case == "read_only":  # what a read-only mount answers, also to root
+            real = os.access
+            monkeypatch.setattr(os, "access", lambda p, mode, **k: False if str(p).startswith(str(out)) and
+                                mode & os.W_OK else real(p, mode, **k))
+    before = sorted((str(p), p.stat().st_size) for p in tmp_path.rglob("*") if p.is_file())
+
+    def no_cluster(*args, **kwargs):
+        raise AssertionError("the cluster was started")
+
+    monkeypatch.setattr(workflow, "_ClusterInBackground", no_cluster)
+    rc = main(["run", _yaml(tmp_path, **changes), "--out", str(out), "--quiet", *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("shera-dask run: error:"), err
+    assert re.search(said, err[0]) and "cluster was started" not in err[0], err
+    after = sorted((str(p), p.stat().st_size) for p in tmp_path.rglob("*") if p.is_file())
+    assert [f for f in after if not f[0].endswith("run.yaml")] == [f for f in before if not f[0].endswith("run.yaml")]

@@ -63,7 +63,7 @@ def main(args: argparse.Namespace) -> int:
             raise
         raise ConfigError(exc.line("--galaxies")) from None
     print(summary)
-    return 0
+    return 1 if summary.failed_estimators else 0  # an estimator that failed on every image: written, not fine
 
 
 def config_from_args(args: argparse.Namespace):

@@ -218,7 +218,7 @@ def report(nat, ref, label):
 def accuracy(n_images, seed, n_kernel):
     import galsim
 
-    from shera_dask.moments import measure_arrays
+    from shera_dask.measurement import measure_arrays
 
     rng = np.random.default_rng(seed)
     report(*compare(sersic_sample(rng, n_images, galsim), measure_arrays), "GalSim Sersic sample")
@@ -232,7 +232,7 @@ def accuracy(n_images, seed, n_kernel):
 def main(argv=None):
     import galsim
 
-    from shera_dask.moments import measure_arrays
+    from shera_dask.measurement import measure_arrays
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5, help="timings per stack (best of)")

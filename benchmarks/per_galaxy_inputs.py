@@ -37,7 +37,7 @@ def _best(functions: dict, repeat: int, inner: int) -> dict:
 
 
 def psf_moment_costs(repeat: int) -> None:
-    from shera_dask.moments import measure_arrays
+    from shera_dask.measurement import measure_arrays
     from shera_dask.psf import KolmogorovPSF
     from shera_dask.workflow import psf_moments
 

@@ -1359,7 +1359,7 @@ def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, 
                "erms_shear": erms_shear, "selection": "every-shear" if cuts.all_shears else "per-shear",
                "alpha_reason": alpha_reason if not np.isfinite(alpha).all() else "",
                "estimator": ("metacal g_hat = <R>^-1 <e> per shear set over the pairs" if kind == "metacal"
-                             else "E:shearest pairs") + "; fit gamma_hat - gamma = m gamma + c (E:calibbias)",
+                             else "the paper's pair estimator (section 9)") + "; fit gamma_hat - gamma = m gamma + c",
                **reasons},
     )
     if kind == "metacal":   # the response used: per shear set, and its mean over the shear sets

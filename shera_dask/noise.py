@@ -5,7 +5,7 @@ Four things live here (DESIGN.md section 4 "Noise", paper sections 6.4, 8.5, 10)
 * the run configuration's ``noise:`` section (:class:`NoiseConfig`) and the
   matching ``shera-dask simulate`` flags (:func:`add_noise_arguments`,
   :func:`noise_config_from_args`);
-* seeded noise realisations (:func:`rng_for`, :func:`noise_realizations`):
+* seeded noise realisations (:func:`noise_realizations`; the streams: :mod:`shera_dask.streams`):
   every random stream comes from ``SeedSequence((seed, galaxy_id, variant,
   realization))``, so the numbers do not depend on batching or worker count;
 * correlated noise on the input (COSMOS) grid: the bundled correlation function
@@ -34,7 +34,7 @@ Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
 
     xi = cosmos_correlation(g.noise_variance)            # or correlation_from_pixels(g.image)
     if cfg.padding == "noise":                            # before the kernel
-        stamp = pad_with_noise(g.image, n_c, xi, None, rng_for(seed, ident, PADDING_VARIANT, 0))
+        stamp = pad_with_noise(g.image, n_c, xi, None, rng_for(seed, ident, PADDING_STREAM, 0))
     T, qx, qy, _ = kernel.transfer_function(psf, target, jac, pixel_scale=..., size=M)
     power = propagated_noise_power(xi, T, qx, qy, flux_scale=flux / input_flux)   # n_input=None
     summary = noise_summary(power)                        # per (shear, rotation): store it
@@ -66,16 +66,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, InputError
+from .streams import NOISE_STAMP_STREAM, rng_for, variant_index
 
 __all__ = [
     "NOISE_KINDS",
-    "PADDING_VARIANT",
-    "METACAL_NOISE_VARIANT",
     "NoiseConfig",
     "add_noise_arguments",
     "noise_config_from_args",
-    "rng_for",
-    "variant_index",
     "noise_realizations",
     "COSMOS_CF_PATH",
     "cosmos_correlation",
@@ -103,15 +100,6 @@ NOISE_KINDS = ("none", "white", "sky", "poisson")
 _SHORTFALL = ("raise", "flag")
 _PADDING = ("zero", "noise")
 _CORRELATION = ("cosmos", "estimate")
-#: the ``variant`` key of the noise-padding stream of a galaxy (no shear/rotation variant uses it)
-PADDING_VARIANT = 2 ** 31
-#: the ``variant`` key of the pure-noise input stamps of the section 8.5 test
-NOISE_STAMP_VARIANT = 2 ** 31 + 1
-#: the ``variant`` key of the metacal estimator's fixnoise fields: image ``i`` of a stack measured with
-#: ``seed`` and ``galaxy_id`` (a run's seed and IDENT) gets ``rng_for(seed, galaxy_id, METACAL_NOISE_VARIANT, i)``,
-#: ``i`` its flat index in the stack (a run measures one galaxy's (shear, rotation, 1 + realizations) stack,
-#: noiseless first) (:mod:`shera_dask.measurement.metacal`)
-METACAL_NOISE_VARIANT = 2 ** 31 + 18
 
 #: the measured COSMOS F814W noise correlation function (81 x 81, 0.03"/pixel,
 #: relative units: scale it so that its centre is the galaxy's NOISE_VARIANCE)
@@ -337,38 +325,6 @@ def noise_config_from_args(args: argparse.Namespace) -> NoiseConfig:
 
 
 # --------------------------------------------------------------------------- seeding and realisations
-
-
-def rng_for(seed: int, galaxy_id: int, variant: int, realization: int) -> np.random.Generator:
-    """The random generator of one (run seed, galaxy, variant, realisation).
-
-    Parameters
-    ----------
-    seed : int
-        Run seed (>= 0).
-    galaxy_id : int
-        Catalogue IDENT (int64, >= 0).
-    variant : int
-        Flat shear x rotation index ``shear * n_rotations + rotation``
-        (see :func:`variant_index`).  Other streams of the same galaxy that
-        are not tied to a variant use sentinels above any variant index:
-        :data:`PADDING_VARIANT` for the noise padding of the input stamp,
-        :data:`METACAL_NOISE_VARIANT` for metacal's fixnoise fields (``realization``: the image).
-    realization : int
-        Noise realisation index (>= 0).
-    """
-    key = []
-    for name, v in (("seed", seed), ("galaxy_id", galaxy_id), ("variant", variant), ("realization", realization)):
-        iv = int(v)
-        if iv != v or iv < 0:
-            raise InputError(f"rng_for: {name} must be a non-negative integer, got {v!r}")
-        key.append(iv)
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(tuple(key))))
-
-
-def variant_index(shear: int, rotation: int, n_rotations: int) -> int:
-    """Flat variant index of (shear index, rotation index): ``shear * n_rotations + rotation``."""
-    return int(shear) * int(n_rotations) + int(rotation)
 
 
 def noise_realizations(images, config: NoiseConfig, *, seed: int, galaxy_id: int,
@@ -1350,7 +1306,7 @@ def cosmos_noise_shear_test(noiseless, noise_fields, psf_images, *, gamma_input:
     noise_fields_opposite : like ``noise_fields``, optional
     measure : callable, optional
         ``measure(images, psf) -> dict`` with ``e1_corr, e2_corr, flag``
-        (default :func:`shera_dask.moments.measure_arrays`).
+        (default :func:`shera_dask.measurement.measure_arrays`).
     n_boot : int
         Bootstrap resamplings of the galaxies for the errors.
     r2_min, e_max : float
@@ -1367,7 +1323,7 @@ def cosmos_noise_shear_test(noiseless, noise_fields, psf_images, *, gamma_input:
         no flagged measurement).
     """
     if measure is None:
-        from .moments import measure_arrays as measure
+        from .measurement.api import measure_arrays as measure
     G = len(noiseless)
     if len(noise_fields) != G or (noise_fields_opposite is not None and len(noise_fields_opposite) != G):
         raise InputError("cosmos_noise_shear_test: noiseless and noise fields must list the same galaxies")
@@ -1499,7 +1455,7 @@ def cosmos_noise_shear_validation(catalog=None, target=None, *, gamma_input: flo
         # the noise stamps through the kernel as reconvolve does it (internal grid, cut to the stamp)
         grid = kernel.internal_grid_size(shape, jac, pixel_scale=g.pixel_scale, target=target, size=size)
         TG, qxG, qyG, _ = kernel.transfer_function(psf, target, jac, pixel_scale=g.pixel_scale, size=grid)
-        stamps_k = np.stack([correlated_noise(shape, xi, rng_for(seed, int(g.ident), NOISE_STAMP_VARIANT, k))
+        stamps_k = np.stack([correlated_noise(shape, xi, rng_for(seed, int(g.ident), NOISE_STAMP_STREAM, k))
                              for k in range(realizations)])
         fields = noise_field_through_transfer(stamps_k, TG, qxG, qyG, size=size)   # (K, 2, 2, M, M)
         white = np.empty_like(fields)
@@ -1508,7 +1464,7 @@ def cosmos_noise_shear_validation(catalog=None, target=None, *, gamma_input: flo
                 for sgn in range(2):
                     # the same whitening draw for both signs of the shear
                     white[k, sgn, r] = fields[k, sgn, r] + whitening_noise(
-                        power[sgn, r], level, rng_for(seed, int(g.ident), NOISE_STAMP_VARIANT + 1 + r, k))
+                        power[sgn, r], level, rng_for(seed, int(g.ident), NOISE_STAMP_STREAM + 1 + r, k))
         noiseless.append(res.images[0])
         psfs.append(target.image(size))
         plus.append(fields[:, 0]); minus.append(fields[:, 1])

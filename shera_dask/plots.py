@@ -258,7 +258,7 @@ def plot_erms_magnitude(erms, path=None):
     x = np.asarray(erms["mag_bin"].values)
     styles = {"e_rms_noiseless": ("--", "noiseless"),
               "e_rms_noisy_raw": ((0, (8, 3)), "noisy, before noise subtraction"),
-              "e_rms_noisy": ("-", "noisy, noise subtracted (E:erms-noisy)")}
+              "e_rms_noisy": ("-", "noisy, 2 sigma_e^2 subtracted")}
     for name, (ls, label) in styles.items():
         if name in erms:
             ax.plot(x, erms[name].values, linestyle=ls, marker="o", ms=4, label=label)

@@ -33,10 +33,9 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, DataError, InputError
+from .streams import POSITION_STREAM
 from .survey import Distribution, PSFSource, distribution_from_config
 
-#: the ``variant`` sentinel of :func:`shera_dask.noise.rng_for` for per-galaxy positions
-POSITION_STREAM = 2 ** 31 + 18
 #: the keys of a PSF model source
 PSFEX_KEYS = ("kind", "path", "x", "y", "scale")
 PIFF_KEYS = ("kind", "path", "x", "y", "chipnum")

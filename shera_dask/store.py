@@ -48,7 +48,7 @@ scale in arcsec); ``sky_variance`` is the background variance per pixel the gala
 noise had and its measurement assumed (0 without noise).  ``wcs_jacobian`` is each galaxy's
 local WCS ``[[dudx, dudy], [dvdx, dvdy]]`` (arcsec per pixel; ``s I`` for square pixels of
 ``s``) and ``position_x, position_y`` its position on a PSF model's chip (PSFEx, Piff).  The measurement flag is uint32
-(:data:`shera_dask.moments.FLAGS`); ``galaxy_flag`` bits are listed in the
+(:data:`shera_dask.measurement.FLAGS`); ``galaxy_flag`` bits are listed in the
 root attribute ``galaxy_flag_bits``.  ``sersic_n`` is stored when the catalogue has
 parametric Sérsic fits (``Catalog.table["sersic_n"]``: its ``*_fits.fits`` companion's
 ``sersicfit[:, 2]`` where ``viable_sersic``, matched by IDENT; NaN for the other galaxies).
@@ -68,8 +68,9 @@ from typing import Mapping
 import numpy as np
 
 from .errors import DataError
+from .variables import attributes
 
-#: per-image measurement names (docs/interfaces.md, shera_dask.moments.measure_arrays)
+#: per-image measurement names (docs/interfaces.md, shera_dask.measurement.measure_arrays)
 MEASUREMENT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2", "e1_corr", "e2_corr",
                     "R2", "sigma_e", "snr", "flag")
 #: per-galaxy columns copied from the catalogue when the store is created
@@ -217,10 +218,10 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
         shape = tuple(sizes[d] for d in dims)
         # one dask chunk per array: the store's chunks come from the encoding (one batch long),
         # and a graph of one task per array, not per batch, keeps planning ~O(1) in the run size
-        data_vars[name] = (dims, da.zeros(shape, dtype=dtype, chunks=shape))
+        data_vars[name] = (dims, da.zeros(shape, dtype=dtype, chunks=shape), attributes(name))
     for name in CATALOG_COLUMNS + tuple(n for n in OPTIONAL_CATALOG_COLUMNS if n in layout.catalog):
         values = np.asarray(layout.catalog.get(name, np.full(g, np.nan)), float)
-        data_vars[name] = ("galaxy", values)
+        data_vars[name] = ("galaxy", values, attributes(name))
     ds = xr.Dataset(data_vars, coords=coords, attrs=dict(attrs or {}))
     return ds
 
@@ -361,7 +362,7 @@ def create_measurement_group(path: str | Path, layout: StoreLayout, name: str, k
     for key, (dims, dtype) in variables.items():
         shape = tuple(sizes[d] for d in dims)
         chunks = tuple(layout.batch_size if d == "galaxy" else sizes[d] for d in dims)
-        data_vars[key] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks))
+        data_vars[key] = (dims, da.zeros(shape, dtype=dtype, chunks=chunks), attributes(key, in_group=True))
         enc[key] = {"chunks": chunks, "compressors": _compressors(key, variables),
                     "_FillValue": np.nan if dtype.kind == "f" else None}
     for key, (dim, _) in coords.items():

@@ -23,7 +23,7 @@ column or any column of the catalogue's FITS table, matched case-insensitively
 (:meth:`shera_dask.catalog.Catalog.column`).
 
 Every draw for galaxy ``IDENT`` comes from
-``SeedSequence((seed, IDENT, stream, slot))`` (:func:`shera_dask.noise.rng_for`)
+``SeedSequence((seed, IDENT, stream, slot))`` (:func:`shera_dask.streams.rng_for`)
 with a stream of its own (:data:`PSF_STREAM`, :data:`NOISE_LEVEL_STREAM`) and
 one slot per parameter, so a galaxy's conditions depend on neither the batch
 nor the worker that simulates it, nor on which other parameters are drawn.
@@ -45,11 +45,8 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, DataError, InputError, SheraError
+from .streams import NOISE_LEVEL_STREAM, PSF_STREAM, rng_for
 
-#: the ``variant`` sentinel of :func:`shera_dask.noise.rng_for` for per-galaxy PSF parameters
-PSF_STREAM = 2 ** 31 + 16
-#: the ``variant`` sentinel for per-galaxy noise levels
-NOISE_LEVEL_STREAM = 2 ** 31 + 17
 #: PSF kinds with one PSF per galaxy
 PER_GALAXY_KINDS = ("per_galaxy", "population", "psfex", "piff")
 #: PSF kinds that are a survey's PSF model evaluated at each galaxy's position
@@ -100,8 +97,6 @@ class Distribution:
             return self.params[0]
         if self.kind == "column":
             return float(column_value)
-        from .noise import rng_for
-
         rng = rng_for(seed, ident, stream, slot)
         if self.kind == "uniform":
             return float(rng.uniform(self.params[0], self.params[1]))
@@ -139,7 +134,7 @@ def distribution_from_config(key: str, value: Any, *, columns: bool = False) -> 
         return Distribution("column", (value,))
     if isinstance(value, dict):
         if len(value) != 1 or next(iter(value)) not in DISTRIBUTIONS:
-            bad(f"a distribution is one of {{uniform: [low, high]}}, {{normal: [mean, sigma]}}")
+            bad("a distribution is one of {uniform: [low, high]}, {normal: [mean, sigma]}")
         kind, params = next(iter(value.items()))
         if (not isinstance(params, (list, tuple)) or len(params) != 2
                 or any(isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) for p in params)):

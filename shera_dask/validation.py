@@ -39,9 +39,11 @@ import time
 
 import numpy as np
 
-from . import kernel, moments, stamps
+from . import kernel, stamps
 from .calibration import sheared_distortion
 from .errors import InputError, TooFewGalaxies
+from .measurement.adaptive import adaptive_moments
+from .measurement.api import measure_arrays
 from .psf import KolmogorovPSF, StampPSF, TargetPSF
 
 #: the paper's numbers (section 8) for the report
@@ -136,7 +138,7 @@ def adaptive_shape(images, threshold=MOMENT_THRESHOLD):
         s2 = np.clip(np.einsum("nyx,yx->n", images, ((x - nx // 2) ** 2 + (y - ny // 2) ** 2) / 2.0) / tot,
                      1.0, (min(nx, ny) / 4) ** 2)
     s2 = np.where(np.isfinite(s2), s2, 4.0)
-    r = moments.adaptive_moments(images, np.full(n, nx // 2, float), np.full(n, ny // 2, float), s2,
+    r = adaptive_moments(images, np.full(n, nx // 2, float), np.full(n, ny // 2, float), s2,
                                  np.zeros(n), s2, threshold=threshold)
     e = (r["Mxx"] - r["Myy"] + 2j * r["Mxy"]) / (r["Mxx"] + r["Myy"])
     area = np.sqrt(r["Mxx"] * r["Myy"] - r["Mxy"] ** 2)
@@ -340,7 +342,7 @@ def _simulate_measure(catalog, target, *, pseudo_deconvolve=True, max_galaxies=N
                                 pseudo_deconvolve=pseudo_deconvolve, band_limit_tol=np.inf)
         if size not in psf_cache:
             psf_cache[size] = target.image(size)
-        m = moments.measure_arrays(res.images[0], psf_cache[size])
+        m = measure_arrays(res.images[0], psf_cache[size])
         rows.append((ident, m))
     keys = ("e1", "e2", "e1_corr", "e2_corr", "R2", "flag")
     out = {k: np.array([m[k] for _, m in rows]) for k in keys}
@@ -365,7 +367,7 @@ def original_vs_rotated(catalog="bundled", *, target=None, max_galaxies=None, r2
     good = (m["flag"] == 0).all(1) & (m["R2"] > r2_min).all(1)
     e = (m["e1"] + 1j * m["e2"])[good]
     ec = (m["e1_corr"] + 1j * m["e2_corr"])[good]
-    pm = moments.measure_arrays(target.image(51)[None], target.image(51))
+    pm = measure_arrays(target.image(51)[None], target.image(51))
     out = {"ident": m["ident"][good], "e_orig": e[:, 0], "e_rot": e[:, 1], "ec_orig": ec[:, 0],
            "ec_rot": ec[:, 1], "psf_e": complex(pm["e1"][0], pm["e2"][0]), "n": int(good.sum())}
     for name, arr in (("observed", e), ("corrected", ec)):

@@ -37,11 +37,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ConfigError, DataError
+from .streams import WCS_STREAM
 
 #: the keys of ``target.wcs``, in the draw slots of :data:`WCS_STREAM`
 WCS_KEYS = ("dudx", "dudy", "dvdx", "dvdy")
-#: the ``variant`` sentinel of :func:`shera_dask.noise.rng_for` for per-galaxy WCS entries
-WCS_STREAM = 2 ** 31 + 19
 #: a Jacobian whose |det| is below this (arcsec^2 per pixel) is singular
 SINGULAR_DET = 1e-12
 #: step of the central differences that propagate a shape error through the sky conversion

@@ -43,6 +43,7 @@ import numpy as np
 
 from .config import RunConfig
 from .errors import BandLimitError, ConfigError, DataError, InputError, SheraError, command_line
+from .streams import NOISE_LEVEL_STREAM, PADDING_STREAM, POSITION_STREAM, PSF_STREAM, WCS_STREAM, rng_for
 from .survey import conditions_from_config
 
 #: bits of the per-galaxy ``galaxy_flag``
@@ -66,8 +67,6 @@ PROPAGATED_NOISE = {"propagated_noise_variance": "noise_variance", "propagated_n
 #: per-variant noise records of the store: the propagated noise and, with ``noise.symmetrize``,
 #: the per-pixel variance of the N-fold symmetrized noise (the least variance symmetrization reaches)
 NOISE_RECORDS = (*PROPAGATED_NOISE, "symmetrized_noise_variance")
-#: sentinel "variant" of the random stream used for noise padding of the input stamp
-PADDING_STREAM = 2**32 - 1
 
 
 def flux_from_magnitude(mag, zeropoint):
@@ -357,7 +356,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, g
         if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
             correlation = _unit_cosmos_correlation() * galaxy.noise_variance
     if noise.padding == "noise":
-        from .noise import pad_with_noise, rng_for
+        from .noise import pad_with_noise
 
         from .wcs import frame_extent
 
@@ -945,7 +944,9 @@ def _layout(config: RunConfig, catalog, noise, groups=()):
 #: change by ~1e-6 of the peak)
 #: 4: sigma_e of the distortion estimators (REGAUSS, BJ, LINEAR) is the distortion's error, twice GalSim's
 #: corrected_shape_err (before: the shear error, half as large)
-RESULTS_REVISION = 4
+#: 5: metacal's fixnoise fields draw from a stream of their own (they shared one with the positions of PSF
+#: models); ``measurements/<name>`` groups name their variables as the top level does
+RESULTS_REVISION = 5
 #: what each revision changed, said when a store of an older one is refused
 RESULTS_REVISION_CHANGES = {
     2: "the kernel subtracts the wrap-around of its internal grid and the native HSM flags low-S/N images "
@@ -953,6 +954,8 @@ RESULTS_REVISION_CHANGES = {
     3: "the wrap-around is subtracted to second order, on a 3-FWHM margin",
     4: "sigma_e of the distortion estimators (REGAUSS, BJ, LINEAR) is now the distortion's error, twice "
        "GalSim's corrected_shape_err (it was the shear error)",
+    5: "metacal's fixnoise fields draw from a random stream of their own (they shared the stream of the PSF "
+       "models' positions), and measurements/<name> groups name the estimate e1_corr, e2_corr as the top level",
 }
 
 
@@ -982,15 +985,11 @@ def _root_attrs(config: RunConfig, conditions, groups=()) -> dict:
                          "wcs_jacobian (docs/interfaces.md)"),
     }
     if conditions.wcs is not None:
-        from .wcs import WCS_STREAM
-
         attrs["target_wcs"] = json.dumps(conditions.wcs.describe())
         if not conditions.wcs.fixed:
             attrs["wcs_seeding"] = (f"entry p of a local WCS: numpy.random.SeedSequence((seed, galaxy, {WCS_STREAM}, p)), "
                                     "p = index in (dudx, dudy, dvdx, dvdy)")
     if conditions.psf.uses_positions:
-        from .psf_models import POSITION_STREAM
-
         attrs["position_seeding"] = (f"coordinate p of a galaxy's position: numpy.random.SeedSequence((seed, galaxy, "
                                      f"{POSITION_STREAM}, p)), p = 0 for x, 1 for y")
     target = conditions.shared_target
@@ -1001,15 +1000,11 @@ def _root_attrs(config: RunConfig, conditions, groups=()) -> dict:
         attrs.update({k: v for k, v in psf_moments(target.image(config.target.stamp_size), target.scale,
                                                    frame=frame).items() if k != "psf_fwhm"})
     else:
-        from .survey import PSF_STREAM
-
         attrs["psf_seeding"] = (f"parameter p of a population PSF: numpy.random.SeedSequence((seed, galaxy, "
                                 f"{PSF_STREAM}, p)), p = index in (fwhm, g1, g2, beta)")
     if not conditions.levels:
         attrs["measurement_sky_variance"] = conditions.noise.pixel_variance
     else:
-        from .survey import NOISE_LEVEL_STREAM
-
         attrs["noise_level_seeding"] = (f"per-galaxy noise level p: numpy.random.SeedSequence((seed, galaxy, "
                                         f"{NOISE_LEVEL_STREAM}, p)), p = index in (variance, sky)")
     return attrs

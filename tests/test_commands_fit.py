@@ -8,6 +8,7 @@ which is what an interrupted run leaves.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -87,6 +88,7 @@ def test_fit_prints_each_cut_in_words_and_says_when_the_sample_is_too_small(fini
     assert selection.startswith("selection: 8 galaxies with shapes; 7 without a galaxy flag; ")
     assert selection.endswith("; 7 resolution R2 > 0; 7 |e| < 2")
     assert "Cuts(" not in text and "r2_min=" not in text
+    assert not re.search(r"\bE:[a-z]", text) and "(paper section 9)" in text   # words, not LaTeX labels
     assert "NOTE: 7 galaxies is too small a sample to be a calibration statement" in text
     assert main(["fit", str(finished), *FIT, "--no-save", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)

@@ -208,7 +208,7 @@ def test_seed_and_batch_size_flags_reach_the_run(tmp_path, client):
     """`run --seed 7 --batch-size 1` overrides the file's seed and batch size: stored in the config
     and attributes, one galaxy per chunk, and the noise is that of seed 7's streams."""
     from shera_dask.cli import main
-    from shera_dask.noise import rng_for
+    from shera_dask.streams import rng_for
 
     conf = _yaml(tmp_path, galaxies=2, seed=3, noise={"kind": "white", "variance": 0.5, "realizations": 1})
     out = tmp_path / "flags.zarr"

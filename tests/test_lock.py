@@ -222,7 +222,8 @@ def test_two_fits_at_once_one_writes_the_other_prints_its_result_unsaved(finishe
         assert rc == 2 and len(lines) == 1, captured.err
         assert lines[0] == (f"shera-dask fit: error: the result above was not saved in {out}: {out} is locked by "
                             f"another shera-dask process (host {held['host']}, pid {held['pid']}, "
-                            f"since {held['since']})")
+                            f"since {held['since']}); fit again once that process is done to save it, or pass "
+                            "--no-save not to")
         assert "m1" in json.loads(captured.out)                        # the result, printed all the same
     finally:
         _finish(proc)

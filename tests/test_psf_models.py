@@ -17,7 +17,7 @@ from shera_dask.catalog import open_catalog
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
 from shera_dask.psf import StampPSF
-from shera_dask.psf_models import POSITION_STREAM
+from shera_dask.streams import POSITION_STREAM
 from shera_dask.psfex import read_psfex
 
 from catalogues import catalogue_with_columns
@@ -99,7 +99,7 @@ def test_target_wcs_replaces_the_scale(model_path):
 
 def test_positions_numbers_distributions_and_columns(tmp_path, model_path):
     """x, y: per galaxy from SeedSequence((seed, IDENT, POSITION_STREAM, 0 | 1)), or a catalogue column."""
-    from shera_dask.noise import rng_for
+    from shera_dask.streams import rng_for
 
     cat = open_catalog("bundled")
     rows = np.arange(N)

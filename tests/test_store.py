@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from shera_dask.errors import ConfigError, DataError
+from shera_dask.errors import DataError
 from shera_dask.store import (MEASUREMENT_KEYS, StoreLayout, completed_mask, create_store, finalize,
                               is_store, open_results, write_region)
 
@@ -166,3 +166,29 @@ def _shape_of(layout, dims):
              "realization": layout.realizations, "y": layout.stamp_size, "x": layout.stamp_size,
              "psf_y": layout.stamp_size, "psf_x": layout.stamp_size, "wcs_i": 2, "wcs_j": 2}
     return tuple(sizes[d] for d in dims)
+
+
+def test_every_store_variable_says_what_it_is(tmp_path):
+    """CF-style long_name, units and description on every data variable, root and estimator groups;
+    a _noisy twin says it is of the noisy realisations, and a group's weight is the estimator's."""
+    from shera_dask.store import create_measurement_group, open_measurement_group
+
+    path = tmp_path / "s.zarr"
+    layout = _layout()
+    create_store(path, layout, {"seed": 3, "config": "{}"})
+    create_measurement_group(path, layout, "plug", ("e1_corr", "e2_corr", "flag", "weight", "sigma_e", "R2"))
+    ds = xr.open_zarr(path, consolidated=False)
+    grp = open_measurement_group(path, "plug")
+    for data in (ds, grp):
+        for name, var in data.data_vars.items():
+            attrs = var.attrs
+            assert {"long_name", "units", "description"} <= set(attrs), name
+            assert all(isinstance(attrs[k], str) and attrs[k] for k in ("long_name", "units", "description")), name
+    assert ds["e1"].attrs["long_name"] == "observed distortion e1"
+    assert ds["e1_corr_noisy"].attrs["long_name"] == "PSF-corrected e1 (noisy)"
+    assert ds["e1_corr_noisy"].attrs["description"].endswith("of each noisy realisation")
+    assert ds["noisy"].attrs["long_name"] == "noisy image" and ds["noisy"].attrs["units"] == "count"
+    assert ds["psf_fwhm"].attrs["units"] == "arcsec" and ds["Mxx"].attrs["units"] == "pixel2"
+    assert ds["weight"].attrs["long_name"] == "catalogue weight"
+    assert grp["weight"].attrs["long_name"] == "estimator weight"
+    assert "2 x GalSim corrected_shape_err" in grp["sigma_e"].attrs["description"]

@@ -309,7 +309,7 @@ def test_each_galaxy_is_simulated_and_measured_with_its_own_psf(tmp_path, client
 
 def test_psf_moments_are_measure_arrays_moments_bit_for_bit():
     # psf_moments skips the PSF correction measure_arrays would also compute; the moments must not change
-    from shera_dask.moments import measure_arrays
+    from shera_dask.measurement import measure_arrays
 
     images = [KolmogorovPSF(f, 0.2, g1=g, g2=-g / 2).image(n) for f, g, n in
               ((0.55, 0.03, 41), (0.9, -0.05, 33), (0.7, 0.0, 25), (1.6, 0.2, 15))]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from shera_dask import calibration, kernel, survey, wcs, workflow
+from shera_dask import calibration, kernel, streams, survey, wcs, workflow
 from shera_dask.catalog import open_catalog
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
@@ -257,15 +257,15 @@ def _config(tmp, **changes):
 
 
 def test_wcs_entries_per_galaxy_from_the_seed_or_a_column(tmp_path):
-    from shera_dask.noise import rng_for
+    from shera_dask.streams import rng_for
 
     cat = open_catalog("bundled")
     rows = np.arange(6)
     given = survey.conditions_from_config(_config(tmp_path)).for_batch(cat, rows, rows)
     for c, ident in zip(given, cat.ids[:6]):
         assert c.wcs[0, 0] == 0.2 and c.wcs[0, 1] == 0.004
-        assert c.wcs[1, 0] == rng_for(4, int(ident), wcs.WCS_STREAM, 2).uniform(-0.003, 0.003)
-        assert c.wcs[1, 1] == rng_for(4, int(ident), wcs.WCS_STREAM, 3).normal(0.2, 0.002)
+        assert c.wcs[1, 0] == rng_for(4, int(ident), streams.WCS_STREAM, 2).uniform(-0.003, 0.003)
+        assert c.wcs[1, 1] == rng_for(4, int(ident), streams.WCS_STREAM, 3).normal(0.2, 0.002)
         assert c.target.frame is not None and c.target.scale == pytest.approx(math.sqrt(abs(np.linalg.det(c.wcs))))
     assert len({c.wcs[1, 0] for c in given}) == 6
     # a column (case-insensitive); a typo is refused with a suggestion before anything is written

@@ -123,8 +123,8 @@ def test_summary_and_store_query_like_a_user(reference):
 
 def test_images_flux_noise_and_measurements(reference):
     """Values checked against independent recomputation, not against themselves."""
-    from shera_dask.moments import measure_arrays
-    from shera_dask.noise import rng_for
+    from shera_dask.measurement import measure_arrays
+    from shera_dask.streams import rng_for
 
     cfg, _ = reference
     ds = xr.open_zarr(cfg.out).load()

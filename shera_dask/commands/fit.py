@@ -48,8 +48,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--estimator", default=None, metavar="NAME",
                    help="calibrate the estimator of group measurements/NAME (default: the run's first)")
     p.add_argument("--weights", choices=("paper", "noisy"), default="paper",
-                   help="weights of a noiseless fit: paper = w_COSMOS/e_rms^2 (E:weightfunc with sigma_e = 0, the "
-                        "paper's); noisy = the noisy fit's w_COSMOS/(sigma_e^2 + e_rms^2), so that noiseless and "
+                   help="weights of a noiseless fit: paper = w_COSMOS/e_rms^2 (the paper's weights, section 9, "
+                        "with sigma_e = 0); noisy = the noisy fit's w_COSMOS/(sigma_e^2 + e_rms^2), so that noiseless and "
                         "noisy differ only by the noise (default: paper)")
     p.add_argument("--erms-shear", choices=("removed", "kept"), default="removed",
                    help="measure e_rms with the applied shear taken out of each estimate (removed, the default: "
@@ -279,8 +279,8 @@ def format_table(d: dict) -> str:
                f"(R11 + R22)/2 = {_value(d['responsivity'], '.4f')})")
     else:
         how = (f"distortions, through the responsivity S_sh = 1 - e_rms^2 = {_value(d['responsivity'], '.4f')}: "
-               "gamma_hat = sum w (e_orig + e_rot) / (4 S_sh sum w) (E:shearest)")
-    noise_words = "(E:erms-noisy: 2 sigma_e^2 subtracted)" if d["noisy"] else "(E:erms-nonoise)"
+               "gamma_hat = sum w (e_orig + e_rot) / (4 S_sh sum w) (paper section 9)")
+    noise_words = "(2 sigma_e^2 subtracted, paper section 9.3)" if d["noisy"] else "(paper section 9.3, no noise)"
     lines = [f"shear calibration ({'noisy' if d['noisy'] else 'noiseless'}), "
              f"{d['n_galaxies']} galaxies, {rms} = {_value(d['e_rms'], '.4f')} {noise_words}, {shear_word}",
              f"estimator {d.get('estimator', 'regauss')}: {how}"]
@@ -288,12 +288,12 @@ def format_table(d: dict) -> str:
     if weights == "unweighted":
         lines.append("weights: all 1 (--unweighted)")
     elif d["noisy"]:
-        lines.append(f"weights: w_COSMOS / (sigma_e^2 + {rms}^2) (E:weightfunc)")
+        lines.append(f"weights: w_COSMOS / (sigma_e^2 + {rms}^2) (paper section 9)")
     elif weights == "noisy":
         lines.append(f"weights: the noisy fit's, w_COSMOS / (sigma_e^2 + {rms}^2) with its sigma_e and "
                      f"{rms} = {_value(d.get('weights_e_rms'), '.4f')} (--weights noisy)")
     else:
-        lines.append(f"weights: w_COSMOS / {rms}^2 (E:weightfunc with sigma_e = 0: no measurement noise)")
+        lines.append(f"weights: w_COSMOS / {rms}^2 (the paper's, section 9, with sigma_e = 0: no measurement noise)")
     lines.append(f"{'':6s}{'value':>12s}{'error':>14s}")
     for k in ("m1", "m2", "c1", "c2", "q1", "q2", "alpha1", "alpha2"):
         if k in d:

@@ -23,7 +23,8 @@ api
 
 from .api import measure, measure_arrays
 from .estimators import KINDS, Estimator, resolve_estimator, run_plugin
-from .flags import FLAG_DOC, FLAGS, VARIABLES
+from ..variables import MEASUREMENT_VARIABLES as VARIABLES
+from .flags import FLAG_DOC, FLAGS
 from .hsm import HSM_ESTIMATORS, HSM_KINDS, result_keys
 
 #: Output variables of the default estimator (REGAUSS), in order.

@@ -55,7 +55,7 @@ _S_FAILED = FLAGS["MOMENTS_FAILED"]
 _MAX_ACCELERATED = 30
 # An accelerated result is kept only where HSM's own iteration contracts fast at it
 # (rate, see _hsm_rate, at most this); elsewhere HSM's steps are taken from the start.
-# Measured on tests/test_moments.py's low-S/N sample (80 images x seeds 15-26): from 0.5
+# Measured on tests/measurement/test_moments.py's low-S/N sample (80 images x seeds 15-26): from 0.5
 # down, the flag differences with galsim.hsm left (7 of 960) are those of HSM's plain path
 # itself; 0.7 leaves 12, 1.0 22, no check 81.  PSF-convolved galaxies stay below 0.2, so
 # 0.3 keeps their speed.
@@ -67,7 +67,7 @@ _RATE_MAX = 0.3
 # GalSim's threshold is not documented; probed as a black box it fires at minor-axis
 # variances from 1e-9 to 1.5e-4 px^2 depending on the image (no single threshold on the
 # variance or det M reproduces it).  Any floor in the collapse regime gives the same flag;
-# on pure-noise stamps (1280, seeds 30-45 of tests/test_moments.py's low-S/N sample) 1e-10
+# on pure-noise stamps (1280, seeds 30-45 of tests/measurement/test_moments.py's low-S/N sample) 1e-10
 # disagrees with galsim.hsm on 9, 1e-12 or 1e-16 on 10, 1e-8 on 12.
 _COLLAPSED_VARIANCE = 1e-10
 # Above this inverse variance (px^-2) of the weight along x, the row recurrence of

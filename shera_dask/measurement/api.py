@@ -10,7 +10,8 @@ import numpy as np
 
 from ..errors import InputError
 from .estimators import Estimator, resolve_estimator, run_plugin
-from .flags import FLAG_DOC, FLAGS, VARIABLES
+from ..variables import MEASUREMENT_VARIABLES as VARIABLES
+from .flags import FLAG_DOC, FLAGS
 from .hsm import measure_hsm, result_keys
 from .metacal import METACAL_KEYS, measure_metacal
 

@@ -1,4 +1,4 @@
-"""Per-image flag bits and output variables shared by every estimator.
+"""Per-image flag bits shared by every estimator (what each output variable is: :mod:`shera_dask.variables`).
 
 Failures never raise: each image gets a bit field ``flag`` (:data:`FLAGS`)
 and NaN in the quantities it could not measure.  ``flag == 0`` means every
@@ -7,7 +7,7 @@ number is valid.
 
 from __future__ import annotations
 
-__all__ = ["FLAGS", "FLAG_DOC", "VARIABLES"]
+__all__ = ["FLAGS", "FLAG_DOC"]
 
 #: Bit values of the per-image ``flag``.
 FLAGS = {
@@ -50,29 +50,3 @@ FLAG_DOC = {
                         "pseudo-deconvolution threshold tried) or has power where the PSF has none; numbers kept"),
 }
 
-#: Output variables of the HSM estimators and their units.
-VARIABLES = {
-    "flux": ("counts", "adaptive-moment flux 2*sum(I w) (GalSim moments_amp of FindAdaptiveMom)"),
-    "x0": ("pixel", "adaptive centroid x, 0-based array column (GalSim moments_centroid.x - 1)"),
-    "y0": ("pixel", "adaptive centroid y, 0-based array row (GalSim moments_centroid.y - 1)"),
-    "Mxx": ("pixel^2", "adaptive second moment xx"),
-    "Myy": ("pixel^2", "adaptive second moment yy"),
-    "Mxy": ("pixel^2", "adaptive second moment xy"),
-    "sigma": ("pixel", "det(M)^(1/4)"),
-    "e1": ("1", "observed distortion (Mxx-Myy)/(Mxx+Myy)"),
-    "e2": ("1", "observed distortion 2 Mxy/(Mxx+Myy)"),
-    "e1_corr": ("1", "PSF-corrected distortion e1 (GalSim corrected_e1)"),
-    "e2_corr": ("1", "PSF-corrected distortion e2 (GalSim corrected_e2)"),
-    "g1_corr": ("1", "KSB PSF-corrected shear estimate g1 (GalSim corrected_g1)"),
-    "g2_corr": ("1", "KSB PSF-corrected shear estimate g2 (GalSim corrected_g2)"),
-    "R2": ("1", "resolution factor (GalSim resolution_factor)"),
-    "sigma_e": ("1", "per-component error of the corrected estimate beside it for white sky noise: "
-                     "for distortions (REGAUSS, BJ, LINEAR) 2 x GalSim corrected_shape_err, for KSB's "
-                     "shear GalSim corrected_shape_err itself"),
-    "R11": ("1", "metacal response d e1 / d g1 (finite difference of the 1p and 1m images)"),
-    "R12": ("1", "metacal response d e1 / d g2 (finite difference of the 2p and 2m images)"),
-    "R21": ("1", "metacal response d e2 / d g1 (finite difference of the 1p and 1m images)"),
-    "R22": ("1", "metacal response d e2 / d g2 (finite difference of the 2p and 2m images)"),
-    "snr": ("1", "S/N of the adaptive amplitude, flux/(sigma sqrt(4 pi sky_variance)); inf if no noise"),
-    "flag": ("bit field", "0 = all valid; bits in attrs flag_<name>"),
-}

@@ -37,7 +37,7 @@ galaxy, which correlates the noise with the shear and biases R.  A noise field o
 image's own variance is drawn, turned by 90 degrees, sent through the same operation,
 turned back and added to each of the five images: its sheared correlations cancel the
 image's.  The field of image ``i`` comes from ``numpy.random.SeedSequence((seed, galaxy_id,
-METACAL_NOISE_VARIANT, i))`` (:data:`shera_dask.noise.METACAL_NOISE_VARIANT`), ``i`` the
+METACAL_NOISE_STREAM, i))`` (:data:`shera_dask.streams.METACAL_NOISE_STREAM`), ``i`` the
 image's flat index in the stack measured (in a run: one galaxy's ``(shear, rotation,
 1 + realizations)`` stack, noiseless first).  Images with zero sky variance (noiseless)
 get none.
@@ -51,6 +51,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..errors import InputError
+from ..streams import METACAL_NOISE_STREAM, rng_for
 from .flags import FLAGS
 from .hsm import adaptive_moment_arrays
 
@@ -103,11 +104,9 @@ def metacal_options(options: Mapping | None) -> dict:
 
 def _fixnoise_fields(shape, sky, noisy_index, seed: int, galaxy_id: int) -> np.ndarray:
     """Each selected image's fixnoise field, turned by 90 degrees: (len(noisy_index), nx, ny)."""
-    from ..noise import METACAL_NOISE_VARIANT, rng_for
-
     out = np.empty((len(noisy_index), shape[1], shape[0]))
     for j, i in enumerate(noisy_index):
-        field = rng_for(seed, galaxy_id, METACAL_NOISE_VARIANT, int(i)).standard_normal(shape)
+        field = rng_for(seed, galaxy_id, METACAL_NOISE_STREAM, int(i)).standard_normal(shape)
         out[j] = np.rot90(field * math.sqrt(sky[i]))
     return out
 

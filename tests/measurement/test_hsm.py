@@ -1,6 +1,6 @@
 """The HSM estimators of shera_dask.measurement.hsm against galsim.hsm.EstimateShear.
 
-Same tolerances as the REGAUSS comparison of tests/test_moments.py: the same
+Same tolerances as the REGAUSS comparison of tests/measurement/test_moments.py: the same
 images flagged for the same reasons, e and centroids within 2-3e-6, sizes
 2e-6 relative, the corrected estimate within 5e-5 (99% within 3e-6), R2
 within 5e-7, sigma_e 2e-6 relative.
@@ -174,7 +174,7 @@ def test_regauss_failed_from_either_adaptive_step_like_galsim():
 
 @pytest.mark.parametrize("estimator", ["ksb", "bj", "linear"])
 def test_low_snr_and_tiny_images_fail_exactly_where_galsim_does(estimator):
-    """tests/test_moments.py's sample at HSM's limits (noise, unresolved, S/N 5-15), image by image
+    """tests/measurement/test_moments.py's sample at HSM's limits (noise, unresolved, S/N 5-15), image by image
     (before the convergence-rate check and the collapsed-weight test, 15 of these 80 differed for
     each estimator; 54-55 fail in galsim.hsm)."""
     imgs, psf, labels = low_snr_sample(galsim)

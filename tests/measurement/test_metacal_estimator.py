@@ -156,9 +156,9 @@ def test_noisy_response_matches_the_noiseless_one_at_snr_50():
 
 
 def test_fixnoise_fields_follow_the_documented_stream():
-    # image i of a stack gets rng_for(seed, galaxy_id, METACAL_NOISE_VARIANT, i): two images equal in
+    # image i of a stack gets rng_for(seed, galaxy_id, METACAL_NOISE_STREAM, i): two images equal in
     # pixels get different fields, the same seed gives identical numbers, noiseless images none
-    from shera_dask.noise import METACAL_NOISE_VARIANT, rng_for
+    from shera_dask.streams import METACAL_NOISE_STREAM, rng_for
 
     image, psf = inputs()
     stack = np.stack([image, image, image])
@@ -175,7 +175,7 @@ def test_fixnoise_fields_follow_the_documented_stream():
     from shera_dask.metacal import metacal_operation
 
     op = metacal_operation(psf, STEP, "dilate")
-    field = rng_for(9, 4, METACAL_NOISE_VARIANT, 2).standard_normal((N, N)) * np.sqrt(0.05)
+    field = rng_for(9, 4, METACAL_NOISE_STREAM, 2).standard_normal((N, N)) * np.sqrt(0.05)
     noshear = op.images(image)[0] + np.rot90(op.images(np.rot90(field))[0], k=-1)
     m = adaptive_moment_arrays(noshear[None], np.full(1, 16.0), np.full(1, 16.0))
     assert abs(m["e1"][0] - a["e1_corr"][2]) < 1e-12

@@ -1,4 +1,4 @@
-"""Tests of shera_dask.moments: against analytic Gaussians and against galsim.hsm.
+"""Tests of shera_dask.measurement (adaptive moments, REGAUSS): against analytic Gaussians and against galsim.hsm.
 
 The full >= 500-image comparison is ``python benchmarks/moments_vs_galsim.py
 --accuracy 600``; here a smaller fixed-seed sample keeps the file well inside
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from shera_dask.errors import InputError
-from shera_dask.moments import FLAGS, FLAG_DOC, KEYS, measure, measure_arrays
+from shera_dask.measurement import FLAGS, FLAG_DOC, KEYS, measure, measure_arrays
 
 from extras import require
 from hsm_samples import low_snr_sample, sersic_sample
@@ -247,8 +247,6 @@ def test_zero_padded_stamps_match_galsim_hsm():
 
 def test_shortened_transforms_equal_hsm_length(monkeypatch):
     """Where HSM's circular convolution does not wrap, shorter transforms give the same I'."""
-    # (patched in the module that defines it: pytest >= 9.2 restores a module attribute from the
-    # module's own __dict__, which the shera_dask.moments compatibility forwarder does not hold)
     from shera_dask.measurement import regauss
 
     groups = _sersic_sample(seed=14, n_per_size=10, sizes=(24, 48))
@@ -262,7 +260,7 @@ def test_shortened_transforms_equal_hsm_length(monkeypatch):
 
 
 def test_nonzero_bounds():
-    from shera_dask.moments import _nonzero_bounds
+    from shera_dask.measurement.regauss import _nonzero_bounds
 
     rng = np.random.default_rng(4)
     imgs = np.zeros((300, 9, 13))

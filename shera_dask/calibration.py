@@ -2181,5 +2181,7 @@ def sample_size_note(n_galaxies: int) -> str | None:
         return None
     count = "1 galaxy" if n_galaxies == 1 else f"{n_galaxies} galaxies"
     return (f"{count} is too small a sample to be a calibration statement (it shows that the "
-            f"pipeline runs; fit at least {MIN_CALIBRATION_GALAXIES}, e.g. a larger catalogue or a resolution "
-            "cut that suits the target PSF)")
+            f"pipeline runs; fit at least {MIN_CALIBRATION_GALAXIES}: a larger catalogue, e.g. GalSim's COSMOS "
+            "sample from `galsim_download_cosmos -s 25.2` run with `catalog: "
+            "COSMOS_25.2_training_sample/real_galaxy_catalog_25.2.fits` (README: A real calibration), or a "
+            "resolution cut that suits the target PSF)")

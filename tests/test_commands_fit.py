@@ -90,6 +90,7 @@ def test_fit_prints_each_cut_in_words_and_says_when_the_sample_is_too_small(fini
     assert "Cuts(" not in text and "r2_min=" not in text
     assert not re.search(r"\bE:[a-z]", text) and "(paper section 9)" in text   # words, not LaTeX labels
     assert "NOTE: 7 galaxies is too small a sample to be a calibration statement" in text
+    assert "`galsim_download_cosmos -s 25.2`" in text and "README: A real calibration" in text   # the route
     assert main(["fit", str(finished), *FIT, "--no-save", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["cut_counts"][0] == ["with shapes", 8] and d["cut_counts"][-1][1] == d["n_galaxies"] == 7

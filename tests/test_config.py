@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pathlib
 import re
 
 import numpy as np
@@ -198,3 +199,14 @@ def test_every_psf_value_of_the_wrong_type_names_its_key(psf, key):
 def test_noise_and_cluster_values_name_their_key(section, key):
     with pytest.raises(ConfigError, match=rf"^config key '{re.escape(key)}': must be"):
         RunConfig.from_dict(section)
+
+
+def test_the_readme_route_to_a_real_calibration_is_a_valid_configuration():
+    """README "A real calibration": its run configuration parses as written (the catalogue path aside)."""
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## A real calibration"):]
+    block = re.search(r"```yaml\n(.*?)```", section, re.S).group(1)
+    mapping = yaml.safe_load(block)
+    assert mapping["catalog"].endswith("real_galaxy_catalog_25.2.fits")
+    config = RunConfig.from_dict({**mapping, "catalog": "bundled"})
+    assert config.galaxies == 5000 and config.noise_config().realizations == 2

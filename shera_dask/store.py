@@ -68,7 +68,7 @@ from typing import Mapping
 import numpy as np
 
 from .errors import DataError
-from .variables import attributes
+from .variables import attributes, current_group_names
 
 #: per-image measurement names (docs/interfaces.md, shera_dask.measurement.measure_arrays)
 MEASUREMENT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2", "e1_corr", "e2_corr",
@@ -499,7 +499,13 @@ def measurement_groups(path: str | Path) -> list[str]:
 
 
 def open_measurement_group(path: str | Path, name: str):
-    """The group ``measurements/<name>`` as an :class:`xarray.Dataset` (lazy)."""
+    """The group ``measurements/<name>`` as an :class:`xarray.Dataset` (lazy), in the current names.
+
+    A group written before results revision 5 (estimate ``e1, e2``, observed ``e1_observed,
+    e2_observed``) is returned renamed to today's ``e1_corr, e2_corr`` (``g1_corr, g2_corr`` for a
+    shear estimator) and ``e1, e2`` (:func:`shera_dask.variables.current_group_names`); the store
+    itself is not changed.
+    """
     import xarray as xr
 
     if not (Path(path) / measurement_group(name) / "zarr.json").is_file():
@@ -508,7 +514,9 @@ def open_measurement_group(path: str | Path, name: str):
                         f"it has {', '.join(have) if have else 'none'}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", category=RuntimeWarning)
-        return xr.open_zarr(str(path), group=measurement_group(name), consolidated=False)
+        grp = xr.open_zarr(str(path), group=measurement_group(name), consolidated=False)
+    rename = current_group_names(list(grp.data_vars), grp.attrs.get("kind", "distortion"))
+    return grp.rename_vars(rename) if rename else grp
 
 
 def layout_of_store(path: str | Path) -> StoreLayout:

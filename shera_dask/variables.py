@@ -11,7 +11,7 @@ the noisy realisations.  Units follow the UDUNITS spelling that CF uses
 
 from __future__ import annotations
 
-__all__ = ["MEASUREMENT_VARIABLES", "STORE_VARIABLES", "attributes"]
+__all__ = ["MEASUREMENT_VARIABLES", "STORE_VARIABLES", "attributes", "estimate_keys", "current_group_names"]
 
 #: name -> (units, description) of every per-image measurement (those of measure() and of the store)
 MEASUREMENT_VARIABLES = {
@@ -121,3 +121,28 @@ def attributes(name: str, *, in_group: bool = False) -> dict:
     if noisy:
         long_name, description = f"{long_name} (noisy)", f"{description}; of each noisy realisation"
     return {"long_name": long_name, "units": units, "description": description}
+
+
+def estimate_keys(kind: str) -> tuple[str, str]:
+    """Names of an estimator's estimate in its group: ``("g1_corr", "g2_corr")`` for kind ``shear``,
+    else ``("e1_corr", "e2_corr")`` (distortions, metacal)."""
+    return ("g1_corr", "g2_corr") if kind == "shear" else ("e1_corr", "e2_corr")
+
+
+def current_group_names(names, kind: str) -> dict:
+    """``{stored name: current name}`` for the variables of a group written before results revision 5.
+
+    Such a group has ``e1, e2`` (its estimate) and, for built-ins, ``e1_observed, e2_observed``;
+    a current group has the estimate under :func:`estimate_keys` and is returned unchanged (``{}``).
+    ``names`` are the group's variable names (``_noisy`` twins included).
+    """
+    c1, c2 = estimate_keys(kind)
+    if c1 in names or "e1" not in names:
+        return {}
+    rename = {"e1": c1, "e2": c2, "e1_observed": "e1", "e2_observed": "e2"}
+    out = {}
+    for name in names:
+        base, suffix = (name[:-6], "_noisy") if name.endswith("_noisy") else (name, "")
+        if base in rename:
+            out[name] = rename[base] + suffix
+    return out

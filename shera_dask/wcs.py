@@ -38,6 +38,7 @@ import numpy as np
 
 from .errors import ConfigError, DataError
 from .streams import WCS_STREAM
+from .variables import estimate_keys
 
 #: the keys of ``target.wcs``, in the draw slots of :data:`WCS_STREAM`
 WCS_KEYS = ("dudx", "dudy", "dvdx", "dvdy")
@@ -155,8 +156,8 @@ def _error_factor(convert, c1, c2, frame):
 def sky_group(values: dict, frame, kind: str) -> dict:
     """An estimator group's values (:func:`shera_dask.measurement.results.measure_for_store`) on the sky.
 
-    ``e1, e2`` (the estimate: a distortion, or a shear for ``kind == "shear"``) through
-    :func:`sky_distortion` / :func:`sky_shear`; ``e1_observed, e2_observed`` (adaptive-moment
+    The estimate (``e1_corr, e2_corr``, or ``g1_corr, g2_corr`` for ``kind == "shear"``) through
+    :func:`sky_distortion` / :func:`sky_shear`; ``e1, e2`` (the observed adaptive-moment
     distortions) through :func:`sky_distortion`; ``Mxx, Myy, Mxy`` through :func:`sky_moments`
     (pixels^2 of the square pixel of the same area); ``sigma_e`` times
     ``sqrt(|det J|)``, J the conversion's derivative at the estimate (the error of an
@@ -168,14 +169,15 @@ def sky_group(values: dict, frame, kind: str) -> dict:
         return values
     out = dict(values)
     convert = sky_shear if kind == "shear" else sky_distortion
-    if "e1" in values and "e2" in values:
-        e1, e2 = values["e1"], values["e2"]
-        out["e1"], out["e2"] = convert(e1, e2, frame)
+    c1, c2 = estimate_keys(kind)
+    if c1 in values and c2 in values:
+        e1, e2 = values[c1], values[c2]
+        out[c1], out[c2] = convert(e1, e2, frame)
         if "sigma_e" in values:
             out["sigma_e"] = np.asarray(values["sigma_e"], float) * _error_factor(convert, np.asarray(e1, float),
                                                                                    np.asarray(e2, float), frame)
-    if "e1_observed" in values and "e2_observed" in values:
-        out["e1_observed"], out["e2_observed"] = sky_distortion(values["e1_observed"], values["e2_observed"], frame)
+    if "e1" in values and "e2" in values:
+        out["e1"], out["e2"] = sky_distortion(values["e1"], values["e2"], frame)
     if all(k in values for k in ("Mxx", "Myy", "Mxy")):
         out["Mxx"], out["Myy"], out["Mxy"] = sky_moments(values["Mxx"], values["Myy"], values["Mxy"], frame)
     return out

@@ -87,8 +87,9 @@ def _estimator_dataset(path, name):
     if name == "regauss":
         return ds
     grp = xr.open_zarr(str(path), group=f"measurements/{name}").load()
-    for key in ("e1", "e2", "R2", "sigma_e", "flag"):
-        top = {"e1": "e1_corr", "e2": "e2_corr"}.get(key, key)
+    c1, c2 = ("g1_corr", "g2_corr") if grp.attrs["kind"] == "shear" else ("e1_corr", "e2_corr")
+    for key in (c1, c2, "R2", "sigma_e", "flag"):
+        top = {c1: "e1_corr", c2: "e2_corr"}.get(key, key)
         for sfx in ("", "_noisy"):
             ds[top + sfx] = grp[key + sfx].assign_coords(galaxy=ds.galaxy)
     return ds
@@ -133,9 +134,9 @@ def test_fit_metacal_json_equals_the_metacal_formula_on_a_store(store, capsys, n
     d = _fit(capsys, store, "--estimator", "metacal", *(["--noisy"] if noisy else []))
     ds = xr.open_zarr(str(store)).load()
     grp = xr.open_zarr(str(store), group="measurements/metacal").load()
-    for key in ("e1", "e2", "R2", "sigma_e", "flag", "R11", "R12", "R21", "R22"):
+    for key in ("e1_corr", "e2_corr", "R2", "sigma_e", "flag", "R11", "R12", "R21", "R22"):
         for sfx in ("", "_noisy"):
-            ds[{"e1": "e1_corr", "e2": "e2_corr"}.get(key, key) + sfx] = grp[key + sfx].assign_coords(galaxy=ds.galaxy)
+            ds[key + sfx] = grp[key + sfx].assign_coords(galaxy=ds.galaxy)
     ref = metacal_fit(ds, noisy, r2_min=0.2)
     assert d["estimate_kind"] == "metacal" and d["n_galaxies"] == ref["n_galaxies"] >= 8
     assert d["e_rms"] ** 2 == pytest.approx(ref["e_rms2"], rel=1e-9)

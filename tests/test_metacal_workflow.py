@@ -64,11 +64,11 @@ def test_run_writes_the_metacal_group(store):
     g = xr.open_zarr(store.out, group="measurements/metacal")
     assert g.attrs["kind"] == "metacal"
     assert json.loads(g.attrs["estimator"]) == {"name": "metacal", "kind": "metacal", "options": METACAL["options"]}
-    for key in ("e1", "e2", "R11", "R12", "R21", "R22", "R2", "sigma_e", "snr", "flag"):
+    for key in ("e1_corr", "e2_corr", "R11", "R12", "R21", "R22", "R2", "sigma_e", "snr", "flag"):
         assert g[key].dims == ("galaxy", "shear", "rotation") and f"{key}_noisy" in g
     expected = _expected(store, METACAL["options"])
     for k in range(g.sizes["galaxy"]):
-        for key, stored in (("e1_corr", "e1"), ("R11", "R11"), ("R22", "R22"), ("sigma_e", "sigma_e"), ("flag", "flag")):
+        for key, stored in (("e1_corr", "e1_corr"), ("R11", "R11"), ("R22", "R22"), ("sigma_e", "sigma_e"), ("flag", "flag")):
             np.testing.assert_array_equal(g[stored].values[k], expected[k][key][:, :, 0])
             np.testing.assert_array_equal(g[f"{stored}_noisy"].values[k, :, :, 0], expected[k][key][:, :, 1])
     assert (g.sigma_e.values == 0).all() and (g.sigma_e_noisy.values > 0).all()
@@ -80,7 +80,7 @@ def test_measure_command_gives_the_runs_numbers(store, tmp_path, capsys):
     # run wrote; the default options give other numbers; a bad option is a one-line error
     path = str(tmp_path / "copy.zarr")
     shutil.copytree(store.out, path)
-    keys = ("e1", "e2_noisy", "R12", "R22_noisy", "R2", "snr_noisy", "flag_noisy")
+    keys = ("e1_corr", "e2_corr_noisy", "R12", "R22_noisy", "R2", "snr_noisy", "flag_noisy")
     run = xr.open_zarr(path, group="measurements/metacal")
     before = {k: run[k].values.copy() for k in keys}
     argv = ["measure", path, "--estimator", "metacal", "--option", "step=0.02", "--option", "psf_kind=gauss",
@@ -93,7 +93,7 @@ def test_measure_command_gives_the_runs_numbers(store, tmp_path, capsys):
     assert cli_main(["measure", path, "--estimator", "metacal", "--overwrite", "--workers", "1", "--quiet"]) == 0
     default = xr.open_zarr(path, group="measurements/metacal")
     assert json.loads(default.attrs["estimator"]) == {"name": "metacal", "kind": "metacal"}
-    assert not np.array_equal(default.e1.values, before["e1"])
+    assert not np.array_equal(default.e1_corr.values, before["e1_corr"])
     capsys.readouterr()
     assert cli_main(["measure", path, "--estimator", "metacal", "--option", "step=2", "--overwrite",
                      "--workers", "1", "--quiet"]) == 2
@@ -106,7 +106,7 @@ def test_python_measure_equals_the_noiseless_group(store):
     g = xr.open_zarr(store.out, group="measurements/metacal")
     img = ds.noiseless.values[0].astype(np.float64)
     res = measure_arrays(img, ds.target_psf.values[0], estimator=METACAL)
-    np.testing.assert_array_equal(res["e1_corr"], g.e1.values[0])
+    np.testing.assert_array_equal(res["e1_corr"], g.e1_corr.values[0])
     np.testing.assert_array_equal(res["R21"], g.R21.values[0])
 
 

@@ -63,32 +63,37 @@ def test_config_estimators_are_checked_and_the_default_is_not_recorded():
 def test_run_writes_one_group_per_estimator(store):
     ds, psf, sky = _stored(store)
     groups = {name: xr.open_zarr(store.out, group=f"measurements/{name}") for name in ("regauss", "ksb", "example")}
+    # every group names its variables as the top level: the estimate e1_corr, e2_corr (a shear's g1_corr,
+    # g2_corr), the observed distortions e1, e2 (built-ins only)
+    estimate = {"regauss": ("e1_corr", "e2_corr"), "ksb": ("g1_corr", "g2_corr"), "example": ("e1_corr", "e2_corr")}
     for name, g in groups.items():
-        assert g.e1.dims == ("galaxy", "shear", "rotation")
-        assert g.e1_noisy.dims == ("galaxy", "shear", "rotation", "realization")
-        assert {"e1", "e2", "flag", "e1_noisy", "e2_noisy", "flag_noisy", "completed"} <= set(g.variables)
+        c1, c2 = estimate[name]
+        assert g[c1].dims == ("galaxy", "shear", "rotation")
+        assert g[c1 + "_noisy"].dims == ("galaxy", "shear", "rotation", "realization")
+        assert {c1, c2, "flag", c1 + "_noisy", c2 + "_noisy", "flag_noisy", "completed"} <= set(g.variables)
+        assert ({"e1", "e2"} <= set(g.variables)) == (name != "example") and "e1_observed" not in g.variables
         np.testing.assert_array_equal(g.galaxy.values, ds.galaxy.values)
         assert g.completed.values.all()
     assert groups["ksb"].attrs["kind"] == "shear" and groups["regauss"].attrs["kind"] == "distortion"
     # the first estimator also fills today's top-level variables
-    for top, key in (("e1_corr", "e1"), ("e2_corr", "e2"), ("R2", "R2"), ("flag", "flag"), ("e1", "e1_observed")):
+    for top, key in (("e1_corr", "e1_corr"), ("e2_corr", "e2_corr"), ("R2", "R2"), ("flag", "flag"), ("e1", "e1")):
         np.testing.assert_array_equal(ds[top].values, groups["regauss"][key].values)
         np.testing.assert_array_equal(ds[top + "_noisy"].values, groups["regauss"][key + "_noisy"].values)
     # each group holds what a direct call on the stored images gives
     img = ds.noiseless.values.astype(np.float64)
     noisy = ds.noisy.values.astype(np.float64)
     ksb = measure(img, psf, sky_variance=sky, estimator="ksb")
-    np.testing.assert_array_equal(groups["ksb"].e1.values, ksb.g1_corr.values)
+    np.testing.assert_array_equal(groups["ksb"].g1_corr.values, ksb.g1_corr.values)
     np.testing.assert_array_equal(groups["ksb"].flag.values, ksb.flag.values)
     shape = img.shape[:3]
     n = int(np.prod(shape))
     unit = np.repeat((psf / psf.sum())[None], n, 0)
     direct = example_plugin.measure(img.reshape(n, 33, 33), unit, np.full(n, sky), sigma=3.0)
-    for key in ("e1", "e2", "R2", "weight", "flux_w"):
-        np.testing.assert_array_equal(groups["example"][key].values, direct[key].reshape(shape), err_msg=key)
+    for key, stored in (("e1", "e1_corr"), ("e2", "e2_corr"), ("R2", "R2"), ("weight", "weight"), ("flux_w", "flux_w")):
+        np.testing.assert_array_equal(groups["example"][stored].values, direct[key].reshape(shape), err_msg=key)
     direct_noisy = example_plugin.measure(noisy.reshape(n, 33, 33), unit, np.full(n, sky), sigma=3.0)
-    np.testing.assert_array_equal(groups["example"].e1_noisy.values[..., 0], direct_noisy["e1"].reshape(shape))
-    assert np.isfinite(groups["example"].e1.values).all()
+    np.testing.assert_array_equal(groups["example"].e1_corr_noisy.values[..., 0], direct_noisy["e1"].reshape(shape))
+    assert np.isfinite(groups["example"].e1_corr.values).all()
 
 
 def test_measure_command_adds_a_group_equal_to_measure(store, tmp_path, capsys):
@@ -98,10 +103,10 @@ def test_measure_command_adds_a_group_equal_to_measure(store, tmp_path, capsys):
     ds, psf, sky = _stored(store)
     g = xr.open_zarr(path, group="measurements/linear")
     ref = measure(ds.noiseless.values.astype(np.float64), psf, sky_variance=sky, estimator="linear")
-    np.testing.assert_array_equal(g.e1.values, ref.e1_corr.values)
+    np.testing.assert_array_equal(g.e1_corr.values, ref.e1_corr.values)
     np.testing.assert_array_equal(g.flag.values, ref.flag.values)
     ref_noisy = measure(ds.noisy.values.astype(np.float64), psf, sky_variance=sky, estimator="linear")
-    np.testing.assert_array_equal(g.e2_noisy.values, ref_noisy.e2_corr.values)
+    np.testing.assert_array_equal(g.e2_corr_noisy.values, ref_noisy.e2_corr.values)
     # a complete group is not replaced without --overwrite
     capsys.readouterr()
     assert cli_main(["measure", path, "--estimator", "linear", "--workers", "1", "--quiet"]) != 0
@@ -111,11 +116,11 @@ def test_measure_command_adds_a_group_equal_to_measure(store, tmp_path, capsys):
 
     done = zarr.open_group(path, path="measurements/linear", mode="r+")["completed"]
     done[:4] = False
-    e1 = zarr.open_group(path, path="measurements/linear", mode="r+")["e1"]
+    e1 = zarr.open_group(path, path="measurements/linear", mode="r+")["e1_corr"]
     e1[:4] = np.nan
     assert cli_main(["measure", path, "--estimator", "linear", "--workers", "1", "--quiet"]) == 0
     assert "1 batch" in capsys.readouterr().out
-    np.testing.assert_array_equal(xr.open_zarr(path, group="measurements/linear").e1.values, ref.e1_corr.values)
+    np.testing.assert_array_equal(xr.open_zarr(path, group="measurements/linear").e1_corr.values, ref.e1_corr.values)
 
 
 def test_a_builtin_measured_under_another_group_name_is_that_builtin(store, tmp_path, capsys):
@@ -128,7 +133,7 @@ def test_a_builtin_measured_under_another_group_name_is_that_builtin(store, tmp_
     capsys.readouterr()
     run_group = xr.open_zarr(path, group="measurements/regauss")
     alias = xr.open_zarr(path, group="measurements/rg2")
-    for key in ("e1", "e2_noisy", "R2", "sigma_e_noisy", "flag", "e1_observed"):
+    for key in ("e1_corr", "e2_corr_noisy", "R2", "sigma_e_noisy", "flag", "e1"):
         np.testing.assert_array_equal(alias[key].values, run_group[key].values)
     assert json.loads(alias.attrs["estimator"]) == {"name": "rg2", "kind": "distortion", "builtin": "regauss"}
     fits = {}

@@ -192,3 +192,29 @@ def test_every_store_variable_says_what_it_is(tmp_path):
     assert ds["weight"].attrs["long_name"] == "catalogue weight"
     assert grp["weight"].attrs["long_name"] == "estimator weight"
     assert "2 x GalSim corrected_shape_err" in grp["sigma_e"].attrs["description"]
+
+
+@pytest.mark.parametrize("kind, estimate", [("distortion", "e1_corr"), ("shear", "g1_corr")])
+def test_a_group_written_before_revision_5_reads_in_todays_names(tmp_path, kind, estimate):
+    """Old groups stored the estimate as e1, e2 and the observed distortions as e1_observed, e2_observed:
+    open_measurement_group renames them (the store's arrays stay as they are); a current group is untouched."""
+    import zarr
+
+    from shera_dask.store import create_measurement_group, open_measurement_group
+
+    path = tmp_path / "s.zarr"
+    layout = _layout()
+    create_store(path, layout, {"seed": 3, "config": "{}"})
+    create_measurement_group(path, layout, "old", ("e1", "e2", "flag", "e1_observed", "e2_observed", "R2"),
+                             {"kind": kind})
+    zarr.open_group(str(path), path="measurements/old", mode="r+")["e1"][:] = 0.25
+    zarr.open_group(str(path), path="measurements/old", mode="r+")["e1_observed"][:] = 0.5
+    grp = open_measurement_group(path, "old")
+    c1, c2 = estimate, estimate.replace("1", "2")
+    assert {c1, c2, "e1", "e2", f"{c1}_noisy", "e1_noisy"} <= set(grp.data_vars)
+    assert not {"e1_observed", "e2_observed", "e1_observed_noisy"} & set(grp.data_vars)
+    assert (grp[c1].values == 0.25).all() and (grp["e1"].values == 0.5).all()
+    assert "e1_observed" in zarr.open_group(str(path), path="measurements/old", mode="r")   # store unchanged
+    create_measurement_group(path, layout, "new", (c1, c2, "flag", "e1", "e2"), {"kind": kind})
+    assert set(open_measurement_group(path, "new").data_vars) == set(
+        xr.open_zarr(path, group="measurements/new", consolidated=False).data_vars)

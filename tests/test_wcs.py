@@ -87,12 +87,12 @@ def test_shape_errors_through_the_sky_conversion():
     e1, e2 = np.array([0.1, -0.3]), np.array([0.2, 0.05])
     sig = np.array([0.05, 0.02])
     # a rotation only turns e by twice its angle: the errors stay
-    rot = wcs.sky_group({"e1": e1, "e2": e2, "sigma_e": sig}, wcs.pixel_frame(ROTATED)[1], "distortion")
+    rot = wcs.sky_group({"e1_corr": e1, "e2_corr": e2, "sigma_e": sig}, wcs.pixel_frame(ROTATED)[1], "distortion")
     np.testing.assert_allclose(rot["sigma_e"], sig, rtol=1e-8)
-    np.testing.assert_allclose(np.hypot(rot["e1"], rot["e2"]), np.hypot(e1, e2), rtol=1e-12)
+    np.testing.assert_allclose(np.hypot(rot["e1_corr"], rot["e2_corr"]), np.hypot(e1, e2), rtol=1e-12)
     # a shear of the grid: sqrt |det| of the map's derivative (central differences checked by hand)
     frame = wcs.pixel_frame(SHEARED)[1]
-    out = wcs.sky_group({"e1": e1, "e2": e2, "sigma_e": sig}, frame, "distortion")
+    out = wcs.sky_group({"e1_corr": e1, "e2_corr": e2, "sigma_e": sig}, frame, "distortion")
     h = 1e-6
     for k in range(2):
         d1 = np.subtract(wcs.sky_distortion(e1[k] + h, e2[k], frame), wcs.sky_distortion(e1[k] - h, e2[k], frame)) / (2 * h)
@@ -186,7 +186,7 @@ def _measured(images, psf_image, frame, convert=True):
         values = measure_for_store(est, stack[:, :, None], psf_image, 0.0)
         if convert:
             values = wcs.sky_group(values, frame, est.kind)
-        out.append(np.stack([values["e1"][..., 0], values["e2"][..., 0]], axis=-1))
+        out.append(np.stack([values["e1_corr"][..., 0], values["e2_corr"][..., 0]], axis=-1))
     return np.array(out)
 
 
@@ -333,7 +333,7 @@ def test_workflow_on_a_sheared_grid_gives_the_square_pixels_m_and_c_and_psf_on_t
     run_ksb = xr.open_zarr(out, group="measurements/ksb").load()
     measure_store(out, "ksb", overwrite=True, client=client2, progress=False)
     again = xr.open_zarr(out, group="measurements/ksb")
-    for key in ("e1", "e2", "sigma_e", "e1_observed", "Mxy"):
+    for key in ("g1_corr", "g2_corr", "sigma_e", "e1", "Mxy"):
         np.testing.assert_array_equal(again[key].values, run_ksb[key].values, err_msg=key)
     assert float(fits["sheared"].m1) == pytest.approx(float(fits["square"].m1), abs=1e-3)
 

@@ -459,7 +459,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     full.mkdir()
     (full / "file").write_text("x")
     rc, err = _cli(["run", "--out", str(full), "--galaxies", "1"], capsys)
-    assert rc == 2 and len(err.splitlines()) == 1 and "--resume" in err and "--overwrite" in err
+    # a folder that is not a store is never resumed or replaced: no flag is suggested that would be refused
+    assert rc == 2 and len(err.splitlines()) == 1 and "choose another --out" in err and "--overwrite" not in err
 
     conf = tmp_path / "far.yaml"
     conf.write_text(yaml.safe_dump({"galaxies": 1, "cluster": {"kind": "tcp://127.0.0.1:9", "connect_timeout": 1}}))
@@ -592,7 +593,8 @@ def test_run_summary_shows_psf_leakage_only_with_varying_psfs():
 def test_run_rows_repeat_and_limit():
     rows = workflow.run_rows(RunConfig.from_dict({"repeat": 3, "galaxies": 250}), 107)
     np.testing.assert_array_equal(rows, np.arange(250) % 107)
-    assert len(workflow.run_rows(RunConfig.from_dict({"galaxies": 500}), 107)) == 107
+    with pytest.raises(workflow.TooManyGalaxies, match="ask for at most 107"):   # not quietly 107
+        workflow.run_rows(RunConfig.from_dict({"galaxies": 500}), 107)
     assert len(workflow.run_rows(RunConfig(), 107)) == 107
 
 

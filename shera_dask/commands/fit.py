@@ -195,7 +195,8 @@ def default_estimator(path) -> dict:
 
 
 #: top-level calibration variables <- the group's (metacal's response R11..R22 as they are)
-_ESTIMATE_VARS = {"e1_corr": "e1", "e2_corr": "e2", "R2": "R2", "sigma_e": "sigma_e", "flag": "flag"}
+#: the calibration variables an estimator's group provides (the estimate by its group's names)
+_ESTIMATE_VARS = ("e1_corr", "e2_corr", "R2", "sigma_e", "flag")
 _RESPONSE_VARS = ("R11", "R12", "R21", "R22")
 
 
@@ -203,7 +204,8 @@ def estimator_view(ds, path, name: str):
     """The store Dataset ``ds`` with estimator ``name``'s estimate in the calibration variables.
 
     ``e1_corr, e2_corr, R2, sigma_e, flag`` (and ``*_noisy``) become the group's
-    ``e1, e2, R2, sigma_e, flag`` (a metacal group adds ``R11, R12, R21, R22``);
+    (its estimate ``e1_corr, e2_corr``, or a shear estimator's ``g1_corr, g2_corr``; a metacal
+    group adds ``R11, R12, R21, R22``);
     ``completed`` also requires the group's.  A
     group without a usable ``R2`` or ``sigma_e`` (all NaN: a plugin that does not
     return them) gets the attribute ``missing`` listing them, so that the
@@ -212,11 +214,14 @@ def estimator_view(ds, path, name: str):
     import numpy as np
 
     from ..store import open_measurement_group
+    from ..variables import estimate_keys
 
     grp = open_measurement_group(path, name)
     ds = ds.copy()
     missing = []
-    for dst, src in _ESTIMATE_VARS.items():
+    c1, c2 = estimate_keys(grp.attrs.get("kind", "distortion"))
+    for dst in _ESTIMATE_VARS:
+        src = {"e1_corr": c1, "e2_corr": c2}.get(dst, dst)
         for suffix in ("", "_noisy"):
             if dst + suffix not in ds.variables and suffix:
                 continue

@@ -1,13 +1,16 @@
 """What every estimator stores: the variables of the store group ``measurements/<name>``.
 
-In a group ``e1, e2`` are always the estimator's PSF-corrected estimate
-(distortions, or KSB's shears) and ``flag`` its per-image bit field
-(:data:`~shera_dask.measurement.flags.FLAGS`).  Built-ins add their adaptive
-moments (the observed distortions as ``e1_observed, e2_observed``), ``R2,
-sigma_e, snr``; metacal adds ``R2, sigma_e, snr`` and its response ``R11, R12,
-R21, R22``; plugins add ``weight, sigma_e, R2, plugin_flag`` and whatever
-else they return.  The top-level variables of a store
-(:data:`TOP_LEVEL_KEYS`, today's layout) hold the first estimator's results.
+A group names its variables as the store's top level does: ``e1_corr, e2_corr`` the
+estimator's PSF-corrected estimate (``g1_corr, g2_corr`` where it is a shear: KSB, or a
+plugin of kind ``shear``; :func:`shera_dask.variables.estimate_keys`), ``e1, e2`` the observed adaptive-moment
+distortions (built-ins), and ``flag`` the per-image bit field
+(:data:`~shera_dask.measurement.flags.FLAGS`).  Built-ins add their adaptive moments,
+``R2, sigma_e, snr``; metacal adds ``R2, sigma_e, snr`` and its response ``R11, R12, R21,
+R22``; plugins add ``weight, sigma_e, R2, plugin_flag`` and whatever else they return.  The
+top-level variables of a store (:data:`TOP_LEVEL_KEYS`) hold the first estimator's results.
+Groups written before results revision 5 named the estimate ``e1, e2`` and the observed
+distortions ``e1_observed, e2_observed``: :func:`shera_dask.store.open_measurement_group` renames
+them on reading (:func:`shera_dask.variables.current_group_names`).
 Pure functions of arrays: no I/O.
 """
 
@@ -15,8 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..variables import estimate_keys
 from .estimators import PLUGIN_STANDARD_KEYS, Estimator, run_plugin
-from .hsm import MOMENT_KEYS, corrected_keys
+from .hsm import MOMENT_KEYS
 from .metacal import METACAL_KEYS
 
 __all__ = ["TOP_LEVEL_KEYS", "group_keys", "measure_for_store", "top_level_values"]
@@ -24,7 +28,6 @@ __all__ = ["TOP_LEVEL_KEYS", "group_keys", "measure_for_store", "top_level_value
 #: the run store's top-level per-image variables (the first estimator's results)
 TOP_LEVEL_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2", "e1_corr", "e2_corr",
                   "R2", "sigma_e", "snr", "flag")
-_OBSERVED = {"e1": "e1_observed", "e2": "e2_observed"}
 
 
 def group_keys(estimator: Estimator, extra=()) -> tuple:
@@ -32,24 +35,13 @@ def group_keys(estimator: Estimator, extra=()) -> tuple:
 
     ``extra``: a plugin's non-standard outputs (:func:`~.estimators.plugin_keys`).
     """
+    estimate = estimate_keys(estimator.kind)
     if estimator.builtin_name == "metacal":
-        return ("e1", "e2", "flag", "R2", "sigma_e", "snr") + METACAL_KEYS[2:6]
+        return estimate + ("flag", "R2", "sigma_e", "snr") + METACAL_KEYS[2:6]
     if estimator.builtin:
-        moments = tuple(_OBSERVED.get(k, k) for k in MOMENT_KEYS)
-        return ("e1", "e2", "flag", "R2", "sigma_e", "snr") + moments
-    return ("e1", "e2", "flag") + tuple(k for k in PLUGIN_STANDARD_KEYS if k not in ("e1", "e2")) \
+        return estimate + ("flag", "R2", "sigma_e", "snr") + MOMENT_KEYS
+    return estimate + ("flag",) + tuple(k for k in PLUGIN_STANDARD_KEYS if k not in ("e1", "e2")) \
         + ("plugin_flag",) + tuple(extra)
-
-
-def _as_group(estimator: Estimator, res: dict) -> dict:
-    if not estimator.builtin:
-        return res
-    c1, c2 = corrected_keys(estimator.builtin_name)
-    out = {"e1": res[c1], "e2": res[c2]}
-    for k, v in res.items():
-        if k not in (c1, c2):
-            out[_OBSERVED.get(k, k)] = v
-    return out
 
 
 def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method="native", extra=(), seed=0,
@@ -94,24 +86,25 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
             options["seed"] = int(seed)
         mask = None if noiseless is None else np.broadcast_to(np.asarray(noiseless, bool), lead).reshape(-1)
         res = measure_metacal(stack, psfs, psf_index, sky, galaxy_id=int(galaxy_id), noiseless=mask, **options)
-        return {k: v.reshape(lead) for k, v in _as_group(estimator, res).items()}
+        return {k: v.reshape(lead) for k, v in res.items()}
     if estimator.builtin:
-        res = measure_arrays(images, psf, sky_variance=sky_variance, method=method, estimator=estimator)
-        return _as_group(estimator, res)
+        # measure()'s names are the group's (KSB's estimate is g1_corr, g2_corr)
+        return measure_arrays(images, psf, sky_variance=sky_variance, method=method, estimator=estimator)
     stack, lead, psfs, psf_index, sky, _, _ = _prepare(images, psf, sky_variance)
     res = run_plugin(estimator, stack, psfs[psf_index], sky, extra_keys=tuple(extra))
+    c1, c2 = estimate_keys(estimator.kind)
+    res[c1], res[c2] = res.pop("e1"), res.pop("e2")
     return {k: res[k].reshape(lead) for k in group_keys(estimator, extra)}
 
 
 def top_level_values(estimator: Estimator, group: dict) -> dict:
     """The top-level (:data:`TOP_LEVEL_KEYS`) variables from the first estimator's group values:
-    ``e1_corr, e2_corr`` its estimate, ``e1, e2`` the observed distortions (NaN for a plugin)."""
-    shape = np.shape(group["e1"])
+    ``e1_corr, e2_corr`` its estimate (a shear estimator's ``g1_corr, g2_corr``), ``e1, e2`` the
+    observed distortions (NaN for a plugin and for metacal)."""
+    c1, c2 = estimate_keys(estimator.kind)
+    shape = np.shape(group[c1])
     out = {}
     for k in TOP_LEVEL_KEYS:
-        src = {"e1_corr": "e1", "e2_corr": "e2", "e1": "e1_observed", "e2": "e2_observed"}.get(k, k)
-        if src in group:
-            out[k] = group[src]
-        else:
-            out[k] = np.full(shape, np.nan)
+        src = {"e1_corr": c1, "e2_corr": c2}.get(k, k)
+        out[k] = group[src] if src in group else np.full(shape, np.nan)
     return out

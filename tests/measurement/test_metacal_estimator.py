@@ -98,10 +98,11 @@ def test_sigma_e_is_the_scatter_of_e(fixnoise):
     scatter = np.sqrt(0.5 * (r["e1_corr"].var() + r["e2_corr"].var()))
     assert abs(np.median(r["sigma_e"]) / scatter - 1.0) < 0.08
     np.testing.assert_allclose(r["sigma_e"] * r["snr"], 2.0, rtol=1e-12)
-    # fixnoise doubles the noise: sigma_e grows by sqrt(2)
-    other = measure_arrays(stack[:20], psf, sky_variance=var,
+    # fixnoise doubles the noise: sigma_e grows by sqrt(2).  Over 100 images the ratio of medians is
+    # 1.399-1.410 for fixnoise seeds 0, 2, 5, 9 (20 images: 1.379-1.396, too few for this tolerance)
+    other = measure_arrays(stack[:100], psf, sky_variance=var,
                            estimator={"name": "metacal", "options": {"fixnoise": not fixnoise}})
-    ratio = np.median(other["sigma_e"]) / np.median(r["sigma_e"][:20])
+    ratio = np.median(other["sigma_e"]) / np.median(r["sigma_e"][:100])
     assert abs(ratio - (np.sqrt(0.5) if fixnoise else np.sqrt(2.0))) < 0.02
 
 
@@ -240,13 +241,13 @@ def test_bad_images_and_psfs_are_flagged():
 def test_store_group_keys():
     est = resolve_estimator("metacal")
     keys = group_keys(est)
-    assert keys[:3] == ("e1", "e2", "flag") and {"R11", "R12", "R21", "R22", "R2", "sigma_e", "snr"} <= set(keys)
+    assert keys[:3] == ("e1_corr", "e2_corr", "flag") and "e1" not in keys and {"R11", "R12", "R21", "R22", "R2", "sigma_e", "snr"} <= set(keys)
     image, psf = inputs()
     stack = np.stack([image, image])[None]          # (1 variant, 2 columns: noiseless, noisy)
     g = measure_for_store(est, stack, psf, 0.05, seed=3, galaxy_id=7, noiseless=[True, False])
-    assert set(g) == set(keys) and g["e1"].shape == (1, 2)
+    assert set(g) == set(keys) and g["e1_corr"].shape == (1, 2)
     assert g["sigma_e"][0, 0] == 0 and g["sigma_e"][0, 1] > 0
     # the run's seed unless the options name one
     g2 = measure_for_store(resolve_estimator("metacal", options={"seed": 3}), stack, psf, 0.05, seed=99,
                            galaxy_id=7, noiseless=[True, False])
-    np.testing.assert_array_equal(g2["e1"], g["e1"])
+    np.testing.assert_array_equal(g2["e1_corr"], g["e1_corr"])

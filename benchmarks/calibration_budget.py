@@ -38,7 +38,7 @@ def default_run(out: Path, paired: bool, seed: int):
 
 def fits(path: Path, bootstrap: int, r2_min=None):
     from shera_dask import calibration as cal
-    from shera_dask.commands.fit import open_measurements
+    from shera_dask.results import open_measurements
 
     ds = open_measurements(path)
     out = {}

@@ -61,12 +61,7 @@ def build_parser(full: Collection[str] | None = None) -> argparse.ArgumentParser
     parser.add_argument("--version", action="version", version=f"shera-dask {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"shera_dask.commands.{name}")
-        except ModuleNotFoundError as exc:  # a command whose module is not written yet
-            if exc.name != f"shera_dask.commands.{name}":
-                raise
-            continue
+        module = importlib.import_module(f"shera_dask.commands.{name}")
         if full is None or name.replace("_", "-") in full:
             module.add_parser(sub)
         else:

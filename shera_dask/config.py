@@ -40,6 +40,7 @@ import copy
 import difflib
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -580,15 +581,23 @@ def _shears(value: Any) -> tuple:
     return tuple(out)
 
 
-def load_config(path: str | Path | None = None, *, base: dict | None = None, **overrides) -> RunConfig:
-    """Read a YAML run configuration (or the defaults) and apply overrides.
+def load_config(source: str | Path | Mapping | None = None, *, base: dict | None = None,
+                **overrides) -> RunConfig:
+    """Read a run configuration (a YAML or JSON file, a mapping, or the defaults) and apply overrides.
+
+    What ``shera-dask run [CONFIG.yaml]`` runs: the same keys, defaults and
+    errors (see the module docstring and ``workflows/README.md``).
 
     Parameters
     ----------
-    path : str or Path or None
-        YAML file; ``None`` gives the defaults (or ``base``).
+    source : str or Path or Mapping or None
+        A YAML file (JSON is YAML too), or a mapping of the same keys (e.g. ``{"galaxies": 4,
+        "out": "run.zarr"}``; missing keys take their defaults); ``None`` gives the defaults
+        (or ``base``).  A file's relative catalogue and PSF paths are relative to the file
+        where they exist there; a mapping's are taken as they are (relative to the working
+        directory).
     base : dict, optional
-        Configuration mapping used when ``path`` is ``None`` (e.g. the one
+        Configuration mapping used when ``source`` is ``None`` (e.g. the one
         recorded in an existing store, to resume it).
     **overrides
         Top-level keys to replace (``out``, ``seed``, ``batch_size``,
@@ -597,16 +606,23 @@ def load_config(path: str | Path | None = None, *, base: dict | None = None, **o
         ``**{"cluster.workers": 2}``), ``noise.X`` keys one field of the noise
         section (``**{"noise.paired": True}``).
 
+    Returns
+    -------
+    RunConfig
+        The validated configuration (:func:`shera_dask.run` runs it).
+
     Raises
     ------
     ConfigError
-        For a missing or unparsable file and for every invalid value.
+        For a missing or unparsable file and for every invalid value (the message names its key).
     """
     import yaml
 
     data: dict = copy.deepcopy(base) if base else {}
-    if path is not None:
-        path = Path(path)
+    if isinstance(source, Mapping):
+        data = copy.deepcopy(dict(source))
+    elif source is not None:
+        path = Path(source)
         if not path.is_file():
             raise ConfigError(f"configuration file {str(path)!r} not found")
         try:

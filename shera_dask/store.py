@@ -780,6 +780,21 @@ def finalize(path: str | Path) -> None:
 def open_results(path: str | Path):
     """Open a run's store as an :class:`xarray.Dataset` (lazy, dask-backed).
 
+    Everything the store's root holds, as written: images, measurements of the first
+    estimator, per-galaxy metadata and the root attributes (``config`` as JSON, ``seed``,
+    ``versions``, ...); nothing is checked or converted (:func:`shera_dask.results.open_measurements`
+    is the checked view that calibration reads).
+
+    Parameters
+    ----------
+    path : str or Path
+        The run's Zarr store.
+
+    Returns
+    -------
+    xarray.Dataset
+        Dims ``galaxy, shear, rotation[, realization], y, x, ...`` (docs/interfaces.md, "Store layout").
+
     Raises
     ------
     DataError

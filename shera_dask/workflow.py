@@ -36,12 +36,13 @@ import platform
 import sys
 import time
 import traceback
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .config import RunConfig
+from .config import RunConfig, load_config
 from .errors import BandLimitError, ConfigError, DataError, InputError, SheraError, command_line
 from .survey import conditions_from_config
 
@@ -1116,14 +1117,15 @@ def _compute(client, todo, config_json, store_path, progress: bool):
     return future.result()
 
 
-def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
-        client=None) -> RunSummary:
-    """Run (or complete) a simulation and write its Zarr store ``config.out``.
+def run(config: RunConfig | Mapping | str | os.PathLike, *, resume: bool = False, overwrite: bool = False,
+        progress: bool = True, client=None) -> RunSummary:
+    """Run (or complete) a simulation and write its Zarr store ``config.out``: what ``shera-dask run`` does.
 
     Parameters
     ----------
-    config : RunConfig
-        The run (``load_config`` reads one from YAML).
+    config : RunConfig or Mapping or str or os.PathLike
+        The run: a configuration, or what :func:`shera_dask.config.load_config` reads one
+        from (a mapping of its keys, a YAML or JSON file).
     resume : bool
         Complete an existing store of the same configuration, skipping its
         finished batches and recomputing its damaged ones (:mod:`shera_dask.integrity`).
@@ -1142,6 +1144,8 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
     Returns
     -------
     RunSummary
+        What the run did; ``str(summary)`` is what ``shera-dask run`` prints, ``summary.store``
+        the store's path, ``summary.calibration`` the noiseless fit of the default cuts.
 
     Raises
     ------
@@ -1162,7 +1166,7 @@ def run(config: RunConfig, *, resume: bool = False, overwrite: bool = False, pro
 
     t0 = time.perf_counter()
     if not isinstance(config, RunConfig):
-        config = RunConfig.from_dict(config)
+        config = load_config(config)
     config.validate()
     _warn_uncalibrated(config)
     store_path = Path(config.out).expanduser().resolve()
@@ -1486,10 +1490,8 @@ def _cut_counts(ds, kind: str = "distortion"):
 def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
     """m/c fit of the noiseless (or noisy) measurements of the run's first estimator (or ``estimator``),
     default cuts; a metacal estimator's from its store group, which holds its response."""
-    try:
-        from . import calibration
-    except ImportError:
-        return None, None
+    from . import calibration
+
     problem = calibration.rotation_pair_problem(config.rotations)
     if problem is not None:
         return None, problem
@@ -1500,7 +1502,7 @@ def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
         kind = "distortion"
     try:
         if kind == "metacal":
-            from .commands.fit import estimator_view
+            from .results import estimator_view
 
             ds = estimator_view(ds, Path(config.out).expanduser().resolve(), est.name)
         return calibration.fit_shear_bias(ds, noisy=noisy, kind=kind), None

@@ -837,7 +837,7 @@ def test_sersic_index_of_the_parametric_fits_is_stored_and_binned(inproc, tmp_pa
 
     from shera_dask import calibration
     from shera_dask.catalog import bundled_path, parametric_fits
-    from shera_dask.commands.fit import open_measurements
+    from shera_dask.results import open_measurements
 
     # five cosmos26 galaxies resolved (R2 0.45-0.61) by a 0.6" Kolmogorov PSF in 33 pixels of 0.2"
     path = catalogue_with_columns(tmp_path / "cat.fits", rows=[0, 9, 18, 19, 21])

@@ -30,7 +30,7 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from ..plots import plot_run
-    from .fit import open_measurements
+    from ..results import open_measurements
 
     ds = open_measurements(args.store, partial=args.partial, estimator=args.estimator)
     if "partial" in ds.attrs:

@@ -174,6 +174,31 @@ def measure(images, psf, *, sky_variance=0.0, method="native", estimator="regaus
     carries ``units`` and ``description`` attributes; the dataset attributes
     document the flag bits (``flag_<NAME>`` = bit value and ``flag_meanings``),
     the method, the estimator and its kind, and the conventions.
+
+    Parameters
+    ----------
+    images : array_like or xarray.DataArray (..., ny, nx)
+        Images in counts per pixel, ``[y, x]``.
+    psf : array_like (py, px) or (..., py, px)
+        One PSF image for the stack, or one per image (:func:`measure_arrays`).
+    sky_variance : float or array_like broadcastable to ``images.shape[:-2]``
+        White sky noise variance per pixel, counts^2.
+    method : {"native", "galsim"}
+        Implementation of the built-in estimators.
+    estimator : str, Mapping or Estimator
+        ``"regauss"`` (default), ``"ksb"``, ``"bj"``, ``"linear"``, ``"metacal"`` or a plugin.
+    centroid : (x, y), optional
+        Initial centroid guess, 0-based array coordinates (default the stamp centre).
+
+    Returns
+    -------
+    xarray.Dataset
+        One variable per key of :func:`measure_arrays`, each on the leading dims of ``images``.
+
+    Raises
+    ------
+    InputError
+        As :func:`measure_arrays`.
     """
     import xarray as xr
 

@@ -6,7 +6,7 @@
    the noise bias dm_noise with its responsivity part, the selection bias (``--selection per-shear``),
    the sigma_e scatter ratio, and the ratio of the dm_noise errors (independent / paired).  Fitted with
    the default cuts (R2 > 1/3) and with ``--r2-min 0.2`` (more of the small bundled galaxies).
-2. Synthetic measurements (``calibration.synthetic_measurements``, exactly sheared, Gaussian noise of
+2. Synthetic measurements (``shera_dask.testing.synthetic_measurements``, exactly sheared, Gaussian noise of
    known rms): the noisy m when the stored sigma_e is half the distortion's error (what stores of
    results revision < 4 held for REGAUSS/BJ/LINEAR) against the right sigma_e; the noiseless m with
    e_rms taken on the sheared estimates against the shear removed.
@@ -55,6 +55,7 @@ def fits(path: Path, bootstrap: int, r2_min=None):
 def synthetic(bootstrap: int):
     from shera_dask import calibration as cal
     from shera_dask.config import default_shears
+    from shera_dask.testing import synthetic_measurements
 
     rows = {}
     # the distortion noise sigma_d per galaxy in [0.05, 0.3] (sigma_gamma = sigma_d / 2 in [0.025, 0.15]) and
@@ -65,11 +66,11 @@ def synthetic(bootstrap: int):
         sigma_d = np.random.default_rng(7).uniform(0.05, hi, 3000)
         for convention, stored in (("stored sigma_e = sigma_gamma (before revision 4)", 0.5),
                                    ("stored sigma_e = sigma_d (the estimate's error)", 1.0)):
-            ds = cal.synthetic_measurements(3000, m=(0.0, 0.0), n_realizations=2, seed=3,
+            ds = synthetic_measurements(3000, m=(0.0, 0.0), n_realizations=2, seed=3,
                                             sigma_e=stored * sigma_d, noise_scale=1.0 / stored)
             d = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=True, cuts=cuts, n_bootstrap=bootstrap))
             rows[(label, convention)] = d
-    ds = cal.synthetic_measurements(3000, shears=np.asarray(default_shears()), m=(0.0, 0.0), seed=45)
+    ds = synthetic_measurements(3000, shears=np.asarray(default_shears()), m=(0.0, 0.0), seed=45)
     for erms in ("kept", "removed"):
         rows[("noiseless, 14 default shears, truth m = 0", f"e_rms with the applied shear {erms}")] = \
             cal.shear_bias_dict(cal.fit_shear_bias(ds, n_bootstrap=bootstrap, erms_shear=erms))

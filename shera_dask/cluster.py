@@ -634,3 +634,35 @@ def describe(client) -> str:
         f"{kind}: {len(workers)} worker{'s' if len(workers) != 1 else ''}, {threads} thread"
         f"{'s' if threads != 1 else ''}, dashboard {link or 'off'}"
     )
+
+
+def compute_batches(client, function, batches, *args, progress: bool = True) -> list:
+    """``[function(batch, *args) for batch in batches]`` on the cluster, one task per batch.
+
+    Parameters
+    ----------
+    client : distributed.Client
+    function : callable
+        A batch task (:func:`shera_dask.workflow.process_batch`, :func:`shera_dask.remeasure.measure_chunk`).
+    batches : list of (start, stop)
+        Galaxy index ranges, one task each.
+    *args
+        The task's other arguments, the same for every batch.
+    progress : bool
+        Show distributed's progress bar (on stderr) while the tasks run.
+
+    Returns
+    -------
+    list
+        The tasks' results, in the order of ``batches``.
+    """
+    import dask.bag as db
+
+    bag = db.from_sequence(batches, partition_size=1).map(function, *args)
+    future = client.compute(bag)
+    if progress:
+        from distributed import progress as show_progress
+
+        show_progress(future)
+        print(file=sys.stderr)
+    return future.result()

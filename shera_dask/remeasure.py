@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cluster import compute_batches
 from .errors import ConfigError, DataError, InputError, command_line
 
 
@@ -43,7 +44,7 @@ def _measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extr
     from .measurement.results import group_keys, measure_for_store
     from .store import measurement_group, store_attrs, write_region
     from .wcs import pixel_frame, sky_group
-    from .workflow import _empty_group
+    from .workflow import empty_group
 
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
@@ -59,7 +60,7 @@ def _measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extr
     n, S, R = noiseless.shape[:3]
     nr = 0 if noisy is None else noisy.shape[3]
     keys = group_keys(est, extra)
-    arrays = _empty_group(keys, n, S, R, nr)
+    arrays = empty_group(keys, n, S, R, nr)
     measured = 0
     for k in range(n):
         if not np.isfinite(noiseless[k]).any():     # never simulated (galaxy_flag says why)
@@ -176,7 +177,7 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
     from .measurement.results import group_keys
     from .store import create_measurement_group, finalize, layout_of_store, measurement_group, store_attrs, \
         write_region
-    from .workflow import _group_attrs
+    from .workflow import group_attrs
 
     try:
         est = resolve_estimator(estimator, name=name, kind=kind, options=options)
@@ -226,7 +227,7 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
         else:
             resume = True
     if not resume:
-        group_attrs = {**_group_attrs(est, extra, method), "source": "shera-dask measure"}
+        group_attrs = {**group_attrs(est, extra, method), "source": "shera-dask measure"}
         create_measurement_group(path, layout, est.name, group_keys(est, extra), group_attrs)
     from .integrity import completed_batches
 
@@ -242,13 +243,13 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
     args = (str(path), est.name, json.dumps(est.to_dict()), tuple(extra), method)
     if todo:
         if client is not None:
-            tables = _compute(client, todo, args, progress)
+            tables = compute_batches(client, measure_chunk, todo, *args, progress=progress)
         else:
             from .cluster import open_client
 
             section = cluster if cluster is not None else config.cluster
             with open_client(section, quiet=not progress) as own:
-                tables = _compute(own, todo, args, progress)
+                tables = compute_batches(own, measure_chunk, todo, *args, progress=progress)
     finalize(path)
     return {"group": group, "estimator": est.to_dict(), "batches": len(batches), "computed": len(todo),
             "n_measured": int(sum(t["n_measured"] for t in tables)), "seconds": time.perf_counter() - t0,
@@ -270,16 +271,3 @@ def failed_everywhere(store_path, name: str) -> bool:
     flags = np.concatenate(flags) if flags else np.zeros(0, np.uint32)
     measured = flags[(flags & NOT_SIMULATED) == 0]
     return bool(measured.size) and bool(np.all(measured & FLAGS["ESTIMATOR_ERROR"]))
-
-
-def _compute(client, todo, args, progress):
-    import dask.bag as db
-
-    bag = db.from_sequence(todo, partition_size=1).map(measure_chunk, *args)
-    future = client.compute(bag)
-    if progress:
-        from distributed import progress as show_progress
-
-        show_progress(future)
-        print(file=sys.stderr)
-    return future.result()

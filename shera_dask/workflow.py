@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cluster import compute_batches
 from .config import RunConfig, load_config
 from .errors import BandLimitError, ConfigError, DataError, InputError, SheraError, command_line
 from .streams import NOISE_LEVEL_STREAM, PADDING_STREAM, POSITION_STREAM, PSF_STREAM, WCS_STREAM, rng_for
@@ -276,7 +277,7 @@ def run_groups(config: RunConfig) -> list:
 SIGMA_E_CONVENTION = "error of the estimate"
 
 
-def _group_attrs(est, extra, method: str) -> dict:
+def group_attrs(est, extra, method: str) -> dict:
     from .measurement.flags import FLAG_DOC, FLAGS
 
     return {"estimator": json.dumps(est.to_dict()), "name": est.name, "kind": est.kind,
@@ -449,7 +450,7 @@ def _simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, g
     return out
 
 
-def _empty_group(keys, n: int, S: int, R: int, realizations: int) -> dict:
+def empty_group(keys, n: int, S: int, R: int, realizations: int) -> dict:
     """Arrays of an estimator group for ``n`` galaxies not (yet) measured: NaN, ``flag`` NOT_SIMULATED."""
     arrays = {}
     for key in keys:
@@ -468,7 +469,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int, groups=(), positi
     S, R, N = len(config.shears), len(config.rotations), config.target.stamp_size
     arrays = {"noiseless": np.full((n, S, R, N, N), np.nan, np.float32)}
     for est, extra in groups:
-        for key, value in _empty_group(group_keys(est, extra), n, S, R, realizations).items():
+        for key, value in empty_group(group_keys(est, extra), n, S, R, realizations).items():
             arrays[f"{measurement_group(est.name)}/{key}"] = value
         arrays[f"{measurement_group(est.name)}/completed"] = np.ones(n, bool)
     for key in MEASUREMENT_KEYS:
@@ -931,7 +932,7 @@ def _layout(config: RunConfig, catalog, noise, groups=()):
                  if k in catalog.table},
         catalog_index=rows,
         images=config.store["images"],
-        groups=tuple((est.name, group_keys(est, extra), _group_attrs(est, extra, config.measurement["method"]))
+        groups=tuple((est.name, group_keys(est, extra), group_attrs(est, extra, config.measurement["method"]))
                      for est, extra in groups),
         positions=str(config.target.psf.get("kind", "")).lower() in MODEL_KINDS,
     )
@@ -1097,19 +1098,6 @@ def _open_client(config: RunConfig, quiet: bool):
     from .cluster import open_client
 
     return open_client(config.cluster_config(), quiet=quiet)
-
-
-def _compute(client, todo, config_json, store_path, progress: bool):
-    import dask.bag as db
-
-    bag = db.from_sequence(todo, partition_size=1).map(process_batch, config_json, store_path)
-    future = client.compute(bag)
-    if progress:
-        from distributed import progress as show_progress
-
-        show_progress(future)
-        print(file=sys.stderr)
-    return future.result()
 
 
 def run(config: RunConfig | Mapping | str | os.PathLike, *, resume: bool = False, overwrite: bool = False,
@@ -1306,7 +1294,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             start_store()
             t_ready = time.perf_counter()
             with interrupts.waiting():
-                tables = _compute(own, todo, config_json, build, progress)
+                tables = compute_batches(own, process_batch, todo, config_json, build, progress=progress)
         else:
             dashboard = _dashboard(client)
             if progress:
@@ -1314,7 +1302,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             start_store()
             t_ready = time.perf_counter()
             with interrupts.waiting():
-                tables = _compute(client, todo, config_json, build, progress)
+                tables = compute_batches(client, process_batch, todo, config_json, build, progress=progress)
     finally:
         if background is not None:
             background.close()

@@ -9,7 +9,9 @@ import xarray as xr
 from shera_dask import calibration as cal
 from shera_dask import store
 from shera_dask.cli import main
+from shera_dask.config import default_shears
 from shera_dask.errors import DataError, InputError
+from shera_dask.testing import synthetic_measurements
 
 from extras import require
 from paper_calibration import moment_distortion as _moment_distortion
@@ -24,7 +26,7 @@ def _random_shapes(rng, n, emax=0.95):
 
 @pytest.fixture(scope="module")
 def exact_ds():
-    return cal.synthetic_measurements(3000, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=11)
+    return synthetic_measurements(3000, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=11)
 
 
 # --- exact shear algebra -----------------------------------------------------------------
@@ -69,7 +71,7 @@ def test_pair_solver_flags_bad_input():
 
 
 def test_linear_and_quadratic_fit_are_exact():
-    g = cal.ring_shears()[:, 0]
+    g = np.asarray(default_shears())[:, 0]
     m, c, q = -0.03, 2e-4, 0.7
     assert cal.linear_fit(g, g + m * g + c) == pytest.approx([m, c], abs=1e-14)
     assert cal.linear_fit(g, g + m * g + c + q * g ** 2, quadratic=True) == pytest.approx([m, c, q], abs=1e-11)
@@ -124,7 +126,7 @@ def test_fit_outputs_equal_the_formulas(quadratic, weighted, erms_shear):
     """m, c (and q), e_rms, responsivity and gamma_hat of fit_shear_bias, weighted or not, e_rms with
     the applied shear removed or kept, against the estimator written out directly; a quadratic shear
     response is recovered by quadratic=True."""
-    ds = cal.synthetic_measurements(400, m=(0.03, -0.02), c=(2e-4, -1e-4), seed=5)
+    ds = synthetic_measurements(400, m=(0.03, -0.02), c=(2e-4, -1e-4), seed=5)
     rng = np.random.default_rng(6)
     w_cosmos = rng.uniform(0.2, 3.0, ds.sizes["galaxy"])
     ds["weight"] = ("galaxy", w_cosmos)
@@ -159,7 +161,7 @@ def test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term(e
     # a_num = -1 + 4 <E^2 (1/2 - 3 E^2/8)> / s, s = 1 - <E^2>/2, and e_rms^2 measured on the
     # sheared images is larger by 2 <|g|^2> <1 - 5 E^2/2 + 3 E^4/2>, which lowers S_sh
     # (erms_shear="kept"); with the shear removed (the default) e_rms^2 is the intrinsic one.
-    parts = [cal.synthetic_measurements(500, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=4,
+    parts = [synthetic_measurements(500, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=4,
                                         rotations=(th, th + 90.0)).assign_coords(rotation=[0.0, 90.0])
              for th in (0.0, 45.0)]
     ring = xr.concat(parts, "galaxy").assign_coords(galaxy=np.arange(1000))
@@ -167,7 +169,7 @@ def test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term(e
     sel = ring["R2"].isel(shear=0, rotation=0).values > 1 / 3
     e2 = (ring["e_int1"] ** 2 + ring["e_int2"] ** 2).values[sel]
     s = 1 - e2.mean() / 2
-    g = cal.ring_shears() * (1 + M_TRUE)
+    g = np.asarray(default_shears()) * (1 + M_TRUE)
     g_sq = (g ** 2).sum(1)
     a_num = -1 + 4 * np.mean(e2 * (0.5 - 3 * e2 / 8)) / s
     shift = 2 * g_sq.mean() * np.mean(1 - 2.5 * e2 + 1.5 * e2 ** 2) / s if erms_shear == "kept" else 0.0
@@ -189,7 +191,7 @@ def test_estimator_bias_without_shape_noise_is_the_predicted_second_order_term(e
 def test_bootstrap_errors_match_scatter_between_samples():
     ms, errs = [], []
     for seed in range(16):
-        ds = cal.synthetic_measurements(400, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=100 + seed)
+        ds = synthetic_measurements(400, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), seed=100 + seed)
         r = cal.fit_shear_bias(ds, n_bootstrap=200, seed=seed)
         ms += [float(r["m1"]), float(r["m2"])]
         errs += [float(r["m1_err"]), float(r["m2_err"])]
@@ -200,8 +202,8 @@ def test_bootstrap_errors_match_scatter_between_samples():
 
 
 def test_errors_shrink_as_one_over_sqrt_n():
-    small = cal.fit_shear_bias(cal.synthetic_measurements(750, m=(M_TRUE,) * 2, seed=7), n_bootstrap=300)
-    big = cal.fit_shear_bias(cal.synthetic_measurements(3000, m=(M_TRUE,) * 2, seed=8), n_bootstrap=300)
+    small = cal.fit_shear_bias(synthetic_measurements(750, m=(M_TRUE,) * 2, seed=7), n_bootstrap=300)
+    big = cal.fit_shear_bias(synthetic_measurements(3000, m=(M_TRUE,) * 2, seed=8), n_bootstrap=300)
     ratio = (float(big["m1_err"]) + float(big["m2_err"])) / (float(small["m1_err"]) + float(small["m2_err"]))
     assert abs(ratio - 0.5) < 0.1, ratio
 
@@ -215,7 +217,7 @@ PSF_E = dict(psf_e=0.03, psf_e_mean=(0.02, -0.01))
 
 
 def _leaky(n, alpha, seed, **kw):
-    return cal.synthetic_measurements(n, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), alpha=alpha, seed=seed,
+    return synthetic_measurements(n, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), alpha=alpha, seed=seed,
                                       **PSF_E, **kw)
 
 
@@ -387,7 +389,7 @@ def test_images_are_never_read(exact_ds):
 
 @pytest.fixture(scope="module")
 def noisy_ds():
-    return cal.synthetic_measurements(3000, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), n_realizations=2, seed=21)
+    return synthetic_measurements(3000, m=(M_TRUE, M_TRUE), c=(C_TRUE, C_TRUE), n_realizations=2, seed=21)
 
 
 def test_noise_subtracted_erms_is_unbiased(noisy_ds):
@@ -428,7 +430,7 @@ def test_per_galaxy_shears_and_trend_in_r2():
     def m_of_r2(r2):
         return -0.06 * (r2 - 0.3) * (1.0 - r2) * 4
 
-    ds = cal.synthetic_measurements(1500, c=(C_TRUE, -C_TRUE), m_of_r2=m_of_r2, seed=3)
+    ds = synthetic_measurements(1500, c=(C_TRUE, -C_TRUE), m_of_r2=m_of_r2, seed=3)
     sh = cal.per_galaxy_shears(ds)
     assert bool(sh["converged"].all())
     r2 = ds["R2"].isel(shear=0, rotation=0).values
@@ -627,7 +629,7 @@ def test_fit_equals_the_paper_formulas_for_distortions_and_shears(kind, noisy, e
     """fit_shear_bias against the formulas of section 9 written out above, for a distortion and a shear
     estimator, noiseless (weights w_COSMOS / e_rms^2) and noisy (w_COSMOS / (sigma_e^2 + e_rms^2), 2 sigma_e^2
     subtracted, sigma_gamma cut in the estimate's units): m, c, e_rms, responsivity and counts to 1e-9."""
-    ds = cal.synthetic_measurements(500, m=(0.01, -0.02), c=(2e-4, -1e-4), n_realizations=2, seed=41, kind=kind)
+    ds = synthetic_measurements(500, m=(0.01, -0.02), c=(2e-4, -1e-4), n_realizations=2, seed=41, kind=kind)
     ds["weight"] = ("galaxy", np.random.default_rng(2).uniform(0.3, 3.0, ds.sizes["galaxy"]))
     res = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=noisy, n_bootstrap=4, erms_shear=erms_shear))
     ref = _paper_fit(ds, noisy, kind, erms_shear=erms_shear)
@@ -648,7 +650,7 @@ def test_fit_equals_the_paper_formulas_for_distortions_and_shears(kind, noisy, e
 def test_noiseless_fit_weights_paper_and_noisy():
     """--weights paper: w_COSMOS / e_rms^2 whatever sigma_e the noiseless images were measured with; --weights
     noisy: the noisy fit's weights, the same as the noisy fit (its e_rms and sigma_e), averaged over realisations."""
-    ds = cal.synthetic_measurements(400, m=(0.01, 0.01), n_realizations=2, seed=43)
+    ds = synthetic_measurements(400, m=(0.01, 0.01), n_realizations=2, seed=43)
     ds["weight"] = ("galaxy", np.random.default_rng(3).uniform(0.3, 3.0, ds.sizes["galaxy"]))
     ds["sigma_e"] = ds["sigma_e_noisy"].isel(realization=0)   # as a run stores them: measured with the sky noise
     paper = cal.fit_shear_bias(ds, n_bootstrap=4)
@@ -678,10 +680,8 @@ def test_erms_of_a_sheared_noisy_population_is_its_intrinsic_rms():
     """A population of known intrinsic rms, sheared by the run's 14 default shears and noised: the noisy e_rms
     (E:erms-noisy, the applied shear removed) is the intrinsic sample rms within its error; kept, the shear adds
     ~2 <|g|^2> S_sh^2 to e_rms^2.  On the noiseless shapes that bias shows in m (it is there, and it is gone)."""
-    from shera_dask.config import default_shears
-
     shears = np.asarray(default_shears())
-    ds = cal.synthetic_measurements(3000, shears=shears, m=(0.0, 0.0), n_realizations=2, seed=45)
+    ds = synthetic_measurements(3000, shears=shears, m=(0.0, 0.0), n_realizations=2, seed=45)
     sel = ds["R2"].isel(shear=0, rotation=0).values > 1 / 3
     truth2 = 0.5 * np.mean((ds["e_int1"] ** 2 + ds["e_int2"] ** 2).values[sel])
     noisy = cal.fit_shear_bias(ds, noisy=True, n_bootstrap=50)
@@ -715,7 +715,7 @@ def test_noise_bias_and_its_responsivity_part():
     (1.3^2 - 1) <sigma_e^2> (weighted), the shear by S_0/S_noisy, and that is all the noise bias there is
     (additive Gaussian noise rectifies nothing); with sigma_e right there is none."""
     for scale in (1.0, 1.3):
-        ds = cal.synthetic_measurements(3000, m=(0.0, 0.0), n_realizations=2, seed=47, noise_scale=scale,
+        ds = synthetic_measurements(3000, m=(0.0, 0.0), n_realizations=2, seed=47, noise_scale=scale,
                                         sigma_e=0.15)
         d = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=True, n_bootstrap=200))
         s0, sn = d["responsivity_noiseless"], d["responsivity"]
@@ -744,7 +744,7 @@ def test_paired_noise_shrinks_the_error_of_the_noise_bias_and_keeps_m():
     for paired in (False, True):
         ms, dms, errs = [], [], []
         for seed in range(16):
-            ds = cal.synthetic_measurements(250, m=(-0.02, -0.02), n_realizations=2, seed=60 + seed,
+            ds = synthetic_measurements(250, m=(-0.02, -0.02), n_realizations=2, seed=60 + seed,
                                             paired_noise=paired)
             d = cal.shear_bias_dict(cal.fit_shear_bias(ds, noisy=True, n_bootstrap=150, seed=seed))
             ms.append(d["m1"])
@@ -762,7 +762,7 @@ def test_paired_noise_shrinks_the_error_of_the_noise_bias_and_keeps_m():
 def test_selection_bias_per_shear_set():
     """A cut that depends on the applied shear (|e| < 0.5 on the sheared shapes): selected per shear set it
     biases m, every-shear selection does not; m_selection is the difference, measured with its error."""
-    ds = cal.synthetic_measurements(3000, m=(0.0, 0.0), seed=49)
+    ds = synthetic_measurements(3000, m=(0.0, 0.0), seed=49)
     cuts = dict(e_tot_max=0.5)
     every = cal.shear_bias_dict(cal.fit_shear_bias(ds, cuts=cal.Cuts.noiseless(**cuts), n_bootstrap=200))
     per = cal.shear_bias_dict(cal.fit_shear_bias(ds, cuts=cal.Cuts.noiseless(all_shears=False, **cuts),
@@ -785,7 +785,7 @@ def test_fit_in_bins_of_resolution():
     def m_of_r2(r2):
         return -0.08 * (r2 - 0.3)
 
-    ds = cal.synthetic_measurements(2000, m_of_r2=m_of_r2, seed=51)
+    ds = synthetic_measurements(2000, m_of_r2=m_of_r2, seed=51)
     r2 = ds["R2"].isel(shear=0, rotation=0).values
     e2 = (ds["e_int1"] ** 2 + ds["e_int2"] ** 2).values
     sel = r2 > 1 / 3
@@ -817,7 +817,7 @@ def test_small_samples_give_finite_errors_without_warnings():
     dropped and counted instead of making every error NaN (as before), and no numpy warning escapes."""
     import warnings
 
-    ds = cal.synthetic_measurements(4, alpha=(0.05, 0.05), psf_e=0.03, seed=0)
+    ds = synthetic_measurements(4, alpha=(0.05, 0.05), psf_e=0.03, seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         res = cal.fit_shear_bias(ds, n_bootstrap=500, cuts=cal.Cuts.noiseless(r2_min=0))

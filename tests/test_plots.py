@@ -10,6 +10,7 @@ import matplotlib.image as mpimg  # noqa: E402
 
 from shera_dask import calibration as cal, plots, store  # noqa: E402
 from shera_dask.cli import main  # noqa: E402
+from shera_dask.testing import synthetic_measurements  # noqa: E402
 
 
 def _check_png(path, min_colours=50):
@@ -29,7 +30,7 @@ def _gaussian(n, sigma, e1=0.0, scale=1.0):
 
 @pytest.fixture(scope="module")
 def noisy_ds():
-    return cal.synthetic_measurements(800, m=(-0.02, -0.02), c=(3e-4, 3e-4), n_realizations=2, seed=2,
+    return synthetic_measurements(800, m=(-0.02, -0.02), c=(3e-4, 3e-4), n_realizations=2, seed=2,
                                       m_of_r2=lambda r2: -0.08 * (r2 - 0.3) * (1 - r2))
 
 
@@ -62,7 +63,7 @@ def test_trend_and_erms_figures(tmp_path, noisy_ds):
 
 
 def test_psf_leakage_figure(tmp_path):
-    ds = cal.synthetic_measurements(1500, m=(-0.02, -0.02), c=(3e-4, 3e-4), alpha=(0.08, -0.05), psf_e=0.03,
+    ds = synthetic_measurements(1500, m=(-0.02, -0.02), c=(3e-4, 3e-4), alpha=(0.08, -0.05), psf_e=0.03,
                                     seed=3)
     res = cal.fit_shear_bias(ds, n_bootstrap=100)
     fig = plots.plot_psf_leakage(cal.additive_bias_vs_psf(ds, res), res, tmp_path / "leak.png")

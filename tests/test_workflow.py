@@ -23,6 +23,7 @@ import yaml
 from astropy.io import fits
 
 from shera_dask import workflow
+from shera_dask.testing import synthetic_measurements
 from shera_dask.cli import main as cli_main
 from shera_dask.cluster import ClusterConfig, open_client
 from shera_dask.config import RunConfig
@@ -582,7 +583,7 @@ def test_symmetrized_noise_is_stored_applied_and_flagged(client2, tmp_path):
 def test_run_summary_shows_psf_leakage_only_with_varying_psfs():
     from shera_dask import calibration as cal
 
-    leaky = cal.synthetic_measurements(400, alpha=(0.08, -0.05), psf_e=0.03, seed=1)
+    leaky = synthetic_measurements(400, alpha=(0.08, -0.05), psf_e=0.03, seed=1)
     res = cal.fit_shear_bias(leaky, n_bootstrap=50)
     text = workflow._calibration_table(res)
     assert f"alpha1 = {float(res['alpha1']):+.3e}" in text and "m1 = " in text

@@ -218,9 +218,9 @@ def _check_file(file: Path, size: int, crc: int, deep: bool) -> tuple[str, str, 
 
 def _raw_row(root: Path, name: str, index: int):
     """Chunk ``index`` of a raw (checksummed) array, decoded; raises ValueError('missing'|...) when it cannot be."""
-    from .store import _raw_chunks, chunk_key
+    from .store import raw_chunk_layout, chunk_key
 
-    layout = _raw_chunks(root, name)
+    layout = raw_chunk_layout(root, name)
     if layout is None:
         raise ValueError("unreadable", "not a raw array")
     file = root / chunk_key(name, index, len(layout.shape))
@@ -341,7 +341,7 @@ def verify_store(path: str | Path, *, deep=True, shown: str | None = None, skip_
 
 def _check_group(root: Path, group: str, report: StoreReport, jobs: list, want) -> tuple[int, int]:
     """Queue the chunk checks of one group; returns (complete batches, batches)."""
-    from .store import CHUNK_RECORDS, _record_names, chunk_key
+    from .store import CHUNK_RECORDS, record_names, chunk_key
 
     prefix = f"{group}/" if group else ""
     gdir = root / group if group else root
@@ -351,7 +351,7 @@ def _check_group(root: Path, group: str, report: StoreReport, jobs: list, want) 
     n_galaxies = int(cmeta["shape"][0])
     batch = int(cmeta["chunk_grid"]["configuration"]["chunk_shape"][0])
     n_batches = -(-n_galaxies // batch)
-    names = _record_names(root, group)
+    names = record_names(root, group)
     if names is None:  # layout 1: no records, no checksums; only chunks that do not decode are found
         done = _completed_batches(root, prefix, n_batches, batch, n_galaxies, group, report)
         _check_legacy(root, group, report, done, batch, n_galaxies)
@@ -389,10 +389,10 @@ def _check_group(root: Path, group: str, report: StoreReport, jobs: list, want) 
 def _completed_batches(root: Path, prefix: str, n_batches: int, batch: int, n_galaxies: int, group: str,
                        report: StoreReport) -> list[int]:
     """Batches whose ``completed`` flags are all set (a damaged ``completed`` chunk is damage, not complete)."""
-    from .store import _raw_chunks
+    from .store import raw_chunk_layout
 
     out = []
-    raw = _raw_chunks(root, f"{prefix}completed") is not None
+    raw = raw_chunk_layout(root, f"{prefix}completed") is not None
     values = None
     if not raw:
         import zarr

@@ -289,7 +289,7 @@ def _jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
 
 def pseudo_deconvolution_filter(psf_ft, threshold: float = PD_THRESHOLD, exponent: float = PD_EXPONENT):
     """The filter Y(k) = 1 / (1 + |threshold / G_C(k)|^exponent) (paper eq. E:f); 0 where G_C = 0."""
-    return _deconvolution_factor(psf_ft, threshold, exponent)[1]
+    return deconvolution_factor(psf_ft, threshold, exponent)[1]
 
 
 @dataclass
@@ -810,11 +810,11 @@ def transfer_function(psf: np.ndarray, target: TargetPSF, jac: np.ndarray, *, pi
     gt = np.broadcast_to(np.where(np.abs(gt) >= GT_NEGLIGIBLE, gt, 0.0), qx.shape)  # as the kernel evaluates
     if not pseudo_deconvolve:
         return gt / det, qx, qy, None
-    factor, y = _deconvolution_factor(dtft(psf, qx, qy), threshold, exponent)
+    factor, y = deconvolution_factor(dtft(psf, qx, qy), threshold, exponent)
     return gt * factor / det, qx, qy, y
 
 
-def _deconvolution_factor(gc, threshold: float, exponent: float):
+def deconvolution_factor(gc, threshold: float, exponent: float):
     """T(q) / Y(q) = 1 / G_C(q) with T = Y / G_C, undoing Y only where it is not vanishingly small.
 
     Where Y < :data:`Y_FLOOR` the pseudo-deconvolution kernel T is kept as it
@@ -841,7 +841,7 @@ def _deconvolution_factor(gc, threshold: float, exponent: float):
 
 @njit(cache=True, nogil=True)
 def _deconvolution_factor_flat(gc, threshold2, even_power, half_exponent, y_floor):
-    """:func:`_deconvolution_factor` on a flat array (``threshold2`` = threshold^2; the power
+    """:func:`deconvolution_factor` on a flat array (``threshold2`` = threshold^2; the power
     |threshold / G_C|^exponent as ``(threshold2 / |G_C|^2) ** even_power`` when exponent / 2 is an integer)."""
     factor = np.empty(gc.shape[0], np.complex128)
     filt = np.empty(gc.shape[0])
@@ -1013,7 +1013,7 @@ def _assembled_spectrum(values, filt, factor, check_band_limit, slot, rep_of, po
     """The output spectra from the (deconvolved) transforms, in one pass over (variant, frequency).
 
     For variant v and evaluated frequency p: read ``values`` (the image transforms, divided by G_C
-    with :func:`_deconvolution_factor`) of v's stamp turn and class at
+    with :func:`deconvolution_factor`) of v's stamp turn and class at
     ``points[v, p]`` (conjugated where ``conjugate``), multiply by G_T / |det A| and add it to rfft
     bin ``bins[p]`` (aliases of an analytic target share bins).  With ``check_band_limit``, also
     returns per variant the band-limit bound ``sum plane_weight |G_T| (1 - Y)`` over the
@@ -1115,7 +1115,7 @@ _PSF_FACTORS_LOCK = threading.Lock()
 
 
 def _psf_factors(psf: np.ndarray, used_turns, points: _FoldedPoints, threshold: float, exponent: float):
-    """:func:`_deconvolution_factor` of the PSF's DTFTs (with its quarter turns) at ``points``, cached."""
+    """:func:`deconvolution_factor` of the PSF's DTFTs (with its quarter turns) at ``points``, cached."""
     import hashlib
 
     arr = np.ascontiguousarray(psf)
@@ -1126,7 +1126,7 @@ def _psf_factors(psf: np.ndarray, used_turns, points: _FoldedPoints, threshold: 
         if found is not None and found[0] is points:  # (the points object itself: ids can be reused)
             _PSF_FACTORS[key] = found  # most recently used last
             return found[1], found[2]
-    factor, filt = _deconvolution_factor(_dtft_at([quarter_turned(arr, t) for t in used_turns], points),
+    factor, filt = deconvolution_factor(_dtft_at([quarter_turned(arr, t) for t in used_turns], points),
                                          threshold, exponent)
     factor.flags.writeable = False
     filt.flags.writeable = False

@@ -279,7 +279,7 @@ class MetacalOperation:
         if found is None:
             kx, ky = output_frequencies(size, 1.0)
             g = stamp_dtft(self.psf, kx, ky, 1.0)
-            factor, _ = kernel._deconvolution_factor(g, self.threshold, _EXPONENT)
+            factor, _ = kernel.deconvolution_factor(g, self.threshold, _EXPONENT)
             found = np.abs(self.target.fourier_grid(size) * factor) ** 2
             found.flags.writeable = False
             self._cache[("transfer", size)] = found

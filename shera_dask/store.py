@@ -593,7 +593,7 @@ class _RawChunks:
         return int(np.prod(self.chunks)) * np.dtype(self.dtype).itemsize + (4 if self.checksum else 0)
 
 
-def _raw_chunks(path: Path, name: str) -> _RawChunks | None:
+def raw_chunk_layout(path: Path, name: str) -> _RawChunks | None:
     """The layout of array ``name`` if its chunks are raw little-endian bytes, else None (cached per process)."""
     meta_path = path / name / "zarr.json"
     try:
@@ -672,7 +672,7 @@ def _write_raw_chunk(path: Path, name: str, layout: _RawChunks, start: int,
     return chunk.nbytes + len(crc), (struct.unpack("<I", crc)[0] if crc else 0)
 
 
-def _record_names(path: Path, group: str) -> list | None:
+def record_names(path: Path, group: str) -> list | None:
     """The ``arrays`` a group's chunk records list, or None if the group has no records (a layout-1 store)."""
     meta = path / group / CHUNK_RECORDS / "zarr.json" if group else path / CHUNK_RECORDS / "zarr.json"
     try:
@@ -705,7 +705,7 @@ def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray],
             raise DataError(f"store array {name!r}: batch shape {value.shape} does not fit {tuple(shape)}")
 
     def written_directly(name) -> bool:
-        layout = _raw_chunks(root, name)
+        layout = raw_chunk_layout(root, name)
         if layout is None:
             return False
         value = np.asarray(arrays[name])
@@ -744,13 +744,13 @@ def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray],
 
 def _write_record(root: Path, group: str, start: int, written: Mapping[str, tuple[int, int]]) -> None:
     """Write batch ``start // batch_size``'s row of ``group``'s chunk records (no records: nothing)."""
-    names = _record_names(root, group)
+    names = record_names(root, group)
     if names is None:
         return
     prefix = f"{group}/" if group else ""
     where = f"{prefix}{CHUNK_RECORDS}/chunks"
-    layout = _raw_chunks(root, where)
-    sample = next((_raw_chunks(root, prefix + n) for n in names if _raw_chunks(root, prefix + n)), None)
+    layout = raw_chunk_layout(root, where)
+    sample = next((raw_chunk_layout(root, prefix + n) for n in names if raw_chunk_layout(root, prefix + n)), None)
     batch_size = sample.chunks[0] if sample is not None else _array_chunks(root, prefix + names[0])[0]
     if layout is None or start % batch_size:
         raise DataError(f"store {str(root)!r}: cannot record batch at galaxy {start} of group {group or '/'!r}")

@@ -441,9 +441,9 @@ def cosmos_noise_test(catalog="bundled", *, gamma_input=0.1, realizations=4, see
 # the whole suite
 # ---------------------------------------------------------------------------
 
-def _fmt(x, spec=".2e"):
+def format_number(x, spec=".2e"):
     if isinstance(x, (tuple, list)):
-        return "[" + ", ".join(_fmt(v, spec) for v in x) + "]"
+        return "[" + ", ".join(format_number(v, spec) for v in x) + "]"
     if isinstance(x, complex):
         return f"({x.real:{spec}}, {x.imag:{spec}})"
     return f"{x:{spec}}" if isinstance(x, (float, int, np.floating)) else str(x)
@@ -534,10 +534,10 @@ def report_markdown(results, figures=()) -> str:
              "| test | quantity | shera-dask | paper | threshold | pass |",
              "|---|---|---|---|---|---|"]
     for row in checks(results):
-        paper = "-" if row["paper"] is None else _fmt(row["paper"])
+        paper = "-" if row["paper"] is None else format_number(row["paper"])
         thr = row["threshold"] or "-"
         ok = row.get("not_run") or {True: "yes", False: "**NO**", None: "-"}[row["passed"]]
-        lines.append(f"| {row['test']} | {row['quantity']} | {_fmt(row['value'])} | {paper} | {thr} | {ok} |")
+        lines.append(f"| {row['test']} | {row['quantity']} | {format_number(row['value'])} | {paper} | {thr} | {ok} |")
     lines.append("")
     notes = {
         "fourier": "Fourier-space test: adaptive moments (converged to 1e-12) of |P(k)|^2 of the "
@@ -549,7 +549,7 @@ def report_markdown(results, figures=()) -> str:
     for key, text in notes.items():
         if key in results and results[key]:
             r = results[key]
-            lines.append("- " + text.format(**{k: (_fmt(v, '.3f') if isinstance(v, complex) else v)
+            lines.append("- " + text.format(**{k: (format_number(v, '.3f') if isinstance(v, complex) else v)
                                               for k, v in r.items() if not isinstance(v, np.ndarray)}))
     for name, msg in results.get("skipped", {}).items():
         lines.append(f"- {name}: {msg}")
@@ -607,9 +607,9 @@ def run_validation(out_dir, *, catalog="bundled", max_galaxies=None, tests=None,
     if max_galaxies is not None and max_galaxies < 1:
         raise InputError(f"--galaxies {max_galaxies}: give at least 1 galaxy (or leave it out for all)")
     if isinstance(catalog, str):
-        from .workflow import _refuse_metadata_only
+        from .workflow import refuse_metadata_only
 
-        _refuse_metadata_only(catalog)
+        refuse_metadata_only(catalog)
     if stage is not None:
         stage(f"opening the catalogue {str(catalog)!r}")
     cat = _catalog(catalog)  # inputs first: a bad catalogue leaves no report folder behind

@@ -1061,7 +1061,7 @@ def _check_results_revision(path) -> None:
                           "would not match the ones computed now; rerun it with --overwrite")
 
 
-def _refuse_metadata_only(catalog: str) -> None:
+def refuse_metadata_only(catalog: str) -> None:
     from .catalog import _ALIASES, BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES
 
     if _ALIASES.get(catalog, catalog) in METADATA_ONLY_SAMPLES:
@@ -1195,7 +1195,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
     # leaves the output path as it was (no skeleton store, an overwritten store intact)
     if plan.resumes:
         config = _with_stored_batch_size(build, config)
-    _refuse_metadata_only(config.catalog)
+    refuse_metadata_only(config.catalog)
     config_json = config.to_json()
     report = None
     if plan.resumes and _all_completed(build):

@@ -29,7 +29,7 @@ def reference_reconvolve(image, psf, target, jac, *, pixel_scale, size, wrap_mar
     for v, a in enumerate(flat):
         q = (np.linalg.inv(a).T @ k.T) * pixel_scale  # (2, P)
         img_ft, psf_ft = kernel.dtft_stack([image, psf], q[0], q[1])
-        factor, _ = kernel._deconvolution_factor(psf_ft, kernel.PD_THRESHOLD, kernel.PD_EXPONENT)
+        factor, _ = kernel.deconvolution_factor(psf_ft, kernel.PD_THRESHOLD, kernel.PD_EXPONENT)
         np.add.at(spectra[v], bins, img_ft * factor * gt / abs(np.linalg.det(a)))
     spectra = spectra.reshape(lead + (grid, grid // 2 + 1))
     images = kernel._stamps_from_spectra(spectra, grid, size)

@@ -148,7 +148,7 @@ def test_direct_chunk_writes_equal_zarr_writes(tmp_path, monkeypatch):
     monkeypatch.setattr(store_mod, "_write_raw_chunk", lambda *a: calls.append(a[1]) or real(*a))
     write_region(direct, 6, batch)  # the last, partial chunk (galaxy 6 of 0..6)
     assert "noiseless" not in calls and {"e1", "noisy", "flag", "completed"} <= set(calls)
-    monkeypatch.setattr(store_mod, "_raw_chunks", lambda path, name: None)
+    monkeypatch.setattr(store_mod, "raw_chunk_layout", lambda path, name: None)
     write_region(via_zarr, 6, batch)
     for name in batch:
         a = zarr.open_group(str(direct), mode="r")[name]

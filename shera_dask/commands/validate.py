@@ -37,7 +37,7 @@ def _stage(message: str) -> None:
 
 
 def run(args) -> int:
-    from ..validation import _fmt, run_validation
+    from ..validation import format_number, run_validation
 
     tests = [t.strip() for t in args.tests.split(",")] if args.tests else None
     res = run_validation(args.out, catalog=args.catalog, max_galaxies=args.galaxies, tests=tests,
@@ -46,8 +46,8 @@ def run(args) -> int:
     width = max((len(r["test"]) + len(r["quantity"]) for r in res["checks"]), default=0) + 3
     for r in res["checks"]:
         ok = r.get("not_run") or {True: "ok", False: "FAIL", None: ""}[r["passed"]]
-        paper = "-" if r["paper"] is None else _fmt(r["paper"])
-        print(f"{r['test'] + ': ' + r['quantity']:<{width}} {_fmt(r['value']):>26}   paper {paper:<22} {ok}")
+        paper = "-" if r["paper"] is None else format_number(r["paper"])
+        print(f"{r['test'] + ': ' + r['quantity']:<{width}} {format_number(r['value']):>26}   paper {paper:<22} {ok}")
     for name, msg in res["errors"].items():
         print(f"{name}: error: {msg}")
     print(f"report: {args.out}/report.md ({res['elapsed_s']:.0f} s)")

@@ -78,10 +78,10 @@ _RECURRENCE_MAX_IXX = 100.0
 # iteration costs more than the pixel sums of a small stamp); numba's "numpy" error
 # model gives IEEE results (inf, NaN) instead of ZeroDivisionError, which the
 # failure tests rely on.
-_jit = njit(cache=True, nogil=True, error_model="numpy")
+kernel_jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
-@_jit
+@kernel_jit
 def _weight_rows(img, x0, y0, mxx, mxy, myy, row_i, row_f):
     """The rows of HSM's pixel selection for an elliptical-Gaussian weight, for the row sums.
 
@@ -132,7 +132,7 @@ def _weight_rows(img, x0, y0, mxx, mxy, myy, row_i, row_f):
     return nrow, ixx, math.exp(-ixx), direct
 
 
-@_jit
+@kernel_jit
 def _weighted_sums(img, x0, y0, mxx, mxy, myy, s, row_i, row_f):
     """Elliptical-Gaussian weighted sums of one image, with HSM's pixel selection.
 
@@ -243,7 +243,7 @@ def _weighted_sums(img, x0, y0, mxx, mxy, myy, s, row_i, row_f):
         s[5] += dy * dy * s0
 
 
-@_jit
+@kernel_jit
 def _weighted_rho4(img, x0, y0, mxx, mxy, myy):
     """``sum(I w rho^4)`` over HSM's pixel selection (see :func:`_weighted_sums`); evaluated once
     per image, so with a single recurrence chain."""
@@ -291,7 +291,7 @@ def _weighted_rho4(img, x0, y0, mxx, mxy, myy):
     return total
 
 
-@_jit
+@kernel_jit
 def _weighted_moments4(img, x0, y0, mxx, mxy, myy, m, row_i, row_f):
     """``m[a, b] = sum(I w dx^a dy^b)`` for ``a + b <= 4`` over HSM's pixel selection.
 
@@ -379,7 +379,7 @@ def _weighted_moments4(img, x0, y0, mxx, mxy, myy, m, row_i, row_f):
             py *= dy
 
 
-@_jit
+@kernel_jit
 def _dmoment(m, a, b, k, a11, a12, a22):
     """``d/dp_k sum(I w dx^a dy^b)`` through the weight alone, from the moments ``m``
     (:func:`_weighted_moments4`); ``p = (x0, y0, Mxx, Mxy, Myy)``, ``(a11, a12, a22)`` = ``M^-1``.
@@ -398,7 +398,7 @@ def _dmoment(m, a, b, k, a11, a12, a22):
             + a12 * a22 * m[a, b + 2])
 
 
-@_jit
+@kernel_jit
 def _hsm_rate(m, p, jac, tmp):
     """Bound on the asymptotic convergence rate of HSM's iteration at the weight ``p``.
 
@@ -461,7 +461,7 @@ def _hsm_rate(m, p, jac, tmp):
     return best
 
 
-@_jit
+@kernel_jit
 def _hsm_step(s, p, d):
     """HSM's bounded update of the weight, from the weighted sums ``s`` (see :func:`_weighted_sums`).
 
@@ -494,7 +494,7 @@ def _hsm_step(s, p, d):
     return conv, semi_b2
 
 
-@_jit
+@kernel_jit
 def _gaussian_solution(s, p, q):
     """Weight parameters that would be exact if the object were an elliptical Gaussian.
 
@@ -530,7 +530,7 @@ def _gaussian_solution(s, p, q):
             and (t_new > 0.25 * t_old) and (d1 * d1 + d2 * d2 < semi_b2))
 
 
-@_jit
+@kernel_jit
 def _iterate(img, p, threshold, accelerate, want_rho4, want_rate, res, work):
     """Adaptive moments of one image from the start ``p = (x0, y0, Mxx, Mxy, Myy)``.
 
@@ -658,7 +658,7 @@ def _iterate(img, p, threshold, accelerate, want_rho4, want_rate, res, work):
     res[8] = status
 
 
-@_jit
+@kernel_jit
 def _iterate_stack(images, p, active, threshold, accelerate, want_rho4, rate_max, res):
     """:func:`_iterate` on each active image of ``images (n, ny, nx)``; ``p (5, n)``, ``res (n, 10)``.
 
@@ -763,7 +763,7 @@ _HERMITE_NSIG = 8.0
 _SQRT2 = math.sqrt(2.0)
 
 
-@_jit
+@kernel_jit
 def _hermite_functions(start, n, sigma, order, psi):
     """``psi[j, k] = h_k((start + j) / sigma) / sqrt(sigma)``, ``j < n``, ``k <= order``.
 
@@ -784,7 +784,7 @@ def _hermite_functions(start, n, sigma, order, psi):
                              - math.sqrt(k / (k + 1.0)) * psi[j, k - 1])
 
 
-@_jit
+@kernel_jit
 def _shapelet_sums(img, x0, y0, sigma, order, psix, psiy, tmp, out):
     """``out[a, b] = sum_xy I(x, y) psi_a(x - x0) psi_b(y - y0)`` (``a`` the x order).
 
@@ -837,7 +837,7 @@ def _shapelet_sums(img, x0, y0, sigma, order, psix, psiy, tmp, out):
                 out[a, b] += tmp[a] * psiy[y - ya, b]
 
 
-@_jit
+@kernel_jit
 def _circular_iterate(img, x0, y0, sigma, threshold, order, res, mom):
     """HSM's circular adaptive weight of one image from ``(x0, y0, sigma)``.
 
@@ -889,7 +889,7 @@ def _circular_iterate(img, x0, y0, sigma, threshold, order, res, mom):
         mom[:, :] = math.nan
 
 
-@_jit
+@kernel_jit
 def _circular_stack(images, start, active, threshold, order, res, mom):
     for i in range(images.shape[0]):
         if active[i]:
@@ -902,7 +902,7 @@ def _circular_stack(images, start, active, threshold, order, res, mom):
             mom[i, :, :] = math.nan
 
 
-@_jit
+@kernel_jit
 def _shapelet_stack(images, x0, y0, sigma, order, mom):
     ny, nx = images.shape[1:]
     psix = np.empty((nx, order + 1))

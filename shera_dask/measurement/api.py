@@ -27,7 +27,7 @@ _PSF_CORRECTION = {
 }
 
 
-def _prepare(images, psf, sky_variance, centroid=None):
+def prepare_stack(images, psf, sky_variance, centroid=None):
     """Validate and flatten the inputs.
 
     Returns ``(stack (N, ny, nx), lead_shape, psfs (m, py, px), psf_index (N,),
@@ -152,7 +152,7 @@ def measure_arrays(images, psf, *, sky_variance=0.0, method="native", estimator=
     est = _estimator(estimator)
     if method not in ("native", "galsim"):
         raise InputError(f"method must be 'native' or 'galsim'; got {method!r}")
-    stack, lead, psfs, psf_index, sky, xg, yg = _prepare(images, psf, sky_variance, centroid)
+    stack, lead, psfs, psf_index, sky, xg, yg = prepare_stack(images, psf, sky_variance, centroid)
     if est.builtin_name == "metacal":
         out = measure_metacal(stack, psfs, psf_index, sky, **est.options)
         keys = METACAL_KEYS

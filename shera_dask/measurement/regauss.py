@@ -14,7 +14,7 @@ import math
 import numpy as np
 import scipy.fft
 
-from .adaptive import NSIG_RG, NSIG_RG2, _jit
+from .adaptive import NSIG_RG, NSIG_RG2, kernel_jit
 
 __all__ = ["nonzero_bounds", "regaussianized"]
 
@@ -25,7 +25,7 @@ __all__ = ["nonzero_bounds", "regaussianized"]
 _SHORTEN_LINEAR_AXES = True
 
 
-@_jit
+@kernel_jit
 def _nonzero_bounds(images, bounds):
     """Inclusive ``(ymin, ymax, xmin, xmax)`` of each image's non-zero pixels, into
     ``bounds (n, 4)``; ``(0, -1, 0, -1)`` for an all-zero image.  Scans inwards from
@@ -78,7 +78,7 @@ def _nonzero_bounds(images, bounds):
         bounds[i, 0], bounds[i, 1], bounds[i, 2], bounds[i, 3] = ymin, ymax, xmin, xmax
 
 
-@_jit
+@kernel_jit
 def _good_fft_size(n):
     """GalSim's goodFFTSize: the smallest 2^k or 3 * 2^k (even) that is >= n."""
     if n <= 2:
@@ -88,7 +88,7 @@ def _good_fft_size(n):
     return min(p2, 3 * (1 << k))
 
 
-@_jit
+@kernel_jit
 def _regauss_plan(gal, psf, psf_index, bounds, py, px, fpar, plan):
     """Boxes, FFT sizes and the deconvolved Gaussian of HSM's re-Gaussianization, per image.
 
@@ -150,7 +150,7 @@ def _regauss_plan(gal, psf, psf_index, bounds, py, px, fpar, plan):
         fpar[i, 0], fpar[i, 1], fpar[i, 2], fpar[i, 3], fpar[i, 4] = fxx, fxy, fyy, ctr_x, ctr_y
 
 
-@_jit
+@kernel_jit
 def _gaussian_box(mxx, mxy, myy, cx, cy, x_lo, y_lo, out):
     """``out[v, u] = exp(-rho^2 / 2)`` of covariance M at ``(x_lo + u - cx, y_lo + v - cy)``
     for the whole of ``out``; returns its sum."""
@@ -167,7 +167,7 @@ def _gaussian_box(mxx, mxy, myy, cx, cy, x_lo, y_lo, out):
     return total
 
 
-@_jit
+@kernel_jit
 def _fill_deconvolved(sel, plan, fpar, scale, fg):
     """G_f of the images ``sel`` on their boxes (cut to the FFT size), zero-padded into
     ``fg (k, Ly, Lx)`` and normalised to sum to ``scale[i]`` (flux_gal / flux_psf)."""
@@ -186,7 +186,7 @@ def _fill_deconvolved(sel, plan, fpar, scale, fg):
                 box[v, u] *= norm
 
 
-@_jit
+@kernel_jit
 def _fill_residual(psf_img, pmom, amp, big_n, qx_lo, qx_hi, qy_lo, qy_hi, out):
     """``G_P - P`` on the PSF box (cut to the FFT size), zero-padded into ``out``."""
     lx = min(big_n, qx_hi - qx_lo + 1)
@@ -199,7 +199,7 @@ def _fill_residual(psf_img, pmom, amp, big_n, qx_lo, qx_hi, qy_lo, qy_hi, out):
             box[v, u] = amp * box[v, u] - psf_img[qy_lo + v, qx_lo + u]
 
 
-@_jit
+@kernel_jit
 def _add_convolution(out, sel, conv, row0, size_y, size_x, plan, bounds):
     """``out[i, p] += conv[k, p - o - (row0, 0)]`` for the images ``sel`` (``i = sel[k]``), where
     ``o = (fy_lo + qy_lo, fx_lo + qx_lo)`` is the origin of the circular convolution
@@ -218,7 +218,7 @@ def _add_convolution(out, sel, conv, row0, size_y, size_x, plan, bounds):
                 out[i, y, x] += conv[k, y - oy - row0, x - ox]
 
 
-@_jit
+@kernel_jit
 def _multiply_spectra(spec, kres, which):
     """``spec[k] *= kres[which[k]]`` in place."""
     for k in range(spec.shape[0]):

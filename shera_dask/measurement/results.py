@@ -75,12 +75,12 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
     dict
         :func:`group_keys` -> arrays of shape ``images.shape[:-2]``.
     """
-    from .api import _prepare, measure_arrays
+    from .api import prepare_stack, measure_arrays
 
     if estimator.builtin_name == "metacal":
         from .metacal import measure_metacal
 
-        stack, lead, psfs, psf_index, sky, _, _ = _prepare(images, psf, sky_variance)
+        stack, lead, psfs, psf_index, sky, _, _ = prepare_stack(images, psf, sky_variance)
         options = dict(estimator.options)
         if options.get("seed") is None:
             options["seed"] = int(seed)
@@ -90,7 +90,7 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
     if estimator.builtin:
         # measure()'s names are the group's (KSB's estimate is g1_corr, g2_corr)
         return measure_arrays(images, psf, sky_variance=sky_variance, method=method, estimator=estimator)
-    stack, lead, psfs, psf_index, sky, _, _ = _prepare(images, psf, sky_variance)
+    stack, lead, psfs, psf_index, sky, _, _ = prepare_stack(images, psf, sky_variance)
     res = run_plugin(estimator, stack, psfs[psf_index], sky, extra_keys=tuple(extra))
     c1, c2 = estimate_keys(estimator.kind)
     res[c1], res[c2] = res.pop("e1"), res.pop("e2")

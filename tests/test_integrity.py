@@ -153,11 +153,11 @@ def test_a_group_written_by_measure_is_repaired_by_measure(finished, tmp_path, c
                  client.scheduler.address, "--quiet"]) == 0
     capsys.readouterr()
     measured = tree(store)
-    _damage(store, "measurements/measure/e1_noisy", 0, "deleted")
+    _damage(store, "measurements/measure/e1_corr_noisy", 0, "deleted")
     line = _one_error(capsys, main(["fit", str(store), "--estimator", "measure", *FIT]))
     repair = (f"shera-dask measure {store} --estimator {plugin} --name measure --kind distortion "
               "--option sigma=2.5")
-    assert line.endswith(f"measurements/measure/e1_noisy batch 0 (galaxies 0-1): missing; repair it with `{repair}`")
+    assert line.endswith(f"measurements/measure/e1_corr_noisy batch 0 (galaxies 0-1): missing; repair it with `{repair}`")
     # `run --resume` leaves that group to `measure` (nothing of the run's is damaged)
     assert main(["run", "--out", str(store), "--resume", "--cluster", client.scheduler.address, "--quiet"]) == 0
     assert main(["measure", *repair.split()[2:], "--cluster", client.scheduler.address, "--quiet"]) == 0

@@ -38,7 +38,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterator
 
-from .errors import ConfigError
+from .errors import _UNSET, ConfigError
 
 #: batch systems reachable through dask-jobqueue: kind -> cluster class name
 JOBQUEUE_KINDS = {
@@ -170,16 +170,14 @@ class ClusterConfig:
         if isinstance(d, str):
             d = {"kind": d}
         if not isinstance(d, dict):
-            raise ConfigError(f"cluster: expected a mapping or a kind string, got {type(d).__name__}")
+            raise _cluster_error(None, f"expected a mapping or a kind string, got {type(d).__name__}", d)
         unknown = sorted(map(str, set(d) - set(_FIELDS)))
         if unknown:
             hint = ""
             if any(k.replace("-", "_") in _known_option_names() for k in unknown):
                 hint = " (dask-jobqueue options such as cores/memory/walltime go under cluster.options)"
-            raise ConfigError(
-                f"cluster: unknown key(s) {', '.join(map(repr, unknown))}{hint}; "
-                f"allowed: {', '.join(_FIELDS)}"
-            )
+            raise _cluster_error(None, f"unknown key(s) {', '.join(map(repr, unknown))}{hint}; "
+                                       f"allowed: {', '.join(_FIELDS)}")
         cfg = cls(**{k: v for k, v in d.items()})
         cfg.validate()
         return cfg
@@ -204,53 +202,65 @@ class ClusterConfig:
     def validate(self) -> None:
         """Check every field in place (normalising ``kind`` and option keys)."""
         if not isinstance(self.kind, str) or not self.kind.strip():
-            raise ConfigError(f"cluster.kind must be a non-empty string, got {self.kind!r}")
+            raise _cluster_error("kind", f"must be a non-empty string, got {self.kind!r}", self.kind)
         kind = self.kind.strip()
         if kind.lower() in ("local",) or kind.lower() in JOBQUEUE_KINDS:
             kind = kind.lower()
         elif not _ADDRESS.match(kind):
-            raise ConfigError(
-                f"cluster.kind {self.kind!r} is neither 'local', a scheduler address "
-                f"(tcp://HOST:PORT) nor a batch system ({', '.join(JOBQUEUE_KINDS)})"
-            )
+            raise _cluster_error("kind", f"{self.kind!r} is neither 'local', a scheduler address "
+                                 f"(tcp://HOST:PORT) nor a batch system ({', '.join(JOBQUEUE_KINDS)})", self.kind)
         self.kind = kind
-        _check_int("cluster.workers", self.workers, 1)
-        _check_int("cluster.threads_per_worker", self.threads_per_worker, 1)
+        _check_int("workers", self.workers, 1)
+        _check_int("threads_per_worker", self.threads_per_worker, 1)
         for name in ("jobs", "min_jobs", "max_jobs"):
             value = getattr(self, name)
             if value is not None:
-                _check_int(f"cluster.{name}", value, 0 if name == "min_jobs" else 1)
+                _check_int(name, value, 0 if name == "min_jobs" else 1)
         if self.jobs is not None and (self.min_jobs is not None or self.max_jobs is not None):
-            raise ConfigError("cluster: give either jobs (fixed) or min_jobs/max_jobs (adaptive), not both")
+            raise _cluster_error(None, "give either jobs (fixed) or min_jobs/max_jobs (adaptive), not both")
         if (self.min_jobs is None) != (self.max_jobs is None):
-            raise ConfigError("cluster: adaptive scaling needs both min_jobs and max_jobs")
+            raise _cluster_error(None, "adaptive scaling needs both min_jobs and max_jobs")
         if self.min_jobs is not None and self.min_jobs > self.max_jobs:
-            raise ConfigError(f"cluster.min_jobs ({self.min_jobs}) exceeds cluster.max_jobs ({self.max_jobs})")
+            raise _cluster_error("min_jobs", f"({self.min_jobs}) exceeds cluster.max_jobs ({self.max_jobs})",
+                                 self.min_jobs)
         if self.memory_limit is not None and not isinstance(self.memory_limit, (str, int)):
-            raise ConfigError(f"cluster.memory_limit must be a string such as '2GB', got {self.memory_limit!r}")
+            raise _cluster_error("memory_limit", f"must be a string such as '2GB', got {self.memory_limit!r}",
+                                 self.memory_limit)
         if not isinstance(self.dashboard, bool):
-            raise ConfigError(f"cluster.dashboard must be true or false, got {self.dashboard!r}")
+            raise _cluster_error("dashboard", f"must be true or false, got {self.dashboard!r}", self.dashboard)
         for name in ("connect_timeout", "worker_timeout"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-                raise ConfigError(f"cluster.{name} must be a positive number of seconds, got {value!r}")
+                raise _cluster_error(name, f"must be a positive number of seconds, got {value!r}", value)
         if self.options is None:
             self.options = {}
         if not isinstance(self.options, dict):
-            raise ConfigError(f"cluster.options must be a mapping, got {type(self.options).__name__}")
+            raise _cluster_error("options", f"must be a mapping, got {type(self.options).__name__}", self.options)
         self.options = _normalised_options(self.options)
         if self.is_jobqueue and _jobqueue_module(required=False) is not None:
             _check_options(self.kind, self.options)
 
 
+def _cluster_error(key: str | None, message: str, value: Any = _UNSET, *, colon: bool = False) -> ConfigError:
+    """The error of cluster key ``key`` (None: the section itself), keyed locally.
+
+    A run configuration puts it under ``cluster`` (:meth:`ConfigError.under`); on its own (``shera-dask
+    cluster-script``, :func:`open_client` of a mapping) it reads ``cluster.KEY message``, or
+    ``cluster.KEY: message`` with ``colon`` and ``cluster: message`` for the section.
+    """
+    where = "cluster" if key is None else f"cluster.{key}"
+    sep = ": " if colon or key is None else " "
+    return ConfigError(message, key=key, value=value, text=f"{where}{sep}{message}")
+
+
 def _check_int(name: str, value: Any, minimum: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        raise _cluster_error(name, f"must be an integer >= {minimum}, got {value!r}", value)
 
 
 def _normalise_key(key: Any) -> str:
     if not isinstance(key, str):
-        raise ConfigError(f"cluster.options keys must be strings, got {key!r}")
+        raise _cluster_error("options", f"keys must be strings, got {key!r}", key)
     return key.strip().replace("-", "_")
 
 
@@ -259,18 +269,17 @@ def _normalised_options(options: dict) -> dict:
     for key, value in options.items():
         k = _normalise_key(key)
         if k in DEPRECATED_OPTIONS:
-            raise ConfigError(
-                f"cluster.options.{key} is a deprecated dask-jobqueue name: use {DEPRECATED_OPTIONS[k]!r} instead"
-            )
+            raise _cluster_error(f"options.{key}", f"is a deprecated dask-jobqueue name: use "
+                                 f"{DEPRECATED_OPTIONS[k]!r} instead", value)
         if k in _REFUSED_OPTIONS:
-            raise ConfigError(f"cluster.options.{key} is not accepted: {_REFUSED_OPTIONS[k]}")
+            raise _cluster_error(f"options.{key}", f"is not accepted: {_REFUSED_OPTIONS[k]}", value)
         if k in _LIST_OPTIONS or k == "job_extra_directives":
             if isinstance(value, str):
                 value = [value]
             if k == "job_extra_directives" and isinstance(value, dict):  # HTCondor submit attributes
                 value = dict(value)
             elif not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-                raise ConfigError(f"cluster.options.{key} must be a list of strings, got {value!r}")
+                raise _cluster_error(f"options.{key}", f"must be a list of strings, got {value!r}", value)
             else:
                 value = list(value)
         out[k] = value
@@ -319,15 +328,11 @@ def _check_options(kind: str, options: dict) -> None:
     accepted = _accepted_options(kind)
     unknown = sorted(set(options) - accepted)
     if "account" in unknown and kind == "htcondor":
-        raise ConfigError(
-            "cluster.options.account: HTCondor has no account option; set the accounting group "
-            "through job_extra_directives, e.g. {'accounting_group': 'GROUP'}"
-        )
+        raise _cluster_error("options.account", "HTCondor has no account option; set the accounting group "
+                             "through job_extra_directives, e.g. {'accounting_group': 'GROUP'}", colon=True)
     if unknown:
-        raise ConfigError(
-            f"cluster.options: {', '.join(map(repr, unknown))} not accepted by dask-jobqueue's "
-            f"{JOBQUEUE_KINDS[kind]}; accepted: {', '.join(sorted(accepted))}"
-        )
+        raise _cluster_error("options", f"{', '.join(map(repr, unknown))} not accepted by dask-jobqueue's "
+                             f"{JOBQUEUE_KINDS[kind]}; accepted: {', '.join(sorted(accepted))}", colon=True)
 
 
 def _check_dask_config(kind: str) -> None:
@@ -357,17 +362,15 @@ def jobqueue_kwargs(config: ClusterConfig) -> dict:
     import dask.config
 
     if not config.is_jobqueue:
-        raise ConfigError(f"cluster.kind {config.kind!r} is not a batch system")
+        raise _cluster_error("kind", f"{config.kind!r} is not a batch system", config.kind)
     _check_options(config.kind, config.options)
     _check_dask_config(config.kind)
     kwargs = dict(config.options)
     needed_options = ("cores", "memory", "disk") if config.kind == "htcondor" else ("cores", "memory")
     for needed in needed_options:
         if kwargs.get(needed) is None and dask.config.get(f"jobqueue.{config.kind}.{needed}", None) is None:
-            raise ConfigError(
-                f"cluster.options.{needed} is required for kind {config.kind!r} (or set "
-                f"jobqueue.{config.kind}.{needed} in ~/.config/dask/jobqueue.yaml)"
-            )
+            raise _cluster_error(f"options.{needed}", f"is required for kind {config.kind!r} (or set "
+                                 f"jobqueue.{config.kind}.{needed} in ~/.config/dask/jobqueue.yaml)")
     if config.kind in _ACCOUNT_IS_PROJECT and "account" in kwargs:
         kwargs["project"] = kwargs.pop("account")
     scheduler_options = dict(
@@ -502,11 +505,9 @@ def _check_submit_command(kind: str) -> None:
     job_cls = getattr(_cluster_class(kind), "job_cls", None)
     command = str(getattr(job_cls, "submit_command", "") or "").split()
     if command and shutil.which(command[0]) is None:
-        raise ConfigError(
-            f"cluster.kind {kind!r}: the batch system's submit command {command[0]!r} was not found on PATH; "
-            f"run shera-dask where {command[0]} works (the cluster's login node), or choose another cluster "
-            "(--cluster local, or a scheduler address tcp://HOST:PORT)"
-        )
+        raise _cluster_error("kind", f"{kind!r}: the batch system's submit command {command[0]!r} was not found on "
+                             f"PATH; run shera-dask where {command[0]} works (the cluster's login node), or choose "
+                             "another cluster (--cluster local, or a scheduler address tcp://HOST:PORT)", kind)
 
 
 def _scale_and_submit(cluster, jobs: int, kind: str) -> None:

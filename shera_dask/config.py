@@ -45,7 +45,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, SheraError
+from .errors import _UNSET, ConfigError, SheraError
 
 
 def default_shears() -> tuple[tuple[float, float], ...]:
@@ -99,22 +99,23 @@ DEFAULT_OUT = "shera-run.zarr"
 
 # ------------------------------------------------------------------ helpers
 
-def _fail(key: str, message: str, value: Any = ...) -> None:
-    got = "" if value is ... else f", got {value!r}"
-    raise ConfigError(f"config key '{key}': {message}{got}")
+def _fail(key: str, message: str, value: Any = _UNSET) -> None:
+    got = "" if value is _UNSET else f", got {value!r}"
+    raise ConfigError(f"{message}{got}", key=key, value=value)
 
 
 def _check_keys(section: str, mapping: Any, allowed: list[str]) -> dict:
     if mapping is None:
         return {}
     if not isinstance(mapping, dict):
-        _fail(section or "<top level>", "expected a mapping", type(mapping).__name__)
+        raise ConfigError(f"expected a mapping, got {type(mapping).__name__!r}", key=section or "<top level>",
+                          value=mapping)
     for key in mapping:
         if key not in allowed:
             name = f"{section}.{key}" if section else str(key)
             close = difflib.get_close_matches(str(key), allowed, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"config key '{name}': unknown key{hint}; allowed: {', '.join(allowed)}")
+            raise ConfigError(f"unknown key{hint}; allowed: {', '.join(allowed)}", key=name)
     return dict(mapping)
 
 
@@ -158,17 +159,6 @@ def _warn_on_pedestal(psf) -> None:
         warnings.warn(f"config key 'target.psf': the stamp {getattr(psf, 'name', '')} sits on a constant pedestal "
                       f"({stamp_pedestal(array) / max(float(array.max()), 1e-300):.1%} of its peak at the border); "
                       "give its soft bias as target.psf.bias (1000 for SDSS psField stamps)", UserWarning, stacklevel=3)
-
-
-def _keyed_error(section: str, exc: Exception) -> ConfigError:
-    """``config key 'noise.X': ...`` from a section's own message (``noise.X: ...`` / ``cluster.X must ...``)."""
-    import re
-
-    text = str(exc)
-    match = re.match(rf"({section}(?:\.[\w.\[\]]+)?):? (.*)", text, re.S)
-    if match:
-        return ConfigError(f"config key '{match.group(1)}': {match.group(2)}")
-    return ConfigError(f"config key '{section}': {text}")
 
 
 def _integer(key: str, value: Any, minimum: int) -> int:
@@ -460,10 +450,12 @@ class RunConfig:
             pixel_scale = self.target.scale if math.isfinite(self.target.scale) and self.target.scale > 0 else 1.0
         try:
             source = psf_source_from_config(spec, pixel_scale=pixel_scale, stamp_size=self.target.stamp_size)
+        except ConfigError as exc:
+            # the PSF model parsers name their keys in full (target.psf.path); the analytic and
+            # per-galaxy parsers word the error as the PSF's and leave the key to this caller
+            raise (exc if exc.key is not None else exc.under("target.psf")) from None
         except SheraError as exc:
-            message = str(exc)
-            prefix = "config key 'target.psf"
-            raise ConfigError(message if message.startswith(prefix) else f"{prefix}': {message}") from None
+            raise ConfigError(str(exc), key="target.psf") from None
         if source.shared:
             _warn_on_pedestal(source.target)
         return source
@@ -480,11 +472,11 @@ class RunConfig:
         """The :class:`shera_dask.psf.TargetPSF` of a global ``target.psf`` (ConfigError for a per-galaxy kind)."""
         source = self.psf_source()
         if self.target.wcs is not None:
-            raise ConfigError("config key 'target.wcs': each galaxy has its own pixel grid; there is no single "
-                              "target PSF")
+            raise ConfigError("each galaxy has its own pixel grid; there is no single target PSF",
+                              key="target.wcs")
         if not source.shared:
-            raise ConfigError(f"config key 'target.psf': kind {self.target.psf.get('kind')!r} gives each galaxy "
-                              "its own PSF; there is no single target PSF")
+            raise ConfigError(f"kind {self.target.psf.get('kind')!r} gives each galaxy its own PSF; there is "
+                              "no single target PSF", key="target.psf")
         return source.target
 
     def noise_config(self):
@@ -498,11 +490,11 @@ class RunConfig:
         from .noise import NoiseConfig
         from .survey import split_noise
 
+        base = split_noise(self.noise)[0]  # its errors name their keys in full (noise.variance)
         try:
-            return NoiseConfig.from_dict(split_noise(self.noise)[0])
+            return NoiseConfig.from_dict(base)
         except ConfigError as exc:
-            message = str(exc)
-            raise ConfigError(message) if message.startswith("config key") else _keyed_error("noise", exc) from None
+            raise exc.under("noise") from None
 
     def cluster_config(self):
         """The :class:`shera_dask.cluster.ClusterConfig` of ``cluster``."""
@@ -511,7 +503,7 @@ class RunConfig:
         try:
             return ClusterConfig.from_dict(self.cluster)
         except ConfigError as exc:
-            raise _keyed_error("cluster", exc) from None
+            raise exc.under("cluster") from None
 
     # --------------------------------------------------------- serialise
     def to_dict(self) -> dict:

@@ -21,8 +21,75 @@ class BandLimitError(SheraError, ValueError):
     """The target PSF has power where the HST PSF has erased the information (paper section 5.2)."""
 
 
+#: ``ConfigError.value`` when the error names no offending value
+_UNSET = type("_Unset", (), {"__repr__": lambda self: "<unset>"})()
+
+
 class ConfigError(SheraError, ValueError):
-    """A run configuration is invalid."""
+    """A run configuration is invalid.
+
+    Parameters
+    ----------
+    message : str
+        Why the value is wrong (``"must be positive, got -1.0"``); with no ``key``, the whole message.
+    key : str, optional
+        Dotted path of the offending key (``"noise.variance"``, ``"shears[0]"``).  A section
+        checked on its own (:class:`shera_dask.noise.NoiseConfig`) gives its local key
+        (``"variance"``) and the run configuration qualifies it with :meth:`under`.
+    value : object, optional
+        The offending value, as data (the message already words it where it is shown).
+    text : str, optional
+        The section's own wording while the error is unqualified (``"noise.variance: must
+        be > 0 ..."`` from :class:`~shera_dask.noise.NoiseConfig` used on its own);
+        :meth:`under` replaces it by the configuration form.
+
+    Attributes
+    ----------
+    key, value, message
+        As given; ``value`` is :data:`_UNSET` when none was.
+
+    Notes
+    -----
+    ``str(exc)`` is ``text`` when given, else ``config key '<key>': <message>`` for a keyed
+    error and ``message`` for an unkeyed one.
+    """
+
+    def __init__(self, message: str = "", *, key: str | None = None, value=_UNSET, text: str | None = None):
+        self.message = str(message)
+        self.key = key
+        self.value = value
+        self._text = text
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        if self._text is not None:
+            return self._text
+        if self.key is None:
+            return self.message
+        return f"config key '{self.key}': {self.message}"
+
+    @property
+    def has_value(self) -> bool:
+        """Whether the error carries the offending value."""
+        return self.value is not _UNSET
+
+    def under(self, prefix: str) -> "ConfigError":
+        """The same error with its key placed under ``prefix``, in the configuration form.
+
+        ``ConfigError("must be > 0", key="variance").under("noise")`` has key
+        ``"noise.variance"``; an unkeyed error gets ``prefix`` as its key; a key that is an
+        index (``"[0]"``) is appended without a dot.
+        """
+        if self.key is None:
+            key = prefix
+        elif self.key.startswith("["):
+            key = f"{prefix}{self.key}"
+        else:
+            key = f"{prefix}.{self.key}"
+        new = type(self).__new__(type(self))  # a subclass keeps its class and attributes
+        new.__dict__.update(self.__dict__)
+        ConfigError.__init__(new, self.message, key=key, value=self.value)
+        return new
 
 
 class DataError(SheraError, OSError):

@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, InputError
+from .errors import _UNSET, ConfigError, InputError
 from .streams import NOISE_STAMP_STREAM, rng_for, variant_index
 
 __all__ = [
@@ -187,7 +187,7 @@ class NoiseConfig:
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first bad key."""
         def bad(key, why):
-            raise ConfigError(f"noise.{key}: {why} (got {getattr(self, key)!r})")
+            raise _noise_error(key, f"{why} (got {getattr(self, key)!r})", getattr(self, key))
 
         if self.kind not in NOISE_KINDS:
             bad("kind", f"must be one of {', '.join(NOISE_KINDS)}")
@@ -241,11 +241,12 @@ class NoiseConfig:
         if data is None:
             return cls()
         if not isinstance(data, dict):
-            raise ConfigError(f"noise: must be a mapping, got {type(data).__name__}")
+            raise ConfigError(f"must be a mapping, got {type(data).__name__}", value=data,
+                              text=f"noise: must be a mapping, got {type(data).__name__}")
         fields = {f.name: f for f in dataclasses.fields(cls)}
         for key in data:
             if key not in fields:
-                raise ConfigError(f"noise.{key}: unknown key (known: {', '.join(fields)})")
+                raise _noise_error(key, f"unknown key (known: {', '.join(fields)})")
         values = dict(data)
         if values.get("symmetrize", 0) is None or values.get("symmetrize") is False:
             values["symmetrize"] = 0
@@ -254,7 +255,7 @@ class NoiseConfig:
                 try:
                     values[key] = float(values[key])
                 except ValueError:
-                    raise ConfigError(f"noise.{key}: must be a number (got {values[key]!r})") from None
+                    raise _noise_error(key, f"must be a number (got {values[key]!r})", values[key]) from None
         for key in ("variance", "sky", "gain", "dark_variance"):
             if key in values and isinstance(values[key], (int, np.integer)) and not isinstance(values[key], bool):
                 values[key] = float(values[key])
@@ -263,6 +264,12 @@ class NoiseConfig:
     def to_dict(self) -> dict:
         """Plain dict (JSON/YAML-able), the inverse of :meth:`from_dict`."""
         return dataclasses.asdict(self)
+
+
+def _noise_error(key: str, message: str, value=_UNSET) -> ConfigError:
+    """The error of noise key ``key``: keyed locally (a run configuration puts it under ``noise``),
+    worded ``noise.KEY: ...`` where the section is checked on its own (``shera-dask simulate`` flags)."""
+    return ConfigError(message, key=key, value=value, text=f"noise.{key}: {message}")
 
 
 def add_noise_arguments(parser: argparse.ArgumentParser) -> None:

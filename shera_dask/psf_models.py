@@ -55,7 +55,7 @@ class Positions:
                 try:
                     catalog.column(dist.params[0])
                 except DataError as exc:
-                    raise ConfigError(f"config key 'target.psf.{name}': {exc}") from None
+                    raise ConfigError(str(exc), key=f"target.psf.{name}") from None
 
     def of(self, catalog, rows, seed: int) -> np.ndarray:
         """Positions (G, 2) of catalogue ``rows``."""
@@ -75,21 +75,21 @@ class Positions:
 def _positions_from_spec(spec: dict, kind: str) -> Positions:
     missing = [k for k in ("x", "y") if k not in spec]
     if missing:
-        raise ConfigError(f"config key 'target.psf': a {kind} model needs the galaxy positions "
+        raise ConfigError(f"a {kind} model needs the galaxy positions "
                           f"{' and '.join(missing)} (a number, {{uniform: [lo, hi]}}, {{normal: [mu, sigma]}} or a "
-                          "catalogue column, in the model's pixel coordinates)")
+                          "catalogue column, in the model's pixel coordinates)", key="target.psf")
     return Positions(distribution_from_config("target.psf.x", spec["x"], columns=True),
                      distribution_from_config("target.psf.y", spec["y"], columns=True))
 
 
 def _path_from_spec(spec: dict, kind: str) -> str:
     if "path" not in spec:
-        raise ConfigError(f"config key 'target.psf': a {kind} model needs a 'path' (the model file)")
+        raise ConfigError(f"a {kind} model needs a 'path' (the model file)", key="target.psf")
     path = spec["path"]
     if not isinstance(path, str) or not path.strip():
-        raise ConfigError(f"config key 'target.psf.path': must be a file name, got {path!r}")
+        raise ConfigError(f"must be a file name, got {path!r}", key="target.psf.path")
     if not Path(path).is_file():
-        raise ConfigError(f"config key 'target.psf.path': {kind} model {path!r} not found")
+        raise ConfigError(f"{kind} model {path!r} not found", key="target.psf.path")
     return path
 
 
@@ -100,8 +100,8 @@ def _check_keys(spec: dict, allowed, kind: str) -> None:
         if key not in allowed:
             close = difflib.get_close_matches(str(key), allowed, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"config key 'target.psf.{key}': unknown key for a {kind} model{hint}; "
-                              f"allowed: {', '.join(allowed)}")
+            raise ConfigError(f"unknown key for a {kind} model{hint}; "
+                              f"allowed: {', '.join(allowed)}", key=f"target.psf.{key}")
 
 
 # ------------------------------------------------------------------ PSFEx
@@ -181,17 +181,17 @@ def psfex_source_from_config(spec: dict, *, scale_given: bool = True) -> PSFExPS
     try:
         read_psfex(path)
     except DataError as exc:
-        raise ConfigError(f"config key 'target.psf.path': {exc}") from None
+        raise ConfigError(str(exc), key="target.psf.path") from None
     return PSFExPSF(path, positions, scale)
 
 
 def _scale_of(spec: dict, kind: str) -> float:
     if "scale" not in spec:
-        raise ConfigError(f"config key 'target.psf': a {kind} model needs 'scale' (the image pixel scale in "
-                          "arcsec/pixel) or a target.wcs")
+        raise ConfigError(f"a {kind} model needs 'scale' (the image pixel scale in "
+                          "arcsec/pixel) or a target.wcs", key="target.psf")
     value = spec["scale"]
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
-        raise ConfigError(f"config key 'target.psf.scale': must be a positive number (arcsec/pixel), got {value!r}")
+        raise ConfigError(f"must be a positive number (arcsec/pixel), got {value!r}", key="target.psf.scale")
     return float(value)
 
 
@@ -202,8 +202,8 @@ def import_piff():
     try:
         import piff
     except ImportError as exc:
-        raise ConfigError(f"config key 'target.psf': a Piff model needs the piff package ({exc}); install the "
-                          f"optional extra: {PIFF_EXTRA}") from None
+        raise ConfigError(f"a Piff model needs the piff package ({exc}); install the "
+                          f"optional extra: {PIFF_EXTRA}", key="target.psf") from None
     return piff
 
 
@@ -258,7 +258,7 @@ class PiffPSF(PSFSource):
             try:
                 catalog.column(self.chipnum.params[0])
             except DataError as exc:
-                raise ConfigError(f"config key 'target.psf.chipnum': {exc}") from None
+                raise ConfigError(str(exc), key="target.psf.chipnum") from None
 
     def galaxy_positions(self, catalog, rows, seed: int) -> np.ndarray:
         return self.positions.of(catalog, rows, seed)
@@ -340,26 +340,25 @@ def piff_source_from_config(spec: dict, *, stamp_size: int) -> PiffPSF:
     if "chipnum" in spec:
         value = spec["chipnum"]
         if isinstance(value, bool) or not isinstance(value, (int, str)) or (isinstance(value, str) and not value):
-            raise ConfigError(f"config key 'target.psf.chipnum': must be an integer or a catalogue column, "
-                              f"got {value!r}")
+            raise ConfigError(f"must be an integer or a catalogue column, got {value!r}", key="target.psf.chipnum")
         chipnum = Distribution("column", (value,)) if isinstance(value, str) else Distribution("fixed", (int(value),))
     import_piff()
     try:
         psf = read_piff(path)
     except DataError as exc:
-        raise ConfigError(f"config key 'target.psf.path': {exc}") from None
+        raise ConfigError(str(exc), key="target.psf.path") from None
     extra = [k for k in getattr(psf, "interp_property_names", ()) if k not in ("x", "y", "u", "v")]
     if extra:
-        raise ConfigError(f"config key 'target.psf.path': Piff model {path!r} interpolates in {extra} as well as "
-                          "the position; only position-dependent models can be drawn per galaxy")
+        raise ConfigError(f"Piff model {path!r} interpolates in {extra} as well as the position; only "
+                          "position-dependent models can be drawn per galaxy", key="target.psf.path")
     source = PiffPSF(path, positions, chipnum, int(stamp_size))
     if chipnum is not None and chipnum.kind == "fixed":
         try:
             source._chip(chipnum.params[0])
         except InputError as exc:
-            raise ConfigError(f"config key 'target.psf.chipnum': {exc}") from None
+            raise ConfigError(str(exc), key="target.psf.chipnum") from None
     elif chipnum is None and len(psf.wcs) != 1:
         chips = [int(c) if isinstance(c, (int, np.integer)) else c for c in psf.wcs]
-        raise ConfigError(f"config key 'target.psf.chipnum': Piff model {path!r} covers chips {chips}; "
-                          "give the chip (a number or a catalogue column)")
+        raise ConfigError(f"Piff model {path!r} covers chips {chips}; "
+                          "give the chip (a number or a catalogue column)", key="target.psf.chipnum")
     return source

@@ -120,7 +120,7 @@ def distribution_from_config(key: str, value: Any, *, columns: bool = False) -> 
         Naming ``key`` for anything else, a non-finite bound, ``b < a`` or ``sigma < 0``.
     """
     def bad(why):
-        raise ConfigError(f"config key '{key}': {why}, got {value!r}")
+        raise ConfigError(f"{why}, got {value!r}", key=key)
 
     if isinstance(value, bool):
         bad("must be a number or a distribution")
@@ -265,8 +265,8 @@ class PerGalaxyPSF(PSFSource):
         try:
             index = self._index()
         except OSError as exc:
-            raise ConfigError(f"config key 'target.psf': cannot read per-galaxy PSF file {self.path!r}: "
-                              f"{exc}") from None
+            raise ConfigError(f"cannot read per-galaxy PSF file {self.path!r}: "
+                              f"{exc}", key="target.psf") from None
         rows = np.asarray(rows, np.int64)
         if index["kind"] == "cube":
             n = index["planes"]
@@ -275,21 +275,21 @@ class PerGalaxyPSF(PSFSource):
             positions = np.asarray(positions, np.int64)
             if np.array_equal(rows, positions) and (n == len(rows) if whole_run else positions.max(initial=-1) < n):
                 return [(index["hdu"], int(p)) for p in positions]
-            raise ConfigError(f"config key 'target.psf': per-galaxy PSF cube {self.path!r} has {n} planes, "
+            raise ConfigError(f"per-galaxy PSF cube {self.path!r} has {n} planes, "
                               f"but the catalogue has {len(catalog)} galaxies (one plane per catalogue row, "
-                              "or per galaxy of a run of the first catalogue rows)")
+                              "or per galaxy of a run of the first catalogue rows)", key="target.psf")
         by_ident = index["idents"]
         ids = catalog.ids[rows]
         missing = [int(i) for i in ids if int(i) not in by_ident]
         if missing:
-            raise ConfigError(f"config key 'target.psf': per-galaxy PSF file {self.path!r} has no HDU with IDENT "
+            raise ConfigError(f"per-galaxy PSF file {self.path!r} has no HDU with IDENT "
                               f"{missing[0]}" + (f" (nor for {len(missing) - 1} more galaxies)" if len(missing) > 1
-                                                 else ""))
+                                                 else ""), key="target.psf")
         known = set(int(i) for i in catalog.ids)
         stray = [i for i in by_ident if i not in known]
         if stray:
-            raise ConfigError(f"config key 'target.psf': per-galaxy PSF file {self.path!r} has an HDU with IDENT "
-                              f"{stray[0]}, which is not in the catalogue")
+            raise ConfigError(f"per-galaxy PSF file {self.path!r} has an HDU with IDENT "
+                              f"{stray[0]}, which is not in the catalogue", key="target.psf")
         return [(by_ident[int(i)], None) for i in ids]
 
     def psfs(self, catalog, rows, positions, seed, wcs=None):
@@ -373,8 +373,8 @@ def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stam
     kind = str(spec.get("kind", "")).lower()
     if pixel_scale is not None:
         if "scale" in spec:
-            raise ConfigError("config key 'target.psf.scale': target.wcs gives the pixel geometry (a local Jacobian "
-                              "per galaxy); drop target.psf.scale")
+            raise ConfigError("target.wcs gives the pixel geometry (a local Jacobian "
+                              "per galaxy); drop target.psf.scale", key="target.psf.scale")
         if kind not in MODEL_KINDS:
             spec["scale"] = float(pixel_scale)
     if kind == "psfex":
@@ -385,8 +385,8 @@ def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stam
         from .psf_models import piff_source_from_config
 
         if "scale" in spec:
-            raise ConfigError("config key 'target.psf.scale': a Piff model has its own WCS (or give target.wcs); "
-                              "drop target.psf.scale")
+            raise ConfigError("a Piff model has its own WCS (or give target.wcs); "
+                              "drop target.psf.scale", key="target.psf.scale")
         return piff_source_from_config(spec, stamp_size=stamp_size)
     if kind not in PER_GALAXY_KINDS:
         return SharedPSF(target_psf_from_config(spec))
@@ -552,7 +552,7 @@ class Conditions:
                 try:
                     catalog.column(dist.params[0])
                 except DataError as exc:
-                    raise ConfigError(f"config key 'noise.{key}': {exc}") from None
+                    raise ConfigError(str(exc), key=f"noise.{key}") from None
 
     def jacobians(self, catalog, rows) -> np.ndarray:
         """The local WCS Jacobian (G, 2, 2) of each galaxy of catalogue ``rows``."""

@@ -250,7 +250,7 @@ class WCSSource:
                 try:
                     catalog.column(dist.params[0])
                 except DataError as exc:
-                    raise ConfigError(f"config key 'target.wcs.{key}': {exc}") from None
+                    raise ConfigError(str(exc), key=f"target.wcs.{key}") from None
 
     def jacobians(self, catalog, rows, seed: int) -> np.ndarray:
         """The Jacobian (G, 2, 2) of each galaxy of catalogue ``rows``; entry p of galaxy IDENT drawn from
@@ -294,21 +294,21 @@ def wcs_source_from_config(spec) -> WCSSource:
     from .survey import distribution_from_config
 
     if not isinstance(spec, dict):
-        raise ConfigError(f"config key 'target.wcs': expected a mapping {{dudx, dudy, dvdx, dvdy}} "
-                          f"(arcsec per pixel), got {spec!r}")
+        raise ConfigError(f"expected a mapping {{dudx, dudy, dvdx, dvdy}} "
+                          f"(arcsec per pixel), got {spec!r}", key="target.wcs")
     for key in spec:
         if key not in WCS_KEYS:
             close = difflib.get_close_matches(str(key), WCS_KEYS, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"config key 'target.wcs.{key}': unknown key{hint}; allowed: {', '.join(WCS_KEYS)}")
+            raise ConfigError(f"unknown key{hint}; allowed: {', '.join(WCS_KEYS)}", key=f"target.wcs.{key}")
     missing = [k for k in WCS_KEYS if k not in spec]
     if missing:
-        raise ConfigError(f"config key 'target.wcs': needs all of {', '.join(WCS_KEYS)} (arcsec per pixel); "
-                          f"missing {', '.join(missing)}")
+        raise ConfigError(f"needs all of {', '.join(WCS_KEYS)} (arcsec per pixel); "
+                          f"missing {', '.join(missing)}", key="target.wcs")
     params = {k: distribution_from_config(f"target.wcs.{k}", spec[k], columns=True) for k in WCS_KEYS}
     source = WCSSource(params)
     if source.fixed:
         why = jacobian_error(source.typical())
         if why:
-            raise ConfigError(f"config key 'target.wcs': {why}")
+            raise ConfigError(f"{why}", key="target.wcs")
     return source

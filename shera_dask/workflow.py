@@ -267,7 +267,7 @@ def run_groups(config: RunConfig) -> list:
         try:
             extra = () if est.builtin else plugin_keys(est, psf_image)
         except InputError as exc:
-            raise ConfigError(f"config key 'measurement.estimators': {exc}") from None
+            raise ConfigError(str(exc), key="measurement.estimators") from None
         groups.append((est, extra))
     return groups
 
@@ -1065,8 +1065,8 @@ def _refuse_metadata_only(catalog: str) -> None:
 
     if _ALIASES.get(catalog, catalog) in METADATA_ONLY_SAMPLES:
         runnable = ", ".join(s for s in BUNDLED_SAMPLES if s not in METADATA_ONLY_SAMPLES)
-        raise ConfigError(f"config key 'catalog': {catalog!r} is metadata only (its galaxy images are not "
-                          f"bundled, so nothing can be simulated); use one of {runnable} or a catalogue FITS path")
+        raise ConfigError(f"{catalog!r} is metadata only (its galaxy images are not bundled, so nothing can "
+                          f"be simulated); use one of {runnable} or a catalogue FITS path", key="catalog")
 
 
 def _stage(progress: bool, message: str) -> None:
@@ -1231,7 +1231,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
         interrupts.check()
         layout = _layout(config, catalog, conditions.noise, groups)
         if layout.n_galaxies == 0:
-            raise ConfigError(f"config key 'catalog': {config.catalog!r} holds no galaxies")
+            raise ConfigError(f"{config.catalog!r} holds no galaxies", key="catalog")
         conditions.check(catalog, layout.catalog_index)
         batches = layout.batches()
         if plan.resumes:

@@ -328,7 +328,7 @@ def test_input_errors_are_refused_before_the_cluster_starts(tmp_path, capsys, cl
     def no_cluster(*args, **kwargs):
         raise AssertionError("the cluster was started")
 
-    monkeypatch.setattr(workflow, "_ClusterInBackground", no_cluster)
+    monkeypatch.setattr(workflow.job, "ClusterInBackground", no_cluster)
     rc = main(["run", _yaml(tmp_path, **changes), "--out", str(out), "--quiet", *extra])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("shera-dask run: error:"), err

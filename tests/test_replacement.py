@@ -111,13 +111,13 @@ def test_a_failed_replacement_keeps_both_stores_and_says_how_to_finish_or_discar
     old = tree(out)
     config = tmp_path / "new.yaml"
     config.write_text(yaml.safe_dump({**SMALL, "seed": 3}))
-    real = workflow.compute_batches
+    real = workflow.job.compute_batches
 
     def fails_after_one_batch(client, function, todo, *args, **kwargs):
         real(client, function, todo[:1], *args, **kwargs)
         raise DataError("disk full")
 
-    monkeypatch.setattr(workflow, "compute_batches", fails_after_one_batch)
+    monkeypatch.setattr(workflow.job, "compute_batches", fails_after_one_batch)
     words = ["run", str(config), "--out", str(out), "--cluster", client.scheduler.address, "--quiet"]
     assert main([*words, "--overwrite"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

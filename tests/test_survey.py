@@ -328,13 +328,13 @@ def test_psf_moments_are_measure_arrays_moments_bit_for_bit():
 
 def test_a_global_psf_is_one_object_and_one_image_per_process():
     cfg = RunConfig.from_dict({"target": {"psf": {"kind": "moffat", "fwhm": 0.9, "beta": 3, "g1": 0.02, "scale": 0.2}}})
-    config, conditions, jac, shared = workflow._setup(cfg.to_json())
+    config, conditions, jac, shared = workflow.process_setup(cfg.to_json())
     target, image, moments = shared
     cat = open_catalog("bundled")
     given = conditions.for_batch(cat, np.arange(4), np.arange(4))
     assert all(c.target is target for c in given) and conditions.shared
     assert moments["psf_e1"] > 0.03 and abs(moments["psf_e2"]) < 1e-6
-    assert workflow._setup(cfg.to_json())[3] is shared
+    assert workflow.process_setup(cfg.to_json())[3] is shared
 
 
 def test_bundled_survey_workflow_draws_lsst_hsc_like_conditions():

@@ -585,9 +585,9 @@ def test_run_summary_shows_psf_leakage_only_with_varying_psfs():
 
     leaky = synthetic_measurements(400, alpha=(0.08, -0.05), psf_e=0.03, seed=1)
     res = cal.fit_shear_bias(leaky, n_bootstrap=50)
-    text = workflow._calibration_table(res)
+    text = workflow.calibration_table(res)
     assert f"alpha1 = {float(res['alpha1']):+.3e}" in text and "m1 = " in text
-    plain = workflow._calibration_table(cal.fit_shear_bias(leaky.drop_vars(["psf_e1", "psf_e2"]), n_bootstrap=50))
+    plain = workflow.calibration_table(cal.fit_shear_bias(leaky.drop_vars(["psf_e1", "psf_e2"]), n_bootstrap=50))
     assert "alpha" not in plain and "m2 = " in plain
 
 
@@ -603,7 +603,7 @@ def test_run_rows_repeat_and_limit():
                     reason="mallopt is glibc's")
 def test_workers_tune_glibc_malloc():
     """Batches set glibc's trim and mmap thresholds (dask's MALLOC_TRIM_THRESHOLD_ makes every array an mmap)."""
-    script = ("from shera_dask import workflow; print(workflow._tune_malloc())")
+    script = ("from shera_dask import workflow; print(workflow.tune_malloc())")
     env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
@@ -650,13 +650,13 @@ def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_
         "from numba import njit\n\n@njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     module = importlib.import_module("cold_kernel_mod")
-    monkeypatch.setattr(workflow, "COMPILED_MODULES", ("cold_kernel_mod",))
+    monkeypatch.setattr(workflow.runtime, "COMPILED_MODULES", ("cold_kernel_mod",))
     assert workflow.compiled_code_cached() is False
     # the warm-up that would compile it: the line comes first
-    monkeypatch.setattr(workflow, "_open_client", lambda config, quiet: contextlib.nullcontext(inproc))
-    monkeypatch.setattr(workflow, "warm_up", lambda client, config_json: None)
+    monkeypatch.setattr(workflow.runtime, "_open_client", lambda config, quiet: contextlib.nullcontext(inproc))
+    monkeypatch.setattr(workflow.runtime, "warm_up", lambda client, config_json: None)
     cfg = _config(tmp_path, "unused.zarr")
-    started = workflow._ClusterInBackground(cfg, False, cfg.to_json())
+    started = workflow.ClusterInBackground(cfg, False, cfg.to_json())
     started.client()
     started.close()
     assert capsys.readouterr().err.splitlines() == [
@@ -664,7 +664,7 @@ def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_
         "only, ~30 s)..."]
     assert module.twice(2) == 4                      # compiled and written to the cache
     assert workflow.compiled_code_cached() is True
-    started = workflow._ClusterInBackground(cfg, False, cfg.to_json())
+    started = workflow.ClusterInBackground(cfg, False, cfg.to_json())
     started.client()
     started.close()
     assert capsys.readouterr().err == ""             # cached: nothing to say

@@ -1,0 +1,45 @@
+"""The Dask workflow: galaxies -> bag of batches -> kernel x variants -> Zarr -> xarray.
+
+:func:`run` plans the run on the client and hands the work to Dask as a bag
+whose elements are galaxy *index ranges* (batches): nothing but a few numbers
+and the configuration travels through the scheduler.  Each batch task, on a
+worker (:func:`process_batch`):
+
+1. opens the catalogue by name/path (cached per worker process) and reads its
+   own galaxies' pixels;
+2. runs the reconvolution kernel for all shear x rotation variants of each
+   galaxy in one call and renormalises the images to the galaxy's counts
+   (:func:`flux_from_magnitude`);
+3. draws the noise realisations, each from its own random stream
+   (:mod:`shera_dask.streams`, :func:`shera_dask.noise.noise_realizations`);
+4. measures every image, noiseless and noisy, with each of the run's estimators
+   (``measurement.estimators``; :mod:`shera_dask.measurement`), each into its
+   store group ``measurements/<name>``, the first also into the top-level variables;
+5. writes its own chunks of the store (:mod:`shera_dask.store`), its
+   completion flags last, and returns a small per-galaxy table.
+
+Per-galaxy problems never stop the run: they become bits of ``galaxy_flag``
+(:data:`GALAXY_FLAGS`) or per-image measurement flags.  Results do not depend
+on the batch size or on the number of workers: every galaxy is simulated,
+noised and measured on its own, from its own seeds.
+
+Modules, in the order they import each other:
+
+``batch``    the batch task (:func:`process_batch`), the per-process caches, the galaxy flags
+``plan``     planning on the client: rows, the store's layout and attributes, resume checks, the results revision
+``runtime``  the cluster started beside the planning, the workers' warm-up, stage lines
+``summary``  the run's summary and the calibration fitted at its end
+``job``      :func:`run` itself
+"""
+
+from .batch import (GALAXY_FLAGS, NOT_SIMULATED, TooManyGalaxies, empty_group, flux_from_magnitude, group_attrs,
+                    process_batch, process_setup, psf_moments, run_rows, tune_malloc)
+from .job import run
+from .plan import RESULTS_REVISION, RESULTS_REVISION_CHANGES, refuse_metadata_only
+from .runtime import ClusterInBackground, compiled_code_cached, warm_up
+from .summary import RunSummary, calibration_table
+
+__all__ = ["run", "RunSummary", "process_batch", "process_setup", "run_rows", "TooManyGalaxies", "GALAXY_FLAGS",
+           "NOT_SIMULATED", "flux_from_magnitude", "psf_moments", "empty_group", "group_attrs", "tune_malloc",
+           "RESULTS_REVISION", "RESULTS_REVISION_CHANGES", "refuse_metadata_only", "ClusterInBackground",
+           "compiled_code_cached", "warm_up", "calibration_table"]

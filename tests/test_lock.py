@@ -246,5 +246,6 @@ def test_fit_on_a_store_it_cannot_write_prints_the_result_then_one_error(finishe
     assert rc == 2 and "m1" in captured.out and "stored as group" not in captured.out
     assert captured.err.strip() == (f"shera-dask fit: error: the result above was not saved in {done}: cannot write "
                                     f"{done}: Read-only file system (its folder {str(done.parent)!r} takes the lock "
-                                    f"file .done.zarr.lock)")
+                                    f"file .done.zarr.lock); to save it, fit a copy you can write (`cp -r {done} "
+                                    "done-copy.zarr`, then the same fit of done-copy.zarr), or pass --no-save not to")
     assert tree(done) == before

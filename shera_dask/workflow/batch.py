@@ -287,7 +287,7 @@ def simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, gr
     """
     from ..kernel import reconvolve, transfer_function
     from ..measurement.results import measure_for_store, top_level_values
-    from . import stamps
+    from .. import stamps
 
     if groups is None:
         groups = [(est, ()) for est in config.estimators()]

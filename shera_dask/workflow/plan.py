@@ -277,7 +277,7 @@ def package_versions() -> dict:
     """Versions of Python and the packages that determine the numbers."""
     from importlib import metadata
 
-    from . import __version__
+    from .. import __version__
 
     versions = {"shera_dask": __version__, "python": platform.python_version()}
     for name in ("numpy", "scipy", "astropy", "finufft", "dask", "distributed", "zarr", "xarray", "galsim"):

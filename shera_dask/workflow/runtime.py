@@ -18,7 +18,7 @@ from .batch import (
 
 def _warm(config_json: str) -> None:
     """Import everything a batch uses and load its compiled code, by simulating one galaxy (discarded)."""
-    from . import store  # noqa: F401 - zarr and the raw chunk writer
+    from .. import store  # noqa: F401 - zarr and the raw chunk writer
 
     config, conditions, jac, shared = process_setup(config_json)
     catalog = cached_catalog(config.catalog)

@@ -255,7 +255,7 @@ def _cut_counts(ds, kind: str = "distortion"):
 def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
     """m/c fit of the noiseless (or noisy) measurements of the run's first estimator (or ``estimator``),
     default cuts; a metacal estimator's from its store group, which holds its response."""
-    from . import calibration
+    from .. import calibration
 
     problem = calibration.rotation_pair_problem(config.rotations)
     if problem is not None:

@@ -428,12 +428,25 @@ class RunConfig:
         return RunConfig.from_dict(d)
 
     # ------------------------------------------------------------- objects
-    def psf_source(self):
-        """Where each galaxy's target PSF comes from (:func:`shera_dask.survey.psf_source_from_config`).
+    # The sections are parsed into objects once per configuration (by validate(), on the client) and
+    # kept: every later call returns the same object.  Kept outside the dataclass fields, so that
+    # equality, to_dict() and replace() see only the configuration itself.
+    def _parsed(self, name: str, build):
+        parsed = self.__dict__.setdefault("_parsed_sections", {})
+        if name not in parsed:
+            parsed[name] = build()
+        return parsed[name]
 
-        One global PSF (``kind`` stamp / gaussian / moffat / kolmogorov), one
-        stamp per galaxy (``per_galaxy``) or a drawn ``population``.
-        """
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_parsed_sections", None)   # parsed again where it is used (a worker)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def _build_psf_source(self):
+        """Build :meth:`psf_source` (called once per configuration)."""
         from .survey import PER_GALAXY_KINDS, psf_source_from_config
 
         spec = dict(self.target.psf)
@@ -460,14 +473,26 @@ class RunConfig:
             _warn_on_pedestal(source.target)
         return source
 
-    def wcs_source(self):
-        """The :class:`shera_dask.wcs.WCSSource` of ``target.wcs``, or None (square pixels of ``target.psf.scale``)."""
+
+    def psf_source(self):
+        """Where each galaxy's target PSF comes from (:func:`shera_dask.survey.psf_source_from_config`).
+
+        One global PSF (``kind`` stamp / gaussian / moffat / kolmogorov), one
+        stamp per galaxy (``per_galaxy``) or a drawn ``population``.
+        """
+        return self._parsed("psf_source", self._build_psf_source)
+    def _build_wcs_source(self):
+        """Build :meth:`wcs_source` (called once per configuration)."""
         if self.target.wcs is None:
             return None
         from .wcs import wcs_source_from_config
 
         return wcs_source_from_config(self.target.wcs)
 
+
+    def wcs_source(self):
+        """The :class:`shera_dask.wcs.WCSSource` of ``target.wcs``, or None (square pixels of ``target.psf.scale``)."""
+        return self._parsed("wcs_source", self._build_wcs_source)
     def target_psf(self):
         """The :class:`shera_dask.psf.TargetPSF` of a global ``target.psf`` (ConfigError for a per-galaxy kind)."""
         source = self.psf_source()
@@ -479,14 +504,8 @@ class RunConfig:
                               "no single target PSF", key="target.psf")
         return source.target
 
-    def noise_config(self):
-        """The :class:`shera_dask.noise.NoiseConfig` of ``noise``.
-
-        Per-galaxy levels (``variance`` / ``sky`` given as a distribution or a
-        catalogue column, :func:`shera_dask.survey.split_noise`) are replaced
-        by a representative value here; :func:`shera_dask.survey.conditions_from_config`
-        gives each galaxy its own.
-        """
+    def _build_noise_config(self):
+        """Build :meth:`noise_config` (called once per configuration)."""
         from .noise import NoiseConfig
         from .survey import split_noise
 
@@ -496,8 +515,18 @@ class RunConfig:
         except ConfigError as exc:
             raise exc.under("noise") from None
 
-    def cluster_config(self):
-        """The :class:`shera_dask.cluster.ClusterConfig` of ``cluster``."""
+
+    def noise_config(self):
+        """The :class:`shera_dask.noise.NoiseConfig` of ``noise``.
+
+        Per-galaxy levels (``variance`` / ``sky`` given as a distribution or a
+        catalogue column, :func:`shera_dask.survey.split_noise`) are replaced
+        by a representative value here; :func:`shera_dask.survey.conditions_from_config`
+        gives each galaxy its own.
+        """
+        return self._parsed("noise_config", self._build_noise_config)
+    def _build_cluster_config(self):
+        """Build :meth:`cluster_config` (called once per configuration)."""
         from .cluster import ClusterConfig
 
         try:
@@ -505,6 +534,10 @@ class RunConfig:
         except ConfigError as exc:
             raise exc.under("cluster") from None
 
+
+    def cluster_config(self):
+        """The :class:`shera_dask.cluster.ClusterConfig` of ``cluster``."""
+        return self._parsed("cluster_config", self._build_cluster_config)
     # --------------------------------------------------------- serialise
     def to_dict(self) -> dict:
         """Plain, JSON/YAML-serialisable form (``from_dict(to_dict())`` round-trips)."""
@@ -530,12 +563,16 @@ class RunConfig:
             return int(self.batch_size)
         return int(min(AUTO_BATCH_MAX, max(AUTO_BATCH_MIN, math.ceil(n_galaxies / AUTO_BATCHES))))
 
-    def estimators(self) -> list:
-        """The run's estimators (:class:`shera_dask.measurement.Estimator`), the default first."""
+    def _build_estimators(self) -> list:
+        """Build :meth:`estimators` (called once per configuration)."""
         from .measurement.estimators import resolve_estimator
 
         return [resolve_estimator(e) for e in self.measurement.get("estimators", ["regauss"])]
 
+
+    def estimators(self) -> list:
+        """The run's estimators (:class:`shera_dask.measurement.Estimator`), the default first."""
+        return list(self._parsed("estimators", self._build_estimators))
     def science_dict(self) -> dict:
         """The keys that determine the store's contents (a resumed run must match them).
 

@@ -210,3 +210,19 @@ def test_the_readme_route_to_a_real_calibration_is_a_valid_configuration():
     assert mapping["catalog"].endswith("real_galaxy_catalog_25.2.fits")
     config = RunConfig.from_dict({**mapping, "catalog": "bundled"})
     assert config.galaxies == 5000 and config.noise_config().realizations == 2
+
+
+def test_the_sections_are_parsed_once_and_kept_out_of_equality_and_pickling():
+    """validate() parses noise, cluster, target PSF and estimators once; later calls return the same objects,
+    which neither equality nor a pickle (what a worker would get) carries."""
+    import pickle
+
+    config = RunConfig.from_dict({"galaxies": 3})
+    assert config.noise_config() is config.noise_config()
+    assert config.cluster_config() is config.cluster_config()
+    assert config.psf_source() is config.psf_source()
+    assert config.estimators()[0] is config.estimators()[0]
+    again = pickle.loads(pickle.dumps(config))
+    assert again == config and "_parsed_sections" not in again.__dict__
+    assert again.noise_config() == config.noise_config() and again.noise_config() is not config.noise_config()
+    assert RunConfig.from_dict(config.to_dict()) == config

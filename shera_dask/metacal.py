@@ -95,7 +95,8 @@ import numpy as np
 
 from . import kernel, stamps
 from .errors import BandLimitError, InputError
-from .psf import TargetPSF, output_frequencies, stamp_dtft
+from .fourier import dtft, output_frequencies, stamp_dtft
+from .psf import TargetPSF
 
 __all__ = ["METACAL_TYPES", "PSF_KINDS", "DEFAULT_STEP", "THRESHOLD_LADDER", "METACAL_WRAP_MARGIN",
            "ReconvolutionPSF", "MetacalOperation", "metacal_images", "metacal_shears", "metacal_operation",
@@ -183,7 +184,7 @@ class ReconvolutionPSF(TargetPSF):
             return np.exp(-0.5 * self.sigma ** 2 * (kx * kx + ky * ky)).astype(complex)
         if separable:
             return stamp_dtft(self.array, kx * self.stretch, ky * self.stretch, 1.0)
-        return kernel.dtft(self.array, kx * self.stretch, ky * self.stretch)
+        return dtft(self.array, kx * self.stretch, ky * self.stretch)
 
     def fourier(self, kx, ky) -> np.ndarray:
         kx, ky = np.broadcast_arrays(np.asarray(kx, float), np.asarray(ky, float))
@@ -328,7 +329,7 @@ def _ladder_threshold(psf: np.ndarray, step: float) -> float:
     plane = np.where((column == 0) | (2 * column == grid), 1.0, 2.0) / float(grid) ** 2
     inv_t = np.linalg.inv(_jacobians(step)).swapaxes(-1, -2)
     x, y = kxx[inside], kyy[inside]
-    gc = kernel.dtft(psf, inv_t[:, 0, 0, None] * x + inv_t[:, 0, 1, None] * y,
+    gc = dtft(psf, inv_t[:, 0, 0, None] * x + inv_t[:, 0, 1, None] * y,
                      inv_t[:, 1, 0, None] * x + inv_t[:, 1, 1, None] * y)            # (5, P)
     with np.errstate(divide="ignore", invalid="ignore"):
         inverse = np.where(np.abs(gc) > 0, 1.0 / np.abs(gc), 0.0)
@@ -357,7 +358,7 @@ def _gauss_sigma(psf: np.ndarray, step: float, threshold: float) -> float:
     inv_t = np.linalg.inv(_jacobians(step)).swapaxes(-1, -2)
     qx = inv_t[:, 0, 0, None] * kxx + inv_t[:, 0, 1, None] * kyy
     qy = inv_t[:, 1, 0, None] * kxx + inv_t[:, 1, 1, None] * kyy
-    g = np.abs(kernel.dtft(psf, qx, qy)).min(axis=0)
+    g = np.abs(dtft(psf, qx, qy)).min(axis=0)
     above = g > threshold
     if not above.any():
         raise InputError("metacal psf_kind='gauss': the PSF's transform is below the threshold everywhere")

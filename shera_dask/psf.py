@@ -28,6 +28,7 @@ from functools import cached_property
 import numpy as np
 
 from .errors import ConfigError, InputError
+from .fourier import dtft, output_frequencies, pixel_response, stamp_dtft
 
 #: FWHM of a Gaussian in units of its sigma
 GAUSSIAN_FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
@@ -49,60 +50,6 @@ def _remember(cache: dict, key, value):
         cache.pop(next(iter(cache)))
     cache[key] = value
     return value
-
-
-def output_frequencies(size: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Angular frequencies of the real-FFT grid of a ``size`` x ``size`` stamp.
-
-    Parameters
-    ----------
-    size : int
-        Stamp side in pixels.
-    scale : float
-        Pixel scale in arcsec/pixel.
-
-    Returns
-    -------
-    kx, ky : ndarray, shapes (1, size // 2 + 1) and (size, 1)
-        Wavenumbers in rad/arcsec, in ``numpy.fft.rfft2`` order (broadcast
-        together they give the ``(size, size // 2 + 1)`` grid).
-    """
-    kx = 2.0 * np.pi * np.fft.rfftfreq(size) / scale
-    ky = 2.0 * np.pi * np.fft.fftfreq(size) / scale
-    return kx[np.newaxis, :], ky[:, np.newaxis]
-
-
-def pixel_response(kx, ky, scale: float) -> np.ndarray:
-    """Fourier transform of a square top-hat pixel of side ``scale`` arcsec."""
-    half = scale / (2.0 * np.pi)
-    return np.sinc(np.asarray(kx) * half) * np.sinc(np.asarray(ky) * half)
-
-
-def stamp_dtft(stamp: np.ndarray, kx, ky, scale: float) -> np.ndarray:
-    """Exact DTFT of a stamp (origin at its centre pixel) at rectilinear frequencies.
-
-    Parameters
-    ----------
-    stamp : ndarray (ny, nx)
-        Pixel values.
-    kx : ndarray (1, mx) or (mx,)
-        Wavenumbers along x in rad/arcsec.
-    ky : ndarray (my, 1) or (my,)
-        Wavenumbers along y in rad/arcsec.
-    scale : float
-        Pixel scale of the stamp in arcsec/pixel.
-
-    Returns
-    -------
-    ndarray (my, mx), complex
-        ``sum_{y,x} stamp[y, x] exp(-i (kx (x - cx) + ky (y - cy)) scale)``.
-    """
-    ny, nx = stamp.shape
-    xs = (np.arange(nx) - nx // 2) * scale
-    ys = (np.arange(ny) - ny // 2) * scale
-    ex = np.exp(-1j * np.outer(np.ravel(kx), xs))  # (mx, nx)
-    ey = np.exp(-1j * np.outer(np.ravel(ky), ys))  # (my, ny)
-    return ey @ stamp @ ex.T
 
 
 class TargetPSF:
@@ -153,6 +100,21 @@ class TargetPSF:
     def describe(self) -> dict:
         """JSON-friendly description (for FITS headers and store attributes)."""
         raise NotImplementedError
+
+    def holds_grid(self, size: int) -> bool:
+        """Whether the transform on the ``size`` grid is in this PSF's own cache (False without a cache)."""
+        cache = getattr(self, "_cache", None)
+        return isinstance(cache, dict) and size in cache
+
+    def release_grid(self, size: int) -> None:
+        """Drop the transform on the ``size`` grid from this PSF's own cache, if it is there.
+
+        For a one-off large grid (the kernel's wrap-around reference), so that the cache's few
+        entries are kept for the grids that come back.
+        """
+        cache = getattr(self, "_cache", None)
+        if isinstance(cache, dict):
+            cache.pop(size, None)
 
 
 @dataclass(eq=False)
@@ -214,8 +176,6 @@ class StampPSF(TargetPSF):
 
     def fourier(self, kx, ky) -> np.ndarray:
         kx, ky = np.broadcast_arrays(np.asarray(kx, float), np.asarray(ky, float))
-        from .kernel import dtft
-
         h = self.sampling * self.scale
         out = dtft(self.array, kx * h, ky * h)
         if self.super_sampled:

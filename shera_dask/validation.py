@@ -39,7 +39,7 @@ import time
 
 import numpy as np
 
-from . import kernel, stamps
+from . import fourier, kernel, stamps
 from .calibration import sheared_distortion
 from .errors import InputError, TooFewGalaxies
 from .measurement.adaptive import adaptive_moments
@@ -182,7 +182,7 @@ def fourier_space_power(image, psf, jac, *, oversample=8, threshold=kernel.PD_TH
     frequencies ``A^(-T) k`` and ``1/G_C`` come from
     :func:`shera_dask.kernel.transfer_function` (with a unit "target PSF" on a
     fine grid), ``Y`` is the sheared filter it returns and ``I`` the exact DTFT
-    of the stamp (:func:`shera_dask.kernel.dtft`).  The half plane of the real
+    of the stamp (:func:`shera_dask.fourier.dtft`).  The half plane of the real
     FFT layout is completed by ``P(-k) = conj P(k)``.
 
     Parameters
@@ -208,7 +208,7 @@ def fourier_space_power(image, psf, jac, *, oversample=8, threshold=kernel.PD_TH
     # radius beyond which Y < 1e-12 for every direction: |G_C| < threshold * 1e-12^(1/exponent)
     probe = np.linspace(0, np.pi, 257)
     ang = np.linspace(0, np.pi, 16, endpoint=False)
-    gc = np.abs(kernel.dtft(psf, probe[None] * np.cos(ang)[:, None], probe[None] * np.sin(ang)[:, None]))
+    gc = np.abs(fourier.dtft(psf, probe[None] * np.cos(ang)[:, None], probe[None] * np.sin(ang)[:, None]))
     cut = threshold * 1e-12 ** (1.0 / exponent)
     alive = (gc > cut).any(axis=0)
     qmax = float(probe[np.flatnonzero(alive)[-1]]) if alive.any() else np.pi
@@ -218,7 +218,7 @@ def fourier_space_power(image, psf, jac, *, oversample=8, threshold=kernel.PD_TH
     unit = _UnitTarget(2 * np.pi / (size * dq))
     tf, qx, qy, y = kernel.transfer_function(psf, unit, np.asarray(jac, float), pixel_scale=1.0, size=size,
                                              threshold=threshold, exponent=exponent)
-    half = np.abs(tf[:, 0] * y[:, 0] * kernel.dtft(image, qx[:, 0], qy[:, 0])) ** 2   # (V, size, size//2+1)
+    half = np.abs(tf[:, 0] * y[:, 0] * fourier.dtft(image, qx[:, 0], qy[:, 0])) ** 2   # (V, size, size//2+1)
     full = np.empty(half.shape[:1] + (size, size))
     nh = half.shape[-1]
     full[:, :, :nh] = half

@@ -676,7 +676,8 @@ def warm_up(client, config_json: str) -> None:
 
 
 #: modules whose compiled (numba, ``cache=True``) functions a batch runs
-COMPILED_MODULES = ("shera_dask.kernel", "shera_dask.stamps", "shera_dask.measurement.adaptive")
+COMPILED_MODULES = ("shera_dask.kernel.deconvolution", "shera_dask.kernel.reconvolution", "shera_dask.stamps",
+                    "shera_dask.measurement.adaptive")
 
 
 def compiled_code_cached() -> bool | None:

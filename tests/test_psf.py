@@ -5,6 +5,7 @@ import pytest
 
 from shera_dask import psf as P
 from shera_dask.errors import ConfigError, InputError
+from shera_dask.fourier import output_frequencies
 
 from extras import require
 
@@ -36,8 +37,35 @@ def test_stamp_transform_is_its_exact_dtft():
     direct = np.array([(arr / arr.sum() * np.exp(-1j * 0.3 * (a * (xs - 6) + b * (ys - 7)))).sum()
                        for a, b in zip(kx, ky)])
     np.testing.assert_allclose(psf.fourier(kx, ky), direct, atol=1e-9)
-    kxg, kyg = P.output_frequencies(9, 0.3)
+    kxg, kyg = output_frequencies(9, 0.3)
     np.testing.assert_allclose(psf.fourier_grid(9), psf.fourier(kxg, kyg), atol=1e-9)
+
+
+@pytest.mark.parametrize("make", [lambda: P.StampPSF(np.outer([1.0, 3.0, 1.0], [1.0, 2.0, 1.0]), 0.3),
+                                  lambda: P.KolmogorovPSF(0.7, 0.2)])
+def test_a_grid_transform_can_be_released_from_the_psf_cache(make):
+    psf = make()
+    assert not psf.holds_grid(11)
+    first = psf.aliased_fourier_grid(11)[0]
+    assert psf.holds_grid(11) and not psf.holds_grid(13)
+    psf.aliased_fourier_grid(13)
+    psf.release_grid(11)
+    assert not psf.holds_grid(11) and psf.holds_grid(13)
+    psf.release_grid(11)  # not there: nothing to do
+    np.testing.assert_array_equal(psf.aliased_fourier_grid(11)[0], first)  # recomputed, the same
+
+
+def test_a_psf_without_a_cache_holds_no_grid():
+    class Unit(P.TargetPSF):
+        scale = 1.0
+
+        def fourier(self, kx, ky):
+            return np.ones(np.broadcast(np.asarray(kx), np.asarray(ky)).shape, complex)
+
+    unit = Unit()
+    assert not unit.holds_grid(5)
+    unit.release_grid(5)
+    assert unit.image(5)[2, 2] == pytest.approx(1.0)
 
 
 def test_stamp_soft_bias_and_integer_wraparound():

@@ -1,6 +1,8 @@
-"""The kernel written out plainly, one variant at a time, as a test reference.
+"""References for the kernel tests: the kernel written out plainly, one variant at a time
+(:func:`reference_reconvolve`), the DTFT as a direct sum (:func:`direct_dtft`) and what the kernel
+subtracted as its wrap correction (:func:`wrapped_back`).
 
-Per variant: the DTFTs of the image and the PSF at every sheared output frequency (aliases of an
+The plain kernel, per variant: the DTFTs of the image and the PSF at every sheared output frequency (aliases of an
 analytic target included, |G_T| >= GT_NEGLIGIBLE), ``I_C / G_C`` (``Y / G_C`` where Y < Y_FLOOR),
 times G_T / |det A|, folded onto the rfft bins of the internal grid and inverted, the far-field wrap-around
 (:func:`shera_dask.kernel.wrap_correction_terms`, weighted by the sheared galaxy's flux, centroid and
@@ -12,6 +14,8 @@ kernel's raw-moment ratio.
 import numpy as np
 
 from shera_dask import kernel
+from shera_dask.fourier import dtft_stack
+from shera_dask.kernel.grid import output_frequencies_with_aliases, stamps_from_spectra
 
 
 def reference_reconvolve(image, psf, target, jac, *, pixel_scale, size, wrap_margin=kernel.WRAP_MARGIN_FWHM):
@@ -21,18 +25,18 @@ def reference_reconvolve(image, psf, target, jac, *, pixel_scale, size, wrap_mar
     flat = jac.reshape(-1, 2, 2)
     grid = kernel.internal_grid_size(np.shape(image), jac, pixel_scale=pixel_scale, target=target, size=size,
                                      wrap_margin=wrap_margin)
-    k_all, gt_all = kernel._output_frequencies_with_aliases(target, grid)
+    k_all, gt_all = output_frequencies_with_aliases(target, grid)
     n_freq = grid * (grid // 2 + 1)
     keep = np.flatnonzero(np.abs(gt_all) >= kernel.GT_NEGLIGIBLE)
     k, gt, bins = k_all[keep], gt_all[keep], keep % n_freq
     spectra = np.zeros((len(flat), n_freq), complex)
     for v, a in enumerate(flat):
         q = (np.linalg.inv(a).T @ k.T) * pixel_scale  # (2, P)
-        img_ft, psf_ft = kernel.dtft_stack([image, psf], q[0], q[1])
+        img_ft, psf_ft = dtft_stack([image, psf], q[0], q[1])
         factor, _ = kernel.deconvolution_factor(psf_ft, kernel.PD_THRESHOLD, kernel.PD_EXPONENT)
         np.add.at(spectra[v], bins, img_ft * factor * gt / abs(np.linalg.det(a)))
     spectra = spectra.reshape(lead + (grid, grid // 2 + 1))
-    images = kernel._stamps_from_spectra(spectra, grid, size)
+    images = stamps_from_spectra(spectra, grid, size)
     if wrap_margin is None:
         return images
     # the far-field wrap correction: per unit of each variant's total flux (the zero-frequency bin), W
@@ -62,3 +66,17 @@ def _cumulants(stamp):
     cov = np.array([[(stamp * dx * dx).sum(), (stamp * dx * dy).sum()],
                     [(stamp * dx * dy).sum(), (stamp * dy * dy).sum()]]) / flux
     return flux, mu, cov
+
+
+def wrapped_back(res, target, size):
+    """What ``reconvolve`` subtracted from the central ``size`` x ``size`` stamp of its periodic grid."""
+    terms = kernel.wrap_correction_terms(target, res.grid_size, size)
+    return np.einsum("...t,tyx->...yx", res.wrap_coefficients, terms)
+
+
+def direct_dtft(array, qx, qy):
+    """The DTFT of ``array`` (origin at its centre pixel) at ``(qx, qy)`` rad/pixel, as a direct sum."""
+    ny, nx = array.shape
+    ys, xs = np.indices(array.shape)
+    phase = np.exp(-1j * (np.multiply.outer(qx, xs - nx // 2) + np.multiply.outer(qy, ys - ny // 2)))
+    return (phase * array).sum(axis=(-2, -1))

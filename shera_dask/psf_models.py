@@ -34,7 +34,7 @@ import numpy as np
 
 from .errors import ConfigError, DataError, InputError
 from .streams import POSITION_STREAM
-from .survey import Distribution, PSFSource, distribution_from_config
+from .survey import Distribution, PSFSource, check_columns, distribution_from_config, per_galaxy_values
 
 #: the keys of a PSF model source
 PSFEX_KEYS = ("kind", "path", "x", "y", "scale")
@@ -50,23 +50,11 @@ class Positions:
     y: Distribution
 
     def check(self, catalog) -> None:
-        for name, dist in (("x", self.x), ("y", self.y)):
-            if dist.kind == "column":
-                try:
-                    catalog.column(dist.params[0])
-                except DataError as exc:
-                    raise ConfigError(str(exc), key=f"target.psf.{name}") from None
+        check_columns({"x": self.x, "y": self.y}, catalog, "target.psf")
 
     def of(self, catalog, rows, seed: int) -> np.ndarray:
         """Positions (G, 2) of catalogue ``rows``."""
-        rows = np.asarray(rows, np.int64)
-        out = np.empty((len(rows), 2))
-        for p, dist in enumerate((self.x, self.y)):
-            column = catalog.column(dist.params[0]) if dist.kind == "column" else None
-            for i, row in enumerate(rows):
-                out[i, p] = dist.value(seed, int(catalog.ids[row]), POSITION_STREAM, p,
-                                       column[row] if column is not None else math.nan)
-        return out
+        return per_galaxy_values((self.x, self.y), catalog, rows, seed, POSITION_STREAM)
 
     def describe(self) -> dict:
         return {"x": self.x.to_config(), "y": self.y.to_config()}

@@ -111,6 +111,40 @@ class Distribution:
         return {self.kind: list(self.params)}
 
 
+def check_columns(distributions: dict, catalog, section: str) -> None:
+    """ConfigError naming ``section.key`` where a distribution's catalogue column is missing or not numeric.
+
+    Parameters
+    ----------
+    distributions : dict of str -> Distribution
+    catalog : Catalog
+    section : str
+        The configuration key above them (``target.wcs``, ``noise``...).
+    """
+    for key, dist in distributions.items():
+        if dist.kind == "column":
+            try:
+                catalog.column(dist.params[0])
+            except DataError as exc:
+                raise ConfigError(str(exc), key=f"{section}.{key}") from None
+
+
+def per_galaxy_values(distributions, catalog, rows, seed: int, stream: int) -> np.ndarray:
+    """Slot ``p`` of each galaxy of catalogue ``rows`` from ``distributions[p]``: (G, P) float64.
+
+    A column's value at the galaxy's row, or a draw from ``SeedSequence((seed, IDENT, stream, p))``
+    (:meth:`Distribution.value`): the same for a galaxy whatever batch it is in.
+    """
+    rows = np.asarray(rows, np.int64)
+    out = np.empty((len(rows), len(distributions)))
+    for p, dist in enumerate(distributions):
+        column = catalog.column(dist.params[0]) if dist.kind == "column" else None
+        for i, row in enumerate(rows):
+            out[i, p] = dist.value(seed, int(catalog.ids[row]), stream, p,
+                                   column[row] if column is not None else math.nan)
+    return out
+
+
 def distribution_from_config(key: str, value: Any, *, columns: bool = False) -> Distribution:
     """Parse a number, ``{uniform: [a, b]}``, ``{normal: [mu, sigma]}`` (or, with ``columns``, a column name).
 
@@ -545,14 +579,9 @@ class Conditions:
         self.psf.check(catalog, rows, seed=self.seed)
         if self.wcs is not None:
             self.wcs.check(catalog, rows)
-        for key, dist in self.levels.items():
-            if dist.kind == "column":
-                # reads the column (once per catalogue object): NaN / negative values are left
-                # to the per-galaxy NOISE_ERROR flag, a missing or non-numeric column stops here
-                try:
-                    catalog.column(dist.params[0])
-                except DataError as exc:
-                    raise ConfigError(str(exc), key=f"noise.{key}") from None
+        # reads the columns (once per catalogue object): NaN / negative values are left to the
+        # per-galaxy NOISE_ERROR flag, a missing or non-numeric column stops here
+        check_columns(self.levels, catalog, "noise")
 
     def jacobians(self, catalog, rows) -> np.ndarray:
         """The local WCS Jacobian (G, 2, 2) of each galaxy of catalogue ``rows``."""

@@ -245,25 +245,16 @@ class WCSSource:
 
     def check(self, catalog, rows) -> None:
         """ConfigError for a catalogue column that is missing or not numeric (before any work)."""
-        for key, dist in self.params.items():
-            if dist.kind == "column":
-                try:
-                    catalog.column(dist.params[0])
-                except DataError as exc:
-                    raise ConfigError(str(exc), key=f"target.wcs.{key}") from None
+        from .survey import check_columns
+
+        check_columns(self.params, catalog, "target.wcs")
 
     def jacobians(self, catalog, rows, seed: int) -> np.ndarray:
         """The Jacobian (G, 2, 2) of each galaxy of catalogue ``rows``; entry p of galaxy IDENT drawn from
         ``SeedSequence((seed, IDENT, WCS_STREAM, p))``, p the index in :data:`WCS_KEYS`."""
-        rows = np.asarray(rows, np.int64)
-        out = np.empty((len(rows), 4))
-        for p, key in enumerate(WCS_KEYS):
-            dist = self.params[key]
-            column = catalog.column(dist.params[0]) if dist.kind == "column" else None
-            for i, row in enumerate(rows):
-                out[i, p] = dist.value(seed, int(catalog.ids[row]), WCS_STREAM, p,
-                                       column[row] if column is not None else math.nan)
-        return out.reshape(-1, 2, 2)
+        from .survey import per_galaxy_values
+
+        return per_galaxy_values([self.params[k] for k in WCS_KEYS], catalog, rows, seed, WCS_STREAM).reshape(-1, 2, 2)
 
     def describe(self) -> dict:
         return {k: self.params[k].to_config() for k in WCS_KEYS}

@@ -39,7 +39,7 @@ DEFINED_IN = {
     "run": "shera_dask.workflow",
     "open_results": "shera_dask.store",
     "open_measurements": "shera_dask.results",
-    "fit_shear_bias": "shera_dask.calibration",
+    "fit_shear_bias": "shera_dask.calibration.fit",
 }
 FIT_KEYS = ("m1", "m2", "c1", "c2", "m1_err", "m2_err", "c1_err", "c2_err")
 

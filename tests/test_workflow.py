@@ -546,6 +546,7 @@ def test_symmetrized_noise_is_stored_applied_and_flagged(client2, tmp_path):
     from shera_dask import kernel
     from shera_dask import noise as N
     from shera_dask.catalog import open_catalog
+    from shera_dask.streams import rng_for, variant_index
 
     cfg = _config(tmp_path, "sym.zarr", galaxies=2, batch_size=2,
                   noise={"kind": "white", "variance": 0.4, "realizations": 1, "symmetrize": 4})
@@ -566,7 +567,7 @@ def test_symmetrized_noise_is_stored_applied_and_flagged(client2, tmp_path):
         np.testing.assert_allclose(ds.symmetrized_noise_variance[i].values, v_sym, rtol=1e-10)
         assert (v_sym > ds.propagated_noise_variance[i].values).all()
         s, r = 1, 1
-        rng = N.rng_for(cfg.seed, int(ds.galaxy[i]), N.variant_index(s, r, R), 0)
+        rng = rng_for(cfg.seed, int(ds.galaxy[i]), variant_index(s, r, R), 0)
         expect = (ds.noiseless[i, s, r].values.astype(np.float64)
                   + N.symmetrizing_noise(power[s, r], 4, 0.4, rng)).astype(np.float32)
         np.testing.assert_array_equal(ds.noisy[i, s, r, 0].values, expect)

@@ -2,7 +2,7 @@
 
     python benchmarks/store_safety.py [--batches 12] [--catalog DIR_OR_FITS] [--galaxies 17706] [--workdir /tmp]
 
-1. Batch writes (``store.write_region``, as a batch task does) of the default deep run's batch:
+1. Batch writes (``store_chunks.write_region``, as a batch task does) of the default deep run's batch:
    64 galaxies x 14 shears x 2 rotations x (noiseless + 1 noisy) 41x41 float32 stamps with
    their measurements (one estimator group), ~26 MB per batch, into four stores:
 
@@ -76,9 +76,9 @@ def _batch(layout, rng):
 def _make(path, layout, variant):
     from zarr.codecs import BloscCodec, ZstdCodec
 
-    from shera_dask import store
+    from shera_dask import store, store_chunks
 
-    real_compressors, real_records = store._compressors, store.create_chunk_records
+    real_compressors, real_records = store._compressors, store_chunks.create_chunk_records
     if variant == "plain":
         def then(name, batch_names):
             if name in ("noiseless", "target_psf"):
@@ -87,18 +87,18 @@ def _make(path, layout, variant):
 
         store._compressors = then
     if variant != "crc32c + records":
-        store.create_chunk_records = lambda *args, **kwargs: None
+        store_chunks.create_chunk_records = lambda *args, **kwargs: None
     try:
         store.create_store(path, layout)
     finally:
-        store._compressors, store.create_chunk_records = real_compressors, real_records
+        store._compressors, store_chunks.create_chunk_records = real_compressors, real_records
 
 
 def write_costs(workdir: Path, n_batches: int) -> dict:
     import zarr
 
-    from shera_dask import store
-    from shera_dask.store import write_region
+    from shera_dask import store_chunks
+    from shera_dask.store_chunks import write_region
 
     layout = _layout(n_batches)
     rng = np.random.default_rng(1)
@@ -110,14 +110,14 @@ def write_costs(workdir: Path, n_batches: int) -> dict:
         _make(workdir / variant.replace(" ", "_"), layout, variant)
     times = {v: [] for v in variants}
     spent = {"records": 0.0}
-    real_record = store._write_record
+    real_record = store_chunks._write_record
 
     def timed_record(*args):
         t0 = time.perf_counter()
         real_record(*args)
         spent["records"] += time.perf_counter() - t0
 
-    store._write_record = timed_record
+    store_chunks._write_record = timed_record
     try:
         for b in range(n_batches):  # interleaved, in a rotating order, so that load and order affect all alike
             for k in range(len(variants)):
@@ -131,7 +131,7 @@ def write_costs(workdir: Path, n_batches: int) -> dict:
                     write_region(path, b * 64, batches[b % 2], record=(variant == "crc32c + records"))
                 times[variant].append(time.perf_counter() - t0)
     finally:
-        store._write_record = real_record
+        store_chunks._write_record = real_record
     base = statistics.median(times["plain"])
     print(f"batch writes: {n_batches} batches of {mb:.1f} MB (64 galaxies x 56 images of 41x41 + measurements)")
     for variant in variants:

@@ -3,7 +3,7 @@
 Every chunk of a store (layout 2, :data:`shera_dask.store.LAYOUT_VERSION`) ends in the
 CRC-32C of its encoded bytes (zarr's ``crc32c`` codec), and every group with batch
 arrays (the root, ``measurements/<name>``) has ``chunk_records``: per batch, the size
-and checksum of each chunk file the batch wrote (:func:`shera_dask.store.create_chunk_records`),
+and checksum of each chunk file the batch wrote (:func:`shera_dask.store_chunks.create_chunk_records`),
 and the chunks written at creation (coordinates, catalogue columns).  A deleted
 chunk would read as the fill value (NaN: a galaxy silently dropped by the cuts); here
 it is *missing*.  :func:`verify_store` checks, for every batch whose ``completed``
@@ -218,7 +218,7 @@ def _check_file(file: Path, size: int, crc: int, deep: bool) -> tuple[str, str, 
 
 def _raw_row(root: Path, name: str, index: int):
     """Chunk ``index`` of a raw (checksummed) array, decoded; raises ValueError('missing'|...) when it cannot be."""
-    from .store import raw_chunk_layout, chunk_key
+    from .store_chunks import chunk_key, raw_chunk_layout
 
     layout = raw_chunk_layout(root, name)
     if layout is None:
@@ -341,7 +341,7 @@ def verify_store(path: str | Path, *, deep=True, shown: str | None = None, skip_
 
 def _check_group(root: Path, group: str, report: StoreReport, jobs: list, want) -> tuple[int, int]:
     """Queue the chunk checks of one group; returns (complete batches, batches)."""
-    from .store import CHUNK_RECORDS, record_names, chunk_key
+    from .store_chunks import CHUNK_RECORDS, chunk_key, record_names
 
     prefix = f"{group}/" if group else ""
     gdir = root / group if group else root
@@ -389,7 +389,7 @@ def _check_group(root: Path, group: str, report: StoreReport, jobs: list, want) 
 def _completed_batches(root: Path, prefix: str, n_batches: int, batch: int, n_galaxies: int, group: str,
                        report: StoreReport) -> list[int]:
     """Batches whose ``completed`` flags are all set (a damaged ``completed`` chunk is damage, not complete)."""
-    from .store import raw_chunk_layout
+    from .store_chunks import raw_chunk_layout
 
     out = []
     raw = raw_chunk_layout(root, f"{prefix}completed") is not None

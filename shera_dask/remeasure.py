@@ -42,7 +42,8 @@ def _measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extr
 
     from .measurement.estimators import resolve_estimator
     from .measurement.results import group_keys, measure_for_store
-    from .store import measurement_group, store_attrs, write_region
+    from .store import measurement_group, store_attrs
+    from .store_chunks import write_region
     from .wcs import pixel_frame, sky_group
     from .workflow import empty_group
 
@@ -175,8 +176,8 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
     from .integrity import StoreDamaged, damage_line, verify_store
     from .measurement.estimators import plugin_keys, resolve_estimator
     from .measurement.results import group_keys
-    from .store import create_measurement_group, finalize, layout_of_store, measurement_group, store_attrs, \
-        write_region
+    from .store import create_measurement_group, finalize, layout_of_store, measurement_group, store_attrs
+    from .store_chunks import write_region
     from .workflow import group_attrs
 
     try:

@@ -18,7 +18,8 @@ from distributed import Client
 from shera_dask import workflow
 from shera_dask.cli import main
 from shera_dask.config import RunConfig
-from shera_dask.store import completed_mask, write_region
+from shera_dask.store import completed_mask
+from shera_dask.store_chunks import write_region
 
 CONFIG = {"galaxies": 8, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "stamp_size": 41},
           "shears": [[0.02, 0.0], [0.0, -0.02], [-0.01, 0.01]], "rotations": [0, 90], "noise": {"kind": "none"},

@@ -144,7 +144,7 @@ def test_resume_of_a_store_from_another_version_is_refused(tmp_path, client):
     import shutil
 
     from shera_dask.errors import ConfigError
-    from shera_dask.store import write_region
+    from shera_dask.store_chunks import write_region
 
     out = tmp_path / "old.zarr"
     config = RunConfig.from_dict({**SMALL, "out": str(out)})
@@ -161,7 +161,7 @@ def test_resume_of_a_store_with_other_results_is_refused(tmp_path, client):
     import json
 
     from shera_dask.errors import ConfigError
-    from shera_dask.store import write_region
+    from shera_dask.store_chunks import write_region
 
     out = tmp_path / "old.zarr"
     config = RunConfig.from_dict({**SMALL, "out": str(out)})
@@ -189,7 +189,7 @@ def test_resume_of_a_store_with_other_results_is_refused(tmp_path, client):
 
 def test_resume_takes_the_batch_size_the_run_started_with(tmp_path, client):
     """The README's sequence: `--batch-size 8` (here 3), then `--resume` without the flag."""
-    from shera_dask.store import write_region
+    from shera_dask.store_chunks import write_region
 
     out = tmp_path / "b.zarr"
     started = RunConfig.from_dict({**SMALL, "galaxies": 6, "batch_size": 3, "out": str(out)})
@@ -300,7 +300,7 @@ def test_input_errors_are_refused_before_the_cluster_starts(tmp_path, capsys, cl
 
     from astropy.io import fits
 
-    from shera_dask.store import write_region
+    from shera_dask.store_chunks import write_region
 
     out = tmp_path / "s.zarr"
     changes, extra = {}, []

@@ -23,7 +23,8 @@ from shera_dask.catalog import bundled_path
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
 from shera_dask.inputs import changed_input, input_digests, input_kinds, register_input_kind
-from shera_dask.store import store_attrs, write_region
+from shera_dask.store import store_attrs
+from shera_dask.store_chunks import write_region
 
 from test_lock import tree
 

@@ -19,7 +19,7 @@ from shera_dask import workflow
 from shera_dask.cli import main
 from shera_dask.config import RunConfig
 from shera_dask.integrity import verify_store
-from shera_dask.store import chunk_key
+from shera_dask.store_chunks import chunk_key
 
 from test_lock import tree
 
@@ -170,7 +170,7 @@ def test_a_store_without_checksums_stays_readable(tmp_path, capsys, client, monk
     what it cannot tell, and a chunk that does not decode is still found."""
     from zarr.codecs import BloscCodec, ZstdCodec
 
-    from shera_dask import store as store_module
+    from shera_dask import store as store_module, store_chunks
 
     def then(name, batch_names):
         if name in ("noiseless", "target_psf"):
@@ -178,7 +178,7 @@ def test_a_store_without_checksums_stays_readable(tmp_path, capsys, client, monk
         return [] if name in batch_names else [ZstdCodec()]
 
     monkeypatch.setattr(store_module, "_compressors", then)
-    monkeypatch.setattr(store_module, "create_chunk_records", lambda *args, **kwargs: None)
+    monkeypatch.setattr(store_chunks, "create_chunk_records", lambda *args, **kwargs: None)
     monkeypatch.setattr(store_module, "LAYOUT_VERSION", 1)
     out = tmp_path / "old.zarr"
     workflow.run(RunConfig.from_dict({**CONFIG, "out": str(out)}), client=client, progress=False)

@@ -28,7 +28,8 @@ from shera_dask.commands.run import config_from_args
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError, DataError
 from shera_dask.replacement import NothingToResume, plan_output, prepare_output, replacement_path, trash_path
-from shera_dask.store import StoreLayout, create_store, is_store, write_region
+from shera_dask.store import StoreLayout, create_store, is_store
+from shera_dask.store_chunks import write_region
 
 from test_lock import tree
 

@@ -8,7 +8,8 @@ import xarray as xr
 
 from shera_dask.errors import DataError
 from shera_dask.store import (MEASUREMENT_KEYS, StoreLayout, completed_mask, create_store, finalize,
-                              is_store, open_results, write_region)
+                              is_store, open_results)
+from shera_dask.store_chunks import write_region
 
 
 def _layout(n=7, batch=3, nr=2):
@@ -133,7 +134,7 @@ def test_direct_chunk_writes_equal_zarr_writes(tmp_path, monkeypatch):
     """Raw arrays are written as chunk files without zarr: the same bytes on disk, edge chunk included."""
     import zarr
 
-    from shera_dask import store as store_mod
+    from shera_dask import store as store_mod, store_chunks
 
     layout = _layout(n=7, batch=3)
     rng = np.random.default_rng(4)
@@ -144,11 +145,11 @@ def test_direct_chunk_writes_equal_zarr_writes(tmp_path, monkeypatch):
     create_store(direct, layout)
     create_store(via_zarr, layout)
     calls = []
-    real = store_mod._write_raw_chunk
-    monkeypatch.setattr(store_mod, "_write_raw_chunk", lambda *a: calls.append(a[1]) or real(*a))
+    real = store_chunks._write_raw_chunk
+    monkeypatch.setattr(store_chunks, "_write_raw_chunk", lambda *a: calls.append(a[1]) or real(*a))
     write_region(direct, 6, batch)  # the last, partial chunk (galaxy 6 of 0..6)
     assert "noiseless" not in calls and {"e1", "noisy", "flag", "completed"} <= set(calls)
-    monkeypatch.setattr(store_mod, "raw_chunk_layout", lambda path, name: None)
+    monkeypatch.setattr(store_chunks, "raw_chunk_layout", lambda path, name: None)
     write_region(via_zarr, 6, batch)
     for name in batch:
         a = zarr.open_group(str(direct), mode="r")[name]

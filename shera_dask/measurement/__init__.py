@@ -5,7 +5,9 @@ Modules
 flags
     Per-image flag bits and output variables.
 adaptive
-    Compiled adaptive moments (elliptical, HSM; circular, KSB) and shapelet moments.
+    Compiled adaptive moments (elliptical, HSM).
+shapelets
+    Compiled circular adaptive weights (KSB) and the shapelet moments under them.
 regauss
     The re-Gaussianized image ``I' = I + G_f * (G_P - P)``.
 corrections

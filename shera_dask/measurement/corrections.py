@@ -154,7 +154,7 @@ def ksb_shear(gal_moments, psf_moments):
     Parameters
     ----------
     gal_moments, psf_moments : ndarray (..., 5, 5)
-        Shapelet moments (:func:`shera_dask.measurement.adaptive.shapelet_moments`)
+        Shapelet moments (:func:`shera_dask.measurement.shapelets.shapelet_moments`)
         of the galaxy and of its PSF, both under the galaxy's circular
         adaptive weight (each at its own centre).
 

@@ -45,10 +45,11 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from .adaptive import GUESS_SIGMA, GUESS_SIGMA_PSF, KSB_ORDER, adaptive_moments, circular_moments, shapelet_moments
+from .adaptive import GUESS_SIGMA, GUESS_SIGMA_PSF, adaptive_moments
 from .corrections import bj_correction, ksb_shear, linear_correction
 from .flags import FLAGS
 from .regauss import nonzero_bounds, regaussianized
+from .shapelets import KSB_ORDER, circular_moments, shapelet_moments
 
 __all__ = ["HSM_ESTIMATORS", "HSM_KINDS", "MOMENT_KEYS", "result_keys", "measure_hsm"]
 

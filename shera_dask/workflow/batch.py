@@ -476,7 +476,8 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
 
 
 def _process_batch(bounds, config_json: str, store_path: str) -> dict:
-    from ..store import MEASUREMENT_KEYS, measurement_group, write_region
+    from ..store import MEASUREMENT_KEYS, measurement_group
+    from ..store_chunks import write_region
 
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])

@@ -257,7 +257,8 @@ def check_layout_version(path) -> None:
 def prepare_repair(build: str, layout, groups, batches, damaged, creation) -> None:
     """Before damaged batches are recomputed: clear their completion flags (an interrupted repair is then
     simply unfinished), and write the damaged arrays of the store's creation again."""
-    from ..store import measurement_group, rewrite_creation_arrays, write_region
+    from ..store import measurement_group, rewrite_creation_arrays
+    from ..store_chunks import write_region
 
     for k in sorted(damaged):
         start, stop = batches[k]

@@ -18,7 +18,7 @@ from .batch import (
 
 def _warm(config_json: str) -> None:
     """Import everything a batch uses and load its compiled code, by simulating one galaxy (discarded)."""
-    from .. import store  # noqa: F401 - zarr and the raw chunk writer
+    from .. import store, store_chunks  # noqa: F401 - zarr and the raw chunk writer
 
     config, conditions, jac, shared = process_setup(config_json)
     catalog = cached_catalog(config.catalog)
@@ -75,7 +75,7 @@ def warm_up(client, config_json: str) -> None:
 
 #: modules whose compiled (numba, ``cache=True``) functions a batch runs
 COMPILED_MODULES = ("shera_dask.kernel.deconvolution", "shera_dask.kernel.reconvolution", "shera_dask.stamps",
-                    "shera_dask.measurement.adaptive")
+                    "shera_dask.measurement.adaptive", "shera_dask.measurement.shapelets")
 
 
 def compiled_code_cached() -> bool | None:

@@ -36,7 +36,7 @@ DEFINED_IN = {
     "measure": "shera_dask.measurement.api",
     "metacal_images": "shera_dask.metacal",
     "load_config": "shera_dask.config",
-    "run": "shera_dask.workflow",
+    "run": "shera_dask.workflow.job",
     "open_results": "shera_dask.store",
     "open_measurements": "shera_dask.results",
     "fit_shear_bias": "shera_dask.calibration.fit",

@@ -613,8 +613,8 @@ def test_workers_tune_glibc_malloc():
 def _warm_state():
     import sys as _sys
 
-    from shera_dask import workflow as wf
-    return (wf._setup.cache_info().misses, wf._catalog.cache_info().currsize,
+    from shera_dask.workflow import batch
+    return (batch.process_setup.cache_info().misses, batch.cached_catalog.cache_info().currsize,
             "shera_dask.measurement.hsm" in _sys.modules)
 
 

@@ -17,10 +17,11 @@ if _GATE:
     import functools
     import time
 
-    from shera_dask import workflow as _workflow
+    from shera_dask.workflow import batch as _batch
+    from shera_dask.workflow import job as _job
 
     _RUN = int(os.environ.get("SHERA_TEST_GATE_RUN", "0"))
-    _original = _workflow.process_batch
+    _original = _batch.process_batch
 
     def _ticket() -> bool:
         for i in range(_RUN):
@@ -39,4 +40,6 @@ if _GATE:
                 time.sleep(0.05)
         return _original(bounds, *args, **kwargs)
 
-    _workflow.process_batch = process_batch
+    # the run submits job's reference; a worker resolves the pickled task by its module, batch
+    _batch.process_batch = process_batch
+    _job.process_batch = process_batch

@@ -53,7 +53,7 @@ def psf_moment_costs(repeat: int) -> None:
 def column_costs(rows: int, repeat: int) -> None:
     from astropy.table import Table
 
-    from shera_dask.catalog import _read_table, open_catalog
+    from shera_dask.catalog import open_catalog, read_table
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "cat.fits"
@@ -63,7 +63,7 @@ def column_costs(rows: int, repeat: int) -> None:
                    **{f"C{k:02d}": rng.normal(size=rows) for k in range(35)}, "SKY_VAR": rng.uniform(0.3, 0.6, rows)})
         t.write(path, format="fits")
         cat = open_catalog(path)
-        best = _best({"whole table": lambda: _read_table(path),
+        best = _best({"whole table": lambda: read_table(path),
                       "Catalog.column": lambda: cat.subset(slice(None)).column("sky_var")}, repeat, 1)
         print(f"catalogue of {rows} rows x 40 columns: whole table {best['whole table'] * 1e3:.1f} ms, "
               f"one column {best['Catalog.column'] * 1e3:.1f} ms (first read of a new Catalog object)")

@@ -183,9 +183,9 @@ def check_results_revision(path) -> None:
 
 
 def refuse_metadata_only(catalog: str) -> None:
-    from ..catalog import _ALIASES, BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES
+    from ..catalog import BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES, SAMPLE_ALIASES
 
-    if _ALIASES.get(catalog, catalog) in METADATA_ONLY_SAMPLES:
+    if SAMPLE_ALIASES.get(catalog, catalog) in METADATA_ONLY_SAMPLES:
         runnable = ", ".join(s for s in BUNDLED_SAMPLES if s not in METADATA_ONLY_SAMPLES)
         raise ConfigError(f"{catalog!r} is metadata only (its galaxy images are not bundled, so nothing can "
                           f"be simulated); use one of {runnable} or a catalogue FITS path", key="catalog")

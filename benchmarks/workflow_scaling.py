@@ -71,7 +71,6 @@ def _galaxy_work(seconds: float) -> tuple:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
     warnings.simplefilter("ignore")
-    import numpy as np
 
     from shera_dask import kernel
     from shera_dask.catalog import open_catalog

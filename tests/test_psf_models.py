@@ -24,7 +24,7 @@ from catalogues import catalogue_with_columns
 from extras import require
 
 galsim = require("galsim")
-import galsim.des  # noqa: E402
+import galsim.des  # noqa: E402, F811 - the submodule, on the name require() bound
 
 import psfex_files  # noqa: E402
 

@@ -15,7 +15,7 @@ from shera_dask.psfex import read_psfex, term_exponents, write_psfex
 from extras import require
 
 galsim = require("galsim")
-import galsim.des  # noqa: E402
+import galsim.des  # noqa: E402, F811 - the submodule, on the name require() bound
 
 import galsim_truth as gt  # noqa: E402
 import psfex_files  # noqa: E402

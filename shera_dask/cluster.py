@@ -38,7 +38,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterator
 
-from .errors import _UNSET, ConfigError
+from .errors import UNSET, ConfigError
 
 #: batch systems reachable through dask-jobqueue: kind -> cluster class name
 JOBQUEUE_KINDS = {
@@ -241,7 +241,7 @@ class ClusterConfig:
             _check_options(self.kind, self.options)
 
 
-def _cluster_error(key: str | None, message: str, value: Any = _UNSET, *, colon: bool = False) -> ConfigError:
+def _cluster_error(key: str | None, message: str, value: Any = UNSET, *, colon: bool = False) -> ConfigError:
     """The error of cluster key ``key`` (None: the section itself), keyed locally.
 
     A run configuration puts it under ``cluster`` (:meth:`ConfigError.under`); on its own (``shera-dask

@@ -45,7 +45,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .errors import _UNSET, ConfigError, SheraError
+from .errors import UNSET, ConfigError, SheraError
 
 
 def default_shears() -> tuple[tuple[float, float], ...]:
@@ -99,8 +99,8 @@ DEFAULT_OUT = "shera-run.zarr"
 
 # ------------------------------------------------------------------ helpers
 
-def _fail(key: str, message: str, value: Any = _UNSET) -> None:
-    got = "" if value is _UNSET else f", got {value!r}"
+def _fail(key: str, message: str, value: Any = UNSET) -> None:
+    got = "" if value is UNSET else f", got {value!r}"
     raise ConfigError(f"{message}{got}", key=key, value=value)
 
 

@@ -22,7 +22,7 @@ class BandLimitError(SheraError, ValueError):
 
 
 #: ``ConfigError.value`` when the error names no offending value
-_UNSET = type("_Unset", (), {"__repr__": lambda self: "<unset>"})()
+UNSET = type("_Unset", (), {"__repr__": lambda self: "<unset>"})()
 
 
 class ConfigError(SheraError, ValueError):
@@ -46,7 +46,7 @@ class ConfigError(SheraError, ValueError):
     Attributes
     ----------
     key, value, message
-        As given; ``value`` is :data:`_UNSET` when none was.
+        As given; ``value`` is :data:`UNSET` when none was.
 
     Notes
     -----
@@ -54,7 +54,7 @@ class ConfigError(SheraError, ValueError):
     error and ``message`` for an unkeyed one.
     """
 
-    def __init__(self, message: str = "", *, key: str | None = None, value=_UNSET, text: str | None = None):
+    def __init__(self, message: str = "", *, key: str | None = None, value=UNSET, text: str | None = None):
         self.message = str(message)
         self.key = key
         self.value = value
@@ -71,7 +71,7 @@ class ConfigError(SheraError, ValueError):
     @property
     def has_value(self) -> bool:
         """Whether the error carries the offending value."""
-        return self.value is not _UNSET
+        return self.value is not UNSET
 
     def under(self, prefix: str) -> "ConfigError":
         """The same error with its key placed under ``prefix``, in the configuration form.

@@ -303,7 +303,7 @@ def shear_matrix(g1: float, g2: float) -> np.ndarray:
 
 
 @dataclass(eq=False)
-class _AnalyticPSF(TargetPSF):
+class AnalyticPSF(TargetPSF):
     """Common part of the analytic profiles.
 
     A round profile of FWHM ``profile_fwhm`` (arcsec, before the pixel), sheared
@@ -397,7 +397,7 @@ class _AnalyticPSF(TargetPSF):
         return out
 
 
-class GaussianPSF(_AnalyticPSF):
+class GaussianPSF(AnalyticPSF):
     """Gaussian of the given FWHM (arcsec), sheared by ``(g1, g2)``, observed with square pixels of ``scale`` arcsec."""
 
     kind = "gaussian"
@@ -413,7 +413,7 @@ class GaussianPSF(_AnalyticPSF):
         return np.exp(-0.5 * (k * self.sigma) ** 2)
 
 
-class KolmogorovPSF(_AnalyticPSF):
+class KolmogorovPSF(AnalyticPSF):
     """Long-exposure Kolmogorov seeing PSF of the given FWHM (arcsec), sheared by ``(g1, g2)``, with square pixels.
 
     Its optical transfer function is ``exp(-C (lambda f / r0)^(5/3))`` for
@@ -431,7 +431,7 @@ class KolmogorovPSF(_AnalyticPSF):
         return np.exp(-KOLMOGOROV_OTF_CONSTANT * (k * lam_over_r0 / (2.0 * np.pi)) ** (5.0 / 3.0))
 
 
-class MoffatPSF(_AnalyticPSF):
+class MoffatPSF(AnalyticPSF):
     """Untruncated Moffat profile ``(1 + (r/r_d)^2)^(-beta)`` (beta > 1), sheared by ``(g1, g2)``, with square pixels.
 
     Its transform is ``2^(2-beta) / Gamma(beta-1) (k r_d)^(beta-1) K_(beta-1)(k r_d)``.
@@ -470,7 +470,7 @@ class MoffatPSF(_AnalyticPSF):
         return {**super().describe(), "beta": self.beta}
 
 
-_ANALYTIC = {"gaussian": GaussianPSF, "kolmogorov": KolmogorovPSF, "moffat": MoffatPSF}
+ANALYTIC_PSFS = {"gaussian": GaussianPSF, "kolmogorov": KolmogorovPSF, "moffat": MoffatPSF}
 
 
 def target_psf_from_config(spec: dict) -> TargetPSF:
@@ -514,7 +514,7 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
         if spec:
             raise ConfigError(f"target PSF (stamp): unknown keys {sorted(spec)}")
         return StampPSF(read_stamp(path, hdu), scale, bias=bias, name=f"{path}:{hdu}")
-    if kind in _ANALYTIC:
+    if kind in ANALYTIC_PSFS:
         if "fwhm" not in spec:
             raise ConfigError(f"target PSF of kind {kind!r} needs 'fwhm' (arcsec)")
         kwargs = {"scale": scale}
@@ -525,10 +525,10 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
                     raise ConfigError(f"target PSF ({kind}): '{key}' must be a number, got {value!r}")
                 kwargs[key] = float(value)
         try:
-            return _ANALYTIC[kind](**kwargs)
+            return ANALYTIC_PSFS[kind](**kwargs)
         except InputError as exc:
             raise ConfigError(str(exc)) from None
-    raise ConfigError(f"target PSF: unknown kind {kind!r}; use one of stamp, {', '.join(_ANALYTIC)}")
+    raise ConfigError(f"target PSF: unknown kind {kind!r}; use one of stamp, {', '.join(ANALYTIC_PSFS)}")
 
 
 def _check_psf_keys(kind: str, spec) -> None:
@@ -564,7 +564,7 @@ def analytic_psf_from_string(spec: str, scale: float) -> TargetPSF | None:
     """
     head, _, rest = spec.partition(":")
     kind = head.lower()
-    if kind not in _ANALYTIC:
+    if kind not in ANALYTIC_PSFS:
         return None
     allowed = ("beta", "g1", "g2") if kind == "moffat" else ("g1", "g2")
     form = f"{kind}:FWHM" + ("[:BETA]" if kind == "moffat" else "") + "[:g1=G1][:g2=G2]"
@@ -591,4 +591,4 @@ def analytic_psf_from_string(spec: str, scale: float) -> TargetPSF | None:
         if "beta" in named:
             raise InputError(f"--target-psf {spec!r}: beta given twice")
         named["beta"] = positional[1]
-    return _ANALYTIC[kind](positional[0], scale, **named)
+    return ANALYTIC_PSFS[kind](positional[0], scale, **named)

@@ -147,7 +147,7 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     dict
         ``group``, ``estimator`` (its dict), ``batches``, ``computed``,
         ``n_measured``, ``seconds``, ``problems`` (what a plugin did against the contract, each
-        line once) and ``failed_everywhere`` (:func:`failed_everywhere`: the group is written, every
+        line once) and ``failed_everywhere`` (:func:`shera_dask.workflow.failed_everywhere`: the group is written, every
         image flagged ``ESTIMATOR_ERROR``; the command line then exits 1).
 
     Raises
@@ -228,9 +228,10 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
         else:
             resume = True
     if not resume:
-        group_attrs = {**group_attrs(est, extra, method), "source": "shera-dask measure"}
-        create_measurement_group(path, layout, est.name, group_keys(est, extra), group_attrs)
+        attrs = {**group_attrs(est, extra, method), "source": "shera-dask measure"}
+        create_measurement_group(path, layout, est.name, group_keys(est, extra), attrs)
     from .integrity import completed_batches
+    from .workflow import failed_everywhere
 
     for k in sorted(damaged):  # recomputed: an interruption meanwhile leaves them simply unfinished
         write_region(path, batches[k][0], {f"{group}/completed": np.zeros(batches[k][1] - batches[k][0], bool)})
@@ -258,17 +259,3 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
             "failed_everywhere": failed_everywhere(path, est.name)}
 
 
-def failed_everywhere(store_path, name: str) -> bool:
-    """Whether the estimator ``name`` failed on every image it was given (flag ``ESTIMATOR_ERROR``,
-    noiseless and noisy) in the store's group ``measurements/<name>``; False if it measured none."""
-    import zarr
-
-    from .measurement.flags import FLAGS
-    from .store import measurement_group
-    from .workflow import NOT_SIMULATED
-
-    group = zarr.open_group(str(store_path), path=measurement_group(name), mode="r")
-    flags = [np.asarray(group[key][...]).ravel() for key in ("flag", "flag_noisy") if key in group]
-    flags = np.concatenate(flags) if flags else np.zeros(0, np.uint32)
-    measured = flags[(flags & NOT_SIMULATED) == 0]
-    return bool(measured.size) and bool(np.all(measured & FLAGS["ESTIMATOR_ERROR"]))

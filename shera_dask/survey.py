@@ -45,7 +45,9 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, DataError, InputError, SheraError
-from .streams import NOISE_LEVEL_STREAM, PSF_STREAM, rng_for
+from .distributions import check_columns, distribution_from_config
+from .streams import NOISE_LEVEL_STREAM, PSF_STREAM
+from .wcs import in_pixel_frame, jacobian_error, square_jacobian
 
 #: PSF kinds with one PSF per galaxy
 PER_GALAXY_KINDS = ("per_galaxy", "population", "psfex", "piff")
@@ -55,132 +57,6 @@ MODEL_KINDS = ("psfex", "piff")
 POPULATION_PARAMETERS = ("fwhm", "g1", "g2", "beta")
 #: noise keys that may vary per galaxy, in their draw slots
 NOISE_LEVEL_KEYS = ("variance", "sky")
-DISTRIBUTIONS = ("uniform", "normal")
-
-
-# ------------------------------------------------------------------ distributions
-
-@dataclass(frozen=True)
-class Distribution:
-    """A per-galaxy value: a constant, a random distribution or a catalogue column.
-
-    Attributes
-    ----------
-    kind : {"fixed", "uniform", "normal", "column"}
-    params : tuple
-        ``(value,)``, ``(low, high)``, ``(mean, sigma)`` or ``(column_name,)``.
-    """
-
-    kind: str
-    params: tuple
-
-    @property
-    def varies(self) -> bool:
-        """Whether galaxies can get different values."""
-        return self.kind != "fixed" and not (self.kind == "uniform" and self.params[0] == self.params[1]) \
-            and not (self.kind == "normal" and self.params[1] == 0)
-
-    @property
-    def typical(self) -> float:
-        """A representative value (to validate the rest of a section): the value, mid-range, mean; NaN for a column."""
-        if self.kind == "fixed":
-            return self.params[0]
-        if self.kind == "uniform":
-            return 0.5 * (self.params[0] + self.params[1])
-        if self.kind == "normal":
-            return self.params[0]
-        return math.nan
-
-    def value(self, seed: int, ident: int, stream: int, slot: int, column_value: float = math.nan) -> float:
-        """The value for one galaxy (``column_value``: its row of the named column)."""
-        if self.kind == "fixed":
-            return self.params[0]
-        if self.kind == "column":
-            return float(column_value)
-        rng = rng_for(seed, ident, stream, slot)
-        if self.kind == "uniform":
-            return float(rng.uniform(self.params[0], self.params[1]))
-        return float(rng.normal(self.params[0], self.params[1]))
-
-    def to_config(self):
-        """The configuration form (inverse of :func:`distribution_from_config`)."""
-        if self.kind == "fixed":
-            return self.params[0]
-        if self.kind == "column":
-            return self.params[0]
-        return {self.kind: list(self.params)}
-
-
-def check_columns(distributions: dict, catalog, section: str) -> None:
-    """ConfigError naming ``section.key`` where a distribution's catalogue column is missing or not numeric.
-
-    Parameters
-    ----------
-    distributions : dict of str -> Distribution
-    catalog : Catalog
-    section : str
-        The configuration key above them (``target.wcs``, ``noise``...).
-    """
-    for key, dist in distributions.items():
-        if dist.kind == "column":
-            try:
-                catalog.column(dist.params[0])
-            except DataError as exc:
-                raise ConfigError(str(exc), key=f"{section}.{key}") from None
-
-
-def per_galaxy_values(distributions, catalog, rows, seed: int, stream: int) -> np.ndarray:
-    """Slot ``p`` of each galaxy of catalogue ``rows`` from ``distributions[p]``: (G, P) float64.
-
-    A column's value at the galaxy's row, or a draw from ``SeedSequence((seed, IDENT, stream, p))``
-    (:meth:`Distribution.value`): the same for a galaxy whatever batch it is in.
-    """
-    rows = np.asarray(rows, np.int64)
-    out = np.empty((len(rows), len(distributions)))
-    for p, dist in enumerate(distributions):
-        column = catalog.column(dist.params[0]) if dist.kind == "column" else None
-        for i, row in enumerate(rows):
-            out[i, p] = dist.value(seed, int(catalog.ids[row]), stream, p,
-                                   column[row] if column is not None else math.nan)
-    return out
-
-
-def distribution_from_config(key: str, value: Any, *, columns: bool = False) -> Distribution:
-    """Parse a number, ``{uniform: [a, b]}``, ``{normal: [mu, sigma]}`` (or, with ``columns``, a column name).
-
-    Raises
-    ------
-    ConfigError
-        Naming ``key`` for anything else, a non-finite bound, ``b < a`` or ``sigma < 0``.
-    """
-    def bad(why):
-        raise ConfigError(f"{why}, got {value!r}", key=key)
-
-    if isinstance(value, bool):
-        bad("must be a number or a distribution")
-    if isinstance(value, (int, float, np.integer, np.floating)):
-        if not math.isfinite(value):
-            bad("must be finite")
-        return Distribution("fixed", (float(value),))
-    if isinstance(value, str):
-        if not columns:
-            bad("must be a number or a distribution such as {uniform: [0.6, 0.9]}")
-        return Distribution("column", (value,))
-    if isinstance(value, dict):
-        if len(value) != 1 or next(iter(value)) not in DISTRIBUTIONS:
-            bad("a distribution is one of {uniform: [low, high]}, {normal: [mean, sigma]}")
-        kind, params = next(iter(value.items()))
-        if (not isinstance(params, (list, tuple)) or len(params) != 2
-                or any(isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) for p in params)):
-            bad(f"{kind} needs two finite numbers")
-        a, b = float(params[0]), float(params[1])
-        if kind == "uniform" and b < a:
-            bad("uniform [low, high] needs low <= high")
-        if kind == "normal" and b < 0:
-            bad("normal [mean, sigma] needs sigma >= 0")
-        return Distribution(kind, (a, b))
-    what = "a number, a distribution" + (" or a catalogue column name" if columns else "")
-    bad(f"must be {what}")
 
 
 # ------------------------------------------------------------------ target PSFs
@@ -256,11 +132,11 @@ class PopulationPSF(PSFSource):
 
     def psf_for(self, ident: int, seed: int):
         """The target PSF of galaxy ``ident`` (InputError for an impossible draw, e.g. fwhm <= 0)."""
-        from .psf import _ANALYTIC
+        from .psf import ANALYTIC_PSFS
 
         values = {name: dist.value(seed, int(ident), PSF_STREAM, POPULATION_PARAMETERS.index(name))
                   for name, dist in self.params.items()}
-        return _ANALYTIC[self.profile](scale=self.scale, **values)
+        return ANALYTIC_PSFS[self.profile](scale=self.scale, **values)
 
     def psfs(self, catalog, rows, positions, seed, wcs=None):
         out = []
@@ -401,7 +277,7 @@ def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stam
     ConfigError
         For an invalid specification (checks needing the catalogue are in :meth:`PSFSource.check`).
     """
-    from .psf import _ANALYTIC, target_psf_from_config
+    from .psf import ANALYTIC_PSFS, target_psf_from_config
 
     spec = dict(spec)
     kind = str(spec.get("kind", "")).lower()
@@ -451,8 +327,8 @@ def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stam
             raise ConfigError(f"target PSF (per_galaxy): {exc}") from None
         return source
     profile = str(spec.pop("profile", "")).lower()
-    if profile not in _ANALYTIC:
-        raise ConfigError(f"target PSF (population): 'profile' must be one of {', '.join(_ANALYTIC)}, "
+    if profile not in ANALYTIC_PSFS:
+        raise ConfigError(f"target PSF (population): 'profile' must be one of {', '.join(ANALYTIC_PSFS)}, "
                           f"got {profile!r}")
     allowed = [p for p in POPULATION_PARAMETERS if p != "beta" or profile == "moffat"]
     unknown = sorted(set(spec) - set(allowed))
@@ -469,7 +345,7 @@ def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stam
             corners += [{**corners[0], name: bound} for bound in dist.params]
     for values in corners:
         try:
-            _ANALYTIC[profile](scale=scale, **values)
+            ANALYTIC_PSFS[profile](scale=scale, **values)
         except InputError as exc:
             raise ConfigError(f"target PSF (population): {exc}") from None
     return source
@@ -543,8 +419,6 @@ class Conditions:
     @property
     def fixed_jacobian(self):
         """The local WCS Jacobian (2, 2) of every galaxy, or None where it varies from galaxy to galaxy."""
-        from .wcs import square_jacobian
-
         if self.wcs is not None:
             return self.wcs.typical() if self.wcs.fixed else None
         if math.isfinite(self.psf.scale):
@@ -567,8 +441,6 @@ class Conditions:
     @functools.cached_property
     def shared_target(self):
         """The one target PSF of every galaxy in its pixel frame, or None (per-galaxy PSFs or grids)."""
-        from .wcs import in_pixel_frame
-
         jacobian = self.fixed_jacobian
         if not self.psf.shared or jacobian is None:
             return None
@@ -594,8 +466,6 @@ class Conditions:
 
     def for_batch(self, catalog, rows, positions) -> list[GalaxyConditions]:
         """The conditions of each galaxy of a batch (catalogue ``rows``, run ``positions``)."""
-        from .wcs import in_pixel_frame, jacobian_error
-
         jacobians = self.jacobians(catalog, rows)
         shared = self.shared_target
         psfs = [shared] * len(rows) if shared is not None else \

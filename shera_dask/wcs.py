@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .distributions import check_columns, distribution_from_config, per_galaxy_values
 from .errors import ConfigError, DataError
 from .streams import WCS_STREAM
 from .variables import estimate_keys
@@ -199,7 +200,7 @@ def in_pixel_frame(target, jacobian):
     ``s`` (:func:`pixel_frame`).  An analytic PSF is a profile on the sky: the same profile with the
     pixel frame ``B`` and the square pixel of side ``s``.
     """
-    from .psf import StampPSF, _AnalyticPSF
+    from .psf import StampPSF, AnalyticPSF
 
     s, frame = pixel_frame(jacobian)
     same_scale = math.isclose(float(target.scale), s, rel_tol=1e-12, abs_tol=0.0)
@@ -207,7 +208,7 @@ def in_pixel_frame(target, jacobian):
         if same_scale:
             return target
         return StampPSF(target.array, s, name=target.name, sampling=target.sampling)
-    if isinstance(target, _AnalyticPSF):
+    if isinstance(target, AnalyticPSF):
         square = is_square(frame)
         own = target.frame
         if same_scale and ((square and own is None) or (own is not None and np.array_equal(own, frame))):
@@ -245,15 +246,11 @@ class WCSSource:
 
     def check(self, catalog, rows) -> None:
         """ConfigError for a catalogue column that is missing or not numeric (before any work)."""
-        from .survey import check_columns
-
         check_columns(self.params, catalog, "target.wcs")
 
     def jacobians(self, catalog, rows, seed: int) -> np.ndarray:
         """The Jacobian (G, 2, 2) of each galaxy of catalogue ``rows``; entry p of galaxy IDENT drawn from
         ``SeedSequence((seed, IDENT, WCS_STREAM, p))``, p the index in :data:`WCS_KEYS`."""
-        from .survey import per_galaxy_values
-
         return per_galaxy_values([self.params[k] for k in WCS_KEYS], catalog, rows, seed, WCS_STREAM).reshape(-1, 2, 2)
 
     def describe(self) -> dict:
@@ -281,8 +278,6 @@ def wcs_source_from_config(spec) -> WCSSource:
         that is singular.
     """
     import difflib
-
-    from .survey import distribution_from_config
 
     if not isinstance(spec, dict):
         raise ConfigError(f"expected a mapping {{dudx, dudy, dvdx, dvdy}} "

@@ -14,7 +14,7 @@ import xarray as xr
 from astropy.io import fits
 
 import shera_dask
-from shera_dask import survey, workflow
+from shera_dask import distributions, survey, workflow
 from shera_dask.catalog import open_catalog
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
@@ -53,9 +53,9 @@ def _config(tmp, name, **changes):
     ({"normal": [0.0, 0.02]}, "normal", (0.0, 0.02)),
 ])
 def test_distributions_parse_and_round_trip(value, kind, params):
-    dist = survey.distribution_from_config("k", value)
+    dist = distributions.distribution_from_config("k", value)
     assert (dist.kind, dist.params) == (kind, params)
-    assert survey.distribution_from_config("k", dist.to_config()) == dist
+    assert distributions.distribution_from_config("k", dist.to_config()) == dist
 
 
 @pytest.mark.parametrize("value, message", [
@@ -66,7 +66,7 @@ def test_distributions_parse_and_round_trip(value, kind, params):
 ])
 def test_distribution_errors_name_the_key(value, message):
     with pytest.raises(ConfigError, match=f"config key 'target.psf.fwhm': .*{message}"):
-        survey.distribution_from_config("target.psf.fwhm", value)
+        distributions.distribution_from_config("target.psf.fwhm", value)
 
 
 def test_population_draws_are_per_galaxy_reproducible_and_within_bounds():

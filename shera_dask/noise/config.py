@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import _UNSET, ConfigError
+from ..errors import UNSET, ConfigError
 
 __all__ = [
     "NOISE_KINDS",
@@ -195,7 +195,7 @@ class NoiseConfig:
         return dataclasses.asdict(self)
 
 
-def _noise_error(key: str, message: str, value=_UNSET) -> ConfigError:
+def _noise_error(key: str, message: str, value=UNSET) -> ConfigError:
     """The error of noise key ``key``: keyed locally (a run configuration puts it under ``noise``),
     worded ``noise.KEY: ...`` where the section is checked on its own (``shera-dask simulate`` flags)."""
     return ConfigError(message, key=key, value=value, text=f"noise.{key}: {message}")

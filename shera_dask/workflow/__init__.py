@@ -37,9 +37,9 @@ from .batch import (GALAXY_FLAGS, NOT_SIMULATED, TooManyGalaxies, empty_group, f
 from .job import run
 from .plan import RESULTS_REVISION, RESULTS_REVISION_CHANGES, refuse_metadata_only
 from .runtime import ClusterInBackground, compiled_code_cached, warm_up
-from .summary import RunSummary, calibration_table
+from .summary import RunSummary, calibration_table, failed_everywhere
 
 __all__ = ["run", "RunSummary", "process_batch", "process_setup", "run_rows", "TooManyGalaxies", "GALAXY_FLAGS",
            "NOT_SIMULATED", "flux_from_magnitude", "psf_moments", "empty_group", "group_attrs", "tune_malloc",
            "RESULTS_REVISION", "RESULTS_REVISION_CHANGES", "refuse_metadata_only", "ClusterInBackground",
-           "compiled_code_cached", "warm_up", "calibration_table"]
+           "compiled_code_cached", "warm_up", "calibration_table", "failed_everywhere"]

@@ -219,8 +219,7 @@ def summarise_run(config, store_path, layout, batches, todo, tables, dashboard, 
 
 
 def _failed_estimators(store_path, config: RunConfig) -> list:
-    """The run's estimators that failed on every image (:func:`shera_dask.remeasure.failed_everywhere`)."""
-    from ..remeasure import failed_everywhere
+    """The run's estimators that failed on every image (:func:`failed_everywhere`)."""
     from ..store import measurement_group
 
     return [est.name for est in config.estimators()
@@ -282,3 +281,19 @@ def _calibrate_metacal(ds, config: RunConfig):
     except SheraError:
         return None, None
     return _calibrate(ds, config, estimator=others[0]) if others else (None, None)
+
+
+def failed_everywhere(store_path, name: str) -> bool:
+    """Whether the estimator ``name`` failed on every image it was given (flag ``ESTIMATOR_ERROR``,
+    noiseless and noisy) in the store's group ``measurements/<name>``; False if it measured none."""
+    import zarr
+
+    from ..measurement.flags import FLAGS
+    from ..store import measurement_group
+    from .batch import NOT_SIMULATED
+
+    group = zarr.open_group(str(store_path), path=measurement_group(name), mode="r")
+    flags = [np.asarray(group[key][...]).ravel() for key in ("flag", "flag_noisy") if key in group]
+    flags = np.concatenate(flags) if flags else np.zeros(0, np.uint32)
+    measured = flags[(flags & NOT_SIMULATED) == 0]
+    return bool(measured.size) and bool(np.all(measured & FLAGS["ESTIMATOR_ERROR"]))

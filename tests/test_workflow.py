@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -84,6 +85,10 @@ def test_summary_and_store_query_like_a_user(reference):
     assert summary.n_images == 3 * 2 * 3
     text = str(summary)
     assert cfg.out in text and "xr.open_zarr" in text
+    # the line pastes into a shell and runs: the path is a double-quoted Python string in single quotes
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("open it:"))
+    command = shlex.split(line.split("open it:", 1)[1])
+    assert command[:2] == ["python", "-c"] and f'xr.open_zarr("{cfg.out}")' in command[2]
 
     ds = xr.open_zarr(cfg.out)  # consolidated metadata: nothing but xarray needed
     assert dict(ds.sizes) == {"galaxy": 10, "shear": 3, "rotation": 2, "realization": 2, "y": 33, "x": 33,

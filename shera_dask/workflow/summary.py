@@ -104,7 +104,7 @@ class RunSummary:
             f"  store: {self.store} ({self.store_bytes / 1e6:.1f} MB on disk, "
             f"{self.store_bytes / max(self.n_galaxies, 1) / 1e3:.1f} kB per galaxy)",
             "  open it: " + command_line("python", "-c",
-                                         f"import xarray as xr; ds = xr.open_zarr({str(self.store)!r}); print(ds)"),
+                                         f"import xarray as xr; ds = xr.open_zarr({json.dumps(str(self.store))}); print(ds)"),
         ]
         if self.timings:  # the progress bar times the batches alone; the total above is all of these
             t = self.timings

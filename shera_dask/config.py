@@ -210,7 +210,7 @@ class TargetConfig:
         (F814W -> SDSS i: -0.03 mag, paper section 6.1).
     stamp_size : int
         Output stamp side in target pixels, one size for the whole run (the
-        Zarr arrays need it); galaxies whose ideal size (DESIGN section 4) is
+        Zarr arrays need it); galaxies whose ideal size (paper section 4.1, ``stamps.stamp_size``) is
         larger are flagged.
     wcs : dict or None
         A local WCS per galaxy, ``{dudx, dudy, dvdx, dvdy}`` in arcsec per pixel, each a

@@ -14,7 +14,7 @@ target pixel grid.  Both are provided by :class:`TargetPSF` subclasses:
 
 Frequencies ``k`` are angular wavenumbers in radians per arcsec; every
 transform is normalised to 1 at ``k = 0`` and uses the centre convention of
-DESIGN.md section 3 (the origin of an N-pixel axis is index ``N // 2``).
+docs/interfaces.md "Conventions" (the origin of an N-pixel axis is index ``N // 2``).
 """
 
 from __future__ import annotations
@@ -293,7 +293,7 @@ def shear_matrix(g1: float, g2: float) -> np.ndarray:
     """The area-preserving shear ``S`` (2, 2) that maps a round profile's coordinates to sheared ones.
 
     ``S = (1 - |g|^2)^(-1/2) [[1 + g1, g2], [g2, 1 - g1]]`` is the inverse of the
-    lensing Jacobian of DESIGN.md section 3: positive ``g1`` stretches along x,
+    lensing Jacobian (paper eq. E:jacobian): positive ``g1`` stretches along x,
     positive ``g2`` along the x = y diagonal, and ``det S = 1``.  A profile
     ``p(x)`` sheared by ``g`` is ``p(S^-1 x)``; its transform is ``P(S k)``
     (``S`` is symmetric).
@@ -482,7 +482,7 @@ def target_psf_from_config(spec: dict) -> TargetPSF:
         ``{"kind": "stamp", "path": "file.fits[:HDU]", "scale": 0.396, "bias": 1000}`` or
         ``{"kind": "gaussian"|"kolmogorov"|"moffat", "fwhm": arcsec, "scale": arcsec/pixel,
         "beta": 3.5 (moffat only), "g1": 0.0, "g2": 0.0}`` (``g1, g2``: the PSF's
-        reduced shear, DESIGN.md section 3).  A stamp ``path`` may name a bundled file as
+        reduced shear, GalSim's sign convention).  A stamp ``path`` may name a bundled file as
         ``bundled:shera/<file>.fits``.
 
     Raises

@@ -61,7 +61,7 @@ PAPER = {
     "nopd_r2_offset_at_limit": 0.15,
     "noise_dgamma_over_gamma": 0.01,
 }
-#: this project's acceptance thresholds (issue 5)
+#: this project's acceptance thresholds for the section 8 tests (docs/interfaces.md)
 THRESHOLDS = {
     "fourier_abs_median_dg1_over_g1": 1e-5,
     "fourier_68_abs_dg1_over_g1": 1e-4,

@@ -44,7 +44,7 @@ def _jacobians(shears, rotations=(0.0,), kappa: float = 0.0) -> np.ndarray:
     """Observed -> intrinsic coordinate maps for every shear x rotation pair.
 
     The intrinsic galaxy is first rotated counter-clockwise by each angle,
-    then sheared (area-preserving form of DESIGN.md section 3) and magnified
+    then sheared (area-preserving form of the lensing Jacobian, paper eq. E:jacobian; docs/interfaces.md "Conventions") and magnified
     by ``mu = 1 / (1 - kappa)^2`` (``S(g)`` has unit determinant):
     ``x_i = A x_o`` with ``A = (1 - kappa) R(-theta) S(g)``.
 

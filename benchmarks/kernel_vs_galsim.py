@@ -131,7 +131,7 @@ def main(argv=None):
             print(f"{label:>20}: {int(sel.sum()):4d} galaxies, median ms: shera {ts:7.2f}, periodic {tp:7.2f}, "
                   f"galsim {tg:8.1f}; ratio {tg / ts:6.1f}x exact (min {np.min(rows[sel, 5] / rows[sel, 3]):.1f}x), "
                   f"{tg / tp:6.1f}x periodic")
-    print("28 images per galaxy; targets (issue 13): >= 45x on stamps <= 64 px, >= 35x on 65-200 px, >= 20x on 147246")
+    print("28 images per galaxy; targets: >= 45x on stamps <= 64 px, >= 35x on 65-200 px, >= 20x on 147246")
 
 
 if __name__ == "__main__":

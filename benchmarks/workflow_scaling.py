@@ -11,7 +11,7 @@ thread each).  Printed:
 * peak resident memory of each worker process (``ru_maxrss``), for the full run and for a
   run of a quarter of the galaxies (target: the same, i.e. flat in catalogue size, < 1 GB);
 * the extrapolated wall time of the paper's run, 17,706 galaxies x 56 images, on 2 workers
-  (target <= 2 minutes, issue 13; measured end to end by benchmarks/paper_scale.py), from the
+  (target <= 2 minutes; measured end to end by benchmarks/paper_scale.py), from the
   2-worker throughput.
 
 Timings on a shared machine are noisy (the speed of this 2-core machine drifts by +-15% within

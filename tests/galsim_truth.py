@@ -137,7 +137,7 @@ def bright_sample_galaxies(count: int = 6, max_hlr: float = 0.6, trunc: float = 
 
 
 # --------------------------------------------------------------------------------------------
-# Truth with a real (Tiny Tim) PSF stamp as the HST PSF (issue 11).  A PSF stamp is not a GalSim
+# Truth with a real (Tiny Tim) PSF stamp as the HST PSF.  A PSF stamp is not a GalSim
 # profile, but its DTFT is exactly the PSF the kernel removes if the input is made *discretely*:
 # the galaxy convolved with the 0.03" pixel (and a narrow Gaussian that bounds GalSim's FFT sizes) is
 # sampled without further pixel response and convolved with the stamp; the truth is that

@@ -138,7 +138,7 @@ def test_simulate_reports_the_stamp_flux_and_the_conserved_flux(tmp_path, capsys
 
 
 def test_simulate_says_why_a_stamp_holds_more_than_the_conserved_total(tmp_path, capsys):
-    """Issue 24: 60 pixels of the SDSS target hold 1000.02 of 1000 (the psField stamp's negative wings beyond
+    """60 pixels of the SDSS target hold 1000.02 of 1000 (the psField stamp's negative wings beyond
     the edge); the line said "the rest is in the PSF wings beyond its edge", contradicting itself."""
     image, psf, sdss = paths()
     out = tmp_path / "f.fits"

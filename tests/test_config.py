@@ -40,7 +40,7 @@ def test_defaults_run_as_they_are():
 
 
 def test_default_stamp_size_follows_the_paper_rule_on_the_sample():
-    # DESIGN section 4.1 rule applied to the bundled sample's catalogue radii: the default
+    # paper section 4.1 rule applied to the bundled sample's catalogue radii: the default
     # stamp holds ~90% of the galaxies (documented in config.DEEP_TARGET)
     from shera_dask import stamps
     from shera_dask.catalog import open_catalog

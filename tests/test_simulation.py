@@ -235,7 +235,7 @@ def test_anisotropic_target_psf_matches_galsim_truth():
 
 
 # --------------------------------------------------------------------------------------------
-# Issue 11: the band-limit check of this kernel accepts LSST/HSC seeing and the original SHERA
+# The band-limit check of this kernel accepts LSST/HSC seeing and the original SHERA
 # example, and those stay exact against GalSim truth made with real Tiny Tim PSF stamps.
 
 TINY_TIM_SHEARS = [(0.0, 0.0), (0.05, 0.0), (0.0, 0.05), (-0.035, 0.035)]

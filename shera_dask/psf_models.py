@@ -35,7 +35,7 @@ import numpy as np
 from .errors import ConfigError, DataError, InputError
 from .streams import POSITION_STREAM
 from .distributions import Distribution, check_columns, distribution_from_config, per_galaxy_values
-from .survey import PSFSource
+from .psf_source import PSFSource
 
 #: the keys of a PSF model source
 PSFEX_KEYS = ("kind", "path", "x", "y", "scale")

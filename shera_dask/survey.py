@@ -46,6 +46,8 @@ import numpy as np
 
 from .errors import ConfigError, DataError, InputError, SheraError
 from .distributions import check_columns, distribution_from_config
+from .psf_models import piff_source_from_config, psfex_source_from_config
+from .psf_source import PSFSource
 from .streams import NOISE_LEVEL_STREAM, PSF_STREAM
 from .wcs import in_pixel_frame, jacobian_error, square_jacobian
 
@@ -61,46 +63,6 @@ NOISE_LEVEL_KEYS = ("variance", "sky")
 
 # ------------------------------------------------------------------ target PSFs
 
-class PSFSource:
-    """Where each galaxy's target PSF comes from.
-
-    Attributes
-    ----------
-    scale : float
-        Target pixel scale, arcsec/pixel (the same for every galaxy; NaN where the
-        pixel geometry comes from a WCS).
-    shared : bool
-        One PSF object for every galaxy (the kernel's frequency plans are then reused).
-    uses_positions : bool
-        The PSFs depend on each galaxy's position on the chip (:meth:`galaxy_positions`).
-    """
-
-    scale: float
-    shared: bool = False
-    uses_positions: bool = False
-
-    def check(self, catalog, rows, seed: int = 0) -> None:
-        """Raise ConfigError before any work when the source cannot serve these catalogue rows."""
-
-    def galaxy_positions(self, catalog, rows, seed: int):
-        """Each galaxy's position (G, 2) on the chip (pixels), or None for a source without positions."""
-        return None
-
-    def own_jacobians(self, catalog, rows, seed: int):
-        """The local WCS Jacobian (G, 2, 2) the source itself knows (a Piff model's), or None."""
-        return None
-
-    def psfs(self, catalog, rows, positions, seed: int, wcs=None) -> list:
-        """The target PSF of each galaxy: a list of TargetPSF, or of InputError for a galaxy without one.
-
-        ``wcs`` (G, 2, 2): each galaxy's local WCS Jacobian, for a source that draws its PSFs
-        on the pixel grid; the others return their PSFs as they are (the caller puts them in the
-        pixel frame, :func:`shera_dask.wcs.in_pixel_frame`).
-        """
-        raise NotImplementedError
-
-    def describe(self) -> dict:
-        raise NotImplementedError
 
 
 @dataclass(eq=False)
@@ -288,12 +250,8 @@ def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stam
         if kind not in MODEL_KINDS:
             spec["scale"] = float(pixel_scale)
     if kind == "psfex":
-        from .psf_models import psfex_source_from_config
-
         return psfex_source_from_config(spec, scale_given=pixel_scale is None)
     if kind == "piff":
-        from .psf_models import piff_source_from_config
-
         if "scale" in spec:
             raise ConfigError("a Piff model has its own WCS (or give target.wcs); "
                               "drop target.psf.scale", key="target.psf.scale")

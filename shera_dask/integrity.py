@@ -37,6 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError, command_line
+from .store import CALIBRATION_GROUP
+from .store_chunks import CHUNK_RECORDS, chunk_key, raw_chunk_layout, record_names
 
 #: arrays that only ``check``, ``measure`` and ``run --resume`` read through (the images)
 IMAGE_ARRAYS = ("noiseless", "noisy")
@@ -218,8 +220,6 @@ def _check_file(file: Path, size: int, crc: int, deep: bool) -> tuple[str, str, 
 
 def _raw_row(root: Path, name: str, index: int):
     """Chunk ``index`` of a raw (checksummed) array, decoded; raises ValueError('missing'|...) when it cannot be."""
-    from .store_chunks import chunk_key, raw_chunk_layout
-
     layout = raw_chunk_layout(root, name)
     if layout is None:
         raise ValueError("unreadable", "not a raw array")
@@ -299,8 +299,15 @@ def verify_store(path: str | Path, *, deep=True, shown: str | None = None, skip_
     DataError
         ``path`` is not a shera-dask store.
     """
-    from .store import CALIBRATION_GROUP, MEASUREMENTS_GROUP, STORE_MARKER, is_store, measurement_group, \
-        measurement_groups, store_attrs
+    from .store import (
+        CALIBRATION_GROUP,
+        MEASUREMENTS_GROUP,
+        STORE_MARKER,
+        is_store,
+        measurement_group,
+        measurement_groups,
+        store_attrs,
+    )
 
     root = Path(path)
     shown = str(shown if shown is not None else path)
@@ -341,8 +348,6 @@ def verify_store(path: str | Path, *, deep=True, shown: str | None = None, skip_
 
 def _check_group(root: Path, group: str, report: StoreReport, jobs: list, want) -> tuple[int, int]:
     """Queue the chunk checks of one group; returns (complete batches, batches)."""
-    from .store_chunks import CHUNK_RECORDS, chunk_key, record_names
-
     prefix = f"{group}/" if group else ""
     gdir = root / group if group else root
     cmeta = _meta(gdir / "completed")
@@ -389,8 +394,6 @@ def _check_group(root: Path, group: str, report: StoreReport, jobs: list, want) 
 def _completed_batches(root: Path, prefix: str, n_batches: int, batch: int, n_galaxies: int, group: str,
                        report: StoreReport) -> list[int]:
     """Batches whose ``completed`` flags are all set (a damaged ``completed`` chunk is damage, not complete)."""
-    from .store_chunks import raw_chunk_layout
-
     out = []
     raw = raw_chunk_layout(root, f"{prefix}completed") is not None
     values = None
@@ -461,7 +464,6 @@ def _check_calibration(root: Path, report: StoreReport) -> None:
     """The ``calibration/*`` fits: every array must decode (its checksums are checked on reading)."""
     import zarr
 
-    from .store import CALIBRATION_GROUP
 
     base = root / CALIBRATION_GROUP
     for meta_file in sorted(base.rglob("zarr.json")):

@@ -24,6 +24,8 @@ import pathlib
 
 import numpy as np
 
+from . import calibration as cal
+from .config import RunConfig
 from .errors import SheraError
 
 
@@ -313,7 +315,6 @@ def _unsheared_and_sheared(ds, gi, gal, shear):
     """
     import json
 
-    from .config import RunConfig
     from .simulation import simulate
 
     if gal is None:
@@ -351,8 +352,6 @@ def plot_run(ds, out_dir, *, noisy=None, n_bootstrap=200, galaxy=None, skipped=N
     SheraError
         ``galaxy`` is not in the run (before anything is drawn or created).
     """
-    from . import calibration as cal
-
     if galaxy is not None:
         _galaxy_index(ds, galaxy)
     skipped = [] if skipped is None else skipped

@@ -20,7 +20,6 @@ docs/interfaces.md "Conventions" (the origin of an N-pixel axis is index ``N // 
 from __future__ import annotations
 
 import difflib
-
 import math
 from dataclasses import dataclass, field
 from functools import cached_property

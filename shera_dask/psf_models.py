@@ -32,10 +32,18 @@ from typing import Any
 
 import numpy as np
 
+from .distributions import (
+    Distribution,
+    check_columns,
+    distribution_from_config,
+    per_galaxy_values,
+)
 from .errors import ConfigError, DataError, InputError
-from .streams import POSITION_STREAM
-from .distributions import Distribution, check_columns, distribution_from_config, per_galaxy_values
+from .psf import StampPSF
 from .psf_source import PSFSource
+from .psfex import read_psfex
+from .streams import POSITION_STREAM
+from .wcs import pixel_frame
 
 #: the keys of a PSF model source
 PSFEX_KEYS = ("kind", "path", "x", "y", "scale")
@@ -107,8 +115,6 @@ class PSFExPSF(PSFSource):
 
     @property
     def model(self):
-        from .psfex import read_psfex
-
         return read_psfex(self.path)
 
     def check(self, catalog, rows, seed: int = 0) -> None:
@@ -131,9 +137,6 @@ class PSFExPSF(PSFSource):
         return self.positions.of(catalog, rows, seed)
 
     def psfs(self, catalog, rows, positions, seed, wcs=None):
-        from .psf import StampPSF
-        from .wcs import pixel_frame
-
         model = self.model
         xy = self.positions.of(catalog, rows, seed)
         arrays = model.arrays_at(xy[:, 0], xy[:, 1])
@@ -158,8 +161,6 @@ class PSFExPSF(PSFSource):
 
 def psfex_source_from_config(spec: dict, *, scale_given: bool = True) -> PSFExPSF:
     """The :class:`PSFExPSF` of ``{kind: psfex, path, x, y, scale}`` (``scale`` absent when ``target.wcs`` is given)."""
-    from .psfex import read_psfex
-
     spec = dict(spec)
     _check_keys(spec, PSFEX_KEYS, "psfex")
     path = _path_from_spec(spec, "psfex")
@@ -285,8 +286,6 @@ class PiffPSF(PSFSource):
     def psfs(self, catalog, rows, positions, seed, wcs=None):
         import galsim
 
-        from .psf import StampPSF
-        from .wcs import pixel_frame
 
         psf = self.psf
         xy = self.positions.of(catalog, rows, seed)

@@ -21,7 +21,21 @@ from pathlib import Path
 import numpy as np
 
 from .cluster import compute_batches
+from .config import RunConfig
 from .errors import ConfigError, DataError, InputError, command_line
+from .integrity import StoreDamaged, completed_batches, damage_line, verify_store
+from .lock import store_lock
+from .store import (
+    create_measurement_group,
+    finalize,
+    is_store,
+    layout_of_store,
+    measurement_group,
+    store_attrs,
+)
+from .store_chunks import write_region
+from .wcs import pixel_frame, sky_group
+from .workflow import empty_group, failed_everywhere, group_attrs
 
 
 def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra: tuple, method: str) -> dict:
@@ -42,10 +56,6 @@ def _measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extr
 
     from .measurement.estimators import resolve_estimator
     from .measurement.results import group_keys, measure_for_store
-    from .store import measurement_group, store_attrs
-    from .store_chunks import write_region
-    from .wcs import pixel_frame, sky_group
-    from .workflow import empty_group
 
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
@@ -96,7 +106,6 @@ def galaxy_conditions(store_path, start: int, stop: int):
     """
     import zarr
 
-    from .store import store_attrs
 
     root = zarr.open_group(str(store_path), mode="r")
     attrs = store_attrs(store_path)
@@ -157,9 +166,6 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
     ConfigError
         Bad estimator; the group exists (see ``overwrite``).
     """
-    from .lock import store_lock
-    from .store import is_store
-
     t0 = time.perf_counter()
     path = Path(store).expanduser().resolve()
     if not is_store(path):
@@ -172,13 +178,8 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
 
 def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, overwrite, cluster, client,
                     progress, t0) -> dict:
-    from .config import RunConfig
-    from .integrity import StoreDamaged, damage_line, verify_store
     from .measurement.estimators import plugin_keys, resolve_estimator
     from .measurement.results import group_keys
-    from .store import create_measurement_group, finalize, layout_of_store, measurement_group, store_attrs
-    from .store_chunks import write_region
-    from .workflow import group_attrs
 
     try:
         est = resolve_estimator(estimator, name=name, kind=kind, options=options)
@@ -230,8 +231,6 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
     if not resume:
         attrs = {**group_attrs(est, extra, method), "source": "shera-dask measure"}
         create_measurement_group(path, layout, est.name, group_keys(est, extra), attrs)
-    from .integrity import completed_batches
-    from .workflow import failed_everywhere
 
     for k in sorted(damaged):  # recomputed: an interruption meanwhile leaves them simply unfinished
         write_region(path, batches[k][0], {f"{group}/completed": np.zeros(batches[k][1] - batches[k][0], bool)})

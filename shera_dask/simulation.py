@@ -15,7 +15,6 @@ from . import kernel, stamps
 from .errors import BandLimitError, InputError
 from .psf import StampPSF, TargetPSF
 
-
 #: target stamps recognised by :func:`as_target_psf` without building a new StampPSF (a copy of each
 #: array is kept and compared pixel by pixel)
 RECENT_TARGET_STAMPS = 4

@@ -44,8 +44,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, DataError, InputError, SheraError
 from .distributions import check_columns, distribution_from_config
+from .errors import ConfigError, DataError, InputError, SheraError
+from .psf import ANALYTIC_PSFS, StampPSF, target_psf_from_config
 from .psf_models import piff_source_from_config, psfex_source_from_config
 from .psf_source import PSFSource
 from .streams import NOISE_LEVEL_STREAM, PSF_STREAM
@@ -94,8 +95,6 @@ class PopulationPSF(PSFSource):
 
     def psf_for(self, ident: int, seed: int):
         """The target PSF of galaxy ``ident`` (InputError for an impossible draw, e.g. fwhm <= 0)."""
-        from .psf import ANALYTIC_PSFS
-
         values = {name: dist.value(seed, int(ident), PSF_STREAM, POPULATION_PARAMETERS.index(name))
                   for name, dist in self.params.items()}
         return ANALYTIC_PSFS[self.profile](scale=self.scale, **values)
@@ -167,7 +166,6 @@ class PerGalaxyPSF(PSFSource):
     def psfs(self, catalog, rows, positions, seed, wcs=None):
         from astropy.io import fits
 
-        from .psf import StampPSF
 
         where = self._lookup(catalog, rows, positions)
         out = []
@@ -239,8 +237,6 @@ def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stam
     ConfigError
         For an invalid specification (checks needing the catalogue are in :meth:`PSFSource.check`).
     """
-    from .psf import ANALYTIC_PSFS, target_psf_from_config
-
     spec = dict(spec)
     kind = str(spec.get("kind", "")).lower()
     if pixel_scale is not None:

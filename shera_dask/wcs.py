@@ -38,6 +38,7 @@ import numpy as np
 
 from .distributions import check_columns, distribution_from_config, per_galaxy_values
 from .errors import ConfigError, DataError
+from .psf import AnalyticPSF, StampPSF
 from .streams import WCS_STREAM
 from .variables import estimate_keys
 
@@ -200,8 +201,6 @@ def in_pixel_frame(target, jacobian):
     ``s`` (:func:`pixel_frame`).  An analytic PSF is a profile on the sky: the same profile with the
     pixel frame ``B`` and the square pixel of side ``s``.
     """
-    from .psf import StampPSF, AnalyticPSF
-
     s, frame = pixel_frame(jacobian)
     same_scale = math.isclose(float(target.scale), s, rel_tol=1e-12, abs_tol=0.0)
     if isinstance(target, StampPSF):

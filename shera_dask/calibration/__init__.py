@@ -42,19 +42,55 @@ words
 """
 
 from .bins import BIN_VARIABLES, galaxy_bin_values, parse_bins
-from .ensemble import (distortion_of_shear, ensemble_shear, linear_fit, pair_weights, responsivity, rms_distortion,
-                       rotated_distortion, sheared_distortion, unsheared_estimates, unsheared_noise_factor)
-from .fit import (EXTRA_KEYS, LEAKAGE_KEYS, RESULT_KEYS, SELECTION_CHOICES, fit_shear_bias, result_json,
-                  shear_bias_dict, sigma_e_scatter_ratio)
+from .ensemble import (
+                       distortion_of_shear,
+                       ensemble_shear,
+                       linear_fit,
+                       pair_weights,
+                       responsivity,
+                       rms_distortion,
+                       rotated_distortion,
+                       sheared_distortion,
+                       unsheared_estimates,
+                       unsheared_noise_factor,
+)
+from .fit import (
+                       EXTRA_KEYS,
+                       LEAKAGE_KEYS,
+                       RESULT_KEYS,
+                       SELECTION_CHOICES,
+                       fit_shear_bias,
+                       result_json,
+                       shear_bias_dict,
+                       sigma_e_scatter_ratio,
+)
 from .leakage import PSF_E_CONSTANT, PSF_E_VARS
 from .metacal import inverse_2x2, metacal_ensemble_shear, unsheared_metacal
 from .per_galaxy import per_galaxy_bias, per_galaxy_shears, solve_pair_shears
-from .selection import (ESTIMATE_KINDS, RESPONSE_VARS, Cuts, estimate_kind, rotation_pair_problem, selection_mask,
-                        sigma_gamma)
-from .trends import additive_bias_vs_psf, binned_statistics, erms_vs_magnitude, shear_bias_trends
+from .selection import (
+                       ESTIMATE_KINDS,
+                       RESPONSE_VARS,
+                       Cuts,
+                       estimate_kind,
+                       rotation_pair_problem,
+                       selection_mask,
+                       sigma_gamma,
+)
+from .trends import (
+                       additive_bias_vs_psf,
+                       binned_statistics,
+                       erms_vs_magnitude,
+                       shear_bias_trends,
+)
 from .weighting import ERMS_SHEAR_CHOICES, WEIGHT_CHOICES
-from .words import (MIN_CALIBRATION_GALAXIES, cut_counts, cut_counts_in_words, describe_cuts, sample_size_note,
-                    selection_in_words)
+from .words import (
+                       MIN_CALIBRATION_GALAXIES,
+                       cut_counts,
+                       cut_counts_in_words,
+                       describe_cuts,
+                       sample_size_note,
+                       selection_in_words,
+)
 
 __all__ = [
     # selection

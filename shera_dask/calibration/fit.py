@@ -19,8 +19,15 @@ from .bins import bin_edges, galaxy_bin_values, parse_bins
 from .estimator import FitModel, bootstrap, evaluate_sums, galaxy_sums, spread
 from .leakage import PSF_E_VARS, psf_distortions
 from .selection import Cuts, estimate_kind
-from .weighting import (ERMS_SHEAR_CHOICES, WEIGHT_CHOICES, FitInputs, calibration_arrays, fit_inputs,
-                        response_arrays, unsheared_for_kind)
+from .weighting import (
+    ERMS_SHEAR_CHOICES,
+    WEIGHT_CHOICES,
+    FitInputs,
+    calibration_arrays,
+    fit_inputs,
+    response_arrays,
+    unsheared_for_kind,
+)
 from .words import describe_cuts
 
 # xarray (with pandas, ~0.4 s to import) is imported where a Dataset is built: importing the

@@ -17,7 +17,13 @@ from .leakage import PSF_E_VARS, psf_distortions
 from .metacal import inverse_2x2
 from .per_galaxy import per_galaxy_bias, per_galaxy_shears
 from .selection import Cuts, estimate_kind, loaded_variables, selection_mask
-from .weighting import calibration_arrays, fit_inputs, response_arrays, unsheared_for_kind, weights_and_erms
+from .weighting import (
+    calibration_arrays,
+    fit_inputs,
+    response_arrays,
+    unsheared_for_kind,
+    weights_and_erms,
+)
 
 # xarray (with pandas, ~0.4 s to import) is imported where a Dataset is built: importing the
 # package needs numpy only

@@ -13,9 +13,21 @@ import dataclasses
 import numpy as np
 
 from ..errors import DataError
-from .ensemble import pair_weights, rms_distortion, unsheared_estimates, unsheared_noise_factor
+from .ensemble import (
+    pair_weights,
+    rms_distortion,
+    unsheared_estimates,
+    unsheared_noise_factor,
+)
 from .metacal import unsheared_metacal
-from .selection import RESPONSE_VARS, Cuts, as_gsrn, loaded_variables, selection_mask, shape_names
+from .selection import (
+    RESPONSE_VARS,
+    Cuts,
+    as_gsrn,
+    loaded_variables,
+    selection_mask,
+    shape_names,
+)
 
 #: ``fit_shear_bias(weights=...)``: the weights of a noiseless fit.  "paper": ``E:weightfunc`` with
 #: sigma_e = 0 (``w_COSMOS / e_rms^2``, the paper's noiseless estimator); "noisy": the noisy fit's

@@ -9,7 +9,15 @@ from __future__ import annotations
 
 import dataclasses
 
-from .selection import RESPONSE_VARS, Cuts, check_dataset, estimate_kind, loaded_variables, selection_mask, shape_names
+from .selection import (
+    RESPONSE_VARS,
+    Cuts,
+    check_dataset,
+    estimate_kind,
+    loaded_variables,
+    selection_mask,
+    shape_names,
+)
 
 #: fewer galaxies than this make a fit a demonstration, not a calibration statement: with
 #: e_rms ~ 0.4 and 14 shears of |g| <= 0.05 the statistical error of m is then above ~0.5%

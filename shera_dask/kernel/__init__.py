@@ -26,10 +26,22 @@ package's submodules, bottom-up (the Fourier transforms of stamps are in
   (:data:`BAND_LIMIT_TOL`, :data:`NOISE_GAIN_TOL`, :data:`GT_NEGLIGIBLE`).
 """
 
-from .deconvolution import PD_EXPONENT, PD_THRESHOLD, Y_FLOOR, deconvolution_factor, pseudo_deconvolution_filter
+from .deconvolution import (
+                            PD_EXPONENT,
+                            PD_THRESHOLD,
+                            Y_FLOOR,
+                            deconvolution_factor,
+                            pseudo_deconvolution_filter,
+)
 from .grid import WRAP_MARGIN_FWHM, internal_grid_size
-from .reconvolution import (BAND_LIMIT_TOL, GT_NEGLIGIBLE, NOISE_GAIN_TOL, Reconvolution, reconvolve,
-                            transfer_function)
+from .reconvolution import (
+                            BAND_LIMIT_TOL,
+                            GT_NEGLIGIBLE,
+                            NOISE_GAIN_TOL,
+                            Reconvolution,
+                            reconvolve,
+                            transfer_function,
+)
 from .targets import canonical_target
 from .variants import jacobians, quarter_turn_classes, quarter_turned, rotation_classes
 from .wrap import wrap_coefficients, wrap_correction, wrap_correction_terms

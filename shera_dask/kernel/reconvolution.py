@@ -71,10 +71,21 @@ from numba import njit
 from ..fourier import FoldedPoints, dtft, dtft_at
 from ..psf import TargetPSF
 from .deconvolution import PD_EXPONENT, PD_THRESHOLD, Y_FLOOR, deconvolution_factor
-from .grid import (WRAP_MARGIN_FWHM, internal_grid_size, output_frequencies_with_aliases, plane_weights,
-                   sheared_frequencies, stamps_from_spectra)
+from .grid import (
+    WRAP_MARGIN_FWHM,
+    internal_grid_size,
+    output_frequencies_with_aliases,
+    plane_weights,
+    sheared_frequencies,
+    stamps_from_spectra,
+)
 from .targets import canonical_target
-from .variants import frame_turn_lookup, quarter_turn_classes, quarter_turned, rotation_classes
+from .variants import (
+    frame_turn_lookup,
+    quarter_turn_classes,
+    quarter_turned,
+    rotation_classes,
+)
 from .wrap import wrap_coefficients, wrap_terms
 
 #: default tolerance on the band-limit bound (`Reconvolution.band_limit_excess`): the largest output

@@ -23,9 +23,9 @@ api
     :func:`measure_arrays` and :func:`measure`.
 """
 
+from ..variables import MEASUREMENT_VARIABLES as VARIABLES
 from .api import measure, measure_arrays
 from .estimators import KINDS, Estimator, resolve_estimator, run_plugin
-from ..variables import MEASUREMENT_VARIABLES as VARIABLES
 from .flags import FLAG_DOC, FLAGS
 from .hsm import HSM_ESTIMATORS, HSM_KINDS, result_keys
 

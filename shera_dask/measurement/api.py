@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .estimators import Estimator, resolve_estimator, run_plugin
 from ..variables import MEASUREMENT_VARIABLES as VARIABLES
+from .estimators import Estimator, resolve_estimator, run_plugin
 from .flags import FLAG_DOC, FLAGS
 from .hsm import measure_hsm, result_keys
 from .metacal import METACAL_KEYS, measure_metacal

@@ -75,7 +75,7 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
     dict
         :func:`group_keys` -> arrays of shape ``images.shape[:-2]``.
     """
-    from .api import prepare_stack, measure_arrays
+    from .api import measure_arrays, prepare_stack
 
     if estimator.builtin_name == "metacal":
         from .metacal import measure_metacal

@@ -19,7 +19,12 @@ import math
 
 import numpy as np
 
-from .adaptive import BOUND_CORRECT_WT, CONVERGENCE_THRESHOLD, MAX_ITERATIONS, kernel_jit
+from .adaptive import (
+    BOUND_CORRECT_WT,
+    CONVERGENCE_THRESHOLD,
+    MAX_ITERATIONS,
+    kernel_jit,
+)
 from .flags import FLAGS
 
 __all__ = ["KSB_ORDER", "circular_moments", "shapelet_moments"]

@@ -51,8 +51,19 @@ Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
                                propagated_power=power if (cfg.whiten or cfg.symmetrize) else None)
 """
 
-from .config import NOISE_KINDS, NoiseConfig, add_noise_arguments, noise_config_from_args
-from .correlated import COSMOS_CF_PATH, correlated_noise, correlation_from_pixels, cosmos_correlation, pad_with_noise
+from .config import (
+    NOISE_KINDS,
+    NoiseConfig,
+    add_noise_arguments,
+    noise_config_from_args,
+)
+from .correlated import (
+    COSMOS_CF_PATH,
+    correlated_noise,
+    correlation_from_pixels,
+    cosmos_correlation,
+    pad_with_noise,
+)
 from .propagation import (
     correlation_power,
     cropped_noise_power,

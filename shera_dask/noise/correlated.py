@@ -62,7 +62,9 @@ def cosmos_correlation(variance: float | None = None) -> np.ndarray:
         ``xi[dy + 40, dx + 40]``; point-symmetrised (the file is symmetric to
         rounding), its power spectrum is positive at all wavenumbers.
     """
-    from astropy.io import fits  # astropy: ~0.3 s to import, kept off `import shera_dask.noise`
+    from astropy.io import (
+        fits,  # astropy: ~0.3 s to import, kept off `import shera_dask.noise`
+    )
 
     try:
         xi = np.asarray(fits.getdata(COSMOS_CF_PATH), dtype=np.float64)
@@ -78,7 +80,9 @@ def cosmos_correlation(variance: float | None = None) -> np.ndarray:
 
 
 def _fast_size(n: int) -> int:
-    from scipy.fft import next_fast_len  # scipy.fft: ~0.4 s to import, kept off `import shera_dask.noise`
+    from scipy.fft import (
+        next_fast_len,  # scipy.fft: ~0.4 s to import, kept off `import shera_dask.noise`
+    )
     return int(next_fast_len(int(n), real=True))
 
 

@@ -16,7 +16,12 @@ import numpy as np
 from ..errors import InputError
 from ..streams import rng_for, variant_index
 from .config import NoiseConfig
-from .shaping import symmetrization_shortfall, symmetrizing_noise, whitening_noise, whitening_shortfall
+from .shaping import (
+    symmetrization_shortfall,
+    symmetrizing_noise,
+    whitening_noise,
+    whitening_shortfall,
+)
 
 __all__ = ["noise_realizations"]
 

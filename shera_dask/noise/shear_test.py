@@ -13,10 +13,15 @@ import math
 import numpy as np
 
 from ..errors import InputError, TooFewGalaxies
+from ..psf import KolmogorovPSF
 from ..streams import NOISE_STAMP_STREAM, rng_for
 from .config import PADDING_KINDS
 from .correlated import correlated_noise, cosmos_correlation
-from .propagation import noise_field_through_transfer, noise_summary, propagated_noise_power
+from .propagation import (
+    noise_field_through_transfer,
+    noise_summary,
+    propagated_noise_power,
+)
 from .shaping import whitening_noise
 
 __all__ = ["cosmos_noise_shear_test", "cosmos_noise_shear_validation"]
@@ -73,7 +78,9 @@ def cosmos_noise_shear_test(noiseless, noise_fields, psf_images, *, gamma_input:
         no flagged measurement).
     """
     if measure is None:
-        from ..measurement.api import measure_arrays as measure  # numba-compiled estimators: ~0.6 s to import
+        from ..measurement.api import (
+            measure_arrays as measure,  # numba-compiled estimators: ~0.6 s to import
+        )
     G = len(noiseless)
     if len(noise_fields) != G or (noise_fields_opposite is not None and len(noise_fields_opposite) != G):
         raise InputError("cosmos_noise_shear_test: noiseless and noise fields must list the same galaxies")
@@ -171,7 +178,6 @@ def cosmos_noise_shear_validation(catalog=None, target=None, *, gamma_input: flo
     # the kernel, stamps and catalogue import numba (~0.3 s each), kept off `import shera_dask.noise`
     from .. import kernel, stamps
     from ..catalog import open_catalog
-    from ..psf import KolmogorovPSF
 
     if padding not in PADDING_KINDS:
         raise InputError(f"cosmos_noise_shear_validation: padding must be one of {PADDING_KINDS}, got {padding!r}")

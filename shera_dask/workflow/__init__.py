@@ -32,8 +32,19 @@ Modules, in the order they import each other:
 ``job``      :func:`run` itself
 """
 
-from .batch import (GALAXY_FLAGS, NOT_SIMULATED, TooManyGalaxies, empty_group, flux_from_magnitude, group_attrs,
-                    process_batch, process_setup, psf_moments, run_rows, tune_malloc)
+from .batch import (
+                    GALAXY_FLAGS,
+                    NOT_SIMULATED,
+                    TooManyGalaxies,
+                    empty_group,
+                    flux_from_magnitude,
+                    group_attrs,
+                    process_batch,
+                    process_setup,
+                    psf_moments,
+                    run_rows,
+                    tune_malloc,
+)
 from .job import run
 from .plan import RESULTS_REVISION, RESULTS_REVISION_CHANGES, refuse_metadata_only
 from .runtime import ClusterInBackground, compiled_code_cached, warm_up

@@ -26,11 +26,14 @@ from ..errors import (
     InputError,
     SheraError,
 )
+from ..store import MEASUREMENT_KEYS, measurement_group, store_attrs
+from ..store_chunks import write_region
 from ..streams import (
     PADDING_STREAM,
     rng_for,
 )
 from ..survey import conditions_from_config
+from ..wcs import is_square, kernel_jacobians, pixel_frame, sky_group, sky_psf_moments
 
 #: bits of the per-galaxy ``galaxy_flag``
 GALAXY_FLAGS = {
@@ -159,7 +162,6 @@ def psf_moments(psf_image: np.ndarray, scale: float, *, frame=None) -> dict:
         without measuring a PSF correction nobody uses.
     """
     from ..measurement.hsm import adaptive_moment_arrays
-    from ..wcs import sky_psf_moments
 
     ny, nx = psf_image.shape
     m = adaptive_moment_arrays(psf_image[None], np.full(1, 0.5 * (nx - 1)), np.full(1, 0.5 * (ny - 1)))
@@ -175,8 +177,6 @@ def galaxy_frame(given, jac: np.ndarray):
     Returns ``(jac, frame)``: the run's sky-frame Jacobians composed with the galaxy's pixel frame
     (:func:`shera_dask.wcs.kernel_jacobians`), and the frame, None for a square pixel (nothing changes).
     """
-    from ..wcs import is_square, kernel_jacobians, pixel_frame
-
     frame = pixel_frame(given.wcs)[1] if given.wcs is not None else None
     if is_square(frame):
         return jac, None
@@ -189,7 +189,6 @@ def _store_groups(config_json: str, store_path: str):
     attribute ``estimators``: ``(groups, stored)``; a store written before estimator groups
     existed records none: then REGAUSS fills the top-level variables only (``stored`` False)."""
     from ..measurement.estimators import resolve_estimator
-    from ..store import store_attrs
 
     record = store_attrs(store_path).get("estimators")
     if record is None:
@@ -285,9 +284,9 @@ def simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, gr
     ``noise.propagate``), ``propagated_noise_variance`` / ``propagated_noise_power_max``
     (S, R), and with ``noise.symmetrize`` ``symmetrized_noise_variance`` (S, R).
     """
+    from .. import stamps
     from ..kernel import reconvolve, transfer_function
     from ..measurement.results import measure_for_store, top_level_values
-    from .. import stamps
 
     if groups is None:
         groups = [(est, ()) for est in config.estimators()]
@@ -390,7 +389,6 @@ def simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, gr
         stack = np.concatenate([stack, noisy.astype(np.float64)], axis=2)
     # one call per galaxy: the numbers cannot depend on which galaxies share a batch
     method = config.measurement["method"]
-    from ..wcs import sky_group
 
     noiseless = np.arange(stack.shape[2]) == 0   # the noiseless column (metacal measures it without noise)
     out["groups"] = {est.name: sky_group(measure_for_store(est, stack, psf_image, noise.pixel_variance, method=method,
@@ -476,9 +474,6 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
 
 
 def _process_batch(bounds, config_json: str, store_path: str) -> dict:
-    from ..store import MEASUREMENT_KEYS, measurement_group
-    from ..store_chunks import write_region
-
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
     config, conditions, jac, shared = process_setup(config_json)

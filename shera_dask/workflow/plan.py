@@ -13,17 +13,34 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import __version__
 from ..config import RunConfig
 from ..errors import (
     ConfigError,
     SheraError,
 )
+from ..integrity import completed_batches, verify_store
+from ..store import (
+    CATALOG_COLUMNS,
+    LAYOUT_VERSION,
+    OPTIONAL_CATALOG_COLUMNS,
+    STORE_MARKER,
+    StoreLayout,
+    batch_variables,
+    completed_mask,
+    measurement_group,
+    measurement_groups,
+    rewrite_creation_arrays,
+    store_attrs,
+)
+from ..store_chunks import write_region
 from ..streams import (
     NOISE_LEVEL_STREAM,
     POSITION_STREAM,
     PSF_STREAM,
     WCS_STREAM,
 )
+from ..survey import MODEL_KINDS
 from .batch import (
     GALAXY_FLAGS,
     NOT_SIMULATED,
@@ -38,8 +55,6 @@ from .batch import (
 
 def store_layout_for(config: RunConfig, catalog, noise, groups=()):
     from ..measurement.results import group_keys
-    from ..store import CATALOG_COLUMNS, OPTIONAL_CATALOG_COLUMNS, StoreLayout
-    from ..survey import MODEL_KINDS
 
     rows = run_rows(config, len(catalog))
     return StoreLayout(
@@ -136,8 +151,6 @@ def root_attrs(config: RunConfig, conditions, groups=()) -> dict:
 def with_stored_batch_size(path, config: RunConfig) -> RunConfig:
     """A resumed run without a batch size of its own takes the store's (``--batch-size 8``, then
     ``--resume`` without it): the batch size fixes the chunks, so it must be the store's anyway."""
-    from ..store import store_attrs
-
     if config.batch_size is not None:
         return config
     try:
@@ -148,8 +161,6 @@ def with_stored_batch_size(path, config: RunConfig) -> RunConfig:
 
 
 def check_resume(path, config: RunConfig, layout=None) -> None:
-    from ..store import batch_variables, store_attrs
-
     attrs = store_attrs(path)
     try:
         stored = RunConfig.from_dict(json.loads(attrs["config"]), check=False).science_dict()
@@ -170,8 +181,6 @@ def check_resume(path, config: RunConfig, layout=None) -> None:
 
 def check_results_revision(path) -> None:
     """Refuse to add galaxies to a store whose finished ones another code revision computed."""
-    from ..store import store_attrs
-
     revision = store_attrs(path).get("results_revision", 1)  # stores written before the attribute: 1
     if revision != RESULTS_REVISION:
         changed = "; ".join(RESULTS_REVISION_CHANGES[r] for r in range(int(revision) + 1, RESULTS_REVISION + 1)
@@ -193,8 +202,6 @@ def refuse_metadata_only(catalog: str) -> None:
 
 def all_completed(store_path: str) -> bool:
     """Whether a store to resume is already complete (then no cluster is started); False if unreadable."""
-    from ..store import completed_mask
-
     try:
         return bool(completed_mask(store_path).all())
     except Exception:  # noqa: BLE001 - the planning reports what is wrong with the store
@@ -218,9 +225,6 @@ HASH_STAGE_BYTES = 200e6
 
 def verified_inputs(build: str, plan, config: RunConfig):
     """The integrity report of a store to resume: every chunk of the root and of the run's own groups."""
-    from ..integrity import verify_store
-    from ..store import measurement_group
-
     own = {measurement_group(est.name) for est in config.estimators()}
     others = {g for g in _group_dirs(build) if g not in own or measured_elsewhere(build, g)}
     return verify_store(build, deep=lambda group, array: not group.startswith("calibration"),
@@ -230,23 +234,17 @@ def verified_inputs(build: str, plan, config: RunConfig):
 
 
 def _group_dirs(build: str) -> list[str]:
-    from ..store import measurement_group, measurement_groups
-
     return [measurement_group(n) for n in measurement_groups(build)]
 
 
 def batches_completed(build: str, batches) -> list[bool]:
     """Per batch: all its galaxies completed (a damaged ``completed`` chunk counts as not completed)."""
-    from ..integrity import completed_batches
-
     done = set(completed_batches(build))
     return [k in done for k in range(len(batches))]
 
 
 def check_layout_version(path) -> None:
     """Refuse to add batches to a store of another layout (written before checksums and chunk records)."""
-    from ..store import LAYOUT_VERSION, STORE_MARKER, store_attrs
-
     version = int(store_attrs(path).get(STORE_MARKER, 1))
     if version != LAYOUT_VERSION:
         raise ConfigError(f"cannot resume {str(path)!r}: it was written by another shera-dask version (store "
@@ -257,9 +255,6 @@ def check_layout_version(path) -> None:
 def prepare_repair(build: str, layout, groups, batches, damaged, creation) -> None:
     """Before damaged batches are recomputed: clear their completion flags (an interrupted repair is then
     simply unfinished), and write the damaged arrays of the store's creation again."""
-    from ..store import measurement_group, rewrite_creation_arrays
-    from ..store_chunks import write_region
-
     for k in sorted(damaged):
         start, stop = batches[k]
         flags = {f"{measurement_group(est.name)}/completed": np.zeros(stop - start, bool) for est, _ in groups
@@ -278,7 +273,6 @@ def package_versions() -> dict:
     """Versions of Python and the packages that determine the numbers."""
     from importlib import metadata
 
-    from .. import __version__
 
     versions = {"shera_dask": __version__, "python": platform.python_version()}
     for name in ("numpy", "scipy", "astropy", "finufft", "dask", "distributed", "zarr", "xarray", "galsim"):

@@ -10,12 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import calibration
+from ..calibration import Cuts, cut_counts, describe_cuts
 from ..config import RunConfig
 from ..errors import (
     SheraError,
     command_line,
 )
-from .batch import GALAXY_FLAGS
+from ..store import measurement_group, open_results
+from .batch import GALAXY_FLAGS, NOT_SIMULATED
 
 
 @dataclass
@@ -148,8 +151,6 @@ class RunSummary:
 
 def _fit_words(result) -> str:
     """The cuts and weights of a fit, in words (as applied)."""
-    from ..calibration import Cuts, describe_cuts
-
     try:
         kind = result.attrs.get("estimate_kind", "distortion")
         cuts = describe_cuts(Cuts.from_dict(json.loads(result.attrs["cuts"])), kind)
@@ -184,8 +185,6 @@ def calibration_table(result) -> str:
 
 def summarise_run(config, store_path, layout, batches, todo, tables, dashboard, t0, t_plan, t_ready, t_compute,
                t_finalize):
-    from ..store import open_results
-
     ds = open_results(store_path)
     flags = np.asarray(ds["galaxy_flag"].values)
     nr = layout.realizations
@@ -220,8 +219,6 @@ def summarise_run(config, store_path, layout, batches, todo, tables, dashboard, 
 
 def _failed_estimators(store_path, config: RunConfig) -> list:
     """The run's estimators that failed on every image (:func:`failed_everywhere`)."""
-    from ..store import measurement_group
-
     return [est.name for est in config.estimators()
             if (Path(store_path) / measurement_group(est.name) / "flag").is_dir()
             and failed_everywhere(store_path, est.name)]
@@ -243,8 +240,6 @@ def dashboard_of(client):
 
 def _cut_counts(ds, kind: str = "distortion"):
     """Galaxies left after each default cut (:func:`shera_dask.calibration.cut_counts`), or None."""
-    from ..calibration import cut_counts
-
     try:
         return cut_counts(ds, kind=kind)
     except SheraError:
@@ -254,8 +249,6 @@ def _cut_counts(ds, kind: str = "distortion"):
 def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
     """m/c fit of the noiseless (or noisy) measurements of the run's first estimator (or ``estimator``),
     default cuts; a metacal estimator's from its store group, which holds its response."""
-    from .. import calibration
-
     problem = calibration.rotation_pair_problem(config.rotations)
     if problem is not None:
         return None, problem
@@ -289,8 +282,6 @@ def failed_everywhere(store_path, name: str) -> bool:
     import zarr
 
     from ..measurement.flags import FLAGS
-    from ..store import measurement_group
-    from .batch import NOT_SIMULATED
 
     group = zarr.open_group(str(store_path), path=measurement_group(name), mode="r")
     flags = [np.asarray(group[key][...]).ravel() for key in ("flag", "flag_noisy") if key in group]

@@ -12,3 +12,13 @@ def client2():
 
     with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
         yield client
+
+
+@pytest.fixture(scope="module")
+def client():
+    """A 1-worker, 1-thread in-process cluster, one per test module that asks for it: its tasks run in
+    the test's process (cheap to start; monkeypatches reach them)."""
+    from distributed import Client
+
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
+        yield c

@@ -13,7 +13,6 @@ import shutil
 
 import numpy as np
 import pytest
-from distributed import Client
 
 from shera_dask import workflow
 from shera_dask.cli import main
@@ -25,12 +24,6 @@ CONFIG = {"galaxies": 8, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "
           "shears": [[0.02, 0.0], [0.0, -0.02], [-0.01, 0.01]], "rotations": [0, 90], "noise": {"kind": "none"},
           "batch_size": 4}
 FIT = ["--r2-min", "0", "--bootstrap", "20"]  # 7 of the 8 galaxies pass these cuts
-
-
-@pytest.fixture(scope="module")
-def client():
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

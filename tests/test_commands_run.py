@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import xarray as xr
 import yaml
-from distributed import Client
 
 from shera_dask import workflow
 from shera_dask.cli import main
@@ -23,12 +22,6 @@ PSF_ATOL = 4e-3            # measured 2.0e-3 of the peak
 
 SMALL = {"galaxies": 4, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "stamp_size": 25},
          "shears": [[0.02, 0.0], [0.0, -0.02]], "rotations": [0, 90], "noise": {"kind": "none"}, "batch_size": 2}
-
-
-@pytest.fixture(scope="module")
-def client():
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        yield c
 
 
 def _yaml(tmp_path, **changes):

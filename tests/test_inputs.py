@@ -16,7 +16,6 @@ import shutil
 import numpy as np
 import pytest
 from astropy.io import fits
-from distributed import Client
 
 from shera_dask import workflow
 from shera_dask.catalog import bundled_path
@@ -33,12 +32,6 @@ CATALOGUE = ("real_galaxy_catalog_26_extension_example.fits", "real_galaxy_catal
 PLUGIN = "def measure(images, psfs, sky_variance, **options):\n" \
          "    from shera_dask.measurement.example_plugin import measure as example\n" \
          "    return example(images, psfs, sky_variance, **options)\n"
-
-
-@pytest.fixture(scope="module")
-def client():
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        yield c
 
 
 def _gaussian(size, sigma):

@@ -13,7 +13,6 @@ import shutil
 
 import numpy as np
 import pytest
-from distributed import Client
 
 from shera_dask import workflow
 from shera_dask.cli import main
@@ -28,12 +27,6 @@ CONFIG = {"galaxies": 6, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "
           "noise": {"kind": "white", "variance": 0.5, "realizations": 1}, "batch_size": 2,
           "measurement": {"estimators": ["regauss", "ksb"]}}
 FIT = ["--r2-min", "0", "--bootstrap", "5"]
-
-
-@pytest.fixture(scope="module")
-def client():
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from distributed import Client
 
 from shera_dask import workflow
 from shera_dask.cli import build_parser, main
@@ -31,16 +30,8 @@ from shera_dask.replacement import NothingToResume, plan_output, prepare_output,
 from shera_dask.store import StoreLayout, create_store, is_store
 from shera_dask.store_chunks import write_region
 
+from test_commands_run import SMALL
 from test_lock import tree
-
-SMALL = {"galaxies": 4, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "stamp_size": 25},
-         "shears": [[0.02, 0.0], [0.0, -0.02]], "rotations": [0, 90], "noise": {"kind": "none"}, "batch_size": 2}
-
-
-@pytest.fixture(scope="module")
-def client():
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        yield c
 
 
 def _layout(n=4):

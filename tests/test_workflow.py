@@ -646,7 +646,7 @@ def test_summary_time_is_the_sum_of_its_phases_and_names_the_progress_bars(refer
     assert f"{t['start']:.1f} s starting the cluster and warming up its workers" in line
 
 
-def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_path, monkeypatch, capsys, inproc):
+def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_path, monkeypatch, capsys, client):
     """A module with a cache=True numba function: not cached until it has run once; while the
     compiled code is not cached the cluster's start says that the workers compile it."""
     import contextlib
@@ -659,7 +659,7 @@ def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_
     monkeypatch.setattr(workflow.runtime, "COMPILED_MODULES", ("cold_kernel_mod",))
     assert workflow.compiled_code_cached() is False
     # the warm-up that would compile it: the line comes first
-    monkeypatch.setattr(workflow.runtime, "_open_client", lambda config, quiet: contextlib.nullcontext(inproc))
+    monkeypatch.setattr(workflow.runtime, "_open_client", lambda config, quiet: contextlib.nullcontext(client))
     monkeypatch.setattr(workflow.runtime, "warm_up", lambda client, config_json: None)
     cfg = _config(tmp_path, "unused.zarr")
     started = workflow.ClusterInBackground(cfg, False, cfg.to_json())
@@ -690,15 +690,6 @@ def test_store_images_choice_drops_only_images(reference, client2, tmp_path, ima
         assert np.asarray(part[name].values).tobytes() == np.asarray(full[name].values).tobytes(), name
 
 
-@pytest.fixture(scope="module")
-def inproc():
-    """A 1-worker, 1-thread in-process cluster: tasks run in this process, so monkeypatches reach them."""
-    from distributed import Client
-
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        yield c
-
-
 def _kernel_inputs(monkeypatch):
     """Record the input stamp of every kernel.reconvolve call (the workflow imports it at call time)."""
     from shera_dask import kernel
@@ -713,7 +704,7 @@ def _kernel_inputs(monkeypatch):
     return seen
 
 
-def test_noise_padding_surrounds_the_stamp_with_its_own_noise(inproc, tmp_path, monkeypatch):
+def test_noise_padding_surrounds_the_stamp_with_its_own_noise(client, tmp_path, monkeypatch):
     """noise.padding: "noise" hands the kernel the stamp inside a field of 0.2"*33/0.03" = 220 pixels
     whose pixels outside it have mean 0 and the galaxy's NOISE_VARIANCE; "zero" hands it the bare
     stamp (the kernel's zero padding), the same images as no padding key at all."""
@@ -726,7 +717,7 @@ def test_noise_padding_surrounds_the_stamp_with_its_own_noise(inproc, tmp_path, 
         seen = _kernel_inputs(monkeypatch)
         cfg = _config(tmp_path, f"{padding}.zarr", galaxies=3, batch_size=3,
                       noise={"kind": "white", "variance": 0.4, "realizations": 1, "padding": padding})
-        workflow.run(cfg, client=inproc, progress=False)
+        workflow.run(cfg, client=client, progress=False)
         runs[padding] = (xr.open_zarr(cfg.out).load(), list(seen))
     ds, seen = runs["noise"]
     # the propagated padding noise reaches the stamp's edges: EDGE (edge/peak > 0.01) only
@@ -762,11 +753,11 @@ def test_noise_padding_surrounds_the_stamp_with_its_own_noise(inproc, tmp_path, 
     assert np.abs(slope).max() < SLOPE_MAX, slope
     plain = _config(tmp_path, "plain.zarr", galaxies=3, batch_size=3,
                     noise={"kind": "white", "variance": 0.4, "realizations": 1})
-    workflow.run(plain, client=inproc, progress=False)
+    workflow.run(plain, client=client, progress=False)
     np.testing.assert_array_equal(xr.open_zarr(plain.out).noiseless.values, zero.noiseless.values)
 
 
-def test_whitening_in_a_run_makes_the_output_noise_white(inproc, tmp_path):
+def test_whitening_in_a_run_makes_the_output_noise_white(client, tmp_path):
     """noise.whiten at a level above the propagated COSMOS noise (with noise padding, so that noise
     is stationary): the added noise (noisy - noiseless, 300 realisations) has the power
     M^2 V - P(k) that tops the propagated power P up to white noise of variance V, mode by mode,
@@ -779,7 +770,7 @@ def test_whitening_in_a_run_makes_the_output_noise_white(inproc, tmp_path):
     cfg = _config(tmp_path, "whiten.zarr", galaxies=1, batch_size=1,
                   noise={"kind": "white", "variance": level, "whiten": True, "padding": "noise",
                          "realizations": n_real})
-    workflow.run(cfg, client=inproc, progress=False)
+    workflow.run(cfg, client=client, progress=False)
     ds = xr.open_zarr(cfg.out).load()
     assert ds.galaxy_flag.values[0] & workflow.GALAXY_FLAGS["NOISE_ERROR"] == 0
     gal = open_catalog("bundled").galaxy(int(ds.catalog_index[0]))
@@ -806,7 +797,7 @@ def test_whitening_in_a_run_makes_the_output_noise_white(inproc, tmp_path):
     assert z_plain.max() > 8, z_plain.max()                        # measured 13.5
 
 
-def test_unexpected_error_in_one_galaxy_is_flagged_failed(inproc, tmp_path, monkeypatch):
+def test_unexpected_error_in_one_galaxy_is_flagged_failed(client, tmp_path, monkeypatch):
     """An exception that is no SHERA input error (here a RuntimeError raised by the kernel for the
     second galaxy only; the in-process worker sees the monkeypatch) gives that galaxy FAILED with
     the exception and its source line in the summary's errors; the others are simulated."""
@@ -824,7 +815,7 @@ def test_unexpected_error_in_one_galaxy_is_flagged_failed(inproc, tmp_path, monk
 
     monkeypatch.setattr(kernel, "reconvolve", broken)
     cfg = _config(tmp_path, "failed.zarr", galaxies=3, batch_size=3)
-    summary = workflow.run(cfg, client=inproc, progress=False)
+    summary = workflow.run(cfg, client=client, progress=False)
     ds = xr.open_zarr(cfg.out).load()
     assert int(ds.catalog_index[1]) == 1
     assert ds.galaxy_flag.values[1] == workflow.GALAXY_FLAGS["FAILED"]
@@ -837,7 +828,7 @@ def test_unexpected_error_in_one_galaxy_is_flagged_failed(inproc, tmp_path, monk
     assert message.startswith("RuntimeError: kernel exploded (test_workflow.py:"), message
 
 
-def test_sersic_index_of_the_parametric_fits_is_stored_and_binned(inproc, tmp_path):
+def test_sersic_index_of_the_parametric_fits_is_stored_and_binned(client, tmp_path):
     """A RealGalaxyCatalog with a parametric-fits companion (GalSim's ``<name>_fits.fits``, rows in
     another order and missing one galaxy): the store's ``sersic_n`` is the companion's Sérsic index
     of the galaxy with the same IDENT, NaN where the fit is not viable or absent, and the bias
@@ -867,7 +858,7 @@ def test_sersic_index_of_the_parametric_fits_is_stored_and_binned(inproc, tmp_pa
     target = {**BASE["target"], "psf": {"kind": "kolmogorov", "fwhm": 0.6, "scale": 0.2}}
     cfg = _config(tmp_path, "sersic.zarr", catalog=path, galaxies=5, batch_size=2, noise={"kind": "none"},
                   target=target)
-    workflow.run(cfg, client=inproc, progress=False)
+    workflow.run(cfg, client=client, progress=False)
     ds = open_measurements(cfg.out)
     np.testing.assert_array_equal(ds.galaxy.values, ids)
     np.testing.assert_array_equal(ds.sersic_n.values, expected)     # by IDENT, NaN where none / not viable
@@ -883,6 +874,6 @@ def test_sersic_index_of_the_parametric_fits_is_stored_and_binned(inproc, tmp_pa
     # a catalogue without Sérsic fits (cosmos26's own companion: flux_radius only) stores no sersic_n
     plain = _config(tmp_path, "plain.zarr", galaxies=2, batch_size=2, noise={"kind": "none"},
                     catalog=str(bundled_path("cosmos/real_galaxy_catalog_26_extension_example.fits")))
-    workflow.run(plain, client=inproc, progress=False)
+    workflow.run(plain, client=client, progress=False)
     assert "sersic_n" not in xr.open_zarr(plain.out).variables
     assert "sersic_n" not in calibration.shear_bias_trends(open_measurements(plain.out))

@@ -15,7 +15,6 @@ import shutil
 import numpy as np
 import pytest
 import xarray as xr
-from distributed import Client
 
 from shera_dask import workflow
 from shera_dask.cli import main
@@ -36,12 +35,6 @@ CONFIG = {
 }
 #: R2 > 0.2 keeps more of the small bundled galaxies than the paper's 1/3 at this seeing
 FIT = ["--json", "--no-save", "--bootstrap", "50", "--r2-min", "0.2"]
-
-
-@pytest.fixture(scope="module")
-def client():
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

@@ -63,6 +63,12 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run, noisy=False)
 
 
+def _components(d: dict, key: str, label: str, sep: str = " ") -> str:
+    """``<label>1<sep>V +- E, <label>2<sep>V +- E``: ``d[key.format(a)]`` and its ``_err`` for components 1, 2."""
+    return ", ".join(f"{label}{a}{sep}{_value(d[key.format(a)])} +- {_value(d[key.format(a) + '_err'])}"
+                     for a in (1, 2))
+
+
 def _value(v, fmt=".3e"):
     return "null" if v is None or not math.isfinite(v) else format(v, fmt)
 
@@ -111,26 +117,19 @@ def format_table(d: dict) -> str:
     if "dm1_noise" in d:
         n = d.get("n_galaxies_noise_bias", d["n_galaxies"])
         lines.append(f"noise bias (noisy m minus the noiseless m of the same {n} galaxies and weights; paired "
-                     "bootstrap): " + ", ".join(f"dm{a} = {_value(d[f'dm{a}_noise'])} +- "
-                                                f"{_value(d[f'dm{a}_noise_err'])}" for a in (1, 2)))
-        if kind == "distortion":
-            lines.append(f"  from the responsivity (noisy e_rms {_value(d['e_rms'], '.4f')} against the noiseless "
-                         f"{_value(d['e_rms_noiseless'], '.4f')}: S_sh {_value(d['responsivity'], '.4f')} vs "
-                         f"{_value(d['responsivity_noiseless'], '.4f')}): "
-                         + ", ".join(f"m{a} {_value(d[f'm{a}_responsivity'])} +- "
-                                     f"{_value(d[f'm{a}_responsivity_err'])}" for a in (1, 2)))
-            lines.append("  the rest (dilution correction, noise rectification): "
-                         + ", ".join(f"m{a} {_value(d[f'm{a}_rest'])} +- {_value(d[f'm{a}_rest_err'])}"
-                                     for a in (1, 2)))
-        elif kind == "metacal":
-            lines.append(f"  from the response (noisy <R> against the noiseless <R> of those galaxies: "
-                         f"(R11 + R22)/2 = {_value(d['responsivity'], '.4f')} vs "
-                         f"{_value(d['responsivity_noiseless'], '.4f')}): "
-                         + ", ".join(f"m{a} {_value(d[f'm{a}_responsivity'])} +- "
-                                     f"{_value(d[f'm{a}_responsivity_err'])}" for a in (1, 2)))
-            lines.append("  the rest (the noise bias of <e> itself, which the noisy <R> calibrates): "
-                         + ", ".join(f"m{a} {_value(d[f'm{a}_rest'])} +- {_value(d[f'm{a}_rest_err'])}"
-                                     for a in (1, 2)))
+                     "bootstrap): " + _components(d, "dm{}_noise", "dm", " = "))
+        if kind in ("distortion", "metacal"):
+            response = f"{_value(d['responsivity'], '.4f')} vs {_value(d['responsivity_noiseless'], '.4f')}"
+            if kind == "distortion":
+                source = (f"the responsivity (noisy e_rms {_value(d['e_rms'], '.4f')} against the noiseless "
+                          f"{_value(d['e_rms_noiseless'], '.4f')}: S_sh {response})")
+                rest = "dilution correction, noise rectification"
+            else:
+                source = ("the response (noisy <R> against the noiseless <R> of those galaxies: "
+                          f"(R11 + R22)/2 = {response})")
+                rest = "the noise bias of <e> itself, which the noisy <R> calibrates"
+            lines.append(f"  from {source}: " + _components(d, "m{}_responsivity", "m"))
+            lines.append(f"  the rest ({rest}): " + _components(d, "m{}_rest", "m"))
         else:
             lines.append("  none of it from a responsivity (shear estimates have none)")
     elif d.get("noise_bias_reason"):

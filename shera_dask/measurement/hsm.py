@@ -45,6 +45,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
+from ..variables import estimate_keys
 from .adaptive import GUESS_SIGMA, GUESS_SIGMA_PSF, adaptive_moments
 from .corrections import bj_correction, ksb_shear, linear_correction
 from .flags import FLAGS
@@ -61,8 +62,9 @@ MOMENT_KEYS = ("flux", "x0", "y0", "Mxx", "Myy", "Mxy", "sigma", "e1", "e2")
 
 
 def corrected_keys(estimator):
-    """Names of the corrected estimate: ``("g1_corr", "g2_corr")`` for KSB, else ``e*_corr``."""
-    return ("g1_corr", "g2_corr") if estimator == "ksb" else ("e1_corr", "e2_corr")
+    """Names of the corrected estimate of HSM estimator ``estimator``: those of its kind
+    (:func:`shera_dask.variables.estimate_keys`; KSB's are shears, ``g1_corr, g2_corr``)."""
+    return estimate_keys(HSM_KINDS.get(estimator, "distortion"))
 
 
 def result_keys(estimator):

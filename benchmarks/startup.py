@@ -104,8 +104,8 @@ def phases(code: str, repeat: int) -> dict:
 def cluster_warm_up() -> dict:
     """Seconds to a connected 2-worker LocalCluster, to warm workers, and a 32-galaxy run's phases."""
     from shera_dask import workflow
-    from shera_dask.cluster import ClusterConfig, open_client
-    from shera_dask.config import RunConfig
+    from shera_dask.cluster import open_client
+    from shera_dask.config import ClusterConfig, RunConfig
 
     t0 = time.perf_counter()
     with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:

@@ -42,7 +42,7 @@ def _write_cube(path: Path, galaxies: int, stamp: int) -> None:
     from astropy.io import fits
 
     from shera_dask.catalog import open_catalog
-    from shera_dask.survey import psf_source_from_config
+    from shera_dask.config import psf_source_from_config
 
     source = psf_source_from_config(POPULATION)
     ids = open_catalog("bundled").ids

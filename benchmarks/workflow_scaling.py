@@ -51,11 +51,12 @@ def _cpu_seconds() -> float:
 def _warm(client) -> None:
     """Import the numerical modules on every worker, so that start-up is not timed as work."""
     def load():
+        import zarr  # noqa: F401
+
         import shera_dask.kernel  # noqa: F401
         import shera_dask.measurement.hsm  # noqa: F401
         import shera_dask.noise  # noqa: F401
         import shera_dask.workflow  # noqa: F401
-        import zarr  # noqa: F401
         return True
 
     client.run(load)
@@ -111,8 +112,8 @@ def machine_ceiling(seconds: float = 20.0) -> float:
 
 def one_run(n_galaxies: int, workers: int, batch_size: int, out: Path) -> dict:
     from shera_dask import workflow
-    from shera_dask.cluster import ClusterConfig, open_client
-    from shera_dask.config import RunConfig
+    from shera_dask.cluster import open_client
+    from shera_dask.config import ClusterConfig, RunConfig
 
     cfg = RunConfig.from_dict({
         "repeat": math.ceil(n_galaxies / BUNDLED),

@@ -1,7 +1,7 @@
 """Per-galaxy values from the configuration: a number, a distribution drawn from the run's seed, or a column.
 
 ``target.psf`` populations, PSF-model positions, ``target.wcs`` entries and per-galaxy noise
-levels all take values of this form (:func:`distribution_from_config`); each galaxy's value is
+levels all take values of this form (parsed by :func:`shera_dask.config.distribution_from_config`); each galaxy's value is
 :func:`per_galaxy_values`: its catalogue column's value, or a draw from its own random stream
 (:mod:`shera_dask.streams`), so that it does not depend on the batch it is in.
 """
@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, DataError
+from .errors import CatalogMismatch, DataError
 from .streams import rng_for
 
 #: the distributions a value can be drawn from
@@ -73,7 +72,7 @@ class Distribution:
 
 
 def check_columns(distributions: dict, catalog, section: str) -> None:
-    """ConfigError naming ``section.key`` where a distribution's catalogue column is missing or not numeric.
+    """CatalogMismatch naming ``section.key`` where a distribution's catalogue column is missing or not numeric.
 
     Parameters
     ----------
@@ -87,7 +86,7 @@ def check_columns(distributions: dict, catalog, section: str) -> None:
             try:
                 catalog.column(dist.params[0])
             except DataError as exc:
-                raise ConfigError(str(exc), key=f"{section}.{key}") from None
+                raise CatalogMismatch(str(exc), key=f"{section}.{key}") from None
 
 
 def per_galaxy_values(distributions, catalog, rows, seed: int, stream: int) -> np.ndarray:
@@ -106,39 +105,3 @@ def per_galaxy_values(distributions, catalog, rows, seed: int, stream: int) -> n
     return out
 
 
-def distribution_from_config(key: str, value: Any, *, columns: bool = False) -> Distribution:
-    """Parse a number, ``{uniform: [a, b]}``, ``{normal: [mu, sigma]}`` (or, with ``columns``, a column name).
-
-    Raises
-    ------
-    ConfigError
-        Naming ``key`` for anything else, a non-finite bound, ``b < a`` or ``sigma < 0``.
-    """
-    def bad(why):
-        raise ConfigError(f"{why}, got {value!r}", key=key)
-
-    if isinstance(value, bool):
-        bad("must be a number or a distribution")
-    if isinstance(value, (int, float, np.integer, np.floating)):
-        if not math.isfinite(value):
-            bad("must be finite")
-        return Distribution("fixed", (float(value),))
-    if isinstance(value, str):
-        if not columns:
-            bad("must be a number or a distribution such as {uniform: [0.6, 0.9]}")
-        return Distribution("column", (value,))
-    if isinstance(value, dict):
-        if len(value) != 1 or next(iter(value)) not in DISTRIBUTIONS:
-            bad("a distribution is one of {uniform: [low, high]}, {normal: [mean, sigma]}")
-        kind, params = next(iter(value.items()))
-        if (not isinstance(params, (list, tuple)) or len(params) != 2
-                or any(isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) for p in params)):
-            bad(f"{kind} needs two finite numbers")
-        a, b = float(params[0]), float(params[1])
-        if kind == "uniform" and b < a:
-            bad("uniform [low, high] needs low <= high")
-        if kind == "normal" and b < 0:
-            bad("normal [mean, sigma] needs sigma >= 0")
-        return Distribution(kind, (a, b))
-    what = "a number, a distribution" + (" or a catalogue column name" if columns else "")
-    bad(f"must be {what}")

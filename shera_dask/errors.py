@@ -34,13 +34,13 @@ class ConfigError(SheraError, ValueError):
         Why the value is wrong (``"must be positive, got -1.0"``); with no ``key``, the whole message.
     key : str, optional
         Dotted path of the offending key (``"noise.variance"``, ``"shears[0]"``).  A section
-        checked on its own (:class:`shera_dask.noise.NoiseConfig`) gives its local key
+        checked on its own (:class:`shera_dask.config.NoiseConfig`) gives its local key
         (``"variance"``) and the run configuration qualifies it with :meth:`under`.
     value : object, optional
         The offending value, as data (the message already words it where it is shown).
     text : str, optional
         The section's own wording while the error is unqualified (``"noise.variance: must
-        be > 0 ..."`` from :class:`~shera_dask.noise.NoiseConfig` used on its own);
+        be > 0 ..."`` from :class:`~shera_dask.config.NoiseConfig` used on its own);
         :meth:`under` replaces it by the configuration form.
 
     Attributes
@@ -94,6 +94,28 @@ class ConfigError(SheraError, ValueError):
 
 class DataError(SheraError, OSError):
     """A catalogue, FITS file or HDU is missing or malformed."""
+
+
+class CatalogMismatch(DataError):
+    """The configuration names what the catalogue does not have: a column, a galaxy's PSF stamp, a chip.
+
+    Raised by the checks that need the catalogue (the PSF, WCS and noise sources' ``check``);
+    :meth:`shera_dask.config.RunConfig.check_catalog` gives it as the ConfigError of ``key``.
+
+    Parameters
+    ----------
+    message : str
+    key : str
+        Dotted path of the configuration key that names it (``"noise.sky"``, ``"target.psf"``).
+    """
+
+    def __init__(self, message: str, *, key: str):
+        super().__init__(message)
+        self.message = str(message)
+        self.key = key
+
+    def __str__(self) -> str:
+        return self.message
 
 
 def command_line(*words) -> str:

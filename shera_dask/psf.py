@@ -19,14 +19,13 @@ docs/interfaces.md "Conventions" (the origin of an N-pixel axis is index ``N // 
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 
-from .errors import ConfigError, InputError
+from .errors import InputError
 from .fourier import dtft, output_frequencies, pixel_response, stamp_dtft
 
 #: FWHM of a Gaussian in units of its sigma
@@ -114,6 +113,14 @@ class TargetPSF:
         cache = getattr(self, "_cache", None)
         if isinstance(cache, dict):
             cache.pop(size, None)
+
+    def __getstate__(self):
+        # a PSF travels to a worker (inside its run's configuration) without its cached Fourier
+        # grids: each process fills its own, as it does for a PSF built there
+        state = dict(self.__dict__)
+        if isinstance(state.get("_cache"), dict):
+            state["_cache"] = {}
+        return state
 
 
 @dataclass(eq=False)
@@ -472,76 +479,8 @@ class MoffatPSF(AnalyticPSF):
 ANALYTIC_PSFS = {"gaussian": GaussianPSF, "kolmogorov": KolmogorovPSF, "moffat": MoffatPSF}
 
 
-def target_psf_from_config(spec: dict) -> TargetPSF:
-    """Build a target PSF from a configuration mapping.
-
-    Parameters
-    ----------
-    spec : dict
-        ``{"kind": "stamp", "path": "file.fits[:HDU]", "scale": 0.396, "bias": 1000}`` or
-        ``{"kind": "gaussian"|"kolmogorov"|"moffat", "fwhm": arcsec, "scale": arcsec/pixel,
-        "beta": 3.5 (moffat only), "g1": 0.0, "g2": 0.0}`` (``g1, g2``: the PSF's
-        reduced shear, GalSim's sign convention).  A stamp ``path`` may name a bundled file as
-        ``bundled:shera/<file>.fits``.
-
-    Raises
-    ------
-    ConfigError
-        For an unknown kind, a missing or non-positive value, or an unknown key.
-    """
-    spec = dict(spec)
-    kind = str(spec.pop("kind", "")).lower()
-    _check_psf_keys(kind, spec)  # first: a misspelt 'fhwm' is what to fix, not the 'fwhm' it leaves missing
-    try:
-        scale = float(spec.pop("scale"))
-    except KeyError:
-        raise ConfigError("target PSF: 'scale' (target pixel scale in arcsec/pixel) is required") from None
-    except (TypeError, ValueError):
-        raise ConfigError("target PSF: 'scale' must be a number (arcsec/pixel)") from None
-    if kind == "stamp":
-        from .catalog import parse_path_hdu, read_stamp
-
-        if "path" not in spec:
-            raise ConfigError("target PSF of kind 'stamp' needs a 'path' (FITS file[:HDU])")
-        text = str(spec.pop("path"))
-        if text.startswith("bundled:"):
-            from .catalog import bundled_path
-
-            text = str(bundled_path(text[len("bundled:"):]))
-        path, hdu = parse_path_hdu(text)
-        bias = float(spec.pop("bias", 0.0))
-        if spec:
-            raise ConfigError(f"target PSF (stamp): unknown keys {sorted(spec)}")
-        return StampPSF(read_stamp(path, hdu), scale, bias=bias, name=f"{path}:{hdu}")
-    if kind in ANALYTIC_PSFS:
-        if "fwhm" not in spec:
-            raise ConfigError(f"target PSF of kind {kind!r} needs 'fwhm' (arcsec)")
-        kwargs = {"scale": scale}
-        for key in ("fwhm", "g1", "g2") + (("beta",) if kind == "moffat" else ()):
-            if key in spec:
-                value = spec.pop(key)
-                if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
-                    raise ConfigError(f"target PSF ({kind}): '{key}' must be a number, got {value!r}")
-                kwargs[key] = float(value)
-        try:
-            return ANALYTIC_PSFS[kind](**kwargs)
-        except InputError as exc:
-            raise ConfigError(str(exc)) from None
-    raise ConfigError(f"target PSF: unknown kind {kind!r}; use one of stamp, {', '.join(ANALYTIC_PSFS)}")
 
 
-def _check_psf_keys(kind: str, spec) -> None:
-    """ConfigError naming the first keys of ``spec`` (``kind`` popped) that a target PSF of ``kind``
-    does not know, with the closest known key; any kind's keys where the kind is not one of these."""
-    keys = {"stamp": ["scale", "path", "bias"], "gaussian": ["scale", "fwhm", "g1", "g2"],
-            "kolmogorov": ["scale", "fwhm", "g1", "g2"], "moffat": ["scale", "fwhm", "beta", "g1", "g2"]}
-    allowed = keys.get(kind) or list(dict.fromkeys(k for v in keys.values() for k in v))
-    unknown = [str(key) for key in spec if key not in allowed]
-    if unknown:
-        close = difflib.get_close_matches(unknown[0], allowed, n=1)
-        hint = f" (did you mean '{close[0]}'?)" if close else ""
-        raise ConfigError(f"target PSF{f' ({kind})' if kind in keys else ''}: unknown key "
-                          f"{', '.join(map(repr, unknown))}{hint}; allowed: kind, {', '.join(allowed)}")
 
 
 def analytic_psf_from_string(spec: str, scale: float) -> TargetPSF | None:

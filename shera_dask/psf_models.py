@@ -18,7 +18,8 @@
 ``{normal: [mu, sigma]}``; coordinate p of galaxy IDENT from
 ``SeedSequence((seed, IDENT, POSITION_STREAM, p))``, p = 0 for x, 1 for y) or a catalogue column
 (case-insensitive, as the noise columns: :meth:`shera_dask.catalog.Catalog.column`).  Both
-sources record the positions (``position_x, position_y`` in the store).
+sources record the positions (``position_x, position_y`` in the store).  The specification is
+checked, and the sources built, by :mod:`shera_dask.config.target_psf`.
 """
 
 from __future__ import annotations
@@ -35,10 +36,9 @@ import numpy as np
 from .distributions import (
     Distribution,
     check_columns,
-    distribution_from_config,
     per_galaxy_values,
 )
-from .errors import ConfigError, DataError, InputError
+from .errors import CatalogMismatch, DataError, InputError
 from .psf import StampPSF
 from .psf_source import PSFSource
 from .psfex import read_psfex
@@ -69,36 +69,10 @@ class Positions:
         return {"x": self.x.to_config(), "y": self.y.to_config()}
 
 
-def _positions_from_spec(spec: dict, kind: str) -> Positions:
-    missing = [k for k in ("x", "y") if k not in spec]
-    if missing:
-        raise ConfigError(f"a {kind} model needs the galaxy positions "
-                          f"{' and '.join(missing)} (a number, {{uniform: [lo, hi]}}, {{normal: [mu, sigma]}} or a "
-                          "catalogue column, in the model's pixel coordinates)", key="target.psf")
-    return Positions(distribution_from_config("target.psf.x", spec["x"], columns=True),
-                     distribution_from_config("target.psf.y", spec["y"], columns=True))
 
 
-def _path_from_spec(spec: dict, kind: str) -> str:
-    if "path" not in spec:
-        raise ConfigError(f"a {kind} model needs a 'path' (the model file)", key="target.psf")
-    path = spec["path"]
-    if not isinstance(path, str) or not path.strip():
-        raise ConfigError(f"must be a file name, got {path!r}", key="target.psf.path")
-    if not Path(path).is_file():
-        raise ConfigError(f"{kind} model {path!r} not found", key="target.psf.path")
-    return path
 
 
-def _check_keys(spec: dict, allowed, kind: str) -> None:
-    import difflib
-
-    for key in spec:
-        if key not in allowed:
-            close = difflib.get_close_matches(str(key), allowed, n=1)
-            hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"unknown key for a {kind} model{hint}; "
-                              f"allowed: {', '.join(allowed)}", key=f"target.psf.{key}")
 
 
 # ------------------------------------------------------------------ PSFEx
@@ -159,41 +133,19 @@ class PSFExPSF(PSFSource):
         return out
 
 
-def psfex_source_from_config(spec: dict, *, scale_given: bool = True) -> PSFExPSF:
-    """The :class:`PSFExPSF` of ``{kind: psfex, path, x, y, scale}`` (``scale`` absent when ``target.wcs`` is given)."""
-    spec = dict(spec)
-    _check_keys(spec, PSFEX_KEYS, "psfex")
-    path = _path_from_spec(spec, "psfex")
-    positions = _positions_from_spec(spec, "psfex")
-    scale = math.nan
-    if scale_given:
-        scale = _scale_of(spec, "psfex")
-    try:
-        read_psfex(path)
-    except DataError as exc:
-        raise ConfigError(str(exc), key="target.psf.path") from None
-    return PSFExPSF(path, positions, scale)
 
 
-def _scale_of(spec: dict, kind: str) -> float:
-    if "scale" not in spec:
-        raise ConfigError(f"a {kind} model needs 'scale' (the image pixel scale in "
-                          "arcsec/pixel) or a target.wcs", key="target.psf")
-    value = spec["scale"]
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
-        raise ConfigError(f"must be a positive number (arcsec/pixel), got {value!r}", key="target.psf.scale")
-    return float(value)
 
 
 # ------------------------------------------------------------------ Piff
 
 def import_piff():
-    """The ``piff`` module, or ConfigError naming the optional extra."""
+    """The ``piff`` module (InputError naming the optional extra where it is not installed)."""
     try:
         import piff
     except ImportError as exc:
-        raise ConfigError(f"a Piff model needs the piff package ({exc}); install the "
-                          f"optional extra: {PIFF_EXTRA}", key="target.psf") from None
+        raise InputError(f"a Piff model needs the piff package ({exc}); install the "
+                         f"optional extra: {PIFF_EXTRA}") from None
     return piff
 
 
@@ -248,12 +200,12 @@ class PiffPSF(PSFSource):
             try:
                 catalog.column(self.chipnum.params[0])
             except DataError as exc:
-                raise ConfigError(str(exc), key="target.psf.chipnum") from None
+                raise CatalogMismatch(str(exc), key="target.psf.chipnum") from None
 
     def galaxy_positions(self, catalog, rows, seed: int) -> np.ndarray:
         return self.positions.of(catalog, rows, seed)
 
-    def _chip(self, value):
+    def chip(self, value):
         """The model's chip for a configured value, or InputError."""
         chips = [int(c) if isinstance(c, (int, np.integer)) else c for c in self.psf.wcs.keys()]
         if value is None:
@@ -274,7 +226,7 @@ class PiffPSF(PSFSource):
         out = np.full((len(xy), 2, 2), np.nan)
         for k, value in enumerate(self._chips(catalog, rows)):
             try:
-                chip = self._chip(value)
+                chip = self.chip(value)
             except InputError:
                 continue
             if not np.all(np.isfinite(xy[k])):
@@ -294,7 +246,7 @@ class PiffPSF(PSFSource):
         out = []
         for k, value in enumerate(self._chips(catalog, rows)):
             try:
-                chip = self._chip(value)
+                chip = self.chip(value)
                 if not np.all(np.isfinite(xy[k])):
                     raise InputError(f"Piff model {self.path!r}: the galaxy's position {xy[k].tolist()} is not finite")
                 prof, method = psf.get_profile(float(xy[k, 0]), float(xy[k, 1]), chipnum=chip)
@@ -318,35 +270,3 @@ class PiffPSF(PSFSource):
         return out
 
 
-def piff_source_from_config(spec: dict, *, stamp_size: int) -> PiffPSF:
-    """The :class:`PiffPSF` of ``{kind: piff, path, x, y, chipnum}`` (ConfigError naming the extra without piff)."""
-    spec = dict(spec)
-    _check_keys(spec, PIFF_KEYS, "piff")
-    path = _path_from_spec(spec, "piff")
-    positions = _positions_from_spec(spec, "piff")
-    chipnum = None
-    if "chipnum" in spec:
-        value = spec["chipnum"]
-        if isinstance(value, bool) or not isinstance(value, (int, str)) or (isinstance(value, str) and not value):
-            raise ConfigError(f"must be an integer or a catalogue column, got {value!r}", key="target.psf.chipnum")
-        chipnum = Distribution("column", (value,)) if isinstance(value, str) else Distribution("fixed", (int(value),))
-    import_piff()
-    try:
-        psf = read_piff(path)
-    except DataError as exc:
-        raise ConfigError(str(exc), key="target.psf.path") from None
-    extra = [k for k in getattr(psf, "interp_property_names", ()) if k not in ("x", "y", "u", "v")]
-    if extra:
-        raise ConfigError(f"Piff model {path!r} interpolates in {extra} as well as the position; only "
-                          "position-dependent models can be drawn per galaxy", key="target.psf.path")
-    source = PiffPSF(path, positions, chipnum, int(stamp_size))
-    if chipnum is not None and chipnum.kind == "fixed":
-        try:
-            source._chip(chipnum.params[0])
-        except InputError as exc:
-            raise ConfigError(str(exc), key="target.psf.chipnum") from None
-    elif chipnum is None and len(psf.wcs) != 1:
-        chips = [int(c) if isinstance(c, (int, np.integer)) else c for c in psf.wcs]
-        raise ConfigError(f"Piff model {path!r} covers chips {chips}; "
-                          "give the chip (a number or a catalogue column)", key="target.psf.chipnum")
-    return source

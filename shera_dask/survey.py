@@ -2,7 +2,7 @@
 
 A survey does not observe every galaxy through the same PSF and sky.  The run
 configuration's ``target.psf`` may therefore name, besides one global PSF
-(:func:`shera_dask.psf.target_psf_from_config`):
+(:func:`shera_dask.config.target_psf_from_config`):
 
 * ``{kind: per_galaxy, path: FILE, scale: S[, bias: B]}`` -- one PSF stamp per
   galaxy from a FITS file: a cube ``(n, ny, nx)`` in catalogue row order, or one
@@ -28,9 +28,11 @@ with a stream of its own (:data:`PSF_STREAM`, :data:`NOISE_LEVEL_STREAM`) and
 one slot per parameter, so a galaxy's conditions depend on neither the batch
 nor the worker that simulates it, nor on which other parameters are drawn.
 
-This module is orchestration-free: it builds :class:`~shera_dask.psf.TargetPSF`
-objects and :class:`~shera_dask.noise.NoiseConfig` values; the workflow asks
-it for a batch's conditions (:meth:`Conditions.for_batch`).
+This module is orchestration-free: its sources build :class:`~shera_dask.psf.TargetPSF`
+objects and :class:`~shera_dask.config.NoiseConfig` values per galaxy; the workflow asks
+it for a batch's conditions (:meth:`Conditions.for_batch`).  The specifications above are
+checked, and these sources built, by :mod:`shera_dask.config` (:meth:`RunConfig.conditions
+<shera_dask.config.RunConfig.conditions>`).
 """
 
 from __future__ import annotations
@@ -44,10 +46,9 @@ from typing import Any
 
 import numpy as np
 
-from .distributions import check_columns, distribution_from_config
-from .errors import ConfigError, DataError, InputError, SheraError
-from .psf import ANALYTIC_PSFS, StampPSF, target_psf_from_config
-from .psf_models import piff_source_from_config, psfex_source_from_config
+from .distributions import check_columns
+from .errors import CatalogMismatch, ConfigError, DataError, InputError, SheraError
+from .psf import ANALYTIC_PSFS, StampPSF
 from .psf_source import PSFSource
 from .streams import NOISE_LEVEL_STREAM, PSF_STREAM
 from .wcs import in_pixel_frame, jacobian_error, square_jacobian
@@ -121,7 +122,7 @@ class PerGalaxyPSF(PSFSource):
     scale: float
     bias: float = 0.0
 
-    def _index(self):
+    def file_index(self):
         return _psf_file_index(self.path, Path(self.path).stat().st_mtime_ns)
 
     def check(self, catalog, rows, seed: int = 0) -> None:
@@ -134,9 +135,9 @@ class PerGalaxyPSF(PSFSource):
         per galaxy of a run that takes the catalogue's first rows in order.
         """
         try:
-            index = self._index()
+            index = self.file_index()
         except OSError as exc:
-            raise ConfigError(f"cannot read per-galaxy PSF file {self.path!r}: "
+            raise CatalogMismatch(f"cannot read per-galaxy PSF file {self.path!r}: "
                               f"{exc}", key="target.psf") from None
         rows = np.asarray(rows, np.int64)
         if index["kind"] == "cube":
@@ -146,20 +147,20 @@ class PerGalaxyPSF(PSFSource):
             positions = np.asarray(positions, np.int64)
             if np.array_equal(rows, positions) and (n == len(rows) if whole_run else positions.max(initial=-1) < n):
                 return [(index["hdu"], int(p)) for p in positions]
-            raise ConfigError(f"per-galaxy PSF cube {self.path!r} has {n} planes, "
+            raise CatalogMismatch(f"per-galaxy PSF cube {self.path!r} has {n} planes, "
                               f"but the catalogue has {len(catalog)} galaxies (one plane per catalogue row, "
                               "or per galaxy of a run of the first catalogue rows)", key="target.psf")
         by_ident = index["idents"]
         ids = catalog.ids[rows]
         missing = [int(i) for i in ids if int(i) not in by_ident]
         if missing:
-            raise ConfigError(f"per-galaxy PSF file {self.path!r} has no HDU with IDENT "
+            raise CatalogMismatch(f"per-galaxy PSF file {self.path!r} has no HDU with IDENT "
                               f"{missing[0]}" + (f" (nor for {len(missing) - 1} more galaxies)" if len(missing) > 1
                                                  else ""), key="target.psf")
         known = set(int(i) for i in catalog.ids)
         stray = [i for i in by_ident if i not in known]
         if stray:
-            raise ConfigError(f"per-galaxy PSF file {self.path!r} has an HDU with IDENT "
+            raise CatalogMismatch(f"per-galaxy PSF file {self.path!r} has an HDU with IDENT "
                               f"{stray[0]}, which is not in the catalogue", key="target.psf")
         return [(by_ident[int(i)], None) for i in ids]
 
@@ -218,118 +219,10 @@ def _psf_file_index(path: str, mtime_ns: int) -> dict:
         return {"kind": "ident", "idents": idents}
 
 
-def psf_source_from_config(spec: dict, *, pixel_scale: float | None = None, stamp_size: int = 41) -> PSFSource:
-    """Build the PSF source of a ``target.psf`` mapping (global, per_galaxy, population, psfex or piff).
-
-    Parameters
-    ----------
-    spec : dict
-        The ``target.psf`` mapping.
-    pixel_scale : float, optional
-        Given when ``target.wcs`` sets the pixel geometry: then ``spec`` must not have a
-        ``scale`` and this representative pixel scale (arcsec) stands in for it (each galaxy's
-        PSF is put in its own pixel frame, :func:`shera_dask.wcs.in_pixel_frame`).
-    stamp_size : int
-        Output stamp side (the stamp a Piff model is drawn on).
-
-    Raises
-    ------
-    ConfigError
-        For an invalid specification (checks needing the catalogue are in :meth:`PSFSource.check`).
-    """
-    spec = dict(spec)
-    kind = str(spec.get("kind", "")).lower()
-    if pixel_scale is not None:
-        if "scale" in spec:
-            raise ConfigError("target.wcs gives the pixel geometry (a local Jacobian "
-                              "per galaxy); drop target.psf.scale", key="target.psf.scale")
-        if kind not in MODEL_KINDS:
-            spec["scale"] = float(pixel_scale)
-    if kind == "psfex":
-        return psfex_source_from_config(spec, scale_given=pixel_scale is None)
-    if kind == "piff":
-        if "scale" in spec:
-            raise ConfigError("a Piff model has its own WCS (or give target.wcs); "
-                              "drop target.psf.scale", key="target.psf.scale")
-        return piff_source_from_config(spec, stamp_size=stamp_size)
-    if kind not in PER_GALAXY_KINDS:
-        return SharedPSF(target_psf_from_config(spec))
-    spec.pop("kind")
-    try:
-        scale = float(spec.pop("scale"))
-    except KeyError:
-        raise ConfigError(f"target PSF ({kind}): 'scale' (target pixel scale in arcsec/pixel) is required") from None
-    except (TypeError, ValueError):
-        raise ConfigError(f"target PSF ({kind}): 'scale' must be a number (arcsec/pixel)") from None
-    if not (scale > 0 and math.isfinite(scale)):
-        raise ConfigError(f"target PSF ({kind}): 'scale' must be positive, got {scale}")
-    if kind == "per_galaxy":
-        if "path" not in spec:
-            raise ConfigError("target PSF of kind 'per_galaxy' needs a 'path' (FITS cube or HDUs with IDENT)")
-        path = str(spec.pop("path"))
-        bias = spec.pop("bias", 0.0)
-        if isinstance(bias, bool) or not isinstance(bias, (int, float)):
-            raise ConfigError(f"target PSF (per_galaxy): 'bias' must be a number, got {bias!r}")
-        if spec:
-            raise ConfigError(f"target PSF (per_galaxy): unknown keys {sorted(spec)}")
-        if not Path(path).is_file():
-            raise ConfigError(f"target PSF (per_galaxy): file {path!r} not found")
-        source = PerGalaxyPSF(path, scale, float(bias))
-        try:
-            source._index()
-        except (OSError, DataError) as exc:
-            raise ConfigError(f"target PSF (per_galaxy): {exc}") from None
-        return source
-    profile = str(spec.pop("profile", "")).lower()
-    if profile not in ANALYTIC_PSFS:
-        raise ConfigError(f"target PSF (population): 'profile' must be one of {', '.join(ANALYTIC_PSFS)}, "
-                          f"got {profile!r}")
-    allowed = [p for p in POPULATION_PARAMETERS if p != "beta" or profile == "moffat"]
-    unknown = sorted(set(spec) - set(allowed))
-    if unknown:
-        raise ConfigError(f"target PSF (population, {profile}): unknown keys {unknown}; allowed: {', '.join(allowed)}")
-    if "fwhm" not in spec:
-        raise ConfigError("target PSF (population): 'fwhm' (a number or a distribution, arcsec) is required")
-    params = {name: distribution_from_config(f"target.psf.{name}", spec[name]) for name in allowed if name in spec}
-    source = PopulationPSF(profile, scale, params)
-    # the typical member must be a valid PSF (a uniform range must be, at both ends)
-    corners = [{n: d.typical for n, d in params.items()}]
-    for name, dist in params.items():
-        if dist.kind == "uniform":
-            corners += [{**corners[0], name: bound} for bound in dist.params]
-    for values in corners:
-        try:
-            ANALYTIC_PSFS[profile](scale=scale, **values)
-        except InputError as exc:
-            raise ConfigError(f"target PSF (population): {exc}") from None
-    return source
 
 
 # ------------------------------------------------------------------ noise levels
 
-def split_noise(noise: dict | None) -> tuple[dict | None, dict]:
-    """Separate the per-galaxy noise levels from the rest of a ``noise:`` section.
-
-    Returns
-    -------
-    base : dict or None
-        The section with each per-galaxy level replaced by a representative
-        number (what :class:`shera_dask.noise.NoiseConfig` validates).
-    levels : dict
-        ``{"variance" | "sky": Distribution}`` of the levels that are not plain numbers.
-    """
-    if not isinstance(noise, dict):
-        return noise, {}
-    base, levels = dict(noise), {}
-    for key in NOISE_LEVEL_KEYS:
-        value = base.get(key)
-        # a column is named by an identifier; any other string is left to NoiseConfig's number check
-        if isinstance(value, dict) or (isinstance(value, str) and value.isidentifier()):
-            dist = distribution_from_config(f"noise.{key}", value, columns=True)
-            levels[key] = dist
-            typical = dist.typical
-            base[key] = typical if math.isfinite(typical) and typical > 0 else 1.0
-    return base, levels
 
 
 # ------------------------------------------------------------------ the run's conditions
@@ -401,7 +294,8 @@ class Conditions:
         return in_pixel_frame(self.psf.target, jacobian)
 
     def check(self, catalog, rows) -> None:
-        """Every check that needs the catalogue (ConfigError before any work starts)."""
+        """Every check that needs the catalogue (:class:`~shera_dask.errors.CatalogMismatch`; a run makes it the
+        ConfigError of its key before any work starts: :meth:`shera_dask.config.RunConfig.check_catalog`)."""
         self.psf.check(catalog, rows, seed=self.seed)
         if self.wcs is not None:
             self.wcs.check(catalog, rows)
@@ -459,10 +353,3 @@ class Conditions:
             return None, f"per-galaxy noise level: {exc}"
 
 
-def conditions_from_config(config) -> Conditions:
-    """The :class:`Conditions` of a :class:`shera_dask.config.RunConfig`."""
-    from .noise import NoiseConfig
-
-    base, levels = split_noise(config.noise)
-    return Conditions(config.psf_source(), NoiseConfig.from_dict(base), levels, int(config.seed),
-                      config.wcs_source())

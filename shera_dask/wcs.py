@@ -25,8 +25,8 @@ There the sky is ``u = B x_o`` with the *pixel frame* ``B = W / s`` (``|det B| =
   them (:func:`sky_distortion`, :func:`sky_shear`, :func:`sky_group`).
 
 For ``W = s I`` (the square pixel) ``B = I`` and every map here is the identity (nothing is
-converted at all).  Pure functions of arrays, and the ``target.wcs`` configuration
-(:func:`wcs_source_from_config`, :class:`WCSSource`).
+converted at all).  Pure functions of arrays, and the source of each galaxy's Jacobian
+(:class:`WCSSource`, built from ``target.wcs`` by :func:`shera_dask.config.wcs_source_from_config`).
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .distributions import check_columns, distribution_from_config, per_galaxy_values
-from .errors import ConfigError, DataError
+from .distributions import check_columns, per_galaxy_values
+from .errors import DataError
 from .psf import AnalyticPSF, StampPSF
 from .streams import WCS_STREAM
 from .variables import estimate_keys
@@ -244,7 +244,7 @@ class WCSSource:
         return np.array([self.params[k].typical for k in WCS_KEYS], float).reshape(2, 2)
 
     def check(self, catalog, rows) -> None:
-        """ConfigError for a catalogue column that is missing or not numeric (before any work)."""
+        """CatalogMismatch for a catalogue column that is missing or not numeric (before any work)."""
         check_columns(self.params, catalog, "target.wcs")
 
     def jacobians(self, catalog, rows, seed: int) -> np.ndarray:
@@ -266,34 +266,3 @@ def jacobian_error(jacobian) -> str | None:
     return None
 
 
-def wcs_source_from_config(spec) -> WCSSource:
-    """Parse ``target.wcs: {dudx, dudy, dvdx, dvdy}`` (arcsec per pixel; each a number,
-    ``{uniform: [a, b]}``, ``{normal: [mu, sigma]}`` or a catalogue column name).
-
-    Raises
-    ------
-    ConfigError
-        Naming the key: not a mapping, a key missing or unknown, a bad value, a fixed Jacobian
-        that is singular.
-    """
-    import difflib
-
-    if not isinstance(spec, dict):
-        raise ConfigError(f"expected a mapping {{dudx, dudy, dvdx, dvdy}} "
-                          f"(arcsec per pixel), got {spec!r}", key="target.wcs")
-    for key in spec:
-        if key not in WCS_KEYS:
-            close = difflib.get_close_matches(str(key), WCS_KEYS, n=1)
-            hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"unknown key{hint}; allowed: {', '.join(WCS_KEYS)}", key=f"target.wcs.{key}")
-    missing = [k for k in WCS_KEYS if k not in spec]
-    if missing:
-        raise ConfigError(f"needs all of {', '.join(WCS_KEYS)} (arcsec per pixel); "
-                          f"missing {', '.join(missing)}", key="target.wcs")
-    params = {k: distribution_from_config(f"target.wcs.{k}", spec[k], columns=True) for k in WCS_KEYS}
-    source = WCSSource(params)
-    if source.fixed:
-        why = jacobian_error(source.typical())
-        if why:
-            raise ConfigError(f"{why}", key="target.wcs")
-    return source

@@ -8,7 +8,8 @@ import pytest
 @pytest.fixture(scope="module")
 def client2():
     """A local cluster of 2 worker processes, one per test module that asks for it."""
-    from shera_dask.cluster import ClusterConfig, open_client
+    from shera_dask.cluster import open_client
+    from shera_dask.config import ClusterConfig
 
     with open_client(ClusterConfig(workers=2, dashboard=False), quiet=True) as client:
         yield client

@@ -10,10 +10,8 @@ import pickle
 
 import pytest
 
-from shera_dask.cluster import ClusterConfig
-from shera_dask.config import RunConfig
+from shera_dask.config import ClusterConfig, NoiseConfig, RunConfig
 from shera_dask.errors import ConfigError, SheraError
-from shera_dask.noise import NoiseConfig
 
 _WCS = {"dudx": 0.2, "dudy": 0.0, "dvdx": 0.0, "dvdy": 0.2}
 

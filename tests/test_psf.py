@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from extras import require
 
 from shera_dask import psf as P
+from shera_dask.config import target_psf_from_config
 from shera_dask.errors import ConfigError, InputError
 from shera_dask.fourier import output_frequencies
-
-from extras import require
 
 galsim = require("galsim")
 
@@ -114,20 +114,20 @@ def test_aliases_of_an_undersampled_analytic_psf():
 ])
 def test_config_errors_are_specific(spec, message):
     with pytest.raises(ConfigError, match=message):
-        P.target_psf_from_config(spec)
+        target_psf_from_config(spec)
 
 
 def test_config_builds_stamp_and_analytic_psfs():
     from shera_dask.catalog import bundled_path
 
     path = bundled_path("shera/147246.0_150.416558_1.998697.sdsspsf.fits")
-    stamp = P.target_psf_from_config({"kind": "stamp", "path": f"{path}:0", "scale": 0.396, "bias": 1000})
+    stamp = target_psf_from_config({"kind": "stamp", "path": f"{path}:0", "scale": 0.396, "bias": 1000})
     assert isinstance(stamp, P.StampPSF) and stamp.array.shape == (51, 51)
     assert 1.0 < stamp.fwhm < 1.6  # SDSS i-band seeing at this position
-    bundled = P.target_psf_from_config({"kind": "stamp", "path": "bundled:" + str(path.relative_to(bundled_path())),
+    bundled = target_psf_from_config({"kind": "stamp", "path": "bundled:" + str(path.relative_to(bundled_path())),
                                         "scale": 0.396, "bias": 1000})
     np.testing.assert_array_equal(bundled.array, stamp.array)
-    kol = P.target_psf_from_config({"kind": "kolmogorov", "fwhm": 0.7, "scale": 0.2})
+    kol = target_psf_from_config({"kind": "kolmogorov", "fwhm": 0.7, "scale": 0.2})
     assert isinstance(kol, P.KolmogorovPSF) and kol.describe() == {"kind": "kolmogorov", "fwhm": 0.7, "scale": 0.2}
 
 
@@ -185,15 +185,15 @@ def test_positive_g1_stretches_along_x():
 
 def test_sheared_config_and_description():
     spec = {"kind": "moffat", "fwhm": 0.7, "beta": 3, "g1": 0.03, "g2": -0.02, "scale": 0.2}
-    psf = P.target_psf_from_config(spec)
+    psf = target_psf_from_config(spec)
     assert isinstance(psf, P.MoffatPSF) and (psf.beta, psf.g1, psf.g2) == (3.0, 0.03, -0.02)
     assert psf.describe() == {"kind": "moffat", "fwhm": 0.7, "scale": 0.2, "g1": 0.03, "g2": -0.02, "beta": 3.0}
-    again = P.target_psf_from_config(psf.describe())
+    again = target_psf_from_config(psf.describe())
     np.testing.assert_array_equal(again.image(21), psf.image(21))
     with pytest.raises(ConfigError, match=r"\|g\| < 1"):
-        P.target_psf_from_config({**spec, "g1": 0.9, "g2": 0.5})
+        target_psf_from_config({**spec, "g1": 0.9, "g2": 0.5})
     with pytest.raises(ConfigError, match="'g1' must be a number"):
-        P.target_psf_from_config({**spec, "g1": "x"})
+        target_psf_from_config({**spec, "g1": "x"})
 
 
 @pytest.mark.parametrize("text, expected", [

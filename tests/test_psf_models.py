@@ -11,21 +11,19 @@ import warnings
 import numpy as np
 import pytest
 import xarray as xr
-
-from shera_dask import survey, workflow
-from shera_dask.catalog import open_catalog
-from shera_dask.config import RunConfig
-from shera_dask.errors import ConfigError
-from shera_dask.psf import StampPSF
-from shera_dask.streams import POSITION_STREAM
-from shera_dask.psfex import read_psfex
-
 from catalogues import catalogue_with_columns
 from extras import require
 
+from shera_dask import workflow
+from shera_dask.catalog import open_catalog
+from shera_dask.config import RunConfig
+from shera_dask.errors import CatalogMismatch, ConfigError
+from shera_dask.psf import StampPSF
+from shera_dask.psfex import read_psfex
+from shera_dask.streams import POSITION_STREAM
+
 galsim = require("galsim")
 import galsim.des  # noqa: E402, F811 - the submodule, on the name require() bound
-
 import psfex_files  # noqa: E402
 
 N = 6
@@ -103,7 +101,7 @@ def test_positions_numbers_distributions_and_columns(tmp_path, model_path):
 
     cat = open_catalog("bundled")
     rows = np.arange(N)
-    cond = survey.conditions_from_config(_config(tmp_path, _psfex(model_path)))
+    cond = (_config(tmp_path, _psfex(model_path))).conditions()
     given = cond.for_batch(cat, rows, rows)
     xy = np.array([c.position for c in given])
     for k, ident in enumerate(cat.ids[:N]):
@@ -115,7 +113,7 @@ def test_positions_numbers_distributions_and_columns(tmp_path, model_path):
     # columns, matched case-insensitively; a number
     path = catalogue_with_columns(tmp_path / "cat.fits", n=N, CHIP_X=np.linspace(10, 2000, N))
     cfg = _config(tmp_path, _psfex(model_path, x="chip_x", y=1500.0), catalog=path)
-    cond = survey.conditions_from_config(cfg)
+    cond = cfg.conditions()
     cat2 = open_catalog(path)
     cond.check(cat2, rows)
     given = cond.for_batch(cat2, rows, rows)
@@ -139,11 +137,11 @@ def test_a_position_column_typo_is_refused_with_a_suggestion(tmp_path, model_pat
 
 def test_positions_outside_the_fitted_range_are_warned_about_with_the_distance(tmp_path, model_path):
     cat = open_catalog("bundled")
-    cond = survey.conditions_from_config(_config(tmp_path, _psfex(model_path, x=2100.5, y={"uniform": [1, 4096]})))
+    cond = (_config(tmp_path, _psfex(model_path, x=2100.5, y={"uniform": [1, 4096]}))).conditions()
     with pytest.warns(UserWarning, match=r"6 of 6 galaxy positions are outside the range PSFEx fitted .*"
                                          r"\(x 1\.\.2048, y 1\.\.4096\).* by 52\.5 pixels"):
         cond.check(cat, np.arange(N))
-    inside = survey.conditions_from_config(_config(tmp_path, _psfex(model_path)))
+    inside = (_config(tmp_path, _psfex(model_path))).conditions()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         inside.check(cat, np.arange(N))  # uniform over the chip: no warning
@@ -199,7 +197,7 @@ def test_super_sampled_model_psf_on_the_pixel_grid(tmp_path):
     """PSF_SAMP = 0.5: each galaxy's PSF has the model's samples at sampling 0.5; its image on the output grid
     (what target_psf stores) is every second sample through the centre."""
     path = psfex_files.write_varying_model(tmp_path / "fine.psf", sampling=0.5, size=41)
-    cond = survey.conditions_from_config(_config(tmp_path, _psfex(path)))
+    cond = (_config(tmp_path, _psfex(path))).conditions()
     cat = open_catalog("bundled")
     given = cond.for_batch(cat, np.arange(2), np.arange(2))
     model = read_psfex(path)
@@ -337,12 +335,15 @@ def test_piff_chip_from_a_column_and_a_bad_chip_costs_its_galaxy(tmp_path, piff_
     require("piff")
     path = catalogue_with_columns(tmp_path / "cat.fits", n=N, CCD=[3, 3, 4, 3, 3, 3])
     cat = open_catalog(path)
-    cond = survey.conditions_from_config(_config(tmp_path, _piff(piff_models["gaussian"], chipnum="ccd"), catalog=path))
+    cond = (_config(tmp_path, _piff(piff_models["gaussian"], chipnum="ccd"), catalog=path)).conditions()
     cond.check(cat, np.arange(N))
     given = cond.for_batch(cat, np.arange(N), np.arange(N))
     assert given[2].target is None and "has no chip 4" in given[2].error
     assert all(c.target is not None and c.error is None for k, c in enumerate(given) if k != 2)
-    bad = survey.conditions_from_config(_config(tmp_path, _piff(piff_models["gaussian"], chipnum="CDD"), catalog=path))
+    bad = _config(tmp_path, _piff(piff_models["gaussian"], chipnum="CDD"), catalog=path)
     with pytest.raises(ConfigError, match=r"^config key 'target.psf.chipnum': the catalogue has no column 'CDD'; "
                                           r"did you mean 'CCD'\?"):
-        bad.check(cat, np.arange(N))
+        bad.check_catalog(cat, np.arange(N))
+    with pytest.raises(CatalogMismatch, match=r"^the catalogue has no column 'CDD'") as raised:
+        bad.conditions().check(cat, np.arange(N))  # the source's own check: the key rides along
+    assert raised.value.key == "target.psf.chipnum"

@@ -35,7 +35,7 @@ DEFINED_IN = {
     "simulate": "shera_dask.simulation",
     "measure": "shera_dask.measurement.api",
     "metacal_images": "shera_dask.metacal",
-    "load_config": "shera_dask.config",
+    "load_config": "shera_dask.config.run",
     "run": "shera_dask.workflow.job",
     "open_results": "shera_dask.store",
     "open_measurements": "shera_dask.results",

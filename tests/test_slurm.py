@@ -16,7 +16,6 @@ import time
 
 import numpy as np
 import pytest
-
 from extras import require
 
 pytestmark = pytest.mark.slurm
@@ -231,7 +230,8 @@ def test_adaptive_slurm_cluster_submits_jobs_on_demand_and_releases_them(slurm):
     """
     from distributed import Event
 
-    from shera_dask.cluster import ClusterConfig, open_client
+    from shera_dask.cluster import open_client
+    from shera_dask.config import ClusterConfig
 
     name = f"shera-adapt-{os.getpid()}"
 
@@ -265,7 +265,8 @@ def test_adaptive_slurm_cluster_submits_jobs_on_demand_and_releases_them(slurm):
 
 
 def test_refused_submission_is_a_config_error_at_once(slurm):
-    from shera_dask.cluster import ClusterConfig, open_client
+    from shera_dask.cluster import open_client
+    from shera_dask.config import ClusterConfig
     from shera_dask.errors import ConfigError
 
     section = _slurm_section(f"shera-refused-{os.getpid()}", slurm, jobs=1)

@@ -12,15 +12,18 @@ import numpy as np
 import pytest
 import xarray as xr
 from astropy.io import fits
+from catalogues import catalogue_with_columns
 
 import shera_dask
-from shera_dask import distributions, survey, workflow
+from shera_dask import workflow
 from shera_dask.catalog import open_catalog
-from shera_dask.config import RunConfig
+from shera_dask.config import (
+    RunConfig,
+    distribution_from_config,
+    psf_source_from_config,
+)
 from shera_dask.errors import ConfigError
 from shera_dask.psf import KolmogorovPSF, MoffatPSF, StampPSF
-
-from catalogues import catalogue_with_columns
 
 N = 6
 STAMP = 33
@@ -53,9 +56,9 @@ def _config(tmp, name, **changes):
     ({"normal": [0.0, 0.02]}, "normal", (0.0, 0.02)),
 ])
 def test_distributions_parse_and_round_trip(value, kind, params):
-    dist = distributions.distribution_from_config("k", value)
+    dist = distribution_from_config("k", value)
     assert (dist.kind, dist.params) == (kind, params)
-    assert distributions.distribution_from_config("k", dist.to_config()) == dist
+    assert distribution_from_config("k", dist.to_config()) == dist
 
 
 @pytest.mark.parametrize("value, message", [
@@ -66,11 +69,11 @@ def test_distributions_parse_and_round_trip(value, kind, params):
 ])
 def test_distribution_errors_name_the_key(value, message):
     with pytest.raises(ConfigError, match=f"config key 'target.psf.fwhm': .*{message}"):
-        distributions.distribution_from_config("target.psf.fwhm", value)
+        distribution_from_config("target.psf.fwhm", value)
 
 
 def test_population_draws_are_per_galaxy_reproducible_and_within_bounds():
-    source = survey.psf_source_from_config(POPULATION)
+    source = psf_source_from_config(POPULATION)
     a, b = source.psf_for(1234, 7), source.psf_for(1234, 7)
     assert isinstance(a, MoffatPSF) and a.describe() == b.describe() and a is not b
     draws = [source.psf_for(ident, 7) for ident in range(200)]
@@ -81,13 +84,13 @@ def test_population_draws_are_per_galaxy_reproducible_and_within_bounds():
     assert {p.beta for p in draws} == {3.0}
     # another seed, other draws; a parameter's draw does not depend on which others are drawn
     assert source.psf_for(1234, 8).fwhm != a.fwhm
-    only_fwhm = survey.psf_source_from_config({**POPULATION, "g1": 0.0, "g2": 0.0})
+    only_fwhm = psf_source_from_config({**POPULATION, "g1": 0.0, "g2": 0.0})
     assert only_fwhm.psf_for(1234, 7).fwhm == a.fwhm
 
 
 def test_population_draws_do_not_depend_on_the_batch():
     cat = open_catalog("bundled")
-    cond = survey.conditions_from_config(_config("/tmp", "unused.zarr"))
+    cond = _config("/tmp", "unused.zarr").conditions()
     whole = cond.for_batch(cat, np.arange(6), np.arange(6))
     parts = cond.for_batch(cat, np.arange(3, 6), np.arange(3, 6))
     assert [c.target.describe() for c in whole[3:]] == [c.target.describe() for c in parts]
@@ -115,7 +118,7 @@ def test_psf_source_errors(spec, message):
 def test_an_impossible_draw_costs_only_its_galaxy():
     cat = open_catalog("bundled")
     cfg = _config("/tmp", "unused.zarr", psf={**POPULATION, "fwhm": {"normal": [0.05, 0.2]}})
-    given = survey.conditions_from_config(cfg).for_batch(cat, np.arange(20), np.arange(20))
+    given = cfg.conditions().for_batch(cat, np.arange(20), np.arange(20))
     bad = [c for c in given if c.target is None]
     assert 0 < len(bad) < 20 and all("fwhm must be a positive number" in c.error for c in bad)
 
@@ -123,18 +126,18 @@ def test_an_impossible_draw_costs_only_its_galaxy():
 def test_noise_levels_from_a_column_or_a_distribution():
     cat = open_catalog("bundled")
     cfg = _config("/tmp", "unused.zarr", noise={"kind": "sky", "sky": "noise_variance", "gain": 2.0})
-    cond = survey.conditions_from_config(cfg)
+    cond = cfg.conditions()
     cond.check(cat, np.arange(N))
     given = cond.for_batch(cat, np.arange(N), np.arange(N))
     np.testing.assert_array_equal([c.noise.sky for c in given], cat.table["noise_variance"][:N])
     np.testing.assert_allclose([c.noise.pixel_variance for c in given], cat.table["noise_variance"][:N] / 2.0)
     assert cfg.noise_config().kind == "sky"  # the section validates with a representative level
     with pytest.raises(ConfigError, match="^config key 'noise.sky': the catalogue has no column 'nope'"):
-        survey.conditions_from_config(cfg.replace(noise={"kind": "sky", "sky": "nope"})).check(cat, np.arange(N))
+        cfg.replace(noise={"kind": "sky", "sky": "nope"}).check_catalog(cat, np.arange(N))
     with pytest.raises(ConfigError, match="noise.variance"):
         RunConfig.from_dict({"noise": {"kind": "white", "variance": {"uniform": [1, 0]}}})
     # a level a galaxy cannot have is its own error, not the run's
-    neg = survey.conditions_from_config(cfg.replace(noise={"kind": "white", "variance": {"normal": [0.01, 0.1]}}))
+    neg = (cfg.replace(noise={"kind": "white", "variance": {"normal": [0.01, 0.1]}})).conditions()
     given = neg.for_batch(cat, np.arange(20), np.arange(20))
     assert any(c.noise is None and "per-galaxy noise level" in c.error for c in given)
     assert any(c.noise is not None for c in given)
@@ -157,7 +160,7 @@ def test_sky_level_from_a_users_column(tmp_path):
     depth = np.array([2.0, 0.5, 1.0, 3.0, 1.5, 4.0])
     path = catalogue_with_columns(tmp_path / "cat.fits", my_depth=depth)
     cfg = _config(tmp_path, "unused.zarr", catalog=path, noise={"kind": "sky", "sky": "MY_DEPTH", "gain": 2.0})
-    cond = survey.conditions_from_config(cfg)
+    cond = cfg.conditions()
     cat = open_catalog(path)
     cond.check(cat, np.arange(N))
     given = cond.for_batch(cat, np.arange(N), np.arange(N))
@@ -247,7 +250,7 @@ def test_store_records_each_galaxys_psf_and_noise(population_run):
     cfg = population_run
     ds = xr.open_zarr(cfg.out)
     cat = open_catalog("bundled")
-    source = survey.psf_source_from_config(POPULATION)
+    source = psf_source_from_config(POPULATION)
     for k in range(N):
         psf = source.psf_for(int(cat.ids[k]), cfg.seed)
         np.testing.assert_array_equal(ds.target_psf.values[k], psf.image(STAMP))
@@ -257,7 +260,7 @@ def test_store_records_each_galaxys_psf_and_noise(population_run):
     np.testing.assert_array_equal(ds.psf_sigma.values, m.sigma.values)
     np.testing.assert_allclose(ds.psf_fwhm.values, 2.3548200450309493 * m.sigma.values * 0.2, rtol=1e-12)
     assert len(set(ds.psf_e1.values.round(6))) == N
-    given = survey.conditions_from_config(cfg).for_batch(cat, np.arange(N), np.arange(N))
+    given = cfg.conditions().for_batch(cat, np.arange(N), np.arange(N))
     np.testing.assert_array_equal(ds.sky_variance.values, [c.noise.variance for c in given])
     assert ds.attrs["per_galaxy_psf"] and ds.attrs["per_galaxy_noise"] == ["variance"]
     assert "psf_sigma" not in ds.attrs and json.loads(ds.attrs["target_psf"])["kind"] == "population"
@@ -328,13 +331,13 @@ def test_psf_moments_are_measure_arrays_moments_bit_for_bit():
 
 def test_a_global_psf_is_one_object_and_one_image_per_process():
     cfg = RunConfig.from_dict({"target": {"psf": {"kind": "moffat", "fwhm": 0.9, "beta": 3, "g1": 0.02, "scale": 0.2}}})
-    config, conditions, jac, shared = workflow.process_setup(cfg.to_json())
+    config, conditions, jac, shared = workflow.process_setup(cfg)
     target, image, moments = shared
     cat = open_catalog("bundled")
     given = conditions.for_batch(cat, np.arange(4), np.arange(4))
     assert all(c.target is target for c in given) and conditions.shared
     assert moments["psf_e1"] > 0.03 and abs(moments["psf_e2"]) < 1e-6
-    assert workflow.process_setup(cfg.to_json())[3] is shared
+    assert workflow.process_setup(cfg)[3] is shared
 
 
 def test_bundled_survey_workflow_draws_lsst_hsc_like_conditions():
@@ -343,7 +346,7 @@ def test_bundled_survey_workflow_draws_lsst_hsc_like_conditions():
     cfg = load_config(Path(__file__).resolve().parents[1] / "workflows" / "survey.yaml")
     cat = open_catalog(cfg.catalog)
     rows = np.arange(len(cat))
-    cond = survey.conditions_from_config(cfg)
+    cond = cfg.conditions()
     cond.check(cat, rows)
     given = cond.for_batch(cat, rows, rows)
     fwhm = np.array([c.target.fwhm for c in given])
@@ -362,8 +365,8 @@ def test_per_galaxy_cube_planes_follow_catalogue_rows_and_a_bad_plane_costs_its_
     cube[4, 0, 0] = np.nan
     path = tmp_path / "cube.fits"
     fits.PrimaryHDU(cube).writeto(path)
-    cond = survey.conditions_from_config(_config(tmp_path, "unused.zarr",
-                                                 psf={"kind": "per_galaxy", "path": str(path), "scale": 0.2}))
+    cond = (_config(tmp_path, "unused.zarr",
+                                                 psf={"kind": "per_galaxy", "path": str(path), "scale": 0.2})).conditions()
     rows = np.array([2, 4, 50, 106])
     cond.check(cat, rows)
     given = cond.for_batch(cat, rows, np.arange(4))
@@ -374,7 +377,7 @@ def test_per_galaxy_cube_planes_follow_catalogue_rows_and_a_bad_plane_costs_its_
             np.testing.assert_array_equal(c.target.array, cube[row] / cube[row].sum())
     # a cube with exactly the run's galaxies (the first N rows) is read in run order too
     fits.PrimaryHDU(cube[:N]).writeto(tmp_path / "short.fits")
-    short = survey.conditions_from_config(_config(tmp_path, "unused.zarr", psf={
-        "kind": "per_galaxy", "path": str(tmp_path / "short.fits"), "scale": 0.2}))
+    short = (_config(tmp_path, "unused.zarr", psf={
+        "kind": "per_galaxy", "path": str(tmp_path / "short.fits"), "scale": 0.2})).conditions()
     short.check(cat, np.arange(N))
     np.testing.assert_array_equal(short.for_batch(cat, [5], [5])[0].target.array, cube[5] / cube[5].sum())

@@ -9,8 +9,10 @@ import math
 import numpy as np
 import pytest
 import xarray as xr
+from catalogues import catalogue_with_columns, gaussian_catalogue
+from extras import require
 
-from shera_dask import calibration, kernel, streams, survey, wcs, workflow
+from shera_dask import calibration, kernel, streams, wcs, workflow
 from shera_dask.catalog import open_catalog
 from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
@@ -18,9 +20,6 @@ from shera_dask.measurement.estimators import resolve_estimator
 from shera_dask.measurement.results import measure_for_store
 from shera_dask.psf import KolmogorovPSF, MoffatPSF, StampPSF
 from shera_dask.store import open_results
-
-from catalogues import catalogue_with_columns, gaussian_catalogue
-from extras import require
 
 galsim = require("galsim")
 
@@ -261,7 +260,7 @@ def test_wcs_entries_per_galaxy_from_the_seed_or_a_column(tmp_path):
 
     cat = open_catalog("bundled")
     rows = np.arange(6)
-    given = survey.conditions_from_config(_config(tmp_path)).for_batch(cat, rows, rows)
+    given = (_config(tmp_path)).conditions().for_batch(cat, rows, rows)
     for c, ident in zip(given, cat.ids[:6]):
         assert c.wcs[0, 0] == 0.2 and c.wcs[0, 1] == 0.004
         assert c.wcs[1, 0] == rng_for(4, int(ident), streams.WCS_STREAM, 2).uniform(-0.003, 0.003)
@@ -271,7 +270,7 @@ def test_wcs_entries_per_galaxy_from_the_seed_or_a_column(tmp_path):
     # a column (case-insensitive); a typo is refused with a suggestion before anything is written
     path = catalogue_with_columns(tmp_path / "cat.fits", n=6, PIX_DVDX=np.linspace(-0.01, 0.01, 6))
     cfg = _config(tmp_path, catalog=path, wcs=_wcs(dvdx="pix_dvdx"))
-    given = survey.conditions_from_config(cfg).for_batch(open_catalog(path), rows, rows)
+    given = cfg.conditions().for_batch(open_catalog(path), rows, rows)
     np.testing.assert_array_equal([c.wcs[1, 0] for c in given], np.linspace(-0.01, 0.01, 6))
     bad = _config(tmp_path, catalog=path, wcs=_wcs(dvdx="PIX_DVDY"))
     with pytest.raises(ConfigError, match=r"^config key 'target.wcs.dvdx': the catalogue has no column 'PIX_DVDY'; "

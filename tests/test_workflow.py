@@ -24,11 +24,11 @@ import yaml
 from astropy.io import fits
 
 from shera_dask import workflow
-from shera_dask.testing import synthetic_measurements
 from shera_dask.cli import main as cli_main
-from shera_dask.cluster import ClusterConfig, open_client
-from shera_dask.config import RunConfig
+from shera_dask.cluster import open_client
+from shera_dask.config import ClusterConfig, RunConfig
 from shera_dask.store import completed_mask
+from shera_dask.testing import synthetic_measurements
 
 REPO = Path(__file__).resolve().parents[1]
 N_GALAXIES = 10
@@ -660,9 +660,9 @@ def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_
     assert workflow.compiled_code_cached() is False
     # the warm-up that would compile it: the line comes first
     monkeypatch.setattr(workflow.runtime, "_open_client", lambda config, quiet: contextlib.nullcontext(client))
-    monkeypatch.setattr(workflow.runtime, "warm_up", lambda client, config_json: None)
+    monkeypatch.setattr(workflow.runtime, "warm_up", lambda client, config: None)
     cfg = _config(tmp_path, "unused.zarr")
-    started = workflow.ClusterInBackground(cfg, False, cfg.to_json())
+    started = workflow.ClusterInBackground(cfg, False)
     started.client()
     started.close()
     assert capsys.readouterr().err.splitlines() == [
@@ -670,7 +670,7 @@ def test_a_cold_compilation_cache_is_told_and_said_when_the_workers_warm_up(tmp_
         "only, ~30 s)..."]
     assert module.twice(2) == 4                      # compiled and written to the cache
     assert workflow.compiled_code_cached() is True
-    started = workflow.ClusterInBackground(cfg, False, cfg.to_json())
+    started = workflow.ClusterInBackground(cfg, False)
     started.client()
     started.close()
     assert capsys.readouterr().err == ""             # cached: nothing to say

@@ -3,7 +3,7 @@
 # An LSST/HSC-like i-band coadd: Kolmogorov seeing of FWHM 0.7" on 0.2" pixels,
 # 5-sigma point-source depth i = 26.8.  Counts are in arbitrary coadd units with a
 # zeropoint of 30.0 (magnitude of one count); the white sky noise of 0.52 counts^2
-# per pixel gives that depth for PSF-weighted photometry (see shera_dask/config.py,
+# per pixel gives that depth for PSF-weighted photometry (see shera_dask/config/defaults.py,
 # DEEP_TARGET).  The band-limit check passes for every bundled galaxy (the bound on
 # the pixel error from the band limit is <= 1e-10 of the flux; docs/interfaces.md).
 #

@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..cluster import JOBQUEUE_KINDS, ClusterConfig, job_script
+from ..cluster import job_script
+from ..config import JOBQUEUE_KINDS, ClusterConfig
 from ..errors import ConfigError
 
 #: command-line flags that map one-to-one onto dask-jobqueue options

@@ -53,7 +53,7 @@ def add_parser(subparsers) -> None:
 
 
 def _add_noise_arguments(parser) -> None:
-    from ..noise import add_noise_arguments
+    from ..config import add_noise_arguments
 
     add_noise_arguments(parser)
 
@@ -231,7 +231,8 @@ def _set_text(header, key: str, value: str, comment: str) -> None:
 
 def _noisy_images(image, args, info):
     """The ``--noise`` realisations (N, size, size), or None for a noiseless output."""
-    from ..noise import noise_config_from_args, noise_realizations
+    from ..config import noise_config_from_args
+    from ..noise import noise_realizations
 
     config = noise_config_from_args(args)
     if config.kind == "none":

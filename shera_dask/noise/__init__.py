@@ -3,9 +3,9 @@
 Paper sections 6.4 (the input's correlated noise), 8.5 (its shear) and 10 (the
 survey noise).  One module per concept:
 
-* :mod:`~shera_dask.noise.config`: the run configuration's ``noise:`` section
-  (:class:`NoiseConfig`, :data:`NOISE_KINDS`) and the matching ``shera-dask
-  simulate`` flags (:func:`add_noise_arguments`, :func:`noise_config_from_args`);
+* :mod:`~shera_dask.noise.kinds`: the noise models' names (:data:`NOISE_KINDS`) and those of
+  their options; the run configuration's ``noise:`` section that chooses among them is
+  :class:`shera_dask.config.NoiseConfig`;
 * :mod:`~shera_dask.noise.realizations`: seeded noise realisations of the output
   images (:func:`noise_realizations`; the streams: :mod:`shera_dask.streams`):
   every random stream comes from ``SeedSequence((seed, galaxy_id, variant,
@@ -29,11 +29,10 @@ survey noise).  One module per concept:
 * :mod:`~shera_dask.noise.shear_test`: the section 8.5 test
   (:func:`cosmos_noise_shear_test`, :func:`cosmos_noise_shear_validation`).
 
-A new noise model touches this package -- its draw in
-:func:`~shera_dask.noise.realizations.noise_realizations` and its kind and checks in
-:mod:`~shera_dask.noise.config` -- and the configuration schema (the ``noise``
-entry of :class:`shera_dask.config.RunConfig`) only; docs/interfaces.md shows a worked
-example.
+A new noise model touches this package -- its kind in :mod:`~shera_dask.noise.kinds` and its
+draw in :func:`~shera_dask.noise.realizations.noise_realizations` -- and the configuration
+schema (its keys and checks in :class:`shera_dask.config.NoiseConfig`) only; docs/interfaces.md
+shows a worked example.
 
 Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
 --------------------------------------------------------------------
@@ -51,63 +50,14 @@ Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
                                propagated_power=power if (cfg.whiten or cfg.symmetrize) else None)
 """
 
-from .config import (
-    NOISE_KINDS,
-    NoiseConfig,
-    add_noise_arguments,
-    noise_config_from_args,
-)
-from .correlated import (
-    COSMOS_CF_PATH,
-    correlated_noise,
-    correlation_from_pixels,
-    cosmos_correlation,
-    pad_with_noise,
-)
-from .propagation import (
-    correlation_power,
-    cropped_noise_power,
-    cross_power,
-    noise_field_through_transfer,
-    noise_summary,
-    output_correlation,
-    propagated_noise_power,
-    rfft_weights,
-)
-from .realizations import noise_realizations
-from .shaping import (
-    symmetrization_shortfall,
-    symmetrized_power,
-    symmetrizing_noise,
-    whitening_noise,
-    whitening_shortfall,
-)
-from .shear_test import cosmos_noise_shear_test, cosmos_noise_shear_validation
+# each submodule's __all__ is its public interface; the package exports their union
+from . import correlated, propagation, realizations, shaping, shear_test
+from .correlated import *  # noqa: F403
+from .kinds import NOISE_KINDS
+from .propagation import *  # noqa: F403
+from .realizations import *  # noqa: F403
+from .shaping import *  # noqa: F403
+from .shear_test import *  # noqa: F403
 
-__all__ = [
-    "NOISE_KINDS",
-    "NoiseConfig",
-    "add_noise_arguments",
-    "noise_config_from_args",
-    "noise_realizations",
-    "COSMOS_CF_PATH",
-    "cosmos_correlation",
-    "correlated_noise",
-    "correlation_from_pixels",
-    "pad_with_noise",
-    "correlation_power",
-    "cross_power",
-    "propagated_noise_power",
-    "cropped_noise_power",
-    "rfft_weights",
-    "output_correlation",
-    "noise_summary",
-    "whitening_shortfall",
-    "whitening_noise",
-    "symmetrized_power",
-    "symmetrization_shortfall",
-    "symmetrizing_noise",
-    "noise_field_through_transfer",
-    "cosmos_noise_shear_test",
-    "cosmos_noise_shear_validation",
-]
+__all__ = ["NOISE_KINDS", *realizations.__all__, *correlated.__all__, *propagation.__all__, *shaping.__all__,
+           *shear_test.__all__]

@@ -1,6 +1,6 @@
 """Seeded noise realisations of a galaxy's noiseless output images (paper section 10).
 
-:func:`noise_realizations` draws every kind of :data:`~shera_dask.noise.config.NOISE_KINDS`
+:func:`noise_realizations` draws every kind of :data:`~shera_dask.noise.kinds.NOISE_KINDS`
 (white, sky, Poisson; with ``noise.whiten`` / ``noise.symmetrize`` the background is the
 whitening / symmetrizing field of :mod:`shera_dask.noise.shaping`).  Every stream is
 ``rng_for(seed, galaxy, variant, realization)`` (:mod:`shera_dask.streams`), so the numbers
@@ -10,18 +10,21 @@ do not depend on batching or worker count.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import InputError
 from ..streams import rng_for, variant_index
-from .config import NoiseConfig
 from .shaping import (
     symmetrization_shortfall,
     symmetrizing_noise,
     whitening_noise,
     whitening_shortfall,
 )
+
+if TYPE_CHECKING:  # the type of an argument only: the configuration layer sits above this package
+    from ..config.noise import NoiseConfig
 
 __all__ = ["noise_realizations"]
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .config import SHORTFALL_ACTIONS
+from .kinds import SHORTFALL_ACTIONS
 from .propagation import noise_summary
 
 __all__ = [

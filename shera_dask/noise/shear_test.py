@@ -15,8 +15,8 @@ import numpy as np
 from ..errors import InputError, TooFewGalaxies
 from ..psf import KolmogorovPSF
 from ..streams import NOISE_STAMP_STREAM, rng_for
-from .config import PADDING_KINDS
 from .correlated import correlated_noise, cosmos_correlation
+from .kinds import PADDING_KINDS
 from .propagation import (
     noise_field_through_transfer,
     noise_summary,

@@ -32,7 +32,6 @@ from ..streams import (
     PADDING_STREAM,
     rng_for,
 )
-from ..survey import conditions_from_config
 from ..wcs import is_square, kernel_jacobians, pixel_frame, sky_group, sky_psf_moments
 
 #: bits of the per-galaxy ``galaxy_flag``
@@ -118,14 +117,13 @@ def tune_malloc() -> bool:
 
 
 @functools.lru_cache(maxsize=4)
-def process_setup(config_json: str):
-    """Per-process cache of what every batch of a run shares."""
+def process_setup(config: RunConfig):
+    """Per-process cache of what every batch of a run shares (the configuration arrives parsed)."""
     from ..kernel import jacobians
 
     tune_malloc()
 
-    config = RunConfig.from_dict(json.loads(config_json), check=False)
-    conditions = conditions_from_config(config)
+    conditions = config.conditions()
     jac = jacobians(np.asarray(config.shears, float), np.asarray(config.rotations, float))
     shared = None
     target = conditions.shared_target
@@ -184,7 +182,7 @@ def galaxy_frame(given, jac: np.ndarray):
 
 
 @functools.lru_cache(maxsize=8)
-def _store_groups(config_json: str, store_path: str):
+def _store_groups(config: RunConfig, store_path: str):
     """The estimators a batch runs, with the plugins' extra keys, as recorded in the store's root
     attribute ``estimators``: ``(groups, stored)``; a store written before estimator groups
     existed records none: then REGAUSS fills the top-level variables only (``stored`` False)."""
@@ -199,25 +197,6 @@ def _store_groups(config_json: str, store_path: str):
         extra = tuple(entry.pop("extra", ()))
         groups.append((resolve_estimator(entry), extra))
     return groups, True
-
-
-def run_groups(config: RunConfig) -> list:
-    """``(Estimator, extra keys)`` of every estimator of a run: the plugins are imported and
-    called once on a test image (a round Gaussian PSF of sigma 1.5 px on the stamp grid) to
-    learn their extra outputs (ConfigError if one cannot be imported)."""
-    from ..measurement.estimators import plugin_keys
-
-    n = config.target.stamp_size
-    y, x = np.mgrid[:n, :n] - 0.5 * (n - 1)
-    psf_image = np.exp(-0.5 * (x * x + y * y) / 1.5 ** 2)
-    groups = []
-    for est in config.estimators():
-        try:
-            extra = () if est.builtin else plugin_keys(est, psf_image)
-        except InputError as exc:
-            raise ConfigError(str(exc), key="measurement.estimators") from None
-        groups.append((est, extra))
-    return groups
 
 
 #: group attribute value marking sigma_e as the per-component error of the estimate beside it (revision 4)
@@ -452,7 +431,7 @@ def _empty_batch(config: RunConfig, n: int, realizations: int, groups=(), positi
     return arrays
 
 
-def process_batch(bounds, config_json: str, store_path: str) -> dict:
+def process_batch(bounds, config: RunConfig, store_path: str) -> dict:
     """Simulate, measure and store the galaxies ``bounds = (start, stop)`` of a run.
 
     Runs on a worker.  Writes the batch's chunks of every array in the store
@@ -469,15 +448,15 @@ def process_batch(bounds, config_json: str, store_path: str) -> dict:
     from ..measurement.estimators import plugin_problems
 
     with plugin_problems() as problems:
-        table = _process_batch(bounds, config_json, store_path)
+        table = _process_batch(bounds, config, store_path)
     return {**table, "problems": list(problems)}
 
 
-def _process_batch(bounds, config_json: str, store_path: str) -> dict:
+def _process_batch(bounds, config: RunConfig, store_path: str) -> dict:
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
-    config, conditions, jac, shared = process_setup(config_json)
-    groups, stored = _store_groups(config_json, store_path)
+    config, conditions, jac, shared = process_setup(config)
+    groups, stored = _store_groups(config, store_path)
     catalog = cached_catalog(config.catalog)
     rows = run_rows(config, len(catalog))[start:stop]
     n = stop - start

@@ -11,11 +11,7 @@ from pathlib import Path
 
 from ..cluster import compute_batches
 from ..config import RunConfig, load_config
-from ..errors import (
-    ConfigError,
-)
-from ..survey import conditions_from_config
-from .batch import process_batch, run_groups
+from .batch import process_batch
 from .plan import (
     HASH_STAGE_BYTES,
     all_completed,
@@ -137,7 +133,6 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
     if plan.resumes:
         config = with_stored_batch_size(build, config)
     refuse_metadata_only(config.catalog)
-    config_json = config.to_json()
     report = None
     if plan.resumes and all_completed(build):
         report = verified_inputs(build, plan, config)  # nothing to do unless damaged: then no cluster is started
@@ -149,19 +144,17 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
         if client is None and background is None and not (report is not None and not report.damage):
             # the cluster starts (and its workers warm up) in a thread while this one plans the run
             print_stage(progress, cluster_stage_line(config.cluster_config()))
-            background = ClusterInBackground(config, not progress, config_json)
+            background = ClusterInBackground(config, not progress)
 
     try:
         interrupts.check()
         print_stage(progress, f"opening the catalogue {config.catalog!r}")
         catalog = open_catalog(config.catalog)
-        conditions = conditions_from_config(config)
-        groups = run_groups(config)
+        conditions = config.conditions()
+        groups = config.estimator_groups()
         interrupts.check()
         layout = store_layout_for(config, catalog, conditions.noise, groups)
-        if layout.n_galaxies == 0:
-            raise ConfigError(f"{config.catalog!r} holds no galaxies", key="catalog")
-        conditions.check(catalog, layout.catalog_index)
+        config.check_catalog(catalog, layout.catalog_index)
         batches = layout.batches()
         if plan.resumes:
             check_resume(build, config, layout)
@@ -184,10 +177,10 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
                 report = verified_inputs(build, plan, config)
             done = batches_completed(build, batches)
             unfinished = [k for k, b in enumerate(batches) if not done[k]]
-            run_groups_ = {""} | {measurement_group(est.name) for est, _ in groups}
-            damaged = report.damaged_batches(run_groups_)
+            group_names = {""} | {measurement_group(est.name) for est, _ in groups}
+            damaged = report.damaged_batches(group_names)
             todo = [b for k, b in enumerate(batches) if k in damaged or k in unfinished]
-            creation = [d for d in report.damage if d.batch is None and d.group in run_groups_]
+            creation = [d for d in report.damage if d.batch is None and d.group in group_names]
             if todo or creation:
                 check_results_revision(build)
                 check_layout_version(build)
@@ -235,7 +228,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             start_store()
             t_ready = time.perf_counter()
             with interrupts.waiting():
-                tables = compute_batches(own, process_batch, todo, config_json, build, progress=progress)
+                tables = compute_batches(own, process_batch, todo, config, build, progress=progress)
         else:
             dashboard = dashboard_of(client)
             if progress:
@@ -243,7 +236,7 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
             start_store()
             t_ready = time.perf_counter()
             with interrupts.waiting():
-                tables = compute_batches(client, process_batch, todo, config_json, build, progress=progress)
+                tables = compute_batches(client, process_batch, todo, config, build, progress=progress)
     finally:
         if background is not None:
             background.close()

@@ -10,20 +10,19 @@ from .batch import (
     galaxy_frame,
     process_setup,
     read_galaxies,
-    run_groups,
     run_rows,
     simulate_galaxy,
 )
 
 
-def _warm(config_json: str) -> None:
+def _warm(config: RunConfig) -> None:
     """Import everything a batch uses and load its compiled code, by simulating one galaxy (discarded)."""
     from .. import store, store_chunks  # noqa: F401 - zarr and the raw chunk writer
 
-    config, conditions, jac, shared = process_setup(config_json)
+    config, conditions, jac, shared = process_setup(config)
     catalog = cached_catalog(config.catalog)
     rows = run_rows(config, len(catalog))[:1]
-    groups = run_groups(config)  # with the plugins' extra outputs, as the batches measure them
+    groups = config.estimator_groups()  # with the plugins' extra outputs, as the batches measure them
     from ..measurement.estimators import plugin_problems
 
     with plugin_problems():  # the batches report what a plugin does; the discarded galaxy says nothing
@@ -34,7 +33,7 @@ def _warm(config_json: str) -> None:
                 simulate_galaxy(galaxy, config, given.target, given.noise, jac_k, psf_image, groups, frame)
 
 
-def _warm_up_plugin(config_json: str):
+def _warm_up_plugin(config: RunConfig):
     from distributed import WorkerPlugin
 
     class WarmUp(WorkerPlugin):
@@ -42,25 +41,25 @@ def _warm_up_plugin(config_json: str):
 
         name = "shera-dask-warm-up"
 
-        def __init__(self, config_json: str):
-            self.config_json = config_json
+        def __init__(self, config: RunConfig):
+            self.config = config
 
         async def setup(self, worker):
             import asyncio
 
             def warm():
                 try:
-                    _warm(self.config_json)
+                    _warm(self.config)
                 except Exception:  # noqa: BLE001 - best effort: the batches report real errors
                     pass
 
             await asyncio.get_running_loop().run_in_executor(None, warm)
 
-    return WarmUp(config_json)
+    return WarmUp(config)
 
 
-def warm_up(client, config_json: str) -> None:
-    """Warm every worker of ``client`` up for the run ``config_json``; returns when they are warm.
+def warm_up(client, config: RunConfig) -> None:
+    """Warm every worker of ``client`` up for the run ``config``; returns when they are warm.
 
     A new worker process spends ~2 s importing the numerical modules and
     loading their compiled (numba) code on its first galaxy.  This runs that
@@ -70,7 +69,7 @@ def warm_up(client, config_json: str) -> None:
     starts its cluster, so that it overlaps with the client's planning.
     Errors are ignored here (the batches report them).
     """
-    client.register_plugin(_warm_up_plugin(config_json))
+    client.register_plugin(_warm_up_plugin(config))
 
 
 #: modules whose compiled (numba, ``cache=True``) functions a batch runs
@@ -103,21 +102,21 @@ def compiled_code_cached() -> bool | None:
 class ClusterInBackground:
     """The run's own cluster, started and warmed up (:func:`warm_up`) in a thread while the client plans."""
 
-    def __init__(self, config: RunConfig, quiet: bool, config_json: str):
+    def __init__(self, config: RunConfig, quiet: bool):
         from concurrent.futures import ThreadPoolExecutor
 
         self._context = _open_client(config, quiet)
         self._quiet = quiet
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="shera-dask-cluster")
-        self._started = self._pool.submit(self._start, config_json)
+        self._started = self._pool.submit(self._start, config)
 
-    def _start(self, config_json: str):
+    def _start(self, config: RunConfig):
         client = self._context.__enter__()
         try:
             if compiled_code_cached() is not True:  # the workers compile it in their warm-up: a long silence
                 print_stage(not self._quiet, "compiling the measurement kernels on the workers (first run after an "
                                         "install or update only, ~30 s)...")
-            warm_up(client, config_json)
+            warm_up(client, config)
         except Exception:  # noqa: BLE001 - warming up is an optimisation
             pass
         return client

@@ -3,11 +3,9 @@
 import numpy as np
 import pytest
 import xarray as xr
-
-from shera_dask import calibration as cal
-
 from extras import require
 
+from shera_dask import calibration as cal
 
 REAL_RUN = {
     "catalog": "bundled",
@@ -26,8 +24,8 @@ def real_runs(tmp_path_factory):
     """Noiseless runs of all 107 bundled galaxies, measured by the native and by the galsim backend."""
     require("galsim")
     from shera_dask import workflow
-    from shera_dask.cluster import ClusterConfig, open_client
-    from shera_dask.config import RunConfig
+    from shera_dask.cluster import open_client
+    from shera_dask.config import ClusterConfig, RunConfig
 
     tmp = tmp_path_factory.mktemp("real")
     out = {}

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from shera_dask import noise as N
+from shera_dask.config import NoiseConfig
 from shera_dask.errors import ConfigError, InputError
 from shera_dask.streams import rng_for, variant_index
 
@@ -31,8 +32,8 @@ def _sample_variance_z(x, variance):
     return (s2 - variance) / err
 
 
-@pytest.mark.parametrize("cfg", [N.NoiseConfig(kind="white", variance=2.5, realizations=2),
-                                 N.NoiseConfig(kind="sky", sky=120.0, gain=4.0, dark_variance=3.0,
+@pytest.mark.parametrize("cfg", [NoiseConfig(kind="white", variance=2.5, realizations=2),
+                                 NoiseConfig(kind="sky", sky=120.0, gain=4.0, dark_variance=3.0,
                                                realizations=2)])
 def test_gaussian_noise_variance(cfg):
     images = np.full((2, 1, 500, 500), 7.0)   # 2 variants x 2 realisations x 250000 = 1e6 pixels
@@ -52,7 +53,7 @@ def test_gaussian_noise_variance(cfg):
 @pytest.mark.parametrize("dark", [0.0, 2.0])
 def test_poisson_noise_mean_variance_with_gain(dark):
     obj, sky, gain = 30.0, 50.0, 4.0
-    cfg = N.NoiseConfig(kind="poisson", sky=sky, gain=gain, dark_variance=dark, realizations=2)
+    cfg = NoiseConfig(kind="poisson", sky=sky, gain=gain, dark_variance=dark, realizations=2)
     images = np.full((1, 2, 500, 500), obj)
     noisy = N.noise_realizations(images, cfg, seed=3, galaxy_id=9)
     n = noisy.size
@@ -67,7 +68,7 @@ def test_poisson_noise_mean_variance_with_gain(dark):
 
 
 def test_realisations_differ_and_reproduce():
-    cfg = N.NoiseConfig(kind="white", variance=1.0, realizations=3)
+    cfg = NoiseConfig(kind="white", variance=1.0, realizations=3)
     images = np.zeros((2, 2, 16, 16))
     a = N.noise_realizations(images, cfg, seed=5, galaxy_id=100)
     b = N.noise_realizations(images, cfg, seed=5, galaxy_id=100)
@@ -78,12 +79,12 @@ def test_realisations_differ_and_reproduce():
     assert np.all(np.abs(off) < 5 / np.sqrt(256))        # independent streams
     assert not np.array_equal(a, N.noise_realizations(images, cfg, seed=6, galaxy_id=100))
     assert not np.array_equal(a, N.noise_realizations(images, cfg, seed=5, galaxy_id=101))
-    none = N.noise_realizations(images + 1.0, N.NoiseConfig(kind="none", realizations=2), seed=0, galaxy_id=0)
+    none = N.noise_realizations(images + 1.0, NoiseConfig(kind="none", realizations=2), seed=0, galaxy_id=0)
     np.testing.assert_array_equal(none, 1.0)
 
 
 def test_independent_of_batching_and_order():
-    cfg = N.NoiseConfig(kind="poisson", sky=20.0, gain=2.0, dark_variance=1.0, realizations=2)
+    cfg = NoiseConfig(kind="poisson", sky=20.0, gain=2.0, dark_variance=1.0, realizations=2)
     rng = np.random.default_rng(0)
     ids = [3, 147246, 100533, 7]
     imgs = {i: rng.uniform(0, 50, (3, 2, 12, 12)) for i in ids}
@@ -111,7 +112,7 @@ def test_independent_of_batching_and_order():
     for i, noisy in got:
         np.testing.assert_array_equal(noisy, serial[i])
     # more realisations extend, never reshuffle, the first ones
-    more = N.noise_realizations(imgs[7], N.NoiseConfig(kind="poisson", sky=20.0, gain=2.0, dark_variance=1.0,
+    more = N.noise_realizations(imgs[7], NoiseConfig(kind="poisson", sky=20.0, gain=2.0, dark_variance=1.0,
                                                        realizations=4), seed=21, galaxy_id=7)
     np.testing.assert_array_equal(more[:, :, :2], one_batch[7])
     # each image's noise is that of its own (variant, realisation) stream
@@ -129,8 +130,8 @@ def test_paired_noise_is_one_field_per_rotation_and_realisation(kind):
     independent run's field of shear set 0); rotations and realisations stay independent.  Poisson noise depends
     on each image, so only its random numbers are shared: the same image gives the same noise."""
     extra = {"variance": 1.0} if kind == "white" else {"sky": 30.0, "gain": 2.0}
-    paired = N.NoiseConfig(kind=kind, realizations=2, paired=True, **extra)
-    indep = N.NoiseConfig(kind=kind, realizations=2, **extra)
+    paired = NoiseConfig(kind=kind, realizations=2, paired=True, **extra)
+    indep = NoiseConfig(kind=kind, realizations=2, **extra)
     images = np.broadcast_to(np.random.default_rng(1).uniform(0, 20, (1, 2, 16, 16)), (4, 2, 16, 16))
     a = N.noise_realizations(images, paired, seed=9, galaxy_id=147246)
     b = N.noise_realizations(images, indep, seed=9, galaxy_id=147246)
@@ -144,6 +145,6 @@ def test_paired_noise_is_one_field_per_rotation_and_realisation(kind):
         np.testing.assert_array_equal(a[3, 1, 1], images[3, 1] + 1.0 * g.standard_normal((16, 16)))
     # deterministic: another call (another worker) gives the same bits
     np.testing.assert_array_equal(N.noise_realizations(images, paired, seed=9, galaxy_id=147246), a)
-    assert N.NoiseConfig.from_dict(paired.to_dict()) == paired
+    assert NoiseConfig.from_dict(paired.to_dict()) == paired
     with pytest.raises(ConfigError, match=r"noise\.paired"):
-        N.NoiseConfig.from_dict({"kind": "white", "variance": 1.0, "paired": "yes"})
+        NoiseConfig.from_dict({"kind": "white", "variance": 1.0, "paired": "yes"})

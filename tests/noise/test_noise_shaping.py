@@ -12,9 +12,9 @@ from propagated_noise import accept, binned_chi2, stamp_power
 from scipy import stats
 
 from shera_dask import noise as N
+from shera_dask.config import NoiseConfig
 from shera_dask.errors import InputError
 from shera_dask.streams import rng_for, variant_index
-
 
 # ----------------------------------------------------------------------------- whitening
 
@@ -73,11 +73,11 @@ def test_whitening_refuses_impossible_level(propagated):
     # per mode an exponential variable (chi^2 with 2 dof, or 1 on the real modes): 400 draws
     assert np.all(np.abs(mean_power[ok] / topup[ok] - 1) < 6 * np.sqrt(2 / 400)), \
         np.abs(mean_power[ok] / topup[ok] - 1).max()
-    cfg = N.NoiseConfig(kind="white", variance=level, whiten=True, realizations=1)
+    cfg = NoiseConfig(kind="white", variance=level, whiten=True, realizations=1)
     images = np.zeros(pred.shape[:2] + (propagated["M"],) * 2)
     with pytest.raises(InputError, match="cannot whiten"):
         N.noise_realizations(images, cfg, seed=0, galaxy_id=1, propagated_power=pred)
-    ok = N.NoiseConfig(kind="white", variance=2 * top, whiten=True, realizations=2)
+    ok = NoiseConfig(kind="white", variance=2 * top, whiten=True, realizations=2)
     noisy = N.noise_realizations(images, ok, seed=0, galaxy_id=1, propagated_power=pred)
     expect = N.whitening_noise(pred[1, 2], 2 * top, rng_for(0, 1, variant_index(1, 2, 3), 1))
     np.testing.assert_array_equal(noisy[1, 2, 1], expect)
@@ -234,13 +234,13 @@ def test_symmetrization_shortfall_raises_or_flags(propagated):
     expect = N.symmetrizing_noise(pred[0, 0], 4, 0.0, np.random.default_rng(1), on_shortfall="flag")
     if short[0, 0] > 0:
         np.testing.assert_array_equal(field, expect)
-    cfg = N.NoiseConfig(kind="white", variance=level, symmetrize=4, realizations=1)
+    cfg = NoiseConfig(kind="white", variance=level, symmetrize=4, realizations=1)
     images = np.zeros(pred.shape[:2] + (propagated["M"],) * 2)
     with pytest.raises(InputError, match="cannot symmetrize"):
         N.noise_realizations(images, cfg, seed=0, galaxy_id=1, propagated_power=pred)
     with pytest.raises(InputError, match="propagated noise power"):
         N.noise_realizations(images, cfg, seed=0, galaxy_id=1)
-    ok = N.NoiseConfig(kind="white", variance=2 * v_sym.max(), symmetrize=4, realizations=2)
+    ok = NoiseConfig(kind="white", variance=2 * v_sym.max(), symmetrize=4, realizations=2)
     noisy = N.noise_realizations(images, ok, seed=0, galaxy_id=1, propagated_power=pred)
     want = N.symmetrizing_noise(pred[1, 2], 4, 2 * v_sym.max(), rng_for(0, 1, variant_index(1, 2, 3), 1))
     np.testing.assert_array_equal(noisy[1, 2, 1], want)

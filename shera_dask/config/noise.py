@@ -1,10 +1,11 @@
 """The run configuration's ``noise:`` section and the matching ``shera-dask simulate`` flags.
 
 :class:`NoiseConfig` holds and checks the section (every bad value is a
-:class:`~shera_dask.errors.ConfigError` naming its key); :data:`NOISE_KINDS` lists
-the noise models; :func:`add_noise_arguments` and :func:`noise_config_from_args`
-are the command-line form of the same section.  The random draws of each kind
-are in :mod:`shera_dask.noise.realizations`.
+:class:`~shera_dask.errors.ConfigError` naming its key); :func:`split_noise` separates the
+per-galaxy noise levels (distributions, catalogue columns) from it; :func:`add_noise_arguments`
+and :func:`noise_config_from_args` are the command-line form of the same section.  The noise
+models' names (:data:`~shera_dask.noise.kinds.NOISE_KINDS`, ...) and their random draws are the
+:mod:`shera_dask.noise` package's.
 """
 
 from __future__ import annotations
@@ -17,25 +18,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UNSET, ConfigError
+from ..noise.kinds import (
+    CORRELATION_KINDS,
+    NOISE_KINDS,
+    PADDING_KINDS,
+    SHORTFALL_ACTIONS,
+)
+from ..survey import NOISE_LEVEL_KEYS
+from .distributions import distribution_from_config
 
-__all__ = [
-    "NOISE_KINDS",
-    "SHORTFALL_ACTIONS",
-    "PADDING_KINDS",
-    "CORRELATION_KINDS",
-    "NoiseConfig",
-    "add_noise_arguments",
-    "noise_config_from_args",
-]
+__all__ = ["NoiseConfig", "split_noise", "add_noise_arguments", "noise_config_from_args"]
 
-#: the noise models of ``noise.kind`` (each drawn by :func:`shera_dask.noise.noise_realizations`)
-NOISE_KINDS = ("none", "white", "sky", "poisson")
-#: ``noise.on_shortfall``: what whitening / symmetrization does where the requested level is too low
-SHORTFALL_ACTIONS = ("raise", "flag")
-#: ``noise.padding``: how input stamps are padded to the kernel's input size
-PADDING_KINDS = ("zero", "noise")
-#: ``noise.correlation``: where the input noise correlation function comes from
-CORRELATION_KINDS = ("cosmos", "estimate")
 
 
 @dataclass(frozen=True)
@@ -258,3 +251,28 @@ def noise_config_from_args(args: argparse.Namespace) -> NoiseConfig:
         padding=args.padding,
         correlation=args.noise_correlation,
     )
+
+
+def split_noise(noise: dict | None) -> tuple[dict | None, dict]:
+    """Separate the per-galaxy noise levels from the rest of a ``noise:`` section.
+
+    Returns
+    -------
+    base : dict or None
+        The section with each per-galaxy level replaced by a representative
+        number (what :class:`NoiseConfig` validates).
+    levels : dict
+        ``{"variance" | "sky": Distribution}`` of the levels that are not plain numbers.
+    """
+    if not isinstance(noise, dict):
+        return noise, {}
+    base, levels = dict(noise), {}
+    for key in NOISE_LEVEL_KEYS:
+        value = base.get(key)
+        # a column is named by an identifier; any other string is left to NoiseConfig's number check
+        if isinstance(value, dict) or (isinstance(value, str) and value.isidentifier()):
+            dist = distribution_from_config(f"noise.{key}", value, columns=True)
+            levels[key] = dist
+            typical = dist.typical
+            base[key] = typical if math.isfinite(typical) and typical > 0 else 1.0
+    return base, levels

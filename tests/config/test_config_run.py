@@ -14,7 +14,7 @@ from shera_dask.config import DEEP_TARGET, RunConfig, default_shears, load_confi
 from shera_dask.errors import ConfigError
 from shera_dask.workflow import flux_from_magnitude
 
-WORKFLOWS = __import__("pathlib").Path(__file__).resolve().parents[1] / "workflows"
+WORKFLOWS = __import__("pathlib").Path(__file__).resolve().parents[2] / "workflows"
 
 
 def test_default_shears_cover_both_components_and_signs():
@@ -203,7 +203,7 @@ def test_noise_and_cluster_values_name_their_key(section, key):
 
 def test_the_readme_route_to_a_real_calibration_is_a_valid_configuration():
     """README "A real calibration": its run configuration parses as written (the catalogue path aside)."""
-    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (pathlib.Path(__file__).resolve().parents[2] / "README.md").read_text()
     section = readme[readme.index("## A real calibration"):]
     block = re.search(r"```yaml\n(.*?)```", section, re.S).group(1)
     mapping = yaml.safe_load(block)
@@ -212,17 +212,35 @@ def test_the_readme_route_to_a_real_calibration_is_a_valid_configuration():
     assert config.galaxies == 5000 and config.noise_config().realizations == 2
 
 
-def test_the_sections_are_parsed_once_and_kept_out_of_equality_and_pickling():
-    """validate() parses noise, cluster, target PSF and estimators once; later calls return the same objects,
-    which neither equality nor a pickle (what a worker would get) carries."""
+def test_the_sections_are_parsed_once_and_travel_with_a_pickle(monkeypatch):
+    """validate() parses noise, cluster, target PSF, conditions and estimators once; later calls return the
+    same objects, equality ignores them, and a pickle (what a worker gets) carries them: the worker parses
+    nothing again."""
     import pickle
+
+    import shera_dask.config.run as run_module
 
     config = RunConfig.from_dict({"galaxies": 3})
     assert config.noise_config() is config.noise_config()
     assert config.cluster_config() is config.cluster_config()
     assert config.psf_source() is config.psf_source()
+    assert config.conditions() is config.conditions()
+    assert config.conditions().psf is config.psf_source() and config.conditions().noise is config.noise_config()
     assert config.estimators()[0] is config.estimators()[0]
     again = pickle.loads(pickle.dumps(config))
-    assert again == config and "_parsed_sections" not in again.__dict__
+    assert again == config and hash(again) == hash(config)
+
+    def parse_again(*args, **kwargs):
+        raise AssertionError("a section parsed again on the worker")
+
+    for name in ("target_psf_source", "split_noise", "resolve_estimator"):
+        monkeypatch.setattr(run_module, name, parse_again)
+    monkeypatch.setattr(run_module.NoiseConfig, "from_dict", parse_again)
+    monkeypatch.setattr(run_module.ClusterConfig, "from_dict", parse_again)
     assert again.noise_config() == config.noise_config() and again.noise_config() is not config.noise_config()
+    assert again.psf_source().target.fwhm == config.psf_source().target.fwhm
+    assert again.conditions().psf is again.psf_source()
+    assert again.cluster_config() == config.cluster_config()
+    assert [e.name for e in again.estimators()] == [e.name for e in config.estimators()]
+    monkeypatch.undo()
     assert RunConfig.from_dict(config.to_dict()) == config

@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import InputError
 from .fourier import dtft, output_frequencies, pixel_response, stamp_dtft
+from .stamps import fwhm_from_moments, normalised_psf
 
 #: FWHM of a Gaussian in units of its sigma
 GAUSSIAN_FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
@@ -160,8 +161,6 @@ class StampPSF(TargetPSF):
     _cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
-        from .stamps import normalised_psf
-
         raw = np.asarray(self.array)
         if not np.issubdtype(raw.dtype, np.number):
             raise InputError(f"target PSF {self.name!r}: pixel values are not numbers")
@@ -265,8 +264,6 @@ class StampPSF(TargetPSF):
 
     @cached_property
     def fwhm(self) -> float:
-        from .stamps import fwhm_from_moments
-
         return fwhm_from_moments(self.array) * self.scale * self.sampling
 
     def describe(self) -> dict:

@@ -25,6 +25,7 @@ checked, and the sources built, by :mod:`shera_dask.config.target_psf`.
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import warnings
 from dataclasses import dataclass
@@ -152,7 +153,6 @@ def import_piff():
 @functools.lru_cache(maxsize=4)
 def _read_piff(path: str, mtime_ns: int):
     piff = import_piff()
-    import logging
 
     try:
         return piff.read(path, logger=logging.getLogger("shera_dask.piff"))

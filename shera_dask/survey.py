@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from astropy.io import fits
 
 from .distributions import check_columns
 from .errors import CatalogMismatch, ConfigError, DataError, InputError, SheraError
@@ -165,8 +166,6 @@ class PerGalaxyPSF(PSFSource):
         return [(by_ident[int(i)], None) for i in ids]
 
     def psfs(self, catalog, rows, positions, seed, wcs=None):
-        from astropy.io import fits
-
 
         where = self._lookup(catalog, rows, positions)
         out = []
@@ -187,8 +186,6 @@ class PerGalaxyPSF(PSFSource):
 @functools.lru_cache(maxsize=8)
 def _psf_file_index(path: str, mtime_ns: int) -> dict:
     """What a per-galaxy PSF file holds: ``{kind: cube, hdu, planes}`` or ``{kind: ident, idents: {IDENT: hdu}}``."""
-    from astropy.io import fits
-
     try:
         hdul = fits.open(path, memmap=True)
     except OSError:

@@ -7,6 +7,8 @@ keyed by the run configuration's JSON.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import dataclasses
 import functools
 import json
@@ -14,10 +16,13 @@ import math
 import os
 import time
 import traceback
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from .. import stamps
+from ..catalog import open_catalog
 from ..config import RunConfig
 from ..errors import (
     BandLimitError,
@@ -26,13 +31,34 @@ from ..errors import (
     InputError,
     SheraError,
 )
-from ..store import MEASUREMENT_KEYS, measurement_group, store_attrs
+from ..kernel import jacobians, reconvolve, transfer_function
+from ..measurement.estimators import plugin_problems, resolve_estimator
+from ..measurement.flags import FLAG_DOC, FLAGS
+from ..measurement.hsm import adaptive_moment_arrays
+from ..measurement.results import group_keys, measure_for_store, top_level_values
+from ..noise import (
+    correlation_from_pixels,
+    cosmos_correlation,
+    noise_realizations,
+    noise_summary,
+    pad_with_noise,
+    propagated_noise_power,
+    symmetrized_power,
+    whitening_shortfall,
+)
+from ..store import (
+    MEASUREMENT_KEYS,
+    POSITION_VARIABLES,
+    PSF_VARIABLES,
+    measurement_group,
+    store_attrs,
+)
 from ..store_chunks import write_region
 from ..streams import (
     PADDING_STREAM,
     rng_for,
 )
-from ..wcs import is_square, kernel_jacobians, pixel_frame, sky_group, sky_psf_moments
+from ..wcs import frame_extent, is_square, kernel_jacobians, pixel_frame, sky_group, sky_psf_moments
 
 #: bits of the per-galaxy ``galaxy_flag``
 GALAXY_FLAGS = {
@@ -81,8 +107,6 @@ def flux_from_magnitude(mag, zeropoint):
 
 @functools.lru_cache(maxsize=4)
 def cached_catalog(source: str):
-    from ..catalog import open_catalog
-
     return open_catalog(source)
 
 
@@ -103,9 +127,6 @@ def tune_malloc() -> bool:
     and a 16 MiB mmap threshold.  A worker holds at most ~64 MiB of free heap
     more in exchange.  A no-op where the C library is not glibc.
     """
-    import ctypes
-    import ctypes.util
-
     m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -119,8 +140,6 @@ def tune_malloc() -> bool:
 @functools.lru_cache(maxsize=4)
 def process_setup(config: RunConfig):
     """Per-process cache of what every batch of a run shares (the configuration arrives parsed)."""
-    from ..kernel import jacobians
-
     tune_malloc()
 
     conditions = config.conditions()
@@ -129,8 +148,6 @@ def process_setup(config: RunConfig):
     target = conditions.shared_target
     if target is not None:
         # one PSF on one pixel grid for the run: its image and moments once per process, its kernel plans reused
-        from ..wcs import pixel_frame
-
         frame = pixel_frame(conditions.fixed_jacobian)[1]
         psf_image = target.image(config.target.stamp_size)
         shared = (target, psf_image, psf_moments(psf_image, target.scale, frame=frame))
@@ -159,8 +176,6 @@ def psf_moments(psf_image: np.ndarray, scale: float, *, frame=None) -> dict:
         ``measure_arrays(psf_image[None], psf_image)`` (its first adaptive-moment pass),
         without measuring a PSF correction nobody uses.
     """
-    from ..measurement.hsm import adaptive_moment_arrays
-
     ny, nx = psf_image.shape
     m = adaptive_moment_arrays(psf_image[None], np.full(1, 0.5 * (nx - 1)), np.full(1, 0.5 * (ny - 1)))
     sigma = float(m["sigma"][0])
@@ -186,8 +201,6 @@ def _store_groups(config: RunConfig, store_path: str):
     """The estimators a batch runs, with the plugins' extra keys, as recorded in the store's root
     attribute ``estimators``: ``(groups, stored)``; a store written before estimator groups
     existed records none: then REGAUSS fills the top-level variables only (``stored`` False)."""
-    from ..measurement.estimators import resolve_estimator
-
     record = store_attrs(store_path).get("estimators")
     if record is None:
         return [(resolve_estimator("regauss"), ())], False
@@ -204,8 +217,6 @@ SIGMA_E_CONVENTION = "error of the estimate"
 
 
 def group_attrs(est, extra, method: str) -> dict:
-    from ..measurement.flags import FLAG_DOC, FLAGS
-
     return {"estimator": json.dumps(est.to_dict()), "name": est.name, "kind": est.kind,
             "method": method if est.builtin else "plugin", "extra_keys": json.dumps(list(extra)),
             "e1_e2": ("the PSF-corrected estimate: " + {"shear": "shear g", "metacal": "metacal distortion e of "
@@ -219,8 +230,6 @@ def group_attrs(est, extra, method: str) -> dict:
 
 @functools.lru_cache(maxsize=1)
 def _unit_cosmos_correlation() -> np.ndarray:
-    from ..noise import cosmos_correlation
-
     return cosmos_correlation(None)
 
 
@@ -229,8 +238,6 @@ def read_galaxies(catalog, rows):
 
     Returns a list of (Galaxy or None, error message or None).
     """
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # PSF renormalisation notes: recorded by the catalogue, not errors
         try:
@@ -263,10 +270,6 @@ def simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, gr
     ``noise.propagate``), ``propagated_noise_variance`` / ``propagated_noise_power_max``
     (S, R), and with ``noise.symmetrize`` ``symmetrized_noise_variance`` (S, R).
     """
-    from .. import stamps
-    from ..kernel import reconvolve, transfer_function
-    from ..measurement.results import measure_for_store, top_level_values
-
     if groups is None:
         groups = [(est, ()) for est in config.estimators()]
     size = config.target.stamp_size
@@ -284,9 +287,6 @@ def simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, gr
         if noise.correlation == "cosmos" and np.isfinite(galaxy.noise_variance) and galaxy.noise_variance > 0:
             correlation = _unit_cosmos_correlation() * galaxy.noise_variance
     if noise.padding == "noise":
-        from ..noise import pad_with_noise
-        from ..wcs import frame_extent
-
         n_pad = int(math.ceil(size * target.scale * frame_extent(frame) / galaxy.pixel_scale))
         if max(image.shape) < n_pad:
             image = pad_with_noise(image, n_pad, correlation, None,
@@ -322,13 +322,6 @@ def simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, gr
     out["noisy"] = None
     power = None
     if shaped or noise.propagate:
-        from ..noise import (
-            correlation_from_pixels,
-            noise_summary,
-            propagated_noise_power,
-            symmetrized_power,
-        )
-
         try:
             if correlation is None:
                 correlation = correlation_from_pixels(galaxy.image)
@@ -346,8 +339,6 @@ def simulate_galaxy(galaxy, config: RunConfig, target, noise, jac, psf_image, gr
             flag |= GALAXY_FLAGS["NOISE_ERROR"]
             power = None
     if noise.kind != "none" and noise.realizations > 0:
-        from ..noise import noise_realizations, whitening_shortfall
-
         try:
             if shaped:
                 if power is None:
@@ -392,14 +383,6 @@ def empty_group(keys, n: int, S: int, R: int, realizations: int) -> dict:
 
 
 def _empty_batch(config: RunConfig, n: int, realizations: int, groups=(), positions: bool = False) -> dict:
-    from ..measurement.results import group_keys
-    from ..store import (
-        MEASUREMENT_KEYS,
-        POSITION_VARIABLES,
-        PSF_VARIABLES,
-        measurement_group,
-    )
-
     S, R, N = len(config.shears), len(config.rotations), config.target.stamp_size
     arrays = {"noiseless": np.full((n, S, R, N, N), np.nan, np.float32)}
     for est, extra in groups:
@@ -445,8 +428,6 @@ def process_batch(bounds, config: RunConfig, store_path: str) -> dict:
         (list of (ident, message)), ``seconds``, ``pid``, ``problems`` (what the plugins did against
         their contract, one line each: :func:`~shera_dask.measurement.estimators.plugin_problems`).
     """
-    from ..measurement.estimators import plugin_problems
-
     with plugin_problems() as problems:
         table = _process_batch(bounds, config, store_path)
     return {**table, "problems": list(problems)}

@@ -6,11 +6,33 @@ import json
 import os
 import sys
 import time
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
+import dask
+
+from ..calibration import rotation_pair_problem
+from ..catalog import open_catalog
 from ..cluster import compute_batches
 from ..config import RunConfig, load_config
+from ..inputs import check_unchanged, input_digests
+from ..interrupts import DeferredInterrupts
+from ..lock import store_lock
+from ..replacement import (
+    discard_replacement,
+    dropped_groups,
+    failure_note,
+    plan_output,
+    swap_in,
+)
+from ..store import (
+    clear_calibration,
+    create_store,
+    finalize,
+    measurement_group,
+    store_attrs,
+)
 from .batch import process_batch
 from .plan import (
     HASH_STAGE_BYTES,
@@ -74,10 +96,6 @@ def run(config: RunConfig | Mapping | str | os.PathLike, *, resume: bool = False
     :class:`~shera_dask.replacement.OutputPlan` as ``exc.output_plan`` (the command
     line says where each store is and how to finish or discard the replacement).
     """
-    from ..interrupts import DeferredInterrupts
-    from ..lock import store_lock
-    from ..replacement import failure_note, plan_output
-
     t0 = time.perf_counter()
     if not isinstance(config, RunConfig):
         config = load_config(config)
@@ -105,28 +123,13 @@ def run(config: RunConfig | Mapping | str | os.PathLike, *, resume: bool = False
 
 def _warn_uncalibrated(config: RunConfig) -> None:
     """One warning when the run's rotations leave it without a shear calibration (images only)."""
-    from ..calibration import rotation_pair_problem
-
     problem = rotation_pair_problem(config.rotations)
     if problem is not None:
-        import warnings
-
         warnings.warn(f"this run makes and measures the images but computes no shear calibration: {problem}",
                       UserWarning, stacklevel=3)
 
 
 def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, interrupts) -> RunSummary:
-    from ..catalog import open_catalog
-    from ..inputs import check_unchanged, input_digests
-    from ..replacement import discard_replacement, dropped_groups, swap_in
-    from ..store import (
-        clear_calibration,
-        create_store,
-        finalize,
-        measurement_group,
-        store_attrs,
-    )
-
     build = str(plan.build)
     # every input is checked before anything is written: a failure up to the cluster start
     # leaves the output path as it was (no skeleton store, an overwritten store intact)
@@ -162,8 +165,6 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
         start_cluster()
         dropped = dropped_groups(plan, [est.name for est, _ in groups])
         if dropped:
-            import warnings
-
             warnings.warn(f"the replacement of {plan.shown} will not have the old store's {', '.join(dropped)} "
                           "(the old store stays untouched until the new one is complete)", UserWarning, stacklevel=3)
 
@@ -207,8 +208,6 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
                     print_stage(progress, f"removed the stale fit(s) {', '.join(cleared)} (the run changes the measurements)")
                 return
             if discard_replacement(plan):
-                import warnings
-
                 warnings.warn(f"discarded the unfinished replacement {plan.shown_build} of an earlier --overwrite",
                               UserWarning, stacklevel=2)
             create_store(build, layout, attrs)
@@ -247,7 +246,6 @@ def _run_planned(config: RunConfig, plan, progress: bool, client, t0: float, int
     t_finalize = time.perf_counter()
 
     # the summary reads the store here, not through the workers (their memory stays that of one batch)
-    import dask
 
     with dask.config.set(scheduler="threads"):
         return summarise_run(config, str(plan.target), layout, batches, todo, tables, dashboard,

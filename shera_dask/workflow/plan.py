@@ -9,17 +9,20 @@ import json
 import math
 import os
 import platform
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
+from ..catalog import BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES, SAMPLE_ALIASES
 from ..config import RunConfig
 from ..errors import (
     ConfigError,
     SheraError,
 )
 from ..integrity import completed_batches, verify_store
+from ..measurement.results import group_keys
 from ..store import (
     CATALOG_COLUMNS,
     LAYOUT_VERSION,
@@ -41,6 +44,7 @@ from ..streams import (
     WCS_STREAM,
 )
 from ..survey import MODEL_KINDS
+from ..wcs import pixel_frame
 from .batch import (
     GALAXY_FLAGS,
     NOT_SIMULATED,
@@ -54,8 +58,6 @@ from .batch import (
 
 
 def store_layout_for(config: RunConfig, catalog, noise, groups=()):
-    from ..measurement.results import group_keys
-
     rows = run_rows(config, len(catalog))
     return StoreLayout(
         ids=catalog.ids[rows].astype(np.int64),
@@ -132,8 +134,6 @@ def root_attrs(config: RunConfig, conditions, groups=()) -> dict:
                                      f"{POSITION_STREAM}, p)), p = 0 for x, 1 for y")
     target = conditions.shared_target
     if target is not None:  # one PSF: its moments also as attributes (the variables hold them per galaxy)
-        from ..wcs import pixel_frame
-
         frame = pixel_frame(conditions.fixed_jacobian)[1]
         attrs.update({k: v for k, v in psf_moments(target.image(config.target.stamp_size), target.scale,
                                                    frame=frame).items() if k != "psf_fwhm"})
@@ -192,8 +192,6 @@ def check_results_revision(path) -> None:
 
 
 def refuse_metadata_only(catalog: str) -> None:
-    from ..catalog import BUNDLED_SAMPLES, METADATA_ONLY_SAMPLES, SAMPLE_ALIASES
-
     if SAMPLE_ALIASES.get(catalog, catalog) in METADATA_ONLY_SAMPLES:
         runnable = ", ".join(s for s in BUNDLED_SAMPLES if s not in METADATA_ONLY_SAMPLES)
         raise ConfigError(f"{catalog!r} is metadata only (its galaxy images are not bundled, so nothing can "
@@ -271,8 +269,6 @@ def prepare_repair(build: str, layout, groups, batches, damaged, creation) -> No
 
 def package_versions() -> dict:
     """Versions of Python and the packages that determine the numbers."""
-    from importlib import metadata
-
 
     versions = {"shera_dask": __version__, "python": platform.python_version()}
     for name in ("numpy", "scipy", "astropy", "finufft", "dask", "distributed", "zarr", "xarray", "galsim"):

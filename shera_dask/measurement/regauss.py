@@ -14,7 +14,7 @@ import math
 import numpy as np
 import scipy.fft
 
-from .adaptive import NSIG_RG, NSIG_RG2, kernel_jit
+from .adaptive_kernels import NSIG_RG, NSIG_RG2, kernel_jit
 
 __all__ = ["nonzero_bounds", "regaussianized"]
 
@@ -26,6 +26,17 @@ _SHORTEN_LINEAR_AXES = True
 
 
 @kernel_jit
+def _first_nonzero_row(img, start, stop, step, lo, hi):
+    """The first ``y`` of ``range(start, stop, step)`` whose pixels ``img[y, lo:hi]`` are not all
+    zero, -1 if none (columns: pass ``img.T``)."""
+    for y in range(start, stop, step):
+        for x in range(lo, hi):
+            if img[y, x] != 0.0:
+                return y
+    return -1
+
+
+@kernel_jit
 def _nonzero_bounds(images, bounds):
     """Inclusive ``(ymin, ymax, xmin, xmax)`` of each image's non-zero pixels, into
     ``bounds (n, 4)``; ``(0, -1, 0, -1)`` for an all-zero image.  Scans inwards from
@@ -34,47 +45,14 @@ def _nonzero_bounds(images, bounds):
     n, ny, nx = images.shape
     for i in range(n):
         img = images[i]
-        ymin = -1
-        for y in range(ny):
-            for x in range(nx):
-                if img[y, x] != 0.0:
-                    ymin = y
-                    break
-            if ymin >= 0:
-                break
+        ymin = _first_nonzero_row(img, 0, ny, 1, 0, nx)
         if ymin < 0:
             bounds[i, 0], bounds[i, 1], bounds[i, 2], bounds[i, 3] = 0, -1, 0, -1
             continue
-        ymax = ymin
-        for y in range(ny - 1, ymin - 1, -1):
-            found = False
-            for x in range(nx):
-                if img[y, x] != 0.0:
-                    found = True
-                    break
-            if found:
-                ymax = y
-                break
-        xmin = nx - 1
-        for x in range(nx):
-            found = False
-            for y in range(ymin, ymax + 1):
-                if img[y, x] != 0.0:
-                    found = True
-                    break
-            if found:
-                xmin = x
-                break
-        xmax = xmin
-        for x in range(nx - 1, xmin - 1, -1):
-            found = False
-            for y in range(ymin, ymax + 1):
-                if img[y, x] != 0.0:
-                    found = True
-                    break
-            if found:
-                xmax = x
-                break
+        # each scan below meets a non-zero pixel: row ymin has one
+        ymax = _first_nonzero_row(img, ny - 1, ymin - 1, -1, 0, nx)
+        xmin = _first_nonzero_row(img.T, 0, nx, 1, ymin, ymax + 1)
+        xmax = _first_nonzero_row(img.T, nx - 1, xmin - 1, -1, ymin, ymax + 1)
         bounds[i, 0], bounds[i, 1], bounds[i, 2], bounds[i, 3] = ymin, ymax, xmin, xmax
 
 

@@ -1,7 +1,7 @@
 """KSB's circular adaptive weight and the shapelet (Gauss-Hermite) moments of an image under it.
 
 Compiled (numba) kernels that work image by image, like those of
-:mod:`shera_dask.measurement.adaptive`, whose HSM parameters they share.
+:mod:`shera_dask.measurement.adaptive_kernels`, whose HSM parameters they share.
 
 * :func:`circular_moments` -- KSB's circular adaptive weight (HSM's
   ``find_mom_2``): centre and size of the round Gaussian weight whose
@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .adaptive import (
+from .adaptive_kernels import (
     BOUND_CORRECT_WT,
     CONVERGENCE_THRESHOLD,
     MAX_ITERATIONS,

@@ -75,7 +75,7 @@ def warm_up(client, config_json: str) -> None:
 
 #: modules whose compiled (numba, ``cache=True``) functions a batch runs
 COMPILED_MODULES = ("shera_dask.kernel.deconvolution", "shera_dask.kernel.reconvolution", "shera_dask.stamps",
-                    "shera_dask.measurement.adaptive", "shera_dask.measurement.shapelets")
+                    "shera_dask.measurement.adaptive_kernels", "shera_dask.measurement.shapelets")
 
 
 def compiled_code_cached() -> bool | None:

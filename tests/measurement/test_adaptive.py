@@ -31,7 +31,8 @@ def test_hsm_rate_bounds_the_spectral_radius_of_hsms_update():
     """_hsm_rate >= the spectral radius of the finite-difference Jacobian of HSM's update (in units
     of the weight's size) and close to it; ~0 for an elliptical Gaussian, where the update is exact.
     The fourth-order weighted moments it is computed from equal direct sums."""
-    from shera_dask.measurement.adaptive import _hsm_rate, _weighted_moments4, adaptive_moments
+    from shera_dask.measurement.adaptive import adaptive_moments
+    from shera_dask.measurement.adaptive_kernels import _hsm_rate, _weighted_moments4
 
     rng = np.random.default_rng(3)
     y, x = np.mgrid[:32, :32]

@@ -6,11 +6,13 @@ import re
 import numpy as np
 import pytest
 
-from shera_dask import kernel, validation as V
+from shera_dask import kernel
+from shera_dask import validation as V
 from shera_dask.calibration import sheared_distortion
 from shera_dask.catalog import open_catalog
 from shera_dask.cli import main
 from shera_dask.errors import InputError
+from shera_dask.psf import KolmogorovPSF
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +70,7 @@ def test_rotation_test_exact_for_round_psf_and_sees_the_square_pixel(bright):
     assert res["max_abs_de"] <= V.THRESHOLDS["rotation_abs_de"]
     assert abs(res["median_darea"]) < 1e-7
     # a square pixel is not rotation invariant: the same test then fails, as it should
-    pix = V.rotation_test(bright, seed=3, target=V.KolmogorovPSF(1.4, 0.396))
+    pix = V.rotation_test(bright, seed=3, target=KolmogorovPSF(1.4, 0.396))
     assert np.median(np.hypot(pix["de1"], pix["de2"])) > 1e-6
 
 

@@ -30,7 +30,7 @@ from shera_dask.replacement import NothingToResume, plan_output, prepare_output,
 from shera_dask.store import StoreLayout, create_store, is_store
 from shera_dask.store_chunks import write_region
 
-from test_commands_run import SMALL
+from run_configs import SMALL
 from test_lock import tree
 
 

@@ -102,7 +102,7 @@ def test_bad_input_through_the_installed_command_has_no_traceback(tmp_path):
         ["validate", "--catalog", "/nonexistent", "--out", str(tmp_path / "v")],
         ["fit", str(tmp_path / "no.zarr")],
     ]
-    env = {**__import__("os").environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**__import__("os").environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     for argv in runs:
         proc = subprocess.run([sys.executable, "-m", "shera_dask", *argv], capture_output=True, text=True,
                               env=env, timeout=120)

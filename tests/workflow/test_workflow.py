@@ -24,13 +24,13 @@ import yaml
 from astropy.io import fits
 
 from shera_dask import workflow
-from shera_dask.testing import synthetic_measurements
 from shera_dask.cli import main as cli_main
 from shera_dask.cluster import ClusterConfig, open_client
 from shera_dask.config import RunConfig
 from shera_dask.store import completed_mask
+from shera_dask.testing import synthetic_measurements
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 N_GALAXIES = 10
 #: relative tolerance of the variance of the noise padding (COSMOS-correlated, ~4e4 pixels)
 VAR_RTOL = 0.05
@@ -261,9 +261,10 @@ def _completed(path):
 
 def _gate_env(gate, run_first):
     """Environment under which a run computes its first ``run_first`` batches and holds the others
-    until ``gate / "open"`` exists (tests/batch_gate/sitecustomize.py)."""
+    until ``gate / "open"`` exists (tests/workflow/batch_gate/sitecustomize.py)."""
     gate.mkdir()
-    path = os.pathsep.join([str(REPO / "tests" / "batch_gate"), str(REPO), os.environ.get("PYTHONPATH", "")])
+    gate_hook = REPO / "tests" / "workflow" / "batch_gate"
+    path = os.pathsep.join([str(gate_hook), str(REPO), os.environ.get("PYTHONPATH", "")])
     return {"PYTHONPATH": path, "SHERA_TEST_GATE": str(gate), "SHERA_TEST_GATE_RUN": str(run_first)}
 
 

@@ -17,11 +17,10 @@ from shera_dask.cli import main
 from shera_dask.config import RunConfig
 from shera_dask.store import completed_mask
 
+from run_configs import SMALL
+
 #: the SDSS PSF stamp is 51x51; the 29x29 target stamp samples it with the tails aliased in
 PSF_ATOL = 4e-3            # measured 2.0e-3 of the peak
-
-SMALL = {"galaxies": 4, "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "stamp_size": 25},
-         "shears": [[0.02, 0.0], [0.0, -0.02]], "rotations": [0, 90], "noise": {"kind": "none"}, "batch_size": 2}
 
 
 def _yaml(tmp_path, **changes):
@@ -111,7 +110,7 @@ def test_ctrl_c_is_one_line_with_the_resume_command(tmp_path):
 
     out = tmp_path / "c.zarr"
     config = _yaml(tmp_path, galaxies=12, batch_size=1, cluster={"kind": "local", "workers": 1, "dashboard": False})
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     proc = subprocess.Popen([sys.executable, "-m", "shera_dask", "run", config, "--out", str(out)], env=env,
                             start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
@@ -225,7 +224,7 @@ def test_sdss_workflow_end_to_end_on_three_galaxies(tmp_path, client):
     from shera_dask.catalog import bundled_path
 
     out = tmp_path / "sdss.zarr"
-    conf = str(Path(__file__).resolve().parents[1] / "workflows" / "sdss.yaml")
+    conf = str(Path(__file__).resolve().parents[2] / "workflows" / "sdss.yaml")
     assert main(["run", conf, "--galaxies", "3", "--cluster", client.scheduler.address,
                  "--out", str(out), "--quiet"]) == 0
     ds = xr.open_zarr(out).load()

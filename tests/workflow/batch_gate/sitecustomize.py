@@ -1,4 +1,4 @@
-"""Test hook: hold a run's later batches until the test opens a gate (tests/test_workflow.py).
+"""Test hook: hold a run's later batches until the test opens a gate (tests/workflow/test_workflow.py).
 
 Python imports ``sitecustomize`` at start-up from the first folder on ``sys.path`` that has one;
 the kill-and-resume and worker-loss tests put this folder on ``PYTHONPATH`` for the run's

@@ -118,6 +118,20 @@ def _weight_rows(img, x0, y0, mxx, mxy, myy, row_i, row_f):
     return nrow, ixx, math.exp(-ixx), direct
 
 
+# Inlined into the kernels (the same machine code as written out in each).  Not kernel_jit: never
+# compiled on its own, its cache entry would stay missing and read as a cold cache to
+# workflow.runtime.compiled_code_cached.
+@njit(inline="always")
+def _row(row_i, row_f, k, y0, inv_myy):
+    """Row ``k`` of :func:`_weight_rows`: ``(y, xa, xb, xc, dy = y - y0, ry = dy^2 / Myy)``."""
+    y = row_i[0, k]
+    xa = row_i[1, k]
+    xb = row_i[2, k]
+    xc = row_f[2, k]
+    dy = y - y0
+    return y, xa, xb, xc, dy, dy * dy * inv_myy
+
+
 @kernel_jit
 def _weighted_sums(img, x0, y0, mxx, mxy, myy, s, row_i, row_f):
     """Elliptical-Gaussian weighted sums of one image, with HSM's pixel selection.
@@ -142,12 +156,7 @@ def _weighted_sums(img, x0, y0, mxx, mxy, myy, s, row_i, row_f):
     for k in range(6):
         s[k] = 0.0
     for k in range(nrow):
-        y = row_i[0, k]
-        xa = row_i[1, k]
-        xb = row_i[2, k]
-        xc = row_f[2, k]
-        dy = y - y0
-        ry = dy * dy * inv_myy
+        y, xa, xb, xc, dy, ry = _row(row_i, row_f, k, y0, inv_myy)
         s0 = 0.0
         s1 = 0.0
         s2 = 0.0
@@ -238,12 +247,7 @@ def _weighted_rho4(img, x0, y0, mxx, mxy, myy, row_i, row_f):
     inv_myy = 1.0 / myy
     total = 0.0
     for k in range(nrow):
-        y = row_i[0, k]
-        xa = row_i[1, k]
-        xb = row_i[2, k]
-        xc = row_f[2, k]
-        dy = y - y0
-        ry = dy * dy * inv_myy
+        y, xa, xb, xc, dy, ry = _row(row_i, row_f, k, y0, inv_myy)
         if direct:
             for x in range(xa, xb + 1):
                 u = x - xc
@@ -278,12 +282,7 @@ def _weighted_moments4(img, x0, y0, mxx, mxy, myy, m, row_i, row_f):
     q4 = q2 * q2
     m[:, :] = 0.0
     for k in range(nrow):
-        y = row_i[0, k]
-        xa = row_i[1, k]
-        xb = row_i[2, k]
-        xc = row_f[2, k]
-        dy = y - y0
-        ry = dy * dy * inv_myy
+        y, xa, xb, xc, dy, ry = _row(row_i, row_f, k, y0, inv_myy)
         a0 = b0 = c0 = d0 = e0 = 0.0
         a1 = b1 = c1 = d1 = e1 = 0.0
         dx = xa - x0

@@ -25,9 +25,9 @@ survey noise).  One module per concept:
 * :mod:`~shera_dask.noise.shaping`: whitening (:func:`whitening_shortfall`,
   :func:`whitening_noise`) and N-fold symmetrization, the cheaper alternative
   (:func:`symmetrized_power`, :func:`symmetrization_shortfall`,
-  :func:`symmetrizing_noise`);
-* :mod:`~shera_dask.noise.shear_test`: the section 8.5 test
-  (:func:`cosmos_noise_shear_test`, :func:`cosmos_noise_shear_validation`).
+  :func:`symmetrizing_noise`).
+
+The paper's section 8.5 test of this noise is :mod:`shera_dask.validation.noise_shear`'s.
 
 A new noise model touches this package -- its kind in :mod:`~shera_dask.noise.kinds` and its
 draw in :func:`~shera_dask.noise.realizations.noise_realizations` -- and the configuration
@@ -51,13 +51,11 @@ Recipe for the workflow (one galaxy ``g``, catalogue IDENT ``ident``)
 """
 
 # each submodule's __all__ is its public interface; the package exports their union
-from . import correlated, propagation, realizations, shaping, shear_test
+from . import correlated, propagation, realizations, shaping
 from .correlated import *  # noqa: F403
 from .kinds import NOISE_KINDS
 from .propagation import *  # noqa: F403
 from .realizations import *  # noqa: F403
 from .shaping import *  # noqa: F403
-from .shear_test import *  # noqa: F403
 
-__all__ = ["NOISE_KINDS", *realizations.__all__, *correlated.__all__, *propagation.__all__, *shaping.__all__,
-           *shear_test.__all__]
+__all__ = ["NOISE_KINDS", *realizations.__all__, *correlated.__all__, *propagation.__all__, *shaping.__all__]

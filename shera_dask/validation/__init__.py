@@ -27,7 +27,7 @@ thresholds, and writes a Markdown report, the figures and the numbers (JSON).
    without pseudo-deconvolution of the HST PSF: e_rms, the e1 slope, the R2
    offset at the resolution limit.
 5. :func:`cosmos_noise_test` (section 8.5): shear carried by the sheared COSMOS
-   noise, from :func:`shera_dask.noise.cosmos_noise_shear_validation`.
+   noise (:func:`cosmos_noise_shear_validation`, :func:`cosmos_noise_shear_test`).
 
 Modules: :mod:`.fourier_space` (1), :mod:`.reconvolution` (2-4), :mod:`.noise_shear` (5),
 :mod:`.galaxies` (the catalogue's usable galaxies, the SDSS PSF, a round target),
@@ -37,7 +37,11 @@ thresholds, the report) and :mod:`.runner` (:func:`run_validation`).
 
 from .fourier_space import fourier_shear_accuracy, fourier_space_power
 from .galaxies import SDSS_PSF, RoundKolmogorovPSF, sdss_psf
-from .noise_shear import cosmos_noise_test
+from .noise_shear import (
+    cosmos_noise_shear_test,
+    cosmos_noise_shear_validation,
+    cosmos_noise_test,
+)
 from .reconvolution import (
     original_vs_rotated,
     pseudo_deconvolution_comparison,
@@ -57,7 +61,8 @@ from .shapes import MOMENT_THRESHOLD, adaptive_shape, shear_response_inverse
 
 __all__ = [
     "MOMENT_THRESHOLD", "NOT_RUN", "PAPER", "SDSS_PSF", "STAGE_NAMES", "THRESHOLDS", "VALIDATION_TESTS",
-    "RoundKolmogorovPSF", "adaptive_shape", "checks", "cosmos_noise_test", "format_number", "fourier_shear_accuracy",
+    "RoundKolmogorovPSF", "adaptive_shape", "checks", "cosmos_noise_shear_test", "cosmos_noise_shear_validation",
+    "cosmos_noise_test", "format_number", "fourier_shear_accuracy",
     "fourier_space_power", "original_vs_rotated", "pseudo_deconvolution_comparison", "report_markdown",
     "rotation_test", "run_validation", "sdss_psf", "shear_response_inverse",
 ]

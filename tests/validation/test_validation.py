@@ -107,7 +107,7 @@ def test_noise_step_and_cli(tmp_path, bright, capsys):
     rows = [r for r in res["checks"] if r["test"].startswith("sheared COSMOS noise")]
     assert len(rows) == 4
     # the step is section 8.5's function on these galaxies with the realisations and seed asked for
-    from shera_dask.noise import cosmos_noise_shear_validation
+    from shera_dask.validation import cosmos_noise_shear_validation
 
     direct = cosmos_noise_shear_validation(bright, realizations=1, seed=0)
     assert res["noise"]["idents"] == direct["idents"] == [int(i) for i in bright.ids]

@@ -1,4 +1,4 @@
-"""Tests of shera_dask.noise.shear_test: the paper's section 8.5 statistic on a controlled example."""
+"""Tests of shera_dask.validation.noise_shear: the paper's section 8.5 statistic on a controlled example."""
 
 import numpy as np
 import pytest
@@ -6,6 +6,7 @@ import pytest
 from shera_dask import noise as N
 from shera_dask.errors import InputError
 from shera_dask.streams import rng_for
+from shera_dask.validation import cosmos_noise_shear_test
 
 
 def _sheared_gaussian(M, sigma, g1=0.0, flux=1.0):
@@ -40,12 +41,12 @@ def test_cosmos_noise_shear_statistic_sees_and_whitening_removes_coherent_noise(
                             for k in range(K)])
             fields[sg].append(f)
             white[sg].append(f + top)
-    raw = N.cosmos_noise_shear_test(noiseless, fields[1], psf, gamma_input=gam, noise_fields_opposite=fields[-1])
-    wht = N.cosmos_noise_shear_test(noiseless, white[1], psf, gamma_input=gam, noise_fields_opposite=white[-1])
+    raw = cosmos_noise_shear_test(noiseless, fields[1], psf, gamma_input=gam, noise_fields_opposite=fields[-1])
+    wht = cosmos_noise_shear_test(noiseless, white[1], psf, gamma_input=gam, noise_fields_opposite=white[-1])
     assert raw["n_used"] >= G - 2 and wht["n_used"] >= G // 2
     assert raw["dgamma1_over_gamma"] > 5 * raw["dgamma1_over_gamma_err"]        # coherent, along +g1
     assert abs(raw["dgamma2_over_gamma"]) < 4 * raw["dgamma2_over_gamma_err"]
     for a in (1, 2):
         assert abs(wht[f"dgamma{a}_over_gamma"]) < 4 * wht[f"dgamma{a}_over_gamma_err"]
     with pytest.raises(InputError, match="must be"):
-        N.cosmos_noise_shear_test(noiseless, [f[:, :1] for f in fields[1]], psf, gamma_input=gam)
+        cosmos_noise_shear_test(noiseless, [f[:, :1] for f in fields[1]], psf, gamma_input=gam)

@@ -4,6 +4,8 @@ Every error the package raises on purpose derives from :class:`SheraError`, so
 the command line can print a one-line message instead of a traceback.
 """
 
+import shlex
+
 
 class SheraError(Exception):
     """Base class of all deliberate shera-dask errors."""
@@ -126,8 +128,6 @@ def command_line(*words) -> str:
     is ``shera-dask fit 'my dir/run.zarr'``.  A single list or tuple argument is
     taken as the words.
     """
-    import shlex
-
     if len(words) == 1 and isinstance(words[0], (list, tuple)):
         words = tuple(words[0])
     return shlex.join(str(w) for w in words)

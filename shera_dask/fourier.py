@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import threading
 
+import finufft
 import numpy as np
 
 #: requested relative accuracy of the non-uniform FFTs.  The kernel width it needs sets the speed
@@ -182,8 +183,6 @@ PLAN_CACHE_SIZE = 32
 
 def _nufft_plan(ny: int, nx: int, n_trans: int, eps: float):
     """A reusable single-threaded type-2 finufft plan for (n_trans, ny, nx) stamps (per thread)."""
-    import finufft  # (a heavy import, ~0.15 s: on the first transform, not at import)
-
     cache = getattr(_PLANS, "plans", None)
     if cache is None:
         cache = _PLANS.plans = {}

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+from scipy import special
 
 from .errors import InputError
 from .fourier import dtft, output_frequencies, pixel_response, stamp_dtft
@@ -456,8 +457,6 @@ class MoffatPSF(AnalyticPSF):
         return self.profile_fwhm / (2.0 * math.sqrt(2.0 ** (1.0 / self.beta) - 1.0))
 
     def profile_fourier(self, k):
-        from scipy import special  # only Moffat profiles need it (~0.1 s to import)
-
         nu = self.beta - 1.0
         z = np.asarray(k) * self.scale_radius
         out = np.ones_like(z, dtype=float)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from astropy.io import fits
 
 from .errors import DataError
 
@@ -175,8 +176,6 @@ def read_psfex(path) -> PSFExModel:
 
 @functools.lru_cache(maxsize=8)
 def _read(path: str, mtime_ns: int) -> PSFExModel:
-    from astropy.io import fits
-
     try:
         hdul = fits.open(path, memmap=False)
     except OSError as exc:
@@ -272,8 +271,6 @@ def write_psfex(path, basis, *, degree=None, zero=(0.0, 0.0), scale=(1.0, 1.0), 
     str
         The path written.
     """
-    from astropy.io import fits
-
     basis = np.asarray(basis, dtype=np.float32)
     if degrees is None:
         degrees = (int(degree),)

@@ -18,6 +18,9 @@ import math
 from pathlib import Path
 
 import numpy as np
+from astropy.io import fits
+from scipy.fft import next_fast_len
+from scipy.ndimage import binary_dilation
 
 from ..errors import DataError, InputError
 
@@ -62,10 +65,6 @@ def cosmos_correlation(variance: float | None = None) -> np.ndarray:
         ``xi[dy + 40, dx + 40]``; point-symmetrised (the file is symmetric to
         rounding), its power spectrum is positive at all wavenumbers.
     """
-    from astropy.io import (
-        fits,  # astropy: ~0.3 s to import, kept off `import shera_dask.noise`
-    )
-
     try:
         xi = np.asarray(fits.getdata(COSMOS_CF_PATH), dtype=np.float64)
     except OSError as exc:  # pragma: no cover - package data missing
@@ -80,9 +79,6 @@ def cosmos_correlation(variance: float | None = None) -> np.ndarray:
 
 
 def _fast_size(n: int) -> int:
-    from scipy.fft import (
-        next_fast_len,  # scipy.fft: ~0.4 s to import, kept off `import shera_dask.noise`
-    )
     return int(next_fast_len(int(n), real=True))
 
 
@@ -155,7 +151,6 @@ def correlation_from_pixels(image, mask=None, *, max_lag: int = 10, clip: float 
         sigma = 1.4826 * np.median(np.abs(img - np.median(img)))
         source = img > clip * sigma
         if grow > 0 and source.any():
-            from scipy.ndimage import binary_dilation  # scipy.ndimage: ~0.3 s to import
             source = binary_dilation(source, iterations=int(grow))
         mask = ~source
     mask = np.asarray(mask, dtype=bool)

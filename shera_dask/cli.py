@@ -2,7 +2,8 @@
 
 Each sub-command lives in its own module of :mod:`shera_dask.commands`
 exposing ``add_parser(subparsers)`` (which registers the sub-command and sets
-``func``) so that the dispatcher stays small.  Deliberate errors
+``func``) so that the dispatcher stays small; only the typed command's module
+is imported.  Deliberate errors
 (:class:`shera_dask.errors.SheraError`) are printed as one line and exit 2.
 """
 
@@ -15,32 +16,9 @@ import sys
 import warnings
 from collections.abc import Collection
 
+from . import __version__
+from .commands import COMMANDS, module_name
 from .errors import SheraError, command_line
-
-#: sub-command modules, in the order ``--help`` lists them
-COMMANDS = ("run", "simulate", "measure", "fit", "check", "validate", "plot", "info", "cluster_script")
-
-
-class _Listed(Exception):
-    """Raised by :class:`_HelpLineOnly` once a sub-command is listed."""
-
-
-class _HelpLineOnly:
-    """Stands in for the sub-parsers action when a command's options are not needed.
-
-    It registers the command with its name and one-line help and stops the
-    command's ``add_parser`` there (every ``add_parser`` starts with
-    ``subparsers.add_parser(NAME, help=...)``), so that ``shera-dask --help``
-    or ``shera-dask run`` never imports what other commands' options need
-    (numpy for ``simulate``'s noise flags, for instance).
-    """
-
-    def __init__(self, subparsers):
-        self._subparsers = subparsers
-
-    def add_parser(self, name, **kwargs):
-        self._subparsers.add_parser(name, help=kwargs.get("help"))
-        raise _Listed
 
 
 def build_parser(full: Collection[str] | None = None) -> argparse.ArgumentParser:
@@ -50,25 +28,22 @@ def build_parser(full: Collection[str] | None = None) -> argparse.ArgumentParser
     ----------
     full : collection of str, optional
         The sub-commands (as typed, e.g. ``"cluster-script"``) whose options are
-        built; the others are listed by name and help line only.  Default: all.
+        built, each by its module's ``add_parser``; the others are listed by name
+        and help line only (:data:`~shera_dask.commands.COMMANDS`), without importing
+        their modules, so that ``shera-dask --help`` or ``shera-dask run`` never
+        imports what other commands need.  Default: all.
     """
-    from . import __version__
-
     parser = argparse.ArgumentParser(
         prog="shera-dask",
         description="SHERA shear-calibration simulations of real HST COSMOS galaxies.",
     )
     parser.add_argument("--version", action="version", version=f"shera-dask {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMANDS:
-        module = importlib.import_module(f"shera_dask.commands.{name}")
-        if full is None or name.replace("_", "-") in full:
-            module.add_parser(sub)
+    for name, help_line in COMMANDS.items():
+        if full is None or name in full:
+            importlib.import_module(module_name(name)).add_parser(sub)
         else:
-            try:
-                module.add_parser(_HelpLineOnly(sub))
-            except _Listed:
-                pass
+            sub.add_parser(name, help=help_line)
     return parser
 
 

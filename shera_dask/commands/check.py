@@ -11,12 +11,11 @@ measure`` a group it wrote.  Never changes the store and never waits for a write
 
 from __future__ import annotations
 
-from . import plain
+from . import add_command, plain
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("check", help="verify a store's chunks against their checksums (read-only)",
-                              description=plain(__doc__, 2))
+    p = add_command(subparsers, "check", plain(__doc__, 2))
     p.add_argument("store", help="Zarr store written by `shera-dask run`")
     p.set_defaults(func=run)
 

@@ -13,21 +13,17 @@ import sys
 from ..cluster import job_script
 from ..config import JOBQUEUE_KINDS, ClusterConfig
 from ..errors import ConfigError
+from . import add_command
 
 #: command-line flags that map one-to-one onto dask-jobqueue options
 _FLAG_OPTIONS = ("cores", "memory", "processes", "walltime", "queue", "account", "interface")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "cluster-script",
-        help="print the batch job script a dask-jobqueue cluster would submit",
-        description=(
-            "Print the batch job script a run would submit, without submitting it. Options come from "
-            "the Dask configuration (jobqueue.<kind>), then the run configuration's cluster: section, "
-            "then these flags."
-        ),
-    )
+    p = add_command(subparsers, "cluster-script",
+                    "Print the batch job script a run would submit, without submitting it. Options come from the "
+                    "Dask configuration (jobqueue.<kind>), then the run configuration's cluster: section, then "
+                    "these flags.")
     p.add_argument("--cluster", default=None, choices=sorted(JOBQUEUE_KINDS),
                    help="batch system (default: the config file's cluster.kind)")
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG.yaml",

@@ -22,12 +22,11 @@ import math
 import pathlib
 
 from ..errors import DataError, SheraError
-from . import plain
+from . import add_command, plain
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("fit", help="fit the shear calibration bias m, c of a run's measurements",
-                              description=plain(__doc__, 2))
+    p = add_command(subparsers, "fit", plain(__doc__, 2))
     p.add_argument("store", help="Zarr store written by `shera-dask run`")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--noisy", dest="noisy", action="store_true", help="use the noisy measurements")

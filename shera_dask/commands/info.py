@@ -10,15 +10,11 @@ import argparse
 
 # numpy and the catalogue reader are imported by the functions that use them: `shera-dask --help`
 # builds this parser and must not pay for them
-from . import plain
+from . import add_command, plain
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "info",
-        help="summarise a galaxy catalogue (counts, stamp sizes, magnitudes, pixel scale)",
-        description=plain(__doc__),
-    )
+    p = add_command(subparsers, "info", plain(__doc__))
     p.add_argument("source", nargs="?", default="bundled",
                    help="bundled sample name (bundled, cosmos26, aegis, ...: an unknown name lists them all; "
                         "cosmos23.5: metadata only, no images) or catalogue path (default: bundled)")

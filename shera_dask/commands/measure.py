@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import plain
+from . import add_command, plain
 
 
 def _option(text: str):
@@ -29,8 +29,7 @@ def _option(text: str):
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("measure", help="measure a finished run's stored images with another estimator",
-                              description=plain(__doc__))
+    p = add_command(subparsers, "measure", plain(__doc__))
     p.add_argument("store", help="Zarr store written by `shera-dask run`")
     p.add_argument("--estimator", required=True, metavar="NAME|MODULE:FUNCTION",
                    help="regauss, ksb, bj, linear, or a plugin package.module:function")

@@ -10,12 +10,11 @@ from __future__ import annotations
 import pathlib
 import sys
 
-from . import plain
+from . import add_command, plain
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("plot", help="draw the run's figures (needs matplotlib)",
-                              description=plain(__doc__, 2))
+    p = add_command(subparsers, "plot", plain(__doc__, 2))
     p.add_argument("store", help="Zarr store written by `shera-dask run`")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="folder for the PNG files (default: STORE's folder / <store name>_plots)")

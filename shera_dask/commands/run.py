@@ -5,19 +5,16 @@ from __future__ import annotations
 import argparse
 
 from ..config import DEFAULT_OUT
+from . import add_command
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    parser = subparsers.add_parser(
-        "run",
-        help="simulate and measure a catalogue for a target survey (Dask workflow -> Zarr store)",
-        description=(
-            "Reconvolve every galaxy of a catalogue for every shear x rotation, add noise, measure "
-            "all images and write them to a Zarr store that xarray.open_zarr opens. Without a "
-            "configuration file: the bundled real COSMOS sample for a deep ground-based survey "
-            "(Kolmogorov 0.7\" seeing, 0.2\" pixels), 14 shears x 2 rotations x (noiseless + 1 noisy), "
-            "on a local cluster of 2 workers."
-        ),
+    parser = add_command(
+        subparsers, "run",
+        "Reconvolve every galaxy of a catalogue for every shear x rotation, add noise, measure all images and "
+        "write them to a Zarr store that xarray.open_zarr opens. Without a configuration file: the bundled real "
+        "COSMOS sample for a deep ground-based survey (Kolmogorov 0.7\" seeing, 0.2\" pixels), 14 shears x 2 "
+        "rotations x (noiseless + 1 noisy), on a local cluster of 2 workers.",
     )
     parser.add_argument("config", nargs="?", default=None, metavar="CONFIG.yaml",
                         help="run configuration (see workflows/); default: the built-in deep-survey run")

@@ -7,19 +7,18 @@ import os
 import warnings
 
 from ..errors import InputError
-from . import DefaultsHelpFormatter
+from . import DefaultsHelpFormatter, add_command
 
 #: the analytic --target-psf profiles (KIND:FWHM...)
 ANALYTIC_KINDS = ("gaussian", "kolmogorov", "moffat")
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "simulate",
-        help="simulate one galaxy at one shear and rotation (SHERA's single-galaxy mode)",
-        description="Pseudo-deconvolve a high-resolution galaxy stamp of its PSF, rotate and shear it, "
-                    "reconvolve it with a target PSF and sample it on the target pixel grid. Writes a "
-                    "float FITS image whose header records every input.",
+    p = add_command(
+        subparsers, "simulate",
+        "Pseudo-deconvolve a high-resolution galaxy stamp of its PSF, rotate and shear it, reconvolve it with a "
+        "target PSF and sample it on the target pixel grid. Writes a float FITS image whose header records every "
+        "input.",
         formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--image", required=True, metavar="PATH[:HDU]", help="high-resolution galaxy stamp")

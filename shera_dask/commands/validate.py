@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import sys
 
-from . import plain
+from . import add_command, plain
 
 #: the --tests names (shera_dask.validation.VALIDATION_TESTS; kept here so that --help imports nothing heavy)
 TESTS = ("fourier", "rotation", "orig_rot", "pd", "noise")
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("validate", help="run the paper's technical validation tests (section 8)",
-                              description=plain(__doc__, 2))
+    p = add_command(subparsers, "validate", plain(__doc__, 2))
     p.add_argument("--out", default="shera-validation", metavar="DIR", help="report folder (shera-validation)")
     p.add_argument("--catalog", default="bundled", help="catalogue (bundled sample name or FITS path)")
     p.add_argument("--galaxies", type=int, default=None, metavar="N", help="only the first N galaxies")

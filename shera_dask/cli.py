@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt as exc:
             hint = ""
             if args.command == "run":
+                # here, not at the top: replacement imports store (zarr, xarray), which --help must not load
                 from .replacement import interruption_message
 
                 hint = "; " + interruption_message(getattr(exc, "output_plan", None), again)
@@ -119,6 +120,7 @@ def _plan_note(exc: BaseException, again) -> str:
     plan = getattr(exc, "output_plan", None)
     if plan is None:
         return ""
+    # here, not at the top: replacement imports store (zarr, xarray), which --help must not load
     from .replacement import failure_note
 
     note = failure_note(plan, again)
@@ -146,7 +148,10 @@ def _show_warnings_as_notices(prefix: str) -> None:
         print(f"{prefix}: note: {text}", file=sys.stderr if file is None else file)
 
     if prefix.split()[-1] in FITS_COMMANDS:
-        import astropy  # noqa: F401 - astropy wraps warnings.showwarning on import: before ours, not after
+        # astropy wraps warnings.showwarning on import: before ours, not after (here, not at the top: a
+        # heavy import that --help and the other commands do not need; the command's module has usually
+        # imported it already)
+        import astropy  # noqa: F401
 
     warnings.showwarning = notice
 

@@ -39,13 +39,17 @@ A new kind of input registers with :func:`register_input_kind`::
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Iterable
 
+from .catalog import bundled_path, parse_path_hdu
+from .config import BUNDLED_PREFIX
 from .errors import ConfigError
+from .noise import COSMOS_CF_PATH
 
 #: root attribute of a store holding its inputs' digests
 ATTRIBUTE = "input_digests"
@@ -85,9 +89,6 @@ def _catalogue_files(config, catalog, rows):
 
 
 def _target_psf_files(config, catalog, rows):
-    from .catalog import parse_path_hdu
-    from .config import BUNDLED_PREFIX
-
     spec = config.target.psf
     path = spec.get("path")
     kind = str(spec.get("kind", "")).lower()
@@ -96,23 +97,17 @@ def _target_psf_files(config, catalog, rows):
     if kind in ("psfex", "piff"):
         return [Path(path)]
     if path.startswith(BUNDLED_PREFIX):
-        from .catalog import bundled_path
-
         path = str(bundled_path(path[len(BUNDLED_PREFIX):].split(":")[0]))
     return [parse_path_hdu(path)[0] if str(spec.get("kind")).lower() == "stamp" else Path(path)]
 
 
 def _noise_correlation_files(config, catalog, rows):
-    from .noise import COSMOS_CF_PATH
-
     noise = config.noise_config()
     uses = noise.padding == "noise" or noise.whiten or bool(noise.symmetrize) or noise.propagate
     return [COSMOS_CF_PATH] if uses and noise.correlation == "cosmos" else []
 
 
 def _plugin_files(config, catalog, rows):
-    import importlib.util
-
     out = []
     for est in config.estimators():
         if est.function:
@@ -134,8 +129,6 @@ register_input_kind("plugin", _plugin_files)
 
 def _name(path: Path) -> str:
     """How a file is named in the record: ``bundled:<path>`` inside the package data, else absolute."""
-    from .catalog import bundled_path
-
     path = Path(path).expanduser().resolve()
     data = bundled_path().resolve()
     try:

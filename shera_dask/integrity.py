@@ -34,10 +34,20 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import google_crc32c
 import numpy as np
+import zarr
 
 from .errors import DataError, command_line
-from .store import CALIBRATION_GROUP
+from .store import (
+    CALIBRATION_GROUP,
+    MEASUREMENTS_GROUP,
+    STORE_MARKER,
+    is_store,
+    measurement_group,
+    measurement_groups,
+    store_attrs,
+)
 from .store_chunks import CHUNK_RECORDS, chunk_key, raw_chunk_layout, record_names
 
 #: arrays that only ``check``, ``measure`` and ``run --resume`` read through (the images)
@@ -193,8 +203,6 @@ def _meta(path: Path) -> dict | None:
 
 
 def _crc(data: bytes) -> int:
-    import google_crc32c
-
     return int(google_crc32c.value(data))
 
 
@@ -299,16 +307,6 @@ def verify_store(path: str | Path, *, deep=True, shown: str | None = None, skip_
     DataError
         ``path`` is not a shera-dask store.
     """
-    from .store import (
-        CALIBRATION_GROUP,
-        MEASUREMENTS_GROUP,
-        STORE_MARKER,
-        is_store,
-        measurement_group,
-        measurement_groups,
-        store_attrs,
-    )
-
     root = Path(path)
     shown = str(shown if shown is not None else path)
     if not is_store(root):
@@ -398,8 +396,6 @@ def _completed_batches(root: Path, prefix: str, n_batches: int, batch: int, n_ga
     raw = raw_chunk_layout(root, f"{prefix}completed") is not None
     values = None
     if not raw:
-        import zarr
-
         try:
             values = np.asarray(zarr.open_array(str(root / prefix / "completed"), mode="r")[:], bool)
         except Exception as exc:  # noqa: BLE001 - any decoding failure is damage
@@ -435,8 +431,6 @@ def completed_batches(path: str | Path, group: str = "") -> list[int]:
 
 def _check_legacy(root: Path, group: str, report: StoreReport, done: list, batch: int, n_galaxies: int) -> None:
     """Layout 1: every array of the group must decode, batch by batch where the whole array does not."""
-    import zarr
-
     gdir = root / group if group else root
     for child in sorted(p for p in gdir.iterdir() if p.is_dir()):
         meta = _meta(child)
@@ -462,9 +456,6 @@ def _check_legacy(root: Path, group: str, report: StoreReport, done: list, batch
 
 def _check_calibration(root: Path, report: StoreReport) -> None:
     """The ``calibration/*`` fits: every array must decode (its checksums are checked on reading)."""
-    import zarr
-
-
     base = root / CALIBRATION_GROUP
     for meta_file in sorted(base.rglob("zarr.json")):
         folder = meta_file.parent

@@ -290,6 +290,8 @@ class MetacalOperation:
         """Adaptive moments of :attr:`psf_out` (HSM's first pass from the stamp centre), computed once."""
         found = self._cache.get("psf_moments")
         if found is None:
+            # not at the top: shera_dask.measurement imports this module (measurement.metacal) from its
+            # __init__, which importing measurement.hsm runs first: a cycle
             from .measurement.hsm import adaptive_moment_arrays
 
             ny, nx = self.psf_out.shape

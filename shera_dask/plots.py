@@ -19,14 +19,18 @@ to ``path`` when given and returns the :class:`matplotlib.figure.Figure`.
 
 from __future__ import annotations
 
+import json
 import math
 import pathlib
+import warnings
 
 import numpy as np
 
 from . import calibration as cal
+from .catalog import open_catalog
 from .config import RunConfig
 from .errors import SheraError
+from .simulation import simulate
 
 
 def _pyplot():
@@ -41,8 +45,6 @@ def _pyplot():
 
 
 def _finish(fig, path):
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # tight_layout on crowded twin axes
         fig.tight_layout()
@@ -279,11 +281,7 @@ def _input_galaxy(ds, gi):
     Uses the store's ``catalog_index`` coordinate when present (IDENTs can repeat
     across the bundled samples), else the first catalogue row with the IDENT.
     """
-    import json
-
     try:
-        from .catalog import open_catalog
-
         source = json.loads(ds.attrs["config"]).get("catalog", "bundled")
         cat = open_catalog(source)
         if "catalog_index" in ds.variables:
@@ -313,10 +311,6 @@ def _unsheared_and_sheared(ds, gi, gal, shear):
     are simulated here from the input stamp with the run's target PSF and stamp size (None
     when that is not possible, e.g. without the catalogue).
     """
-    import json
-
-    from .simulation import simulate
-
     if gal is None:
         return None
     try:

@@ -19,12 +19,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zarr
 
-from .cluster import compute_batches
+from .cluster import compute_batches, open_client
 from .config import RunConfig
 from .errors import ConfigError, DataError, InputError, command_line
 from .integrity import StoreDamaged, completed_batches, damage_line, verify_store
 from .lock import store_lock
+from .measurement.estimators import plugin_keys, plugin_problems, resolve_estimator
+from .measurement.results import group_keys, measure_for_store
 from .store import (
     create_measurement_group,
     finalize,
@@ -44,19 +47,12 @@ def measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra
     Returns ``{"start", "stop", "n_measured", "seconds", "problems"}`` (the plugin's breaches of the
     contract, one line each: :func:`~shera_dask.measurement.estimators.plugin_problems`).
     """
-    from .measurement.estimators import plugin_problems
-
     with plugin_problems() as problems:
         out = _measure_chunk(bounds, store_path, name, estimator_json, extra, method)
     return {**out, "problems": list(problems)}
 
 
 def _measure_chunk(bounds, store_path: str, name: str, estimator_json: str, extra: tuple, method: str) -> dict:
-    import zarr
-
-    from .measurement.estimators import resolve_estimator
-    from .measurement.results import group_keys, measure_for_store
-
     t0 = time.perf_counter()
     start, stop = int(bounds[0]), int(bounds[1])
     est = resolve_estimator(json.loads(estimator_json))
@@ -104,9 +100,6 @@ def galaxy_conditions(store_path, start: int, stop: int):
     ``measurement_sky_variance``.  A galaxy without a recorded sky variance (an invalid
     per-galaxy noise level, or not simulated) gets the run's, else 0.
     """
-    import zarr
-
-
     root = zarr.open_group(str(store_path), mode="r")
     attrs = store_attrs(store_path)
     n = stop - start
@@ -114,8 +107,6 @@ def galaxy_conditions(store_path, start: int, stop: int):
     if "target_psf" in root:
         psfs = np.asarray(root["target_psf"][start:stop], float)
     else:
-        from .config import RunConfig
-
         config = RunConfig.from_dict(json.loads(attrs["config"]), check=False)
         size = int(root["flag"].shape[-1]) if "noiseless" not in root else int(root["noiseless"].shape[-1])
         psfs = np.repeat(config.target_psf().image(size)[None], n, axis=0)
@@ -178,9 +169,6 @@ def measure_store(store, estimator, *, name=None, kind=None, options=None, overw
 
 def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, overwrite, cluster, client,
                     progress, t0) -> dict:
-    from .measurement.estimators import plugin_keys, resolve_estimator
-    from .measurement.results import group_keys
-
     try:
         est = resolve_estimator(estimator, name=name, kind=kind, options=options)
     except InputError as exc:
@@ -195,7 +183,6 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
     if report.completed < report.batches:
         raise DataError(f"{store!r} is an unfinished run ({report.completed} of {report.batches} batches): "
                         f"complete it with `{command_line('shera-dask', 'run', '--out', store, '--resume')}` first")
-    import zarr
 
     if "noiseless" not in zarr.open_group(str(path), mode="r"):
         raise DataError(f"{str(store)!r} keeps no images (store.images: none): nothing to measure again")
@@ -246,8 +233,6 @@ def _measure_locked(path: Path, store: str, estimator, *, name, kind, options, o
         if client is not None:
             tables = compute_batches(client, measure_chunk, todo, *args, progress=progress)
         else:
-            from .cluster import open_client
-
             section = cluster if cluster is not None else config.cluster
             with open_client(section, quiet=not progress) as own:
                 tables = compute_batches(own, measure_chunk, todo, *args, progress=progress)

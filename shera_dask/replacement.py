@@ -24,6 +24,7 @@ each store is and how to finish or discard the replacement (:func:`interruption_
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
 import signal
 import threading
@@ -32,6 +33,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import ConfigError, command_line
+from .store import (
+    CALIBRATION_GROUP,
+    MEASUREMENTS_GROUP,
+    completed_mask,
+    is_store,
+    measurement_groups,
+)
 
 ACTIONS = ("create", "resume", "overwrite", "continue")
 
@@ -65,8 +73,6 @@ def prepare_output(path: str | Path, *, resume: bool = False, overwrite: bool = 
     NothingToResume
         ``resume`` (alone) of a path that does not exist or is an empty folder.
     """
-    from .store import is_store
-
     path = Path(path)
     if resume and overwrite:
         fresh = replacement_path(path)
@@ -151,8 +157,6 @@ def plan_output(path: str | Path, *, resume: bool = False, overwrite: bool = Fal
     beside a complete ``X`` is deleted; beside no ``X``, the complete new store
     ``.X.new`` is moved in (or, without one, the old store moved back).
     """
-    from .store import is_store
-
     target = Path(path)
     shown = str(shown if shown is not None else path)
     _finish_cut_swap(target, shown)
@@ -165,8 +169,6 @@ def plan_output(path: str | Path, *, resume: bool = False, overwrite: bool = Fal
 
 
 def _finish_cut_swap(target: Path, shown: str) -> None:
-    from .store import completed_mask, is_store
-
     old, fresh = trash_path(target), replacement_path(target)
     if not old.exists():
         return
@@ -207,8 +209,6 @@ def dropped_groups(plan: OutputPlan, estimator_names) -> list[str]:
     ``shera-dask measure``, or of the old run's configuration) and every
     ``calibration/*`` fit.
     """
-    from .store import CALIBRATION_GROUP, MEASUREMENTS_GROUP, measurement_groups
-
     if plan.action not in ("overwrite", "continue"):
         return []
     keep = set(estimator_names)
@@ -224,8 +224,6 @@ def dropped_groups(plan: OutputPlan, estimator_names) -> list[str]:
 
 
 def _node_type(folder: Path) -> str | None:
-    import json
-
     try:
         return json.loads((folder / "zarr.json").read_text()).get("node_type")
     except (OSError, ValueError):
@@ -278,8 +276,6 @@ def interruption_message(plan: OutputPlan | None, words) -> str:
     ``words`` is the command as typed, without ``--overwrite`` and ``--resume``
     (``["shera-dask", "run", "cfg.yaml", "--out", "x.zarr"]``).
     """
-    from .store import is_store
-
     words = list(words)
     if plan is not None and plan.action == "create" and not is_store(plan.build):
         return f"nothing was written yet: start it again with `{_command(words)}`"

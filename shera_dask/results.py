@@ -12,8 +12,20 @@ from __future__ import annotations
 
 import json
 import pathlib
+import warnings
 
-from .errors import DataError
+import numpy as np
+import zarr
+
+from .errors import DataError, command_line
+from .integrity import except_images, measure_command, require_intact
+from .store import (
+    checksummed_encoding,
+    completed_mask,
+    open_measurement_group,
+    open_results,
+    store_attrs,
+)
 from .variables import estimate_keys
 
 
@@ -55,13 +67,9 @@ def open_measurements(store, estimator: str | None = None, *, partial: bool = Fa
         No such store, a damaged one, no group for ``estimator``, or an unfinished store
         without ``partial``.
     """
-    import numpy as np
-
     path = pathlib.Path(store)
     if not path.exists():
         raise DataError(f"no such store: {path}")
-    from .integrity import except_images, require_intact
-    from .store import open_results
 
     # every chunk present with its recorded size, and every array read here (not the images) checksummed
     require_intact(path, deep=except_images, shown=str(path))
@@ -98,10 +106,6 @@ def unfinished_repair(path, estimator: str | None) -> tuple[str, str]:
     write): the ``shera-dask measure`` command that completes that group, which
     ``run --resume`` does not touch.  Both commands shell-quoted.
     """
-    from .errors import command_line
-    from .integrity import measure_command
-    from .store import completed_mask, open_measurement_group, store_attrs
-
     shown = str(path)
     if estimator is not None and completed_mask(path).all():
         try:
@@ -131,10 +135,6 @@ def with_sigma_e_of_the_estimate(ds, path, estimator: str | None = None):
     here, with a note (a warning, which the command line prints as one
     ``note:`` line).  Shear estimators (KSB) and plugins are left as they are.
     """
-    import warnings
-
-    from .store import open_measurement_group, store_attrs
-
     if estimator is not None:
         grp = open_measurement_group(path, estimator)
         old = "sigma_e_convention" not in grp.attrs and grp.attrs.get("method") != "plugin"
@@ -159,8 +159,6 @@ def with_sigma_e_of_the_estimate(ds, path, estimator: str | None = None):
 
 def default_estimator(path) -> dict:
     """``{name, kind}`` of a store's first estimator (REGAUSS for stores from before estimators)."""
-    from .store import store_attrs
-
     record = store_attrs(path).get("estimators")
     if record:
         first = json.loads(record)[0]
@@ -185,10 +183,6 @@ def estimator_view(ds, path, name: str):
     return them) gets the attribute ``missing`` listing them, so that the
     caller can switch the cuts on them off.
     """
-    import numpy as np
-
-    from .store import open_measurement_group
-
     grp = open_measurement_group(path, name)
     ds = ds.copy()
     missing = []
@@ -220,12 +214,6 @@ def estimator_view(ds, path, name: str):
 
 def save_result(result, path, group: str) -> None:
     """Write ``result`` as Dataset group ``group`` of the store and reconsolidate its metadata."""
-    import warnings
-
-    import zarr
-
-    from .store import checksummed_encoding
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result.to_zarr(str(path), group=group, mode="w", consolidated=False, encoding=checksummed_encoding(result))

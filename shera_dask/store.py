@@ -63,7 +63,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
+import dask.array as da
 import numpy as np
+import xarray as xr
+import zarr
+from zarr.codecs import BloscCodec, Crc32cCodec, ZstdCodec
 
 from . import store_chunks
 from .errors import DataError
@@ -190,9 +194,6 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
     Writing it with ``to_zarr(compute=False)`` creates every array's metadata
     and writes only the coordinates and catalogue columns.
     """
-    import dask.array as da
-    import xarray as xr
-
     g, s, r = layout.n_galaxies, len(layout.shears), len(layout.rotations)
     n, nr = layout.stamp_size, layout.realizations
     sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n, "psf_y": n, "psf_x": n,
@@ -237,8 +238,6 @@ def _compressors(name: str, batch_names) -> list:
     ends in the CRC-32C of its encoded bytes (zarr's ``crc32c`` codec), so a
     damaged chunk is an error on reading, never data (:mod:`shera_dask.integrity`).
     """
-    from zarr.codecs import BloscCodec, Crc32cCodec, ZstdCodec
-
     if name in ("noiseless", "target_psf"):  # a shared target PSF repeats in every galaxy: compresses away
         return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
     if name in batch_names:
@@ -350,9 +349,6 @@ def create_measurement_group(path: str | Path, layout: StoreLayout, name: str, k
     ``realization``.  An existing group of that name is replaced.  Metadata
     are reconsolidated unless ``consolidate`` is False.
     """
-    import dask.array as da
-    import xarray as xr
-
     g, s, r, nr = layout.n_galaxies, len(layout.shears), len(layout.rotations), layout.realizations
     sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr}
     coords = _group_coords(layout)
@@ -407,8 +403,6 @@ def creation_values(layout: StoreLayout, group: str = "") -> dict:
 def rewrite_creation_arrays(path: str | Path, layout: StoreLayout, group: str, names) -> None:
     """Write arrays of ``group`` that its creation wrote (coordinates, catalogue columns) again, as then
     (the repair of a damaged one: the same values through the same codecs give the same chunks)."""
-    import zarr
-
     values = creation_values(layout, group)
     for name in names:
         if name not in values:
@@ -437,8 +431,6 @@ def open_measurement_group(path: str | Path, name: str):
     shear estimator) and ``e1, e2`` (:func:`shera_dask.variables.current_group_names`); the store
     itself is not changed.
     """
-    import xarray as xr
-
     if not (Path(path) / measurement_group(name) / "zarr.json").is_file():
         have = measurement_groups(path)
         raise DataError(f"store {str(path)!r} has no estimator group {measurement_group(name)!r}; "
@@ -452,8 +444,6 @@ def open_measurement_group(path: str | Path, name: str):
 
 def layout_of_store(path: str | Path) -> StoreLayout:
     """The :class:`StoreLayout` (ids, shears, rotations, realizations, batch size) of an existing store."""
-    import zarr
-
     root = zarr.open_group(str(path), mode="r")
     g = np.asarray(root["galaxy"][:], np.int64)
     shears = np.stack([np.asarray(root["g1"][:], float), np.asarray(root["g2"][:], float)], -1)
@@ -494,8 +484,6 @@ def completion(path: str | Path) -> tuple[int, int]:
 
 def store_attrs(path: str | Path) -> dict:
     """Root attributes of a store."""
-    import zarr
-
     try:
         return dict(zarr.open_group(str(path), mode="r").attrs)
     except Exception as exc:  # zarr raises several types for a missing/invalid store
@@ -504,23 +492,17 @@ def store_attrs(path: str | Path) -> dict:
 
 def completed_mask(path: str | Path) -> np.ndarray:
     """Per-galaxy completion flags, bool (G,)."""
-    import zarr
-
     return np.asarray(zarr.open_group(str(path), mode="r")["completed"][:], bool)
 
 
 def checksummed_encoding(ds) -> dict:
     """``to_zarr`` encoding giving every variable of ``ds`` zarr's default compressor (zstd) and a ``crc32c``
     checksum (the ``calibration/*`` groups ``shera-dask fit`` writes)."""
-    from zarr.codecs import Crc32cCodec, ZstdCodec
-
     return {name: {"compressors": [ZstdCodec(), Crc32cCodec()]} for name in ds.variables}
 
 
 def finalize(path: str | Path) -> None:
     """Consolidate the store's metadata (once, at the end of a run)."""
-    import zarr
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         zarr.consolidate_metadata(str(path))
@@ -549,8 +531,6 @@ def open_results(path: str | Path):
     DataError
         If ``path`` is not a shera-dask store.
     """
-    import xarray as xr
-
     if not is_store(path):
         raise DataError(f"{str(path)!r} is not a shera-dask Zarr store")
     with warnings.catch_warnings():

@@ -21,7 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
+import google_crc32c
 import numpy as np
+import zarr
+from zarr.api import asynchronous as azarr
+from zarr.codecs import Crc32cCodec
+from zarr.core.sync import sync
 
 from .errors import DataError
 
@@ -46,9 +51,6 @@ def create_chunk_records(path: str | Path, group: str, names, n_batches: int) ->
     [bytes, crc32c]}}``.  A deleted chunk reads as the fill value, so this is what
     tells a missing chunk from an empty one (:mod:`shera_dask.integrity`).
     """
-    import zarr
-    from zarr.codecs import Crc32cCodec
-
     root = Path(path)
     names = [n for n in names if n != "completed"]
     node = root / group if group else root
@@ -159,7 +161,6 @@ def _raw_parts(layout: _RawChunks, value: np.ndarray) -> tuple[np.ndarray, bytes
     chunk[:value.shape[0]] = value
     if not layout.checksum:
         return chunk, b""
-    import google_crc32c
 
     return chunk, struct.pack("<I", google_crc32c.value(memoryview(chunk).cast("B")))
 
@@ -216,9 +217,6 @@ def write_region(path: str | Path, start: int, arrays: Mapping[str, np.ndarray],
     ``<group>/completed``, if given) are written last, after everything else is
     on disk, the groups' before the root's.
     """
-    from zarr.api import asynchronous as azarr
-    from zarr.core.sync import sync
-
     root = Path(path)
     written: dict[str, tuple[int, int]] = {}
 

@@ -247,10 +247,11 @@ def test_a_plugin_failing_on_every_image_exits_1_with_its_message_once(store, tm
     message said once (two batches on two threads met it), exit 1 with one error line."""
     import contextlib
 
-    from shera_dask import cluster
+    from shera_dask import remeasure
     from shera_dask.measurement import FLAGS
 
-    monkeypatch.setattr(cluster, "open_client", lambda *a, **k: contextlib.nullcontext(inproc))
+    # the in-process client instead of the cluster that --workers 1 asks for (where remeasure looks it up)
+    monkeypatch.setattr(remeasure, "open_client", lambda *a, **k: contextlib.nullcontext(inproc))
     path = str(tmp_path / "copy.zarr")
     shutil.copytree(store.out, path)
     capsys.readouterr()

@@ -13,6 +13,7 @@ import warnings
 from typing import Any
 
 import numpy as np
+import xarray as xr
 
 from ..errors import DataError, InputError
 from .bins import bin_edges, galaxy_bin_values, parse_bins
@@ -218,8 +219,6 @@ def fit_shear_bias(ds, *, noisy: bool = False, cuts: Cuts | None = None, n_boots
 
 
 def _fit_shear_bias(ds, *, noisy, cuts, n_bootstrap, seed, quadratic, weighted, kind, weights, erms_shear, by):
-    import xarray as xr
-
     if n_bootstrap < 2:
         raise InputError(f"n_bootstrap must be at least 2, got {n_bootstrap}")
     if weights not in WEIGHT_CHOICES:

@@ -8,6 +8,8 @@ measurement Dataset and :func:`per_galaxy_bias` fits each galaxy's m, c over the
 from __future__ import annotations
 
 import numpy as np
+import xarray as xr
+from scipy.optimize import root
 
 from ..errors import InputError
 from .ensemble import sheared_distortion
@@ -57,8 +59,6 @@ def solve_pair_shears(obs, rotations_deg, *, tol=1e-10, max_iter=30):
         ``e_int exp(2 i theta_r)`` before the shear).
     converged : bool ndarray (...)
     """
-    from scipy.optimize import root
-
     obs = np.asarray(obs, dtype=complex)
     rot = np.asarray(rotations_deg, float)
     if obs.shape[-1] != 2 or rot.shape != (2,):
@@ -141,8 +141,6 @@ def per_galaxy_shears(ds, *, noisy: bool = False, realization: int = 0, tol=1e-1
         ``g1_hat, g2_hat`` (reduced shear), ``e1_int, e2_int`` (intrinsic
         distortion of the original image), ``converged`` (bool).
     """
-    import xarray as xr
-
     check_dataset(ds, noisy, pairs_only=False)  # any two distinct rotations: solved per galaxy
     names = shape_names(noisy)
     small = loaded_variables(ds, [names["e1_corr"], names["e2_corr"]])
@@ -176,8 +174,6 @@ def per_galaxy_bias(shears, mask=None):
     xarray.Dataset, dims (galaxy,)
         ``m1, m2, c1, c2``, ``m`` (mean of the components) and ``n_shears`` used.
     """
-    import xarray as xr
-
     ok = np.asarray(shears["converged"].values)
     if mask is not None:
         ok = ok & np.asarray(mask.transpose("galaxy", "shear").values)

@@ -13,6 +13,7 @@ import math
 from typing import Any
 
 import numpy as np
+import xarray as xr
 
 from ..errors import DataError, InputError
 
@@ -195,8 +196,6 @@ def selection_mask(ds, cuts: Cuts | None = None, *, noisy: bool = False, kind: s
     -------
     xarray.DataArray of bool, dims (galaxy, shear) or (galaxy, shear, realization)
     """
-    import xarray as xr
-
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
     kind = estimate_kind(ds, kind)
     check_dataset(ds, noisy, kind)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import xarray as xr
 
 from ..errors import DataError
 from .ensemble import pair_terms, rms_distortion, unsheared_noise_factor
@@ -72,8 +73,6 @@ def binned_statistics(x, y, edges, weights=None):
 
 
 def _trend_dataset(name, stats, edges):
-    import xarray as xr
-
     dim = f"{name}_bin"
     ds = xr.Dataset({k: (dim, v) for k, v in stats.items() if k != "centre"},
                     coords={dim: stats["centre"]})
@@ -96,8 +95,6 @@ def shear_bias_trends(ds, *, cuts: Cuts | None = None, noisy: bool = False, bins
         over ``<name>_bin``; names ``R2``, ``e``, and ``sersic_n`` if present. Also
         ``"galaxies"``: the per-galaxy table (m, R2, e, sersic_n, weight, selected).
     """
-    import xarray as xr
-
     cuts = cuts or (Cuts.noisy() if noisy else Cuts.noiseless())
     mask = selection_mask(ds, cuts, noisy=noisy)
     if noisy:
@@ -165,8 +162,6 @@ def additive_bias_vs_psf(ds, result, *, n_bins: int = 8):
     DataError
         If the PSF distortion does not vary over the selected galaxies.
     """
-    import xarray as xr
-
     noisy = bool(result.attrs.get("noisy", 0))
     cuts = Cuts.from_dict(json.loads(result.attrs["cuts"]))
     kind = result.attrs.get("estimate_kind", "distortion")
@@ -228,8 +223,6 @@ def erms_vs_magnitude(ds, *, cuts: Cuts | None = None, edges=None, erms_shear: s
         ``e_rms_noisy_raw`` (no noise subtraction) and ``e_rms_noisy``
         (``E:erms-noisy``, weights ``w_COSMOS / (sigma_e^2 + e_rms^2)``), plus ``count``.
     """
-    import xarray as xr
-
     has_noisy = "e1_corr_noisy" in ds.variables
     cuts = cuts or (Cuts.noisy() if has_noisy else Cuts.noiseless())
     kind = estimate_kind(ds)

@@ -15,6 +15,7 @@ import math
 import os
 
 import numpy as np
+from astropy.io import fits
 
 from ..errors import DataError
 
@@ -25,8 +26,6 @@ def open_fits(path: str | os.PathLike, what: str = "FITS file", *, raw_images: b
     ``raw_images=True`` leaves integer images unscaled (BZERO/BSCALE not applied): astropy
     cannot memory-map scaled data, and :func:`stamp_from_hdul` applies the scaling itself.
     """
-    from astropy.io import fits  # heavy: imported on first use, not with the package
-
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise DataError(f"{what} not found: {path}")
@@ -208,8 +207,6 @@ def _scanned_layouts(path: str) -> list | None:
 
 def _astropy_layouts(path: str, what: str) -> list:
     """:func:`_hdu_layouts` through astropy (any file astropy reads)."""
-    from astropy.io import fits  # heavy: imported on first use, not with the package
-
     layouts = []
     with open_fits(path, what, raw_images=True) as hdul:
         try:

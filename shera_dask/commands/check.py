@@ -11,6 +11,7 @@ measure`` a group it wrote.  Never changes the store and never waits for a write
 
 from __future__ import annotations
 
+from ..integrity import require_intact
 from . import add_command, plain
 
 
@@ -21,7 +22,5 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..integrity import require_intact
-
     print(require_intact(args.store, deep=True, shown=args.store).line())
     return 0

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+import yaml
+
 from ..cluster import job_script
 from ..config import JOBQUEUE_KINDS, ClusterConfig
 from ..errors import ConfigError
@@ -48,7 +50,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _cluster_section(path: str | None) -> dict:
     if path is None:
         return {}
-    import yaml
 
     try:
         with open(path) as f:
@@ -68,8 +69,6 @@ def _cluster_section(path: str | None) -> dict:
 
 
 def _parse_option(text: str) -> tuple[str, object]:
-    import yaml
-
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise ConfigError(f"--option expects KEY=VALUE, got {text!r}")

@@ -21,7 +21,17 @@ from __future__ import annotations
 import math
 import pathlib
 
-from ..errors import DataError, SheraError
+from .. import calibration as cal
+from ..calibration import (
+    Cuts,
+    cut_counts_in_words,
+    describe_cuts,
+    sample_size_note,
+    selection_in_words,
+)
+from ..errors import DataError, SheraError, command_line
+from ..lock import StoreLocked, StoreNotWritable, store_lock
+from ..results import open_measurements, save_result
 from . import add_command, plain
 
 
@@ -74,8 +84,6 @@ def _value(v, fmt=".3e"):
 
 def format_table(d: dict) -> str:
     """The table ``shera-dask fit`` prints for a :func:`~shera_dask.calibration.shear_bias_dict`."""
-    from ..calibration import Cuts, describe_cuts, selection_in_words
-
     kind = d.get("estimate_kind", "distortion")
     rms = "g_rms" if kind == "shear" else "e_rms"
     shear_word = "applied shear removed" if d.get("erms_shear") == "removed" else "applied shear kept"
@@ -140,8 +148,6 @@ def format_table(d: dict) -> str:
         elif d.get("scatter_reason"):
             lines.append(f"sigma_e scatter ratio: not computed, {d['scatter_reason']}")
     if "cut_counts" in d:
-        from ..calibration import cut_counts_in_words, sample_size_note
-
         lines.append(f"cuts applied: {describe_cuts(Cuts.from_dict(d['cuts']), kind)}")
         lines.append(f"selection: {cut_counts_in_words(d['cut_counts'])}")
         note = sample_size_note(d["n_galaxies"])
@@ -175,8 +181,6 @@ def format_table(d: dict) -> str:
 
 
 def run(args) -> int:
-    from ..lock import StoreLocked, StoreNotWritable, store_lock
-
     # a fit that saves is a writer: it holds the store's lock from before it reads until it has written
     lock, not_saved = None, None
     if not args.no_save:
@@ -192,9 +196,6 @@ def run(args) -> int:
 
 
 def _fit(args, not_saved) -> int:
-    from .. import calibration as cal
-    from ..results import open_measurements, save_result
-
     ds = open_measurements(args.store, partial=args.partial, estimator=args.estimator)
     base = cal.Cuts.noisy() if args.noisy else cal.Cuts.noiseless()
     changes = {k: v for k, v in (("mag_max", args.mag_max), ("mag_min", args.mag_min),
@@ -252,9 +253,6 @@ def _fit(args, not_saved) -> int:
 
 def _how_to_save(args, not_saved) -> str:
     """The clause after a fit that could not be saved: how to save it, or not to try."""
-    from ..errors import command_line
-    from ..lock import StoreLocked
-
     if isinstance(not_saved, StoreLocked):
         return "fit again once that process is done to save it, or pass --no-save not to"
     copy = f"{pathlib.Path(args.store).name.split('.')[0]}-copy.zarr"

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 
-# numpy and the catalogue reader are imported by the functions that use them: `shera-dask --help`
-# builds this parser and must not pay for them
+import numpy as np
+
+from ..catalog import open_catalog
+from ..errors import DataError
 from . import add_command, plain
 
 
@@ -23,8 +25,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _range(values, fmt: str = ".2f") -> str:
-    import numpy as np
-
     finite = values[np.isfinite(values)]
     if finite.size == 0:
         return "unknown"
@@ -36,11 +36,6 @@ def _range(values, fmt: str = ".2f") -> str:
 
 def summary_lines(source: str = "bundled") -> list[str]:
     """The lines ``shera-dask info`` prints for ``source``."""
-    import numpy as np
-
-    from ..catalog import open_catalog
-    from ..errors import DataError
-
     cat = open_catalog(source)
     t = cat.table
     names, counts = np.unique(t["source"], return_counts=True)

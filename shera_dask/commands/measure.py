@@ -11,13 +11,18 @@ existing complete group needs ``--overwrite``.
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 
+import yaml
+
+from ..errors import command_line
+from ..remeasure import measure_store
+from ..store import store_attrs
 from . import add_command, plain
 
 
 def _option(text: str):
-    import yaml
-
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
@@ -49,12 +54,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    import json
-
-    from ..errors import command_line
-    from ..remeasure import measure_store
-    from ..store import store_attrs
-
     cluster = None
     if args.workers is not None or args.cluster is not None:
         recorded = {}
@@ -72,7 +71,6 @@ def run(args) -> int:
                            options=dict(args.option) or None, overwrite=args.overwrite, cluster=cluster,
                            progress=not args.quiet)
     est = result["estimator"]
-    import sys
 
     for line in result["problems"]:  # each once, whichever workers met it
         print(f"shera-dask measure: note: {line}", file=sys.stderr)

@@ -10,6 +10,9 @@ from __future__ import annotations
 import pathlib
 import sys
 
+from ..integrity import require_intact
+from ..plots import plot_run
+from ..results import open_measurements
 from . import add_command, plain
 
 
@@ -28,9 +31,6 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..plots import plot_run
-    from ..results import open_measurements
-
     ds = open_measurements(args.store, partial=args.partial, estimator=args.estimator)
     if "partial" in ds.attrs:
         print(f"PARTIAL: an unfinished run, plotted from the {ds.attrs['partial']} completed so far")
@@ -42,7 +42,6 @@ def run(args) -> int:
     except ValueError as exc:  # a stamp whose chunk does not match its checksum (zarr checks on reading)
         if "checksum" not in str(exc):
             raise
-        from ..integrity import require_intact
 
         require_intact(args.store, deep=True, shown=args.store)  # names it
         raise

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 
-from ..config import DEFAULT_OUT
+from ..config import DEFAULT_OUT, load_config
+from ..errors import ConfigError
+from ..replacement import replacement_path
+from ..store import is_store, store_attrs
+from ..workflow import TooManyGalaxies, run
 from . import add_command
 
 
@@ -50,9 +55,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..errors import ConfigError
-    from ..workflow import TooManyGalaxies, run
-
     try:
         summary = run(config_from_args(args), resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
     except TooManyGalaxies as exc:
@@ -66,16 +68,9 @@ def main(args: argparse.Namespace) -> int:
 def config_from_args(args: argparse.Namespace):
     """The run's :class:`~shera_dask.config.RunConfig`: the YAML file (or the store's record, or the
     defaults) with the command-line flags on top."""
-    from ..config import load_config
-
     base = None
     if args.resume and args.config is None:
         # `run --out STORE --resume` alone: finish the run recorded in the store
-        import json
-
-        from ..replacement import replacement_path
-        from ..store import is_store, store_attrs
-
         out = args.out or DEFAULT_OUT
         # --overwrite --resume completes the replacement: the configuration is the one it was started with
         recorded = replacement_path(out) if args.overwrite else out

@@ -6,7 +6,17 @@ import math
 import os
 import warnings
 
+import numpy as np
+from astropy.io import fits
+
+from .. import __version__, stamps
+from ..catalog import parse_path_hdu, read_stamp
+from ..config import add_noise_arguments, noise_config_from_args
 from ..errors import InputError
+from ..noise import noise_realizations
+from ..psf import StampPSF, analytic_psf_from_string
+from ..simulation import simulate
+from ..stamps import stamp_pedestal
 from . import DefaultsHelpFormatter, add_command
 
 #: the analytic --target-psf profiles (KIND:FWHM...)
@@ -46,15 +56,9 @@ def add_parser(subparsers) -> None:
                    help="shear and convolve the stamp without removing the HST PSF (STEP2-like)")
     p.add_argument("--band-limit", choices=("raise", "warn", "ignore"), default="raise",
                    help="what to do when the target PSF is not broad enough for the HST PSF")
-    _add_noise_arguments(p)
+    add_noise_arguments(p)
     p.add_argument("--out", required=True, metavar="OUT.fits", help="output FITS file (overwritten)")
     p.set_defaults(func=run)
-
-
-def _add_noise_arguments(parser) -> None:
-    from ..config import add_noise_arguments
-
-    add_noise_arguments(parser)
 
 
 def _is_number(text: str) -> bool:
@@ -67,9 +71,6 @@ def _is_number(text: str) -> bool:
 
 def target_from_argument(spec: str, scale: float, bias: float):
     """Parse ``--target-psf``: a FITS stamp ``PATH[:HDU]`` or ``KIND:FWHM[:BETA][:g1=G1][:g2=G2]``."""
-    from ..catalog import parse_path_hdu, read_stamp
-    from ..psf import StampPSF, analytic_psf_from_string
-
     analytic = analytic_psf_from_string(spec, scale)
     if analytic is not None:
         return analytic
@@ -79,7 +80,6 @@ def target_from_argument(spec: str, scale: float, bias: float):
                          f"use {', '.join(k + ':FWHM' for k in ANALYTIC_KINDS)} or a FITS stamp PATH[:HDU]")
     path, hdu = parse_path_hdu(spec)
     stamp = read_stamp(path, hdu)
-    from ..stamps import stamp_pedestal
 
     pedestal = stamp_pedestal(stamp - bias)
     if pedestal is not None:
@@ -109,8 +109,6 @@ def check_output_path(out, inputs: dict) -> None:
     ------
     InputError
     """
-    import os
-
     target = os.path.realpath(os.path.expanduser(str(out)))
     for option, path in inputs.items():
         path = os.path.expanduser(str(path))
@@ -128,13 +126,6 @@ def check_output_path(out, inputs: dict) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
-    from astropy.io import fits
-
-    from .. import __version__, stamps
-    from ..catalog import parse_path_hdu, read_stamp
-    from ..simulation import simulate
-
     image_path, image_hdu = parse_path_hdu(args.image)
     psf_path, psf_hdu = parse_path_hdu(args.psf)
     inputs = {"--image": image_path, "--psf": psf_path}
@@ -230,9 +221,6 @@ def _set_text(header, key: str, value: str, comment: str) -> None:
 
 def _noisy_images(image, args, info):
     """The ``--noise`` realisations (N, size, size), or None for a noiseless output."""
-    from ..config import noise_config_from_args
-    from ..noise import noise_realizations
-
     config = noise_config_from_args(args)
     if config.kind == "none":
         return None

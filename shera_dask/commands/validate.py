@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import sys
 
+from ..validation import VALIDATION_TESTS, format_number, run_validation
 from . import add_command, plain
 
-#: the --tests names (shera_dask.validation.VALIDATION_TESTS; kept here so that --help imports nothing heavy)
-TESTS = ("fourier", "rotation", "orig_rot", "pd", "noise")
+#: the --tests names
+TESTS = VALIDATION_TESTS
 
 
 def add_parser(subparsers) -> None:
@@ -36,8 +37,6 @@ def _stage(message: str) -> None:
 
 
 def run(args) -> int:
-    from ..validation import format_number, run_validation
-
     tests = [t.strip() for t in args.tests.split(",")] if args.tests else None
     res = run_validation(args.out, catalog=args.catalog, max_galaxies=args.galaxies, tests=tests,
                          figures=not args.no_figures, noise_realizations=args.noise_realizations,

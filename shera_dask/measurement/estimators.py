@@ -25,6 +25,7 @@ import numpy as np
 from ..errors import InputError
 from .flags import FLAGS
 from .hsm import HSM_KINDS
+from .metacal import metacal_options
 
 __all__ = ["Estimator", "KINDS", "PLUGIN_KINDS", "BUILTIN_KINDS", "resolve_estimator", "load_function", "run_plugin", "PLUGIN_STANDARD_KEYS",
            "plugin_problems"]
@@ -146,8 +147,6 @@ def resolve_estimator(spec, *, name=None, kind=None, options=None) -> Estimator:
         if kind is not None and kind != BUILTIN_KINDS[builtin]:
             raise InputError(f"estimator {builtin!r} is a {BUILTIN_KINDS[builtin]} estimator, not {kind!r}")
         if builtin == "metacal":
-            from .metacal import metacal_options
-
             return Estimator(group, "metacal", options=metacal_options(opts), builtin_name=builtin)
         if opts:
             raise InputError(f"built-in estimator {builtin!r} takes no options; got {sorted(opts)}")

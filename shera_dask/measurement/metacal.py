@@ -51,6 +51,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..errors import InputError
+from ..metacal import PSF_KINDS, check_step, metacal_operation
 from ..streams import METACAL_NOISE_STREAM, rng_for
 from .flags import FLAGS
 from .hsm import adaptive_moment_arrays
@@ -74,8 +75,6 @@ def metacal_options(options: Mapping | None) -> dict:
     InputError
         An unknown option or a bad value.
     """
-    from ..metacal import PSF_KINDS, check_step
-
     opts = dict(options or {})
     unknown = set(opts) - set(METACAL_OPTIONS)
     if unknown:
@@ -151,8 +150,6 @@ def measure_metacal(stack, psfs, psf_index, sky, *, step=0.01, psf_kind="dilate"
     -------
     dict of (n,) arrays, keys :data:`METACAL_KEYS` (float64; ``flag`` uint32).
     """
-    from ..metacal import check_step, metacal_operation
-
     step = check_step(step)
     seed = 0 if seed is None else int(seed)
     n, ny, nx = stack.shape

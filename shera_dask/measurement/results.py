@@ -19,9 +19,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..variables import estimate_keys
+from .api import measure_arrays, prepare_stack
 from .estimators import PLUGIN_STANDARD_KEYS, Estimator, run_plugin
 from .hsm import MOMENT_KEYS
-from .metacal import METACAL_KEYS
+from .metacal import METACAL_KEYS, measure_metacal
 
 __all__ = ["TOP_LEVEL_KEYS", "group_keys", "measure_for_store", "top_level_values"]
 
@@ -75,11 +76,7 @@ def measure_for_store(estimator: Estimator, images, psf, sky_variance, *, method
     dict
         :func:`group_keys` -> arrays of shape ``images.shape[:-2]``.
     """
-    from .api import measure_arrays, prepare_stack
-
     if estimator.builtin_name == "metacal":
-        from .metacal import measure_metacal
-
         stack, lead, psfs, psf_index, sky, _, _ = prepare_stack(images, psf, sky_variance)
         options = dict(estimator.options)
         if options.get("seed") is None:

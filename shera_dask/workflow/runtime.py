@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import asyncio
+import importlib
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
+from distributed import WorkerPlugin
+
+from .. import store, store_chunks  # noqa: F401 - a worker warming up (_warm) loads zarr and the raw chunk writer
+from ..cluster import open_client
 from ..config import RunConfig
+from ..measurement.estimators import plugin_problems
 from .batch import (
     cached_catalog,
     galaxy_frame,
@@ -17,13 +25,10 @@ from .batch import (
 
 def _warm(config: RunConfig) -> None:
     """Import everything a batch uses and load its compiled code, by simulating one galaxy (discarded)."""
-    from .. import store, store_chunks  # noqa: F401 - zarr and the raw chunk writer
-
     config, conditions, jac, shared = process_setup(config)
     catalog = cached_catalog(config.catalog)
     rows = run_rows(config, len(catalog))[:1]
     groups = config.estimator_groups()  # with the plugins' extra outputs, as the batches measure them
-    from ..measurement.estimators import plugin_problems
 
     with plugin_problems():  # the batches report what a plugin does; the discarded galaxy says nothing
         for (galaxy, _), given in zip(read_galaxies(catalog, rows), conditions.for_batch(catalog, rows, [0])):
@@ -34,8 +39,6 @@ def _warm(config: RunConfig) -> None:
 
 
 def _warm_up_plugin(config: RunConfig):
-    from distributed import WorkerPlugin
-
     class WarmUp(WorkerPlugin):
         """Runs :func:`_warm` when a worker starts or joins (off the worker's event loop)."""
 
@@ -45,8 +48,6 @@ def _warm_up_plugin(config: RunConfig):
             self.config = config
 
         async def setup(self, worker):
-            import asyncio
-
             def warm():
                 try:
                     _warm(self.config)
@@ -82,9 +83,8 @@ def compiled_code_cached() -> bool | None:
     their current source (then a worker loads them in ~2 s instead of compiling them for ~30 s);
     None where that cannot be told (numba's cache internals changed).  Workers on this machine
     share this cache; remote workers have their own."""
-    import importlib
-
     try:
+        # numba's private API: inside the try, so that a numba without it makes this unknown
         from numba.core.registry import CPUDispatcher
 
         for name in COMPILED_MODULES:
@@ -103,8 +103,6 @@ class ClusterInBackground:
     """The run's own cluster, started and warmed up (:func:`warm_up`) in a thread while the client plans."""
 
     def __init__(self, config: RunConfig, quiet: bool):
-        from concurrent.futures import ThreadPoolExecutor
-
         self._context = _open_client(config, quiet)
         self._quiet = quiet
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="shera-dask-cluster")
@@ -150,6 +148,4 @@ def cluster_stage_line(cluster) -> str:
 
 
 def _open_client(config: RunConfig, quiet: bool):
-    from ..cluster import open_client
-
     return open_client(config.cluster_config(), quiet=quiet)

@@ -9,14 +9,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zarr
 
 from .. import calibration
-from ..calibration import Cuts, cut_counts, describe_cuts
+from ..calibration import (
+    Cuts,
+    cut_counts,
+    cut_counts_in_words,
+    describe_cuts,
+    sample_size_note,
+)
+from ..cluster import dashboard_link
 from ..config import RunConfig
 from ..errors import (
     SheraError,
     command_line,
 )
+from ..measurement.flags import FLAGS
+from ..results import estimator_view
 from ..store import measurement_group, open_results
 from .batch import GALAXY_FLAGS, NOT_SIMULATED
 
@@ -140,8 +150,6 @@ class RunSummary:
         elif self.calibration_metacal_error:
             lines.append(f"  metacal shear calibration not computed: {self.calibration_metacal_error}")
         if self.cut_counts and (self.calibration is not None or self.calibration_error):
-            from ..calibration import cut_counts_in_words, sample_size_note
-
             lines.append(f"  selection: {cut_counts_in_words(self.cut_counts)}")
             note = sample_size_note(self.cut_counts[-1][1])
             if note:
@@ -231,8 +239,6 @@ def _disk_usage(path) -> int:
 
 def dashboard_of(client):
     try:
-        from ..cluster import dashboard_link
-
         return dashboard_link(client)
     except Exception:  # noqa: BLE001 - the dashboard is a convenience
         return None
@@ -259,8 +265,6 @@ def _calibrate(ds, config: RunConfig, noisy: bool = False, estimator=None):
         kind = "distortion"
     try:
         if kind == "metacal":
-            from ..results import estimator_view
-
             ds = estimator_view(ds, Path(config.out).expanduser().resolve(), est.name)
         return calibration.fit_shear_bias(ds, noisy=noisy, kind=kind), None
     except SheraError as exc:
@@ -279,10 +283,6 @@ def _calibrate_metacal(ds, config: RunConfig):
 def failed_everywhere(store_path, name: str) -> bool:
     """Whether the estimator ``name`` failed on every image it was given (flag ``ESTIMATOR_ERROR``,
     noiseless and noisy) in the store's group ``measurements/<name>``; False if it measured none."""
-    import zarr
-
-    from ..measurement.flags import FLAGS
-
     group = zarr.open_group(str(store_path), path=measurement_group(name), mode="r")
     flags = [np.asarray(group[key][...]).ravel() for key in ("flag", "flag_noisy") if key in group]
     flags = np.concatenate(flags) if flags else np.zeros(0, np.uint32)

@@ -205,7 +205,8 @@ def test_the_library_needs_no_command_module():
 
     for name in ("open_measurements", "estimator_view", "save_result", "default_estimator",
                  "unfinished_repair", "with_sigma_e_of_the_estimate"):
-        assert not hasattr(fit_command, name), name
+        found = getattr(fit_command, name, None)  # the command may import them, not define them
+        assert found is None or found.__module__ == "shera_dask.results", name
     code = ("import sys, shera_dask; first = sorted(m for m in sys.modules if m.startswith(('shera_dask', 'numpy')));"
             "shera_dask.load_config, shera_dask.run, shera_dask.open_measurements, shera_dask.fit_shear_bias;"
             "print(first, [m for m in sys.modules if m.startswith(('shera_dask.commands', 'shera_dask.cli'))])")

@@ -49,6 +49,7 @@ from astropy.io import fits
 
 from .distributions import check_columns
 from .errors import CatalogMismatch, ConfigError, DataError, InputError, SheraError
+from .noise.kinds import NOISE_LEVEL_KEYS
 from .psf import ANALYTIC_PSFS, StampPSF
 from .psf_source import PSFSource
 from .streams import NOISE_LEVEL_STREAM, PSF_STREAM
@@ -60,8 +61,6 @@ PER_GALAXY_KINDS = ("per_galaxy", "population", "psfex", "piff")
 MODEL_KINDS = ("psfex", "piff")
 #: population parameters, in their fixed draw slots (adding one never changes another's draws)
 POPULATION_PARAMETERS = ("fwhm", "g1", "g2", "beta")
-#: noise keys that may vary per galaxy, in their draw slots
-NOISE_LEVEL_KEYS = ("variance", "sky")
 
 
 # ------------------------------------------------------------------ target PSFs

@@ -23,49 +23,49 @@ modules whose objects it builds (PSFs, WCS, noise kinds, estimators) and nothing
 but the workflow, the command line and the public API.  Checks that need the catalogue (a
 column it lacks, a PSF model's chips) belong to the sources built here and run on the client
 before any work (:meth:`shera_dask.survey.Conditions.check`).
+
+The names below load their submodule on first use (as :mod:`shera_dask` does): the sections
+weigh very differently, and a command that needs one section (``shera-dask simulate``'s noise
+flags) does not load the whole run's machinery (the estimators, the PSF models, dask).
 """
 
-from .cluster import JOBQUEUE_KINDS, ClusterConfig
-from .defaults import (
-    AUTO_BATCH_MAX,
-    AUTO_BATCH_MIN,
-    AUTO_BATCHES,
-    BUNDLED_PREFIX,
-    DEEP_NOISE,
-    DEEP_TARGET,
-    DEFAULT_OUT,
-    DEFAULT_SEED,
-    STORE_IMAGES,
-    default_shears,
-)
-from .distributions import distribution_from_config
-from .noise import NoiseConfig, add_noise_arguments, noise_config_from_args, split_noise
-from .run import RunConfig, TargetConfig, load_config
-from .target_psf import psf_source_from_config, target_psf_from_config
-from .wcs import wcs_source_from_config
+from importlib import import_module
 
-__all__ = [
-    "RunConfig",
-    "TargetConfig",
-    "load_config",
-    "NoiseConfig",
-    "ClusterConfig",
-    "JOBQUEUE_KINDS",
-    "add_noise_arguments",
-    "noise_config_from_args",
-    "split_noise",
-    "psf_source_from_config",
-    "target_psf_from_config",
-    "wcs_source_from_config",
-    "distribution_from_config",
-    "default_shears",
-    "DEEP_TARGET",
-    "DEEP_NOISE",
-    "DEFAULT_SEED",
-    "DEFAULT_OUT",
-    "BUNDLED_PREFIX",
-    "STORE_IMAGES",
-    "AUTO_BATCHES",
-    "AUTO_BATCH_MIN",
-    "AUTO_BATCH_MAX",
-]
+#: public name -> the submodule that defines it (imported on first use)
+_LAZY = {
+    "RunConfig": "run",
+    "TargetConfig": "run",
+    "load_config": "run",
+    "NoiseConfig": "noise",
+    "add_noise_arguments": "noise",
+    "noise_config_from_args": "noise",
+    "split_noise": "noise",
+    "ClusterConfig": "cluster",
+    "JOBQUEUE_KINDS": "cluster",
+    "psf_source_from_config": "target_psf",
+    "target_psf_from_config": "target_psf",
+    "wcs_source_from_config": "wcs",
+    "distribution_from_config": "distributions",
+    "default_shears": "defaults",
+    "DEEP_TARGET": "defaults",
+    "DEEP_NOISE": "defaults",
+    "DEFAULT_SEED": "defaults",
+    "DEFAULT_OUT": "defaults",
+    "BUNDLED_PREFIX": "defaults",
+    "STORE_IMAGES": "defaults",
+    "AUTO_BATCHES": "defaults",
+    "AUTO_BATCH_MIN": "defaults",
+    "AUTO_BATCH_MAX": "defaults",
+}
+
+__all__ = list(_LAZY)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *_LAZY])

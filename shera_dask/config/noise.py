@@ -21,10 +21,10 @@ from ..errors import UNSET, ConfigError
 from ..noise.kinds import (
     CORRELATION_KINDS,
     NOISE_KINDS,
+    NOISE_LEVEL_KEYS,
     PADDING_KINDS,
     SHORTFALL_ACTIONS,
 )
-from ..survey import NOISE_LEVEL_KEYS
 from .distributions import distribution_from_config
 
 __all__ = ["NoiseConfig", "split_noise", "add_noise_arguments", "noise_config_from_args"]

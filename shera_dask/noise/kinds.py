@@ -15,3 +15,5 @@ SHORTFALL_ACTIONS = ("raise", "flag")
 PADDING_KINDS = ("zero", "noise")
 #: ``noise.correlation``: where the input noise correlation function comes from
 CORRELATION_KINDS = ("cosmos", "estimate")
+#: the noise keys that may vary per galaxy (a distribution or a catalogue column), in their draw slots
+NOISE_LEVEL_KEYS = ("variance", "sky")

@@ -52,6 +52,10 @@ local WCS ``[[dudx, dudy], [dvdx, dvdy]]`` (arcsec per pixel; ``s I`` for square
 root attribute ``galaxy_flag_bits``.  ``sersic_n`` is stored when the catalogue has
 parametric Sérsic fits (``Catalog.table["sersic_n"]``: its ``*_fits.fits`` companion's
 ``sersicfit[:, 2]`` where ``viable_sersic``, matched by IDENT; NaN for the other galaxies).
+
+xarray (with pandas, ~40 MB of every process that imports it) is imported inside the functions
+that build or open a Dataset, which run on the client: a worker, which imports this module for
+the layout's names and writes raw chunks, does not carry it.
 """
 
 from __future__ import annotations
@@ -65,7 +69,6 @@ from typing import Mapping
 
 import dask.array as da
 import numpy as np
-import xarray as xr
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec, ZstdCodec
 
@@ -194,6 +197,8 @@ def layout_dataset(layout: StoreLayout, attrs: Mapping | None = None):
     Writing it with ``to_zarr(compute=False)`` creates every array's metadata
     and writes only the coordinates and catalogue columns.
     """
+    import xarray as xr  # on the client only (see the module docstring)
+
     g, s, r = layout.n_galaxies, len(layout.shears), len(layout.rotations)
     n, nr = layout.stamp_size, layout.realizations
     sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr, "y": n, "x": n, "psf_y": n, "psf_x": n,
@@ -349,6 +354,8 @@ def create_measurement_group(path: str | Path, layout: StoreLayout, name: str, k
     ``realization``.  An existing group of that name is replaced.  Metadata
     are reconsolidated unless ``consolidate`` is False.
     """
+    import xarray as xr  # on the client only (see the module docstring)
+
     g, s, r, nr = layout.n_galaxies, len(layout.shears), len(layout.rotations), layout.realizations
     sizes = {"galaxy": g, "shear": s, "rotation": r, "realization": nr}
     coords = _group_coords(layout)
@@ -431,6 +438,8 @@ def open_measurement_group(path: str | Path, name: str):
     shear estimator) and ``e1, e2`` (:func:`shera_dask.variables.current_group_names`); the store
     itself is not changed.
     """
+    import xarray as xr  # on the client only (see the module docstring)
+
     if not (Path(path) / measurement_group(name) / "zarr.json").is_file():
         have = measurement_groups(path)
         raise DataError(f"store {str(path)!r} has no estimator group {measurement_group(name)!r}; "
@@ -531,6 +540,8 @@ def open_results(path: str | Path):
     DataError
         If ``path`` is not a shera-dask store.
     """
+    import xarray as xr  # on the client only (see the module docstring)
+
     if not is_store(path):
         raise DataError(f"{str(path)!r} is not a shera-dask Zarr store")
     with warnings.catch_warnings():

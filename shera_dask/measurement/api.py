@@ -7,7 +7,6 @@ Input validation and flattening live here; the numerics in :mod:`.hsm`
 from __future__ import annotations
 
 import numpy as np
-import xarray as xr
 
 from ..errors import InputError
 from ..variables import MEASUREMENT_VARIABLES as VARIABLES
@@ -202,6 +201,8 @@ def measure(images, psf, *, sky_variance=0.0, method="native", estimator="regaus
     InputError
         As :func:`measure_arrays`.
     """
+    import xarray as xr  # only measure() builds a Dataset: workers call measure_arrays
+
     dims = None
     coords = {}
     data = images

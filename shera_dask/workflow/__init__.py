@@ -32,25 +32,45 @@ Modules, in the order they import each other:
 ``job``      :func:`run` itself
 """
 
-from .batch import (
-                    GALAXY_FLAGS,
-                    NOT_SIMULATED,
-                    TooManyGalaxies,
-                    empty_group,
-                    flux_from_magnitude,
-                    group_attrs,
-                    process_batch,
-                    process_setup,
-                    psf_moments,
-                    run_rows,
-                    tune_malloc,
-)
-from .job import run
-from .plan import RESULTS_REVISION, RESULTS_REVISION_CHANGES, refuse_metadata_only
-from .runtime import ClusterInBackground, compiled_code_cached, warm_up
-from .summary import RunSummary, calibration_table, failed_everywhere
+from importlib import import_module
 
-__all__ = ["run", "RunSummary", "process_batch", "process_setup", "run_rows", "TooManyGalaxies", "GALAXY_FLAGS",
-           "NOT_SIMULATED", "flux_from_magnitude", "psf_moments", "empty_group", "group_attrs", "tune_malloc",
-           "RESULTS_REVISION", "RESULTS_REVISION_CHANGES", "refuse_metadata_only", "ClusterInBackground",
-           "compiled_code_cached", "warm_up", "calibration_table", "failed_everywhere"]
+#: public name -> the submodule that defines it, imported on first use: a worker imports the batch task
+#: (``workflow.batch``) and what it needs, not the client's planning, resume and calibration modules
+_LAZY = {
+    "run": "job",
+    "RunSummary": "summary",
+    "calibration_table": "summary",
+    "failed_everywhere": "summary",
+    "process_batch": "batch",
+    "process_setup": "batch",
+    "run_rows": "batch",
+    "TooManyGalaxies": "batch",
+    "GALAXY_FLAGS": "batch",
+    "NOT_SIMULATED": "batch",
+    "flux_from_magnitude": "batch",
+    "psf_moments": "batch",
+    "empty_group": "batch",
+    "group_attrs": "batch",
+    "tune_malloc": "batch",
+    "RESULTS_REVISION": "plan",
+    "RESULTS_REVISION_CHANGES": "plan",
+    "refuse_metadata_only": "plan",
+    "ClusterInBackground": "runtime",
+    "compiled_code_cached": "runtime",
+    "warm_up": "runtime",
+}
+_SUBMODULES = ("batch", "plan", "runtime", "summary", "job")
+
+__all__ = list(_LAZY)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(import_module(f"{__name__}.{_LAZY[name]}"), name)
+    if name in _SUBMODULES:
+        return import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *_LAZY, *_SUBMODULES])

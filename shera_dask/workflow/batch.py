@@ -58,7 +58,14 @@ from ..streams import (
     PADDING_STREAM,
     rng_for,
 )
-from ..wcs import frame_extent, is_square, kernel_jacobians, pixel_frame, sky_group, sky_psf_moments
+from ..wcs import (
+    frame_extent,
+    is_square,
+    kernel_jacobians,
+    pixel_frame,
+    sky_group,
+    sky_psf_moments,
+)
 
 #: bits of the per-galaxy ``galaxy_flag``
 GALAXY_FLAGS = {

@@ -63,7 +63,7 @@ def _estimator_entries(value) -> list:
     """The ``measurement.estimators`` list as normalised dicts (ConfigError on a bad entry)."""
     if isinstance(value, (str, dict)) or not isinstance(value, (list, tuple)) or not value:
         fail("measurement.estimators", "must be a non-empty list of names or {name, function, kind, "
-              "options} entries", value)
+             "options} entries", value)
     out = []
     for k, entry in enumerate(value):
         try:
@@ -74,7 +74,7 @@ def _estimator_entries(value) -> list:
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         fail("measurement.estimators", f"names must be unique (each is a store group); repeated: {dup}",
-              value)
+             value)
     return out
 
 

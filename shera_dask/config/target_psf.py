@@ -53,7 +53,7 @@ _PSF_NUMBERS = {"fwhm": True, "scale": True, "beta": True, "bias": False, "g1": 
 def _check_psf_values(section: str, spec: dict) -> None:
     """Type checks of a PSF mapping's values, each failure naming its key (``target.psf.fwhm``).
 
-    A ``population`` PSF's parameters may be distributions: :mod:`shera_dask.survey` checks those.
+    A ``population`` PSF's parameters may be distributions: :func:`psf_source_from_config` checks those.
     """
     per_galaxy = str(spec.get("kind", "")).lower() == "population"
     for key, positive in _PSF_NUMBERS.items():

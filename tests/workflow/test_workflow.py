@@ -692,16 +692,16 @@ def test_store_images_choice_drops_only_images(reference, client2, tmp_path, ima
 
 
 def _kernel_inputs(monkeypatch):
-    """Record the input stamp of every kernel.reconvolve call (the workflow imports it at call time)."""
-    from shera_dask import kernel
+    """Record the input stamp of every kernel.reconvolve call of the batch task (patched where it looks it up)."""
+    from shera_dask.workflow import batch
 
-    seen, real = [], kernel.reconvolve
+    seen, real = [], batch.reconvolve
 
     def recording(image, *args, **kwargs):
         seen.append(np.array(image, dtype=np.float64))
         return real(image, *args, **kwargs)
 
-    monkeypatch.setattr(kernel, "reconvolve", recording)
+    monkeypatch.setattr(batch, "reconvolve", recording)
     return seen
 
 
@@ -802,19 +802,19 @@ def test_unexpected_error_in_one_galaxy_is_flagged_failed(client, tmp_path, monk
     """An exception that is no SHERA input error (here a RuntimeError raised by the kernel for the
     second galaxy only; the in-process worker sees the monkeypatch) gives that galaxy FAILED with
     the exception and its source line in the summary's errors; the others are simulated."""
-    from shera_dask import kernel
     from shera_dask.catalog import open_catalog
+    from shera_dask.workflow import batch
 
     bad_shape = open_catalog("bundled").galaxy(1).image.shape
     assert bad_shape not in {open_catalog("bundled").galaxy(i).image.shape for i in (0, 2)}
-    real = kernel.reconvolve
+    real = batch.reconvolve
 
     def broken(image, *args, **kwargs):
         if np.shape(image) == bad_shape:
             raise RuntimeError("kernel exploded")
         return real(image, *args, **kwargs)
 
-    monkeypatch.setattr(kernel, "reconvolve", broken)
+    monkeypatch.setattr(batch, "reconvolve", broken)
     cfg = _config(tmp_path, "failed.zarr", galaxies=3, batch_size=3)
     summary = workflow.run(cfg, client=client, progress=False)
     ds = xr.open_zarr(cfg.out).load()

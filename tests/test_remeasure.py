@@ -19,21 +19,12 @@ from shera_dask.config import RunConfig
 from shera_dask.errors import ConfigError
 from shera_dask.measurement import example_plugin
 
+from run_configs import noisy_run
+
 PLUGIN = {"name": "example", "function": "shera_dask.measurement.example_plugin:measure",
           "kind": "distortion", "options": {"sigma": 3.0}}
-BASE = {
-    "catalog": "bundled",
-    "galaxies": 6,
-    "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "zeropoint": 30.0,
-               "mag_offset": -0.03, "stamp_size": 33},
-    "shears": [[0.02, 0.0], [0.0, -0.02]],
-    "rotations": [0, 90],
-    "noise": {"kind": "white", "variance": 0.4, "realizations": 1},
-    "seed": 5,
-    "batch_size": 4,
-    "cluster": {"kind": "local", "workers": 1, "dashboard": False},
-    "measurement": {"method": "native", "estimators": ["regauss", "ksb", PLUGIN]},
-}
+BASE = noisy_run(galaxies=6, batch_size=4,
+                 measurement={"method": "native", "estimators": ["regauss", "ksb", PLUGIN]})
 
 
 @pytest.fixture(scope="module")

@@ -18,20 +18,11 @@ from shera_dask.cli import main as cli_main
 from shera_dask.config import RunConfig
 from shera_dask.measurement import measure_arrays
 
+from run_configs import noisy_run
+
 METACAL = {"name": "metacal", "options": {"step": 0.02, "psf_kind": "gauss"}}
-BASE = {
-    "catalog": "bundled",
-    "galaxies": 4,
-    "target": {"psf": {"kind": "kolmogorov", "fwhm": 0.8, "scale": 0.2}, "zeropoint": 30.0,
-               "mag_offset": -0.03, "stamp_size": 33},
-    "shears": [[0.02, 0.0], [0.0, -0.02]],
-    "rotations": [0, 90],
-    "noise": {"kind": "white", "variance": 0.4, "realizations": 1},
-    "seed": 5,
-    "batch_size": 2,
-    "cluster": {"kind": "local", "workers": 1, "dashboard": False},
-    "measurement": {"method": "native", "estimators": ["regauss", METACAL]},
-}
+BASE = noisy_run(galaxies=4, batch_size=2,
+                 measurement={"method": "native", "estimators": ["regauss", METACAL]})
 
 
 @pytest.fixture(scope="module")

@@ -29,43 +29,35 @@ weigh very differently, and a command that needs one section (``shera-dask simul
 flags) does not load the whole run's machinery (the estimators, the PSF models, dask).
 """
 
-from importlib import import_module
+from ..lazy import lazy_attributes
 
 #: public name -> the submodule that defines it (imported on first use)
 _LAZY = {
-    "RunConfig": "run",
-    "TargetConfig": "run",
-    "load_config": "run",
-    "NoiseConfig": "noise",
-    "add_noise_arguments": "noise",
-    "noise_config_from_args": "noise",
-    "split_noise": "noise",
-    "ClusterConfig": "cluster",
-    "JOBQUEUE_KINDS": "cluster",
-    "psf_source_from_config": "target_psf",
-    "target_psf_from_config": "target_psf",
-    "wcs_source_from_config": "wcs",
-    "distribution_from_config": "distributions",
-    "default_shears": "defaults",
-    "DEEP_TARGET": "defaults",
-    "DEEP_NOISE": "defaults",
-    "DEFAULT_SEED": "defaults",
-    "DEFAULT_OUT": "defaults",
-    "BUNDLED_PREFIX": "defaults",
-    "STORE_IMAGES": "defaults",
-    "AUTO_BATCHES": "defaults",
-    "AUTO_BATCH_MIN": "defaults",
-    "AUTO_BATCH_MAX": "defaults",
+    "RunConfig": ".run",
+    "TargetConfig": ".run",
+    "load_config": ".run",
+    "NoiseConfig": ".noise",
+    "add_noise_arguments": ".noise",
+    "noise_config_from_args": ".noise",
+    "split_noise": ".noise",
+    "ClusterConfig": ".cluster",
+    "JOBQUEUE_KINDS": ".cluster",
+    "psf_source_from_config": ".target_psf",
+    "target_psf_from_config": ".target_psf",
+    "wcs_source_from_config": ".wcs",
+    "distribution_from_config": ".distributions",
+    "default_shears": ".defaults",
+    "DEEP_TARGET": ".defaults",
+    "DEEP_NOISE": ".defaults",
+    "DEFAULT_SEED": ".defaults",
+    "DEFAULT_OUT": ".defaults",
+    "BUNDLED_PREFIX": ".defaults",
+    "STORE_IMAGES": ".defaults",
+    "AUTO_BATCHES": ".defaults",
+    "AUTO_BATCH_MIN": ".defaults",
+    "AUTO_BATCH_MAX": ".defaults",
 }
 
 __all__ = list(_LAZY)
 
-
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(import_module(f"{__name__}.{_LAZY[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *_LAZY])
+__getattr__, __dir__ = lazy_attributes(globals(), _LAZY)

@@ -32,45 +32,35 @@ Modules, in the order they import each other:
 ``job``      :func:`run` itself
 """
 
-from importlib import import_module
+from ..lazy import lazy_attributes
 
 #: public name -> the submodule that defines it, imported on first use: a worker imports the batch task
 #: (``workflow.batch``) and what it needs, not the client's planning, resume and calibration modules
 _LAZY = {
-    "run": "job",
-    "RunSummary": "summary",
-    "calibration_table": "summary",
-    "failed_everywhere": "summary",
-    "process_batch": "batch",
-    "process_setup": "batch",
-    "run_rows": "batch",
-    "TooManyGalaxies": "batch",
-    "GALAXY_FLAGS": "batch",
-    "NOT_SIMULATED": "batch",
-    "flux_from_magnitude": "batch",
-    "psf_moments": "batch",
-    "empty_group": "batch",
-    "group_attrs": "batch",
-    "tune_malloc": "batch",
-    "RESULTS_REVISION": "plan",
-    "RESULTS_REVISION_CHANGES": "plan",
-    "refuse_metadata_only": "plan",
-    "ClusterInBackground": "runtime",
-    "compiled_code_cached": "runtime",
-    "warm_up": "runtime",
+    "run": ".job",
+    "RunSummary": ".summary",
+    "calibration_table": ".summary",
+    "failed_everywhere": ".summary",
+    "process_batch": ".batch",
+    "process_setup": ".batch",
+    "run_rows": ".batch",
+    "TooManyGalaxies": ".batch",
+    "GALAXY_FLAGS": ".batch",
+    "NOT_SIMULATED": ".batch",
+    "flux_from_magnitude": ".batch",
+    "psf_moments": ".batch",
+    "empty_group": ".batch",
+    "group_attrs": ".batch",
+    "tune_malloc": ".batch",
+    "RESULTS_REVISION": ".plan",
+    "RESULTS_REVISION_CHANGES": ".plan",
+    "refuse_metadata_only": ".plan",
+    "ClusterInBackground": ".runtime",
+    "compiled_code_cached": ".runtime",
+    "warm_up": ".runtime",
 }
 _SUBMODULES = ("batch", "plan", "runtime", "summary", "job")
 
 __all__ = list(_LAZY)
 
-
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(import_module(f"{__name__}.{_LAZY[name]}"), name)
-    if name in _SUBMODULES:
-        return import_module(f"{__name__}.{name}")
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *_LAZY, *_SUBMODULES])
+__getattr__, __dir__ = lazy_attributes(globals(), _LAZY, _SUBMODULES)
